@@ -1,0 +1,81 @@
+"""Typed configuration: SPEC defaults, file loading, overrides, and one-line refusals naming the field."""
+import json
+
+import pytest
+
+import torchstack
+from torchstack.config import Config, ConfigError, config_from_dict, load_config
+
+
+def test_defaults_are_the_paper_scenario():
+    c = torchstack.ScenarioConfig()
+    assert (c.positions, c.lanes, c.velocities) == (10, 3, 3)
+    assert c.obstacles == ((3, 0), (4, 1), (8, 1)) and c.goal == (9, 0, 0)
+    assert c.horizon == 5 and c.sigma == (1, 0, 0, 1, 0)
+    assert (c.lam, c.gamma, c.terminal_reward, c.seed) == (10.0, 0.7, 5.0, 768432)
+    assert c.type_probs == (0.2, 0.3, 0.1, 0.2, 0.2) and c.num_types == 5
+    assert c.driver_types[2].c1 == (1.5, 0.1) and c.driver_types[3].c4 == 1.0
+    t = Config().train
+    assert (t.iterations, t.alpha, t.beta, t.tasks_per_batch, t.train_trees, t.test_trees) == \
+        (1500, 0.01, 0.04, 5, 10, 5)
+    a = Config().adapt
+    assert (a.iterations, a.trees, a.alpha) == (20, 10, 0.01)
+
+
+def test_json_and_toml_files_and_overrides(tmp_path):
+    j = tmp_path / "c.json"
+    j.write_text(json.dumps({"lam": 5, "obstacles": [[2, 1]], "train": {"iterations": 7}}))
+    c = load_config(j, ["gamma=0.9", "train.alpha=0.02", "goal_reward=arrival"])
+    assert c.scenario.lam == 5.0 and c.scenario.obstacles == ((2, 1),)
+    assert c.scenario.gamma == 0.9 and c.train.iterations == 7 and c.train.alpha == 0.02
+    assert c.scenario.goal_reward == "arrival"
+    t = tmp_path / "c.toml"
+    t.write_text('positions = 12\ngoal = [11, 0, 0]\n[[driver_types]]\nname = "solo"\nc1 = [1, 0]\n'
+                 'c2 = [0.5, 1, 1.5]\n[train]\nfirst_order = true\n')
+    c = load_config(t, ["type_probs=[1.0]"])
+    assert c.scenario.positions == 12 and c.scenario.driver_types[0].name == "solo"
+    assert c.train.first_order is True
+
+
+def test_round_trip_through_dict():
+    c = load_config(None, ["lam=3", "adapt.iterations=4"])
+    assert config_from_dict(json.loads(json.dumps(c.to_dict()))) == c
+
+
+@pytest.mark.parametrize("raw, message", [
+    ({"sigma": [1, 0, 1]}, r"^sigma: expected 5 values"),
+    ({"sigma": [1, 0, 2, 0, 0]}, r"^sigma: values must be 0 or 1"),
+    ({"obstacles": [[3, 0], [4, 5]]}, r"^obstacles\[1\]: \[4, 5\] is off the road"),
+    ({"goal": [10, 0, 0]}, r"^goal: \[10, 0, 0\] is off the road"),
+    ({"goal": [3, 0, 0]}, r"^goal: \[3, 0, 0\] is an obstacle cell"),
+    ({"type_probs": [0.5, 0.5, 0.1, 0.1, 0.1]}, r"^type_probs: must sum to 1"),
+    ({"type_probs": [0.5, 0.5]}, r"^type_probs: expected 5 values"),
+    ({"lam": 0}, r"^lam: expected lambda > 0"),
+    ({"lam": -2}, r"^lam: expected lambda > 0"),
+    ({"gamma": 0}, r"^gamma: expected 0 < gamma <= 1"),
+    ({"gamma": 1.5}, r"^gamma: expected 0 < gamma <= 1"),
+    ({"colour": "red"}, r"^unknown key 'colour'"),
+    ({"train": {"itters": 3}}, r"^train: unknown key 'itters'"),
+    ({"leader_costs": {"c1": [0, 0], "c2": [1, 1, 1], "c9": 1}}, r"^leader_costs: unknown key 'c9'"),
+    ({"driver_types": [{"c1": [1, 0, 3], "c2": [1, 1, 1]}], "type_probs": [1.0]},
+     r"^driver_types\[0\]\.c1: expected 2 values"),
+    ({"lam": "high"}, r"^lam: expected a number"),
+    ({"goal_reward": "sometimes"}, r"^goal_reward: expected 'terminal' or 'arrival'"),
+    ({"train": {"alpha": -1}}, r"^train\.alpha: expected a number > 0"),
+    ({"train": {"driver_action": "guess"}}, r"^train\.driver_action: expected 'argmax' or 'sample'"),
+])
+def test_invalid_values_are_refused_with_the_field_named(raw, message):
+    with pytest.raises(ConfigError, match=message) as e:
+        config_from_dict(raw)
+    assert "\n" not in str(e.value)
+
+
+def test_bad_files_are_refused(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "nope.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{lam: 3")
+    with pytest.raises(ConfigError, match="could not be parsed"):
+        load_config(bad)
+    with pytest.raises(ConfigError, match="expected KEY=VALUE"):
+        load_config(None, ["lam"])

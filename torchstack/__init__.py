@@ -1,0 +1,6 @@
+"""torchstack: Stackelberg meta-learning for shared-control assistive driving."""
+__version__ = "0.1.0"
+
+from .config import (ACTIONS, AdaptConfig, Config, ConfigError, Costs, DriverType, PlanConfig,
+                     ScenarioConfig, TrainConfig, load_config)
+from .scenario import Tables, action_name, build_tables, state_index, state_of

@@ -1,0 +1,192 @@
+"""The scenario as tensors: dynamics and stage utilities (SPEC.md sections 2-3).
+
+:func:`build_tables` turns a :class:`~torchstack.config.ScenarioConfig` into
+
+* ``next_state``  ``[S, mL, mF]`` int64: the deterministic dynamics f(x, a, b) as flat indices
+  (never a dense ``[S, S, mL, mF]`` transition tensor: expectations are gathers);
+* ``leader_reward`` ``[S, mL, mF]`` and ``driver_reward`` ``[N, S, mL, mF]`` (type 1 at index 0):
+  the stage utilities g = -cost of the paper's Sec. 5;
+* ``terminal_reward`` ``[S]``: q(x);
+* ``states`` ``[S, 3]``: the [p, y, v] of each flat index ``s = (p * lanes + y) * velocities + v``.
+
+Everything is vectorized over (s, a, b); memory is linear in S.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .config import ACTIONS, ACCEL, DECEL, LEFT, RIGHT, STOP, Costs, ScenarioConfig
+
+# Per-action contributions to velocity and lane (SPEC 2, step 3).
+_DV = torch.tensor([0, 1, -1, 0, 0, 0])
+_DY = torch.tensor([0, 0, 0, 1, -1, 0])
+NUM_ACTIONS = len(ACTIONS)
+
+
+@dataclass(frozen=True)
+class Tables:
+    """The scenario's tensors (see the module docstring for shapes)."""
+
+    config: ScenarioConfig
+    next_state: torch.Tensor
+    leader_reward: torch.Tensor
+    driver_reward: torch.Tensor
+    terminal_reward: torch.Tensor
+    states: torch.Tensor
+
+    @property
+    def num_states(self) -> int:
+        return self.next_state.shape[0]
+
+    @property
+    def goal_index(self) -> int:
+        return state_index(self.config, self.config.goal)
+
+    def obstacle_mask(self) -> torch.Tensor:
+        """``[S]`` bool: True at states whose (p, y) is an obstacle cell."""
+        return _obstacle_mask(self.config, self.states)
+
+    def to(self, device) -> "Tables":
+        return Tables(self.config, *(t.to(device) for t in (
+            self.next_state, self.leader_reward, self.driver_reward, self.terminal_reward, self.states)))
+
+
+def state_index(config: ScenarioConfig, pyv) -> int:
+    """Flat index of a state [p, y, v]."""
+    p, y, v = (int(c) for c in pyv)
+    if not (0 <= p < config.positions and 0 <= y < config.lanes and 0 <= v < config.velocities):
+        raise ValueError(f"state {[p, y, v]} is off the road (p in 0..{config.positions - 1}, "
+                         f"y in 0..{config.lanes - 1}, v in 0..{config.velocities - 1})")
+    return (p * config.lanes + y) * config.velocities + v
+
+
+def state_of(config: ScenarioConfig, index: int) -> tuple:
+    """[p, y, v] of a flat index, as a tuple."""
+    index = int(index)
+    v = index % config.velocities
+    y = (index // config.velocities) % config.lanes
+    p = index // (config.velocities * config.lanes)
+    return (p, y, v)
+
+
+def action_name(a: int) -> str:
+    """Name of an action index (0 keep, 1 accelerate, 2 decelerate, 3 left, 4 right, 5 stop)."""
+    return ACTIONS[int(a)]
+
+
+def all_states(config: ScenarioConfig) -> torch.Tensor:
+    """``[S, 3]`` int64: [p, y, v] of every flat index (v fastest, then y, then p)."""
+    p, y, v = torch.meshgrid(torch.arange(config.positions), torch.arange(config.lanes),
+                             torch.arange(config.velocities), indexing="ij")
+    return torch.stack([p.reshape(-1), y.reshape(-1), v.reshape(-1)], dim=1)
+
+
+def _obstacle_mask(config: ScenarioConfig, states: torch.Tensor) -> torch.Tensor:
+    mask = torch.zeros(states.shape[0], dtype=torch.bool)
+    for op, oy in config.obstacles:
+        mask |= (states[:, 0] == op) & (states[:, 1] == oy)
+    return mask
+
+
+def _move(config: ScenarioConfig, states: torch.Tensor, raw: bool):
+    """Steps 2-4 of SPEC 2 for every (s, a, b): returns p', y', v' each ``[S, mL, mF]``.
+
+    With ``raw`` the lane is not clipped and p' is not capped (the state that costs see).
+    """
+    p = states[:, 0].view(-1, 1, 1)
+    y = states[:, 1].view(-1, 1, 1)
+    v = states[:, 2].view(-1, 1, 1)
+    a = torch.arange(NUM_ACTIONS).view(1, -1, 1)
+    b = torch.arange(NUM_ACTIONS).view(1, 1, -1)
+    stop = (a == STOP) | (b == STOP)
+    dy = _DY.view(1, -1, 1) + _DY.view(1, 1, -1)
+    dv = _DV.view(1, -1, 1) + _DV.view(1, 1, -1)
+    y2 = y + dy
+    if not raw:
+        y2 = y2.clamp(0, config.lanes - 1)
+    v2 = (v + dv).clamp(0, config.velocities - 1)
+    p2 = p + v2
+    if not raw:
+        p2 = p2.clamp(max=config.positions - 1)
+    shape = stop.shape[1:]
+    p2 = torch.where(stop, p.expand(-1, *shape), p2)
+    y2 = torch.where(stop, y.expand(-1, *shape), y2)
+    v2 = torch.where(stop, torch.zeros_like(v2), v2)
+    p, y, v = (t.expand_as(p2) for t in (p, y, v))
+    # Step 4: no jumping over an obstacle, forward (nearest obstacle first) or sideways.
+    fast = (v >= 2) | (v2 >= 2)
+    hit = torch.zeros_like(stop.expand_as(p2))
+    hp, hy = p2.clone(), y2.clone()
+    for op, oy in sorted(config.obstacles, key=lambda o: -o[0]):  # nearest last, so it wins
+        jump = fast & (y == oy) & (y2 == oy) & (p < op) & (op < p2)
+        hit |= jump
+        hp = torch.where(jump, torch.full_like(hp, op), hp)
+        hy = torch.where(jump, torch.full_like(hy, oy), hy)
+    for op, oy in config.obstacles:
+        side = ~hit & (p == op) & (p2 == op) & (y < oy) & (oy < y2)
+        hit |= side
+        hp = torch.where(side, torch.full_like(hp, op), hp)
+        hy = torch.where(side, torch.full_like(hy, oy), hy)
+    v2 = torch.where(hit, torch.zeros_like(v2), v2)
+    return hp, hy, v2
+
+
+def next_state_table(config: ScenarioConfig, states: torch.Tensor | None = None) -> torch.Tensor:
+    """``[S, mL, mF]`` int64 flat next states f(x, a, b) (SPEC 2); obstacle cells are absorbing."""
+    states = all_states(config) if states is None else states
+    p2, y2, v2 = _move(config, states, raw=False)
+    nxt = (p2 * config.lanes + y2) * config.velocities + v2
+    own = torch.arange(states.shape[0]).view(-1, 1, 1)
+    at_obstacle = _obstacle_mask(config, states).view(-1, 1, 1)
+    absorbed = (own - states[:, 2].view(-1, 1, 1)).expand_as(nxt)  # [p, y, 0]
+    return torch.where(at_obstacle, absorbed, nxt)
+
+
+def utility_table(config: ScenarioConfig, costs: Costs, states: torch.Tensor | None = None) -> torch.Tensor:
+    """``[S, mL, mF]`` float64 stage utility g(x, a, b) = -cost of one player (SPEC 3)."""
+    states = all_states(config) if states is None else states
+    p2, y2, v2 = _move(config, states, raw=True)
+    p2, y2 = p2.double(), y2.double()
+    pg, yg, _ = config.goal
+    c11, c12 = costs.c1
+    c21, c22, c23 = costs.c2
+    on_road = (y2 >= 0) & (y2 < config.lanes) & (p2 >= 0) & (p2 < config.positions)
+    f1 = torch.where(on_road, c11 * (p2 - pg).abs() + c12 * (y2 - yg).abs(), torch.zeros_like(p2))
+    f2 = torch.zeros_like(p2)
+    for op, oy in config.obstacles:
+        d = c21 * (p2 - op) ** 2 + c22 * (y2 - oy) ** 2
+        near = c23 * -torch.log(d.clamp(min=1e-300))
+        f2 = f2 + torch.where(d >= 1, torch.zeros_like(d), torch.where(d == 0, torch.full_like(d, costs.c3), near))
+    f3 = torch.where(on_road, torch.zeros_like(p2), torch.full_like(p2, costs.c3))
+    a = torch.arange(NUM_ACTIONS).view(1, -1, 1)
+    b = torch.arange(NUM_ACTIONS).view(1, 1, -1)
+    turning = (a == LEFT) | (a == RIGHT) | (b == LEFT) | (b == RIGHT)
+    f4 = costs.c4 * turning.double()
+    v = states[:, 2].view(-1, 1, 1)
+    penalty = (((v == config.velocities - 1) & ((a == ACCEL) | (b == ACCEL))).double()
+               + ((v == 0) & ((a == DECEL) | (b == DECEL))).double()
+               + ((a == STOP) | (b == STOP)).double())
+    cost = f1 + f2 + f3 + f4 + penalty
+    at_obstacle = _obstacle_mask(config, states).view(-1, 1, 1)
+    both_stop = (a == STOP) & (b == STOP)
+    obstacle_cost = torch.where(both_stop, 0.0, costs.c3).double().expand_as(cost)
+    cost = torch.where(at_obstacle, obstacle_cost, cost)
+    return -cost
+
+
+def build_tables(config: ScenarioConfig | None = None) -> Tables:
+    """All tensors of a scenario (SPEC 2-3); the paper's scenario by default."""
+    config = (config or ScenarioConfig()).validate()
+    states = all_states(config)
+    q = torch.zeros(states.shape[0], dtype=torch.float64)
+    q[state_index(config, config.goal)] = config.terminal_reward
+    return Tables(
+        config=config,
+        next_state=next_state_table(config, states),
+        leader_reward=utility_table(config, config.leader_costs, states),
+        driver_reward=torch.stack([utility_table(config, d.costs, states) for d in config.driver_types]),
+        terminal_reward=q,
+        states=states,
+    )
