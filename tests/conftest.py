@@ -10,6 +10,7 @@ sys.path.insert(0, str(ROOT))
 REFERENCE = ROOT.parent / "shared" / "reference" / "paper_scenario.npz"
 
 torch.set_default_dtype(torch.float64)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,201 @@
+"""SPEC 4: quantal response, the leader subproblem, the batched FSE DP and the driver's best response."""
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+import torchstack
+from torchstack.game import (LeaderSolverOptions, composite, driver_best_response, driver_value, fse_dp,
+                             leader_objective, project_simplex, quantal_response, solve_leader)
+
+
+def _dp_instances(tables, n_per_stage, seed):
+    """Leader-subproblem instances taken from the paper's DP (composites at t = 0 and t = 3)."""
+    c = tables.config
+    r = fse_dp(tables.next_state, tables.leader_reward, tables.driver_reward, tables.terminal_reward,
+               c.sigma, c.lam, c.gamma)
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for k, t in itertools.product(range(5), (0, 3)):
+        A = composite(tables.leader_reward, r.leader_value[k, t + 1], tables.next_state, c.gamma)
+        B = composite(tables.driver_reward[k], r.driver_value[k, t + 1], tables.next_state, c.gamma)
+        for s in torch.randperm(90, generator=g)[:n_per_stage]:
+            out.append((A[s], B[s]))
+    return out
+
+
+def _random_instances(n, seed, scale=3.0, m=6):
+    g = torch.Generator().manual_seed(seed)
+    return [(scale * torch.randn(m, m, generator=g), scale * torch.randn(m, m, generator=g)) for _ in range(n)]
+
+
+def _check_against_slsqp(instances, lam=10.0):
+    from slsqp_reference import slsqp_best
+    A = torch.stack([a for a, _ in instances])
+    B = torch.stack([b for _, b in instances])
+    v, u = solve_leader(A, B, lam)
+    assert torch.allclose(u.sum(-1), torch.ones(len(instances))) and (u >= 0).all()
+    assert torch.allclose(v, leader_objective(A, B, u, lam))
+    short = []
+    for i, (a, b) in enumerate(instances):
+        ref = slsqp_best(a.numpy(), b.numpy(), lam, starts=150, seed=i)
+        if v[i].item() < ref - 1e-4:
+            short.append((i, v[i].item(), ref))
+    assert not short, f"solver fell short of 150-start SLSQP on {len(short)} instances: {short[:5]}"
+
+
+def test_quantal_response_maximizes_the_regularized_objective():
+    g = torch.Generator().manual_seed(0)
+    lam = 10.0
+    for _ in range(20):
+        B = torch.randn(6, 6, generator=g)
+        u = torch.rand(6, generator=g)
+        u = u / u.sum()
+        y = quantal_response(B, u, lam)
+        J = lambda yy: u @ B @ yy - (yy * torch.log(yy.clamp(min=1e-300))).sum() / lam  # noqa: E731
+        assert torch.isclose(J(y), driver_value(B, u, lam), atol=1e-12)
+        for _ in range(50):  # random points and small perturbations of y on the simplex
+            z = torch.rand(6, generator=g) ** 3
+            assert J(z / z.sum()) <= J(y) + 1e-12
+            p = (y + 1e-3 * torch.randn(6, generator=g)).clamp(min=1e-12)
+            assert J(p / p.sum()) <= J(y) + 1e-12
+
+
+def test_project_simplex_matches_brute_force():
+    g = torch.Generator().manual_seed(1)
+    v = 2 * torch.randn(500, 4, generator=g)
+    p = project_simplex(v)
+    assert torch.allclose(p.sum(-1), torch.ones(500)) and (p >= 0).all()
+    # optimality (KKT): p = max(v - theta, 0) for a common theta; nothing on the simplex is closer
+    for i in range(20):
+        z = torch.rand(2000, 4, generator=g)
+        z = z / z.sum(-1, keepdim=True)
+        assert ((z - v[i]).norm(dim=-1) >= (p[i] - v[i]).norm() - 1e-12).all()
+
+
+@pytest.mark.parametrize("m, resolution", [(2, 4000), (3, 300)])
+def test_solver_beats_exhaustive_fine_grid(m, resolution):
+    from torchstack.game import _grid_points
+    grid = _grid_points(m, resolution)
+    for A, B in _random_instances(40, seed=m, m=m):
+        v, u = solve_leader(A, B, 10.0)
+        best = leader_objective(A.expand(len(grid), m, m), B.expand(len(grid), m, m), grid, 10.0).max()
+        assert v >= best - 1e-6
+
+
+def test_solver_at_least_multistart_slsqp():
+    """The quality bar of SPEC 4 on random and DP-derived instances (reduced count; see the slow test)."""
+    pytest.importorskip("scipy")
+    tables = torchstack.build_tables()
+    _check_against_slsqp(_random_instances(20, seed=5) + _dp_instances(tables, 2, seed=6))
+
+
+@pytest.mark.slow
+def test_solver_at_least_multistart_slsqp_many():
+    pytest.importorskip("scipy")
+    tables = torchstack.build_tables()
+    _check_against_slsqp(_random_instances(150, seed=7) + _random_instances(50, seed=8, scale=10)
+                         + _dp_instances(tables, 10, seed=9))
+
+
+def test_solver_is_deterministic_and_batch_independent():
+    inst = _random_instances(30, seed=11) + _dp_instances(torchstack.build_tables(), 3, seed=12)
+    A = torch.stack([a for a, _ in inst])
+    B = torch.stack([b for _, b in inst])
+    v1, u1 = solve_leader(A, B, 10.0)
+    v2, u2 = solve_leader(A.clone(), B.clone(), 10.0)
+    assert torch.equal(v1, v2) and torch.equal(u1, u2)
+    for i in (0, 7, 40):
+        vi, ui = solve_leader(A[i], B[i], 10.0)
+        assert torch.allclose(vi, v1[i], atol=1e-12, rtol=0) and torch.allclose(ui, u1[i], atol=1e-9)
+    # ties: identical columns for two leader actions -> the earlier grid point wins, every time
+    At = torch.zeros(6, 6)
+    At[0] = At[1] = 1.0
+    v, u = solve_leader(At, torch.zeros(6, 6), 10.0)
+    assert torch.isclose(v, torch.tensor(1.0)) and u[0] == 1.0
+
+
+def _loop_dp(tables, driver_reward, arrival=None, policy=None):
+    """A plain per-state loop of SPEC 4, written independently of the batched DP.
+
+    The composites, the sigma logic and the values are computed state by state; the leader
+    subproblem (tested on its own above) is solved once per stage for the stacked instances.
+    Its maximizer can be nearly non-unique (flat optima: values equal to 1e-11 at strategies
+    1e-4 apart), and V^F depends on which maximizer is played, so V^F is computed with the
+    leader strategies ``policy [T, S, mL]`` of the DP under test; V^L uses the loop's own solve.
+    """
+    c = tables.config
+    S, mL, mF = tables.next_state.shape
+    q = tables.terminal_reward
+    VL, VF = q.clone(), q.clone()
+    out_L, out_F = [VL], [VF]
+    for t in reversed(range(c.horizon)):
+        As, Bs = torch.empty(S, mL, mF), torch.empty(S, mL, mF)
+        for s in range(S):
+            for a in range(mL):
+                for b in range(mF):
+                    x2 = tables.next_state[s, a, b]
+                    As[s, a, b] = tables.leader_reward[s, a, b] + c.gamma * VL[x2]
+                    Bs[s, a, b] = driver_reward[s, a, b] + c.gamma * VF[x2]
+        if c.sigma[t]:
+            values, strategies = solve_leader(As, Bs, c.lam)
+        nl, nf = torch.empty(S), torch.empty(S)
+        for s in range(S):
+            A, B = As[s], Bs[s]
+            if c.sigma[t]:
+                nl[s] = values[s]
+                u = policy[t, s]
+                y = torch.softmax(c.lam * (B.T @ u), 0)
+                assert abs(u @ A @ y - values[s]) < 1e-9  # the DP's strategy is optimal too
+                nf[s] = u @ B @ y - (y * torch.log(y)).sum() / c.lam
+            else:
+                a_star = max(range(mL), key=lambda a: (A[a, 0].item(), -a))
+                nl[s], nf[s] = A[a_star, 0], B[a_star, 0]
+        if arrival is not None:
+            nl[arrival] = nf[arrival] = q[arrival]
+        VL, VF = nl, nf
+        out_L.insert(0, VL)
+        out_F.insert(0, VF)
+    return torch.stack(out_L), torch.stack(out_F)
+
+
+@pytest.mark.parametrize("which", ["paper", "second", "arrival"])
+def test_batched_dp_equals_per_state_loop(which, second_scenario):
+    cfg = {"paper": torchstack.ScenarioConfig(), "second": second_scenario,
+           "arrival": torchstack.ScenarioConfig(goal_reward="arrival")}[which]
+    tables = torchstack.build_tables(cfg)
+    k = 4  # type 5
+    arrival = tables.goal_index if cfg.goal_reward == "arrival" else None
+    r = fse_dp(tables.next_state, tables.leader_reward, tables.driver_reward[k], tables.terminal_reward,
+               cfg.sigma, cfg.lam, cfg.gamma, arrival)
+    VL, VF = _loop_dp(tables, tables.driver_reward[k], arrival, r.leader_policy)
+    assert r.leader_value.shape == (cfg.horizon + 1, cfg.num_states)
+    assert r.leader_policy.shape == (cfg.horizon, cfg.num_states, 6)
+    np.testing.assert_allclose(r.leader_value.numpy(), VL.numpy(), atol=1e-9, rtol=0)
+    np.testing.assert_allclose(r.driver_value.numpy(), VF.numpy(), atol=1e-9, rtol=0)
+    off = [t for t in range(cfg.horizon) if not cfg.sigma[t]]
+    assert (r.driver_response[off, :, 0] == 1).all()  # the driver plays keep where sigma = 0
+    if arrival is not None:
+        assert (r.leader_value[:, arrival] == cfg.terminal_reward).all()
+
+
+def test_dp_batches_over_types():
+    tables = torchstack.build_tables()
+    c = tables.config
+    args = (c.sigma, c.lam, c.gamma)
+    both = fse_dp(tables.next_state, tables.leader_reward, tables.driver_reward[[1, 3]], tables.terminal_reward, *args)
+    for i, k in enumerate((1, 3)):
+        one = fse_dp(tables.next_state, tables.leader_reward, tables.driver_reward[k], tables.terminal_reward, *args)
+        assert torch.allclose(both.leader_value[i], one.leader_value, atol=1e-12)
+
+
+def test_best_response_to_the_equilibrium_policy_reproduces_the_driver_values():
+    tables = torchstack.build_tables()
+    c = tables.config
+    r = fse_dp(tables.next_state, tables.leader_reward, tables.driver_reward[2], tables.terminal_reward,
+               c.sigma, c.lam, c.gamma)
+    V, y = driver_best_response(tables.next_state, tables.driver_reward[2], tables.terminal_reward,
+                                r.leader_policy, c.sigma, c.lam, c.gamma)
+    assert torch.allclose(V, r.driver_value, atol=1e-10)
+    assert torch.allclose(y, r.driver_response, atol=1e-10)

@@ -1,0 +1,237 @@
+"""Successive meta-learning of the driver's utility (SPEC.md section 6, paper Alg. 1-2).
+
+The parameter of one meta-learning task T(t, x) is the driver's composite utility
+B_{t,x} = g^F(x) + gamma V^F_{t+1}(f(x, ., .)) (eq. 6). Its loss is the cross-entropy of the
+observed actions under the quantal response (eq. 9). The MAML step (eqs. 11-12) is written
+with ``torch.func``: the inner step is ``grad`` of the loss, the outer gradient is ``grad`` of
+the post-inner-step test loss, so it differentiates through the inner step and carries the
+full second-order term (I - alpha H_train) grad_test. ``vmap`` batches it over tasks and states.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.func import grad, grad_and_value, vmap
+
+from .data import Records, StageBatch, pack_stage, stage_states
+from .game import LeaderSolverOptions, composite, follower_stage, _apply_arrival
+from .scenario import Tables
+
+# --------------------------------------------------------------------------- losses and the MAML step
+
+
+def stage_loss(B: torch.Tensor, leader: torch.Tensor, action: torch.Tensor, weight: torch.Tensor,
+               lam: float) -> torch.Tensor:
+    """Cross-entropy of observed driver actions at one (t, x) (eq. 9).
+
+    ``B [mL, mF]``, ``leader [N, mL]`` the announced u, ``action [N, mF]`` one-hot, ``weight [N]``
+    (1/N on real rows, 0 on padding) -> scalar. Zero when there is no row.
+    """
+    logp = torch.log_softmax(lam * leader @ B, dim=-1)
+    return -(weight * (action * logp).sum(-1)).sum()
+
+
+def adapted_test_loss(B, train, test, alpha: float, lam: float, first_order: bool = False):
+    """L(B - alpha grad L(B; train); test): the MAML objective of one task (eqs. 10-11)."""
+    g = grad(stage_loss)(B, *train, lam)
+    if first_order:
+        g = g.detach()
+    return stage_loss(B - alpha * g, *test, lam)
+
+
+def maml_task_grads(B: torch.Tensor, train: StageBatch, test: StageBatch, alpha: float, lam: float,
+                    first_order: bool = False):
+    """Per-task outer gradients and test losses at every state of one stage.
+
+    ``B [nx, mL, mF]``; ``train``/``test`` batches of J tasks over the same nx states.
+    Returns ``(grads [J, nx, mL, mF], losses [J, nx])``: grads_j = (I - alpha H_train,j) grad
+    L_test,j(B'_j), the second-order term included unless ``first_order``.
+    """
+    fn = grad_and_value(adapted_test_loss)
+    per_state = vmap(fn, in_dims=(0, 0, 0, None, None, None))          # over states
+    per_task = vmap(per_state, in_dims=(None, 0, 0, None, None, None))  # over tasks
+    tr = (train.leader, train.action, train.weight)
+    te = (test.leader, test.action, test.weight)
+    return per_task(B, tr, te, alpha, lam, first_order)
+
+
+def plain_step(B: torch.Tensor, batch: StageBatch, alpha: float, lam: float) -> torch.Tensor:
+    """One gradient step on the composites of one task (Alg. 3): ``B [nx, mL, mF]``."""
+    g = vmap(grad(stage_loss), in_dims=(0, 0, 0, 0, None))(B, batch.leader[0], batch.action[0],
+                                                              batch.weight[0], lam)
+    return B - alpha * g
+
+
+def _pad_rows(b: StageBatch, N: int) -> StageBatch:
+    n = N - b.leader.shape[2]
+    if n == 0:
+        return b
+    pad = torch.nn.functional.pad
+    return StageBatch(b.states, pad(b.leader, (0, 0, 0, n)), pad(b.action, (0, 0, 0, n)),
+                      pad(b.weight, (0, n)), b.count)
+
+
+def with_test_fallback(train: StageBatch, test: StageBatch) -> StageBatch:
+    """A task with no test row at (t, x) uses its training rows as test rows (Alg. 2)."""
+    N = max(train.leader.shape[2], test.leader.shape[2])
+    tr, te = _pad_rows(train, N), _pad_rows(test, N)
+    empty = (te.count == 0) & (tr.count > 0)
+    e2, e3 = empty[..., None], empty[..., None, None]
+    return StageBatch(te.states, torch.where(e3, tr.leader, te.leader), torch.where(e3, tr.action, te.action),
+                      torch.where(e2, tr.weight, te.weight), torch.where(empty, tr.count, te.count))
+
+
+def maml_update(B: torch.Tensor, train: StageBatch, test: StageBatch, alpha: float, beta: float, lam: float,
+                first_order: bool = False):
+    """The outer update of eq. (12) at the nx states of one stage.
+
+    B <- B - (beta / J) sum_theta (I - alpha H_train,theta) grad L_test,theta(B'_theta), over the
+    J tasks of the batch; a task with no training row at (t, x) contributes nothing, a task with
+    no test row there uses its training rows (Alg. 2). ``B [nx, mL, mF]``.
+    Returns ``(B_new [nx, mL, mF], test losses [J, nx], has_train [J, nx] as 0/1)``.
+    """
+    grads, losses = maml_task_grads(B, train, with_test_fallback(train, test), alpha, lam, first_order)
+    has = (train.count > 0).to(grads.dtype)
+    B_new = B.detach() - beta / train.count.shape[0] * (grads * has[..., None, None]).sum(0)
+    return B_new, losses.detach(), has
+
+
+# --------------------------------------------------------------------------- the successive DP
+
+
+class DriverUtility(nn.Module):
+    """A driver utility g^F ``[S, mL, mF]`` as a module (the meta utility, or an adapted one)."""
+
+    def __init__(self, g: torch.Tensor):
+        super().__init__()
+        self.g = nn.Parameter(g.detach().clone(), requires_grad=False)
+
+    def forward(self) -> torch.Tensor:
+        return self.g
+
+
+def initial_meta_utility(tables: Tables, noise: float, generator: torch.Generator) -> torch.Tensor:
+    """g^F_init = g^L + noise * uniform(0, 1), seeded (SPEC 6)."""
+    return tables.leader_reward + noise * torch.rand(tables.leader_reward.shape, generator=generator,
+                                                     dtype=tables.leader_reward.dtype)
+
+
+@dataclass(frozen=True)
+class MetaStats:
+    """What one meta iteration measured: the post-inner-step test loss before the outer update."""
+
+    loss: float
+    """Mean over (t, x, task with training rows) of L(B'_theta; D^test)."""
+    loss_at: dict
+    """The same mean at particular states (flat index -> loss; NaN where no data)."""
+    loss_per_type: dict
+    """The same mean per driver type of the batch (0-based type -> loss)."""
+
+
+def meta_iteration(tables: Tables, g_meta: torch.Tensor, train: list[Records], test: list[Records],
+                   alpha: float, beta: float, first_order: bool = False, watch=(),
+                   options: LeaderSolverOptions = LeaderSolverOptions()):
+    """One iteration of Alg. 1 with the MAML step of Alg. 2 at every sigma = 1 stage.
+
+    Args:
+        g_meta: ``[S, mL, mF]`` the current meta utility (not modified).
+        train, test: per task of the batch, its training and test rows.
+        watch: flat states whose loss is reported separately.
+    Returns:
+        ``(new g_meta [S, mL, mF], MetaStats)``.
+    """
+    cfg = tables.config
+    ns, gL, q = tables.next_state, tables.leader_reward, tables.terminal_reward
+    mF = ns.shape[2]
+    arrival = tables.goal_index if cfg.goal_reward == "arrival" else None
+    g = g_meta.detach().clone()
+    VL, VF = q, q
+    total, n_total = 0.0, 0
+    at = {int(s): [0.0, 0] for s in watch}
+    per_type: dict = {}
+    types = [int(r.driver_type[0]) if len(r) else -1 for r in train]
+    for t in reversed(range(cfg.horizon)):
+        A = composite(gL, VL, ns, cfg.gamma)
+        B = composite(g, VF, ns, cfg.gamma)
+        if cfg.sigma[t]:
+            X = stage_states(train, t)
+            if X.numel():
+                tr = pack_stage(train, t, X, mF)
+                B_new, losses, has = maml_update(nn.Parameter(B[X]), tr, pack_stage(test, t, X, mF),
+                                                 alpha, beta, cfg.lam, first_order)
+                g[X] = B_new - cfg.gamma * VF[ns[X]]
+                B = B.clone()
+                B[X] = B_new
+                lv = losses
+                total += float((lv * has).sum())
+                n_total += int(has.sum())
+                for s in at:
+                    hit = (X == s).nonzero()
+                    if hit.numel():
+                        i = int(hit[0, 0])
+                        at[s][0] += float((lv[:, i] * has[:, i]).sum())
+                        at[s][1] += int(has[:, i].sum())
+                for j, k in enumerate(types):
+                    acc = per_type.setdefault(k, [0.0, 0])
+                    acc[0] += float((lv[j] * has[j]).sum())
+                    acc[1] += int(has[j].sum())
+        vl, vf, _, _ = follower_stage(A, B, bool(cfg.sigma[t]), cfg.lam, options)
+        VL, VF = _apply_arrival(vl, arrival, q), _apply_arrival(vf, arrival, q)
+    mean = lambda a: a[0] / a[1] if a[1] else float("nan")  # noqa: E731
+    stats = MetaStats(mean((total, n_total)), {s: mean(v) for s, v in at.items()},
+                      {k: mean(v) for k, v in per_type.items() if k >= 0})
+    return g, stats
+
+
+def adapt_iteration(tables: Tables, g: torch.Tensor, data: Records, alpha: float,
+                    options: LeaderSolverOptions = LeaderSolverOptions()) -> torch.Tensor:
+    """One iteration of Alg. 3: DP with the current utility, a plain gradient step on the
+    composite at each sigma = 1 stage and state with data. Returns a new ``[S, mL, mF]``."""
+    cfg = tables.config
+    ns, gL, q = tables.next_state, tables.leader_reward, tables.terminal_reward
+    mF = ns.shape[2]
+    arrival = tables.goal_index if cfg.goal_reward == "arrival" else None
+    g = g.detach().clone()
+    VL, VF = q, q
+    for t in reversed(range(cfg.horizon)):
+        A = composite(gL, VL, ns, cfg.gamma)
+        B = composite(g, VF, ns, cfg.gamma)
+        if cfg.sigma[t]:
+            X = stage_states([data], t)
+            if X.numel():
+                batch = pack_stage([data], t, X, mF)
+                B_new = plain_step(nn.Parameter(B[X]), batch, alpha, cfg.lam).detach()
+                g[X] = B_new - cfg.gamma * VF[ns[X]]
+                B = B.clone()
+                B[X] = B_new
+        vl, vf, _, _ = follower_stage(A, B, bool(cfg.sigma[t]), cfg.lam, options)
+        VL, VF = _apply_arrival(vl, arrival, q), _apply_arrival(vf, arrival, q)
+    return g
+
+
+@torch.no_grad()
+def predictive_loss(tables: Tables, g: torch.Tensor, data: Records,
+                    options: LeaderSolverOptions = LeaderSolverOptions()) -> float:
+    """Mean cross-entropy per observed sigma = 1 row of ``data`` under the driver model ``g``.
+
+    The composites come from the DP with ``g`` (and the data-collection leader utility), as in
+    the losses of Alg. 1-3; lower is a better prediction of the recorded actions.
+    """
+    cfg = tables.config
+    ns, gL, q = tables.next_state, tables.leader_reward, tables.terminal_reward
+    arrival = tables.goal_index if cfg.goal_reward == "arrival" else None
+    VL, VF = q, q
+    total, rows = 0.0, 0
+    for t in reversed(range(cfg.horizon)):
+        A = composite(gL, VL, ns, cfg.gamma)
+        B = composite(g, VF, ns, cfg.gamma)
+        if cfg.sigma[t]:
+            keep = data.t == t
+            logp = torch.log_softmax(cfg.lam * torch.einsum("na,nab->nb", data.leader[keep], B[data.state[keep]]), -1)
+            total += float(-logp.gather(1, data.action[keep, None]).sum())
+            rows += int(keep.sum())
+        vl, vf, _, _ = follower_stage(A, B, bool(cfg.sigma[t]), cfg.lam, options)
+        VL, VF = _apply_arrival(vl, arrival, q), _apply_arrival(vf, arrival, q)
+    return total / max(rows, 1)
