@@ -45,6 +45,9 @@ class Records:
         """The rows of the given trees of one type."""
         return self.select((self.driver_type == driver_type) & torch.isin(self.tree, trees))
 
+    def to(self, device) -> "Records":
+        return Records(*(getattr(self, f).to(device) for f in _FIELDS))
+
     def to_dict(self) -> dict:
         return {f: getattr(self, f) for f in _FIELDS}
 
@@ -124,22 +127,24 @@ def pack_stage(tasks: list[Records], t: int, states: torch.Tensor, mF: int) -> S
     """Rows of each task at stage ``t`` grouped by state, for the ``states`` given (sorted)."""
     J, nx = len(tasks), states.shape[0]
     mL = tasks[0].leader.shape[1]
+    dev = states.device
     parts = []
     for j, rec in enumerate(tasks):
         keep = (rec.t == t) & torch.isin(rec.state, states)
-        parts.append((torch.full((int(keep.sum()),), j), rec.state[keep], rec.leader[keep], rec.action[keep]))
+        parts.append((torch.full((int(keep.sum()),), j, device=dev), rec.state[keep], rec.leader[keep],
+                      rec.action[keep]))
     job, st, lead, act = (torch.cat(c) for c in zip(*parts))
     key = job * nx + torch.searchsorted(states, st)
     order = torch.argsort(key, stable=True)
     key, lead, act = key[order], lead[order], act[order]
     count = torch.bincount(key, minlength=J * nx)
     start = torch.cumsum(count, 0) - count
-    rank = torch.arange(key.shape[0]) - start[key]
+    rank = torch.arange(key.shape[0], device=dev) - start[key]
     N = max(int(count.max()) if count.numel() else 0, 1)
-    dtype = lead.dtype if lead.numel() else torch.float64
-    leader = torch.zeros(J * nx, N, mL, dtype=dtype)
-    action = torch.zeros(J * nx, N, mF, dtype=dtype)
-    weight = torch.zeros(J * nx, N, dtype=dtype)
+    dtype = tasks[0].leader.dtype
+    leader = torch.zeros(J * nx, N, mL, dtype=dtype, device=dev)
+    action = torch.zeros(J * nx, N, mF, dtype=dtype, device=dev)
+    weight = torch.zeros(J * nx, N, dtype=dtype, device=dev)
     leader[key, rank] = lead
     action[key, rank, act] = 1.0
     weight[key, rank] = 1.0 / count[key].to(dtype)

@@ -1,0 +1,100 @@
+#!/usr/bin/env python3
+"""Adapt the meta utility to one driver type and drive her (paper Alg. 3 and 4).
+
+``python adapt.py --type 3 --ckpt checkpoints/meta.pt`` adapts the meta utility to driver
+type 3, saves the adapted utility next to the checkpoint, drives that driver from her paper
+start state by receding horizon with the adapted utility, prints the trajectory and saves a
+figure of it.
+"""
+import os
+import sys
+
+import torch
+
+from torchstack.cli import Parser, UsageError, device_of, parse_state, parse_type, run_main, writable_dir
+
+PAPER_STARTS = {0: (0, 0, 0), 1: (0, 1, 0), 2: (0, 0, 0), 3: (0, 1, 0), 4: (0, 1, 0)}
+"""Start state of each type in the paper's Fig. 3 (0-based type -> [p, y, v]), SPEC 9."""
+
+
+def parse_args(argv=None):
+    p = Parser(prog="adapt.py", description=__doc__.splitlines()[0])
+    p.add_argument("--type", required=True, help="driver type, 1..5 as in the paper")
+    p.add_argument("--ckpt", required=True, help="meta checkpoint written by train.py")
+    p.add_argument("--start", help="start state p,y,v (default: the paper's start for this type)")
+    p.add_argument("--iters", type=int, help="adaptation iterations C (default adapt.iterations = 20)")
+    p.add_argument("--trees", type=int, help="trees per adaptation iteration K (default adapt.trees = 10)")
+    p.add_argument("--alpha", type=float, help="adaptation step size (default adapt.alpha = 0.01, the paper's)")
+    p.add_argument("--seed", type=int, help="seed of the tree sampling (default: the checkpoint's seed)")
+    p.add_argument("--out", help="folder for the adapted utility and the figure (default: the checkpoint's)")
+    p.add_argument("--data-dir", default="data", help="where the decision trees are cached (default data/)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    torch.set_default_dtype(torch.float64)
+    from dataclasses import replace
+
+    from torchstack.adaptation import adapt_utility
+    from torchstack.checkpoint import load_checkpoint, make_checkpoint, save_atomic
+    from torchstack.planning import make_plan, run_episode
+    from torchstack.plots import save_trajectory_figure
+    from torchstack.scenario import action_name, build_tables, state_of
+    from torchstack.training import load_or_generate_data, training_pool
+
+    device = device_of(args.device)
+    if not os.path.exists(args.ckpt):
+        raise UsageError(f"checkpoint {args.ckpt!r} does not exist (train one with: python train.py)")
+    ck = load_checkpoint(args.ckpt, kind="meta")
+    config = ck["config"]
+    sc = config.scenario
+    k = parse_type(args.type, sc.num_types)
+    start = parse_state(args.start, sc) if args.start else parse_state(",".join(map(str, PAPER_STARTS.get(k, (0, 0, 0)))), sc)
+    ad = config.adapt
+    for name, val, ok in (("--iters", args.iters, lambda v: v >= 0), ("--trees", args.trees, lambda v: v >= 1),
+                          ("--alpha", args.alpha, lambda v: v > 0), ("--seed", args.seed, lambda v: v >= 0)):
+        if val is not None and not ok(val):
+            raise UsageError(f"{name} {val}: out of range")
+    ad = replace(ad, iterations=args.iters if args.iters is not None else ad.iterations,
+                 trees=args.trees or ad.trees, alpha=args.alpha or ad.alpha)
+    config = replace(config, adapt=ad).validate()
+    seed = args.seed if args.seed is not None else sc.seed
+    out = writable_dir(args.out or os.path.dirname(os.path.abspath(args.ckpt)), "output folder")
+    stem = os.path.splitext(os.path.basename(args.ckpt))[0]
+
+    tables = build_tables(sc)
+    records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"))
+    pool = training_pool(config, records)
+    pool = pool.select(pool.driver_type == k)
+    tables_d = tables.to(device)
+    g = adapt_utility(tables_d, ck["utility"].to(device), pool.to(device), ad, torch.Generator().manual_seed(seed))
+    adapted_path = os.path.join(out, f"{stem}.type{k + 1}.adapted.pt")
+    save_atomic(make_checkpoint("adapted", config, g, driver_type=k + 1, source=os.path.abspath(args.ckpt),
+                                adapt_seed=seed), adapted_path)
+
+    plan = make_plan(tables_d, g, k)
+    ep = run_episode(tables_d, plan, k, start, config.plan.max_steps)
+    print(f"{sc.driver_types[k].name}, adapted with C={ad.iterations}, K={ad.trees}, "
+          f"alpha={ad.alpha}; goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
+    print(f"{'step':>4}  {'state [p,y,v]':<14} {'planner':<11} {'driver':<11} reward")
+    for i, s in enumerate(ep.states):
+        if i < ep.steps:
+            print(f"{i:>4}  {str(list(state_of(sc, s))):<14} {action_name(ep.leader_actions[i]):<11} "
+                  f"{action_name(ep.driver_actions[i]):<11} {ep.rewards[i]:+.3f}")
+        else:
+            print(f"{i:>4}  {str(list(state_of(sc, s))):<14}")
+    print(f"reached goal: {'yes' if ep.reached else 'no'}; steps: {ep.steps}; "
+          f"driver's accumulated reward: {ep.total_reward:.3f}")
+    fig = os.path.join(out, f"{stem}.type{k + 1}.trajectory.png")
+    save_trajectory_figure(fig, sc, [ep.states],
+                           [f"type {k + 1}, adapted utility, start {list(state_of(sc, start))}: "
+                            f"{'reached' if ep.reached else 'did not reach'} the goal in {ep.steps} steps"])
+    print(f"adapted utility: {adapted_path}")
+    print(f"figure: {fig}")
+    return 0
+
+
+if __name__ == "__main__":
+    run_main("adapt.py", main)

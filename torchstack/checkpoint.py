@@ -1,0 +1,127 @@
+"""Versioned, atomic files: checkpoints of meta and adapted utilities, and the cached driver data.
+
+Every file is written to a temporary file in the same folder, flushed to disk and renamed over
+the target, so a crash during a save never leaves a broken file in place of a good one.
+Loading checks the format, its version and the scenario, and fails with one line
+(:class:`CheckpointError`) that says what is wrong.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+
+import torch
+
+from . import __version__
+from .config import Config, ConfigError, config_from_json_dict
+from .data import Records
+
+CHECKPOINT_FORMAT = "torchstack-checkpoint"
+DATA_FORMAT = "torchstack-trees"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint or data file cannot be used; the message says why."""
+
+
+def save_atomic(obj, path: str) -> None:
+    """``torch.save`` to ``path`` atomically (temporary file + fsync + rename)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _load(path: str, what: str) -> dict:
+    if not os.path.exists(path):
+        raise CheckpointError(f"{what} {path!r} does not exist")
+    if not os.path.isfile(path):
+        raise CheckpointError(f"{what} {path!r} is not a file")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated, corrupt, or not a torch file at all
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"{what} {path!r} is truncated or corrupt ({first[:120]})") from None
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"{what} {path!r} is not a torchstack file")
+    return obj
+
+
+def make_checkpoint(kind: str, config: Config, utility: torch.Tensor, **extra) -> dict:
+    """A checkpoint payload: ``kind`` is ``meta`` or ``adapted``; ``utility [S, mL, mF]``."""
+    return {"format": CHECKPOINT_FORMAT, "format_version": FORMAT_VERSION, "package_version": __version__,
+            "kind": kind, "config": config.to_dict(), "seed": config.scenario.seed,
+            "utility": utility.detach().cpu(), **extra}
+
+
+def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | None = None) -> dict:
+    """Load and check a checkpoint; returns the payload with ``config`` as a :class:`Config`."""
+    ck = _load(path, "checkpoint")
+    if ck.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"checkpoint {path!r} is not a torchstack checkpoint")
+    if ck.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"checkpoint {path!r} has format version {ck.get('format_version')}, "
+                              f"this torchstack {__version__} reads version {FORMAT_VERSION}")
+    if kind is not None and ck.get("kind") != kind:
+        raise CheckpointError(f"checkpoint {path!r} holds a {ck.get('kind')} utility, expected a {kind} utility")
+    try:
+        cfg = config_from_json_dict(ck["config"])
+    except (ConfigError, KeyError, TypeError) as e:
+        raise CheckpointError(f"checkpoint {path!r} has an invalid config ({e})") from None
+    if expect_scenario is not None:
+        mine = {k: v for k, v in cfg.to_dict().items() if k not in ("train", "adapt", "plan", "seed")}
+        want = {k: v for k, v in expect_scenario.items() if k not in ("train", "adapt", "plan", "seed")}
+        diff = sorted(k for k in set(mine) | set(want) if mine.get(k) != want.get(k))
+        if diff:
+            raise CheckpointError(f"checkpoint {path!r} was made for another scenario "
+                                  f"(differs in: {', '.join(diff)})")
+    u = ck.get("utility")
+    S = cfg.scenario.num_states
+    if not isinstance(u, torch.Tensor) or tuple(u.shape) != (S, 6, 6):
+        raise CheckpointError(f"checkpoint {path!r} holds no utility of shape [{S}, 6, 6]")
+    ck["config"] = cfg
+    return ck
+
+
+# --------------------------------------------------------------------------- the driver data
+
+
+def data_key(config: Config) -> str:
+    """Hash of everything the trees depend on: the scenario (seed included) and the tree options."""
+    d = config.to_dict()
+    key = {k: v for k, v in d.items() if k not in ("train", "adapt", "plan")}
+    key["trees_per_type"] = config.train.trees_per_type
+    key["driver_action"] = config.train.driver_action
+    key["format_version"] = FORMAT_VERSION
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def data_path(folder: str, config: Config) -> str:
+    return os.path.join(folder, f"trees-{data_key(config)}.pt")
+
+
+def save_records(path: str, records: Records, config: Config) -> None:
+    save_atomic({"format": DATA_FORMAT, "format_version": FORMAT_VERSION, "package_version": __version__,
+                 "key": data_key(config), "config": config.to_dict(), "records": records.to_dict()}, path)
+
+
+def load_records(path: str, config: Config) -> Records:
+    """Reload cached trees; refuses a file made from another config."""
+    d = _load(path, "data file")
+    if d.get("format") != DATA_FORMAT or d.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"data file {path!r} is not a torchstack tree file of version {FORMAT_VERSION}")
+    if d.get("key") != data_key(config):
+        raise CheckpointError(f"data file {path!r} was made from another config")
+    return Records(**d["records"])

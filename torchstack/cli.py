@@ -1,0 +1,93 @@
+"""Shared pieces of the command-line shells: one-line errors with exit status 2, devices, parsing."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import torch
+
+from .config import ConfigError
+from .scenario import state_index
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """A user mistake: printed as one line, exit status 2, nothing written."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse that reports a bad argument in one line (no usage dump) with exit status 2."""
+
+    def error(self, message):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def run_main(prog: str, main) -> None:
+    """Call ``main()``; turn user mistakes into one line on stderr and exit status 2."""
+    from .checkpoint import CheckpointError
+    try:
+        code = main()
+    except (UsageError, ConfigError, CheckpointError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        sys.exit(EXIT_USAGE)
+    sys.exit(code or 0)
+
+
+def device_of(name: str) -> torch.device:
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise UsageError(f"--device {name!r} is not a device (try cpu or cuda)") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise UsageError(f"--device {name}: CUDA is not available on this machine")
+    return dev
+
+
+def parse_state(text: str, scenario) -> int:
+    """``p,y,v`` -> flat index; refuses states off the road or inside an obstacle."""
+    try:
+        pyv = [int(c) for c in text.replace(" ", "").split(",")]
+    except ValueError:
+        raise UsageError(f"start state {text!r}: expected p,y,v (three integers)") from None
+    if len(pyv) != 3:
+        raise UsageError(f"start state {text!r}: expected p,y,v (three integers)")
+    try:
+        s = state_index(scenario, pyv)
+    except ValueError as e:
+        raise UsageError(f"start state {text!r}: {e}") from None
+    if tuple(pyv[:2]) in set(map(tuple, scenario.obstacles)):
+        raise UsageError(f"start state {text!r} is inside an obstacle")
+    return s
+
+
+def parse_type(text: str, num_types: int) -> int:
+    """A driver type as the user sees it (1..N) -> the 0-based index."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise UsageError(f"--type {text!r}: expected a driver type number 1..{num_types}") from None
+    if not 1 <= n <= num_types:
+        raise UsageError(f"--type {n}: expected a driver type number 1..{num_types}")
+    return n - 1
+
+
+def writable_dir(path: str, what: str) -> str:
+    """Create ``path`` if needed and check that it can be written; UsageError otherwise."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"{what} {path!r} cannot be created ({e.strerror})") from None
+    if not os.access(path, os.W_OK):
+        raise UsageError(f"{what} {path!r} is not writable")
+    return path
+
+
+def writable_file(path: str, what: str) -> str:
+    """Check that ``path`` can be written (its folder exists or can be made and is writable)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    writable_dir(folder, f"folder of {what}")
+    if os.path.isdir(path):
+        raise UsageError(f"{what} {path!r} is a folder")
+    return path

@@ -1,0 +1,118 @@
+"""Receding-horizon shared control (SPEC.md section 8, paper Alg. 4).
+
+At every step the planner solves the FSE over the next T steps with its driver model g_hat
+as both its own utility and the driver's (Alg. 4 sets g^L = g^F_theta), announces y^L and
+plays from y^L_{0, x_t}; the driver best-responds to the announced y^L with her true utility
+and plays from her y^F_{0, x_t}.
+
+The DP runs over all states at once, which gives the same y^L_{0, x_t} as a DP restricted to
+the states reachable from x_t (X_set of Alg. 4 is only a saving). Since the scenario is
+time-invariant, the announced policy does not depend on the step, so one plan serves every
+step of every episode with the same driver model: :func:`make_plan` computes it once.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from .config import KEEP
+from .game import LeaderSolverOptions, driver_best_response, fse_dp
+from .scenario import Tables
+
+SCHEMES = ("adapted", "meta", "driver-only", "oracle", "scratch")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What the planner announces and what the driver answers, for every state."""
+
+    leader_policy: torch.Tensor
+    """``[T, S, mL]`` the announced y^L."""
+    driver_response: torch.Tensor
+    """``[T, S, mF]`` the true driver's best response y^F to it."""
+
+
+def make_plan(tables: Tables, model: torch.Tensor | None, true_type: int,
+              options: LeaderSolverOptions = LeaderSolverOptions()) -> Plan:
+    """The planner's announcement with driver model ``model [S, mL, mF]`` (None: driver-only,
+    the planner announces keep everywhere) and the answer of the driver of 0-based ``true_type``."""
+    cfg = tables.config
+    ns, q = tables.next_state, tables.terminal_reward
+    S, mL, _ = ns.shape
+    arrival = tables.goal_index if cfg.goal_reward == "arrival" else None
+    if model is None:
+        policy = torch.zeros(cfg.horizon, S, mL, dtype=q.dtype)
+        policy[..., KEEP] = 1.0
+    else:
+        policy = fse_dp(ns, model, model, q, cfg.sigma, cfg.lam, cfg.gamma, arrival, options).leader_policy
+    _, response = driver_best_response(ns, tables.driver_reward[true_type], q, policy, cfg.sigma, cfg.lam,
+                                       cfg.gamma, arrival)
+    return Plan(policy, response)
+
+
+@dataclass
+class Episode:
+    """One drive: states x_0..x_n, both players' actions, the driver's accumulated reward."""
+
+    states: list
+    leader_actions: list
+    driver_actions: list
+    rewards: list
+    reached: bool
+    forced_applied: bool = False
+    notes: list = field(default_factory=list)
+
+    @property
+    def steps(self) -> int:
+        return len(self.leader_actions)
+
+    @property
+    def total_reward(self) -> float:
+        return float(sum(self.rewards))
+
+
+def _pick(p: torch.Tensor, how: str, generator: torch.Generator | None) -> int:
+    if how == "argmax":
+        return int(p.argmax())
+    return int(torch.multinomial(p, 1, generator=generator))
+
+
+def run_episode(tables: Tables, plan: Plan, true_type: int, start: int, max_steps: int = 15,
+                planner_action: str = "argmax", driver_action: str = "argmax",
+                generator: torch.Generator | None = None, force: dict | None = None) -> Episode:
+    """Drive from flat state ``start`` until the goal or ``max_steps`` (Alg. 4).
+
+    ``force``: ``{"state": s, "action": b}`` or ``{"step": k, "action": b}``: the driver plays b
+    instead of her own choice, once, the first time the drive is at state s (or at step k).
+    The driver's accumulated reward is the sum of g^F_theta(x_t, u^L_t, u^F_t), plus q at the goal.
+    """
+    g_true = tables.driver_reward[true_type]
+    goal = tables.goal_index
+    x = int(start)
+    ep = Episode([x], [], [], [], reached=(x == goal))
+    pending = dict(force) if force else None
+    for step in range(max_steps):
+        if ep.reached:
+            break
+        a = _pick(plan.leader_policy[0, x], planner_action, generator)
+        b = _pick(plan.driver_response[0, x], driver_action, generator)
+        if pending and (pending.get("state") == x or pending.get("step") == step):
+            if b == pending["action"]:
+                ep.notes.append(f"forced action equals the driver's own choice at step {step}")
+            b = int(pending["action"])
+            ep.forced_applied = True
+            pending = None
+        x2 = int(tables.next_state[x, a, b])
+        r = float(g_true[x, a, b])
+        if x2 == goal:
+            r += float(tables.terminal_reward[goal])
+            ep.reached = True
+        ep.leader_actions.append(a)
+        ep.driver_actions.append(b)
+        ep.rewards.append(r)
+        ep.states.append(x2)
+        x = x2
+    if pending:
+        ep.notes.append("forced action never applied: the drive did not visit the forced state/step")
+    return ep

@@ -1,0 +1,96 @@
+"""Figures (matplotlib, Agg): the road with a trajectory (paper Fig. 2b, 3), learning curves
+(Fig. 2a) and accumulated rewards (Figs. 4b, 5b)."""
+from __future__ import annotations
+
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .scenario import state_of  # noqa: E402
+
+
+def _road(ax, scenario):
+    P, L = scenario.positions, scenario.lanes
+    for y in range(L + 1):
+        ax.axhline(y - 0.5, color="0.6", lw=1, ls="-" if y in (0, L) else "--")
+    for op, oy in scenario.obstacles:
+        ax.add_patch(plt.Rectangle((op - 0.45, oy - 0.45), 0.9, 0.9, color="0.25"))
+    gp, gy, _ = scenario.goal
+    ax.plot([gp], [gy], marker="*", ms=18, color="gold", mec="k", zorder=5)
+    ax.set_xlim(-0.6, P - 0.4)
+    ax.set_ylim(-0.6, L - 0.4)
+    ax.set_xticks(range(P))
+    ax.set_yticks(range(L))
+    ax.set_xlabel("position p")
+    ax.set_ylabel("lane y")
+    ax.set_aspect("equal")
+
+
+def draw_trajectory(ax, scenario, states, label=None, color="tab:blue", title=None):
+    """Trajectory of flat states on the road; velocity marks: > for v = 1, >> for v = 2 (v = 0: o)."""
+    _road(ax, scenario)
+    pts = np.array([state_of(scenario, s) for s in states])
+    ax.plot(pts[:, 0], pts[:, 1], "-", color=color, lw=2, alpha=0.7, label=label)
+    for k, (p, y, v) in enumerate(pts):
+        mark = "o" if v == 0 else ">" * int(v)
+        ax.annotate(mark, (p, y), ha="center", va="center", fontsize=10, color=color, weight="bold",
+                    xytext=(0, 9 if k % 2 else -11), textcoords="offset points")
+        ax.plot([p], [y], "o", color=color, ms=5)
+    if title:
+        ax.set_title(title, fontsize=10)
+
+
+def save_trajectory_figure(path, scenario, episodes, titles=None):
+    """One road panel per episode (states lists), stacked; saved as PNG."""
+    n = len(episodes)
+    fig, axes = plt.subplots(n, 1, figsize=(0.75 * scenario.positions + 1.5, 1.2 * scenario.lanes * n + 0.6),
+                             squeeze=False)
+    for i, states in enumerate(episodes):
+        draw_trajectory(axes[i, 0], scenario, states, title=(titles or [None] * n)[i])
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def save_curves_figure(path, curves: dict, xlabel="iteration", ylabel="test loss", title=None):
+    """``curves``: name -> array [runs, iterations]; mean line and min-max band per curve."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, arr in curves.items():
+        arr = np.asarray(arr, dtype=float)
+        x = np.arange(1, arr.shape[1] + 1)
+        mean, std = np.nanmean(arr, 0), np.nanstd(arr, 0)
+        ax.plot(x, mean, label=f"{name} (mean of {arr.shape[0]})")
+        ax.fill_between(x, mean - std, mean + std, alpha=0.25)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def save_reward_figure(path, series: dict, title=None):
+    """``series``: name -> per-step rewards; plots the accumulated reward against the step."""
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for name, rewards in series.items():
+        ax.plot(np.arange(1, len(rewards) + 1), np.cumsum(rewards), marker="o", label=name)
+    ax.set_xlabel("step")
+    ax.set_ylabel("driver's accumulated reward")
+    if title:
+        ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def _save(fig, path):
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    tmp = os.path.join(folder, ".tmp-" + os.path.basename(path))
+    fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    os.replace(tmp, path)

@@ -1,0 +1,147 @@
+"""The meta-training loop (a shell around :func:`torchstack.meta.meta_iteration`).
+
+Owns the seeded generator, batch sampling, TensorBoard scalars, the progress bar, periodic and
+final checkpoints, Ctrl-C handling and the numerical guard. Resuming restores the utility and
+the generator state, so an interrupted and resumed CPU run ends bit-identical to a straight one.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+
+import torch
+
+from .checkpoint import data_path, load_records, make_checkpoint, save_atomic, save_records
+from .config import Config
+from .data import Records, generate_dataset
+from .meta import initial_meta_utility, meta_iteration
+from .scenario import Tables, state_index
+
+WATCHED = ((0, 0, 0), (0, 2, 0))
+"""States whose loss is logged on its own (paper Fig. 2a)."""
+
+
+class NonFiniteError(RuntimeError):
+    """A loss or the utility became NaN or infinite."""
+
+
+class Interrupted(RuntimeError):
+    """Training was interrupted (Ctrl-C); a checkpoint was saved."""
+
+
+def load_or_generate_data(config: Config, tables: Tables, folder: str = "data") -> tuple[Records, str, bool]:
+    """The trees of every type for this config: reloaded from ``folder`` if made before, else
+    generated and saved. Returns ``(records, path, reloaded)``."""
+    path = data_path(folder, config)
+    if os.path.isfile(path):
+        return load_records(path, config), path, True
+    records = generate_dataset(tables, config.train.trees_per_type, config.scenario.seed, config.train.driver_action)
+    save_records(path, records, config)
+    return records, path, False
+
+
+def training_pool(config: Config, records: Records) -> Records:
+    """The trees meta-learning and adaptation may use: all but the last ``adapt.held_out_trees``
+    of each type, which are kept for held-out evaluation."""
+    return records.select(records.tree < config.train.trees_per_type - config.adapt.held_out_trees)
+
+
+def held_out(config: Config, records: Records) -> Records:
+    return records.select(records.tree >= config.train.trees_per_type - config.adapt.held_out_trees)
+
+
+@dataclass
+class TrainState:
+    """Everything a resumed run needs."""
+
+    utility: torch.Tensor
+    generator: torch.Generator
+    iteration: int = 0
+    history: list = field(default_factory=list)
+
+    def checkpoint(self, config: Config) -> dict:
+        return make_checkpoint("meta", config, self.utility, iteration=self.iteration,
+                               rng_state=self.generator.get_state(), history=list(self.history))
+
+
+def fresh_state(config: Config, tables: Tables) -> TrainState:
+    gen = torch.Generator().manual_seed(config.scenario.seed)
+    g0 = initial_meta_utility(tables, config.train.init_noise, gen)
+    return TrainState(g0, gen)
+
+
+def state_from_checkpoint(ck: dict, device) -> TrainState:
+    gen = torch.Generator()
+    gen.set_state(ck["rng_state"])
+    return TrainState(ck["utility"].to(device), gen, int(ck["iteration"]), list(ck.get("history", [])))
+
+
+def sample_batch(config: Config, pool: Records, generator: torch.Generator):
+    """Alg. 1, line 4 and 6: tasks drawn from mu with replacement; for each, disjoint training and
+    test trees of that type."""
+    tc = config.train
+    probs = torch.tensor(config.scenario.type_probs, dtype=torch.float64)
+    types = torch.multinomial(probs, tc.tasks_per_batch, replacement=True, generator=generator).tolist()
+    n_pool = config.train.trees_per_type - config.adapt.held_out_trees
+    train, test = [], []
+    for k in types:
+        perm = torch.randperm(n_pool, generator=generator).to(pool.tree.device)
+        train.append(pool.of_trees(k, perm[: tc.train_trees]))
+        test.append(pool.of_trees(k, perm[tc.train_trees: tc.train_trees + tc.test_trees]))
+    return types, train, test
+
+
+def train(config: Config, tables: Tables, records: Records, state: TrainState, ckpt_path: str,
+          writer=None, progress: bool = True, stop_after: int | None = None) -> TrainState:
+    """Run meta iterations ``state.iteration .. train.iterations - 1``.
+
+    Writes a checkpoint every ``train.checkpoint_every`` iterations and at the end; on Ctrl-C
+    saves one and raises :class:`Interrupted`; on a non-finite loss or utility keeps the last
+    good checkpoint and raises :class:`NonFiniteError`. ``stop_after`` ends early (for tests).
+    """
+    from tqdm import tqdm
+
+    tc = config.train
+    pool = training_pool(config, records)
+    watch = [state_index(config.scenario, s) for s in WATCHED]
+    total = tc.iterations
+    bar = tqdm(total=total, initial=state.iteration, desc="meta-training", disable=not progress,
+               dynamic_ncols=True, leave=True)
+    try:
+        while state.iteration < total:
+            if stop_after is not None and state.iteration >= stop_after:
+                break
+            types, tr, te = sample_batch(config, pool, state.generator)
+            g, stats = meta_iteration(tables, state.utility, tr, te, tc.alpha, tc.beta, tc.first_order, watch)
+            it = state.iteration
+            if not math.isfinite(stats.loss) or not bool(torch.isfinite(g).all()):
+                raise NonFiniteError(f"the {'loss' if not math.isfinite(stats.loss) else 'meta utility'} became "
+                                     f"non-finite at iteration {it + 1}")
+            state.utility = g
+            state.iteration = it + 1
+            record = {"iteration": it + 1, "loss": stats.loss,
+                      **{f"loss_{'_'.join(map(str, s))}": stats.loss_at[w] for s, w in zip(WATCHED, watch)},
+                      **{f"loss_type_{k + 1}": v for k, v in stats.loss_per_type.items()}}
+            state.history.append(record)
+            if writer is not None:
+                writer.add_scalar("loss/test", stats.loss, it + 1)
+                for s, w in zip(WATCHED, watch):
+                    if math.isfinite(stats.loss_at[w]):
+                        writer.add_scalar(f"loss/state_{s[0]}_{s[1]}_{s[2]}", stats.loss_at[w], it + 1)
+                for k, v in stats.loss_per_type.items():
+                    writer.add_scalar(f"loss/type_{k + 1}", v, it + 1)
+                writer.add_scalar("step_size/alpha", tc.alpha, it + 1)
+                writer.add_scalar("step_size/beta", tc.beta, it + 1)
+            bar.update(1)
+            bar.set_postfix(loss=f"{stats.loss:.3f}")
+            if tc.checkpoint_every and state.iteration % tc.checkpoint_every == 0:
+                save_atomic(state.checkpoint(config), ckpt_path)
+    except KeyboardInterrupt:
+        bar.close()
+        save_atomic(state.checkpoint(config), ckpt_path)
+        raise Interrupted(f"interrupted after iteration {state.iteration}; checkpoint saved to {ckpt_path}") from None
+    finally:
+        bar.close()
+    save_atomic(state.checkpoint(config), ckpt_path)
+    return state

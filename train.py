@@ -1,0 +1,122 @@
+#!/usr/bin/env python3
+"""Meta-train the driver's utility (paper Alg. 1-2): ``python train.py``.
+
+Generates (or reloads) the decision trees, runs successive meta-learning with the MAML step
+on composite utilities, logs the losses to TensorBoard and writes a checkpoint of the meta
+utility for ``adapt.py`` and ``evaluate.py``.
+"""
+import json
+import os
+import sys
+import time
+
+import torch
+
+from torchstack.cli import Parser, UsageError, device_of, run_main, writable_dir, writable_file
+from torchstack.config import load_config
+
+
+def parse_args(argv=None):
+    p = Parser(prog="train.py", description=__doc__.splitlines()[0])
+    p.add_argument("--config", help="JSON or TOML config file (scenario keys, [train], [adapt], [plan])")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set lam=5 --set train.alpha=0.02 (repeatable)")
+    p.add_argument("--iters", type=int, help="meta iterations (default: train.iterations = 1500)")
+    p.add_argument("--seed", type=int, help="random seed of data, initial utility and sampling (default 768432)")
+    p.add_argument("--first-order", action="store_true", help="first-order MAML (drop the Hessian term)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--logdir", default="runs", help="TensorBoard folder; each run gets a subfolder (default runs/)")
+    p.add_argument("--ckpt", default="checkpoints/meta.pt", help="checkpoint to write (default checkpoints/meta.pt)")
+    p.add_argument("--resume", metavar="CKPT", help="continue the run saved in this checkpoint")
+    p.add_argument("--data-dir", default="data", help="where the decision trees are cached (default data/)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    torch.set_default_dtype(torch.float64)
+    from torchstack.checkpoint import load_checkpoint
+    from torchstack.scenario import build_tables
+    from torchstack.training import (Interrupted, NonFiniteError, fresh_state, load_or_generate_data,
+                                     state_from_checkpoint, train)
+
+    device = device_of(args.device)
+    overrides = list(args.set)
+    if args.iters is not None:
+        if args.iters < 1:
+            raise UsageError(f"--iters {args.iters}: expected a positive number of iterations")
+        overrides.append(f"train.iterations={args.iters}")
+    if args.seed is not None:
+        if args.seed < 0:
+            raise UsageError(f"--seed {args.seed}: expected a non-negative integer")
+        overrides.append(f"seed={args.seed}")
+    if args.first_order:
+        overrides.append("train.first_order=true")
+    resume = None
+    if args.resume:
+        resume = load_checkpoint(args.resume, kind="meta")
+        if args.config or args.set or args.seed is not None or args.first_order:
+            given = load_config(args.config, args.set + ([f"seed={args.seed}"] if args.seed is not None else [])
+                                + (["train.first_order=true"] if args.first_order else []))
+            if {k: v for k, v in given.to_dict().items() if k != "train"} != \
+                    {k: v for k, v in resume["config"].to_dict().items() if k != "train"} or \
+                    given.train.first_order != resume["config"].train.first_order:
+                raise UsageError(f"--resume {args.resume}: the config given differs from the checkpoint's; "
+                                 "resume without --config/--set/--seed/--first-order")
+        config = resume["config"]
+        if args.iters is not None:
+            from dataclasses import replace
+            config = replace(config, train=replace(config.train, iterations=args.iters))
+        if args.ckpt == "checkpoints/meta.pt":
+            args.ckpt = args.resume
+    else:
+        config = load_config(args.config, overrides)
+    writable_file(args.ckpt, "checkpoint")
+    writable_dir(args.logdir, "log folder")
+    writable_dir(args.data_dir, "data folder")
+
+    tables = build_tables(config.scenario)
+    records, data_file, reloaded = load_or_generate_data(config, tables, args.data_dir)
+    print(f"data: {'reloaded' if reloaded else 'generated'} {len(records)} rows "
+          f"({config.train.trees_per_type} trees x {config.scenario.num_types} types) in {data_file}")
+    tables = tables.to(device)
+    records = records.to(device)
+    if resume is not None:
+        state = state_from_checkpoint(resume, device)
+        print(f"resuming {args.resume} at iteration {state.iteration} of {config.train.iterations}")
+    else:
+        state = fresh_state(config, tables)
+        state.utility = state.utility.to(device)
+
+    from torch.utils.tensorboard import SummaryWriter
+    run_name = time.strftime("%Y%m%d-%H%M%S") + f"-seed{config.scenario.seed}" + ("-fo" if config.train.first_order else "")
+    run_dir = os.path.join(args.logdir, run_name)
+    writer = SummaryWriter(run_dir)
+    writer.add_text("config", "```\n" + json.dumps(config.to_dict(), indent=1) + "\n```")
+    writer.add_text("seed", str(config.scenario.seed))
+    t0 = time.time()
+    try:
+        state = train(config, tables, records, state, args.ckpt, writer, progress=not args.no_progress)
+    except Interrupted as e:
+        writer.close()
+        print(f"train.py: {e}; resume with: python train.py --resume {args.ckpt}", file=sys.stderr)
+        return 130
+    except NonFiniteError as e:
+        writer.close()
+        print(f"train.py: error: {e}; training stopped, the last good checkpoint (if any) is kept at {args.ckpt}",
+              file=sys.stderr)
+        return 1
+    writer.close()
+    h = state.history
+    first = sum(r["loss"] for r in h[:10]) / max(len(h[:10]), 1)
+    last = sum(r["loss"] for r in h[-10:]) / max(len(h[-10:]), 1)
+    print(f"done: {state.iteration} iterations in {time.time() - t0:.1f} s; test loss {first:.3f} (first 10) -> "
+          f"{last:.3f} (last 10)")
+    print(f"checkpoint: {args.ckpt}")
+    print(f"logs: {run_dir}  (tensorboard --logdir {args.logdir})")
+    return 0
+
+
+if __name__ == "__main__":
+    run_main("train.py", main)
