@@ -7,11 +7,11 @@ start state by receding horizon with the adapted utility, prints the trajectory 
 figure of it.
 """
 import os
-import sys
 
 import torch
 
-from torchstack.cli import Parser, UsageError, device_of, parse_state, parse_type, run_main, writable_dir
+from torchstack.cli import (Parser, UsageError, device_of, load_meta_checkpoint, parse_state, parse_type, run_main,
+                            writable_dir)
 
 PAPER_STARTS = {0: (0, 0, 0), 1: (0, 1, 0), 2: (0, 0, 0), 3: (0, 1, 0), 4: (0, 1, 0)}
 """Start state of each type in the paper's Fig. 3 (0-based type -> [p, y, v]), SPEC 9."""
@@ -28,6 +28,9 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, help="seed of the tree sampling (default: the checkpoint's seed)")
     p.add_argument("--out", help="folder for the adapted utility and the figure (default: the checkpoint's)")
     p.add_argument("--data-dir", default="data", help="where the decision trees are cached (default data/)")
+    p.add_argument("--config", help="config file the checkpoint must match (its scenario is checked)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override adapt.* / plan.* options, or scenario keys the checkpoint must match")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     return p.parse_args(argv)
 
@@ -38,17 +41,14 @@ def main(argv=None):
     from dataclasses import replace
 
     from torchstack.adaptation import adapt_utility
-    from torchstack.checkpoint import load_checkpoint, make_checkpoint, save_atomic
+    from torchstack.checkpoint import make_checkpoint, save_atomic
     from torchstack.planning import make_plan, run_episode
     from torchstack.plots import save_trajectory_figure
     from torchstack.scenario import action_name, build_tables, state_of
     from torchstack.training import load_or_generate_data, training_pool
 
     device = device_of(args.device)
-    if not os.path.exists(args.ckpt):
-        raise UsageError(f"checkpoint {args.ckpt!r} does not exist (train one with: python train.py)")
-    ck = load_checkpoint(args.ckpt, kind="meta")
-    config = ck["config"]
+    ck, config = load_meta_checkpoint(args.ckpt, args.config, args.set)
     sc = config.scenario
     k = parse_type(args.type, sc.num_types)
     start = parse_state(args.start, sc) if args.start else parse_state(",".join(map(str, PAPER_STARTS.get(k, (0, 0, 0)))), sc)

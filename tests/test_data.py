@@ -1,7 +1,6 @@
 """SPEC 5: decision trees of driver responses."""
 import torch
 
-import torchstack
 from torchstack.data import generate_dataset, generate_trees, pack_stage, stage_states
 from torchstack.game import driver_best_response
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import torchstack
-from torchstack.game import (LeaderSolverOptions, composite, driver_best_response, driver_value, fse_dp,
+from torchstack.game import (composite, driver_best_response, driver_value, fse_dp,
                              leader_objective, project_simplex, quantal_response, solve_leader)
 
 

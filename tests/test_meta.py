@@ -2,8 +2,7 @@
 import torch
 from torch.autograd.functional import hessian, jacobian
 
-import torchstack
-from torchstack.data import Records, generate_dataset, pack_stage, stage_states
+from torchstack.data import generate_dataset, pack_stage, stage_states
 from torchstack.meta import adapt_iteration, maml_update, meta_iteration, initial_meta_utility, predictive_loss
 
 LAM, ALPHA, BETA = 10.0, 0.01, 0.04

@@ -91,3 +91,35 @@ def writable_file(path: str, what: str) -> str:
     if os.path.isdir(path):
         raise UsageError(f"{what} {path!r} is a folder")
     return path
+
+
+def load_meta_checkpoint(path: str, config_file: str | None, overrides: list[str]):
+    """Load a meta checkpoint; with a config file or overrides, its scenario must match them.
+
+    Returns ``(checkpoint, config)``: the checkpoint's config with the ``adapt.*`` / ``plan.*``
+    overrides applied.
+    """
+    import dataclasses
+
+    from .checkpoint import load_checkpoint
+    from .config import load_config
+    if not os.path.exists(path):
+        raise UsageError(f"checkpoint {path!r} does not exist (train one with: python train.py)")
+    expect = None
+    scenario_overrides = [o for o in overrides if not o.split("=", 1)[0].startswith(("adapt.", "plan.", "train."))]
+    if config_file or scenario_overrides:
+        expect = load_config(config_file, scenario_overrides).to_dict()
+    ck = load_checkpoint(path, expect_scenario=expect, kind="meta")
+    config = ck["config"]
+    own = [o for o in overrides if o.split("=", 1)[0].startswith(("adapt.", "plan."))]
+    if own:
+        changed = load_config(None, own)
+        config = dataclasses.replace(config, adapt=_merge(config.adapt, changed.adapt, own, "adapt."),
+                                     plan=_merge(config.plan, changed.plan, own, "plan.")).validate()
+    return ck, config
+
+
+def _merge(base, changed, overrides, prefix):
+    import dataclasses
+    keys = {o.split("=", 1)[0][len(prefix):] for o in overrides if o.startswith(prefix)}
+    return dataclasses.replace(base, **{k: getattr(changed, k) for k in keys})

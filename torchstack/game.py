@@ -141,7 +141,6 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
     batch = A.shape[:-2]
     A2 = A.reshape(-1, *A.shape[-2:])
     B2 = B.reshape(-1, *B.shape[-2:])
-    n = A2.shape[0]
     r = options.resolution or default_resolution(mL)
     grid = _grid_points(mL, r).to(dtype=A.dtype, device=A.device)  # [C, mL]
     # Objective on the whole grid. Layout [n, mF, C]: the small action axis is never the last

@@ -80,29 +80,32 @@ def _pick(p: torch.Tensor, how: str, generator: torch.Generator | None) -> int:
 
 def run_episode(tables: Tables, plan: Plan, true_type: int, start: int, max_steps: int = 15,
                 planner_action: str = "argmax", driver_action: str = "argmax",
-                generator: torch.Generator | None = None, force: dict | None = None) -> Episode:
+                generator: torch.Generator | None = None, force=None) -> Episode:
     """Drive from flat state ``start`` until the goal or ``max_steps`` (Alg. 4).
 
-    ``force``: ``{"state": s, "action": b}`` or ``{"step": k, "action": b}``: the driver plays b
-    instead of her own choice, once, the first time the drive is at state s (or at step k).
-    The driver's accumulated reward is the sum of g^F_theta(x_t, u^L_t, u^F_t), plus q at the goal.
+    ``force``: a list of ``{"state": s, "action": b}`` or ``{"step": k, "action": b}``: the driver
+    plays b instead of her own choice, once each, the first time the drive is at state s (or at
+    step k). The driver's accumulated reward is the sum of g^F_theta(x_t, u^L_t, u^F_t), plus q
+    at the goal.
     """
     g_true = tables.driver_reward[true_type]
     goal = tables.goal_index
     x = int(start)
     ep = Episode([x], [], [], [], reached=(x == goal))
-    pending = dict(force) if force else None
+    pending = [dict(f) for f in (force or [])]
     for step in range(max_steps):
         if ep.reached:
             break
         a = _pick(plan.leader_policy[0, x], planner_action, generator)
         b = _pick(plan.driver_response[0, x], driver_action, generator)
-        if pending and (pending.get("state") == x or pending.get("step") == step):
-            if b == pending["action"]:
-                ep.notes.append(f"forced action equals the driver's own choice at step {step}")
-            b = int(pending["action"])
-            ep.forced_applied = True
-            pending = None
+        for f in pending:
+            if f.get("state") == x or f.get("step") == step:
+                if b == f["action"]:
+                    ep.notes.append(f"forced action {f['action']} equals the driver's own choice at step {step}")
+                b = int(f["action"])
+                ep.forced_applied = True
+                pending.remove(f)
+                break
         x2 = int(tables.next_state[x, a, b])
         r = float(g_true[x, a, b])
         if x2 == goal:
@@ -113,6 +116,6 @@ def run_episode(tables: Tables, plan: Plan, true_type: int, start: int, max_step
         ep.rewards.append(r)
         ep.states.append(x2)
         x = x2
-    if pending:
-        ep.notes.append("forced action never applied: the drive did not visit the forced state/step")
+    for f in pending:
+        ep.notes.append(f"forced action {f} never applied: the drive did not visit that state/step")
     return ep

@@ -106,20 +106,22 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
     pool = training_pool(config, records)
     watch = [state_index(config.scenario, s) for s in WATCHED]
     total = tc.iterations
+    in_iteration, rng_before = False, None
     bar = tqdm(total=total, initial=state.iteration, desc="meta-training", disable=not progress,
                dynamic_ncols=True, leave=True)
     try:
         while state.iteration < total:
             if stop_after is not None and state.iteration >= stop_after:
                 break
+            rng_before = state.generator.get_state()  # restored if this iteration is interrupted
+            in_iteration = True
             types, tr, te = sample_batch(config, pool, state.generator)
             g, stats = meta_iteration(tables, state.utility, tr, te, tc.alpha, tc.beta, tc.first_order, watch)
             it = state.iteration
             if not math.isfinite(stats.loss) or not bool(torch.isfinite(g).all()):
                 raise NonFiniteError(f"the {'loss' if not math.isfinite(stats.loss) else 'meta utility'} became "
                                      f"non-finite at iteration {it + 1}")
-            state.utility = g
-            state.iteration = it + 1
+            state.utility, state.iteration, in_iteration = g, it + 1, False
             record = {"iteration": it + 1, "loss": stats.loss,
                       **{f"loss_{'_'.join(map(str, s))}": stats.loss_at[w] for s, w in zip(WATCHED, watch)},
                       **{f"loss_type_{k + 1}": v for k, v in stats.loss_per_type.items()}}
@@ -139,6 +141,8 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
                 save_atomic(state.checkpoint(config), ckpt_path)
     except KeyboardInterrupt:
         bar.close()
+        if in_iteration:  # the interrupted iteration did not happen: undo its draws
+            state.generator.set_state(rng_before)
         save_atomic(state.checkpoint(config), ckpt_path)
         raise Interrupted(f"interrupted after iteration {state.iteration}; checkpoint saved to {ckpt_path}") from None
     finally:

@@ -1,0 +1,208 @@
+#!/usr/bin/env python3
+"""Reproduce the paper's evaluation from a meta checkpoint (SPEC 8-9, paper Sec. 5).
+
+``python evaluate.py --ckpt checkpoints/meta.pt`` adapts the meta utility to each driver type,
+drives each type by receding horizon under every scheme (adapted, meta, driver-only, oracle,
+scratch), runs the paper's forced-deviation cases, and writes results.json, results.md and
+figures to --out.
+"""
+import json
+import os
+
+import torch
+
+from torchstack.cli import (Parser, UsageError, device_of, load_meta_checkpoint, parse_state, parse_type, run_main,
+                            writable_dir)
+
+PAPER_STARTS = {0: (0, 0, 0), 1: (0, 1, 0), 2: (0, 0, 0), 3: (0, 1, 0), 4: (0, 1, 0)}
+# SPEC 8: type 3 decelerates at [3,2,2] and turns left at [6,0,2]; type 5 decelerates at [2,1,2]
+PAPER_FORCED = {2: [((3, 2, 2), 2), ((6, 0, 2), 3)], 4: [((2, 1, 2), 2)]}
+SCHEMES = ("adapted", "meta", "driver-only", "oracle", "scratch")
+
+
+def parse_args(argv=None):
+    p = Parser(prog="evaluate.py", description=__doc__.splitlines()[0])
+    p.add_argument("--ckpt", required=True, help="meta checkpoint written by train.py")
+    p.add_argument("--types", default="1,2,3,4,5", help="driver types, e.g. 3,5 (default all)")
+    p.add_argument("--schemes", default=",".join(SCHEMES), help=f"comma list of {', '.join(SCHEMES)}")
+    p.add_argument("--starts", default="paper",
+                   help="'paper' (each type's start in the paper), 'all' (every state off the obstacles) "
+                        "or a list like '0,1,0;2,2,0'")
+    p.add_argument("--driver", choices=("argmax", "sample"), default="argmax", help="driver's action choice")
+    p.add_argument("--episodes", type=int, default=1, help="episodes per case with --driver sample (default 1)")
+    p.add_argument("--seed", type=int, help="seed of adaptation and sampling (default: the checkpoint's)")
+    p.add_argument("--out", default="results", help="output folder (default results/)")
+    p.add_argument("--data-dir", default="data", help="where the decision trees are cached (default data/)")
+    p.add_argument("--config", help="config file the checkpoint must match (its scenario is checked)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override adapt.* / plan.* options, or scenario keys the checkpoint must match")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    torch.set_default_dtype(torch.float64)
+    from torchstack.adaptation import adapt_utility
+    from torchstack.planning import make_plan, run_episode
+    from torchstack.scenario import action_name, build_tables, state_index, state_of
+    from torchstack.training import load_or_generate_data, training_pool
+
+    device = device_of(args.device)
+    ck, config = load_meta_checkpoint(args.ckpt, args.config, args.set)
+    sc = config.scenario
+    types = [parse_type(t, sc.num_types) for t in args.types.split(",") if t.strip()]
+    schemes = [s.strip() for s in args.schemes.split(",") if s.strip()]
+    for s in schemes:
+        if s not in SCHEMES:
+            raise UsageError(f"--schemes: unknown scheme {s!r} (choose from {', '.join(SCHEMES)})")
+    if args.episodes < 1:
+        raise UsageError(f"--episodes {args.episodes}: expected a positive number")
+    seed = args.seed if args.seed is not None else sc.seed
+    tables = build_tables(sc)
+    obstacles = set(map(tuple, sc.obstacles))
+    if args.starts == "paper":
+        starts_of = {k: [state_index(sc, PAPER_STARTS.get(k, (0, 0, 0)))] for k in types}
+    elif args.starts == "all":
+        every = [s for s in range(sc.num_states) if tuple(state_of(sc, s)[:2]) not in obstacles and s != tables.goal_index]
+        starts_of = {k: every for k in types}
+    else:
+        lst = [parse_state(x, sc) for x in args.starts.split(";") if x.strip()]
+        starts_of = {k: lst for k in types}
+    out = writable_dir(args.out, "output folder")
+
+    records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"))
+    pool = training_pool(config, records)
+    tables = tables.to(device)
+    g_meta = ck["utility"].to(device)
+    gen = torch.Generator().manual_seed(seed)
+    episodes, forced_runs = [], []
+    paper_eps = {}
+    for k in types:
+        mine = pool.select(pool.driver_type == k).to(device)
+        models = {}
+        if "adapted" in schemes or k in PAPER_FORCED:
+            models["adapted"] = adapt_utility(tables, g_meta, mine, config.adapt, gen)
+        if "scratch" in schemes:
+            models["scratch"] = adapt_utility(tables, torch.zeros_like(g_meta), mine, config.adapt, gen)
+        models["meta"], models["oracle"], models["driver-only"] = g_meta, tables.driver_reward[k], None
+        plans = {s: make_plan(tables, models[s], k) for s in set(schemes) | ({"adapted"} if k in PAPER_FORCED else set())}
+        n_eps = args.episodes if args.driver == "sample" else 1
+        for scheme in schemes:
+            for start in starts_of[k]:
+                for e in range(n_eps):
+                    ep = run_episode(tables, plans[scheme], k, start, config.plan.max_steps,
+                                     config.plan.planner_action, args.driver, gen)
+                    episodes.append(_record(sc, k, scheme, start, ep, action_name, state_of, e))
+                    if start == state_index(sc, PAPER_STARTS.get(k, (0, 0, 0))) and e == 0:
+                        paper_eps[(k, scheme)] = ep
+        if k in PAPER_FORCED:
+            start = state_index(sc, PAPER_STARTS[k])
+            force = [{"state": state_index(sc, s), "action": a} for s, a in PAPER_FORCED[k]]
+            base = run_episode(tables, plans["adapted"], k, start, config.plan.max_steps)
+            ep = run_episode(tables, plans["adapted"], k, start, config.plan.max_steps, force=force)
+            forced_runs.append({"baseline": _record(sc, k, "adapted", start, base, action_name, state_of),
+                                "forced": _record(sc, k, "adapted", start, ep, action_name, state_of),
+                                "forced_actions": [{"state": list(s), "action": action_name(a)}
+                                                   for s, a in PAPER_FORCED[k]]})
+            paper_eps[(k, "forced-base")], paper_eps[(k, "forced")] = base, ep
+
+    summary = _summary(episodes)
+    result = {"torchstack_version": ck.get("package_version"), "checkpoint": os.path.abspath(args.ckpt),
+              "config": config.to_dict(), "seed": seed, "driver": args.driver, "starts": args.starts,
+              "summary": summary, "episodes": episodes, "forced": forced_runs}
+    _write_json(os.path.join(out, "results.json"), result)
+    md = _markdown(result)
+    with open(os.path.join(out, ".tmp-results.md"), "w") as f:
+        f.write(md)
+    os.replace(os.path.join(out, ".tmp-results.md"), os.path.join(out, "results.md"))
+    if not args.no_figures:
+        _figures(out, sc, paper_eps, types)
+    print(md.split("\n## Episodes")[0])
+    print(f"results: {os.path.join(out, 'results.json')}, {os.path.join(out, 'results.md')}")
+    return 0
+
+
+def _record(sc, k, scheme, start, ep, action_name, state_of, episode=0):
+    return {"type": k + 1, "start": list(state_of(sc, start)), "scheme": scheme, "episode": episode,
+            "reached": ep.reached, "steps": ep.steps, "reward": round(ep.total_reward, 6),
+            "states": [list(state_of(sc, s)) for s in ep.states],
+            "leader_actions": [action_name(a) for a in ep.leader_actions],
+            "driver_actions": [action_name(b) for b in ep.driver_actions],
+            "forced_applied": ep.forced_applied, "notes": ep.notes}
+
+
+def _summary(episodes):
+    out = {}
+    for e in episodes:
+        key = f"type {e['type']} / {e['scheme']}"
+        s = out.setdefault(key, {"type": e["type"], "scheme": e["scheme"], "episodes": 0, "reached": 0,
+                                 "steps": 0.0, "reward": 0.0})
+        s["episodes"] += 1
+        s["reached"] += int(e["reached"])
+        s["steps"] += e["steps"]
+        s["reward"] += e["reward"]
+    for s in out.values():
+        s["success_rate"] = s["reached"] / s["episodes"]
+        s["mean_steps"] = s.pop("steps") / s["episodes"]
+        s["mean_reward"] = s.pop("reward") / s["episodes"]
+    return list(out.values())
+
+
+def _markdown(r):
+    sc = r["config"]
+    lines = [f"# Evaluation ({sc['goal_reward']} goal reward, driver {r['driver']}, starts {r['starts']})", "",
+             "| type | scheme | episodes | reached | success rate | mean steps | mean reward |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for s in r["summary"]:
+        lines.append(f"| {s['type']} | {s['scheme']} | {s['episodes']} | {s['reached']} | {s['success_rate']:.2f} | "
+                     f"{s['mean_steps']:.2f} | {s['mean_reward']:.3f} |")
+    if r["forced"]:
+        lines += ["", "## Forced deviations (paper Figs. 4-5)", "",
+                  "| type | forced | baseline reached / steps | forced reached / steps | applied | notes |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for f in r["forced"]:
+            b, e = f["baseline"], f["forced"]
+            fa = "; ".join(f"{x['action']} at {x['state']}" for x in f["forced_actions"])
+            lines.append(f"| {b['type']} | {fa} | {b['reached']} / {b['steps']} | {e['reached']} / {e['steps']} | "
+                         f"{e['forced_applied']} | {'; '.join(e['notes']) or '-'} |")
+    lines += ["", "## Episodes", ""]
+    for e in r["episodes"][:200]:
+        lines.append(f"- type {e['type']} {e['scheme']} from {e['start']}: "
+                     f"{'reached' if e['reached'] else 'not reached'} in {e['steps']} steps, reward {e['reward']:.3f}: "
+                     + " ".join(str(s) for s in e["states"]))
+    return "\n".join(lines) + "\n"
+
+
+def _write_json(path, obj):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)
+
+
+def _figures(out, sc, eps, types):
+    from torchstack.plots import save_reward_figure, save_trajectory_figure
+    for k in types:
+        if (k, "adapted") in eps:
+            e = eps[(k, "adapted")]
+            save_trajectory_figure(os.path.join(out, f"fig3_type{k + 1}_adapted.png"), sc, [e.states],
+                                   [f"type {k + 1}, adapted: {'reached' if e.reached else 'not reached'}, {e.steps} steps"])
+    base = [(s, eps[(4, s)]) for s in ("driver-only", "meta") if (4, s) in eps]
+    if base:
+        save_trajectory_figure(os.path.join(out, "fig2b_type5_baselines.png"), sc, [e.states for _, e in base],
+                               [f"type 5, {s}: {'reached' if e.reached else 'not reached'}, {e.steps} steps"
+                                for s, e in base])
+    for k, name in ((2, "fig4b_type3_forced.png"), (4, "fig5b_type5_forced.png")):
+        if (k, "forced") in eps:
+            save_reward_figure(os.path.join(out, name), {"baseline": eps[(k, "forced-base")].rewards,
+                                                         "forced deviations": eps[(k, "forced")].rewards},
+                               title=f"type {k + 1}: driver's accumulated reward")
+            save_trajectory_figure(os.path.join(out, name.replace("b_", "a_")), sc,
+                                   [eps[(k, "forced-base")].states, eps[(k, "forced")].states],
+                                   [f"type {k + 1} baseline", f"type {k + 1} with forced deviations"])
+
+
+if __name__ == "__main__":
+    run_main("evaluate.py", main)

@@ -1,0 +1,239 @@
+"""The commands end to end with tiny budgets: train.py, adapt.py, evaluate.py; bad input; resume."""
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--set", "train.trees_per_type=40", "--set", "adapt.held_out_trees=10", "--set", "train.checkpoint_every=5"]
+
+
+def run(script, *args, cwd=None, timeout=600):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, str(ROOT / script), *map(str, args)], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def snapshot(folder):
+    out = {}
+    for p in sorted(Path(folder).rglob("*")):
+        if p.is_file():
+            out[str(p)] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny training run shared by the tests of this module."""
+    d = tmp_path_factory.mktemp("run")
+    r = run("train.py", "--iters", 12, "--ckpt", d / "meta.pt", "--logdir", d / "runs", "--data-dir", d / "data",
+            "--no-progress", *TINY)
+    assert r.returncode == 0, r.stderr
+    return d, r
+
+
+def test_train_writes_checkpoint_and_tensorboard_scalars(trained):
+    d, r = trained
+    assert "checkpoint: " in r.stdout and "logs: " in r.stdout
+    ck = torch.load(d / "meta.pt", weights_only=True)
+    assert ck["iteration"] == 12 and ck["kind"] == "meta" and ck["config"]["train"]["iterations"] == 12
+    assert ck["seed"] == 768432 and ck["package_version"] and ck["utility"].shape == (90, 6, 6)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    run_dir = next((d / "runs").iterdir())
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    for tag in ("loss/test", "loss/state_0_0_0", "loss/state_0_2_0", "step_size/alpha", "step_size/beta"):
+        assert tag in tags, (tag, tags)
+    assert any(t.startswith("loss/type_") for t in tags)
+    losses = [e.value for e in acc.Scalars("loss/test")]
+    assert len(losses) == 12
+    assert [round(h["loss"], 9) for h in ck["history"]] == [round(v, 9) for v in losses] or \
+        all(abs(a["loss"] - b) < 1e-4 for a, b in zip(ck["history"], losses))
+
+
+def test_data_is_reloaded_not_regenerated(trained, tmp_path):
+    d, _ = trained
+    r = run("train.py", "--iters", 1, "--ckpt", tmp_path / "m.pt", "--logdir", tmp_path / "runs",
+            "--data-dir", d / "data", "--no-progress", *TINY)
+    assert r.returncode == 0, r.stderr
+    assert "data: reloaded" in r.stdout
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5])
+def test_adapt_every_type(trained, tmp_path, n):
+    d, _ = trained
+    r = run("adapt.py", "--type", n, "--ckpt", d / "meta.pt", "--data-dir", d / "data", "--out", tmp_path,
+            "--iters", 2)
+    assert r.returncode == 0, r.stderr
+    assert "reached goal: " in r.stdout and "driver's accumulated reward" in r.stdout
+    assert (tmp_path / f"meta.type{n}.adapted.pt").is_file() and (tmp_path / f"meta.type{n}.trajectory.png").is_file()
+    ad = torch.load(tmp_path / f"meta.type{n}.adapted.pt", weights_only=True)
+    assert ad["kind"] == "adapted" and ad["driver_type"] == n
+
+
+def test_evaluate_writes_results(trained, tmp_path):
+    d, _ = trained
+    r = run("evaluate.py", "--ckpt", d / "meta.pt", "--data-dir", d / "data", "--out", tmp_path,
+            "--types", "3,5", "--set", "adapt.iterations=2")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert {e["scheme"] for e in res["episodes"]} == {"adapted", "meta", "driver-only", "oracle", "scratch"}
+    assert {e["type"] for e in res["episodes"]} == {3, 5} and res["seed"] == 768432
+    for e in res["episodes"]:
+        assert len(e["states"]) == e["steps"] + 1 and e["reached"] == (e["states"][-1] == [9, 0, 0])
+    assert (tmp_path / "results.md").is_file() and (tmp_path / "fig2b_type5_baselines.png").is_file()
+    assert len(res["forced"]) == 2
+
+
+def _bad(script, args, message, folder):
+    before = snapshot(folder)
+    r = run(script, *args)
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    err = r.stderr.strip()
+    assert "\n" not in err and "Traceback" not in err, err
+    assert message in err, err
+    assert snapshot(folder) == before
+
+
+def test_bad_inputs_get_one_line_and_exit_2(trained, tmp_path):
+    d, _ = trained
+    ck = d / "meta.pt"
+    data = ["--data-dir", d / "data"]
+    folder = d
+    _bad("adapt.py", ["--type", 0, "--ckpt", ck, *data], "--type 0: expected a driver type number 1..5", folder)
+    _bad("adapt.py", ["--type", 6, "--ckpt", ck, *data], "--type 6: expected a driver type number 1..5", folder)
+    _bad("adapt.py", ["--type", "x", "--ckpt", ck, *data], "--type 'x'", folder)
+    _bad("adapt.py", ["--type", 3, "--ckpt", d / "missing.pt", *data], "does not exist", folder)
+    trunc = tmp_path / "trunc.pt"
+    trunc.write_bytes(ck.read_bytes()[:500])
+    _bad("adapt.py", ["--type", 3, "--ckpt", trunc, *data], "truncated or corrupt", folder)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(os.urandom(2000))
+    _bad("evaluate.py", ["--ckpt", junk, *data, "--out", tmp_path / "o"], "truncated or corrupt", folder)
+    payload = torch.load(ck, weights_only=True)
+    old = dict(payload, format_version=99)
+    torch.save(old, tmp_path / "v99.pt")
+    _bad("adapt.py", ["--type", 3, "--ckpt", tmp_path / "v99.pt", *data], "format version 99", folder)
+    _bad("adapt.py", ["--type", 3, "--ckpt", ck, "--set", "lam=5", *data], "made for another scenario", folder)
+    _bad("adapt.py", ["--type", 3, "--ckpt", ck, "--start", "12,0,0", *data], "off the road", folder)
+    _bad("adapt.py", ["--type", 3, "--ckpt", ck, "--start", "4,1,0", *data], "inside an obstacle", folder)
+    _bad("evaluate.py", ["--ckpt", ck, "--starts", "3,0,1", *data, "--out", tmp_path / "o"], "inside an obstacle",
+         folder)
+    cfg = tmp_path / "bad.json"
+    cfg.write_text(json.dumps({"lam": -1}))
+    _bad("train.py", ["--config", cfg, "--ckpt", tmp_path / "x.pt"], "lam: expected lambda > 0", folder)
+    cfg.write_text(json.dumps({"colour": 1}))
+    _bad("train.py", ["--config", cfg, "--ckpt", tmp_path / "x.pt"], "unknown key 'colour'", folder)
+    blocker = tmp_path / "afile"
+    blocker.write_text("")
+    _bad("train.py", ["--ckpt", blocker / "meta.pt", "--logdir", tmp_path / "r"], "cannot be created", folder)
+    _bad("evaluate.py", ["--ckpt", ck, *data, "--out", blocker / "out"], "cannot be created", folder)
+    _bad("train.py", ["--iters", "ten"], "invalid int value", folder)
+    assert not (tmp_path / "x.pt").exists() and not (tmp_path / "o").exists()
+
+
+def _train_cmd(d, ckpt, iters, extra=()):
+    return [sys.executable, str(ROOT / "train.py"), "--iters", str(iters), "--ckpt", str(ckpt), "--logdir",
+            str(d / "runs"), "--data-dir", str(d / "data"), "--no-progress", *TINY, *extra]
+
+
+def _wait_for_checkpoint(path, proc, min_iter, timeout=300):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if path.exists():
+            try:
+                if torch.load(path, weights_only=True)["iteration"] >= min_iter:
+                    return
+            except Exception:
+                pass
+        assert proc.poll() is None, "training ended before a checkpoint was written"
+        time.sleep(0.2)
+    raise AssertionError("no checkpoint in time")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+def test_interrupted_and_resumed_run_equals_straight_run(trained, tmp_path, sig):
+    d, _ = trained
+    iters = 25
+    straight = tmp_path / "straight.pt"
+    r = subprocess.run(_train_cmd(d, straight, iters), capture_output=True, text=True,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1"))
+    assert r.returncode == 0, r.stderr
+    ckpt = tmp_path / "cut.pt"
+    proc = subprocess.Popen(_train_cmd(d, ckpt, iters), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1"))
+    _wait_for_checkpoint(ckpt, proc, 5)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=120)
+    if sig == signal.SIGINT and proc.returncode == 130:
+        assert "resume with: python train.py --resume" in err
+    cut = torch.load(ckpt, weights_only=True)
+    assert 5 <= cut["iteration"] <= iters
+    r = run("train.py", "--resume", ckpt, "--logdir", d / "runs", "--data-dir", d / "data", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    a, b = torch.load(straight, weights_only=True), torch.load(ckpt, weights_only=True)
+    assert b["iteration"] == iters
+    assert torch.equal(a["utility"], b["utility"])
+
+
+def test_non_finite_guard_stops_and_keeps_nothing_bad(trained, tmp_path):
+    d, _ = trained
+    ck = tmp_path / "nan.pt"
+    r = run("train.py", "--iters", 3, "--ckpt", ck, "--logdir", tmp_path / "runs", "--data-dir", d / "data",
+            "--no-progress", *TINY, "--set", "train.init_noise=1e308")
+    assert r.returncode == 1
+    assert "non-finite at iteration 1" in r.stderr and "Traceback" not in r.stderr
+    assert not ck.exists()
+
+
+def test_guard_keeps_the_last_good_checkpoint(tmp_path):
+    torch.set_default_dtype(torch.float64)
+    import dataclasses
+
+    from torchstack.config import Config
+    from torchstack.scenario import build_tables
+    from torchstack.training import NonFiniteError, fresh_state, load_or_generate_data, train
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, trees_per_type=40, iterations=6,
+                                                             checkpoint_every=1),
+                              adapt=dataclasses.replace(cfg.adapt, held_out_trees=10))
+    tables = build_tables(cfg.scenario)
+    records, _, _ = load_or_generate_data(cfg, tables, str(tmp_path / "data"))
+    state = fresh_state(cfg, tables)
+    path = str(tmp_path / "g.pt")
+    state = train(cfg, tables, records, state, path, progress=False, stop_after=3)
+    good = torch.load(path, weights_only=True)
+    assert good["iteration"] == 3
+    state.utility = state.utility.clone()
+    state.utility[0, 0, 0] = float("nan")
+    with pytest.raises(NonFiniteError, match="iteration 4"):
+        train(cfg, tables, records, state, path, progress=False)
+    kept = torch.load(path, weights_only=True)
+    assert kept["iteration"] == 3 and torch.equal(kept["utility"], good["utility"])
+
+
+def test_same_seed_same_outputs_bit_for_bit(tmp_path):
+    outs = []
+    for i in range(2):
+        d = tmp_path / f"r{i}"
+        r = run("train.py", "--iters", 4, "--ckpt", d / "meta.pt", "--logdir", d / "runs", "--data-dir", d / "data",
+                "--no-progress", "--seed", 11, *TINY)
+        assert r.returncode == 0, r.stderr
+        r = run("evaluate.py", "--ckpt", d / "meta.pt", "--data-dir", d / "data", "--out", d / "res", "--types", "2",
+                "--schemes", "adapted,meta", "--set", "adapt.iterations=2", "--no-figures")
+        assert r.returncode == 0, r.stderr
+        res = json.loads((d / "res" / "results.json").read_text())
+        res.pop("checkpoint")
+        outs.append((torch.load(d / "meta.pt", weights_only=True), next((d / "data").iterdir()).read_bytes(), res))
+    (a, da, ra), (b, db, rb) = outs
+    assert torch.equal(a["utility"], b["utility"]) and a["seed"] == 11
+    assert da == db
+    assert ra == rb and ra["seed"] == 11
