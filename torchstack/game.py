@@ -116,6 +116,8 @@ class LeaderSolverOptions:
     """Refinement iterations."""
     steps: tuple = (1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0)
     """Step sizes tried at every refinement iteration."""
+    tolerance: float = 1e-12
+    """A step is taken only if it gains more than this (relative); refinement ends when none does."""
 
 
 def _tie_key(f: torch.Tensor, tol: float = 1e-12) -> torch.Tensor:
@@ -141,6 +143,7 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
     batch = A.shape[:-2]
     A2 = A.reshape(-1, *A.shape[-2:])
     B2 = B.reshape(-1, *B.shape[-2:])
+    n = A2.shape[0]
     r = options.resolution or default_resolution(mL)
     grid = _grid_points(mL, r).to(dtype=A.dtype, device=A.device)  # [C, mL]
     # Objective on the whole grid. Layout [n, mF, C]: the small action axis is never the last
@@ -153,24 +156,37 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
     # (values equal to 1e-12 count as ties, so rounding noise does not pick the winner)
     idx = torch.sort(_tie_key(f), dim=-1, descending=True, stable=True).indices[:, :k]
     idx, _ = torch.sort(idx, dim=-1)  # candidate order = grid order, for deterministic ties
-    u = grid[idx]  # [n, k, mL]
-    Ak, Bk = A2.unsqueeze(1), B2.unsqueeze(1)
-    AkE, BkE = Ak.unsqueeze(2), Bk.unsqueeze(2)
-    steps = torch.tensor(options.steps, dtype=A.dtype, device=A.device).view(1, 1, -1, 1)
-    fu, g = _objective_and_grad(Ak, Bk, u, lam)
+    # Refinement in the layout [n, m, K] (K candidates last): the bilinear forms are batched
+    # matrix products and the softmax runs over a middle axis, both fast on CPU.
+    u = grid[idx].transpose(1, 2)  # [n, mL, k]
+    At, Bt = A2.transpose(1, 2), B2.transpose(1, 2)
+    steps = torch.tensor(options.steps, dtype=A.dtype, device=A.device)
+    E = steps.numel()
+
+    def objective(u):  # u [n, mL, K] -> f [n, K], y [n, mF, K], w = A^T u [n, mF, K]
+        y = torch.softmax(lam * torch.bmm(Bt, u), dim=1)
+        w = torch.bmm(At, u)
+        return (w * y).sum(1), y, w
+
+    def gradient(f, y, w):  # grad of u^T A y(u): A y + lam B (y * (w - y.w)), and y.w = f
+        return torch.bmm(A2, y) + lam * torch.bmm(B2, y * (w - f.unsqueeze(1)))
+
+    fu, y, w = objective(u)
     for _ in range(options.iterations):
-        cand = project_simplex(u.unsqueeze(2) + steps * g.unsqueeze(2))  # [n, k, E, mL]
-        fc = leader_objective(AkE, BkE, cand, lam)  # [n, k, E]
+        g = gradient(fu, y, w)
+        trial = u.unsqueeze(-1) + g.unsqueeze(-1) * steps  # [n, mL, k, E]
+        cand = project_simplex(trial.permute(0, 2, 3, 1)).permute(0, 3, 1, 2).reshape(n, mL, k * E)
+        fc = objective(cand)[0].view(n, k, E)
         best_f, best_e = fc.max(-1)
-        better = best_f > fu
+        better = best_f > fu + options.tolerance * fu.abs().clamp(min=1.0)
         if not bool(better.any()):
             break
-        new_u = cand.gather(2, best_e[..., None, None].expand(-1, -1, 1, mL)).squeeze(2)
-        u = torch.where(better.unsqueeze(-1), new_u, u)
-        fu, g = _objective_and_grad(Ak, Bk, u, lam)
+        new_u = cand.view(n, mL, k, E).gather(3, best_e.view(n, 1, k, 1).expand(n, mL, k, 1)).squeeze(3)
+        u = torch.where(better.unsqueeze(1), new_u, u)
+        fu, y, w = objective(u)
     best = _tie_key(fu).argmax(-1)  # the first of the (near-)maxima, in grid order
     value = fu.gather(-1, best[:, None]).squeeze(-1)
-    strategy = u.gather(1, best[:, None, None].expand(-1, 1, mL)).squeeze(1)
+    strategy = u.gather(2, best.view(n, 1, 1).expand(n, mL, 1)).squeeze(2)
     return value.reshape(batch), strategy.reshape(*batch, mL)
 
 
