@@ -67,8 +67,17 @@ def random_leader_policies(n: int, T: int, S: int, mL: int, generator: torch.Gen
 
 
 def generate_trees(tables: Tables, type_index: int, n_trees: int, generator: torch.Generator,
-                   driver_action: str = "argmax") -> Records:
-    """Decision trees of one driver type (SPEC 5). ``type_index`` is 0-based (type 1 is 0)."""
+                   driver_action: str = "argmax", chunk: int = 256) -> Records:
+    """Decision trees of one driver type (SPEC 5). ``type_index`` is 0-based (type 1 is 0).
+
+    Trees are made ``chunk`` at a time, so memory stays bounded (``[chunk, T, S, mL]``)."""
+    if n_trees > chunk:
+        parts, done = [], 0
+        while done < n_trees:
+            part = generate_trees(tables, type_index, min(chunk, n_trees - done), generator, driver_action, chunk)
+            parts.append(Records(part.driver_type, part.tree + done, part.t, part.state, part.leader, part.action))
+            done += min(chunk, n_trees - done)
+        return Records.cat(parts)
     cfg = tables.config
     ns = tables.next_state
     S, mL, mF = ns.shape

@@ -235,3 +235,15 @@ def predictive_loss(tables: Tables, g: torch.Tensor, data: Records,
         vl, vf, _, _ = follower_stage(A, B, bool(cfg.sigma[t]), cfg.lam, options)
         VL, VF = _apply_arrival(vl, arrival, q), _apply_arrival(vf, arrival, q)
     return total / max(rows, 1)
+
+
+def offset_free_distance(g_hat: torch.Tensor, g_true: torch.Tensor, states: torch.Tensor) -> float:
+    """RMS distance between two utilities on ``states`` after removing per-(x, a) offsets.
+
+    Adding r(x, a) to every driver action b of a row leaves the quantal response
+    softmax(lam B^T u) unchanged, so no data can identify it; the distance compares
+    g(x, a, b) - mean_b g(x, a, b) only. ``g_* [S, mL, mF]``, ``states [n]``.
+    """
+    d = (g_hat - g_true)[states]
+    d = d - d.mean(-1, keepdim=True)
+    return float(d.pow(2).mean().sqrt())

@@ -1,0 +1,189 @@
+#!/usr/bin/env python3
+"""Speed and memory of torchstack on the current machine; the last line printed is JSON.
+
+    python benchmarks/bench.py                 # the paper's scenario, full pipeline included
+    python benchmarks/bench.py --quick         # no full pipeline (seconds instead of minutes)
+    python benchmarks/bench.py --scale         # generated scenarios of 90..1200 states, 5..50 types
+    python benchmarks/bench.py --device cuda   # the same on a GPU
+"""
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import torch  # noqa: E402
+
+SCALE_POINTS = ((90, 5), (300, 10), (600, 25), (1200, 50))
+
+
+def peak_mb(device):
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed(fn, device, repeat):
+    fn()
+    sync(device)
+    t0 = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+    sync(device)
+    return (time.perf_counter() - t0) / repeat
+
+
+def generated_scenario(states: int, types: int, seed: int = 0):
+    """A road with ``states`` states (3 lanes x 3 velocities x P positions when divisible, else
+    4 velocities) and ``types`` driver types with coefficients drawn around the paper's."""
+    from torchstack.config import DriverType, ScenarioConfig
+    g = torch.Generator().manual_seed(seed)
+    for lanes, vel in ((3, 3), (3, 4), (4, 3), (5, 3), (4, 5)):
+        if states % (lanes * vel) == 0:
+            break
+    P = states // (lanes * vel)
+    obstacles = sorted({(int(p), int(torch.randint(lanes, (1,), generator=g))) for p in range(3, P - 1, 4)})
+    drivers = []
+    for k in range(types):
+        r = lambda lo, hi: float(lo + (hi - lo) * torch.rand(1, generator=g))  # noqa: E731
+        drivers.append(DriverType(f"type {k + 1}", (r(0.3, 1.5), r(0, 0.1)), (r(0.5, 1.5), r(0.5, 2.5), 1.5), 10.0,
+                                  float(torch.rand(1, generator=g) < 0.4)))
+    return ScenarioConfig(positions=P, lanes=lanes, velocities=vel, obstacles=tuple(obstacles),
+                          goal=(P - 1, 0, 0), driver_types=tuple(drivers), type_probs=tuple([1.0 / types] * types))
+
+
+def meta_iteration_ms(config, tables, records, device, first_order, repeat):
+    from torchstack.meta import meta_iteration
+    from torchstack.training import fresh_state, sample_batch, training_pool
+    state = fresh_state(config, tables)
+    g = state.utility.to(device)
+    pool = training_pool(config, records)
+
+    def one():
+        nonlocal g
+        _, tr, te = sample_batch(config, pool, state.generator)
+        g, _ = meta_iteration(tables, g, tr, te, config.train.alpha, config.train.beta, first_order)
+
+    return 1000 * timed(one, device, repeat)
+
+
+def paper(args, device):
+    from torchstack.adaptation import adapt_utility
+    from torchstack.config import Config
+    from torchstack.data import generate_dataset
+    from torchstack.game import solve_leader
+    from torchstack.planning import make_plan, run_episode
+    from torchstack.scenario import build_tables, state_index
+    from torchstack.training import fresh_state, train, training_pool
+
+    config = Config()
+    tables = build_tables(config.scenario).to(device)
+    out = {}
+    t0 = time.perf_counter()
+    records = generate_dataset(build_tables(config.scenario), config.train.trees_per_type, config.scenario.seed)
+    out["data_s"] = time.perf_counter() - t0
+    records = records.to(device)
+    out["meta_iteration_ms_second_order"] = meta_iteration_ms(config, tables, records, device, False, args.repeat)
+    out["meta_iteration_ms_first_order"] = meta_iteration_ms(config, tables, records, device, True, args.repeat)
+    g = torch.Generator().manual_seed(0)
+    for n in (90, 1000):
+        A = 3 * torch.randn(n, 6, 6, generator=g).to(device)
+        B = 3 * torch.randn(n, 6, 6, generator=g).to(device)
+        out[f"leader_subproblems_per_s_batch{n}"] = n / timed(lambda: solve_leader(A, B, 10.0), device, 5)
+    model = tables.driver_reward[0]
+    out["planning_step_ms"] = 1000 * timed(lambda: make_plan(tables, model, 0), device, 5)
+    if not args.quick:
+        t0 = time.perf_counter()
+        records = generate_dataset(build_tables(config.scenario), config.train.trees_per_type, config.scenario.seed)
+        records = records.to(device)
+        state = fresh_state(config, tables)
+        state.utility = state.utility.to(device)
+        state = train(config, tables, records, state, os.path.join(args.tmp, "bench-meta.pt"), progress=False)
+        t_train = time.perf_counter()
+        pool = training_pool(config, records)
+        starts = {0: (0, 0, 0), 1: (0, 1, 0), 2: (0, 0, 0), 3: (0, 1, 0), 4: (0, 1, 0)}
+        gen = torch.Generator().manual_seed(1)
+        for k in range(5):
+            gk = adapt_utility(tables, state.utility, pool.select(pool.driver_type == k), config.adapt, gen)
+            for model in (gk, state.utility, tables.driver_reward[k], None):
+                run_episode(tables, make_plan(tables, model, k), k, state_index(config.scenario, starts[k]))
+        out["full_pipeline_s"] = time.perf_counter() - t0
+        out["full_pipeline_meta_training_s"] = t_train - t0
+    out["peak_memory_mb"] = peak_mb(device)
+    return out
+
+
+def scale_point(states, types, iters, device):
+    """One scaling point (run in its own process so that its peak memory is its own)."""
+    from torchstack.config import Config
+    from torchstack.data import generate_dataset
+    from torchstack.scenario import build_tables
+    import dataclasses
+    sc = generated_scenario(states, types)
+    config = dataclasses.replace(Config(scenario=sc), train=dataclasses.replace(Config().train, trees_per_type=60),
+                                 adapt=dataclasses.replace(Config().adapt, held_out_trees=10)).validate()
+    tables = build_tables(sc)
+    t0 = time.perf_counter()
+    records = generate_dataset(tables, config.train.trees_per_type, sc.seed)
+    data_s = time.perf_counter() - t0
+    tables = tables.to(device)
+    records = records.to(device)
+    ms = meta_iteration_ms(config, tables, records, device, False, iters)
+    return {"states": sc.num_states, "types": types, "data_s": data_s, "meta_iteration_ms": ms,
+            "iterations_timed": iters, "peak_memory_mb": peak_mb(device)}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--quick", action="store_true", help="skip the full pipeline")
+    p.add_argument("--repeat", type=int, default=20, help="meta iterations timed (default 20)")
+    p.add_argument("--scale", action="store_true", help="scaling mode")
+    p.add_argument("--scale-points", default=";".join(f"{s},{t}" for s, t in SCALE_POINTS),
+                   help="states,types pairs, e.g. '90,5;1200,50'")
+    p.add_argument("--scale-iters", type=int, default=100, help="meta iterations per scaling point (default 100)")
+    p.add_argument("--point", help=argparse.SUPPRESS)
+    p.add_argument("--tmp", default="/tmp")
+    args = p.parse_args()
+    torch.set_default_dtype(torch.float64)
+    device = torch.device(args.device)
+    if args.point:
+        s, t = map(int, args.point.split(","))
+        print(json.dumps(scale_point(s, t, args.scale_iters, device)))
+        return
+    info = {"device": str(device), "machine": platform.machine(), "cpus": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
+            "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None}
+    if args.scale:
+        rows = []
+        for pt in args.scale_points.split(";"):
+            r = subprocess.run([sys.executable, __file__, "--point", pt, "--device", args.device,
+                                "--scale-iters", str(args.scale_iters)], capture_output=True, text=True)
+            if r.returncode != 0:
+                raise SystemExit(f"scale point {pt} failed: {r.stderr.strip().splitlines()[-1]}")
+            row = json.loads(r.stdout.strip().splitlines()[-1])
+            rows.append(row)
+            print(f"S={row['states']:>5}  types={row['types']:>3}  data {row['data_s']:6.1f} s  "
+                  f"meta iteration {row['meta_iteration_ms']:8.1f} ms  peak {row['peak_memory_mb']:7.0f} MB  "
+                  f"({row['iterations_timed']} iterations)", flush=True)
+        print(json.dumps({**info, "scale": rows}))
+        return
+    out = paper(args, device)
+    for k, v in out.items():
+        print(f"{k:>42}: {v:,.2f}")
+    print(json.dumps({**info, **out}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,30 @@
+"""The benchmark's scaling mode keeps working (no timing is asserted)."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_scaling_mode_runs_on_a_small_generated_scenario():
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench.py"), "--scale", "--scale-points",
+                        "90,3;180,4", "--scale-iters", "2"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert [row["states"] for row in out["scale"]] == [90, 180]
+    assert [row["types"] for row in out["scale"]] == [3, 4]
+    for row in out["scale"]:
+        assert row["meta_iteration_ms"] > 0 and row["peak_memory_mb"] > 0
+
+
+def test_generated_scenarios_are_valid():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench import generated_scenario
+
+    import torchstack
+    for s, t in ((90, 5), (300, 10), (600, 25), (1200, 50)):
+        sc = generated_scenario(s, t)
+        assert sc.num_states == s and sc.num_types == t
+        tables = torchstack.build_tables(sc)
+        assert tables.next_state.shape == (s, 6, 6) and tables.driver_reward.shape == (t, s, 6, 6)
