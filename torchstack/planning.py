@@ -42,7 +42,7 @@ def make_plan(tables: Tables, model: torch.Tensor | None, true_type: int,
     S, mL, _ = ns.shape
     arrival = tables.goal_index if cfg.goal_reward == "arrival" else None
     if model is None:
-        policy = torch.zeros(cfg.horizon, S, mL, dtype=q.dtype)
+        policy = torch.zeros(cfg.horizon, S, mL, dtype=q.dtype, device=q.device)
         policy[..., KEEP] = 1.0
     else:
         policy = fse_dp(ns, model, model, q, cfg.sigma, cfg.lam, cfg.gamma, arrival, options).leader_policy
