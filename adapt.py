@@ -10,8 +10,17 @@ import os
 
 import torch
 
-from torchstack.cli import (Parser, UsageError, device_of, load_meta_checkpoint, parse_state, parse_type, run_main,
-                            writable_dir)
+from torchstack.cli import (
+    Parser,
+    UsageError,
+    add_common_args,
+    device_of,
+    load_meta_checkpoint,
+    parse_state,
+    parse_type,
+    run_main,
+    writable_dir,
+)
 
 PAPER_STARTS = {0: (0, 0, 0), 1: (0, 1, 0), 2: (0, 0, 0), 3: (0, 1, 0), 4: (0, 1, 0)}
 """Start state of each type in the paper's Fig. 3 (0-based type -> [p, y, v]), SPEC 9."""
@@ -27,11 +36,7 @@ def parse_args(argv=None):
     p.add_argument("--alpha", type=float, help="adaptation step size (default adapt.alpha = 0.01, the paper's)")
     p.add_argument("--seed", type=int, help="seed of the tree sampling (default: the checkpoint's seed)")
     p.add_argument("--out", help="folder for the adapted utility and the figure (default: the checkpoint's)")
-    p.add_argument("--data-dir", default="data", help="where the decision trees are cached (default data/)")
-    p.add_argument("--config", help="config file the checkpoint must match (its scenario is checked)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override adapt.* / plan.* options, or scenario keys the checkpoint must match")
-    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    add_common_args(p, checkpoint_config=True)
     return p.parse_args(argv)
 
 

@@ -11,8 +11,17 @@ import os
 
 import torch
 
-from torchstack.cli import (Parser, UsageError, device_of, load_meta_checkpoint, parse_state, parse_type, run_main,
-                            writable_dir)
+from torchstack.cli import (
+    Parser,
+    UsageError,
+    add_common_args,
+    device_of,
+    load_meta_checkpoint,
+    parse_state,
+    parse_type,
+    run_main,
+    writable_dir,
+)
 
 PAPER_STARTS = {0: (0, 0, 0), 1: (0, 1, 0), 2: (0, 0, 0), 3: (0, 1, 0), 4: (0, 1, 0)}
 # SPEC 8: type 3 decelerates at [3,2,2] and turns left at [6,0,2]; type 5 decelerates at [2,1,2]
@@ -32,12 +41,8 @@ def parse_args(argv=None):
     p.add_argument("--episodes", type=int, default=1, help="episodes per case with --driver sample (default 1)")
     p.add_argument("--seed", type=int, help="seed of adaptation and sampling (default: the checkpoint's)")
     p.add_argument("--out", default="results", help="output folder (default results/)")
-    p.add_argument("--data-dir", default="data", help="where the decision trees are cached (default data/)")
-    p.add_argument("--config", help="config file the checkpoint must match (its scenario is checked)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override adapt.* / plan.* options, or scenario keys the checkpoint must match")
-    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    add_common_args(p, checkpoint_config=True)
     return p.parse_args(argv)
 
 

@@ -12,24 +12,20 @@ import time
 
 import torch
 
-from torchstack.cli import Parser, UsageError, device_of, run_main, writable_dir, writable_file
+from torchstack.cli import Parser, UsageError, add_common_args, device_of, run_main, writable_dir, writable_file
 from torchstack.config import load_config
 
 
 def parse_args(argv=None):
     p = Parser(prog="train.py", description=__doc__.splitlines()[0])
-    p.add_argument("--config", help="JSON or TOML config file (scenario keys, [train], [adapt], [plan])")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value, e.g. --set lam=5 --set train.alpha=0.02 (repeatable)")
     p.add_argument("--iters", type=int, help="meta iterations (default: train.iterations = 1500)")
     p.add_argument("--seed", type=int, help="random seed of data, initial utility and sampling (default 768432)")
     p.add_argument("--first-order", action="store_true", help="first-order MAML (drop the Hessian term)")
-    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--logdir", default="runs", help="TensorBoard folder; each run gets a subfolder (default runs/)")
     p.add_argument("--ckpt", default="checkpoints/meta.pt", help="checkpoint to write (default checkpoints/meta.pt)")
     p.add_argument("--resume", metavar="CKPT", help="continue the run saved in this checkpoint")
-    p.add_argument("--data-dir", default="data", help="where the decision trees are cached (default data/)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_common_args(p, checkpoint_config=False)
     return p.parse_args(argv)
 
 
@@ -38,8 +34,14 @@ def main(argv=None):
     torch.set_default_dtype(torch.float64)
     from torchstack.checkpoint import load_checkpoint
     from torchstack.scenario import build_tables
-    from torchstack.training import (Interrupted, NonFiniteError, fresh_state, load_or_generate_data,
-                                     state_from_checkpoint, train)
+    from torchstack.training import (
+        Interrupted,
+        NonFiniteError,
+        fresh_state,
+        load_or_generate_data,
+        state_from_checkpoint,
+        train,
+    )
 
     device = device_of(args.device)
     overrides = list(args.set)

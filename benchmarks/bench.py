@@ -126,10 +126,11 @@ def paper(args, device):
 
 def scale_point(states, types, iters, device):
     """One scaling point (run in its own process so that its peak memory is its own)."""
+    import dataclasses
+
     from torchstack.config import Config
     from torchstack.data import generate_dataset
     from torchstack.scenario import build_tables
-    import dataclasses
     sc = generated_scenario(states, types)
     config = dataclasses.replace(Config(scenario=sc), train=dataclasses.replace(Config().train, trees_per_type=60),
                                  adapt=dataclasses.replace(Config().adapt, held_out_trees=10)).validate()

@@ -6,8 +6,16 @@ import pytest
 import torch
 
 import torchstack
-from torchstack.game import (composite, driver_best_response, driver_value, fse_dp,
-                             leader_objective, project_simplex, quantal_response, solve_leader)
+from torchstack.game import (
+    composite,
+    driver_best_response,
+    driver_value,
+    fse_dp,
+    leader_objective,
+    project_simplex,
+    quantal_response,
+    solve_leader,
+)
 
 
 def _dp_instances(tables, n_per_stage, seed):

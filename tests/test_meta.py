@@ -3,7 +3,7 @@ import torch
 from torch.autograd.functional import hessian, jacobian
 
 from torchstack.data import generate_dataset, pack_stage, stage_states
-from torchstack.meta import adapt_iteration, maml_update, meta_iteration, initial_meta_utility, predictive_loss
+from torchstack.meta import adapt_iteration, initial_meta_utility, maml_update, meta_iteration, predictive_loss
 
 LAM, ALPHA, BETA = 10.0, 0.01, 0.04
 

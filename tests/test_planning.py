@@ -2,7 +2,6 @@
 import collections
 
 import pytest
-import torch
 
 import torchstack
 from torchstack.config import KEEP, STOP

@@ -24,6 +24,24 @@ class Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
+def add_common_args(p: argparse.ArgumentParser, checkpoint_config: bool) -> None:
+    """--config, --set, --data-dir and --device, shared by the commands.
+
+    With ``checkpoint_config`` (adapt.py, evaluate.py) the scenario comes from the checkpoint and
+    --config/--set scenario keys are only checked against it; adapt.* / plan.* keys override.
+    """
+    if checkpoint_config:
+        p.add_argument("--config", help="config file the checkpoint must match (its scenario is checked)")
+        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override adapt.* / plan.* options, or scenario keys the checkpoint must match")
+    else:
+        p.add_argument("--config", help="JSON or TOML config file (scenario keys, [train], [adapt], [plan])")
+        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a config value, e.g. --set lam=5 --set train.alpha=0.02 (repeatable)")
+    p.add_argument("--data-dir", default="data", help="where the decision trees are cached (default data/)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+
+
 def run_main(prog: str, main) -> None:
     """Call ``main()``; turn user mistakes into one line on stderr and exit status 2."""
     from .checkpoint import CheckpointError

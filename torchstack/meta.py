@@ -16,7 +16,7 @@ from torch import nn
 from torch.func import grad, grad_and_value, vmap
 
 from .data import Records, StageBatch, pack_stage, stage_states
-from .game import LeaderSolverOptions, composite, follower_stage, _apply_arrival
+from .game import LeaderSolverOptions, _apply_arrival, composite, follower_stage
 from .scenario import Tables
 
 # --------------------------------------------------------------------------- losses and the MAML step
@@ -93,6 +93,7 @@ def maml_update(B: torch.Tensor, train: StageBatch, test: StageBatch, alpha: flo
     Returns ``(B_new [nx, mL, mF], test losses [J, nx], has_train [J, nx] as 0/1)``.
     """
     grads, losses = maml_task_grads(B, train, with_test_fallback(train, test), alpha, lam, first_order)
+    grads = grads.detach()  # B is an nn.Parameter: keep autograd from recording the update
     has = (train.count > 0).to(grads.dtype)
     B_new = B.detach() - beta / train.count.shape[0] * (grads * has[..., None, None]).sum(0)
     return B_new, losses.detach(), has
@@ -130,6 +131,35 @@ class MetaStats:
     """The same mean per driver type of the batch (0-based type -> loss)."""
 
 
+def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
+                  options: LeaderSolverOptions = LeaderSolverOptions()) -> torch.Tensor:
+    """The backward DP of Alg. 1 and Alg. 3 with a driver model that is estimated on the way.
+
+    At each sigma = 1 stage t, ``estimate(t, B, VF_next)`` may return ``(X, B_new)``: new composites
+    ``[nx, mL, mF]`` at the states X; then g(X) <- B_new - gamma V^F_{t+1}(f(X)) (eq. 6) and the
+    stage is solved with the new composites. ``estimate`` returning None changes nothing. The
+    leader's utility is the data-collection g^L. Returns the new ``g [S, mL, mF]`` (a copy).
+    """
+    cfg = tables.config
+    ns, gL, q = tables.next_state, tables.leader_reward, tables.terminal_reward
+    arrival = tables.goal_index if cfg.goal_reward == "arrival" else None
+    g = g.detach().clone()
+    VL, VF = q, q
+    for t in reversed(range(cfg.horizon)):
+        A = composite(gL, VL, ns, cfg.gamma)
+        B = composite(g, VF, ns, cfg.gamma)
+        if cfg.sigma[t] and estimate is not None:
+            update = estimate(t, B, VF)
+            if update is not None:
+                X, B_new = update
+                g[X] = B_new - cfg.gamma * VF[ns[X]]
+                B = B.clone()
+                B[X] = B_new
+        vl, vf, _, _ = follower_stage(A, B, bool(cfg.sigma[t]), cfg.lam, options)
+        VL, VF = _apply_arrival(vl, arrival, q), _apply_arrival(vf, arrival, q)
+    return g
+
+
 def meta_iteration(tables: Tables, g_meta: torch.Tensor, train: list[Records], test: list[Records],
                    alpha: float, beta: float, first_order: bool = False, watch=(),
                    options: LeaderSolverOptions = LeaderSolverOptions()):
@@ -143,45 +173,37 @@ def meta_iteration(tables: Tables, g_meta: torch.Tensor, train: list[Records], t
         ``(new g_meta [S, mL, mF], MetaStats)``.
     """
     cfg = tables.config
-    ns, gL, q = tables.next_state, tables.leader_reward, tables.terminal_reward
-    mF = ns.shape[2]
-    arrival = tables.goal_index if cfg.goal_reward == "arrival" else None
-    g = g_meta.detach().clone()
-    VL, VF = q, q
-    total, n_total = 0.0, 0
-    at = {int(s): [0.0, 0] for s in watch}
-    per_type: dict = {}
+    mF = tables.next_state.shape[2]
+    sums = {"all": [0.0, 0], **{("at", int(s)): [0.0, 0] for s in watch}}
     types = [int(r.driver_type[0]) if len(r) else -1 for r in train]
-    for t in reversed(range(cfg.horizon)):
-        A = composite(gL, VL, ns, cfg.gamma)
-        B = composite(g, VF, ns, cfg.gamma)
-        if cfg.sigma[t]:
-            X = stage_states(train, t)
-            if X.numel():
-                tr = pack_stage(train, t, X, mF)
-                B_new, losses, has = maml_update(nn.Parameter(B[X]), tr, pack_stage(test, t, X, mF),
-                                                 alpha, beta, cfg.lam, first_order)
-                g[X] = B_new - cfg.gamma * VF[ns[X]]
-                B = B.clone()
-                B[X] = B_new
-                lv = losses
-                total += float((lv * has).sum())
-                n_total += int(has.sum())
-                for s in at:
-                    hit = (X == s).nonzero()
-                    if hit.numel():
-                        i = int(hit[0, 0])
-                        at[s][0] += float((lv[:, i] * has[:, i]).sum())
-                        at[s][1] += int(has[:, i].sum())
-                for j, k in enumerate(types):
-                    acc = per_type.setdefault(k, [0.0, 0])
-                    acc[0] += float((lv[j] * has[j]).sum())
-                    acc[1] += int(has[j].sum())
-        vl, vf, _, _ = follower_stage(A, B, bool(cfg.sigma[t]), cfg.lam, options)
-        VL, VF = _apply_arrival(vl, arrival, q), _apply_arrival(vf, arrival, q)
+
+    def add(key, losses, has):
+        acc = sums.setdefault(key, [0.0, 0])
+        acc[0] += float((losses * has).sum())
+        acc[1] += int(has.sum())
+
+    def estimate(t, B, VF):
+        X = stage_states(train, t)
+        if not X.numel():
+            return None
+        tr = pack_stage(train, t, X, mF)
+        B_new, losses, has = maml_update(nn.Parameter(B[X]), tr, pack_stage(test, t, X, mF),
+                                         alpha, beta, cfg.lam, first_order)
+        add("all", losses, has)
+        for s in watch:
+            hit = (X == int(s)).nonzero()
+            if hit.numel():
+                i = int(hit[0, 0])
+                add(("at", int(s)), losses[:, i], has[:, i])
+        for j, k in enumerate(types):
+            add(("type", k), losses[j], has[j])
+        return X, B_new
+
+    g = successive_dp(tables, g_meta, estimate, options)
     mean = lambda a: a[0] / a[1] if a[1] else float("nan")  # noqa: E731
-    stats = MetaStats(mean((total, n_total)), {s: mean(v) for s, v in at.items()},
-                      {k: mean(v) for k, v in per_type.items() if k >= 0})
+    stats = MetaStats(mean(sums["all"]), {int(s): mean(sums[("at", int(s))]) for s in watch},
+                      {key[1]: mean(v) for key, v in sums.items() if isinstance(key, tuple) and key[0] == "type"
+                       and key[1] >= 0})
     return g, stats
 
 
@@ -189,26 +211,15 @@ def adapt_iteration(tables: Tables, g: torch.Tensor, data: Records, alpha: float
                     options: LeaderSolverOptions = LeaderSolverOptions()) -> torch.Tensor:
     """One iteration of Alg. 3: DP with the current utility, a plain gradient step on the
     composite at each sigma = 1 stage and state with data. Returns a new ``[S, mL, mF]``."""
-    cfg = tables.config
-    ns, gL, q = tables.next_state, tables.leader_reward, tables.terminal_reward
-    mF = ns.shape[2]
-    arrival = tables.goal_index if cfg.goal_reward == "arrival" else None
-    g = g.detach().clone()
-    VL, VF = q, q
-    for t in reversed(range(cfg.horizon)):
-        A = composite(gL, VL, ns, cfg.gamma)
-        B = composite(g, VF, ns, cfg.gamma)
-        if cfg.sigma[t]:
-            X = stage_states([data], t)
-            if X.numel():
-                batch = pack_stage([data], t, X, mF)
-                B_new = plain_step(nn.Parameter(B[X]), batch, alpha, cfg.lam).detach()
-                g[X] = B_new - cfg.gamma * VF[ns[X]]
-                B = B.clone()
-                B[X] = B_new
-        vl, vf, _, _ = follower_stage(A, B, bool(cfg.sigma[t]), cfg.lam, options)
-        VL, VF = _apply_arrival(vl, arrival, q), _apply_arrival(vf, arrival, q)
-    return g
+    mF = tables.next_state.shape[2]
+
+    def estimate(t, B, VF):
+        X = stage_states([data], t)
+        if not X.numel():
+            return None
+        return X, plain_step(nn.Parameter(B[X]), pack_stage([data], t, X, mF), alpha, tables.config.lam).detach()
+
+    return successive_dp(tables, g, estimate, options)
 
 
 @torch.no_grad()
@@ -219,22 +230,18 @@ def predictive_loss(tables: Tables, g: torch.Tensor, data: Records,
     The composites come from the DP with ``g`` (and the data-collection leader utility), as in
     the losses of Alg. 1-3; lower is a better prediction of the recorded actions.
     """
-    cfg = tables.config
-    ns, gL, q = tables.next_state, tables.leader_reward, tables.terminal_reward
-    arrival = tables.goal_index if cfg.goal_reward == "arrival" else None
-    VL, VF = q, q
-    total, rows = 0.0, 0
-    for t in reversed(range(cfg.horizon)):
-        A = composite(gL, VL, ns, cfg.gamma)
-        B = composite(g, VF, ns, cfg.gamma)
-        if cfg.sigma[t]:
-            keep = data.t == t
-            logp = torch.log_softmax(cfg.lam * torch.einsum("na,nab->nb", data.leader[keep], B[data.state[keep]]), -1)
-            total += float(-logp.gather(1, data.action[keep, None]).sum())
-            rows += int(keep.sum())
-        vl, vf, _, _ = follower_stage(A, B, bool(cfg.sigma[t]), cfg.lam, options)
-        VL, VF = _apply_arrival(vl, arrival, q), _apply_arrival(vf, arrival, q)
-    return total / max(rows, 1)
+    lam = tables.config.lam
+    acc = [0.0, 0]
+
+    def estimate(t, B, VF):
+        keep = data.t == t
+        logp = torch.log_softmax(lam * torch.einsum("na,nab->nb", data.leader[keep], B[data.state[keep]]), -1)
+        acc[0] += float(-logp.gather(1, data.action[keep, None]).sum())
+        acc[1] += int(keep.sum())
+        return None
+
+    successive_dp(tables, g, estimate, options)
+    return acc[0] / max(acc[1], 1)
 
 
 def offset_free_distance(g_hat: torch.Tensor, g_true: torch.Tensor, states: torch.Tensor) -> float:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .config import ACTIONS, ACCEL, DECEL, LEFT, RIGHT, STOP, Costs, ScenarioConfig
+from .config import ACCEL, ACTIONS, DECEL, LEFT, RIGHT, STOP, Costs, ScenarioConfig
 
 # Per-action contributions to velocity and lane (SPEC 2, step 3).
 _DV = torch.tensor([0, 1, -1, 0, 0, 0])
