@@ -41,6 +41,8 @@ def parse_args(argv=None):
     p.add_argument("--episodes", type=int, default=1, help="episodes per case with --driver sample (default 1)")
     p.add_argument("--seed", type=int, help="seed of adaptation and sampling (default: the checkpoint's)")
     p.add_argument("--out", default="results", help="output folder (default results/)")
+    p.add_argument("--sweep", action="store_true",
+                   help="robustness sweep: force every other driver action once at every step of each baseline drive")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
     add_common_args(p, checkpoint_config=True)
     return p.parse_args(argv)
@@ -82,7 +84,7 @@ def main(argv=None):
     tables = tables.to(device)
     g_meta = ck["utility"].to(device)
     gen = torch.Generator().manual_seed(seed)
-    episodes, forced_runs = [], []
+    episodes, forced_runs, sweeps = [], [], []
     paper_eps = {}
     for k in types:
         mine = pool.select(pool.driver_type == k).to(device)
@@ -102,6 +104,10 @@ def main(argv=None):
                     episodes.append(_record(sc, k, scheme, start, ep, action_name, state_of, e))
                     if start == state_index(sc, PAPER_STARTS.get(k, (0, 0, 0))) and e == 0:
                         paper_eps[(k, scheme)] = ep
+        if args.sweep:
+            for scheme in schemes:
+                for start in starts_of[k]:
+                    sweeps.append(_sweep(tables, plans[scheme], k, scheme, start, config.plan.max_steps, sc, state_of))
         if k in PAPER_FORCED:
             start = state_index(sc, PAPER_STARTS[k])
             force = [{"state": state_index(sc, s), "action": a} for s, a in PAPER_FORCED[k]]
@@ -116,7 +122,7 @@ def main(argv=None):
     summary = _summary(episodes)
     result = {"torchstack_version": ck.get("package_version"), "checkpoint": os.path.abspath(args.ckpt),
               "config": config.to_dict(), "seed": seed, "driver": args.driver, "starts": args.starts,
-              "summary": summary, "episodes": episodes, "forced": forced_runs}
+              "summary": summary, "episodes": episodes, "forced": forced_runs, "sweep": _sweep_summary(sweeps)}
     _write_json(os.path.join(out, "results.json"), result)
     md = _markdown(result)
     with open(os.path.join(out, ".tmp-results.md"), "w") as f:
@@ -136,6 +142,34 @@ def _record(sc, k, scheme, start, ep, action_name, state_of, episode=0):
             "leader_actions": [action_name(a) for a in ep.leader_actions],
             "driver_actions": [action_name(b) for b in ep.driver_actions],
             "forced_applied": ep.forced_applied, "notes": ep.notes}
+
+
+def _sweep(tables, plan, k, scheme, start, max_steps, sc, state_of):
+    """Every single deviation of one baseline drive: at each step, each other driver action, once."""
+    from torchstack.planning import run_episode
+    base = run_episode(tables, plan, k, start, max_steps)
+    cases = []
+    for step, own in enumerate(base.driver_actions):
+        for b in range(tables.next_state.shape[2]):
+            if b == own:
+                continue
+            ep = run_episode(tables, plan, k, start, max_steps, force=[{"step": step, "action": b}])
+            cases.append({"step": step, "action": b, "reached": ep.reached,
+                          "delay": ep.steps - base.steps if ep.reached and base.reached else None})
+    return {"type": k + 1, "scheme": scheme, "start": list(state_of(sc, start)), "baseline_reached": base.reached,
+            "baseline_steps": base.steps, "cases": cases}
+
+
+def _sweep_summary(sweeps):
+    out = []
+    for sw in sweeps:
+        n = len(sw["cases"])
+        rec = sum(c["reached"] for c in sw["cases"])
+        delays = [c["delay"] for c in sw["cases"] if c["delay"] is not None]
+        out.append({**{k: v for k, v in sw.items() if k != "cases"}, "deviations": n, "recovered": rec,
+                    "recovered_fraction": rec / n if n else None,
+                    "mean_delay": sum(delays) / len(delays) if delays else None, "cases": sw["cases"]})
+    return out
 
 
 def _summary(episodes):
@@ -172,6 +206,18 @@ def _markdown(r):
             fa = "; ".join(f"{x['action']} at {x['state']}" for x in f["forced_actions"])
             lines.append(f"| {b['type']} | {fa} | {b['reached']} / {b['steps']} | {e['reached']} / {e['steps']} | "
                          f"{e['forced_applied']} | {'; '.join(e['notes']) or '-'} |")
+    if r["sweep"]:
+        lines += ["", "## Robustness sweep (every single deviation of each baseline drive)", "",
+                  "| type | scheme | start | baseline reached / steps | deviations | recovered | fraction | mean delay |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for w in r["sweep"]:
+            frac = "-" if w["recovered_fraction"] is None else f"{w['recovered_fraction']:.2f}"
+            delay = "-" if w["mean_delay"] is None else f"{w['mean_delay']:.2f}"
+            lines.append(f"| {w['type']} | {w['scheme']} | {w['start']} | {w['baseline_reached']} / {w['baseline_steps']} "
+                         f"| {w['deviations']} | {w['recovered']} | {frac} | {delay} |")
+        lines.append("")
+        lines.append("A deviation counts as recovered when the drive still reaches the goal; where the baseline "
+                     "itself does not reach it, recovery means reaching it anyway.")
     lines += ["", "## Episodes", ""]
     for e in r["episodes"][:200]:
         lines.append(f"- type {e['type']} {e['scheme']} from {e['start']}: "

@@ -82,7 +82,7 @@ def test_adapt_every_type(trained, tmp_path, n):
 def test_evaluate_writes_results(trained, tmp_path):
     d, _ = trained
     r = run("evaluate.py", "--ckpt", d / "meta.pt", "--data-dir", d / "data", "--out", tmp_path,
-            "--types", "3,5", "--set", "adapt.iterations=2")
+            "--types", "3,5", "--set", "adapt.iterations=2", "--sweep")
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "results.json").read_text())
     assert {e["scheme"] for e in res["episodes"]} == {"adapted", "meta", "driver-only", "oracle", "scratch"}
@@ -91,6 +91,9 @@ def test_evaluate_writes_results(trained, tmp_path):
         assert len(e["states"]) == e["steps"] + 1 and e["reached"] == (e["states"][-1] == [9, 0, 0])
     assert (tmp_path / "results.md").is_file() and (tmp_path / "fig2b_type5_baselines.png").is_file()
     assert len(res["forced"]) == 2
+    assert len(res["sweep"]) == 2 * 5  # types x schemes, one start each
+    for w in res["sweep"]:
+        assert w["deviations"] == 5 * w["baseline_steps"] and 0 <= w["recovered"] <= w["deviations"]
 
 
 def _bad(script, args, message, folder):
@@ -173,8 +176,9 @@ def test_interrupted_and_resumed_run_equals_straight_run(trained, tmp_path, sig)
     _wait_for_checkpoint(ckpt, proc, 5)
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=120)
-    if sig == signal.SIGINT and proc.returncode == 130:
-        assert "resume with: python train.py --resume" in err
+    if sig == signal.SIGINT:
+        assert proc.returncode == 130, err
+        assert "resume with: python train.py --resume" in err and "Traceback" not in err
     cut = torch.load(ckpt, weights_only=True)
     assert 5 <= cut["iteration"] <= iters
     r = run("train.py", "--resume", ckpt, "--logdir", d / "runs", "--data-dir", d / "data", "--no-progress")
