@@ -31,14 +31,19 @@ def _road(ax, scenario):
 
 
 def draw_trajectory(ax, scenario, states, label=None, color="tab:blue", title=None):
-    """Trajectory of flat states on the road; velocity marks: > for v = 1, >> for v = 2 (v = 0: o)."""
+    """Trajectory of flat states on the road. At each state visited: its velocity (o for v = 0,
+    > for v = 1, >> for v = 2) and the steps at which the car was there."""
     _road(ax, scenario)
     pts = np.array([state_of(scenario, s) for s in states])
     ax.plot(pts[:, 0], pts[:, 1], "-", color=color, lw=2, alpha=0.7, label=label)
+    seen = {}
     for k, (p, y, v) in enumerate(pts):
+        seen.setdefault((int(p), int(y), int(v)), []).append(k)
+    for i, ((p, y, v), steps) in enumerate(seen.items()):
         mark = "o" if v == 0 else ">" * int(v)
-        ax.annotate(mark, (p, y), ha="center", va="center", fontsize=10, color=color, weight="bold",
-                    xytext=(0, 9 if k % 2 else -11), textcoords="offset points")
+        when = ",".join(map(str, steps)) if len(steps) <= 3 else f"{steps[0]}..{steps[-1]}"
+        ax.annotate(f"{mark}\n{when}", (p, y), ha="center", va="center", fontsize=8, color=color,
+                    xytext=(0, 14 if i % 2 else -16), textcoords="offset points")
         ax.plot([p], [y], "o", color=color, ms=5)
     if title:
         ax.set_title(title, fontsize=10)
