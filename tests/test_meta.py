@@ -98,3 +98,32 @@ def test_short_meta_training_lowers_the_test_loss_and_adaptation_helps(paper_tab
             g = adapt_iteration(t, g, pool.of_trees(k, trees), 0.01)  # the paper's step size
         assert predictive_loss(t, g, held) < predictive_loss(t, g_meta, held)
     assert torch.equal(g_meta, g_before)  # the meta utility is never modified in place
+
+
+def test_quantal_response_cannot_see_per_row_offsets_and_the_distance_ignores_them(paper_tables):
+    from torchstack.game import quantal_response
+    from torchstack.meta import offset_free_distance
+    g = torch.Generator().manual_seed(3)
+    B = torch.randn(40, 6, 6, generator=g)
+    u = torch.rand(40, 6, generator=g)
+    u = u / u.sum(-1, keepdim=True)
+    r = 5 * torch.randn(40, 6, 1, generator=g)  # r(x, a), the same for every driver action b
+    assert torch.allclose(quantal_response(B + r, u, LAM), quantal_response(B, u, LAM), atol=1e-12)
+    true = paper_tables.driver_reward[2]
+    offsets = 3 * torch.randn(90, 6, 1, generator=g)
+    states = torch.arange(90)
+    assert offset_free_distance(true + offsets, true, states) < 1e-12
+    assert offset_free_distance(true + 0.1 * torch.randn(90, 6, 6, generator=g), true, states) > 0.05
+
+
+def test_meta_learning_and_adaptation_never_change_the_per_row_means(paper_tables):
+    """The gradient of eq. (9) sums to zero over the driver's actions, so g(x, a, .) keeps the row
+    means of its initialization: the offsets that the data cannot identify stay as initialized."""
+    t = paper_tables
+    d, g_meta, _ = _short_training(t, 5)
+    g0 = initial_meta_utility(t, 10.0, torch.Generator().manual_seed(0))
+    assert (g_meta - g0).abs().max() > 0.1
+    assert torch.allclose(g_meta.mean(-1), g0.mean(-1), atol=1e-10)
+    g = adapt_iteration(t, g_meta, d.select(d.driver_type == 1), 0.3)
+    assert (g - g_meta).abs().max() > 1e-3
+    assert torch.allclose(g.mean(-1), g0.mean(-1), atol=1e-10)
