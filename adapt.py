@@ -22,9 +22,6 @@ from torchstack.cli import (
     writable_dir,
 )
 
-PAPER_STARTS = {0: (0, 0, 0), 1: (0, 1, 0), 2: (0, 0, 0), 3: (0, 1, 0), 4: (0, 1, 0)}
-"""Start state of each type in the paper's Fig. 3 (0-based type -> [p, y, v]), SPEC 9."""
-
 
 def parse_args(argv=None):
     p = Parser(prog="adapt.py", description=__doc__.splitlines()[0])
@@ -47,7 +44,7 @@ def main(argv=None):
 
     from torchstack.adaptation import adapt_utility
     from torchstack.checkpoint import make_checkpoint, save_atomic
-    from torchstack.planning import make_plan, run_episode
+    from torchstack.planning import PAPER_STARTS, make_plan, run_episode
     from torchstack.plots import save_trajectory_figure
     from torchstack.scenario import action_name, build_tables, state_of
     from torchstack.training import load_or_generate_data, training_pool

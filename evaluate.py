@@ -22,11 +22,7 @@ from torchstack.cli import (
     run_main,
     writable_dir,
 )
-
-PAPER_STARTS = {0: (0, 0, 0), 1: (0, 1, 0), 2: (0, 0, 0), 3: (0, 1, 0), 4: (0, 1, 0)}
-# SPEC 8: type 3 decelerates at [3,2,2] and turns left at [6,0,2]; type 5 decelerates at [2,1,2]
-PAPER_FORCED = {2: [((3, 2, 2), 2), ((6, 0, 2), 3)], 4: [((2, 1, 2), 2)]}
-SCHEMES = ("adapted", "meta", "driver-only", "oracle", "scratch")
+from torchstack.planning import PAPER_FORCED, PAPER_STARTS, SCHEMES  # noqa: E402
 
 
 def parse_args(argv=None):

@@ -21,6 +21,15 @@ from .game import LeaderSolverOptions, driver_best_response, fse_dp
 from .scenario import Tables
 
 SCHEMES = ("adapted", "meta", "driver-only", "oracle", "scratch")
+"""adapted: the adapted utility; meta: the meta utility; driver-only: the planner announces and
+plays keep; oracle: the true utility; scratch: adapted from an uninformed (zero) utility."""
+
+PAPER_STARTS = {0: (0, 0, 0), 1: (0, 1, 0), 2: (0, 0, 0), 3: (0, 1, 0), 4: (0, 1, 0)}
+"""Start state of each type in the paper's Fig. 3 (0-based type -> [p, y, v]; SPEC 9)."""
+
+PAPER_FORCED = {2: [((3, 2, 2), 2), ((6, 0, 2), 3)], 4: [((2, 1, 2), 2)]}
+"""The paper's forced deviations (SPEC 8): type 3 decelerates at [3,2,2] and turns left at
+[6,0,2]; type 5 decelerates at [2,1,2]. 0-based type -> [(state, action)]."""
 
 
 @dataclass(frozen=True)
