@@ -61,7 +61,7 @@ def save_trajectory_figure(path, scenario, episodes, titles=None):
 
 
 def save_curves_figure(path, curves: dict, xlabel="iteration", ylabel="test loss", title=None):
-    """``curves``: name -> array [runs, iterations]; mean line and min-max band per curve."""
+    """``curves``: name -> array [runs, iterations]; mean line and a band of one standard deviation."""
     fig, ax = plt.subplots(figsize=(6, 4))
     for name, arr in curves.items():
         arr = np.asarray(arr, dtype=float)
