@@ -231,11 +231,12 @@ def _write_json(path, obj):
 
 def _figures(out, sc, eps, types):
     from torchstack.plots import save_reward_figure, save_trajectory_figure
-    for k in types:
-        if (k, "adapted") in eps:
-            e = eps[(k, "adapted")]
-            save_trajectory_figure(os.path.join(out, f"fig3_type{k + 1}_adapted.png"), sc, [e.states],
-                                   [f"type {k + 1}, adapted: {'reached' if e.reached else 'not reached'}, {e.steps} steps"])
+    for k in types:  # paper Fig. 3, with the oracle (true utility) below the adapted drive for comparison
+        panels = [(s, eps[(k, s)]) for s in ("adapted", "oracle") if (k, s) in eps]
+        if panels:
+            save_trajectory_figure(os.path.join(out, f"fig3_type{k + 1}_adapted.png"), sc, [e.states for _, e in panels],
+                                   [f"type {k + 1}, {s}: {'reached' if e.reached else 'not reached'}, {e.steps} steps"
+                                    for s, e in panels])
     base = [(s, eps[(4, s)]) for s in ("driver-only", "meta") if (4, s) in eps]
     if base:
         save_trajectory_figure(os.path.join(out, "fig2b_type5_baselines.png"), sc, [e.states for _, e in base],
