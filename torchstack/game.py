@@ -112,8 +112,8 @@ class LeaderSolverOptions:
     """Grid resolution 1/r; None picks the finest grid of at most ~3500 points (r = 10 for mL = 6)."""
     top_k: int = 8
     """Grid points refined per instance."""
-    iterations: int = 30
-    """Refinement iterations."""
+    iterations: int = 60
+    """Refinement iterations at most (it stops earlier when no candidate gains)."""
     steps: tuple = (1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0)
     """Step sizes tried at every refinement iteration."""
     tolerance: float = 1e-12
