@@ -92,8 +92,13 @@ def main(argv=None):
         state.utility = state.utility.to(device)
 
     from torch.utils.tensorboard import SummaryWriter
-    run_name = time.strftime("%Y%m%d-%H%M%S") + f"-seed{config.scenario.seed}" + ("-fo" if config.train.first_order else "")
+    run_name = (time.strftime("%Y%m%d-%H%M%S") + f"-seed{config.scenario.seed}"
+                + ("-fo" if config.train.first_order else "") + ("-arrival" if config.scenario.goal_reward == "arrival" else ""))
     run_dir = os.path.join(args.logdir, run_name)
+    n = 1
+    while os.path.exists(run_dir):  # two runs started in the same second keep separate logs
+        n += 1
+        run_dir = os.path.join(args.logdir, f"{run_name}-{n}")
     writer = SummaryWriter(run_dir)
     writer.add_text("config", "```\n" + json.dumps(config.to_dict(), indent=1) + "\n```")
     writer.add_text("seed", str(config.scenario.seed))
