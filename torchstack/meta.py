@@ -102,17 +102,6 @@ def maml_update(B: torch.Tensor, train: StageBatch, test: StageBatch, alpha: flo
 # --------------------------------------------------------------------------- the successive DP
 
 
-class DriverUtility(nn.Module):
-    """A driver utility g^F ``[S, mL, mF]`` as a module (the meta utility, or an adapted one)."""
-
-    def __init__(self, g: torch.Tensor):
-        super().__init__()
-        self.g = nn.Parameter(g.detach().clone(), requires_grad=False)
-
-    def forward(self) -> torch.Tensor:
-        return self.g
-
-
 def initial_meta_utility(tables: Tables, noise: float, generator: torch.Generator) -> torch.Tensor:
     """g^F_init = g^L + noise * uniform(0, 1), seeded (SPEC 6)."""
     return tables.leader_reward + noise * torch.rand(tables.leader_reward.shape, generator=generator,
