@@ -84,7 +84,7 @@ def generate_trees(tables: Tables, type_index: int, n_trees: int, generator: tor
     T = cfg.horizon
     x0 = torch.randint(S, (n_trees,), generator=generator)
     u = random_leader_policies(n_trees, T, S, mL, generator)
-    arrival = tables.goal_index if cfg.goal_reward == "arrival" else None
+    arrival = tables.arrival_goal
     _, y = driver_best_response(ns, tables.driver_reward[type_index], tables.terminal_reward, u,
                                 cfg.sigma, cfg.lam, cfg.gamma, arrival)  # y [n, T, S, mF]
     if driver_action == "argmax":

@@ -238,7 +238,7 @@ def follower_stage(A: torch.Tensor, B: torch.Tensor, decide: bool, lam: float,
     return vl, vf, u, y
 
 
-def _apply_arrival(V: torch.Tensor, goal: int | None, q: torch.Tensor) -> torch.Tensor:
+def apply_arrival(V: torch.Tensor, goal: int | None, q: torch.Tensor) -> torch.Tensor:
     """SPEC 4a ``arrival``: the goal ends the episode, V_t(x_goal) = q(x_goal)."""
     if goal is None:
         return V
@@ -270,8 +270,8 @@ def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward:
         B = composite(driver_reward, VF[0], next_state, gamma)
         A, B = torch.broadcast_tensors(A, B)
         vl, vf, u, y = follower_stage(A, B, bool(sigma[t]), lam, options)
-        VL.insert(0, _apply_arrival(vl, arrival_goal, q))
-        VF.insert(0, _apply_arrival(vf, arrival_goal, q))
+        VL.insert(0, apply_arrival(vl, arrival_goal, q))
+        VF.insert(0, apply_arrival(vf, arrival_goal, q))
         UL.insert(0, u)
         YF.insert(0, y)
     d = len(batch)
@@ -304,6 +304,6 @@ def driver_best_response(next_state: torch.Tensor, driver_reward: torch.Tensor, 
             v = torch.einsum("...a,...a->...", u, B[..., :, KEEP])
             y = torch.zeros(*v.shape, mF, dtype=B.dtype, device=B.device)
             y[..., KEEP] = 1.0
-        V.insert(0, _apply_arrival(v.expand(*batch, S), arrival_goal, q))
+        V.insert(0, apply_arrival(v.expand(*batch, S), arrival_goal, q))
         Y.insert(0, y.expand(*batch, S, mF))
     return torch.stack(V, dim=-2), torch.stack(Y, dim=-3)

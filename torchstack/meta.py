@@ -16,7 +16,7 @@ from torch import nn
 from torch.func import grad, grad_and_value, vmap
 
 from .data import Records, StageBatch, pack_stage, stage_states
-from .game import LeaderSolverOptions, _apply_arrival, composite, follower_stage
+from .game import LeaderSolverOptions, apply_arrival, composite, follower_stage
 from .scenario import Tables
 
 # --------------------------------------------------------------------------- losses and the MAML step
@@ -131,7 +131,7 @@ def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
     """
     cfg = tables.config
     ns, gL, q = tables.next_state, tables.leader_reward, tables.terminal_reward
-    arrival = tables.goal_index if cfg.goal_reward == "arrival" else None
+    arrival = tables.arrival_goal
     g = g.detach().clone()
     VL, VF = q, q
     for t in reversed(range(cfg.horizon)):
@@ -145,7 +145,7 @@ def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
                 B = B.clone()
                 B[X] = B_new
         vl, vf, _, _ = follower_stage(A, B, bool(cfg.sigma[t]), cfg.lam, options)
-        VL, VF = _apply_arrival(vl, arrival, q), _apply_arrival(vf, arrival, q)
+        VL, VF = apply_arrival(vl, arrival, q), apply_arrival(vf, arrival, q)
     return g
 
 

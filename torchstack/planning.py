@@ -49,7 +49,7 @@ def make_plan(tables: Tables, model: torch.Tensor | None, true_type: int,
     cfg = tables.config
     ns, q = tables.next_state, tables.terminal_reward
     S, mL, _ = ns.shape
-    arrival = tables.goal_index if cfg.goal_reward == "arrival" else None
+    arrival = tables.arrival_goal
     if model is None:
         policy = torch.zeros(cfg.horizon, S, mL, dtype=q.dtype, device=q.device)
         policy[..., KEEP] = 1.0

@@ -44,6 +44,12 @@ class Tables:
     def goal_index(self) -> int:
         return state_index(self.config, self.config.goal)
 
+    @property
+    def arrival_goal(self) -> int | None:
+        """The flat goal index under ``arrival`` goal semantics (SPEC 4a), None under ``terminal``:
+        the ``arrival_goal`` argument of the DP functions."""
+        return self.goal_index if self.config.goal_reward == "arrival" else None
+
     def obstacle_mask(self) -> torch.Tensor:
         """``[S]`` bool: True at states whose (p, y) is an obstacle cell."""
         return _obstacle_mask(self.config, self.states)
