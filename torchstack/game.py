@@ -47,15 +47,25 @@ def leader_objective(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, lam: flo
     return torch.einsum("...a,...ab,...b->...", u, A, y)
 
 
-def _objective_and_grad(A, B, u, lam):
-    """f(u) = u^T A y(u) and its gradient A y + lam B (y * (w - y.w)), w = A^T u."""
-    y = quantal_response(B, u, lam)
-    Ay = torch.einsum("...ab,...b->...a", A, y)
-    f = (u * Ay).sum(-1)
-    w = torch.einsum("...ab,...a->...b", A, u)
-    r = y * (w - (y * w).sum(-1, keepdim=True))
-    g = Ay + lam * torch.einsum("...ab,...b->...a", B, r)
-    return f, g
+def leader_derivatives(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, lam: float):
+    """f(u) = u^T A y(u), its gradient and its Hessian, for ``u [N, mL]``, ``A, B [N, mL, mF]``.
+
+    With y = softmax(lam B^T u), D = diag(y) - y y^T, w = A^T u and r = D w = y * (w - f):
+    grad = A y + lam B r and Hess = lam (A D B^T + B D A^T) + lam^2 B M B^T,
+    M = diag(r) - r y^T - y r^T (the derivative of D w in z = lam B^T u at fixed w).
+    Returns ``(f [N], grad [N, mL], Hess [N, mL, mL])``.
+    """
+    y = torch.softmax(lam * torch.einsum("nab,na->nb", B, u), dim=-1)
+    w = torch.einsum("nab,na->nb", A, u)
+    f = (w * y).sum(-1)
+    r = y * (w - f.unsqueeze(-1))
+    grad = torch.einsum("nab,nb->na", A, y) + lam * torch.einsum("nab,nb->na", B, r)
+    Bt = B.transpose(1, 2)
+    D = torch.diag_embed(y) - y.unsqueeze(-1) * y.unsqueeze(-2)
+    ADB = lam * (A @ D @ Bt)
+    M = torch.diag_embed(r) - r.unsqueeze(-1) * y.unsqueeze(-2) - y.unsqueeze(-1) * r.unsqueeze(-2)
+    hess = ADB + ADB.transpose(1, 2) + lam * lam * (B @ M @ Bt)
+    return f, grad, hess
 
 
 # --------------------------------------------------------------------------- leader subproblem
@@ -100,12 +110,14 @@ def default_resolution(m: int, budget: int = 3500) -> int:
 
 @dataclass(frozen=True)
 class LeaderSolverOptions:
-    """Candidate grid and refinement of :func:`solve_leader`.
+    """Candidate grid and refinement of :func:`solve_leader` (docs/solver.md).
 
     The objective is non-convex and, at lam = 10, sharp; a single start or a fixed step fails
     (SPEC 4). The solver evaluates a full simplex grid (vertices and edges included), keeps the
-    ``top_k`` best points, and refines each by monotone projected gradient ascent in which
-    several step sizes are tried at once and the best kept (never a step down).
+    ``top_k`` best points, and refines each by a monotone search: at every iteration it tries
+    projected gradient steps, steps along the gradient within the current face of the simplex
+    (up to its boundary), and regularized Newton steps within that face, and keeps the best
+    trial only if it gains (never a step down).
     """
 
     resolution: int | None = None
@@ -113,17 +125,92 @@ class LeaderSolverOptions:
     top_k: int = 8
     """Grid points refined per instance."""
     iterations: int = 60
-    """Refinement iterations at most (it stops earlier when no candidate gains)."""
+    """Refinement iterations at most (a candidate stops when no trial gains; most stop within 15)."""
     steps: tuple = (1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0)
-    """Step sizes tried at every refinement iteration."""
+    """Projected gradient steps u + s grad, projected onto the simplex (these change the face)."""
+    face_fractions: tuple = (1.0, 0.5, 0.2, 0.1, 0.03, 0.01, 1e-3, 1e-4)
+    """Steps along the gradient within the face, as fractions of the step that reaches its boundary."""
+    newton_shifts: tuple = (0.0, 1e-3, 1e-2, 0.1, 1.0)
+    """Newton steps within the face with the Hessian shifted by -mu I, mu = shift * max|H|."""
+    newton_factors: tuple = (1.0, 0.5)
+    """Each Newton step is tried at these multiples."""
     tolerance: float = 1e-12
-    """A step is taken only if it gains more than this (relative); refinement ends when none does."""
+    """A step is taken only if it gains more than this (relative); a candidate stops when none does."""
+
+
+_ZERO = 1e-15  # coordinates at or below this are on the face's boundary (projection rounding)
 
 
 def _tie_key(f: torch.Tensor, tol: float = 1e-12) -> torch.Tensor:
     """``f`` rounded to a grid of ``tol`` (relative to its scale), so near-ties compare equal."""
     scale = tol * f.abs().amax(-1, keepdim=True).clamp(min=1.0)
     return torch.round(f / scale)
+
+
+def _best_grid_points(f: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices ``[n, k]`` of the k best grid values ``f [n, C]``, in grid order.
+
+    Values equal to 1e-12 (relative) are ties and go to the earlier grid point. The tie key is
+    an integer of magnitude <= 1e12, so key * C + (C - 1 - index) is exact in float64 while
+    C < 9000 and one ``topk`` does what a stable sort would; larger grids sort.
+    """
+    C = f.shape[-1]
+    key = _tie_key(f)
+    if f.dtype == torch.float64 and C < 9000:
+        rank = torch.arange(C - 1, -1, -1, dtype=f.dtype, device=f.device)
+        idx = torch.topk(key * C + rank, k, dim=-1).indices
+    else:
+        idx = torch.sort(key, dim=-1, descending=True, stable=True).indices[:, :k]
+    return torch.sort(idx, dim=-1).values
+
+
+def _face_newton_directions(grad, hess, free, shifts):
+    """Newton directions within the face of the simplex, for several Hessian shifts.
+
+    On the face (coordinates ``free`` [N, m] as 0/1), solve (H - mu I) d + nu 1 = -grad with
+    1^T d = 0 and d = 0 off the face, mu = shift * max|H_face|: shift 0 is Newton's step, larger
+    shifts bend it toward the face gradient (a trust region in one batched solve). Directions
+    are scaled to max|d| <= 1; a singular system gives d = 0. Returns ``[N, m, R]``.
+    """
+    N, m = grad.shape
+    R = shifts.numel()
+    mask2 = free.unsqueeze(-1) * free.unsqueeze(-2)
+    Hf = hess * mask2
+    mu = Hf.abs().amax((-1, -2)).clamp(min=1e-12)[:, None] * shifts  # [N, R]
+    K = torch.zeros(N, R, m + 1, m + 1, dtype=grad.dtype, device=grad.device)
+    K[..., :m, :m] = (Hf + torch.diag_embed(1 - free)).unsqueeze(1) - mu[..., None, None] * torch.diag_embed(free).unsqueeze(1)
+    K[..., :m, m] = free.unsqueeze(1)
+    K[..., m, :m] = free.unsqueeze(1)
+    rhs = torch.cat([-grad * free, torch.zeros_like(grad[:, :1])], -1).unsqueeze(1).expand(N, R, m + 1)
+    sol, info = torch.linalg.solve_ex(K, rhs)
+    d = sol[..., :m] * free.unsqueeze(1)
+    ok = (info == 0).unsqueeze(-1) & torch.isfinite(d).all(-1, keepdim=True)
+    d = torch.where(ok, d, torch.zeros_like(d))
+    return (d / d.abs().amax(-1, keepdim=True).clamp(min=1.0)).transpose(1, 2)
+
+
+def _trial_points(A, B, u, lam, steps, fractions, shifts, factors):
+    """The refinement's trial points for candidates ``u [N, m]``: ``[N, m, E]`` on the simplex."""
+    _, grad, hess = leader_derivatives(A, B, u, lam)
+    free = (u > _ZERO).to(u.dtype)
+    g_face = (grad - (grad * free).sum(-1, keepdim=True) / free.sum(-1, keepdim=True)) * free
+    # the longest step along g_face that stays in the face: the first free coordinate to reach 0
+    reach = torch.where(g_face < 0, u / (-g_face).clamp(min=1e-300), torch.full_like(u, float("inf")))
+    t_max = reach.amin(-1, keepdim=True)
+    t_max = torch.where(torch.isfinite(t_max), t_max, torch.zeros_like(t_max))
+    ue = u.unsqueeze(-1)
+    parts = [ue + grad.unsqueeze(-1) * steps, ue + g_face.unsqueeze(-1) * (t_max * fractions).unsqueeze(1)]
+    if shifts.numel():
+        d = _face_newton_directions(grad, hess, free, shifts)  # [N, m, R]
+        parts.append((ue.unsqueeze(-1) + d.unsqueeze(-1) * factors).flatten(2))
+    trial = project_simplex(torch.cat(parts, -1).transpose(1, 2)).transpose(1, 2)
+    return torch.where(trial > _ZERO, trial, torch.zeros_like(trial))
+
+
+def _objective_columns(A, B, u, lam):
+    """u^T A y(u) for the columns of ``u [N, m, E]`` with ``A, B [N, m, m]``: ``[N, E]``."""
+    y = torch.softmax(lam * torch.bmm(B.transpose(1, 2), u), dim=1)
+    return (torch.bmm(A.transpose(1, 2), u) * y).sum(1)
 
 
 def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
@@ -152,41 +239,30 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
     y = torch.softmax(lam * torch.matmul(B2.transpose(1, 2), gT), dim=1)
     f = (torch.matmul(A2.transpose(1, 2), gT) * y).sum(1)  # [n, C]
     k = min(options.top_k, grid.shape[0])
-    # the k best grid points; among equal values the earlier grid point first (stable sort)
-    # (values equal to 1e-12 count as ties, so rounding noise does not pick the winner)
-    idx = torch.sort(_tie_key(f), dim=-1, descending=True, stable=True).indices[:, :k]
-    idx, _ = torch.sort(idx, dim=-1)  # candidate order = grid order, for deterministic ties
-    # Refinement in the layout [n, m, K] (K candidates last): the bilinear forms are batched
-    # matrix products and the softmax runs over a middle axis, both fast on CPU.
-    u = grid[idx].transpose(1, 2)  # [n, mL, k]
-    At, Bt = A2.transpose(1, 2), B2.transpose(1, 2)
-    steps = torch.tensor(options.steps, dtype=A.dtype, device=A.device)
-    E = steps.numel()
-
-    def objective(u):  # u [n, mL, K] -> f [n, K], y [n, mF, K], w = A^T u [n, mF, K]
-        y = torch.softmax(lam * torch.bmm(Bt, u), dim=1)
-        w = torch.bmm(At, u)
-        return (w * y).sum(1), y, w
-
-    def gradient(f, y, w):  # grad of u^T A y(u): A y + lam B (y * (w - y.w)), and y.w = f
-        return torch.bmm(A2, y) + lam * torch.bmm(B2, y * (w - f.unsqueeze(1)))
-
-    fu, y, w = objective(u)
+    idx = _best_grid_points(f, k)  # [n, k], candidate order = grid order (deterministic ties)
+    # Refinement, one row per candidate; only candidates that gained last time are worked on
+    # (one that did not gain would try the same points again).
+    u = grid[idx].reshape(n * k, mL)
+    Ak, Bk = A2.repeat_interleave(k, 0), B2.repeat_interleave(k, 0)
+    fu = f.gather(1, idx).reshape(n * k)
+    consts = [torch.tensor(c, dtype=A.dtype, device=A.device)
+              for c in (options.steps, options.face_fractions, options.newton_shifts, options.newton_factors)]
+    active = torch.arange(n * k, device=A.device)
     for _ in range(options.iterations):
-        g = gradient(fu, y, w)
-        trial = u.unsqueeze(-1) + g.unsqueeze(-1) * steps  # [n, mL, k, E]
-        cand = project_simplex(trial.permute(0, 2, 3, 1)).permute(0, 3, 1, 2).reshape(n, mL, k * E)
-        fc = objective(cand)[0].view(n, k, E)
-        best_f, best_e = fc.max(-1)
-        better = best_f > fu + options.tolerance * fu.abs().clamp(min=1.0)
-        if not bool(better.any()):
+        if not active.numel():
             break
-        new_u = cand.view(n, mL, k, E).gather(3, best_e.view(n, 1, k, 1).expand(n, mL, k, 1)).squeeze(3)
-        u = torch.where(better.unsqueeze(1), new_u, u)
-        fu, y, w = objective(u)
+        Aa, Ba = Ak[active], Bk[active]
+        cand = _trial_points(Aa, Ba, u[active], lam, *consts)  # [Na, mL, E]
+        best_f, best_e = _objective_columns(Aa, Ba, cand, lam).max(-1)
+        fa = fu[active]
+        better = best_f > fa + options.tolerance * fa.abs().clamp(min=1.0)
+        active = active[better]
+        u[active] = cand[better].gather(2, best_e[better].view(-1, 1, 1).expand(-1, mL, 1)).squeeze(2)
+        fu[active] = best_f[better]
+    fu = fu.view(n, k)
     best = _tie_key(fu).argmax(-1)  # the first of the (near-)maxima, in grid order
     value = fu.gather(-1, best[:, None]).squeeze(-1)
-    strategy = u.gather(2, best.view(n, 1, 1).expand(n, mL, 1)).squeeze(2)
+    strategy = u.view(n, k, mL)[torch.arange(n, device=A.device), best]
     return value.reshape(batch), strategy.reshape(*batch, mL)
 
 
