@@ -65,10 +65,11 @@ def generated_scenario(states: int, types: int, seed: int = 0):
 
 def meta_iteration_ms(config, tables, records, device, first_order, repeat):
     from torchstack.meta import meta_iteration
+    from torchstack.data import TreeIndex
     from torchstack.training import fresh_state, sample_batch, training_pool
     state = fresh_state(config, tables)
     g = state.utility.to(device)
-    pool = training_pool(config, records)
+    pool = TreeIndex.build(training_pool(config, records))
 
     def one():
         nonlocal g

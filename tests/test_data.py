@@ -1,7 +1,7 @@
 """SPEC 5: decision trees of driver responses."""
 import torch
 
-from torchstack.data import generate_dataset, generate_trees, pack_stage, stage_states
+from torchstack.data import TreeIndex, generate_dataset, generate_trees, pack_stage, stage_states
 from torchstack.game import driver_best_response
 
 
@@ -66,3 +66,17 @@ def test_pack_stage_groups_rows_by_task_and_state(paper_tables):
                 assert torch.equal(b.leader[j, i, :n], rows.leader)
                 assert torch.equal(b.action[j, i, :n].argmax(-1), rows.action)
             assert (b.weight[j, i, n:] == 0).all()
+
+
+def test_tree_index_selects_the_same_rows_in_the_same_order(paper_tables):
+    d = generate_dataset(paper_tables, 20, seed=3)
+    pool = d.select(d.tree < 17)  # a training pool: not every tree id, as after the held-out split
+    index = TreeIndex.build(pool)
+    g = torch.Generator().manual_seed(0)
+    for k in range(5):
+        for n in (0, 1, 10):
+            trees = torch.randperm(17, generator=g)[:n]
+            a, b = pool.of_trees(k, trees), index.of_trees(k, trees)
+            assert len(a) == len(b) and (n == 0 or len(a) > 0)
+            for f in ("driver_type", "tree", "t", "state", "leader", "action"):
+                assert torch.equal(getattr(a, f), getattr(b, f)), f

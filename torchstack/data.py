@@ -59,6 +59,39 @@ class Records:
 _FIELDS = ("driver_type", "tree", "t", "state", "leader", "action")
 
 
+@dataclass(frozen=True)
+class TreeIndex:
+    """Where the rows of each (type, tree) of a :class:`Records` lie, so that whole trees are
+    selected by slicing instead of a scan of every row (the sampling of Alg. 1, every iteration)."""
+
+    records: Records
+    order: torch.Tensor
+    """``[N]`` row numbers sorted by (type, tree); rows of one tree keep their order."""
+    start: torch.Tensor
+    """``[types, trees]`` first position in ``order`` of each tree's rows."""
+    count: torch.Tensor
+    """``[types, trees]`` rows of each tree."""
+
+    @staticmethod
+    def build(records: Records) -> "TreeIndex":
+        n_trees = int(records.tree.max()) + 1 if len(records) else 1
+        n_types = int(records.driver_type.max()) + 1 if len(records) else 1
+        key = records.driver_type * n_trees + records.tree
+        order = torch.argsort(key, stable=True)
+        count = torch.bincount(key, minlength=n_types * n_trees).view(n_types, n_trees)
+        start = (torch.cumsum(count.flatten(), 0) - count.flatten()).view(n_types, n_trees)
+        return TreeIndex(records, order, start, count)
+
+    def of_trees(self, driver_type: int, trees: torch.Tensor) -> Records:
+        """The rows of the given (distinct) trees of one type, in the order of
+        :meth:`Records.of_trees`."""
+        trees = trees.to(self.start.device)
+        first, n = self.start[driver_type, trees], self.count[driver_type, trees]
+        offset = torch.arange(int(n.sum()), device=n.device) - torch.repeat_interleave(torch.cumsum(n, 0) - n, n)
+        rows = self.order[torch.repeat_interleave(first, n) + offset]
+        return self.records.select(torch.sort(rows).values)
+
+
 def random_leader_policies(n: int, T: int, S: int, mL: int, generator: torch.Generator,
                            dtype=torch.float64) -> torch.Tensor:
     """``[n, T, S, mL]`` independent uniform(0,1) entries, normalized per (t, x) (SPEC 5)."""

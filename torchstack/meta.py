@@ -49,12 +49,15 @@ def maml_task_grads(B: torch.Tensor, train: StageBatch, test: StageBatch, alpha:
     Returns ``(grads [J, nx, mL, mF], losses [J, nx])``: grads_j = (I - alpha H_train,j) grad
     L_test,j(B'_j), the second-order term included unless ``first_order``.
     """
-    fn = grad_and_value(adapted_test_loss)
-    per_state = vmap(fn, in_dims=(0, 0, 0, None, None, None))          # over states
-    per_task = vmap(per_state, in_dims=(None, 0, 0, None, None, None))  # over tasks
-    tr = (train.leader, train.action, train.weight)
-    te = (test.leader, test.action, test.weight)
-    return per_task(B, tr, te, alpha, lam, first_order)
+    # one vmap over the J * nx (task, state) pairs: each pair gets its own copy of B[x], so
+    # its gradient is that task's alone (one level of vmap costs less than two nested ones)
+    J, nx = train.count.shape
+    per_pair = vmap(grad_and_value(adapted_test_loss), in_dims=(0, 0, 0, None, None, None))
+    pairs = lambda b: b.reshape(J * nx, *b.shape[2:])  # noqa: E731
+    tr = (pairs(train.leader), pairs(train.action), pairs(train.weight))
+    te = (pairs(test.leader), pairs(test.action), pairs(test.weight))
+    grads, losses = per_pair(pairs(B.expand(J, *B.shape)), tr, te, alpha, lam, first_order)
+    return grads.view(J, *B.shape), losses.view(J, nx)
 
 
 def plain_step(B: torch.Tensor, batch: StageBatch, alpha: float, lam: float) -> torch.Tensor:

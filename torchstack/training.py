@@ -14,7 +14,7 @@ import torch
 
 from .checkpoint import data_path, load_records, make_checkpoint, save_atomic, save_records
 from .config import Config
-from .data import Records, generate_dataset
+from .data import Records, TreeIndex, generate_dataset
 from .meta import initial_meta_utility, meta_iteration
 from .scenario import Tables, state_index
 
@@ -77,16 +77,16 @@ def state_from_checkpoint(ck: dict, device) -> TrainState:
     return TrainState(ck["utility"].to(device), gen, int(ck["iteration"]), list(ck.get("history", [])))
 
 
-def sample_batch(config: Config, pool: Records, generator: torch.Generator):
+def sample_batch(config: Config, pool: TreeIndex, generator: torch.Generator):
     """Alg. 1, line 4 and 6: tasks drawn from mu with replacement; for each, disjoint training and
-    test trees of that type."""
+    test trees of that type. ``pool``: the training pool's :class:`TreeIndex`."""
     tc = config.train
     probs = torch.tensor(config.scenario.type_probs, dtype=torch.float64)
     types = torch.multinomial(probs, tc.tasks_per_batch, replacement=True, generator=generator).tolist()
     n_pool = config.train.trees_per_type - config.adapt.held_out_trees
     train, test = [], []
     for k in types:
-        perm = torch.randperm(n_pool, generator=generator).to(pool.tree.device)
+        perm = torch.randperm(n_pool, generator=generator)
         train.append(pool.of_trees(k, perm[: tc.train_trees]))
         test.append(pool.of_trees(k, perm[tc.train_trees: tc.train_trees + tc.test_trees]))
     return types, train, test
@@ -103,7 +103,7 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
     from tqdm import tqdm
 
     tc = config.train
-    pool = training_pool(config, records)
+    pool = TreeIndex.build(training_pool(config, records))
     watch = [state_index(config.scenario, s) for s in WATCHED]
     total = tc.iterations
     in_iteration, rng_before = False, None
