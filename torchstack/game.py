@@ -213,6 +213,27 @@ def _objective_columns(A, B, u, lam):
     return (torch.bmm(A.transpose(1, 2), u) * y).sum(1)
 
 
+def _grid_values(A, B, grid, lam, chunk_elements: int = 1 << 18):
+    """u^T A y(u) at every grid point: ``A, B [n, mL, mF]``, ``grid [C, mL]`` -> ``[n, C]``.
+
+    Layout [n, mF, C] (the small action axis is never the last: reductions over a short last
+    axis are slow on CPU), in chunks of instances with about ``chunk_elements`` values each, so
+    that the temporaries stay small: large ones are handed back to the OS when freed and
+    faulted in again at the next call, which cost as much as the arithmetic.
+    """
+    n, mL, mF = A.shape
+    gT = grid.T.contiguous()
+    step = max(1, chunk_elements // (mF * gT.shape[1]))
+    out = []
+    for i in range(0, n, step):
+        a, b = A[i:i + step], B[i:i + step]
+        z = torch.mm(b.transpose(1, 2).reshape(-1, mL), gT).view(a.shape[0], mF, -1)
+        y = torch.softmax(z.mul_(lam), dim=1)
+        w = torch.mm(a.transpose(1, 2).reshape(-1, mL), gT).view(a.shape[0], mF, -1)
+        out.append(w.mul_(y).sum(1))
+    return torch.cat(out) if len(out) > 1 else out[0]
+
+
 def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
                  options: LeaderSolverOptions = LeaderSolverOptions()):
     """Solve max_{u in simplex} u^T A y(u), y(u) = softmax(lam B^T u), for a whole batch (eq. 8).
@@ -233,11 +254,7 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
     n = A2.shape[0]
     r = options.resolution or default_resolution(mL)
     grid = _grid_points(mL, r).to(dtype=A.dtype, device=A.device)  # [C, mL]
-    # Objective on the whole grid. Layout [n, mF, C]: the small action axis is never the last
-    # (reductions over a short last axis are slow on CPU).
-    gT = grid.T.contiguous()
-    y = torch.softmax(lam * torch.matmul(B2.transpose(1, 2), gT), dim=1)
-    f = (torch.matmul(A2.transpose(1, 2), gT) * y).sum(1)  # [n, C]
+    f = _grid_values(A2, B2, grid, lam)  # [n, C]
     k = min(options.top_k, grid.shape[0])
     idx = _best_grid_points(f, k)  # [n, k], candidate order = grid order (deterministic ties)
     # Refinement, one row per candidate; only candidates that gained last time are worked on

@@ -130,7 +130,8 @@ def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
     At each sigma = 1 stage t, ``estimate(t, B, VF_next)`` may return ``(X, B_new)``: new composites
     ``[nx, mL, mF]`` at the states X; then g(X) <- B_new - gamma V^F_{t+1}(f(X)) (eq. 6) and the
     stage is solved with the new composites. ``estimate`` returning None changes nothing. The
-    leader's utility is the data-collection g^L. Returns the new ``g [S, mL, mF]`` (a copy).
+    leader's utility is the data-collection g^L. Returns the new ``g [S, mL, mF]`` (a copy);
+    the values of stage 0 are not part of the result, so the last stage's subproblem is skipped.
     """
     cfg = tables.config
     ns, gL, q = tables.next_state, tables.leader_reward, tables.terminal_reward
@@ -147,6 +148,8 @@ def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
                 g[X] = B_new - cfg.gamma * VF[ns[X]]
                 B = B.clone()
                 B[X] = B_new
+        if t == 0:
+            break  # nothing uses V_0 (the DP returns g), so stage 0's leader subproblem is not solved
         vl, vf, _, _ = follower_stage(A, B, bool(cfg.sigma[t]), cfg.lam, options)
         VL, VF = apply_arrival(vl, arrival, q), apply_arrival(vf, arrival, q)
     return g
