@@ -4,6 +4,7 @@
     python benchmarks/bench.py                 # the paper's scenario, full pipeline included
     python benchmarks/bench.py --quick         # no full pipeline (seconds instead of minutes)
     python benchmarks/bench.py --scale         # generated scenarios of 90..1200 states, 5..50 types
+    python benchmarks/bench.py --profile       # where the time of one meta iteration goes
     python benchmarks/bench.py --device cuda   # the same on a GPU
 """
 import argparse
@@ -63,9 +64,10 @@ def generated_scenario(states: int, types: int, seed: int = 0):
                           goal=(P - 1, 0, 0), driver_types=tuple(drivers), type_probs=tuple([1.0 / types] * types))
 
 
-def meta_iteration_ms(config, tables, records, device, first_order, repeat):
-    from torchstack.meta import meta_iteration
+def meta_stepper(config, tables, records, device, first_order=False):
+    """A function that runs one meta iteration (batch sampling included) from a fresh start."""
     from torchstack.data import TreeIndex
+    from torchstack.meta import meta_iteration
     from torchstack.training import fresh_state, sample_batch, training_pool
     state = fresh_state(config, tables)
     g = state.utility.to(device)
@@ -76,7 +78,44 @@ def meta_iteration_ms(config, tables, records, device, first_order, repeat):
         _, tr, te = sample_batch(config, pool, state.generator)
         g, _ = meta_iteration(tables, g, tr, te, config.train.alpha, config.train.beta, first_order)
 
-    return 1000 * timed(one, device, repeat)
+    return one
+
+
+def meta_iteration_ms(config, tables, records, device, first_order, repeat):
+    return 1000 * timed(meta_stepper(config, tables, records, device, first_order), device, repeat)
+
+
+PROFILED = (  # (label, module file suffix, function name), for --profile
+    ("meta iteration (all of it)", "meta.py", "meta_iteration"),
+    ("  batch sampling (sample_batch)", "training.py", "sample_batch"),
+    ("  leader subproblem, stage t = 3 (solve_leader)", "game.py", "solve_leader"),
+    ("    grid values, 3003 points x 90 states", "game.py", "_grid_values"),
+    ("    refinement: trial points (gradient, Hessian, Newton solves, projection)", "game.py", "_trial_points"),
+    ("    refinement: objective at the trial points", "game.py", "_objective_columns"),
+    ("  MAML step at t = 3 and t = 0 (maml_update, torch.func)", "meta.py", "maml_update"),
+    ("  packing the stage batches (pack_stage)", "data.py", "pack_stage"),
+)
+
+
+def profile(config, tables, records, device, iterations):
+    """cProfile of ``iterations`` second-order meta iterations: ms per iteration in each part."""
+    import cProfile
+    import pstats
+    one = meta_stepper(config, tables, records, device)
+    one()
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(iterations):
+        one()
+    prof.disable()
+    sync(device)
+    stats = pstats.Stats(prof).stats  # {(file, line, name): (cc, nc, tottime, cumtime, callers)}
+    rows = {}
+    for label, file, name in PROFILED:
+        cum = sum(v[3] for k, v in stats.items() if k[0].endswith(file) and k[2] == name)
+        rows[label] = 1000 * cum / iterations
+    rows["  sample + meta iteration"] = rows["meta iteration (all of it)"] + rows["  batch sampling (sample_batch)"]
+    return rows
 
 
 def paper(args, device):
@@ -152,6 +191,7 @@ def main():
     p.add_argument("--quick", action="store_true", help="skip the full pipeline")
     p.add_argument("--repeat", type=int, default=20, help="meta iterations timed (default 20)")
     p.add_argument("--scale", action="store_true", help="scaling mode")
+    p.add_argument("--profile", action="store_true", help="where the time of a meta iteration goes (cProfile)")
     p.add_argument("--scale-points", default=";".join(f"{s},{t}" for s, t in SCALE_POINTS),
                    help="states,types pairs, e.g. '90,5;1200,50'")
     p.add_argument("--scale-iters", type=int, default=100, help="meta iterations per scaling point (default 100)")
@@ -180,6 +220,17 @@ def main():
                   f"meta iteration {row['meta_iteration_ms']:8.1f} ms  peak {row['peak_memory_mb']:7.0f} MB  "
                   f"({row['iterations_timed']} iterations)", flush=True)
         print(json.dumps({**info, "scale": rows}))
+        return
+    if args.profile:
+        from torchstack.config import Config
+        from torchstack.data import generate_dataset
+        from torchstack.scenario import build_tables
+        config = Config()
+        records = generate_dataset(build_tables(config.scenario), config.train.trees_per_type, config.scenario.seed)
+        rows = profile(config, build_tables(config.scenario).to(device), records.to(device), device, args.repeat)
+        for k, v in rows.items():
+            print(f"{k:<80} {v:8.2f} ms")
+        print(json.dumps({**info, "profile_ms_per_iteration": rows}))
         return
     out = paper(args, device)
     for k, v in out.items():

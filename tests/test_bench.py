@@ -28,3 +28,16 @@ def test_generated_scenarios_are_valid():
         assert sc.num_states == s and sc.num_types == t
         tables = torchstack.build_tables(sc)
         assert tables.next_state.shape == (s, 6, 6) and tables.driver_reward.shape == (t, s, 6, 6)
+
+
+def test_profile_mode_accounts_for_the_meta_iteration():
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench.py"), "--profile", "--repeat", "2"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(r.stdout.strip().splitlines()[-1])["profile_ms_per_iteration"]
+    whole = rows["meta iteration (all of it)"]
+    solve = rows["  leader subproblem, stage t = 3 (solve_leader)"]
+    # the parts are inside the whole, and the leader subproblem's parts inside it
+    assert 0 < solve < whole and rows["  MAML step at t = 3 and t = 0 (maml_update, torch.func)"] < whole
+    assert rows["    grid values, 3003 points x 90 states"] + rows[
+        "    refinement: trial points (gradient, Hessian, Newton solves, projection)"] < solve

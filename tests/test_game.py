@@ -7,10 +7,14 @@ import torch
 
 import torchstack
 from torchstack.game import (
+    LeaderSolverOptions,
+    _best_grid_points,
+    _grid_points,
     composite,
     driver_best_response,
     driver_value,
     fse_dp,
+    leader_derivatives,
     leader_objective,
     project_simplex,
     quantal_response,
@@ -105,6 +109,47 @@ def test_solver_at_least_multistart_slsqp_many():
     tables = torchstack.build_tables()
     _check_against_slsqp(_random_instances(150, seed=7) + _random_instances(50, seed=8, scale=10)
                          + _dp_instances(tables, 10, seed=9))
+
+
+def test_leader_derivatives_match_autograd():
+    """The closed-form gradient and Hessian that the refinement's Newton steps use."""
+    from torch.func import grad, jacrev
+    g = torch.Generator().manual_seed(21)
+    A, B = 3 * torch.randn(12, 6, 6, generator=g), 3 * torch.randn(12, 6, 6, generator=g)
+    u = torch.softmax(2 * torch.randn(12, 6, generator=g), -1)
+    f, gr, H = leader_derivatives(A, B, u, 10.0)
+    fn = lambda ui, a, b: leader_objective(a, b, ui, 10.0)  # noqa: E731
+    for i in range(12):
+        assert torch.allclose(f[i], fn(u[i], A[i], B[i]), atol=1e-12)
+        assert torch.allclose(gr[i], grad(fn)(u[i], A[i], B[i]), atol=1e-9)
+        Hi = jacrev(grad(fn))(u[i], A[i], B[i])  # reverse over reverse
+        assert torch.allclose(H[i], Hi, atol=1e-9 * max(1.0, float(Hi.abs().max())))
+        assert torch.allclose(H[i], H[i].T, atol=1e-9)
+
+
+def test_grid_candidates_are_the_stable_sort_top_k():
+    """The exact compound key picks what a stable descending sort would, ties included."""
+    g = torch.Generator().manual_seed(22)
+    f = torch.round(torch.randn(50, 3003, generator=g) * 4) / 4  # many exact ties
+    f[:5] = 1.0  # all tied
+    f[5:10] *= 1 + 1e-14 * torch.rand(5, 3003, generator=g)  # near-ties below the 1e-12 tie key
+    for k in (1, 8, 40):
+        scale = 1e-12 * f.abs().amax(-1, keepdim=True).clamp(min=1.0)
+        want = torch.sort(torch.round(f / scale), dim=-1, descending=True, stable=True).indices[:, :k]
+        assert torch.equal(_best_grid_points(f, k), torch.sort(want, dim=-1).values)
+
+
+def test_each_refinement_step_kind_is_needed():
+    """The face and Newton steps are what make 60 iterations enough (docs/solver.md): without
+    them the solver falls short of the default on some of these instances."""
+    inst = _random_instances(60, seed=23) + _dp_instances(torchstack.build_tables(), 4, seed=24)
+    A = torch.stack([a for a, _ in inst])
+    B = torch.stack([b for _, b in inst])
+    v, u = solve_leader(A, B, 10.0)
+    assert torch.allclose(u.sum(-1), torch.ones(len(inst))) and (u >= 0).all()
+    v_grad_only, _ = solve_leader(A, B, 10.0, LeaderSolverOptions(face_fractions=(), newton_shifts=()))
+    assert (v >= v_grad_only - 1e-12).all()
+    assert (v > v_grad_only + 1e-9).any()
 
 
 def test_solver_is_deterministic_and_batch_independent():
