@@ -25,21 +25,9 @@ def warm_solve(A, B, lam, start, options, cold, check_resolution=4):
     """Refine ``start [n, mL]`` on the instances ``A, B [n, mL, mF]``; cold solve where a point
     of the coarse grid is better than the refined start. Returns (value [n], strategy [n, mL])."""
     import torchstack.game as game
-    n, mL, _ = A.shape
-    u = start.clone()
-    fu = game._objective_columns(A, B, u.unsqueeze(-1), lam).squeeze(-1)
-    consts = [torch.tensor(c, dtype=A.dtype) for c in (options.steps, options.face_fractions,
-                                                        options.newton_shifts, options.newton_factors)]
-    active = torch.arange(n)
-    for _ in range(options.iterations):
-        if not active.numel():
-            break
-        cand = game._trial_points(A[active], B[active], u[active], lam, *consts)
-        best_f, best_e = game._objective_columns(A[active], B[active], cand, lam).max(-1)
-        better = best_f > fu[active] + options.tolerance * fu[active].abs().clamp(min=1.0)
-        active = active[better]
-        u[active] = cand[better].gather(2, best_e[better].view(-1, 1, 1).expand(-1, mL, 1)).squeeze(2)
-        fu[active] = best_f[better]
+    mL = A.shape[1]
+    fu = game._objective_columns(A, B, start.unsqueeze(-1), lam).squeeze(-1)
+    u, fu = game.refine_candidates(A, B, start, fu, lam, options)
     grid = game._grid_points(mL, check_resolution).to(A.dtype)
     beaten = game._grid_values(A, B, grid, lam).amax(-1) > fu + options.tolerance * fu.abs().clamp(min=1.0)
     if beaten.any():

@@ -234,6 +234,34 @@ def _grid_values(A, B, grid, lam, chunk_elements: int = 1 << 18):
     return torch.cat(out) if len(out) > 1 else out[0]
 
 
+def refine_candidates(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: torch.Tensor, lam: float,
+                      options: LeaderSolverOptions = LeaderSolverOptions()):
+    """The refinement of :func:`solve_leader`: one candidate strategy per row.
+
+    ``A, B [N, mL, mF]``, start points ``u [N, mL]`` on the simplex with their values ``fu [N]``.
+    Each iteration keeps, per row, the best of the trial points if it gains; only rows that
+    gained last time are worked on (one that did not would try the same points again).
+    Returns the refined ``(u [N, mL], fu [N])`` (new tensors).
+    """
+    u, fu = u.clone(), fu.clone()
+    mL = u.shape[-1]
+    consts = [torch.tensor(c, dtype=A.dtype, device=A.device)
+              for c in (options.steps, options.face_fractions, options.newton_shifts, options.newton_factors)]
+    active = torch.arange(u.shape[0], device=A.device)
+    for _ in range(options.iterations):
+        if not active.numel():
+            break
+        Aa, Ba = A[active], B[active]
+        cand = _trial_points(Aa, Ba, u[active], lam, *consts)  # [Na, mL, E]
+        best_f, best_e = _objective_columns(Aa, Ba, cand, lam).max(-1)
+        fa = fu[active]
+        better = best_f > fa + options.tolerance * fa.abs().clamp(min=1.0)
+        active = active[better]
+        u[active] = cand[better].gather(2, best_e[better].view(-1, 1, 1).expand(-1, mL, 1)).squeeze(2)
+        fu[active] = best_f[better]
+    return u, fu
+
+
 def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
                  options: LeaderSolverOptions = LeaderSolverOptions()):
     """Solve max_{u in simplex} u^T A y(u), y(u) = softmax(lam B^T u), for a whole batch (eq. 8).
@@ -257,25 +285,8 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
     f = _grid_values(A2, B2, grid, lam)  # [n, C]
     k = min(options.top_k, grid.shape[0])
     idx = _best_grid_points(f, k)  # [n, k], candidate order = grid order (deterministic ties)
-    # Refinement, one row per candidate; only candidates that gained last time are worked on
-    # (one that did not gain would try the same points again).
-    u = grid[idx].reshape(n * k, mL)
-    Ak, Bk = A2.repeat_interleave(k, 0), B2.repeat_interleave(k, 0)
-    fu = f.gather(1, idx).reshape(n * k)
-    consts = [torch.tensor(c, dtype=A.dtype, device=A.device)
-              for c in (options.steps, options.face_fractions, options.newton_shifts, options.newton_factors)]
-    active = torch.arange(n * k, device=A.device)
-    for _ in range(options.iterations):
-        if not active.numel():
-            break
-        Aa, Ba = Ak[active], Bk[active]
-        cand = _trial_points(Aa, Ba, u[active], lam, *consts)  # [Na, mL, E]
-        best_f, best_e = _objective_columns(Aa, Ba, cand, lam).max(-1)
-        fa = fu[active]
-        better = best_f > fa + options.tolerance * fa.abs().clamp(min=1.0)
-        active = active[better]
-        u[active] = cand[better].gather(2, best_e[better].view(-1, 1, 1).expand(-1, mL, 1)).squeeze(2)
-        fu[active] = best_f[better]
+    u, fu = refine_candidates(A2.repeat_interleave(k, 0), B2.repeat_interleave(k, 0), grid[idx].reshape(n * k, mL),
+                              f.gather(1, idx).reshape(n * k), lam, options)
     fu = fu.view(n, k)
     best = _tie_key(fu).argmax(-1)  # the first of the (near-)maxima, in grid order
     value = fu.gather(-1, best[:, None]).squeeze(-1)
