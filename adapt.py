@@ -68,8 +68,7 @@ def main(argv=None):
 
     tables = build_tables(sc)
     records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"))
-    pool = training_pool(config, records)
-    pool = pool.select(pool.driver_type == k)
+    pool = training_pool(config, records).of_type(k)
     tables_d = tables.to(device)
     g = adapt_utility(tables_d, ck["utility"].to(device), pool.to(device), ad, torch.Generator().manual_seed(seed))
     adapted_path = os.path.join(out, f"{stem}.type{k + 1}.adapted.pt")

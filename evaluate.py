@@ -83,7 +83,7 @@ def main(argv=None):
     episodes, forced_runs, sweeps = [], [], []
     paper_eps = {}
     for k in types:
-        mine = pool.select(pool.driver_type == k).to(device)
+        mine = pool.of_type(k).to(device)
         models = {}
         if "adapted" in schemes or k in PAPER_FORCED:
             models["adapted"] = adapt_utility(tables, g_meta, mine, config.adapt, gen)

@@ -155,7 +155,7 @@ def paper(args, device):
         starts = {0: (0, 0, 0), 1: (0, 1, 0), 2: (0, 0, 0), 3: (0, 1, 0), 4: (0, 1, 0)}
         gen = torch.Generator().manual_seed(1)
         for k in range(5):
-            gk = adapt_utility(tables, state.utility, pool.select(pool.driver_type == k), config.adapt, gen)
+            gk = adapt_utility(tables, state.utility, pool.of_type(k), config.adapt, gen)
             for model in (gk, state.utility, tables.driver_reward[k], None):
                 run_episode(tables, make_plan(tables, model, k), k, state_index(config.scenario, starts[k]))
         out["full_pipeline_s"] = time.perf_counter() - t0

@@ -91,7 +91,7 @@ def main():
     def run(setting_list, inits):
         for f, ck, cfg, tables, pool, held in seeds_data:
             for k in types:
-                pk, hk = pool.select(pool.driver_type == k), held.select(held.driver_type == k)
+                pk, hk = pool.of_type(k), held.of_type(k)
                 visited = torch.unique(hk.state)
                 for init in inits:
                     g0 = ck["utility"] if init == "meta" else torch.zeros_like(ck["utility"])
@@ -126,7 +126,7 @@ def main():
     refs = []
     for f, ck, cfg, tables, pool, held in seeds_data:
         for k in types:
-            hk = held.select(held.driver_type == k)
+            hk = held.of_type(k)
             refs.append({"ckpt": f, "seed": cfg.scenario.seed, "type": k + 1,
                          "meta_cross_entropy": predictive_loss(tables, ck["utility"], hk),
                          "true_cross_entropy": predictive_loss(tables, tables.driver_reward[k], hk)})

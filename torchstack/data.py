@@ -41,6 +41,10 @@ class Records:
     def select(self, mask: torch.Tensor) -> "Records":
         return Records(*(getattr(self, f)[mask] for f in _FIELDS))
 
+    def of_type(self, driver_type: int) -> "Records":
+        """The rows of one driver type (0-based)."""
+        return self.select(self.driver_type == driver_type)
+
     def of_trees(self, driver_type: int, trees: torch.Tensor) -> "Records":
         """The rows of the given trees of one type."""
         return self.select((self.driver_type == driver_type) & torch.isin(self.tree, trees))
