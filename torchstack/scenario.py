@@ -14,6 +14,7 @@ Everything is vectorized over (s, a, b); memory is linear in S.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -150,36 +151,109 @@ def next_state_table(config: ScenarioConfig, states: torch.Tensor | None = None)
     return torch.where(at_obstacle, absorbed, nxt)
 
 
-def utility_table(config: ScenarioConfig, costs: Costs, states: torch.Tensor | None = None) -> torch.Tensor:
-    """``[S, mL, mF]`` float64 stage utility g(x, a, b) = -cost of one player (SPEC 3)."""
+COEFFICIENTS = ("c11", "c12", "c21", "c22", "c23", "c4")
+"""The cost coefficients a structured driver model learns (SPEC 10), in the order of a vector w."""
+
+
+def coefficient_vector(costs: Costs, dtype=torch.float64) -> torch.Tensor:
+    """``[6]`` the learnable coefficients (c11, c12, c21, c22, c23, c4) of ``costs``."""
+    return torch.tensor([*costs.c1, *costs.c2, costs.c4], dtype=dtype)
+
+
+class CostTerms(NamedTuple):
+    """What SPEC 3's cost needs of the raw next states, computed once per scenario.
+
+    Every field is ``[S, mL, mF]`` (``obstacle_dp2``, ``obstacle_dy2``: ``[S, mL, mF, O]``, one per
+    obstacle). The cost is linear in the coefficients except the obstacle term, which
+    :func:`utility_from_coefficients` evaluates from the squared offsets. A NamedTuple, so that
+    ``torch.func`` transforms take it as a tree of tensors; ``terms.at(states)`` keeps the rows
+    of some states (any leading shape).
+    """
+
+    distance_p: torch.Tensor
+    """|p' - p_goal| on the road, else 0."""
+    distance_y: torch.Tensor
+    """|y' - y_goal| on the road, else 0."""
+    obstacle_dp2: torch.Tensor
+    """(p' - o_p)^2 for each obstacle o (last axis)."""
+    obstacle_dy2: torch.Tensor
+    """(y' - o_y)^2 for each obstacle o (last axis)."""
+    off_road: torch.Tensor
+    """1 where the raw next state is off the road (f3 pays c3 there)."""
+    turning: torch.Tensor
+    """1 where a or b is left or right (f4 pays c4)."""
+    penalty: torch.Tensor
+    """The +1 speed and stop penalties, summed."""
+    at_obstacle: torch.Tensor
+    """bool: x is an obstacle cell (cost c3 except (stop, stop), which costs 0)."""
+    both_stop: torch.Tensor
+    """bool: a = b = stop."""
+
+    def at(self, states: torch.Tensor) -> "CostTerms":
+        return CostTerms(*(t[states] for t in self))
+
+    def to(self, device) -> "CostTerms":
+        return CostTerms(*(t.to(device) for t in self))
+
+
+def cost_terms(config: ScenarioConfig, states: torch.Tensor | None = None) -> CostTerms:
+    """The coefficient-free parts of SPEC 3's cost for every (s, a, b) of the scenario."""
     states = all_states(config) if states is None else states
-    p2, y2, v2 = _move(config, states, raw=True)
+    p2, y2, _ = _move(config, states, raw=True)
     p2, y2 = p2.double(), y2.double()
     pg, yg, _ = config.goal
-    c11, c12 = costs.c1
-    c21, c22, c23 = costs.c2
     on_road = (y2 >= 0) & (y2 < config.lanes) & (p2 >= 0) & (p2 < config.positions)
-    f1 = torch.where(on_road, c11 * (p2 - pg).abs() + c12 * (y2 - yg).abs(), torch.zeros_like(p2))
-    f2 = torch.zeros_like(p2)
-    for op, oy in config.obstacles:
-        d = c21 * (p2 - op) ** 2 + c22 * (y2 - oy) ** 2
-        near = c23 * -torch.log(d.clamp(min=1e-300))
-        f2 = f2 + torch.where(d >= 1, torch.zeros_like(d), torch.where(d == 0, torch.full_like(d, costs.c3), near))
-    f3 = torch.where(on_road, torch.zeros_like(p2), torch.full_like(p2, costs.c3))
+    zero = torch.zeros_like(p2)
+    obstacles = list(config.obstacles)
+    dp2 = torch.stack([(p2 - op) ** 2 for op, _ in obstacles], -1) if obstacles else p2.new_zeros(*p2.shape, 0)
+    dy2 = torch.stack([(y2 - oy) ** 2 for _, oy in obstacles], -1) if obstacles else p2.new_zeros(*p2.shape, 0)
     a = torch.arange(NUM_ACTIONS).view(1, -1, 1)
     b = torch.arange(NUM_ACTIONS).view(1, 1, -1)
-    turning = (a == LEFT) | (a == RIGHT) | (b == LEFT) | (b == RIGHT)
-    f4 = costs.c4 * turning.double()
+    turning = ((a == LEFT) | (a == RIGHT) | (b == LEFT) | (b == RIGHT)).double().expand_as(p2)
     v = states[:, 2].view(-1, 1, 1)
     penalty = (((v == config.velocities - 1) & ((a == ACCEL) | (b == ACCEL))).double()
                + ((v == 0) & ((a == DECEL) | (b == DECEL))).double()
-               + ((a == STOP) | (b == STOP)).double())
-    cost = f1 + f2 + f3 + f4 + penalty
-    at_obstacle = _obstacle_mask(config, states).view(-1, 1, 1)
-    both_stop = (a == STOP) & (b == STOP)
-    obstacle_cost = torch.where(both_stop, 0.0, costs.c3).double().expand_as(cost)
-    cost = torch.where(at_obstacle, obstacle_cost, cost)
-    return -cost
+               + ((a == STOP) | (b == STOP)).double()).expand_as(p2)
+    return CostTerms(
+        distance_p=torch.where(on_road, (p2 - pg).abs(), zero),
+        distance_y=torch.where(on_road, (y2 - yg).abs(), zero),
+        obstacle_dp2=dp2, obstacle_dy2=dy2,
+        off_road=(~on_road).double(),
+        turning=turning.contiguous(), penalty=penalty.contiguous(),
+        at_obstacle=_obstacle_mask(config, states).view(-1, 1, 1).expand_as(p2),
+        both_stop=((a == STOP) & (b == STOP)).expand_as(p2),
+    )
+
+
+def utility_from_coefficients(terms: CostTerms, w: torch.Tensor, c3) -> torch.Tensor:
+    """g_w = -cost(x, a, b; w) of SPEC 3 for coefficients ``w [..., 6]`` = (c11, c12, c21, c22, c23, c4).
+
+    The one implementation of SPEC 3's cost: :func:`utility_table` calls it with a player's fixed
+    coefficients, the structured driver model (SPEC 10) with a learned, differentiable ``w``.
+    ``c3`` (collision cost) is fixed. Returns ``[..., S, mL, mF]``.
+
+    The obstacle term c23 (-log d) is differentiated only where 0 < d < 1 (the d >= 1 and d = 0
+    branches are constants); the log is taken of a safe argument there, so no branch that is
+    not chosen feeds an infinite derivative into a higher-order gradient.
+    """
+    c = w.unsqueeze(-1).unsqueeze(-1).unsqueeze(-1)  # [..., 6, 1, 1, 1]
+    c11, c12, c21, c22, c23, c4 = c.unbind(-4)
+    cost = c11 * terms.distance_p + c12 * terms.distance_y
+    for dp2, dy2 in zip(terms.obstacle_dp2.unbind(-1), terms.obstacle_dy2.unbind(-1)):
+        d = c21 * dp2 + c22 * dy2
+        near = (d > 0) & (d < 1)
+        log_d = torch.log(torch.where(near, d, torch.ones_like(d)))
+        cost = cost + torch.where(near, -c23 * log_d, torch.where(d == 0, torch.full_like(d, c3), torch.zeros_like(d)))
+    cost = cost + c3 * terms.off_road + c4 * terms.turning + terms.penalty
+    obstacle_cost = torch.where(terms.both_stop, torch.zeros_like(terms.penalty), torch.full_like(terms.penalty, c3))
+    return -torch.where(terms.at_obstacle, obstacle_cost, cost)
+
+
+def utility_table(config: ScenarioConfig, costs: Costs, states: torch.Tensor | None = None,
+                  terms: CostTerms | None = None) -> torch.Tensor:
+    """``[S, mL, mF]`` float64 stage utility g(x, a, b) = -cost of one player (SPEC 3)."""
+    terms = cost_terms(config, states) if terms is None else terms
+    return utility_from_coefficients(terms, coefficient_vector(costs), float(costs.c3))
 
 
 def build_tables(config: ScenarioConfig | None = None) -> Tables:
@@ -188,11 +262,12 @@ def build_tables(config: ScenarioConfig | None = None) -> Tables:
     states = all_states(config)
     q = torch.zeros(states.shape[0], dtype=torch.float64)
     q[state_index(config, config.goal)] = config.terminal_reward
+    terms = cost_terms(config, states)
     return Tables(
         config=config,
         next_state=next_state_table(config, states),
-        leader_reward=utility_table(config, config.leader_costs, states),
-        driver_reward=torch.stack([utility_table(config, d.costs, states) for d in config.driver_types]),
+        leader_reward=utility_table(config, config.leader_costs, terms=terms),
+        driver_reward=torch.stack([utility_table(config, d.costs, terms=terms) for d in config.driver_types]),
         terminal_reward=q,
         states=states,
     )
