@@ -10,6 +10,7 @@ full second-order term (I - alpha H_train) grad_test. ``vmap`` batches it over t
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import torch
 from torch import nn
@@ -33,12 +34,39 @@ def stage_loss(B: torch.Tensor, leader: torch.Tensor, action: torch.Tensor, weig
     return -(weight * (action * logp).sum(-1)).sum()
 
 
-def adapted_test_loss(B, train, test, alpha: float, lam: float, first_order: bool = False):
-    """L(B - alpha grad L(B; train); test): the MAML objective of one task (eqs. 10-11)."""
-    g = grad(stage_loss)(B, *train, lam)
+def inner_step(loss, params, train, alpha: float, first_order: bool = False, project=None):
+    """One inner gradient step params - alpha grad loss(params, *train) (eq. 10, Alg. 3).
+
+    ``loss(params, *data) -> scalar`` is a driver model's loss; ``project`` (optional) maps the
+    step back into the model's valid range. With ``first_order`` the gradient is a constant, so a
+    derivative taken through this step drops the Hessian term.
+    """
+    g = grad(loss)(params, *train)
     if first_order:
         g = g.detach()
-    return stage_loss(B - alpha * g, *test, lam)
+    new = params - alpha * g
+    return new if project is None else project(new)
+
+
+def adapted_test_loss(params, train, test, alpha: float, first_order: bool = False, loss=None, project=None):
+    """L(params - alpha grad L(params; train); test): the MAML objective of one task (eqs. 10-11).
+
+    ``loss(params, *data)`` is the model's loss (the tabular model: :func:`stage_loss` with lam
+    bound); its gradient in ``params`` is the full second-order MAML gradient.
+    """
+    return loss(inner_step(loss, params, train, alpha, first_order, project), *test)
+
+
+def maml_grads(loss, params, train, test, alpha: float, first_order: bool = False, project=None):
+    """Outer gradients and post-inner-step test losses of a batch of tasks, by one ``vmap``.
+
+    ``params [P, ...]``: one copy per task (or per (task, state) pair); ``train``/``test``: tuples
+    of tensors (or trees of them) with the same leading P. Returns ``(grads [P, ...], losses [P])``,
+    grads_p = (I - alpha H_train,p) grad L_test,p(params'_p), the second-order term included
+    unless ``first_order``. The one MAML step of the package: both driver models use it.
+    """
+    per_task = vmap(grad_and_value(adapted_test_loss), in_dims=(0, 0, 0, None, None, None, None))
+    return per_task(params, train, test, alpha, first_order, loss, project)
 
 
 def maml_task_grads(B: torch.Tensor, train: StageBatch, test: StageBatch, alpha: float, lam: float,
@@ -52,11 +80,11 @@ def maml_task_grads(B: torch.Tensor, train: StageBatch, test: StageBatch, alpha:
     # one vmap over the J * nx (task, state) pairs: each pair gets its own copy of B[x], so
     # its gradient is that task's alone (one level of vmap costs less than two nested ones)
     J, nx = train.count.shape
-    per_pair = vmap(grad_and_value(adapted_test_loss), in_dims=(0, 0, 0, None, None, None))
     pairs = lambda b: b.reshape(J * nx, *b.shape[2:])  # noqa: E731
     tr = (pairs(train.leader), pairs(train.action), pairs(train.weight))
     te = (pairs(test.leader), pairs(test.action), pairs(test.weight))
-    grads, losses = per_pair(pairs(B.expand(J, *B.shape)), tr, te, alpha, lam, first_order)
+    grads, losses = maml_grads(partial(stage_loss, lam=lam), pairs(B.expand(J, *B.shape)), tr, te, alpha,
+                               first_order)
     return grads.view(J, *B.shape), losses.view(J, nx)
 
 
