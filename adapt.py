@@ -30,7 +30,8 @@ def parse_args(argv=None):
     p.add_argument("--start", help="start state p,y,v (default: the paper's start for this type)")
     p.add_argument("--iters", type=int, help="adaptation iterations C (default adapt.iterations = 20)")
     p.add_argument("--trees", type=int, help="trees per adaptation iteration K (default adapt.trees = 10)")
-    p.add_argument("--alpha", type=float, help="adaptation step size (default adapt.alpha = 0.01, the paper's)")
+    p.add_argument("--alpha", type=float, help="adaptation step size (default: adapt.alpha = 0.01, the paper's, for the "
+                                               "tabular model; adapt.features_alpha = 0.1 for the features model)")
     p.add_argument("--seed", type=int, help="seed of the tree sampling (default: the checkpoint's seed)")
     p.add_argument("--out", help="folder for the adapted utility and the figure (default: the checkpoint's)")
     add_common_args(p, checkpoint_config=True)
@@ -42,9 +43,10 @@ def main(argv=None):
     torch.set_default_dtype(torch.float64)
     from dataclasses import replace
 
-    from torchstack.adaptation import adapt_utility
-    from torchstack.checkpoint import make_checkpoint, save_atomic
-    from torchstack.planning import PAPER_STARTS, make_plan, run_episode
+    from torchstack.adaptation import adapt_parameters
+    from torchstack.checkpoint import model_checkpoint, save_atomic
+    from torchstack.models import driver_model
+    from torchstack.planning import make_plan, run_episode, start_of
     from torchstack.plots import save_trajectory_figure
     from torchstack.scenario import action_name, build_tables, state_of
     from torchstack.training import load_or_generate_data, training_pool
@@ -53,14 +55,18 @@ def main(argv=None):
     ck, config = load_meta_checkpoint(args.ckpt, args.config, args.set)
     sc = config.scenario
     k = parse_type(args.type, sc.num_types)
-    start = parse_state(args.start, sc) if args.start else parse_state(",".join(map(str, PAPER_STARTS.get(k, (0, 0, 0)))), sc)
+    if args.start is None and start_of(sc, k) is None:
+        raise UsageError(f"type {k + 1} has no start state in this scenario: give --start p,y,v "
+                         f"(or set driver_types[{k}].start in the config)")
+    start = parse_state(args.start or ",".join(map(str, start_of(sc, k))), sc)
     ad = config.adapt
     for name, val, ok in (("--iters", args.iters, lambda v: v >= 0), ("--trees", args.trees, lambda v: v >= 1),
                           ("--alpha", args.alpha, lambda v: v > 0), ("--seed", args.seed, lambda v: v >= 0)):
         if val is not None and not ok(val):
             raise UsageError(f"{name} {val}: out of range")
+    step = "features_alpha" if ck["model"] == "features" else "alpha"  # the model's step size
     ad = replace(ad, iterations=args.iters if args.iters is not None else ad.iterations,
-                 trees=args.trees or ad.trees, alpha=args.alpha or ad.alpha)
+                 trees=args.trees or ad.trees, **{step: args.alpha or getattr(ad, step)})
     config = replace(config, adapt=ad).validate()
     seed = args.seed if args.seed is not None else sc.seed
     out = writable_dir(args.out or os.path.dirname(os.path.abspath(args.ckpt)), "output folder")
@@ -70,15 +76,18 @@ def main(argv=None):
     records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"))
     pool = training_pool(config, records).of_type(k)
     tables_d = tables.to(device)
-    g = adapt_utility(tables_d, ck["utility"].to(device), pool.to(device), ad, torch.Generator().manual_seed(seed))
+    model = driver_model(ck["model"], tables_d)
+    params = adapt_parameters(model, ck["params"].to(device), pool.to(device), ad, torch.Generator().manual_seed(seed))
     adapted_path = os.path.join(out, f"{stem}.type{k + 1}.adapted.pt")
-    save_atomic(make_checkpoint("adapted", config, g, driver_type=k + 1, source=os.path.abspath(args.ckpt),
-                                adapt_seed=seed), adapted_path)
+    save_atomic(model_checkpoint("adapted", config, model, params, driver_type=k + 1,
+                                 source=os.path.abspath(args.ckpt), adapt_seed=seed), adapted_path)
 
-    plan = make_plan(tables_d, g, k)
+    plan = make_plan(tables_d, model.utility(params), k)
     ep = run_episode(tables_d, plan, k, start, config.plan.max_steps)
-    print(f"{sc.driver_types[k].name}, adapted with C={ad.iterations}, K={ad.trees}, "
-          f"alpha={ad.alpha}; goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
+    print(f"{sc.driver_types[k].name}, {model.kind} model adapted with C={ad.iterations}, K={ad.trees}, "
+          f"alpha={getattr(ad, step)}; goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
+    if model.kind == "features":
+        print(coefficient_report(tables_d, params, ck["params"].to(device), k))
     print(f"{'step':>4}  {'state [p,y,v]':<14} {'planner':<11} {'driver':<11} reward")
     for i, s in enumerate(ep.states):
         if i < ep.steps:
@@ -88,6 +97,9 @@ def main(argv=None):
             print(f"{i:>4}  {str(list(state_of(sc, s))):<14}")
     print(f"reached goal: {'yes' if ep.reached else 'no'}; steps: {ep.steps}; "
           f"driver's accumulated reward: {ep.total_reward:.3f}")
+    if model.kind == "tabular" and not ep.reached:
+        print("why: the tabular model's per-(x, a) offsets are invisible to the data and steer the planner "
+              "(docs/results.md); train the identifiable model with: python train.py --set train.model=features")
     fig = os.path.join(out, f"{stem}.type{k + 1}.trajectory.png")
     save_trajectory_figure(fig, sc, [ep.states],
                            [f"type {k + 1}, adapted utility, start {list(state_of(sc, start))}: "
@@ -95,6 +107,20 @@ def main(argv=None):
     print(f"adapted utility: {adapted_path}")
     print(f"figure: {fig}")
     return 0
+
+
+def coefficient_report(tables, w, w_meta, k) -> str:
+    """The adapted coefficients beside the type's true ones and the meta ones, and the nearest type."""
+    from torchstack.features import nearest_type, true_coefficients
+    from torchstack.scenario import COEFFICIENTS
+    true = true_coefficients(tables)[k].tolist()
+    lines = ["coefficients (adapted, true, meta):"]
+    for name, a, t, m in zip(COEFFICIENTS, w.tolist(), true, w_meta.tolist()):
+        lines.append(f"  {name} = {a:.3f} (true {t:g}; meta {m:.3f})")
+    near = nearest_type(w, tables)
+    lines.append(f"nearest driver type: {near + 1} ({tables.config.driver_types[near].name})"
+                 + ("" if near == k else f"; adapted to type {k + 1}"))
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -22,17 +22,17 @@ from torchstack.cli import (
     run_main,
     writable_dir,
 )
-from torchstack.planning import PAPER_FORCED, PAPER_STARTS, SCHEMES  # noqa: E402
+from torchstack.planning import SCHEMES  # noqa: E402
 
 
 def parse_args(argv=None):
     p = Parser(prog="evaluate.py", description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", required=True, help="meta checkpoint written by train.py")
-    p.add_argument("--types", default="1,2,3,4,5", help="driver types, e.g. 3,5 (default all)")
+    p.add_argument("--types", help="driver types, e.g. 3,5 (default: every type of the checkpoint's scenario)")
     p.add_argument("--schemes", default=",".join(SCHEMES), help=f"comma list of {', '.join(SCHEMES)}")
     p.add_argument("--starts", default="paper",
-                   help="'paper' (each type's start in the paper), 'all' (every state off the obstacles) "
-                        "or a list like '0,1,0;2,2,0'")
+                   help="'paper' (each type's start: in the paper, or her 'start' in the config), 'all' (every "
+                        "state off the obstacles and the goal) or a list like '0,1,0;2,2,0'")
     p.add_argument("--driver", choices=("argmax", "sample"), default="argmax", help="driver's action choice")
     p.add_argument("--episodes", type=int, default=1, help="episodes per case with --driver sample (default 1)")
     p.add_argument("--seed", type=int, help="seed of adaptation and sampling (default: the checkpoint's)")
@@ -47,15 +47,19 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     torch.set_default_dtype(torch.float64)
-    from torchstack.adaptation import adapt_utility
-    from torchstack.planning import make_plan, run_episode
+    from torchstack.adaptation import adapt_parameters
+    from torchstack.models import driver_model
+    from torchstack.planning import forced_deviations, make_plan, run_episode, start_of
     from torchstack.scenario import action_name, build_tables, state_index, state_of
     from torchstack.training import load_or_generate_data, training_pool
 
     device = device_of(args.device)
     ck, config = load_meta_checkpoint(args.ckpt, args.config, args.set)
     sc = config.scenario
-    types = [parse_type(t, sc.num_types) for t in args.types.split(",") if t.strip()]
+    if args.types is None:
+        types = list(range(sc.num_types))
+    else:
+        types = [parse_type(t, sc.num_types) for t in args.types.split(",") if t.strip()]
     schemes = [s.strip() for s in args.schemes.split(",") if s.strip()]
     for s in schemes:
         if s not in SCHEMES:
@@ -65,8 +69,14 @@ def main(argv=None):
     seed = args.seed if args.seed is not None else sc.seed
     tables = build_tables(sc)
     obstacles = set(map(tuple, sc.obstacles))
+    missing = [k + 1 for k in types if start_of(sc, k) is None]
+    if args.starts == "paper" and missing:
+        raise UsageError(f"--starts paper: type {missing[0]} has no start state in this scenario "
+                         f"(set driver_types[{missing[0] - 1}].start in the config, or use --starts all or a list)")
+    own_start = {k: state_index(sc, start_of(sc, k)) for k in types if start_of(sc, k) is not None}
+    forced_cases = {k: v for k, v in forced_deviations(sc).items() if k in types}
     if args.starts == "paper":
-        starts_of = {k: [state_index(sc, PAPER_STARTS.get(k, (0, 0, 0)))] for k in types}
+        starts_of = {k: [own_start[k]] for k in types}
     elif args.starts == "all":
         every = [s for s in range(sc.num_states) if tuple(state_of(sc, s)[:2]) not in obstacles and s != tables.goal_index]
         starts_of = {k: every for k in types}
@@ -78,19 +88,24 @@ def main(argv=None):
     records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"))
     pool = training_pool(config, records)
     tables = tables.to(device)
-    g_meta = ck["utility"].to(device)
+    model = driver_model(ck["model"], tables)
+    p_meta = ck["params"].to(device)
     gen = torch.Generator().manual_seed(seed)
     episodes, forced_runs, sweeps = [], [], []
-    paper_eps = {}
+    paper_eps, coefficients = {}, {}
     for k in types:
         mine = pool.of_type(k).to(device)
         models = {}
-        if "adapted" in schemes or k in PAPER_FORCED:
-            models["adapted"] = adapt_utility(tables, g_meta, mine, config.adapt, gen)
+        if "adapted" in schemes or k in forced_cases:
+            p_adapted = adapt_parameters(model, p_meta, mine, config.adapt, gen)
+            models["adapted"] = model.utility(p_adapted)
+            if model.kind == "features":
+                coefficients[k + 1] = {"adapted": p_adapted.tolist(), "meta": p_meta.tolist()}
         if "scratch" in schemes:
-            models["scratch"] = adapt_utility(tables, torch.zeros_like(g_meta), mine, config.adapt, gen)
-        models["meta"], models["oracle"], models["driver-only"] = g_meta, tables.driver_reward[k], None
-        plans = {s: make_plan(tables, models[s], k) for s in set(schemes) | ({"adapted"} if k in PAPER_FORCED else set())}
+            models["scratch"] = model.utility(adapt_parameters(model, model.uninformed(config.train, sc.seed), mine,
+                                                               config.adapt, gen))
+        models["meta"], models["oracle"], models["driver-only"] = model.utility(p_meta), tables.driver_reward[k], None
+        plans = {s: make_plan(tables, models[s], k) for s in set(schemes) | ({"adapted"} if k in forced_cases else set())}
         n_eps = args.episodes if args.driver == "sample" else 1
         for scheme in schemes:
             for start in starts_of[k]:
@@ -98,26 +113,26 @@ def main(argv=None):
                     ep = run_episode(tables, plans[scheme], k, start, config.plan.max_steps,
                                      config.plan.planner_action, args.driver, gen)
                     episodes.append(_record(sc, k, scheme, start, ep, action_name, state_of, e))
-                    if start == state_index(sc, PAPER_STARTS.get(k, (0, 0, 0))) and e == 0:
+                    if start == own_start.get(k) and e == 0:
                         paper_eps[(k, scheme)] = ep
         if args.sweep:
             for scheme in schemes:
                 for start in starts_of[k]:
                     sweeps.append(_sweep(tables, plans[scheme], k, scheme, start, config.plan.max_steps, sc, state_of))
-        if k in PAPER_FORCED:
-            start = state_index(sc, PAPER_STARTS[k])
-            force = [{"state": state_index(sc, s), "action": a} for s, a in PAPER_FORCED[k]]
+        if k in forced_cases:
+            start = own_start[k]
+            force = [{"state": state_index(sc, s), "action": a} for s, a in forced_cases[k]]
             base = run_episode(tables, plans["adapted"], k, start, config.plan.max_steps)
             ep = run_episode(tables, plans["adapted"], k, start, config.plan.max_steps, force=force)
             forced_runs.append({"baseline": _record(sc, k, "adapted", start, base, action_name, state_of),
                                 "forced": _record(sc, k, "adapted", start, ep, action_name, state_of),
                                 "forced_actions": [{"state": list(s), "action": action_name(a)}
-                                                   for s, a in PAPER_FORCED[k]]})
+                                                   for s, a in forced_cases[k]]})
             paper_eps[(k, "forced-base")], paper_eps[(k, "forced")] = base, ep
 
     summary = _summary(episodes)
     result = {"torchstack_version": ck.get("package_version"), "checkpoint": os.path.abspath(args.ckpt),
-              "config": config.to_dict(), "seed": seed, "driver": args.driver, "starts": args.starts,
+              "model": model.kind, "coefficients": coefficients, "config": config.to_dict(), "seed": seed, "driver": args.driver, "starts": args.starts,
               "summary": summary, "episodes": episodes, "forced": forced_runs, "sweep": _sweep_summary(sweeps)}
     _write_json(os.path.join(out, "results.json"), result)
     md = _markdown(result)
@@ -169,6 +184,9 @@ def _sweep_summary(sweeps):
 
 
 def _summary(episodes):
+    """Per (type, scheme): episodes, successes, mean steps and reward, and where the oracle ran from
+    the same starts, the mean regret (the oracle's accumulated reward minus this scheme's)."""
+    oracle = {(e["type"], tuple(e["start"]), e["episode"]): e["reward"] for e in episodes if e["scheme"] == "oracle"}
     out = {}
     for e in episodes:
         key = f"type {e['type']} / {e['scheme']}"
@@ -178,21 +196,37 @@ def _summary(episodes):
         s["reached"] += int(e["reached"])
         s["steps"] += e["steps"]
         s["reward"] += e["reward"]
+        ref = oracle.get((e["type"], tuple(e["start"]), e["episode"]))
+        if ref is not None:
+            s.setdefault("regret", 0.0)
+            s["regret"] += ref - e["reward"]
     for s in out.values():
         s["success_rate"] = s["reached"] / s["episodes"]
         s["mean_steps"] = s.pop("steps") / s["episodes"]
         s["mean_reward"] = s.pop("reward") / s["episodes"]
+        s["mean_regret"] = s.pop("regret") / s["episodes"] if "regret" in s else None
     return list(out.values())
 
 
 def _markdown(r):
     sc = r["config"]
-    lines = [f"# Evaluation ({sc['goal_reward']} goal reward, driver {r['driver']}, starts {r['starts']})", "",
-             "| type | scheme | episodes | reached | success rate | mean steps | mean reward |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [f"# Evaluation ({r['model']} model, {sc['goal_reward']} goal reward, driver {r['driver']}, "
+             f"starts {r['starts']})", "",
+             "| type | scheme | episodes | reached | success rate | mean steps | mean reward | mean regret |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for s in r["summary"]:
+        regret = "-" if s["mean_regret"] is None else f"{s['mean_regret']:.3f}"
         lines.append(f"| {s['type']} | {s['scheme']} | {s['episodes']} | {s['reached']} | {s['success_rate']:.2f} | "
-                     f"{s['mean_steps']:.2f} | {s['mean_reward']:.3f} |")
+                     f"{s['mean_steps']:.2f} | {s['mean_reward']:.3f} | {regret} |")
+    if r["coefficients"]:
+        names = ("c11", "c12", "c21", "c22", "c23", "c4")
+        lines += ["", "## Coefficients (adapted / meta / true)", "", "| type | " + " | ".join(names) + " |",
+                  "| --- |" + " --- |" * len(names)]
+        for t, c in r["coefficients"].items():
+            true = sc["driver_types"][int(t) - 1]
+            tv = [*true["c1"], *true["c2"], true["c4"]]
+            lines.append(f"| {t} | " + " | ".join(f"{a:.2f} / {m:.2f} / {v:g}" for a, m, v in zip(c["adapted"], c["meta"], tv))
+                         + " |")
     if r["forced"]:
         lines += ["", "## Forced deviations (paper Figs. 4-5)", "",
                   "| type | forced | baseline reached / steps | forced reached / steps | applied | notes |",

@@ -18,7 +18,8 @@ from torchstack.config import load_config
 
 def parse_args(argv=None):
     p = Parser(prog="train.py", description=__doc__.splitlines()[0])
-    p.add_argument("--iters", type=int, help="meta iterations (default: train.iterations = 1500)")
+    p.add_argument("--iters", type=int, help="meta iterations (default: train.iterations = 1500 for the tabular "
+                                             "model, train.features_iterations = 300 for the features model)")
     p.add_argument("--seed", type=int, help="random seed of data, initial utility and sampling (default 768432)")
     p.add_argument("--first-order", action="store_true", help="first-order MAML (drop the Hessian term)")
     p.add_argument("--logdir", default="runs", help="TensorBoard folder; each run gets a subfolder (default runs/)")
@@ -45,10 +46,8 @@ def main(argv=None):
 
     device = device_of(args.device)
     overrides = list(args.set)
-    if args.iters is not None:
-        if args.iters < 1:
-            raise UsageError(f"--iters {args.iters}: expected a positive number of iterations")
-        overrides.append(f"train.iterations={args.iters}")
+    if args.iters is not None and args.iters < 1:
+        raise UsageError(f"--iters {args.iters}: expected a positive number of iterations")
     if args.seed is not None:
         if args.seed < 0:
             raise UsageError(f"--seed {args.seed}: expected a non-negative integer")
@@ -63,17 +62,19 @@ def main(argv=None):
                                 + (["train.first_order=true"] if args.first_order else []))
             if {k: v for k, v in given.to_dict().items() if k != "train"} != \
                     {k: v for k, v in resume["config"].to_dict().items() if k != "train"} or \
-                    given.train.first_order != resume["config"].train.first_order:
-                raise UsageError(f"--resume {args.resume}: the config given differs from the checkpoint's; "
-                                 "resume without --config/--set/--seed/--first-order")
+                    given.train.first_order != resume["config"].train.first_order or \
+                    given.train.model != resume["model"]:
+                raise UsageError(f"--resume {args.resume}: the config given differs from the checkpoint's "
+                                 f"({resume['model']} model); resume without --config/--set/--seed/--first-order")
         config = resume["config"]
-        if args.iters is not None:
-            from dataclasses import replace
-            config = replace(config, train=replace(config.train, iterations=args.iters))
         if args.ckpt == "checkpoints/meta.pt":
             args.ckpt = args.resume
     else:
         config = load_config(args.config, overrides)
+    if args.iters is not None:  # the iteration count of the model being trained
+        from dataclasses import replace
+        key = "features_iterations" if config.train.model == "features" else "iterations"
+        config = replace(config, train=replace(config.train, **{key: args.iters}))
     writable_file(args.ckpt, "checkpoint")
     writable_dir(args.logdir, "log folder")
     writable_dir(args.data_dir, "data folder")
@@ -86,13 +87,16 @@ def main(argv=None):
     records = records.to(device)
     if resume is not None:
         state = state_from_checkpoint(resume, device)
-        print(f"resuming {args.resume} at iteration {state.iteration} of {config.train.iterations}")
+        from torchstack.models import model_of
+        total = model_of(config, tables).steps(config.train)[2]
+        print(f"resuming {args.resume} at iteration {state.iteration} of {total}")
     else:
         state = fresh_state(config, tables)
-        state.utility = state.utility.to(device)
+        state.params = state.params.to(device)
 
     from torch.utils.tensorboard import SummaryWriter
     run_name = (time.strftime("%Y%m%d-%H%M%S") + f"-seed{config.scenario.seed}"
+                + ("-features" if config.train.model == "features" else "")
                 + ("-fo" if config.train.first_order else "") + ("-arrival" if config.scenario.goal_reward == "arrival" else ""))
     run_dir = os.path.join(args.logdir, run_name)
     n = 1
@@ -120,6 +124,9 @@ def main(argv=None):
     last = sum(r["loss"] for r in h[-10:]) / max(len(h[-10:]), 1)
     print(f"done: {state.iteration} iterations in {time.time() - t0:.1f} s; test loss {first:.3f} (first 10) -> "
           f"{last:.3f} (last 10)")
+    if config.train.model == "features":
+        from torchstack.scenario import COEFFICIENTS
+        print("meta coefficients: " + ", ".join(f"{n} = {v:.3f}" for n, v in zip(COEFFICIENTS, state.params.tolist())))
     print(f"checkpoint: {args.ckpt}")
     print(f"logs: {run_dir}  (tensorboard --logdir {args.logdir})")
     return 0

@@ -8,6 +8,7 @@
     python benchmarks/bench.py --device cuda   # the same on a GPU
 """
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -65,18 +66,21 @@ def generated_scenario(states: int, types: int, seed: int = 0):
 
 
 def meta_stepper(config, tables, records, device, first_order=False):
-    """A function that runs one meta iteration (batch sampling included) from a fresh start."""
+    """A function that runs one meta iteration (batch sampling included) from a fresh start,
+    with the driver model of ``config.train.model``."""
     from torchstack.data import TreeIndex
-    from torchstack.meta import meta_iteration
+    from torchstack.models import model_of
     from torchstack.training import fresh_state, sample_batch, training_pool
     state = fresh_state(config, tables)
-    g = state.utility.to(device)
+    model = model_of(config, tables)
+    alpha, beta, _ = model.steps(config.train)
+    g = state.params.to(device)
     pool = TreeIndex.build(training_pool(config, records))
 
     def one():
         nonlocal g
         _, tr, te = sample_batch(config, pool, state.generator)
-        g, _ = meta_iteration(tables, g, tr, te, config.train.alpha, config.train.beta, first_order)
+        g, _ = model.meta_iteration(g, tr, te, alpha, beta, first_order)
 
     return one
 
@@ -136,6 +140,8 @@ def paper(args, device):
     records = records.to(device)
     out["meta_iteration_ms_second_order"] = meta_iteration_ms(config, tables, records, device, False, args.repeat)
     out["meta_iteration_ms_first_order"] = meta_iteration_ms(config, tables, records, device, True, args.repeat)
+    features = dataclasses.replace(config, train=dataclasses.replace(config.train, model="features"))
+    out["meta_iteration_ms_features"] = meta_iteration_ms(features, tables, records, device, False, args.repeat)
     g = torch.Generator().manual_seed(0)
     for n in (90, 1000):
         A = 3 * torch.randn(n, 6, 6, generator=g).to(device)
@@ -148,15 +154,15 @@ def paper(args, device):
         records = generate_dataset(build_tables(config.scenario), config.train.trees_per_type, config.scenario.seed)
         records = records.to(device)
         state = fresh_state(config, tables)
-        state.utility = state.utility.to(device)
+        state.params = state.params.to(device)
         state = train(config, tables, records, state, os.path.join(args.tmp, "bench-meta.pt"), progress=False)
         t_train = time.perf_counter()
         pool = training_pool(config, records)
         starts = {0: (0, 0, 0), 1: (0, 1, 0), 2: (0, 0, 0), 3: (0, 1, 0), 4: (0, 1, 0)}
         gen = torch.Generator().manual_seed(1)
         for k in range(5):
-            gk = adapt_utility(tables, state.utility, pool.of_type(k), config.adapt, gen)
-            for model in (gk, state.utility, tables.driver_reward[k], None):
+            gk = adapt_utility(tables, state.params, pool.of_type(k), config.adapt, gen)
+            for model in (gk, state.params, tables.driver_reward[k], None):
                 run_episode(tables, make_plan(tables, model, k), k, state_index(config.scenario, starts[k]))
         out["full_pipeline_s"] = time.perf_counter() - t0
         out["full_pipeline_meta_training_s"] = t_train - t0

@@ -80,7 +80,7 @@ def main():
 
     meta.follower_stage.__globals__["solve_leader"] = both
     try:
-        g = state.utility
+        g = state.params
         for it in range(args.iters):
             stage[0] = 0
             _, tr, te = sample_batch(config, pool, state.generator)

@@ -216,8 +216,8 @@ def test_guard_keeps_the_last_good_checkpoint(tmp_path):
     state = train(cfg, tables, records, state, path, progress=False, stop_after=3)
     good = torch.load(path, weights_only=True)
     assert good["iteration"] == 3
-    state.utility = state.utility.clone()
-    state.utility[0, 0, 0] = float("nan")
+    state.params = state.params.clone()
+    state.params[0, 0, 0] = float("nan")
     with pytest.raises(NonFiniteError, match="iteration 4"):
         train(cfg, tables, records, state, path, progress=False)
     kept = torch.load(path, weights_only=True)

@@ -1,4 +1,4 @@
-"""Adaptation of the meta utility to one driver (SPEC.md section 7, paper Alg. 3)."""
+"""Adaptation of the meta model to one driver (SPEC.md sections 7 and 10, paper Alg. 3)."""
 from __future__ import annotations
 
 import torch
@@ -6,26 +6,36 @@ import torch
 from .config import AdaptConfig
 from .data import Records
 from .game import LeaderSolverOptions
-from .meta import adapt_iteration
+from .models import TabularModel
 from .scenario import Tables
+
+
+def adapt_parameters(model, params_meta: torch.Tensor, pool: Records, options: AdaptConfig,
+                     generator: torch.Generator, solver: LeaderSolverOptions = LeaderSolverOptions(),
+                     progress=None, alpha: float | None = None) -> torch.Tensor:
+    """Alg. 3 for any driver model (``torchstack.models``): C iterations, each on K trees drawn
+    (without replacement) from ``pool``, the rows of one driver type.
+
+    ``params_meta`` (the tabular utility ``[S, mL, mF]`` or w ``[6]``) is not modified; the step
+    size is the model's (``adapt.alpha`` / ``adapt.features_alpha``) unless ``alpha`` is given.
+    Returns the adapted parameters.
+    """
+    trees = torch.unique(pool.tree)
+    if trees.numel() == 0:
+        raise ValueError("adaptation needs at least one decision tree of the driver")
+    alpha = model.adapt_alpha(options) if alpha is None else alpha
+    k = min(options.trees, trees.numel())
+    p = params_meta.detach().clone()
+    for _ in range(options.iterations):
+        chosen = trees[torch.randperm(trees.numel(), generator=generator)[:k].to(trees.device)]
+        p = model.adapt_iteration(p, pool.select(torch.isin(pool.tree, chosen)), alpha, solver)
+        if progress is not None:
+            progress()
+    return p
 
 
 def adapt_utility(tables: Tables, g_meta: torch.Tensor, pool: Records, options: AdaptConfig,
                   generator: torch.Generator, solver: LeaderSolverOptions = LeaderSolverOptions(),
                   progress=None) -> torch.Tensor:
-    """Alg. 3: C iterations, each on K trees drawn (without replacement) from ``pool``.
-
-    ``pool`` holds the rows of one driver type; ``g_meta [S, mL, mF]`` is not modified.
-    Returns the adapted utility g^F_theta ``[S, mL, mF]``.
-    """
-    trees = torch.unique(pool.tree)
-    if trees.numel() == 0:
-        raise ValueError("adaptation needs at least one decision tree of the driver")
-    k = min(options.trees, trees.numel())
-    g = g_meta.detach().clone()
-    for _ in range(options.iterations):
-        chosen = trees[torch.randperm(trees.numel(), generator=generator)[:k].to(trees.device)]
-        g = adapt_iteration(tables, g, pool.select(torch.isin(pool.tree, chosen)), options.alpha, solver)
-        if progress is not None:
-            progress()
-    return g
+    """Alg. 3 for the tabular model: the adapted utility g^F_theta ``[S, mL, mF]``."""
+    return adapt_parameters(TabularModel(tables), g_meta, pool, options, generator, solver, progress)

@@ -66,8 +66,20 @@ def make_checkpoint(kind: str, config: Config, utility: torch.Tensor, **extra) -
             "utility": utility.detach().cpu(), **extra}
 
 
+def model_checkpoint(kind: str, config: Config, model, params: torch.Tensor, **extra) -> dict:
+    """A checkpoint of a driver model's parameters (``torchstack.models``): the utility table it
+    gives (``utility``, what the planner uses), the model's name (``model``) and, for the
+    structured model, its coefficients w (``coefficients [6]``, what adaptation starts from)."""
+    own = {"coefficients": params.detach().cpu()} if model.kind == "features" else {}
+    return make_checkpoint(kind, config, model.utility(params), model=model.kind, **own, **extra)
+
+
 def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | None = None) -> dict:
-    """Load and check a checkpoint; returns the payload with ``config`` as a :class:`Config`."""
+    """Load and check a checkpoint; returns the payload with ``config`` as a :class:`Config`.
+
+    ``model`` is ``tabular`` for files written before there were two models; ``params`` is what
+    the driver model works on: the ``coefficients`` of a ``features`` checkpoint, else the utility.
+    """
     ck = _load(path, "checkpoint")
     if ck.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"checkpoint {path!r} is not a torchstack checkpoint")
@@ -91,6 +103,16 @@ def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | 
     S = cfg.scenario.num_states
     if not isinstance(u, torch.Tensor) or tuple(u.shape) != (S, 6, 6):
         raise CheckpointError(f"checkpoint {path!r} holds no utility of shape [{S}, 6, 6]")
+    ck.setdefault("model", "tabular")
+    if ck["model"] == "features":
+        w = ck.get("coefficients")
+        if not isinstance(w, torch.Tensor) or tuple(w.shape) != (6,) or not bool(torch.isfinite(w).all()):
+            raise CheckpointError(f"checkpoint {path!r} is a features checkpoint without valid coefficients")
+        ck["params"] = w
+    elif ck["model"] == "tabular":
+        ck["params"] = u
+    else:
+        raise CheckpointError(f"checkpoint {path!r} holds an unknown driver model {ck['model']!r}")
     ck["config"] = cfg
     return ck
 

@@ -42,6 +42,9 @@ class DriverType:
     c2: tuple
     c3: float = 10.0
     c4: float = 0.0
+    start: tuple | None = None
+    """Her start state [p, y, v] for the commands' default drive (None: the paper's start in the
+    paper's scenario, else none; docs/configuration.md)."""
 
     @property
     def costs(self) -> Costs:
@@ -141,6 +144,13 @@ class ScenarioConfig:
             raise ConfigError("driver_types: expected at least one driver type")
         for i, d in enumerate(self.driver_types):
             _check_costs(f"driver_types[{i}]", d.costs)
+            if d.start is not None:
+                st = d.start
+                if len(st) != 3 or not (0 <= st[0] < self.positions and 0 <= st[1] < self.lanes
+                                        and 0 <= st[2] < self.velocities):
+                    raise ConfigError(f"driver_types[{i}].start: {list(st)} is off the road")
+                if tuple(st[:2]) in set(map(tuple, self.obstacles)):
+                    raise ConfigError(f"driver_types[{i}].start: {list(st)} is an obstacle cell")
         if len(self.type_probs) != len(self.driver_types):
             raise ConfigError(f"type_probs: expected {len(self.driver_types)} values (one per driver type), "
                               f"got {len(self.type_probs)}")
@@ -179,6 +189,17 @@ class TrainConfig:
     """Initial meta utility: leader utility + init_noise * uniform(0, 1)."""
     checkpoint_every: int = 100
     """Write a periodic checkpoint every so many iterations (0: only at the end)."""
+    model: str = "tabular"
+    """Driver model: ``tabular`` (the paper's per-(x, a, b) utility, SPEC 6) or ``features``
+    (the scenario's cost family with learned coefficients w, SPEC 10)."""
+    features_alpha: float = 0.01
+    """``features``: inner step size on w (docs/results.md, "Choosing the step sizes")."""
+    features_beta: float = 0.04
+    """``features``: outer (meta) step size on w."""
+    features_iterations: int = 300
+    """``features``: meta iterations."""
+    features_init: float = 1.0
+    """``features``: initial w, every coefficient uniform(0, features_init), seeded."""
 
 
 @dataclass(frozen=True)
@@ -193,6 +214,8 @@ class AdaptConfig:
     """Step size of the plain gradient step on the composite."""
     held_out_trees: int = 50
     """Trees of each type kept out of adaptation, for held-out evaluation."""
+    features_alpha: float = 0.1
+    """``features`` model: step size of the gradient step on w (docs/results.md)."""
 
 
 @dataclass(frozen=True)
@@ -219,8 +242,11 @@ class Config:
     def validate(self) -> "Config":
         self.scenario.validate()
         _check_positive_ints("train", self.train, ("iterations", "tasks_per_batch", "train_trees",
-                                                   "test_trees", "trees_per_type"))
-        _check_positive_floats("train", self.train, ("alpha", "beta"))
+                                                   "test_trees", "trees_per_type", "features_iterations"))
+        _check_positive_floats("train", self.train, ("alpha", "beta", "features_alpha", "features_beta",
+                                                     "features_init"))
+        if self.train.model not in ("tabular", "features"):
+            raise ConfigError(f"train.model: expected 'tabular' or 'features', got {self.train.model!r}")
         if self.train.checkpoint_every < 0:
             raise ConfigError(f"train.checkpoint_every: expected >= 0, got {self.train.checkpoint_every}")
         if not _finite(self.train.init_noise) or self.train.init_noise < 0:
@@ -235,7 +261,7 @@ class Config:
         _check_positive_ints("adapt", self.adapt, ("trees",))
         if self.adapt.iterations < 0:
             raise ConfigError(f"adapt.iterations: expected >= 0, got {self.adapt.iterations}")
-        _check_positive_floats("adapt", self.adapt, ("alpha",))
+        _check_positive_floats("adapt", self.adapt, ("alpha", "features_alpha"))
         if self.adapt.held_out_trees < 0 or self.adapt.held_out_trees + self.adapt.trees > self.train.trees_per_type:
             raise ConfigError(f"adapt.held_out_trees: {self.adapt.held_out_trees} + adapt.trees "
                               f"{self.adapt.trees} must not exceed train.trees_per_type {self.train.trees_per_type}")
@@ -245,6 +271,9 @@ class Config:
     def to_dict(self) -> dict:
         """Plain nested dict in the file layout (scenario keys at top level)."""
         d = _plain(dataclasses.asdict(self.scenario))
+        for t in d["driver_types"]:  # a type without a start state is written as before starts existed
+            if t["start"] is None:
+                del t["start"]
         for name in ("train", "adapt", "plan"):
             d[name] = _plain(dataclasses.asdict(getattr(self, name)))
         return d
@@ -294,7 +323,8 @@ def _tuplify(v):
     return v
 
 
-_FLOAT_FIELDS = {"terminal_reward", "lam", "gamma", "alpha", "beta", "init_noise", "c3", "c4"}
+_FLOAT_FIELDS = {"terminal_reward", "lam", "gamma", "alpha", "beta", "init_noise", "c3", "c4", "features_alpha",
+                 "features_beta", "features_init"}
 
 
 def _coerce(section: str, key: str, value, default):
@@ -336,7 +366,7 @@ def _costs_from(where: str, raw, named: bool = False) -> dict:
     """Cost coefficients {c1, c2, c3, c4} of a table (c3, c4 default to 10 and 0)."""
     if not isinstance(raw, dict):
         raise ConfigError(f"{where}: expected a table with keys c1, c2, c3, c4, got {raw!r}")
-    allowed = {"c1", "c2", "c3", "c4"} | ({"name"} if named else set())
+    allowed = {"c1", "c2", "c3", "c4"} | ({"name", "start"} if named else set())
     unknown = set(raw) - allowed
     if unknown:
         raise ConfigError(f"{where}: unknown key {sorted(unknown)[0]!r} (allowed: {', '.join(sorted(allowed))})")
@@ -388,7 +418,13 @@ def config_from_dict(raw: dict, base: Config | None = None) -> Config:
                 name = d.get("name", f"type {i + 1}")
                 if not isinstance(name, str):
                     raise ConfigError(f"driver_types[{i}].name: expected a string, got {name!r}")
-                types.append(DriverType(name, **c))
+                start = d.get("start")
+                if start is not None:
+                    if not isinstance(start, (list, tuple)) or len(start) != 3 or \
+                            any(isinstance(x, bool) or not isinstance(x, int) for x in start):
+                        raise ConfigError(f"driver_types[{i}].start: expected [p, y, v] (three integers), got {start!r}")
+                    start = tuple(start)
+                types.append(DriverType(name, **c, start=start))
             vals[k] = tuple(types)
         else:
             vals[k] = _coerce("", k, v, getattr(sc, k))

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .config import KEEP
+from .config import KEEP, ScenarioConfig
 from .game import LeaderSolverOptions, driver_best_response, fse_dp
 from .scenario import Tables
 
@@ -30,6 +30,29 @@ PAPER_STARTS = {0: (0, 0, 0), 1: (0, 1, 0), 2: (0, 0, 0), 3: (0, 1, 0), 4: (0, 1
 PAPER_FORCED = {2: [((3, 2, 2), 2), ((6, 0, 2), 3)], 4: [((2, 1, 2), 2)]}
 """The paper's forced deviations (SPEC 8): type 3 decelerates at [3,2,2] and turns left at
 [6,0,2]; type 5 decelerates at [2,1,2]. 0-based type -> [(state, action)]."""
+
+
+def is_paper_layout(scenario: ScenarioConfig) -> bool:
+    """True where the road, obstacles, goal and the number of types are the paper's, so that its
+    start states and forced deviations (:data:`PAPER_STARTS`, :data:`PAPER_FORCED`) mean something."""
+    paper = ScenarioConfig()
+    return all(getattr(scenario, k) == getattr(paper, k) for k in ("positions", "lanes", "velocities", "goal")) \
+        and set(map(tuple, scenario.obstacles)) == set(map(tuple, paper.obstacles)) \
+        and scenario.num_types == paper.num_types
+
+
+def start_of(scenario: ScenarioConfig, k: int):
+    """The start state [p, y, v] of 0-based type ``k``: her ``start`` in the config, else her start in
+    the paper (paper layout only), else None."""
+    own = scenario.driver_types[k].start
+    if own is not None:
+        return tuple(own)
+    return PAPER_STARTS.get(k) if is_paper_layout(scenario) else None
+
+
+def forced_deviations(scenario: ScenarioConfig) -> dict:
+    """The paper's forced deviations where they apply (the paper's layout), else none."""
+    return PAPER_FORCED if is_paper_layout(scenario) else {}
 
 
 @dataclass(frozen=True)

@@ -12,10 +12,10 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .checkpoint import data_path, load_records, make_checkpoint, save_atomic, save_records
+from .checkpoint import data_path, load_records, model_checkpoint, save_atomic, save_records
 from .config import Config
 from .data import Records, TreeIndex, generate_dataset
-from .meta import initial_meta_utility, meta_iteration
+from .models import model_of
 from .scenario import Tables, state_index
 
 WATCHED = ((0, 0, 0), (0, 2, 0))
@@ -55,26 +55,30 @@ def held_out(config: Config, records: Records) -> Records:
 class TrainState:
     """Everything a resumed run needs."""
 
-    utility: torch.Tensor
+    params: torch.Tensor
+    """The meta parameters of the driver model: the tabular utility ``[S, mL, mF]`` or w ``[6]``."""
     generator: torch.Generator
     iteration: int = 0
     history: list = field(default_factory=list)
 
-    def checkpoint(self, config: Config) -> dict:
-        return make_checkpoint("meta", config, self.utility, iteration=self.iteration,
-                               rng_state=self.generator.get_state(), history=list(self.history))
+    def checkpoint(self, config: Config, model) -> dict:
+        return model_checkpoint("meta", config, model, self.params, iteration=self.iteration,
+                                rng_state=self.generator.get_state(), history=list(self.history))
 
 
 def fresh_state(config: Config, tables: Tables) -> TrainState:
     gen = torch.Generator().manual_seed(config.scenario.seed)
-    g0 = initial_meta_utility(tables, config.train.init_noise, gen)
-    return TrainState(g0, gen)
+    return TrainState(model_of(config, tables).initial(config.train, gen), gen)
 
 
 def state_from_checkpoint(ck: dict, device) -> TrainState:
     gen = torch.Generator()
     gen.set_state(ck["rng_state"])
-    return TrainState(ck["utility"].to(device), gen, int(ck["iteration"]), list(ck.get("history", [])))
+    return TrainState(ck["params"].to(device), gen, int(ck["iteration"]), list(ck.get("history", [])))
+
+
+def _on_road(scenario, s) -> bool:
+    return s[0] < scenario.positions and s[1] < scenario.lanes and s[2] < scenario.velocities
 
 
 def sample_batch(config: Config, pool: TreeIndex, generator: torch.Generator):
@@ -103,9 +107,11 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
     from tqdm import tqdm
 
     tc = config.train
+    model = model_of(config, tables)
+    alpha, beta, total = model.steps(tc)
     pool = TreeIndex.build(training_pool(config, records))
-    watch = [state_index(config.scenario, s) for s in WATCHED]
-    total = tc.iterations
+    watched = [(s, state_index(config.scenario, s)) for s in WATCHED if _on_road(config.scenario, s)]
+    watch = [w for _, w in watched]
     in_iteration, rng_before = False, None
     bar = tqdm(total=total, initial=state.iteration, desc="meta-training", disable=not progress,
                dynamic_ncols=True, leave=True)
@@ -116,36 +122,39 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
             rng_before = state.generator.get_state()  # restored if this iteration is interrupted
             in_iteration = True
             types, tr, te = sample_batch(config, pool, state.generator)
-            g, stats = meta_iteration(tables, state.utility, tr, te, tc.alpha, tc.beta, tc.first_order, watch)
+            g, stats = model.meta_iteration(state.params, tr, te, alpha, beta, tc.first_order, watch)
             it = state.iteration
             if not math.isfinite(stats.loss) or not bool(torch.isfinite(g).all()):
                 raise NonFiniteError(f"the {'loss' if not math.isfinite(stats.loss) else 'meta utility'} became "
                                      f"non-finite at iteration {it + 1}")
-            state.utility, state.iteration, in_iteration = g, it + 1, False
+            state.params, state.iteration, in_iteration = g, it + 1, False
+            extra = model.describe(g)
             record = {"iteration": it + 1, "loss": stats.loss,
-                      **{f"loss_{'_'.join(map(str, s))}": stats.loss_at[w] for s, w in zip(WATCHED, watch)},
-                      **{f"loss_type_{k + 1}": v for k, v in stats.loss_per_type.items()}}
+                      **{f"loss_{'_'.join(map(str, s))}": stats.loss_at[w] for s, w in watched},
+                      **{f"loss_type_{k + 1}": v for k, v in stats.loss_per_type.items()}, **extra}
             state.history.append(record)
             if writer is not None:
                 writer.add_scalar("loss/test", stats.loss, it + 1)
-                for s, w in zip(WATCHED, watch):
+                for s, w in watched:
                     if math.isfinite(stats.loss_at[w]):
                         writer.add_scalar(f"loss/state_{s[0]}_{s[1]}_{s[2]}", stats.loss_at[w], it + 1)
                 for k, v in stats.loss_per_type.items():
                     writer.add_scalar(f"loss/type_{k + 1}", v, it + 1)
-                writer.add_scalar("step_size/alpha", tc.alpha, it + 1)
-                writer.add_scalar("step_size/beta", tc.beta, it + 1)
+                writer.add_scalar("step_size/alpha", alpha, it + 1)
+                writer.add_scalar("step_size/beta", beta, it + 1)
+                for name, v in extra.items():
+                    writer.add_scalar(name, v, it + 1)
             bar.update(1)
             bar.set_postfix(loss=f"{stats.loss:.3f}")
             if tc.checkpoint_every and state.iteration % tc.checkpoint_every == 0:
-                save_atomic(state.checkpoint(config), ckpt_path)
+                save_atomic(state.checkpoint(config, model), ckpt_path)
     except KeyboardInterrupt:
         bar.close()
         if in_iteration:  # the interrupted iteration did not happen: undo its draws
             state.generator.set_state(rng_before)
-        save_atomic(state.checkpoint(config), ckpt_path)
+        save_atomic(state.checkpoint(config, model), ckpt_path)
         raise Interrupted(f"interrupted after iteration {state.iteration}; checkpoint saved to {ckpt_path}") from None
     finally:
         bar.close()
-    save_atomic(state.checkpoint(config), ckpt_path)
+    save_atomic(state.checkpoint(config, model), ckpt_path)
     return state

@@ -1,0 +1,128 @@
+"""Driver models: what the planner learns of the driver, behind one small interface.
+
+A driver model is a pair of pure parts: its parameters (the tabular utility ``[S, mL, mF]`` of
+the paper, or the coefficient vector ``w [6]`` of SPEC 10) and a map from parameters to the
+utility table ``[S, mL, mF]`` that the DP and the planner use. The training loop, adaptation,
+checkpoints and the commands ask the model for these and never test which model it is.
+
+* :class:`TabularModel` (``train.model = "tabular"``, the default): SPEC 6-7, the paper's method.
+* :class:`StructuredModel` (``train.model = "features"``): SPEC 10, g_w from the scenario's costs.
+"""
+from __future__ import annotations
+
+import torch
+
+from .config import AdaptConfig, Config, TrainConfig
+from .data import Records
+from .features import (
+    FeatureModel,
+    features_adapt_iteration,
+    features_meta_iteration,
+    initial_coefficients,
+    project,
+)
+from .game import LeaderSolverOptions
+from .meta import adapt_iteration, initial_meta_utility, meta_iteration
+from .scenario import COEFFICIENTS, Tables
+
+MODELS = ("tabular", "features")
+
+
+class TabularModel:
+    """The paper's model: the parameters are the utility table itself (SPEC 6-7)."""
+
+    kind = "tabular"
+
+    def __init__(self, tables: Tables):
+        self.tables = tables
+
+    def initial(self, train: TrainConfig, generator: torch.Generator) -> torch.Tensor:
+        """g^L + init_noise * uniform(0, 1) (SPEC 6)."""
+        return initial_meta_utility(self.tables, train.init_noise, generator)
+
+    def utility(self, params: torch.Tensor) -> torch.Tensor:
+        return params
+
+    def uninformed(self, train: TrainConfig, seed: int) -> torch.Tensor:
+        """Where the ``scratch`` scheme adapts from: the zero utility."""
+        return torch.zeros_like(self.tables.leader_reward)
+
+    @staticmethod
+    def steps(train: TrainConfig) -> tuple:
+        """(alpha, beta, iterations) of meta-learning."""
+        return train.alpha, train.beta, train.iterations
+
+    @staticmethod
+    def adapt_alpha(adapt: AdaptConfig) -> float:
+        return adapt.alpha
+
+    def meta_iteration(self, params, train: list[Records], test: list[Records], alpha, beta, first_order=False,
+                       watch=(), options: LeaderSolverOptions = LeaderSolverOptions()):
+        return meta_iteration(self.tables, params, train, test, alpha, beta, first_order, watch, options)
+
+    def adapt_iteration(self, params, data: Records, alpha: float,
+                        options: LeaderSolverOptions = LeaderSolverOptions()):
+        return adapt_iteration(self.tables, params, data, alpha, options)
+
+    def describe(self, params) -> dict:
+        """Scalars to log besides the losses (none for the tabular model)."""
+        return {}
+
+
+class StructuredModel:
+    """SPEC 10: the parameters are w = (c11, c12, c21, c22, c23, c4); the utility is g_w."""
+
+    kind = "features"
+
+    def __init__(self, tables: Tables):
+        self.tables = tables
+        self.features = FeatureModel.of(tables)
+
+    def initial(self, train: TrainConfig, generator: torch.Generator) -> torch.Tensor:
+        """Every coefficient uniform(0, train.features_init), seeded."""
+        return initial_coefficients(generator, train.features_init).to(self.tables.next_state.device)
+
+    def utility(self, params: torch.Tensor) -> torch.Tensor:
+        return self.features.utility(params)
+
+    def uninformed(self, train: TrainConfig, seed: int) -> torch.Tensor:
+        """Where the ``scratch`` scheme adapts from: the initial w of meta-training with this seed."""
+        return self.initial(train, torch.Generator().manual_seed(seed))
+
+    @staticmethod
+    def steps(train: TrainConfig) -> tuple:
+        return train.features_alpha, train.features_beta, train.features_iterations
+
+    @staticmethod
+    def adapt_alpha(adapt: AdaptConfig) -> float:
+        return adapt.features_alpha
+
+    def meta_iteration(self, params, train, test, alpha, beta, first_order=False, watch=(),
+                       options: LeaderSolverOptions = LeaderSolverOptions()):
+        return features_meta_iteration(self.features, self.tables, params, train, test, alpha, beta, first_order,
+                                       watch, options)
+
+    def adapt_iteration(self, params, data: Records, alpha: float,
+                        options: LeaderSolverOptions = LeaderSolverOptions()):
+        return features_adapt_iteration(self.features, self.tables, params, data, alpha, options)
+
+    def describe(self, params) -> dict:
+        return {f"coefficients/{name}": float(v) for name, v in zip(COEFFICIENTS, params.tolist())}
+
+    @staticmethod
+    def check(params: torch.Tensor) -> bool:
+        """True if ``params`` is a coefficient vector in the valid range."""
+        return tuple(params.shape) == (len(COEFFICIENTS),) and bool(torch.equal(project(params), params))
+
+
+def driver_model(kind: str, tables: Tables):
+    """The driver model named ``kind`` (``train.model``) for a scenario's tables."""
+    if kind == "tabular":
+        return TabularModel(tables)
+    if kind == "features":
+        return StructuredModel(tables)
+    raise ValueError(f"unknown driver model {kind!r} (choose from {', '.join(MODELS)})")
+
+
+def model_of(config: Config, tables: Tables):
+    return driver_model(config.train.model, tables)
