@@ -40,6 +40,9 @@ def parse_args(argv=None):
     p.add_argument("--sweep", action="store_true",
                    help="robustness sweep: force every other driver action once at every step of each baseline drive")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    p.add_argument("--offsets-from", metavar="CKPT",
+                   help="tabular checkpoint only: take the unidentified per-(x, a) row means of the adapted, meta and "
+                        "scratch utilities from this features checkpoint (adapted to each type alike; docs/results.md)")
     add_common_args(p, checkpoint_config=True)
     return p.parse_args(argv)
 
@@ -48,6 +51,7 @@ def main(argv=None):
     args = parse_args(argv)
     torch.set_default_dtype(torch.float64)
     from torchstack.adaptation import adapt_parameters
+    from torchstack.meta import replace_row_means
     from torchstack.models import driver_model
     from torchstack.planning import forced_deviations, make_plan, run_episode, start_of
     from torchstack.scenario import action_name, build_tables, state_index, state_of
@@ -90,6 +94,17 @@ def main(argv=None):
     tables = tables.to(device)
     model = driver_model(ck["model"], tables)
     p_meta = ck["params"].to(device)
+    offsets = None
+    if args.offsets_from:
+        if model.kind != "tabular":
+            raise UsageError(f"--offsets-from: {args.ckpt} is a {model.kind} checkpoint; the option is for tabular ones")
+        ck_f, _ = load_meta_checkpoint(args.offsets_from, None, [])
+        if ck_f["model"] != "features":
+            raise UsageError(f"--offsets-from {args.offsets_from}: expected a features checkpoint, got {ck_f['model']}")
+        import dataclasses
+        if dataclasses.replace(ck_f["config"].scenario, seed=sc.seed) != sc:
+            raise UsageError(f"--offsets-from {args.offsets_from}: made for another scenario than {args.ckpt}")
+        offsets = (driver_model("features", tables), ck_f["params"].to(device))
     gen = torch.Generator().manual_seed(seed)
     episodes, forced_runs, sweeps = [], [], []
     paper_eps, coefficients = {}, {}
@@ -105,6 +120,12 @@ def main(argv=None):
             models["scratch"] = model.utility(adapt_parameters(model, model.uninformed(config.train, sc.seed), mine,
                                                                config.adapt, gen))
         models["meta"], models["oracle"], models["driver-only"] = model.utility(p_meta), tables.driver_reward[k], None
+        if offsets is not None:  # the tabular utilities with the structured model's row means (adapted to k)
+            f_model, w_meta = offsets
+            g_w = f_model.utility(adapt_parameters(f_model, w_meta, mine, config.adapt, gen))
+            for s in ("adapted", "meta", "scratch"):
+                if s in models:
+                    models[s] = replace_row_means(models[s], g_w)
         plans = {s: make_plan(tables, models[s], k) for s in set(schemes) | ({"adapted"} if k in forced_cases else set())}
         n_eps = args.episodes if args.driver == "sample" else 1
         for scheme in schemes:
@@ -132,7 +153,8 @@ def main(argv=None):
 
     summary = _summary(episodes)
     result = {"torchstack_version": ck.get("package_version"), "checkpoint": os.path.abspath(args.ckpt),
-              "model": model.kind, "coefficients": coefficients, "config": config.to_dict(), "seed": seed, "driver": args.driver, "starts": args.starts,
+              "model": model.kind, "coefficients": coefficients,
+              "offsets_from": os.path.abspath(args.offsets_from) if args.offsets_from else None, "config": config.to_dict(), "seed": seed, "driver": args.driver, "starts": args.starts,
               "summary": summary, "episodes": episodes, "forced": forced_runs, "sweep": _sweep_summary(sweeps)}
     _write_json(os.path.join(out, "results.json"), result)
     md = _markdown(result)
@@ -210,7 +232,8 @@ def _summary(episodes):
 
 def _markdown(r):
     sc = r["config"]
-    lines = [f"# Evaluation ({r['model']} model, {sc['goal_reward']} goal reward, driver {r['driver']}, "
+    offsets = f", row means from {r['offsets_from']}" if r.get("offsets_from") else ""
+    lines = [f"# Evaluation ({r['model']} model{offsets}, {sc['goal_reward']} goal reward, driver {r['driver']}, "
              f"starts {r['starts']})", "",
              "| type | scheme | episodes | reached | success rate | mean steps | mean reward | mean regret |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]

@@ -83,6 +83,9 @@ def main():
     seeds_data = []
     for f in files:
         ck = load_checkpoint(f, kind="meta")
+        if ck["model"] != "tabular":  # this study measures the tabular model's offsets; see features_study.py
+            raise SystemExit(f"adaptation_study.py: error: {f} is a {ck['model']} checkpoint; this study is for the "
+                             "tabular model (the features model has experiments/features_study.py)")
         cfg = ck["config"]
         tables = build_tables(cfg.scenario)
         records, _, _ = load_or_generate_data(cfg, tables, args.data_dir)

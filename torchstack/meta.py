@@ -277,3 +277,13 @@ def offset_free_distance(g_hat: torch.Tensor, g_true: torch.Tensor, states: torc
     d = (g_hat - g_true)[states]
     d = d - d.mean(-1, keepdim=True)
     return float(d.pow(2).mean().sqrt())
+
+
+def replace_row_means(g: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
+    """``g`` with its per-(x, a) row means mean_b g(x, a, b) replaced by those of ``source``.
+
+    The row means are what no data identify (:func:`offset_free_distance`); this takes them from
+    another model (the structured one: g = g_w + a residual with zero row means, issue 12) and keeps
+    the within-row part that the data did identify. ``g``, ``source``: ``[..., S, mL, mF]``.
+    """
+    return g - g.mean(-1, keepdim=True) + source.mean(-1, keepdim=True)

@@ -1,0 +1,103 @@
+#!/usr/bin/env python3
+"""Tabular against structured driver model, several seeds, both goal semantics, every start state.
+
+``python experiments/compare_models.py --seeds 5`` runs, for each model, goal semantics and seed
+(768432 + s), the package's own commands::
+
+    python train.py --set train.model=M --set goal_reward=G --seed S --ckpt OUT/M-G-sS/meta.pt
+    python evaluate.py --ckpt OUT/M-G-sS/meta.pt --starts all --no-figures --out OUT/M-G-sS
+
+(a run whose results.json exists is not repeated); the model ``tabular+offsets`` evaluates the
+tabular checkpoint with ``--offsets-from`` the features checkpoint of the same seed (both must have
+run). Then it prints per model and semantics the
+success rate over all start states per type and scheme (mean over seeds), the driver's mean
+accumulated reward and regret against the oracle, and how often adapted and oracle agree on
+reaching the goal. ``--config`` runs another scenario; ``--report-only`` only aggregates.
+"""
+import argparse
+import glob
+import json
+import os
+import subprocess
+import sys
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+
+
+def runs(args):
+    for model in args.models.split(","):
+        for goal in args.goals.split(","):
+            for s in range(args.seeds):
+                yield model, goal, s, os.path.join(args.out, f"{model}-{goal}-s{s}")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--models", default="tabular,features")
+    p.add_argument("--goals", default="terminal,arrival")
+    p.add_argument("--config", help="scenario file (default: the paper's scenario)")
+    p.add_argument("--base-seed", type=int, default=768432)
+    p.add_argument("--out", default="experiments/out/compare")
+    p.add_argument("--data-dir", default="data")
+    p.add_argument("--report-only", action="store_true")
+    args = p.parse_args(argv)
+    cfg = ["--config", args.config] if args.config else []
+    if not args.report_only:
+        for model, goal, s, folder in runs(args):
+            if os.path.isfile(os.path.join(folder, "results.json")):
+                continue
+            ck = os.path.join(folder, "meta.pt")
+            common = [*cfg, "--data-dir", args.data_dir]
+            if model == "tabular+offsets":
+                pair = [os.path.join(args.out, f"{m}-{goal}-s{s}", "meta.pt") for m in ("tabular", "features")]
+                subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--ckpt", pair[0], *common,
+                                "--offsets-from", pair[1], "--starts", "all", "--no-figures", "--out", folder],
+                               check=True, stdout=subprocess.DEVNULL)
+                print(f"done: {folder}", flush=True)
+                continue
+            subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *common, "--set", f"train.model={model}",
+                            "--set", f"goal_reward={goal}", "--seed", str(args.base_seed + s), "--ckpt", ck,
+                            "--logdir", os.path.join(folder, "runs"), "--no-progress"], check=True)
+            subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--ckpt", ck, *common, "--starts", "all",
+                            "--no-figures", "--out", folder], check=True, stdout=subprocess.DEVNULL)
+            print(f"done: {folder}", flush=True)
+    print(report(args))
+    return 0
+
+
+def report(args) -> str:
+    lines = []
+    mean = lambda xs: sum(xs) / len(xs) if xs else float("nan")  # noqa: E731
+    for model in args.models.split(","):
+        for goal in args.goals.split(","):
+            files = sorted(glob.glob(os.path.join(args.out, f"{model}-{goal}-s*", "results.json")))
+            if not files:
+                continue
+            res = [json.load(open(f)) for f in files]
+            types = sorted({s["type"] for s in res[0]["summary"]})
+            schemes = [s for s in ("adapted", "meta", "oracle", "driver-only", "scratch")
+                       if any(x["scheme"] == s for x in res[0]["summary"])]
+            lines += ["", f"**{model} model, {goal}, all {res[0]['summary'][0]['episodes']} start states, "
+                      f"{len(res)} seeds** (success rate / mean accumulated reward / mean regret against the oracle; "
+                      "mean over seeds)", "",
+                      "| type | " + " | ".join(schemes) + " | adapted = oracle on reaching |",
+                      "| --- |" + " --- |" * (len(schemes) + 1)]
+            for t in types + ["all"]:
+                cells = []
+                for sch in schemes:
+                    rows = [x for r in res for x in r["summary"] if x["scheme"] == sch and (t == "all" or x["type"] == t)]
+                    regret = mean([x["mean_regret"] for x in rows if x["mean_regret"] is not None])
+                    cells.append(f"{mean([x['success_rate'] for x in rows]):.2f} / {mean([x['mean_reward'] for x in rows]):.1f}"
+                                 f" / {regret:.2f}")
+                agree = []
+                for r in res:
+                    eps = {(e["type"], tuple(e["start"]), e["scheme"]): e["reached"] for e in r["episodes"]}
+                    agree += [eps[(ty, st, "adapted")] == eps[(ty, st, "oracle")] for (ty, st, sch) in eps
+                              if sch == "oracle" and (t == "all" or ty == t) and (ty, st, "adapted") in eps]
+                lines.append(f"| {t} | " + " | ".join(cells) + f" | {mean(agree):.2f} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
