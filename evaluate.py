@@ -68,6 +68,16 @@ def main(argv=None):
     for s in schemes:
         if s not in SCHEMES:
             raise UsageError(f"--schemes: unknown scheme {s!r} (choose from {', '.join(SCHEMES)})")
+    ck_f = None
+    if args.offsets_from:
+        if ck["model"] != "tabular":
+            raise UsageError(f"--offsets-from: {args.ckpt} is a {ck['model']} checkpoint; the option is for tabular ones")
+        ck_f, _ = load_meta_checkpoint(args.offsets_from, None, [])
+        if ck_f["model"] != "features":
+            raise UsageError(f"--offsets-from {args.offsets_from}: expected a features checkpoint, got {ck_f['model']}")
+        import dataclasses
+        if dataclasses.replace(ck_f["config"].scenario, seed=sc.seed) != sc:
+            raise UsageError(f"--offsets-from {args.offsets_from}: made for another scenario than {args.ckpt}")
     if args.episodes < 1:
         raise UsageError(f"--episodes {args.episodes}: expected a positive number")
     seed = args.seed if args.seed is not None else sc.seed
@@ -94,17 +104,7 @@ def main(argv=None):
     tables = tables.to(device)
     model = driver_model(ck["model"], tables)
     p_meta = ck["params"].to(device)
-    offsets = None
-    if args.offsets_from:
-        if model.kind != "tabular":
-            raise UsageError(f"--offsets-from: {args.ckpt} is a {model.kind} checkpoint; the option is for tabular ones")
-        ck_f, _ = load_meta_checkpoint(args.offsets_from, None, [])
-        if ck_f["model"] != "features":
-            raise UsageError(f"--offsets-from {args.offsets_from}: expected a features checkpoint, got {ck_f['model']}")
-        import dataclasses
-        if dataclasses.replace(ck_f["config"].scenario, seed=sc.seed) != sc:
-            raise UsageError(f"--offsets-from {args.offsets_from}: made for another scenario than {args.ckpt}")
-        offsets = (driver_model("features", tables), ck_f["params"].to(device))
+    offsets = None if ck_f is None else (driver_model("features", tables), ck_f["params"].to(device))
     gen = torch.Generator().manual_seed(seed)
     episodes, forced_runs, sweeps = [], [], []
     paper_eps, coefficients = {}, {}

@@ -239,3 +239,27 @@ def test_config_checks_for_the_model_and_start_states():
     with pytest.raises(ConfigError, match=r"driver_types\[0\].start: \[3, 0, 0\] is an obstacle cell"):
         load_config(None, ['driver_types=[{"c1": [1, 0], "c2": [1, 1, 1], "start": [3, 0, 0]}]', "type_probs=[1]"])
     assert "start" not in Config().to_dict()["driver_types"][0]  # the default layout (and data hash) is unchanged
+
+
+def test_replace_row_means_keeps_the_within_row_part():
+    from torchstack.meta import offset_free_distance, replace_row_means
+    g = torch.randn(7, 6, 6, generator=torch.Generator().manual_seed(1))
+    src = torch.randn(7, 6, 6, generator=torch.Generator().manual_seed(2))
+    out = replace_row_means(g, src)
+    assert torch.allclose(out.mean(-1), src.mean(-1), atol=1e-12)
+    assert offset_free_distance(out, g, torch.arange(7)) < 1e-12
+
+
+def test_evaluate_tabular_with_offsets_from_a_features_checkpoint(features_run, tmp_path):
+    d, _ = features_run
+    tiny = TINY[:-2]  # the same, tabular
+    r = run("train.py", "--iters", 2, "--ckpt", tmp_path / "t.pt", "--logdir", tmp_path / "runs", "--data-dir", d / "data",
+            "--no-progress", *tiny)
+    assert r.returncode == 0, r.stderr
+    common = ["--data-dir", d / "data", "--types", "1", "--schemes", "adapted,meta,oracle", "--set", "adapt.iterations=1",
+              "--no-figures"]
+    r = run("evaluate.py", "--ckpt", tmp_path / "t.pt", "--offsets-from", d / "f.pt", "--out", tmp_path / "o", *common)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "o" / "results.json").read_text())["offsets_from"].endswith("f.pt")
+    r = run("evaluate.py", "--ckpt", d / "f.pt", "--offsets-from", tmp_path / "t.pt", "--out", tmp_path / "p", *common)
+    assert r.returncode == 2 and "the option is for tabular ones" in r.stderr and not (tmp_path / "p").exists()
