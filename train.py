@@ -7,6 +7,7 @@ utility for ``adapt.py`` and ``evaluate.py``.
 """
 import json
 import os
+import signal
 import sys
 import time
 
@@ -34,15 +35,6 @@ def main(argv=None):
     args = parse_args(argv)
     torch.set_default_dtype(torch.float64)
     from torchstack.checkpoint import load_checkpoint
-    from torchstack.scenario import build_tables
-    from torchstack.training import (
-        Interrupted,
-        NonFiniteError,
-        fresh_state,
-        load_or_generate_data,
-        state_from_checkpoint,
-        train,
-    )
 
     device = device_of(args.device)
     overrides = list(args.set)
@@ -79,58 +71,100 @@ def main(argv=None):
     writable_dir(args.logdir, "log folder")
     writable_dir(args.data_dir, "data folder")
 
+    from torchstack.distributed import from_environment, shutdown
+    parallel = from_environment(device)
+    try:
+        return run(args, config, resume, device, parallel)
+    finally:
+        shutdown(parallel)
+
+
+def run(args, config, resume, device, parallel):
+    """Data, state, logging and the training loop, on every process of a torchrun launch alike;
+    only the writing process (rank 0) prints, logs and saves."""
+    from torchstack.models import model_of
+    from torchstack.scenario import COEFFICIENTS, build_tables
+    from torchstack.training import (
+        Interrupted,
+        NonFiniteError,
+        fresh_state,
+        load_or_generate_data,
+        state_from_checkpoint,
+        train,
+    )
+    say = print if parallel.is_writer else (lambda *a, **k: None)
     tables = build_tables(config.scenario)
-    records, data_file, reloaded = load_or_generate_data(config, tables, args.data_dir)
-    print(f"data: {'reloaded' if reloaded else 'generated'} {len(records)} rows "
-          f"({config.train.trees_per_type} trees x {config.scenario.num_types} types) in {data_file}")
+    records, data_file, reloaded = load_or_generate_data(config, tables, args.data_dir, parallel)
+    say(f"data: {'reloaded' if reloaded else 'generated'} {len(records)} rows "
+        f"({config.train.trees_per_type} trees x {config.scenario.num_types} types) in {data_file}")
+    if parallel.world_size > 1:
+        say(f"{parallel.world_size} processes: the states of each stage are sharded across them "
+            "(docs/performance.md, 'Several processes')")
     tables = tables.to(device)
     records = records.to(device)
     if resume is not None:
         state = state_from_checkpoint(resume, device)
-        from torchstack.models import model_of
         total = model_of(config, tables).steps(config.train)[2]
-        print(f"resuming {args.resume} at iteration {state.iteration} of {total}")
+        say(f"resuming {args.resume} at iteration {state.iteration} of {total}")
     else:
         state = fresh_state(config, tables)
         state.params = state.params.to(device)
 
-    from torch.utils.tensorboard import SummaryWriter
-    run_name = (time.strftime("%Y%m%d-%H%M%S") + f"-seed{config.scenario.seed}"
-                + ("-features" if config.train.model == "features" else "")
-                + ("-fo" if config.train.first_order else "") + ("-arrival" if config.scenario.goal_reward == "arrival" else ""))
-    run_dir = os.path.join(args.logdir, run_name)
-    n = 1
-    while os.path.exists(run_dir):  # two runs started in the same second keep separate logs
-        n += 1
-        run_dir = os.path.join(args.logdir, f"{run_name}-{n}")
-    writer = SummaryWriter(run_dir)
-    writer.add_text("config", "```\n" + json.dumps(config.to_dict(), indent=1) + "\n```")
-    writer.add_text("seed", str(config.scenario.seed))
+    writer, run_dir = None, None
+    if parallel.is_writer:
+        from torch.utils.tensorboard import SummaryWriter
+        run_name = (time.strftime("%Y%m%d-%H%M%S") + f"-seed{config.scenario.seed}"
+                    + ("-features" if config.train.model == "features" else "")
+                    + ("-fo" if config.train.first_order else "")
+                    + ("-arrival" if config.scenario.goal_reward == "arrival" else ""))
+        run_dir = os.path.join(args.logdir, run_name)
+        n = 1
+        while os.path.exists(run_dir):  # two runs started in the same second keep separate logs
+            n += 1
+            run_dir = os.path.join(args.logdir, f"{run_name}-{n}")
+        writer = SummaryWriter(run_dir)
+        writer.add_text("config", "```\n" + json.dumps(config.to_dict(), indent=1) + "\n```")
+        writer.add_text("seed", str(config.scenario.seed))
+    stop_requested = None
+    if parallel.world_size > 1:  # every process stops after the same iteration (training.train)
+        flag = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: flag.append(True))
+        stop_requested = lambda: bool(flag)  # noqa: E731
+    launcher = "python" if parallel.world_size == 1 else f"torchrun --nproc_per_node={parallel.world_size}"
     t0 = time.time()
     try:
-        state = train(config, tables, records, state, args.ckpt, writer, progress=not args.no_progress)
+        state = train(config, tables, records, state, args.ckpt, writer, progress=not args.no_progress,
+                      parallel=parallel, stop_requested=stop_requested)
     except Interrupted as e:
-        writer.close()
-        print(f"train.py: {e}; resume with: python train.py --resume {args.ckpt}", file=sys.stderr)
+        say(f"train.py: {e}; resume with: {launcher} train.py --resume {args.ckpt}", file=sys.stderr)
         return 130
     except NonFiniteError as e:
-        writer.close()
-        print(f"train.py: error: {e}; training stopped, the last good checkpoint (if any) is kept at {args.ckpt}",
-              file=sys.stderr)
+        say(f"train.py: error: {e}; training stopped, the last good checkpoint (if any) is kept at {args.ckpt}",
+            file=sys.stderr)
         return 1
-    writer.close()
+    except RuntimeError as e:
+        if parallel.world_size == 1:
+            raise
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
+        print(f"train.py: error: process {parallel.rank} of {parallel.world_size} lost the others after iteration "
+              f"{state.iteration} ({first}); a process died? The last checkpoint written (if any) is kept at "
+              f"{args.ckpt}", file=sys.stderr)
+        return 1
+    finally:
+        if writer is not None:
+            writer.close()
     h = state.history
     first = sum(r["loss"] for r in h[:10]) / max(len(h[:10]), 1)
     last = sum(r["loss"] for r in h[-10:]) / max(len(h[-10:]), 1)
-    print(f"done: {state.iteration} iterations in {time.time() - t0:.1f} s; test loss {first:.3f} (first 10) -> "
-          f"{last:.3f} (last 10)")
+    say(f"done: {state.iteration} iterations in {time.time() - t0:.1f} s; test loss {first:.3f} (first 10) -> "
+        f"{last:.3f} (last 10)")
     if config.train.model == "features":
-        from torchstack.scenario import COEFFICIENTS
-        print("meta coefficients: " + ", ".join(f"{n} = {v:.3f}" for n, v in zip(COEFFICIENTS, state.params.tolist())))
-    print(f"checkpoint: {args.ckpt}")
-    print(f"logs: {run_dir}  (tensorboard --logdir {args.logdir})")
+        say("meta coefficients: " + ", ".join(f"{n} = {v:.3f}" for n, v in zip(COEFFICIENTS, state.params.tolist())))
+    say(f"checkpoint: {args.ckpt}")
+    if run_dir is not None:
+        say(f"logs: {run_dir}  (tensorboard --logdir {args.logdir})")
     return 0
-
 
 if __name__ == "__main__":
     run_main("train.py", main)

@@ -65,9 +65,10 @@ def generated_scenario(states: int, types: int, seed: int = 0):
                           goal=(P - 1, 0, 0), driver_types=tuple(drivers), type_probs=tuple([1.0 / types] * types))
 
 
-def meta_stepper(config, tables, records, device, first_order=False):
+def meta_stepper(config, tables, records, device, first_order=False, parallel=None):
     """A function that runs one meta iteration (batch sampling included) from a fresh start,
-    with the driver model of ``config.train.model``."""
+    with the driver model of ``config.train.model`` (states sharded by ``parallel`` if given)."""
+    from torchstack.distributed import LOCAL
     from torchstack.data import TreeIndex
     from torchstack.models import model_of
     from torchstack.training import fresh_state, sample_batch, training_pool
@@ -80,7 +81,7 @@ def meta_stepper(config, tables, records, device, first_order=False):
     def one():
         nonlocal g
         _, tr, te = sample_batch(config, pool, state.generator)
-        g, _ = model.meta_iteration(g, tr, te, alpha, beta, first_order)
+        g, _ = model.meta_iteration(g, tr, te, alpha, beta, first_order, parallel=parallel or LOCAL)
 
     return one
 
@@ -191,6 +192,91 @@ def scale_point(states, types, iters, device):
             "iterations_timed": iters, "peak_memory_mb": peak_mb(device)}
 
 
+DIST_POINTS = ((1200, 50), (10080, 20))
+
+
+def dist_point(states, types, iters, device):
+    """One point of the distributed column, run by every process of a torchrun launch: ms per
+    meta iteration, communication ms per iteration, each rank's peak memory, the planner DP's
+    time, and whether the sharded planner DP and adaptation equal those of one process."""
+    import dataclasses
+
+    from torchstack.adaptation import adapt_parameters
+    from torchstack.config import Config
+    from torchstack.data import Records, generate_trees
+    from torchstack.distributed import LOCAL, from_environment, shutdown
+    from torchstack.models import TabularModel
+    from torchstack.planning import make_plan
+    from torchstack.scenario import build_tables
+    from torchstack.training import training_pool
+    parallel = from_environment(device)
+    sc = generated_scenario(states, types)
+    config = dataclasses.replace(Config(scenario=sc), train=dataclasses.replace(Config().train, trees_per_type=60),
+                                 adapt=dataclasses.replace(Config().adapt, held_out_trees=10, iterations=1)).validate()
+    tables = build_tables(sc)
+    gen = torch.Generator().manual_seed(sc.seed)  # small chunks: the data's peak memory stays below the DP's
+    records = Records.cat([generate_trees(tables, k, 60, gen, chunk=8) for k in range(types)])
+    tables, records = tables.to(device), records.to(device)
+    step = meta_stepper(config, tables, records, device, parallel=parallel)
+    step()
+    sync(device)
+    parallel.comm_seconds = 0.0
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        step()
+    sync(device)
+    ms = 1000 * (time.perf_counter() - t0) / iters
+    comm_ms = 1000 * parallel.comm_seconds / iters
+    t0 = time.perf_counter()
+    plan = make_plan(tables, tables.driver_reward[0], 0, parallel=parallel)
+    plan_ms = 1000 * (time.perf_counter() - t0)
+    peak = peak_mb(device)
+    equal = None
+    if parallel.world_size > 1 and states <= 2000:  # the same as one process, checked here at the small point
+        local = make_plan(tables, tables.driver_reward[0], 0)
+        pool = training_pool(config, records).of_type(0)
+        model = TabularModel(tables)
+        ad = [adapt_parameters(model, tables.leader_reward, pool, config.adapt, torch.Generator().manual_seed(3),
+                               parallel=p) for p in (parallel, LOCAL)]
+        equal = bool(torch.equal(plan.leader_policy, local.leader_policy) and torch.equal(ad[0], ad[1]))
+    row = {"rank": parallel.rank, "peak_memory_mb": peak, "meta_iteration_ms": ms, "comm_ms": comm_ms,
+           "planning_dp_ms": plan_ms}
+    rows = [row]
+    if parallel.world_size > 1:
+        rows = [None] * parallel.world_size
+        parallel.dist.all_gather_object(rows, row)
+    if parallel.is_writer:
+        print(json.dumps({"states": sc.num_states, "types": types, "processes": parallel.world_size,
+                          "iterations_timed": iters, "meta_iteration_ms": max(r["meta_iteration_ms"] for r in rows),
+                          "comm_ms_per_iteration": max(r["comm_ms"] for r in rows),
+                          "planning_dp_ms": max(r["planning_dp_ms"] for r in rows),
+                          "peak_memory_mb_per_rank": [r["peak_memory_mb"] for r in rows],
+                          "sharded_equals_one_process": equal}))
+    shutdown(parallel)
+
+
+def distributed_column(args):
+    """``--scale --distributed``: each point with 1 and 2 processes (1 thread each), via torchrun."""
+    rows = []
+    for pt in args.dist_points.split(";"):
+        for n in (1, 2):
+            cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={n}", __file__,
+                   "--dist-point", pt, "--device", args.device, "--scale-iters", str(args.scale_iters)]
+            r = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+            if r.returncode != 0:
+                raise SystemExit(f"distributed point {pt} with {n} processes failed: "
+                                 f"{(r.stderr.strip().splitlines() or ['?'])[-1]}")
+            row = json.loads(r.stdout.strip().splitlines()[-1])
+            rows.append(row)
+            print(f"S={row['states']:>6}  types={row['types']:>3}  processes={n}  meta iteration "
+                  f"{row['meta_iteration_ms']:8.1f} ms (communication {row['comm_ms_per_iteration']:6.1f} ms)  "
+                  f"planner DP {row['planning_dp_ms']:8.1f} ms  peak per rank "
+                  + ", ".join(f"{m:.0f}" for m in row["peak_memory_mb_per_rank"]) + " MB"
+                  + ("" if row["sharded_equals_one_process"] is None else
+                     f"  sharded = one process: {row['sharded_equals_one_process']}"), flush=True)
+    return rows
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
@@ -202,6 +288,11 @@ def main():
                    help="states,types pairs, e.g. '90,5;1200,50'")
     p.add_argument("--scale-iters", type=int, default=100, help="meta iterations per scaling point (default 100)")
     p.add_argument("--point", help=argparse.SUPPRESS)
+    p.add_argument("--distributed", action="store_true",
+                   help="with --scale: the distributed column (1 and 2 torchrun processes, 1 thread each)")
+    p.add_argument("--dist-points", default=";".join(f"{s},{t}" for s, t in DIST_POINTS),
+                   help="states,types pairs of the distributed column (default '1200,50;10080,20')")
+    p.add_argument("--dist-point", help=argparse.SUPPRESS)
     p.add_argument("--tmp", default="/tmp")
     args = p.parse_args()
     torch.set_default_dtype(torch.float64)
@@ -210,9 +301,16 @@ def main():
         s, t = map(int, args.point.split(","))
         print(json.dumps(scale_point(s, t, args.scale_iters, device)))
         return
+    if args.dist_point:
+        s, t = map(int, args.dist_point.split(","))
+        dist_point(s, t, args.scale_iters, device)
+        return
     info = {"device": str(device), "machine": platform.machine(), "cpus": os.cpu_count(),
             "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
             "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None}
+    if args.scale and args.distributed:
+        print(json.dumps({**info, "distributed": distributed_column(args)}))
+        return
     if args.scale:
         rows = []
         for pt in args.scale_points.split(";"):

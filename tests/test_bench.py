@@ -41,3 +41,14 @@ def test_profile_mode_accounts_for_the_meta_iteration():
     assert 0 < solve < whole and rows["  MAML step at t = 3 and t = 0 (maml_update, torch.func)"] < whole
     assert rows["    grid values, 3003 points x 90 states"] + rows[
         "    refinement: trial points (gradient, Hessian, Newton solves, projection)"] < solve
+
+
+def test_distributed_column_shards_planning_and_adaptation_exactly():
+    """Two gloo processes: the sharded planner DP and adaptation equal one process's, bit for bit."""
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench.py"), "--scale", "--distributed",
+                        "--dist-points", "180,4", "--scale-iters", "1"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(r.stdout.strip().splitlines()[-1])["distributed"]
+    assert [row["processes"] for row in rows] == [1, 2]
+    assert rows[1]["sharded_equals_one_process"] is True
+    assert len(rows[1]["peak_memory_mb_per_rank"]) == 2 and rows[0]["comm_ms_per_iteration"] == 0.0

@@ -5,6 +5,7 @@ import torch
 
 from .config import AdaptConfig
 from .data import Records
+from .distributed import LOCAL
 from .game import LeaderSolverOptions
 from .models import TabularModel
 from .scenario import Tables
@@ -12,13 +13,13 @@ from .scenario import Tables
 
 def adapt_parameters(model, params_meta: torch.Tensor, pool: Records, options: AdaptConfig,
                      generator: torch.Generator, solver: LeaderSolverOptions = LeaderSolverOptions(),
-                     progress=None, alpha: float | None = None) -> torch.Tensor:
+                     progress=None, alpha: float | None = None, parallel=LOCAL) -> torch.Tensor:
     """Alg. 3 for any driver model (``torchstack.models``): C iterations, each on K trees drawn
     (without replacement) from ``pool``, the rows of one driver type.
 
     ``params_meta`` (the tabular utility ``[S, mL, mF]`` or w ``[6]``) is not modified; the step
     size is the model's (``adapt.alpha`` / ``adapt.features_alpha``) unless ``alpha`` is given.
-    Returns the adapted parameters.
+    ``parallel`` shards each iteration's DP (``torchstack.distributed``). Returns the adapted parameters.
     """
     trees = torch.unique(pool.tree)
     if trees.numel() == 0:
@@ -28,7 +29,7 @@ def adapt_parameters(model, params_meta: torch.Tensor, pool: Records, options: A
     p = params_meta.detach().clone()
     for _ in range(options.iterations):
         chosen = trees[torch.randperm(trees.numel(), generator=generator)[:k].to(trees.device)]
-        p = model.adapt_iteration(p, pool.select(torch.isin(pool.tree, chosen)), alpha, solver)
+        p = model.adapt_iteration(p, pool.select(torch.isin(pool.tree, chosen)), alpha, solver, parallel)
         if progress is not None:
             progress()
     return p

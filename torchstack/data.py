@@ -168,6 +168,11 @@ class StageBatch:
     weight: torch.Tensor
     count: torch.Tensor
 
+    def of_states(self, lo: int, hi: int) -> "StageBatch":
+        """The states lo..hi-1 of the batch (views; the row padding N stays the same)."""
+        return StageBatch(self.states[lo:hi], self.leader[:, lo:hi], self.action[:, lo:hi], self.weight[:, lo:hi],
+                          self.count[:, lo:hi])
+
 
 def pack_stage(tasks: list[Records], t: int, states: torch.Tensor, mF: int) -> StageBatch:
     """Rows of each task at stage ``t`` grouped by state, for the ``states`` given (sorted)."""

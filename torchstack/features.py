@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import torch
 
 from .data import Records
+from .distributed import LOCAL
 from .game import LeaderSolverOptions
 from .meta import MetaStats, inner_step, maml_grads, successive_dp
 from .scenario import COEFFICIENTS, CostTerms, Tables, coefficient_vector, cost_terms, utility_from_coefficients
@@ -141,7 +142,8 @@ def features_loss(w: torch.Tensor, terms: CostTerms, cont: torch.Tensor, leader:
     return -(weight * (action * logp).sum(-1)).sum()
 
 
-def stage_values(tables: Tables, g: torch.Tensor, options: LeaderSolverOptions = LeaderSolverOptions()) -> dict:
+def stage_values(tables: Tables, g: torch.Tensor, options: LeaderSolverOptions = LeaderSolverOptions(),
+                 parallel=LOCAL) -> dict:
     """V^F_{t+1} ``[S]`` at every sigma = 1 stage t, from the DP with driver model ``g [S, mL, mF]``
     and the data-collection leader utility (the values the successive estimation sees)."""
     values = {}
@@ -150,7 +152,7 @@ def stage_values(tables: Tables, g: torch.Tensor, options: LeaderSolverOptions =
         values[t] = VF
         return None
 
-    successive_dp(tables, g, record, options)
+    successive_dp(tables, g, record, options, parallel)
     return values
 
 
@@ -170,7 +172,7 @@ def _row_losses(model: FeatureModel, w: torch.Tensor, rows: tuple, lam: float) -
 
 def features_meta_iteration(model: FeatureModel, tables: Tables, w_meta: torch.Tensor, train: list[Records],
                             test: list[Records], alpha: float, beta: float, first_order: bool = False,
-                            watch=(), options: LeaderSolverOptions = LeaderSolverOptions()):
+                            watch=(), options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
     """One iteration of Alg. 1-2 for the structured model (SPEC 10).
 
     One DP under ``w_meta`` gives the continuation values; each task's inner step
@@ -178,10 +180,12 @@ def features_meta_iteration(model: FeatureModel, tables: Tables, w_meta: torch.T
     w <- project(w - (beta / J) sum_j (I - alpha H_train,j) grad L_test,j(w'_j)) over the tasks
     with training rows (a task with no test row uses its training rows). ``w_meta [6]`` is not
     modified. Returns ``(w [6], MetaStats)``; the losses are post-inner-step test losses, mean
-    over rows (``loss_at``: over the rows at each watched state).
+    over rows (``loss_at``: over the rows at each watched state). ``parallel`` shards the DP's
+    leader subproblems (``torchstack.distributed``); the MAML step over a handful of tasks is
+    computed alike on every process.
     """
     lam = tables.config.lam
-    VF = stage_values(tables, model.utility(w_meta), options)
+    VF = stage_values(tables, model.utility(w_meta), options, parallel)
     (tr, n_tr, s_tr), (te, n_te, s_te) = rows_of(model, tables, train, VF), rows_of(model, tables, test, VF)
     tr, te, s_tr, s_te = _pad_to_same(tr, te, s_tr, s_te)
     use_train = (n_te == 0) & (n_tr > 0)  # Alg. 2: a task without test rows is tested on its training rows
@@ -235,10 +239,10 @@ def _where_task(mask: torch.Tensor, a: tuple, b: tuple) -> tuple:
 
 
 def features_adapt_iteration(model: FeatureModel, tables: Tables, w: torch.Tensor, data: Records, alpha: float,
-                             options: LeaderSolverOptions = LeaderSolverOptions()) -> torch.Tensor:
+                             options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL) -> torch.Tensor:
     """One iteration of Alg. 3 for the structured model: the DP under ``w``, then one projected
     gradient step on the loss of ``data`` (one driver's rows). Returns a new ``w [6]``."""
-    VF = stage_values(tables, model.utility(w), options)
+    VF = stage_values(tables, model.utility(w), options, parallel)
     (terms, *rest), _, _ = rows_of(model, tables, [data], VF)
     one = (CostTerms(*(t[0] for t in terms)), *(t[0] for t in rest))  # the one task's rows
     return inner_step(_loss_fn(model, tables.config.lam), w.detach(), one, alpha, project=project).detach()

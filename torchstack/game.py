@@ -19,6 +19,7 @@ from functools import lru_cache
 import torch
 
 from .config import KEEP
+from .distributed import LOCAL
 
 # --------------------------------------------------------------------------- quantal response
 
@@ -354,7 +355,7 @@ def apply_arrival(V: torch.Tensor, goal: int | None, q: torch.Tensor) -> torch.T
 def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward: torch.Tensor,
            terminal_reward: torch.Tensor, sigma, lam: float, gamma: float,
            arrival_goal: int | None = None,
-           options: LeaderSolverOptions = LeaderSolverOptions()) -> FSE:
+           options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL) -> FSE:
     """Feedback Stackelberg equilibrium by backward DP, batched over all states (SPEC 4).
 
     Args:
@@ -363,6 +364,8 @@ def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward:
         terminal_reward: ``[S]`` q, paid to both players at T.
         sigma: decision indicator, length T.
         arrival_goal: flat goal index under ``arrival`` semantics (SPEC 4a); None for ``terminal``.
+        parallel: where each stage's states are solved (``torchstack.distributed``); a batch of
+            utilities (leading dimensions) is solved in this process.
     """
     T = len(sigma)
     batch = torch.broadcast_shapes(leader_reward.shape[:-3], driver_reward.shape[:-3])
@@ -373,7 +376,10 @@ def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward:
         A = composite(leader_reward, VL[0], next_state, gamma)
         B = composite(driver_reward, VF[0], next_state, gamma)
         A, B = torch.broadcast_tensors(A, B)
-        vl, vf, u, y = follower_stage(A, B, bool(sigma[t]), lam, options)
+        if batch:
+            vl, vf, u, y = follower_stage(A, B, bool(sigma[t]), lam, options)
+        else:
+            vl, vf, u, y = parallel.map(lambda lo, hi: follower_stage(A[lo:hi], B[lo:hi], bool(sigma[t]), lam, options), S)
         VL.insert(0, apply_arrival(vl, arrival_goal, q))
         VF.insert(0, apply_arrival(vf, arrival_goal, q))
         UL.insert(0, u)

@@ -17,6 +17,7 @@ from torch import nn
 from torch.func import grad, grad_and_value, vmap
 
 from .data import Records, StageBatch, pack_stage, stage_states
+from .distributed import LOCAL
 from .game import LeaderSolverOptions, apply_arrival, composite, follower_stage
 from .scenario import Tables
 
@@ -152,7 +153,7 @@ class MetaStats:
 
 
 def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
-                  options: LeaderSolverOptions = LeaderSolverOptions()) -> torch.Tensor:
+                  options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL) -> torch.Tensor:
     """The backward DP of Alg. 1 and Alg. 3 with a driver model that is estimated on the way.
 
     At each sigma = 1 stage t, ``estimate(t, B, VF_next)`` may return ``(X, B_new)``: new composites
@@ -160,6 +161,7 @@ def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
     stage is solved with the new composites. ``estimate`` returning None changes nothing. The
     leader's utility is the data-collection g^L. Returns the new ``g [S, mL, mF]`` (a copy);
     the values of stage 0 are not part of the result, so the last stage's subproblem is skipped.
+    ``parallel`` (``torchstack.distributed``) says where each stage's leader subproblems are solved.
     """
     cfg = tables.config
     ns, gL, q = tables.next_state, tables.leader_reward, tables.terminal_reward
@@ -178,20 +180,23 @@ def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
                 B[X] = B_new
         if t == 0:
             break  # nothing uses V_0 (the DP returns g), so stage 0's leader subproblem is not solved
-        vl, vf, _, _ = follower_stage(A, B, bool(cfg.sigma[t]), cfg.lam, options)
+        decide = bool(cfg.sigma[t])
+        vl, vf = parallel.map(lambda lo, hi: follower_stage(A[lo:hi], B[lo:hi], decide, cfg.lam, options)[:2],
+                              A.shape[0])
         VL, VF = apply_arrival(vl, arrival, q), apply_arrival(vf, arrival, q)
     return g
 
 
 def meta_iteration(tables: Tables, g_meta: torch.Tensor, train: list[Records], test: list[Records],
                    alpha: float, beta: float, first_order: bool = False, watch=(),
-                   options: LeaderSolverOptions = LeaderSolverOptions()):
+                   options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
     """One iteration of Alg. 1 with the MAML step of Alg. 2 at every sigma = 1 stage.
 
     Args:
         g_meta: ``[S, mL, mF]`` the current meta utility (not modified).
         train, test: per task of the batch, its training and test rows.
         watch: flat states whose loss is reported separately.
+        parallel: where the states of a stage are worked on (``torchstack.distributed``).
     Returns:
         ``(new g_meta [S, mL, mF], MetaStats)``.
     """
@@ -209,9 +214,14 @@ def meta_iteration(tables: Tables, g_meta: torch.Tensor, train: list[Records], t
         X = stage_states(train, t)
         if not X.numel():
             return None
-        tr = pack_stage(train, t, X, mF)
-        B_new, losses, has = maml_update(nn.Parameter(B[X]), tr, pack_stage(test, t, X, mF),
+        tr, te, BX = pack_stage(train, t, X, mF), pack_stage(test, t, X, mF), B[X]
+
+        def shard(lo, hi):  # the MAML step at states lo..hi-1 of X (losses and has with states first)
+            b, losses, has = maml_update(nn.Parameter(BX[lo:hi]), tr.of_states(lo, hi), te.of_states(lo, hi),
                                          alpha, beta, cfg.lam, first_order)
+            return b, losses.T, has.T
+        B_new, losses, has = parallel.map(shard, X.numel())
+        losses, has = losses.T, has.T
         add("all", losses, has)
         for s in watch:
             hit = (X == int(s)).nonzero()
@@ -222,7 +232,7 @@ def meta_iteration(tables: Tables, g_meta: torch.Tensor, train: list[Records], t
             add(("type", k), losses[j], has[j])
         return X, B_new
 
-    g = successive_dp(tables, g_meta, estimate, options)
+    g = successive_dp(tables, g_meta, estimate, options, parallel)
     mean = lambda a: a[0] / a[1] if a[1] else float("nan")  # noqa: E731
     stats = MetaStats(mean(sums["all"]), {int(s): mean(sums[("at", int(s))]) for s in watch},
                       {key[1]: mean(v) for key, v in sums.items() if isinstance(key, tuple) and key[0] == "type"
@@ -231,7 +241,7 @@ def meta_iteration(tables: Tables, g_meta: torch.Tensor, train: list[Records], t
 
 
 def adapt_iteration(tables: Tables, g: torch.Tensor, data: Records, alpha: float,
-                    options: LeaderSolverOptions = LeaderSolverOptions()) -> torch.Tensor:
+                    options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL) -> torch.Tensor:
     """One iteration of Alg. 3: DP with the current utility, a plain gradient step on the
     composite at each sigma = 1 stage and state with data. Returns a new ``[S, mL, mF]``."""
     mF = tables.next_state.shape[2]
@@ -240,14 +250,17 @@ def adapt_iteration(tables: Tables, g: torch.Tensor, data: Records, alpha: float
         X = stage_states([data], t)
         if not X.numel():
             return None
-        return X, plain_step(nn.Parameter(B[X]), pack_stage([data], t, X, mF), alpha, tables.config.lam).detach()
+        batch, BX = pack_stage([data], t, X, mF), B[X]
+        new, = parallel.map(lambda lo, hi: (plain_step(nn.Parameter(BX[lo:hi]), batch.of_states(lo, hi), alpha,
+                                                       tables.config.lam).detach(),), X.numel())
+        return X, new
 
-    return successive_dp(tables, g, estimate, options)
+    return successive_dp(tables, g, estimate, options, parallel)
 
 
 @torch.no_grad()
 def predictive_loss(tables: Tables, g: torch.Tensor, data: Records,
-                    options: LeaderSolverOptions = LeaderSolverOptions()) -> float:
+                    options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL) -> float:
     """Mean cross-entropy per observed sigma = 1 row of ``data`` under the driver model ``g``.
 
     The composites come from the DP with ``g`` (and the data-collection leader utility), as in
@@ -263,7 +276,7 @@ def predictive_loss(tables: Tables, g: torch.Tensor, data: Records,
         acc[1] += int(keep.sum())
         return None
 
-    successive_dp(tables, g, estimate, options)
+    successive_dp(tables, g, estimate, options, parallel)
     return acc[0] / max(acc[1], 1)
 
 

@@ -14,6 +14,7 @@ import torch
 
 from .config import AdaptConfig, Config, TrainConfig
 from .data import Records
+from .distributed import LOCAL
 from .features import (
     FeatureModel,
     features_adapt_iteration,
@@ -57,12 +58,12 @@ class TabularModel:
         return adapt.alpha
 
     def meta_iteration(self, params, train: list[Records], test: list[Records], alpha, beta, first_order=False,
-                       watch=(), options: LeaderSolverOptions = LeaderSolverOptions()):
-        return meta_iteration(self.tables, params, train, test, alpha, beta, first_order, watch, options)
+                       watch=(), options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
+        return meta_iteration(self.tables, params, train, test, alpha, beta, first_order, watch, options, parallel)
 
     def adapt_iteration(self, params, data: Records, alpha: float,
-                        options: LeaderSolverOptions = LeaderSolverOptions()):
-        return adapt_iteration(self.tables, params, data, alpha, options)
+                        options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
+        return adapt_iteration(self.tables, params, data, alpha, options, parallel)
 
     def describe(self, params) -> dict:
         """Scalars to log besides the losses (none for the tabular model)."""
@@ -98,13 +99,13 @@ class StructuredModel:
         return adapt.features_alpha
 
     def meta_iteration(self, params, train, test, alpha, beta, first_order=False, watch=(),
-                       options: LeaderSolverOptions = LeaderSolverOptions()):
+                       options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
         return features_meta_iteration(self.features, self.tables, params, train, test, alpha, beta, first_order,
-                                       watch, options)
+                                       watch, options, parallel)
 
     def adapt_iteration(self, params, data: Records, alpha: float,
-                        options: LeaderSolverOptions = LeaderSolverOptions()):
-        return features_adapt_iteration(self.features, self.tables, params, data, alpha, options)
+                        options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
+        return features_adapt_iteration(self.features, self.tables, params, data, alpha, options, parallel)
 
     def describe(self, params) -> dict:
         return {f"coefficients/{name}": float(v) for name, v in zip(COEFFICIENTS, params.tolist())}

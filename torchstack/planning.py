@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .config import KEEP, ScenarioConfig
+from .distributed import LOCAL
 from .game import LeaderSolverOptions, driver_best_response, fse_dp
 from .scenario import Tables
 
@@ -66,7 +67,7 @@ class Plan:
 
 
 def make_plan(tables: Tables, model: torch.Tensor | None, true_type: int,
-              options: LeaderSolverOptions = LeaderSolverOptions()) -> Plan:
+              options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL) -> Plan:
     """The planner's announcement with driver model ``model [S, mL, mF]`` (None: driver-only,
     the planner announces keep everywhere) and the answer of the driver of 0-based ``true_type``."""
     cfg = tables.config
@@ -77,7 +78,7 @@ def make_plan(tables: Tables, model: torch.Tensor | None, true_type: int,
         policy = torch.zeros(cfg.horizon, S, mL, dtype=q.dtype, device=q.device)
         policy[..., KEEP] = 1.0
     else:
-        policy = fse_dp(ns, model, model, q, cfg.sigma, cfg.lam, cfg.gamma, arrival, options).leader_policy
+        policy = fse_dp(ns, model, model, q, cfg.sigma, cfg.lam, cfg.gamma, arrival, options, parallel).leader_policy
     _, response = driver_best_response(ns, tables.driver_reward[true_type], q, policy, cfg.sigma, cfg.lam,
                                        cfg.gamma, arrival)
     return Plan(policy, response)

@@ -15,6 +15,7 @@ import torch
 from .checkpoint import data_path, load_records, model_checkpoint, save_atomic, save_records
 from .config import Config
 from .data import Records, TreeIndex, generate_dataset
+from .distributed import LOCAL
 from .models import model_of
 from .scenario import Tables, state_index
 
@@ -30,15 +31,24 @@ class Interrupted(RuntimeError):
     """Training was interrupted (Ctrl-C); a checkpoint was saved."""
 
 
-def load_or_generate_data(config: Config, tables: Tables, folder: str = "data") -> tuple[Records, str, bool]:
+def load_or_generate_data(config: Config, tables: Tables, folder: str = "data",
+                          parallel=LOCAL) -> tuple[Records, str, bool]:
     """The trees of every type for this config: reloaded from ``folder`` if made before, else
-    generated and saved. Returns ``(records, path, reloaded)``."""
+    generated and saved. Returns ``(records, path, reloaded)``. With several processes the
+    writing one makes the file and the others wait for it and read it."""
     path = data_path(folder, config)
-    if os.path.isfile(path):
+    if not parallel.is_writer:
+        parallel.barrier()
         return load_records(path, config), path, True
-    records = generate_dataset(tables, config.train.trees_per_type, config.scenario.seed, config.train.driver_action)
-    save_records(path, records, config)
-    return records, path, False
+    reloaded = os.path.isfile(path)
+    if reloaded:
+        records = load_records(path, config)
+    else:
+        records = generate_dataset(tables, config.train.trees_per_type, config.scenario.seed,
+                                   config.train.driver_action)
+        save_records(path, records, config)
+    parallel.barrier()
+    return records, path, reloaded
 
 
 def training_pool(config: Config, records: Records) -> Records:
@@ -61,9 +71,10 @@ class TrainState:
     iteration: int = 0
     history: list = field(default_factory=list)
 
-    def checkpoint(self, config: Config, model) -> dict:
+    def checkpoint(self, config: Config, model, world_size: int = 1) -> dict:
         return model_checkpoint("meta", config, model, self.params, iteration=self.iteration,
-                                rng_state=self.generator.get_state(), history=list(self.history))
+                                rng_state=self.generator.get_state(), history=list(self.history),
+                                world_size=world_size)
 
 
 def fresh_state(config: Config, tables: Tables) -> TrainState:
@@ -97,12 +108,18 @@ def sample_batch(config: Config, pool: TreeIndex, generator: torch.Generator):
 
 
 def train(config: Config, tables: Tables, records: Records, state: TrainState, ckpt_path: str,
-          writer=None, progress: bool = True, stop_after: int | None = None) -> TrainState:
+          writer=None, progress: bool = True, stop_after: int | None = None, parallel=LOCAL,
+          stop_requested=None) -> TrainState:
     """Run meta iterations ``state.iteration .. train.iterations - 1``.
 
     Writes a checkpoint every ``train.checkpoint_every`` iterations and at the end; on Ctrl-C
     saves one and raises :class:`Interrupted`; on a non-finite loss or utility keeps the last
     good checkpoint and raises :class:`NonFiniteError`. ``stop_after`` ends early (for tests).
+
+    With several processes (``parallel``, ``torchstack.distributed``) every process runs this loop
+    on the same batches and only the writing one saves checkpoints, logs and shows the bar;
+    ``stop_requested()`` (set by a signal handler) is then polled by all processes together at
+    the start of each iteration, so that they all stop after the same iteration.
     """
     from tqdm import tqdm
 
@@ -113,16 +130,25 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
     watched = [(s, state_index(config.scenario, s)) for s in WATCHED if _on_road(config.scenario, s)]
     watch = [w for _, w in watched]
     in_iteration, rng_before = False, None
-    bar = tqdm(total=total, initial=state.iteration, desc="meta-training", disable=not progress,
+    writes = parallel.is_writer
+
+    def save():
+        if writes:
+            save_atomic(state.checkpoint(config, model, parallel.world_size), ckpt_path)
+
+    bar = tqdm(total=total, initial=state.iteration, desc="meta-training", disable=not (progress and writes),
                dynamic_ncols=True, leave=True)
     try:
         while state.iteration < total:
             if stop_after is not None and state.iteration >= stop_after:
                 break
+            if stop_requested is not None and parallel.any(stop_requested()):
+                raise KeyboardInterrupt
             rng_before = state.generator.get_state()  # restored if this iteration is interrupted
             in_iteration = True
             types, tr, te = sample_batch(config, pool, state.generator)
-            g, stats = model.meta_iteration(state.params, tr, te, alpha, beta, tc.first_order, watch)
+            g, stats = model.meta_iteration(state.params, tr, te, alpha, beta, tc.first_order, watch,
+                                            parallel=parallel)
             it = state.iteration
             if not math.isfinite(stats.loss) or not bool(torch.isfinite(g).all()):
                 raise NonFiniteError(f"the {'loss' if not math.isfinite(stats.loss) else 'meta utility'} became "
@@ -133,7 +159,7 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
                       **{f"loss_{'_'.join(map(str, s))}": stats.loss_at[w] for s, w in watched},
                       **{f"loss_type_{k + 1}": v for k, v in stats.loss_per_type.items()}, **extra}
             state.history.append(record)
-            if writer is not None:
+            if writer is not None and writes:
                 writer.add_scalar("loss/test", stats.loss, it + 1)
                 for s, w in watched:
                     if math.isfinite(stats.loss_at[w]):
@@ -147,14 +173,14 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
             bar.update(1)
             bar.set_postfix(loss=f"{stats.loss:.3f}")
             if tc.checkpoint_every and state.iteration % tc.checkpoint_every == 0:
-                save_atomic(state.checkpoint(config, model), ckpt_path)
+                save()
     except KeyboardInterrupt:
         bar.close()
         if in_iteration:  # the interrupted iteration did not happen: undo its draws
             state.generator.set_state(rng_before)
-        save_atomic(state.checkpoint(config, model), ckpt_path)
+        save()
         raise Interrupted(f"interrupted after iteration {state.iteration}; checkpoint saved to {ckpt_path}") from None
     finally:
         bar.close()
-    save_atomic(state.checkpoint(config, model), ckpt_path)
+    save()
     return state

@@ -1,0 +1,120 @@
+"""Sharding the DP's states across processes with torch.distributed (issue 14).
+
+The paper notes that the estimation at the states of one stage is independent. The core functions
+that loop over a stage's states (``meta.successive_dp``, the MAML and adaptation steps,
+``game.fse_dp``) take a ``parallel`` object and call ``parallel.map(fn, n)``: ``fn(lo, hi)``
+computes rows lo..hi-1 of the stage and returns a tuple of tensors with that leading dimension.
+
+* :data:`LOCAL` (one process, the default): ``fn(0, n)``, nothing else; plain ``python train.py``
+  never creates a process group.
+* :class:`Sharded` (``torchrun``): each rank computes its contiguous shard of the n rows and
+  ``all_gather`` assembles the whole stage on every rank before the next one. Every rank holds
+  the same data and draws the same batches from the same seeded generator, so all ranks stay
+  identical; only rank 0 writes files.
+
+The core never asks for the rank: the training loop and the commands create the object at the
+edge (:func:`from_environment`).
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+
+import torch
+
+
+class Local:
+    """One process: ``map`` computes everything here."""
+
+    rank = 0
+    world_size = 1
+    comm_seconds = 0.0
+
+    @property
+    def is_writer(self) -> bool:
+        """True on the process that writes files, logs and the progress bar."""
+        return self.rank == 0
+
+    def map(self, fn, n: int):
+        return fn(0, n)
+
+    def any(self, flag: bool) -> bool:
+        """True if ``flag`` is True on any process (here: this one)."""
+        return bool(flag)
+
+    def barrier(self) -> None:
+        pass
+
+
+LOCAL = Local()
+
+
+class Sharded(Local):
+    """The rows of a stage split in contiguous shards over the ranks of the default process group."""
+
+    def __init__(self):
+        import torch.distributed as dist
+        self.dist = dist
+        self.rank, self.world_size = dist.get_rank(), dist.get_world_size()
+        self.comm_seconds = 0.0
+        """Seconds spent in collectives (all_gather, all_reduce) so far."""
+
+    def bounds(self, n: int, rank: int) -> tuple:
+        """Rows lo..hi-1 of n owned by ``rank``: contiguous shards of ceil(n / world_size)."""
+        chunk = math.ceil(n / self.world_size)
+        lo = min(rank * chunk, n)
+        return lo, min(lo + chunk, n)
+
+    def map(self, fn, n: int):
+        lo, hi = self.bounds(n, self.rank)
+        if lo < hi:
+            out = fn(lo, hi)
+        else:  # more ranks than rows: compute one row for the shapes and keep none
+            out = tuple(o[:0] for o in fn(n - 1, n))
+        return tuple(self._gather(o, n) for o in out)
+
+    def _gather(self, x: torch.Tensor, n: int) -> torch.Tensor:
+        chunk = math.ceil(n / self.world_size)
+        pad = chunk - x.shape[0]
+        if pad:
+            x = torch.cat([x, x.new_zeros(pad, *x.shape[1:])])
+        parts = [torch.empty_like(x) for _ in range(self.world_size)]
+        t0 = time.perf_counter()
+        self.dist.all_gather(parts, x.contiguous())
+        self.comm_seconds += time.perf_counter() - t0
+        return torch.cat(parts)[:n]
+
+    def any(self, flag: bool) -> bool:
+        t = torch.tensor([1 if flag else 0])
+        t0 = time.perf_counter()
+        self.dist.all_reduce(t, op=self.dist.ReduceOp.MAX)
+        self.comm_seconds += time.perf_counter() - t0
+        return bool(t.item())
+
+    def barrier(self) -> None:
+        self.dist.barrier()
+
+
+def launched_by_torchrun() -> bool:
+    """True when the environment of torchrun (or another torch.distributed launcher) is set."""
+    return int(os.environ.get("WORLD_SIZE", "1")) > 1
+
+
+def from_environment(device: torch.device):
+    """:class:`Sharded` under torchrun with more than one process (gloo on CPUs, NCCL on GPUs),
+    else :data:`LOCAL`. Creates the default process group; :func:`shutdown` ends it."""
+    if not launched_by_torchrun():
+        return LOCAL
+    import torch.distributed as dist
+    if not dist.is_initialized():
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        if device.type == "cuda":
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+        dist.init_process_group(backend)
+    return Sharded()
+
+
+def shutdown(parallel) -> None:
+    if isinstance(parallel, Sharded) and parallel.dist.is_initialized():
+        parallel.dist.destroy_process_group()
