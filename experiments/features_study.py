@@ -81,7 +81,14 @@ def main(argv=None):
     p.add_argument("--iters", type=int, help="meta iterations (default train.features_iterations)")
     p.add_argument("--data-dir", default="data")
     p.add_argument("--out", default="experiments/out/features")
+    p.add_argument("--report-only", action="store_true", help="print the tables and figure of OUT/study.json")
     args = p.parse_args(argv)
+    if args.report_only:
+        with open(os.path.join(args.out, "study.json")) as f:
+            result = json.load(f)
+        print(report(result))
+        figure(result, os.path.join(args.out, "fig_coefficient_recovery.png"))
+        return 0
     torch.set_default_dtype(torch.float64)
     os.makedirs(args.out, exist_ok=True)
     base = load_config(args.config, args.set + ["train.model=features"])
@@ -166,7 +173,31 @@ def main(argv=None):
         json.dump(result, f)
     os.replace(os.path.join(args.out, "study.json.tmp"), os.path.join(args.out, "study.json"))
     print(report(result))
+    figure(result, os.path.join(args.out, "fig_coefficient_recovery.png"))
     return 0
+
+
+def figure(r, path):
+    """True, meta and adapted coefficients per type at the chosen adaptation step size."""
+    from torchstack.config import config_from_json_dict
+    from torchstack.plots import save_coefficient_figure
+    from torchstack.scenario import COEFFICIENTS, coefficient_vector
+    cfg = config_from_json_dict(r["config"])
+    true = [coefficient_vector(d.costs).tolist() for d in cfg.scenario.driver_types]
+    d = r["draws"]
+    aa = chosen_adapt_alpha(d)
+    meta = [x["w"] for x in d if x["init"] == "meta" and x["adapt_alpha"] == 0.0 and x["type"] == 1]
+    adapted = {k: [x["w"] for x in d if x["init"] == "meta" and x["adapt_alpha"] == aa and x["type"] == k + 1]
+               for k in range(len(true))}
+    save_coefficient_figure(path, COEFFICIENTS, true, meta, adapted,
+                            title=f"{cfg.scenario.goal_reward}: adapted at alpha {aa}, {len(adapted[0])} draws per type")
+
+
+def chosen_adapt_alpha(d) -> float:
+    """The adaptation step size with the lowest mean held-out cross-entropy from the meta w."""
+    mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
+    return min(sorted({x["adapt_alpha"] for x in d if x["adapt_alpha"]}),
+               key=lambda aa: mean([x["held_out_ce"] for x in d if x["init"] == "meta" and x["adapt_alpha"] == aa]))
 
 
 def report(r) -> str:
@@ -178,7 +209,7 @@ def report(r) -> str:
         a, b = key.split(",")
         chosen = " (chosen)" if [float(a), float(b)] == r["chosen"] else ""
         lines.append(f"| {a} | {b} | {v:.4f} | {r['adapted_mean_ce'][key]:.4f}{chosen} |")
-    lines += ["", f"the chosen pair after other iteration counts: held-out CE after adaptation (mean over seeds, types)",
+    lines += ["", "the chosen pair after other iteration counts: held-out CE after adaptation (mean over seeds, types)",
               "| iterations | held-out CE, adapted |", "| --- | --- |"]
     lines += [f"| {k} | {v:.4f} |" for k, v in r["iteration_counts"].items()]
     d = r["draws"]
@@ -194,8 +225,7 @@ def report(r) -> str:
                          f"{mean([x['error'] for x in rows]):.3f} | {mean([x['nearest_own'] for x in rows]):.2f} | "
                          f"{mean([x['success'] for x in rows]):.3f} | "
                          f"{mean([x['oracle_reward'] - x['reward'] for x in rows]):.3f} |")
-    chosen_aa = min(sorted({x["adapt_alpha"] for x in d if x["adapt_alpha"]}),
-                    key=lambda aa: mean([x["held_out_ce"] for x in d if x["init"] == "meta" and x["adapt_alpha"] == aa]))
+    chosen_aa = chosen_adapt_alpha(d)
     lines += ["", f"per type at adapt alpha {chosen_aa} (lowest held-out CE from the meta w): "
               "coefficient error (adapted vs not), nearest own type, success over all starts, regret",
               "| type | draws | error meta -> adapted | error pooled -> adapted | nearest own (meta-adapted) | "

@@ -74,6 +74,8 @@ def test_adapt_every_type(trained, tmp_path, n):
             "--iters", 2)
     assert r.returncode == 0, r.stderr
     assert "reached goal: " in r.stdout and "driver's accumulated reward" in r.stdout
+    if "reached goal: no" in r.stdout:  # the tabular model says why, in one line, and what to try
+        assert "why: the tabular model's per-(x, a) offsets" in r.stdout and "train.model=features" in r.stdout
     assert (tmp_path / f"meta.type{n}.adapted.pt").is_file() and (tmp_path / f"meta.type{n}.trajectory.png").is_file()
     ad = torch.load(tmp_path / f"meta.type{n}.adapted.pt", weights_only=True)
     assert ad["kind"] == "adapted" and ad["driver_type"] == n

@@ -99,3 +99,37 @@ def _save(fig, path):
     fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
     os.replace(tmp, path)
+
+
+def save_coefficient_figure(path, names, true, meta, adapted, title=None):
+    """Coefficient recovery (the structured model, SPEC 10): one panel per coefficient, driver types
+    on the x axis; the true value (star), the meta coefficients (one dot per seed) and the adapted
+    ones (mean and one standard deviation over draws).
+
+    ``true [N, K]``, ``meta [seeds, K]``, ``adapted``: type index -> ``[draws, K]``.
+    """
+    true, meta = np.asarray(true, float), np.asarray(meta, float)
+    K, N = len(names), true.shape[0]
+    cols = 3
+    rows = (K + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 2.7 * rows), squeeze=False)
+    x = np.arange(1, N + 1)
+    for i, name in enumerate(names):
+        ax = axes[i // cols, i % cols]
+        ad = [np.asarray(adapted[k], float)[:, i] for k in range(N)]
+        ax.errorbar(x + 0.12, [a.mean() for a in ad], yerr=[a.std() for a in ad], fmt="o", color="tab:blue",
+                    capsize=3, label="adapted (mean, sd over draws)")
+        for m in meta[:, i]:
+            ax.plot(x - 0.12, [m] * N, ".", color="0.55")
+        ax.plot([], [], ".", color="0.55", label="meta (one dot per seed)")
+        ax.plot(x, true[:, i], "*", ms=12, color="gold", mec="k", label="true", zorder=5)
+        ax.set_title(name, fontsize=10)
+        ax.set_xticks(x)
+        ax.set_xlabel("driver type")
+    for j in range(K, rows * cols):
+        axes[j // cols, j % cols].axis("off")
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    _save(fig, path)
