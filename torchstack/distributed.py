@@ -53,9 +53,11 @@ LOCAL = Local()
 class Sharded(Local):
     """The rows of a stage split in contiguous shards over the ranks of the default process group."""
 
-    def __init__(self):
+    def __init__(self, device: torch.device = torch.device("cpu")):
         import torch.distributed as dist
         self.dist = dist
+        self.device = device
+        """Where the small flags of :meth:`any` live (NCCL takes CUDA tensors only)."""
         self.rank, self.world_size = dist.get_rank(), dist.get_world_size()
         self.comm_seconds = 0.0
         """Seconds spent in collectives (all_gather, all_reduce) so far."""
@@ -86,7 +88,7 @@ class Sharded(Local):
         return torch.cat(parts)[:n]
 
     def any(self, flag: bool) -> bool:
-        t = torch.tensor([1 if flag else 0])
+        t = torch.tensor([1 if flag else 0], device=self.device)
         t0 = time.perf_counter()
         self.dist.all_reduce(t, op=self.dist.ReduceOp.MAX)
         self.comm_seconds += time.perf_counter() - t0
@@ -112,7 +114,7 @@ def from_environment(device: torch.device):
         if device.type == "cuda":
             torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
         dist.init_process_group(backend)
-    return Sharded()
+    return Sharded(device)
 
 
 def shutdown(parallel) -> None:
