@@ -43,13 +43,7 @@ def main(argv=None):
     torch.set_default_dtype(torch.float64)
     from dataclasses import replace
 
-    from torchstack.adaptation import adapt_parameters
-    from torchstack.checkpoint import model_checkpoint, save_atomic
-    from torchstack.models import driver_model
-    from torchstack.planning import make_plan, run_episode, start_of
-    from torchstack.plots import save_trajectory_figure
-    from torchstack.scenario import action_name, build_tables, state_of
-    from torchstack.training import load_or_generate_data, training_pool
+    from torchstack.planning import start_of
 
     device = device_of(args.device)
     ck, config = load_meta_checkpoint(args.ckpt, args.config, args.set)
@@ -72,40 +66,61 @@ def main(argv=None):
     out = writable_dir(args.out or os.path.dirname(os.path.abspath(args.ckpt)), "output folder")
     stem = os.path.splitext(os.path.basename(args.ckpt))[0]
 
+    from torchstack.distributed import from_environment, shutdown
+    parallel = from_environment(device)  # torchrun: each DP stage's states are sharded (docs/performance.md)
+    try:
+        return drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, parallel)
+    finally:
+        shutdown(parallel)
+
+
+def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, parallel):
+    """Adaptation, the adapted checkpoint, the drive and its figure; only rank 0 prints and writes."""
+    from torchstack.adaptation import adapt_parameters
+    from torchstack.checkpoint import model_checkpoint, save_atomic
+    from torchstack.models import driver_model
+    from torchstack.planning import make_plan, run_episode
+    from torchstack.plots import save_trajectory_figure
+    from torchstack.scenario import action_name, build_tables, state_of
+    from torchstack.training import load_or_generate_data, training_pool
+    say = print if parallel.is_writer else (lambda *a, **kw: None)
     tables = build_tables(sc)
-    records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"))
+    records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"), parallel)
     pool = training_pool(config, records).of_type(k)
     tables_d = tables.to(device)
     model = driver_model(ck["model"], tables_d)
-    params = adapt_parameters(model, ck["params"].to(device), pool.to(device), ad, torch.Generator().manual_seed(seed))
+    params = adapt_parameters(model, ck["params"].to(device), pool.to(device), ad, torch.Generator().manual_seed(seed),
+                              parallel=parallel)
     adapted_path = os.path.join(out, f"{stem}.type{k + 1}.adapted.pt")
-    save_atomic(model_checkpoint("adapted", config, model, params, driver_type=k + 1,
-                                 source=os.path.abspath(args.ckpt), adapt_seed=seed), adapted_path)
+    if parallel.is_writer:
+        save_atomic(model_checkpoint("adapted", config, model, params, driver_type=k + 1,
+                                     source=os.path.abspath(args.ckpt), adapt_seed=seed), adapted_path)
 
-    plan = make_plan(tables_d, model.utility(params), k)
+    plan = make_plan(tables_d, model.utility(params), k, parallel=parallel)
     ep = run_episode(tables_d, plan, k, start, config.plan.max_steps)
-    print(f"{sc.driver_types[k].name}, {model.kind} model adapted with C={ad.iterations}, K={ad.trees}, "
+    say(f"{sc.driver_types[k].name}, {model.kind} model adapted with C={ad.iterations}, K={ad.trees}, "
           f"alpha={getattr(ad, step)}; goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
     if model.kind == "features":
-        print(coefficient_report(tables_d, params, ck["params"].to(device), k))
-    print(f"{'step':>4}  {'state [p,y,v]':<14} {'planner':<11} {'driver':<11} reward")
+        say(coefficient_report(tables_d, params, ck["params"].to(device), k))
+    say(f"{'step':>4}  {'state [p,y,v]':<14} {'planner':<11} {'driver':<11} reward")
     for i, s in enumerate(ep.states):
         if i < ep.steps:
-            print(f"{i:>4}  {str(list(state_of(sc, s))):<14} {action_name(ep.leader_actions[i]):<11} "
+            say(f"{i:>4}  {str(list(state_of(sc, s))):<14} {action_name(ep.leader_actions[i]):<11} "
                   f"{action_name(ep.driver_actions[i]):<11} {ep.rewards[i]:+.3f}")
         else:
-            print(f"{i:>4}  {str(list(state_of(sc, s))):<14}")
-    print(f"reached goal: {'yes' if ep.reached else 'no'}; steps: {ep.steps}; "
+            say(f"{i:>4}  {str(list(state_of(sc, s))):<14}")
+    say(f"reached goal: {'yes' if ep.reached else 'no'}; steps: {ep.steps}; "
           f"driver's accumulated reward: {ep.total_reward:.3f}")
     if model.kind == "tabular" and not ep.reached:
-        print("why: the tabular model's per-(x, a) offsets are invisible to the data and steer the planner "
+        say("why: the tabular model's per-(x, a) offsets are invisible to the data and steer the planner "
               "(docs/results.md); train the identifiable model with: python train.py --set train.model=features")
     fig = os.path.join(out, f"{stem}.type{k + 1}.trajectory.png")
-    save_trajectory_figure(fig, sc, [ep.states],
-                           [f"type {k + 1}, adapted utility, start {list(state_of(sc, start))}: "
-                            f"{'reached' if ep.reached else 'did not reach'} the goal in {ep.steps} steps"])
-    print(f"adapted utility: {adapted_path}")
-    print(f"figure: {fig}")
+    if parallel.is_writer:
+        save_trajectory_figure(fig, sc, [ep.states],
+                               [f"type {k + 1}, adapted utility, start {list(state_of(sc, start))}: "
+                                f"{'reached' if ep.reached else 'did not reach'} the goal in {ep.steps} steps"])
+    say(f"adapted utility: {adapted_path}")
+    say(f"figure: {fig}")
     return 0
 
 

@@ -50,12 +50,8 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     torch.set_default_dtype(torch.float64)
-    from torchstack.adaptation import adapt_parameters
-    from torchstack.meta import replace_row_means
-    from torchstack.models import driver_model
-    from torchstack.planning import forced_deviations, make_plan, run_episode, start_of
-    from torchstack.scenario import action_name, build_tables, state_index, state_of
-    from torchstack.training import load_or_generate_data, training_pool
+    from torchstack.planning import forced_deviations, start_of
+    from torchstack.scenario import build_tables, state_index, state_of
 
     device = device_of(args.device)
     ck, config = load_meta_checkpoint(args.ckpt, args.config, args.set)
@@ -99,7 +95,25 @@ def main(argv=None):
         starts_of = {k: lst for k in types}
     out = writable_dir(args.out, "output folder")
 
-    records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"))
+    from torchstack.distributed import from_environment, shutdown
+    parallel = from_environment(device)  # torchrun: each DP stage's states are sharded (docs/performance.md)
+    try:
+        return evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of, own_start, forced_cases,
+                        out, device, parallel)
+    finally:
+        shutdown(parallel)
+
+
+def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of, own_start, forced_cases, out,
+             device, parallel):
+    """Adaptation, plans and drives of every (type, scheme, start); only rank 0 writes and prints."""
+    from torchstack.adaptation import adapt_parameters
+    from torchstack.meta import replace_row_means
+    from torchstack.models import driver_model
+    from torchstack.planning import make_plan, run_episode
+    from torchstack.scenario import action_name, state_index, state_of
+    from torchstack.training import load_or_generate_data, training_pool
+    records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"), parallel)
     pool = training_pool(config, records)
     tables = tables.to(device)
     model = driver_model(ck["model"], tables)
@@ -112,21 +126,22 @@ def main(argv=None):
         mine = pool.of_type(k).to(device)
         models = {}
         if "adapted" in schemes or k in forced_cases:
-            p_adapted = adapt_parameters(model, p_meta, mine, config.adapt, gen)
+            p_adapted = adapt_parameters(model, p_meta, mine, config.adapt, gen, parallel=parallel)
             models["adapted"] = model.utility(p_adapted)
             if model.kind == "features":
                 coefficients[k + 1] = {"adapted": p_adapted.tolist(), "meta": p_meta.tolist()}
         if "scratch" in schemes:
             models["scratch"] = model.utility(adapt_parameters(model, model.uninformed(config.train, sc.seed), mine,
-                                                               config.adapt, gen))
+                                                               config.adapt, gen, parallel=parallel))
         models["meta"], models["oracle"], models["driver-only"] = model.utility(p_meta), tables.driver_reward[k], None
         if offsets is not None:  # the tabular utilities with the structured model's row means (adapted to k)
             f_model, w_meta = offsets
-            g_w = f_model.utility(adapt_parameters(f_model, w_meta, mine, config.adapt, gen))
+            g_w = f_model.utility(adapt_parameters(f_model, w_meta, mine, config.adapt, gen, parallel=parallel))
             for s in ("adapted", "meta", "scratch"):
                 if s in models:
                     models[s] = replace_row_means(models[s], g_w)
-        plans = {s: make_plan(tables, models[s], k) for s in set(schemes) | ({"adapted"} if k in forced_cases else set())}
+        needed = sorted(set(schemes) | ({"adapted"} if k in forced_cases else set()))  # one order on every process
+        plans = {s: make_plan(tables, models[s], k, parallel=parallel) for s in needed}
         n_eps = args.episodes if args.driver == "sample" else 1
         for scheme in schemes:
             for start in starts_of[k]:
@@ -156,6 +171,8 @@ def main(argv=None):
               "model": model.kind, "coefficients": coefficients,
               "offsets_from": os.path.abspath(args.offsets_from) if args.offsets_from else None, "config": config.to_dict(), "seed": seed, "driver": args.driver, "starts": args.starts,
               "summary": summary, "episodes": episodes, "forced": forced_runs, "sweep": _sweep_summary(sweeps)}
+    if not parallel.is_writer:
+        return 0
     _write_json(os.path.join(out, "results.json"), result)
     md = _markdown(result)
     with open(os.path.join(out, ".tmp-results.md"), "w") as f:

@@ -16,9 +16,9 @@ ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--set", "train.trees_per_type=40", "--set", "adapt.held_out_trees=10", "--no-progress"]
 
 
-def torchrun(*args, nproc=2, timeout=600, **popen):
+def torchrun(*args, nproc=2, timeout=600, script="train.py", **popen):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-           str(ROOT / "train.py"), *map(str, args)]
+           str(ROOT / script), *map(str, args)]
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
     if popen:
         return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -66,6 +66,31 @@ def test_distributed_resume_equals_a_straight_single_process_run(tmp_path):
     assert resumed.returncode == 0, resumed.stderr
     a, b = torch.load(tmp_path / "s.pt", weights_only=True), torch.load(tmp_path / "d.pt", weights_only=True)
     assert b["iteration"] == 6 and torch.equal(a["utility"], b["utility"])
+
+
+@pytest.mark.parametrize("script", ["evaluate.py", pytest.param("adapt.py", marks=pytest.mark.slow)])
+def test_adaptation_and_planning_under_torchrun_equal_one_process(tmp_path, script):
+    """evaluate.py / adapt.py with 2 processes: the same adaptation, plans and drives as one."""
+    data = ["--data-dir", tmp_path / "data"]
+    r = run("train.py", "--iters", 2, "--ckpt", tmp_path / "m.pt", "--logdir", tmp_path / "r", *data, *SMALL,
+            "--set", "train.model=features")
+    assert r.returncode == 0, r.stderr
+    if script == "evaluate.py":
+        args = ["--ckpt", tmp_path / "m.pt", *data, "--types", "4", "--schemes", "adapted,meta,oracle,scratch",
+                "--set", "adapt.iterations=2", "--no-figures"]
+        one, two = run(script, *args, "--out", tmp_path / "one"), torchrun(*args, "--out", tmp_path / "two",
+                                                                          script=script)
+        assert one.returncode == 0 and two.returncode == 0, (one.stderr, two.stderr)
+        a, b = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("one", "two"))
+        assert a["episodes"] == b["episodes"] and a["summary"] == b["summary"] and a["coefficients"] == b["coefficients"]
+    else:
+        args = ["--type", 3, "--ckpt", tmp_path / "m.pt", *data, "--iters", 2]
+        one, two = run(script, *args, "--out", tmp_path / "one"), torchrun(*args, "--out", tmp_path / "two",
+                                                                          script=script)
+        assert one.returncode == 0 and two.returncode == 0, (one.stderr, two.stderr)
+        assert two.stdout.count("reached goal: ") == 1 and one.stdout.splitlines()[-4:-2] == two.stdout.splitlines()[-4:-2]
+        a, b = (torch.load(tmp_path / d / "m.type3.adapted.pt", weights_only=True) for d in ("one", "two"))
+        assert torch.equal(a["coefficients"], b["coefficients"])
 
 
 def _workers(launcher_pid):

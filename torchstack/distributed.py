@@ -13,7 +13,9 @@ computes rows lo..hi-1 of the stage and returns a tuple of tensors with that lea
   identical; only rank 0 writes files.
 
 The core never asks for the rank: the training loop and the commands create the object at the
-edge (:func:`from_environment`).
+edge (:func:`from_environment`). Every process must call the sharded functions in the same order
+with the same inputs (a loop over a ``set`` of names, whose order differs between processes, would
+pair one rank's shard of one problem with another rank's shard of another: iterate in a fixed order).
 """
 from __future__ import annotations
 
