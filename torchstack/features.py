@@ -130,16 +130,20 @@ def rows_of(model: FeatureModel, tables: Tables, tasks: list[Records], VF_next: 
     return (model.terms.at(state), cont, leader, action, weight), count, state
 
 
+def row_losses(w: torch.Tensor, terms: CostTerms, cont: torch.Tensor, leader: torch.Tensor, action: torch.Tensor,
+               c3: float, lam: float) -> torch.Tensor:
+    """-log y_n(b_n) of each row: B_n = g_w(x_n) + gamma V^F_{t_n+1}(f(x_n, ., .)) (the continuation
+    ``cont`` held fixed), y_n = softmax(lam B_n^T u_n). ``w [6]`` with rows ``[N, ...]`` -> ``[N]``,
+    or per-task ``w [J, 6]`` with rows ``[J, N, ...]`` -> ``[J, N]``."""
+    B = utility_from_coefficients(terms, w, c3) + cont
+    logp = torch.log_softmax(lam * torch.einsum("...na,...nab->...nb", leader, B), dim=-1)
+    return -(action * logp).sum(-1)
+
+
 def features_loss(w: torch.Tensor, terms: CostTerms, cont: torch.Tensor, leader: torch.Tensor,
                   action: torch.Tensor, weight: torch.Tensor, c3: float, lam: float) -> torch.Tensor:
-    """Eq. (9) of one task over its rows: ``w [6]``, rows ``[N, ...]`` -> scalar.
-
-    B_n = g_w(x_n) + gamma V^F_{t_n+1}(f(x_n, ., .)) (the continuation ``cont`` held fixed);
-    -sum_n weight_n log softmax(lam B_n^T u_n)[b_n].
-    """
-    B = utility_from_coefficients(terms, w, c3) + cont
-    logp = torch.log_softmax(lam * torch.einsum("na,nab->nb", leader, B), dim=-1)
-    return -(weight * (action * logp).sum(-1)).sum()
+    """Eq. (9) of one task over its rows: ``w [6]``, rows ``[N, ...]`` -> sum_n weight_n (-log y_n(b_n))."""
+    return (weight * row_losses(w, terms, cont, leader, action, c3, lam)).sum()
 
 
 def stage_values(tables: Tables, g: torch.Tensor, options: LeaderSolverOptions = LeaderSolverOptions(),
@@ -160,14 +164,6 @@ def _loss_fn(model: FeatureModel, lam: float):
     def loss(w, terms, cont, leader, action, weight):
         return features_loss(w, terms, cont, leader, action, weight, model.c3, lam)
     return loss
-
-
-def _row_losses(model: FeatureModel, w: torch.Tensor, rows: tuple, lam: float) -> torch.Tensor:
-    """``[J, N]`` -log y(b_n) of each row under per-task coefficients ``w [J, 6]``."""
-    terms, cont, leader, action, _ = rows
-    B = utility_from_coefficients(terms, w, model.c3) + cont  # coefficients [J, 1, 1, 1] x terms [J, N, mL, mF]
-    logp = torch.log_softmax(lam * torch.einsum("jna,jnab->jnb", leader, B), dim=-1)
-    return -(action * logp).sum(-1)
 
 
 def features_meta_iteration(model: FeatureModel, tables: Tables, w_meta: torch.Tensor, train: list[Records],
@@ -203,8 +199,8 @@ def features_meta_iteration(model: FeatureModel, tables: Tables, w_meta: torch.T
     if watch:  # the per-row test losses at the watched states, after each task's inner step
         W = w0.expand(J, -1).clone().requires_grad_(True)
         with torch.enable_grad():
-            g_in, = torch.autograd.grad((_row_losses(model, W, tr, lam) * tr[4]).sum(), W)
-        per_row = _row_losses(model, project(w0 - alpha * g_in), te, lam)
+            g_in, = torch.autograd.grad((row_losses(W, *tr[:4], model.c3, lam) * tr[4]).sum(), W)
+        per_row = row_losses(project(w0 - alpha * g_in), *te[:4], model.c3, lam)
         for s in watch:
             m = (s_te == int(s)) & (te[4] > 0) & has.bool()[:, None]
             loss_at[int(s)] = float(per_row[m].mean()) if m.any() else float("nan")

@@ -15,13 +15,7 @@ import torch
 from .config import AdaptConfig, Config, TrainConfig
 from .data import Records
 from .distributed import LOCAL
-from .features import (
-    FeatureModel,
-    features_adapt_iteration,
-    features_meta_iteration,
-    initial_coefficients,
-    project,
-)
+from .features import FeatureModel, features_adapt_iteration, features_meta_iteration, initial_coefficients
 from .game import LeaderSolverOptions
 from .meta import adapt_iteration, initial_meta_utility, meta_iteration
 from .scenario import COEFFICIENTS, Tables
@@ -109,11 +103,6 @@ class StructuredModel:
 
     def describe(self, params) -> dict:
         return {f"coefficients/{name}": float(v) for name, v in zip(COEFFICIENTS, params.tolist())}
-
-    @staticmethod
-    def check(params: torch.Tensor) -> bool:
-        """True if ``params`` is a coefficient vector in the valid range."""
-        return tuple(params.shape) == (len(COEFFICIENTS),) and bool(torch.equal(project(params), params))
 
 
 def driver_model(kind: str, tables: Tables):
