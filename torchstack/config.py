@@ -192,7 +192,7 @@ class TrainConfig:
     model: str = "tabular"
     """Driver model: ``tabular`` (the paper's per-(x, a, b) utility, SPEC 6) or ``features``
     (the scenario's cost family with learned coefficients w, SPEC 10)."""
-    features_alpha: float = 0.01
+    features_alpha: float = 0.1
     """``features``: inner step size on w (docs/results.md, "Choosing the step sizes")."""
     features_beta: float = 0.04
     """``features``: outer (meta) step size on w."""
