@@ -70,7 +70,7 @@ def test_features_maml_gradient_equals_the_second_order_formula(paper_tables):
     """(I - alpha H_train) grad L_test(w') against torch.autograd.functional, task by task."""
     model, w, (tr, _, _), (te, _, _), _, _ = _task_rows(paper_tables)
     alpha = 0.01
-    loss = lambda v, *rows: features_loss(v, *rows, model.c3, LAM)  # noqa: E731
+    loss = lambda v, *rows: features_loss(v, *rows, model, LAM)  # noqa: E731
     for first_order in (False, True):
         grads, _ = maml_grads(loss, w.expand(2, -1), tr, te, alpha, first_order, project)
         for j in range(2):

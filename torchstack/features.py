@@ -45,15 +45,18 @@ class FeatureModel:
     """SPEC 3's coefficient-free terms, ``[S, mL, mF]`` each."""
     c3: float
     """The collision / off-road cost, fixed (the leader's c3; every paper type has the same)."""
+    obstacles: tuple
+    """The scenario's obstacle cells (p, y)."""
 
     @staticmethod
     def of(tables: Tables) -> "FeatureModel":
         cfg = tables.config
-        return FeatureModel(cost_terms(cfg, tables.states.cpu()).to(tables.next_state.device), float(cfg.leader_costs.c3))
+        return FeatureModel(cost_terms(cfg, tables.states.cpu()).to(tables.next_state.device), float(cfg.leader_costs.c3),
+                            tuple(map(tuple, cfg.obstacles)))
 
     def utility(self, w: torch.Tensor) -> torch.Tensor:
         """g_w ``[S, mL, mF]`` (or ``[..., S, mL, mF]`` for ``w [..., 6]``)."""
-        return utility_from_coefficients(self.terms, w, self.c3)
+        return utility_from_coefficients(self.terms, w, self.c3, self.obstacles)
 
 
 def true_coefficients(tables: Tables) -> torch.Tensor:
@@ -131,19 +134,19 @@ def rows_of(model: FeatureModel, tables: Tables, tasks: list[Records], VF_next: 
 
 
 def row_losses(w: torch.Tensor, terms: CostTerms, cont: torch.Tensor, leader: torch.Tensor, action: torch.Tensor,
-               c3: float, lam: float) -> torch.Tensor:
+               model: FeatureModel, lam: float) -> torch.Tensor:
     """-log y_n(b_n) of each row: B_n = g_w(x_n) + gamma V^F_{t_n+1}(f(x_n, ., .)) (the continuation
     ``cont`` held fixed), y_n = softmax(lam B_n^T u_n). ``w [6]`` with rows ``[N, ...]`` -> ``[N]``,
     or per-task ``w [J, 6]`` with rows ``[J, N, ...]`` -> ``[J, N]``."""
-    B = utility_from_coefficients(terms, w, c3) + cont
+    B = utility_from_coefficients(terms, w, model.c3, model.obstacles) + cont
     logp = torch.log_softmax(lam * torch.einsum("...na,...nab->...nb", leader, B), dim=-1)
     return -(action * logp).sum(-1)
 
 
 def features_loss(w: torch.Tensor, terms: CostTerms, cont: torch.Tensor, leader: torch.Tensor,
-                  action: torch.Tensor, weight: torch.Tensor, c3: float, lam: float) -> torch.Tensor:
+                  action: torch.Tensor, weight: torch.Tensor, model: FeatureModel, lam: float) -> torch.Tensor:
     """Eq. (9) of one task over its rows: ``w [6]``, rows ``[N, ...]`` -> sum_n weight_n (-log y_n(b_n))."""
-    return (weight * row_losses(w, terms, cont, leader, action, c3, lam)).sum()
+    return (weight * row_losses(w, terms, cont, leader, action, model, lam)).sum()
 
 
 def stage_values(tables: Tables, g: torch.Tensor, options: LeaderSolverOptions = LeaderSolverOptions(),
@@ -162,7 +165,7 @@ def stage_values(tables: Tables, g: torch.Tensor, options: LeaderSolverOptions =
 
 def _loss_fn(model: FeatureModel, lam: float):
     def loss(w, terms, cont, leader, action, weight):
-        return features_loss(w, terms, cont, leader, action, weight, model.c3, lam)
+        return features_loss(w, terms, cont, leader, action, weight, model, lam)
     return loss
 
 
@@ -199,8 +202,8 @@ def features_meta_iteration(model: FeatureModel, tables: Tables, w_meta: torch.T
     if watch:  # the per-row test losses at the watched states, after each task's inner step
         W = w0.expand(J, -1).clone().requires_grad_(True)
         with torch.enable_grad():
-            g_in, = torch.autograd.grad((row_losses(W, *tr[:4], model.c3, lam) * tr[4]).sum(), W)
-        per_row = row_losses(project(w0 - alpha * g_in), *te[:4], model.c3, lam)
+            g_in, = torch.autograd.grad((row_losses(W, *tr[:4], model, lam) * tr[4]).sum(), W)
+        per_row = row_losses(project(w0 - alpha * g_in), *te[:4], model, lam)
         for s in watch:
             m = (s_te == int(s)) & (te[4] > 0) & has.bool()[:, None]
             loss_at[int(s)] = float(per_row[m].mean()) if m.any() else float("nan")

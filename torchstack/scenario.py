@@ -163,21 +163,21 @@ def coefficient_vector(costs: Costs, dtype=torch.float64) -> torch.Tensor:
 class CostTerms(NamedTuple):
     """What SPEC 3's cost needs of the raw next states, computed once per scenario.
 
-    Every field is ``[S, mL, mF]`` (``obstacle_dp2``, ``obstacle_dy2``: ``[S, mL, mF, O]``, one per
-    obstacle). The cost is linear in the coefficients except the obstacle term, which
-    :func:`utility_from_coefficients` evaluates from the squared offsets. A NamedTuple, so that
-    ``torch.func`` transforms take it as a tree of tensors; ``terms.at(states)`` keeps the rows
-    of some states (any leading shape).
+    Every field is ``[S, mL, mF]``. The cost is linear in the coefficients except the obstacle
+    term, which :func:`utility_from_coefficients` evaluates from the raw next position, one
+    obstacle at a time (memory O(S), not O(S x obstacles)). A NamedTuple, so that ``torch.func``
+    transforms take it as a tree of tensors; ``terms.at(states)`` keeps the rows of some states
+    (any leading shape).
     """
 
     distance_p: torch.Tensor
     """|p' - p_goal| on the road, else 0."""
     distance_y: torch.Tensor
     """|y' - y_goal| on the road, else 0."""
-    obstacle_dp2: torch.Tensor
-    """(p' - o_p)^2 for each obstacle o (last axis)."""
-    obstacle_dy2: torch.Tensor
-    """(y' - o_y)^2 for each obstacle o (last axis)."""
+    next_p: torch.Tensor
+    """p' of the raw next state (float64), for the obstacle term."""
+    next_y: torch.Tensor
+    """y' of the raw next state (float64), for the obstacle term."""
     off_road: torch.Tensor
     """1 where the raw next state is off the road (f3 pays c3 there)."""
     turning: torch.Tensor
@@ -204,9 +204,6 @@ def cost_terms(config: ScenarioConfig, states: torch.Tensor | None = None) -> Co
     pg, yg, _ = config.goal
     on_road = (y2 >= 0) & (y2 < config.lanes) & (p2 >= 0) & (p2 < config.positions)
     zero = torch.zeros_like(p2)
-    obstacles = list(config.obstacles)
-    dp2 = torch.stack([(p2 - op) ** 2 for op, _ in obstacles], -1) if obstacles else p2.new_zeros(*p2.shape, 0)
-    dy2 = torch.stack([(y2 - oy) ** 2 for _, oy in obstacles], -1) if obstacles else p2.new_zeros(*p2.shape, 0)
     a = torch.arange(NUM_ACTIONS).view(1, -1, 1)
     b = torch.arange(NUM_ACTIONS).view(1, 1, -1)
     turning = ((a == LEFT) | (a == RIGHT) | (b == LEFT) | (b == RIGHT)).double().expand_as(p2)
@@ -217,7 +214,7 @@ def cost_terms(config: ScenarioConfig, states: torch.Tensor | None = None) -> Co
     return CostTerms(
         distance_p=torch.where(on_road, (p2 - pg).abs(), zero),
         distance_y=torch.where(on_road, (y2 - yg).abs(), zero),
-        obstacle_dp2=dp2, obstacle_dy2=dy2,
+        next_p=p2, next_y=y2,
         off_road=(~on_road).double(),
         turning=turning.contiguous(), penalty=penalty.contiguous(),
         at_obstacle=_obstacle_mask(config, states).view(-1, 1, 1).expand_as(p2),
@@ -225,12 +222,13 @@ def cost_terms(config: ScenarioConfig, states: torch.Tensor | None = None) -> Co
     )
 
 
-def utility_from_coefficients(terms: CostTerms, w: torch.Tensor, c3) -> torch.Tensor:
+def utility_from_coefficients(terms: CostTerms, w: torch.Tensor, c3, obstacles) -> torch.Tensor:
     """g_w = -cost(x, a, b; w) of SPEC 3 for coefficients ``w [..., 6]`` = (c11, c12, c21, c22, c23, c4).
 
     The one implementation of SPEC 3's cost: :func:`utility_table` calls it with a player's fixed
     coefficients, the structured driver model (SPEC 10) with a learned, differentiable ``w``.
-    ``c3`` (collision cost) is fixed. Returns ``[..., S, mL, mF]``.
+    ``c3`` (collision cost) is fixed; ``obstacles``: the scenario's (p, y) cells. Returns
+    ``[..., S, mL, mF]``.
 
     The obstacle term c23 (-log d) is differentiated only where 0 < d < 1 (the d >= 1 and d = 0
     branches are constants); the log is taken of a safe argument there, so no branch that is
@@ -239,8 +237,8 @@ def utility_from_coefficients(terms: CostTerms, w: torch.Tensor, c3) -> torch.Te
     c = w.unsqueeze(-1).unsqueeze(-1).unsqueeze(-1)  # [..., 6, 1, 1, 1]
     c11, c12, c21, c22, c23, c4 = c.unbind(-4)
     cost = c11 * terms.distance_p + c12 * terms.distance_y
-    for dp2, dy2 in zip(terms.obstacle_dp2.unbind(-1), terms.obstacle_dy2.unbind(-1)):
-        d = c21 * dp2 + c22 * dy2
+    for op, oy in obstacles:
+        d = c21 * (terms.next_p - op) ** 2 + c22 * (terms.next_y - oy) ** 2
         near = (d > 0) & (d < 1)
         log_d = torch.log(torch.where(near, d, torch.ones_like(d)))
         cost = cost + torch.where(near, -c23 * log_d, torch.where(d == 0, torch.full_like(d, c3), torch.zeros_like(d)))
@@ -253,7 +251,7 @@ def utility_table(config: ScenarioConfig, costs: Costs, states: torch.Tensor | N
                   terms: CostTerms | None = None) -> torch.Tensor:
     """``[S, mL, mF]`` float64 stage utility g(x, a, b) = -cost of one player (SPEC 3)."""
     terms = cost_terms(config, states) if terms is None else terms
-    return utility_from_coefficients(terms, coefficient_vector(costs), float(costs.c3))
+    return utility_from_coefficients(terms, coefficient_vector(costs), float(costs.c3), config.obstacles)
 
 
 def build_tables(config: ScenarioConfig | None = None) -> Tables:
