@@ -4,13 +4,12 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
 
-from test_cli import run  # noqa: E402  (tests/ is on sys.path)
+from test_cli import _wait_for_checkpoint, run  # noqa: E402  (tests/ is on sys.path)
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--set", "train.trees_per_type=40", "--set", "adapt.held_out_trees=10", "--no-progress"]
@@ -98,20 +97,6 @@ def _workers(launcher_pid):
     return [int(p) for p in out]
 
 
-def _wait_for(path, proc, min_iter, timeout=300):
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        if path.exists():
-            try:
-                if torch.load(path, weights_only=True)["iteration"] >= min_iter:
-                    return
-            except Exception:
-                pass
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.2)
-    raise AssertionError("no checkpoint in time")
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("how", ["ctrl-c", "a process dies"])
 def test_interrupt_and_a_dying_process(tmp_path, how):
@@ -120,7 +105,7 @@ def test_interrupt_and_a_dying_process(tmp_path, how):
     ck = tmp_path / "m.pt"
     proc = torchrun("--iters", 400, "--ckpt", ck, "--logdir", tmp_path / "r", "--data-dir", tmp_path / "data",
                     *SMALL, "--set", "train.checkpoint_every=5", popen=True)
-    _wait_for(ck, proc, 5)
+    _wait_for_checkpoint(ck, proc, 5)
     if how == "ctrl-c":
         proc.send_signal(signal.SIGINT)
     else:
