@@ -99,21 +99,21 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
     plan = make_plan(tables_d, model.utility(params), k, parallel=parallel)
     ep = run_episode(tables_d, plan, k, start, config.plan.max_steps)
     say(f"{sc.driver_types[k].name}, {model.kind} model adapted with C={ad.iterations}, K={ad.trees}, "
-          f"alpha={getattr(ad, step)}; goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
+        f"alpha={getattr(ad, step)}; goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
     if model.kind == "features":
         say(coefficient_report(tables_d, params, ck["params"].to(device), k))
     say(f"{'step':>4}  {'state [p,y,v]':<14} {'planner':<11} {'driver':<11} reward")
     for i, s in enumerate(ep.states):
         if i < ep.steps:
             say(f"{i:>4}  {str(list(state_of(sc, s))):<14} {action_name(ep.leader_actions[i]):<11} "
-                  f"{action_name(ep.driver_actions[i]):<11} {ep.rewards[i]:+.3f}")
+                f"{action_name(ep.driver_actions[i]):<11} {ep.rewards[i]:+.3f}")
         else:
             say(f"{i:>4}  {str(list(state_of(sc, s))):<14}")
     say(f"reached goal: {'yes' if ep.reached else 'no'}; steps: {ep.steps}; "
-          f"driver's accumulated reward: {ep.total_reward:.3f}")
+        f"driver's accumulated reward: {ep.total_reward:.3f}")
     if model.kind == "tabular" and not ep.reached:
         say("why: the tabular model's per-(x, a) offsets are invisible to the data and steer the planner "
-              "(docs/results.md); train the identifiable model with: python train.py --set train.model=features")
+            "(docs/results.md); train the identifiable model with: python train.py --set train.model=features")
     fig = os.path.join(out, f"{stem}.type{k + 1}.trajectory.png")
     if parallel.is_writer:
         save_trajectory_figure(fig, sc, [ep.states],
