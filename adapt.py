@@ -58,7 +58,8 @@ def main(argv=None):
                           ("--alpha", args.alpha, lambda v: v > 0), ("--seed", args.seed, lambda v: v >= 0)):
         if val is not None and not ok(val):
             raise UsageError(f"{name} {val}: out of range")
-    step = "features_alpha" if ck["model"] == "features" else "alpha"  # the model's step size
+    from torchstack.models import model_class
+    step = model_class(ck["model"]).adapt_key  # the model's step size
     ad = replace(ad, iterations=args.iters if args.iters is not None else ad.iterations,
                  trees=args.trees or ad.trees, **{step: args.alpha or getattr(ad, step)})
     config = replace(config, adapt=ad).validate()

@@ -65,7 +65,8 @@ def main(argv=None):
         config = load_config(args.config, overrides)
     if args.iters is not None:  # the iteration count of the model being trained
         from dataclasses import replace
-        key = "features_iterations" if config.train.model == "features" else "iterations"
+        from torchstack.models import model_class
+        key = model_class(config.train.model).train_keys[2]
         config = replace(config, train=replace(config.train, **{key: args.iters}))
     writable_file(args.ckpt, "checkpoint")
     writable_dir(args.logdir, "log folder")

@@ -23,10 +23,30 @@ from .scenario import COEFFICIENTS, Tables
 MODELS = ("tabular", "features")
 
 
-class TabularModel:
+class _StepSizes:
+    """The config keys of a model's step sizes, and their values (the one place that names them)."""
+
+    train_keys: tuple
+    """The ``train`` keys of the inner and outer step sizes and the iteration count."""
+    adapt_key: str
+    """The ``adapt`` key of the adaptation step size."""
+
+    @classmethod
+    def steps(cls, train: TrainConfig) -> tuple:
+        """(alpha, beta, iterations) of meta-learning."""
+        return tuple(getattr(train, k) for k in cls.train_keys)
+
+    @classmethod
+    def adapt_alpha(cls, adapt: AdaptConfig) -> float:
+        return getattr(adapt, cls.adapt_key)
+
+
+class TabularModel(_StepSizes):
     """The paper's model: the parameters are the utility table itself (SPEC 6-7)."""
 
     kind = "tabular"
+    train_keys = ("alpha", "beta", "iterations")
+    adapt_key = "alpha"
 
     def __init__(self, tables: Tables):
         self.tables = tables
@@ -42,15 +62,6 @@ class TabularModel:
         """Where the ``scratch`` scheme adapts from: the zero utility."""
         return torch.zeros_like(self.tables.leader_reward)
 
-    @staticmethod
-    def steps(train: TrainConfig) -> tuple:
-        """(alpha, beta, iterations) of meta-learning."""
-        return train.alpha, train.beta, train.iterations
-
-    @staticmethod
-    def adapt_alpha(adapt: AdaptConfig) -> float:
-        return adapt.alpha
-
     def meta_iteration(self, params, train: list[Records], test: list[Records], alpha, beta, first_order=False,
                        watch=(), options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
         return meta_iteration(self.tables, params, train, test, alpha, beta, first_order, watch, options, parallel)
@@ -64,10 +75,12 @@ class TabularModel:
         return {}
 
 
-class StructuredModel:
+class StructuredModel(_StepSizes):
     """SPEC 10: the parameters are w = (c11, c12, c21, c22, c23, c4); the utility is g_w."""
 
     kind = "features"
+    train_keys = ("features_alpha", "features_beta", "features_iterations")
+    adapt_key = "features_alpha"
 
     def __init__(self, tables: Tables):
         self.tables = tables
@@ -84,14 +97,6 @@ class StructuredModel:
         """Where the ``scratch`` scheme adapts from: the initial w of meta-training with this seed."""
         return self.initial(train, torch.Generator().manual_seed(seed))
 
-    @staticmethod
-    def steps(train: TrainConfig) -> tuple:
-        return train.features_alpha, train.features_beta, train.features_iterations
-
-    @staticmethod
-    def adapt_alpha(adapt: AdaptConfig) -> float:
-        return adapt.features_alpha
-
     def meta_iteration(self, params, train, test, alpha, beta, first_order=False, watch=(),
                        options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
         return features_meta_iteration(self.features, self.tables, params, train, test, alpha, beta, first_order,
@@ -105,13 +110,17 @@ class StructuredModel:
         return {f"coefficients/{name}": float(v) for name, v in zip(COEFFICIENTS, params.tolist())}
 
 
+def model_class(kind: str):
+    """The class of the driver model named ``kind`` (``train.model``)."""
+    classes = {cls.kind: cls for cls in (TabularModel, StructuredModel)}
+    if kind not in classes:
+        raise ValueError(f"unknown driver model {kind!r} (choose from {', '.join(MODELS)})")
+    return classes[kind]
+
+
 def driver_model(kind: str, tables: Tables):
     """The driver model named ``kind`` (``train.model``) for a scenario's tables."""
-    if kind == "tabular":
-        return TabularModel(tables)
-    if kind == "features":
-        return StructuredModel(tables)
-    raise ValueError(f"unknown driver model {kind!r} (choose from {', '.join(MODELS)})")
+    return model_class(kind)(tables)
 
 
 def model_of(config: Config, tables: Tables):
