@@ -12,6 +12,7 @@ import dataclasses
 import json
 import os
 import platform
+import re
 import resource
 import subprocess
 import sys
@@ -255,6 +256,13 @@ def dist_point(states, types, iters, device):
     shutdown(parallel)
 
 
+def root_cause(stderr: str) -> str:
+    """The last ``SomethingError: ...`` line of a failed launch's output (else its last line)."""
+    lines = [ln.strip() for ln in stderr.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if re.match(r"^[\w.]*(Error|Exception)\b", ln)]
+    return (errors or lines or ["?"])[-1]
+
+
 def distributed_column(args):
     """``--scale --distributed``: each point with 1 and 2 processes (1 thread each), via torchrun."""
     rows = []
@@ -263,9 +271,9 @@ def distributed_column(args):
             cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={n}", __file__,
                    "--dist-point", pt, "--device", args.device, "--scale-iters", str(args.scale_iters)]
             r = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
-            if r.returncode != 0:
-                raise SystemExit(f"distributed point {pt} with {n} processes failed: "
-                                 f"{(r.stderr.strip().splitlines() or ['?'])[-1]}")
+            if r.returncode != 0:  # torchrun's own summary ends with a rule: name the workers' error
+                sys.stderr.write(r.stderr[-8000:])
+                raise SystemExit(f"distributed point {pt} with {n} processes failed: {root_cause(r.stderr)}")
             row = json.loads(r.stdout.strip().splitlines()[-1])
             rows.append(row)
             print(f"S={row['states']:>6}  types={row['types']:>3}  processes={n}  meta iteration "

@@ -45,8 +45,9 @@ def test_profile_mode_accounts_for_the_meta_iteration():
 
 def test_distributed_column_shards_planning_and_adaptation_exactly():
     """Two gloo processes: the sharded planner DP and adaptation equal one process's, bit for bit."""
-    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench.py"), "--scale", "--distributed",
-                        "--dist-points", "180,4", "--scale-iters", "1"], capture_output=True, text=True, timeout=600)
+    from launch import run_launch  # tests/ is on sys.path
+    r = run_launch([sys.executable, str(ROOT / "benchmarks" / "bench.py"), "--scale", "--distributed",
+                    "--dist-points", "180,4", "--scale-iters", "1"], timeout=600)
     assert r.returncode == 0, r.stderr
     rows = json.loads(r.stdout.strip().splitlines()[-1])["distributed"]
     assert [row["processes"] for row in rows] == [1, 2]

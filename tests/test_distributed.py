@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from test_cli import _wait_for_checkpoint, run  # noqa: E402  (tests/ is on sys.path)
+from launch import run_launch  # noqa: E402  (tests/ is on sys.path)
+from test_cli import _wait_for_checkpoint, run  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--set", "train.trees_per_type=40", "--set", "adapt.held_out_trees=10", "--no-progress"]
@@ -21,7 +22,7 @@ def torchrun(*args, nproc=2, timeout=600, script="train.py", **popen):
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
     if popen:
         return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    return run_launch(cmd, env=env, timeout=timeout)
 
 
 def _generated_scenario(path):
