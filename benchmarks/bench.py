@@ -12,7 +12,6 @@ import dataclasses
 import json
 import os
 import platform
-import re
 import resource
 import subprocess
 import sys
@@ -96,6 +95,7 @@ PROFILED = (  # (label, module file suffix, function name), for --profile
     ("  batch sampling (sample_batch)", "training.py", "sample_batch"),
     ("  leader subproblem, stage t = 3 (solve_leader)", "game.py", "solve_leader"),
     ("    grid values, 3003 points x 90 states", "game.py", "_grid_values"),
+    ("    candidates: the 8 best grid points and other local maxima", "game.py", "_basin_candidates"),
     ("    refinement: trial points (gradient, Hessian, Newton solves, projection)", "game.py", "_trial_points"),
     ("    refinement: objective at the trial points", "game.py", "_objective_columns"),
     ("  MAML step at t = 3 and t = 0 (maml_update, torch.func)", "meta.py", "maml_update"),
@@ -256,13 +256,6 @@ def dist_point(states, types, iters, device):
     shutdown(parallel)
 
 
-def root_cause(stderr: str) -> str:
-    """The last ``SomethingError: ...`` line of a failed launch's output (else its last line)."""
-    lines = [ln.strip() for ln in stderr.splitlines() if ln.strip()]
-    errors = [ln for ln in lines if re.match(r"^[\w.]*(Error|Exception)\b", ln)]
-    return (errors or lines or ["?"])[-1]
-
-
 def distributed_column(args):
     """``--scale --distributed``: each point with 1 and 2 processes (1 thread each), via torchrun."""
     rows = []
@@ -273,6 +266,7 @@ def distributed_column(args):
             r = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
             if r.returncode != 0:  # torchrun's own summary ends with a rule: name the workers' error
                 sys.stderr.write(r.stderr[-8000:])
+                from torchstack.distributed import root_cause
                 raise SystemExit(f"distributed point {pt} with {n} processes failed: {root_cause(r.stderr)}")
             row = json.loads(r.stdout.strip().splitlines()[-1])
             rows.append(row)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import time
 
 import torch
@@ -117,6 +118,16 @@ def from_environment(device: torch.device):
             torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
         dist.init_process_group(backend)
     return Sharded(device)
+
+
+def root_cause(stderr: str) -> str:
+    """The workers' error in the output of a failed torchrun launch: its last ``...Error: ...`` or
+    ``...Exception...`` line that is not torchrun's own summary (``ChildFailedError``), else the
+    last such line, else the last line."""
+    lines = [ln.strip() for ln in stderr.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if re.match(r"^(\[rank\d+\]:\s*)?[\w.]*(Error|Exception)\b", ln)]
+    workers = [ln for ln in errors if "ChildFailedError" not in ln]
+    return (workers or errors or lines or ["?"])[-1]
 
 
 def shutdown(parallel) -> None:
