@@ -3,14 +3,19 @@
 
     python benchmarks/solver_quality.py            # needs scipy; about 5 minutes on 2 cores
 
-Two yardsticks:
+Three yardsticks:
+* the 3,200 instances of ``tests/data/leader_reference.npz`` (``benchmarks/leader_reference.py``:
+  random, sharp and DP-derived from two scenarios, each against the best of 150-start SLSQP and a
+  heavy run): short by more than 1e-4;
 * 140 instances against the best of 150 random-start SLSQP solves (the paper's method, SPEC 4's
   bar): 60 random (A, B ~ 3 N(0,1)) and 80 from the paper's DP (all five types, t = 0 and 3).
 * 1,780 instances against a much heavier run of the same solver (grid 1/13, top 32, 300
   iterations): every state of the DP of the five true types and of the initial meta utility at
   t = 0 and 3 (1,080), 500 random at scale 3 and 200 at scale 10 (sharper than any DP instance).
-For each setting: instances short by more than 1e-4 (SLSQP) or 1e-9 (heavy run), the worst gap,
-refinement iterations, and ms per batch of the 90 states of one DP stage.
+For each setting: instances short by more than 1e-4 (reference set, SLSQP) or 1e-9 (heavy run),
+the worst gap, the candidates refined per instance (mean, on the reference set), refinement
+iterations, and ms per batch of the 90 states of one DP stage (the median of 15 rounds in which
+every setting is timed in turn).
 """
 import os
 import sys
@@ -24,17 +29,19 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 SETTINGS = {
-    "default": {},
+    "default (the 8 best grid points, and up to 4 other local maxima among the 128 best)": {},
+    "the 8 best grid points (the solver before issue 13)": dict(basins=0),
+    "the 16 best grid points": dict(basins=0, top_k=16),
+    "other local maxima among the 64 best": dict(pool=64),
+    "other local maxima among the 256 best": dict(pool=256),
+    "at most 1 other local maximum": dict(basins=1),
+    "at most 8 other local maxima": dict(basins=8),
+    "grid 1/8": dict(resolution=8),
     "gradient steps only (the first solver, 60 iterations)": dict(face_fractions=(), newton_shifts=()),
     "no Newton steps": dict(newton_shifts=()),
     "no face steps": dict(face_fractions=()),
     "Newton without shifts": dict(newton_shifts=(0.0,)),
     "at most 12 iterations": dict(iterations=12),
-    "top 6": dict(top_k=6),
-    "top 4": dict(top_k=4),
-    "grid 1/8": dict(resolution=8),
-    "grid 1/8, top 12": dict(resolution=8, top_k=12),
-    "grid 1/6, top 16": dict(resolution=6, top_k=16),
 }
 
 
@@ -74,16 +81,6 @@ def corpus(tables):
     return torch.cat(parts_A), torch.cat(parts_B), As[0], Bs[0]
 
 
-def timed_ms(fn, repeat=7):
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1000 * sorted(times)[len(times) // 2]
-
-
 def main():
     torch.set_default_dtype(torch.float64)
     from slsqp_reference import slsqp_best
@@ -98,30 +95,50 @@ def main():
     print(f"{A1.shape[0]} instances: 150-start SLSQP took {(time.time() - t0) / A1.shape[0] * 1000:.0f} ms per instance")
     A2, B2, A90, B90 = corpus(tables)
     t0 = time.time()
-    ref2, _ = solve_leader(A2, B2, 10.0, LeaderSolverOptions(resolution=13, top_k=32, iterations=300))
+    ref2, _ = solve_leader(A2, B2, 10.0, LeaderSolverOptions(resolution=13, top_k=32, iterations=300, basins=0))
     print(f"{A2.shape[0]} instances: heavy reference run took {time.time() - t0:.0f} s")
-    calls = []
-    real = game._trial_points
+    ref = np.load(os.path.join(ROOT, "tests", "data", "leader_reference.npz"))
+    A3, B3 = torch.from_numpy(ref["A"]).double(), torch.from_numpy(ref["B"]).double()
+    calls, rows = [], []
+    real_trials, real_refine = game._trial_points, game.refine_candidates
 
     def counting(*a):
         calls.append(1)
-        return real(*a)
+        return real_trials(*a)
 
-    game._trial_points = counting
-    print("| setting | short of SLSQP by > 1e-4 (of 140) | worst | short of the heavy run by > 1e-9 (of 1,780) "
+    def counting_rows(A, B, u, *a, **kw):
+        rows.append(u.shape[0])
+        return real_refine(A, B, u, *a, **kw)
+
+    game._trial_points, game.refine_candidates = counting, counting_rows
+    print("| setting | short of the reference by > 1e-4 (of 3,200) | worst | candidates per instance "
+          "| short of SLSQP by > 1e-4 (of 140) | worst | short of the heavy run by > 1e-9 (of 1,780) "
           "| worst | iterations (one DP stage) | ms per DP stage (90 states) |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    results = {}
     for name, kw in SETTINGS.items():
         o = LeaderSolverOptions(**kw)
+        rows.clear()
+        d3 = solve_leader(A3, B3, 10.0, o)[0].numpy() - ref["reference"]
+        cands = sum(rows) / A3.shape[0]
         d1 = solve_leader(A1, B1, 10.0, o)[0].numpy() - ref1
         d2 = (solve_leader(A2, B2, 10.0, o)[0] - ref2).numpy()
         calls.clear()
         solve_leader(A90, B90, 10.0, o)
-        its = len(calls)
-        ms = timed_ms(lambda: solve_leader(A90, B90, 10.0, o))
-        print(f"| {name} | {(d1 < -1e-4).sum()} | {min(d1.min(), 0):.1e} | {(d2 < -1e-9).sum()} | {min(d2.min(), 0):.1e} "
+        results[name] = (o, d3, cands, d1, d2, len(calls))
+    game._trial_points, game.refine_candidates = real_trials, real_refine
+    # the settings timed in turn, round after round (this machine's speed drifts within minutes)
+    times = {name: [] for name in SETTINGS}
+    for _ in range(15):
+        for name, (o, *_) in results.items():
+            t0 = time.perf_counter()
+            solve_leader(A90, B90, 10.0, o)
+            times[name].append(time.perf_counter() - t0)
+    for name, (o, d3, cands, d1, d2, its) in results.items():
+        ms = 1000 * sorted(times[name])[len(times[name]) // 2]
+        print(f"| {name} | {(d3 < -1e-4).sum()} | {min(d3.min(), 0):.1e} | {cands:.2f} "
+              f"| {(d1 < -1e-4).sum()} | {min(d1.min(), 0):.1e} | {(d2 < -1e-9).sum()} | {min(d2.min(), 0):.1e} "
               f"| {its} | {ms:.1f} |", flush=True)
-    game._trial_points = real
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
 """SPEC 4: quantal response, the leader subproblem, the batched FSE DP and the driver's best response."""
 import itertools
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -126,17 +127,75 @@ ISSUE_13_B = [[-4.0642716488322375, -3.4676092375378653, -9.676997187694504, -9.
               [-1.455996634698521, -6.91234741970734, -3.127359341179894, -1.437268297417319, -9.767362692068058, -0.6944347928421524]]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13 (open): the default solver refines the 8 best grid points, all in one "
-                                       "basin here, and returns the vertex e_3 (-3.01741)")
 def test_solver_finds_the_basin_of_issue_13():
+    """The default solver also refines other grid local maxima (one per basin), and one leads to -2.95571."""
     v, _ = solve_leader(torch.tensor(ISSUE_13_A), torch.tensor(ISSUE_13_B), 10.0)
     assert float(v) >= -2.95571 - 1e-4
 
 
-def test_more_candidates_find_the_basin_of_issue_13():
-    """The global maximum is found once candidates from another basin are refined (top 16)."""
-    v, _ = solve_leader(torch.tensor(ISSUE_13_A), torch.tensor(ISSUE_13_B), 10.0, LeaderSolverOptions(top_k=16))
-    assert float(v) >= -2.95571 - 1e-4
+def test_the_best_grid_points_miss_the_basin_of_issue_13():
+    """The solver before issue 13 (the 8 best grid points, all in one basin) stops at e_3, -3.01741;
+    the basin is reached once more of them are refined (16)."""
+    A, B = torch.tensor(ISSUE_13_A), torch.tensor(ISSUE_13_B)
+    v8, u8 = solve_leader(A, B, 10.0, LeaderSolverOptions(basins=0))
+    assert abs(float(v8) + 3.01741) < 1e-5 and torch.allclose(u8, torch.eye(6)[3])
+    v16, _ = solve_leader(A, B, 10.0, LeaderSolverOptions(basins=0, top_k=16))
+    assert float(v16) >= -2.95571 - 1e-4
+
+
+REFERENCE = Path(__file__).resolve().parent / "data" / "leader_reference.npz"
+
+
+def test_solver_reaches_the_reference_maximum_on_3200_instances():
+    """Issue 13: on every instance of the reference set (random, sharp, and DP-derived from the
+    paper's and the four-lane scenario; benchmarks/leader_reference.py), the value is at least the
+    best of 150-start SLSQP and a heavy multistart run, less 1e-4, and it is the objective at the
+    returned strategy, which lies on the simplex."""
+    ref = np.load(REFERENCE)
+    A, B = torch.from_numpy(ref["A"]).double(), torch.from_numpy(ref["B"]).double()
+    assert A.shape == (3200, 6, 6) and set(ref["family"].tolist()) == {0, 1, 2, 3}
+    v, u = solve_leader(A, B, float(ref["lam"]))
+    gap = v.numpy() - ref["reference"]
+    worst = int(gap.argmin())
+    assert gap.min() >= -1e-4, f"instance {worst} ({ref['families'][ref['family'][worst]]}) short by {-gap.min():.3g}"
+    assert torch.allclose(u.sum(-1), torch.ones(3200), atol=1e-12) and bool((u >= 0).all())
+    assert torch.allclose(v, leader_objective(A, B, u, float(ref["lam"])), atol=1e-12, rtol=0)
+
+
+def test_candidates_that_meet_take_the_same_result():
+    """Refinement with ``groups``: a candidate whose first step lands where an earlier one of its
+    instance landed stops and takes that one's result, which is the result it would have reached."""
+    from torchstack.game import _best_grid_points, _grid_points, _grid_values, refine_candidates
+    g = torch.Generator().manual_seed(8)
+    A, B = -10 * torch.rand(30, 6, 6, generator=g), -10 * torch.rand(30, 6, 6, generator=g)
+    grid = _grid_points(6, 10)
+    f = _grid_values(A, B, grid, 10.0)
+    idx = _best_grid_points(f, 8)
+    inst = torch.arange(30).repeat_interleave(8)
+    args = (A[inst], B[inst], grid[idx.flatten()], f.gather(1, idx).flatten(), 10.0)
+    u0, f0 = refine_candidates(*args)
+    u1, f1 = refine_candidates(*args, groups=inst)
+    assert torch.equal(u0, u1) and torch.allclose(f0, f1, rtol=0, atol=1e-12)  # values: to rounding (batching)
+
+
+def test_candidates_are_the_best_points_and_other_grid_local_maxima():
+    """Candidates: the 8 best grid points (as before issue 13), then the 4 best other grid points
+    among the 64 best that are at least as good as their 30 grid neighbours (brute force)."""
+    from torchstack.game import _basin_candidates, _best_grid_points, _grid_neighbours, _grid_points, _grid_values
+    g = torch.Generator().manual_seed(4)
+    A, B = -10 * torch.rand(40, 6, 6, generator=g), -30 * torch.rand(40, 6, 6, generator=g)
+    grid = _grid_points(6, 10)
+    f = _grid_values(A, B, grid, 10.0)
+    idx, keep = _basin_candidates(f, _grid_neighbours(6, 10), 8, 4, 64)
+    assert torch.equal(idx[:, :8], _best_grid_points(f, 8)) and bool(keep[:, :8].all())
+    near = (torch.cdist(grid, grid, p=1) - 0.2).abs() < 1e-9  # one step of 1/10 from one coordinate to another
+    found = 0
+    for i in range(40):
+        top = torch.topk(f[i], 64).indices.tolist()
+        maxima = [c for c in top[8:] if bool((f[i, c] >= f[i][near[c]]).all())]
+        assert sorted(idx[i, 8:][keep[i, 8:]].tolist()) == sorted(maxima[:4])
+        found += len(maxima) > 0
+    assert found >= 10  # the case is exercised: sharp instances often have several basins
 
 
 def test_leader_derivatives_match_autograd():

@@ -101,6 +101,28 @@ def _grid_points(m: int, resolution: int) -> torch.Tensor:
     return torch.tensor(pts, dtype=torch.float64) / resolution
 
 
+@lru_cache(maxsize=16)
+def _grid_neighbours(m: int, resolution: int) -> torch.Tensor:
+    """Grid neighbours of every point of :func:`_grid_points`: ``[C, m (m - 1)]`` indices.
+
+    The neighbours of a point move 1/r from one coordinate to another; a move that would leave
+    the simplex (a coordinate at 0) names the point itself, so comparisons with it are ties.
+    """
+    pts = torch.round(_grid_points(m, resolution) * resolution).long()  # [C, m]
+    base = (resolution + 1) ** torch.arange(m)
+    keys = (pts * base).sum(-1)
+    order = keys.argsort()
+    pairs = [(a, b) for a in range(m) for b in range(m) if a != b]
+    moves = torch.zeros(len(pairs), m, dtype=torch.long)
+    for i, (a, b) in enumerate(pairs):
+        moves[i, a], moves[i, b] = -1, 1
+    q = pts[:, None, :] + moves  # [C, M, m]
+    inside = (q >= 0).all(-1)
+    pos = torch.searchsorted(keys[order], (q.clamp(min=0) * base).sum(-1)).clamp(max=keys.numel() - 1)
+    own = torch.arange(pts.shape[0])[:, None].expand_as(inside)
+    return torch.where(inside, order[pos], own)
+
+
 def default_resolution(m: int, budget: int = 3500) -> int:
     """Finest grid resolution r whose simplex grid in R^m has at most ``budget`` points."""
     r = 1
@@ -114,8 +136,10 @@ class LeaderSolverOptions:
     """Candidate grid and refinement of :func:`solve_leader` (docs/solver.md).
 
     The objective is non-convex and, at lam = 10, sharp; a single start or a fixed step fails
-    (SPEC 4). The solver evaluates a full simplex grid (vertices and edges included), keeps the
-    ``top_k`` best points, and refines each by a monotone search: at every iteration it tries
+    (SPEC 4). The solver evaluates a full simplex grid (vertices and edges included), takes as
+    candidates its ``top_k`` best points and up to ``basins`` other grid local maxima (points at
+    least as good as each of their grid neighbours: one per basin the grid resolves) among its
+    ``pool`` best points, and refines each by a monotone search: at every iteration it tries
     projected gradient steps, steps along the gradient within the current face of the simplex
     (up to its boundary), and regularized Newton steps within that face, and keeps the best
     trial only if it gains (never a step down).
@@ -124,7 +148,15 @@ class LeaderSolverOptions:
     resolution: int | None = None
     """Grid resolution 1/r; None picks the finest grid of at most ~3500 points (r = 10 for mL = 6)."""
     top_k: int = 8
-    """Grid points refined per instance."""
+    """The best grid points refined per instance."""
+    basins: int = 4
+    """At most this many more candidates: the best other grid local maxima among the ``pool``
+    best points (issue 13: the ``top_k`` best can all sit in one basin). 0: the solver before."""
+    pool: int = 128
+    """The best grid points among which the other local maxima are looked for."""
+    basin_margin: float = 1e-9
+    """Another local maximum's refined value replaces the best grid points' only if higher by
+    more than this (relative): a rounding tie keeps the answer of the ``top_k`` best points."""
     iterations: int = 60
     """Refinement iterations at most (a candidate stops when no trial gains; most stop within 15)."""
     steps: tuple = (1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0)
@@ -148,21 +180,49 @@ def _tie_key(f: torch.Tensor, tol: float = 1e-12) -> torch.Tensor:
     return torch.round(f / scale)
 
 
-def _best_grid_points(f: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices ``[n, k]`` of the k best grid values ``f [n, C]``, in grid order.
+def _grid_order_key(f: torch.Tensor) -> torch.Tensor:
+    """An int64 key ``[n, C]`` that orders grid points by value ``f [n, C]``, best last: values equal
+    to 1e-12 (relative) are ties and go to the earlier grid point. key = tie * C + (C - 1 - index)
+    with tie = :func:`_tie_key` (an integer of magnitude <= 1e12, so exact for C < 9e6)."""
+    C = f.shape[-1]
+    return _tie_key(f).long() * C + torch.arange(C - 1, -1, -1, device=f.device)
 
-    Values equal to 1e-12 (relative) are ties and go to the earlier grid point. The tie key is
-    an integer of magnitude <= 1e12, so key * C + (C - 1 - index) is exact in float64 while
-    C < 9000 and one ``topk`` does what a stable sort would; larger grids sort.
+
+def _best_grid_points(f: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices ``[n, k]`` of the k best grid values ``f [n, C]``, in grid order (ties as
+    :func:`_grid_order_key`)."""
+    return torch.sort(torch.topk(_grid_order_key(f), k, dim=-1).indices, dim=-1).values
+
+
+def _basin_candidates(f: torch.Tensor, neighbours: torch.Tensor, k: int, extra: int, pool: int):
+    """Candidates of :func:`solve_leader`: the ``k`` best grid points, then the best ``extra``
+    other grid local maxima among the ``pool`` best points.
+
+    ``f [n, C]`` grid values, ``neighbours [C, M]`` (:func:`_grid_neighbours`). A local maximum is
+    at least as good as each of its grid neighbours (and better than those earlier in grid
+    order, so that a flat top counts once: in :func:`_grid_order_key`, at least each neighbour's
+    key): one per basin the grid resolves (the best grid point is one; the k best points can all
+    sit in its basin). Returns indices ``[n, k + extra']`` (the k best in grid order, then the
+    others in grid order) and ``keep``, True where a slot is used (an instance with fewer other
+    local maxima has False slots).
     """
     C = f.shape[-1]
-    key = _tie_key(f)
-    if f.dtype == torch.float64 and C < 9000:
-        rank = torch.arange(C - 1, -1, -1, dtype=f.dtype, device=f.device)
-        idx = torch.topk(key * C + rank, k, dim=-1).indices
-    else:
-        idx = torch.sort(key, dim=-1, descending=True, stable=True).indices[:, :k]
-    return torch.sort(idx, dim=-1).values
+    k, pool = min(k, C), min(max(pool, k), C)
+    if extra <= 0 or pool == k:
+        idx = _best_grid_points(f, k)
+        return idx, torch.ones_like(idx, dtype=torch.bool)
+    key = _grid_order_key(f)
+    top_key, ranked = torch.topk(key, pool, dim=-1)  # [n, P] best first
+    best_k = torch.sort(ranked[:, :k], dim=-1).values
+    others = ranked[:, k:]
+    nbr = neighbours[others]  # [n, P - k, M]
+    is_max = top_key[:, k:] >= key.gather(1, nbr.flatten(1)).view(nbr.shape).amax(-1)
+    extra = min(extra, pool - k)
+    # the best `extra` local maxima among the others: a stable sort of the flags keeps value order
+    pick = torch.sort(is_max.to(torch.int8), dim=-1, descending=True, stable=True).indices[:, :extra]
+    chosen, pos = torch.sort(others.gather(1, pick), dim=-1)
+    keep = is_max.gather(1, pick).gather(1, pos)
+    return torch.cat([best_k, chosen], 1), torch.cat([torch.ones_like(best_k, dtype=torch.bool), keep], 1)
 
 
 def _face_newton_directions(grad, hess, free, shifts):
@@ -236,22 +296,29 @@ def _grid_values(A, B, grid, lam, chunk_elements: int = 1 << 18):
 
 
 def refine_candidates(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: torch.Tensor, lam: float,
-                      options: LeaderSolverOptions = LeaderSolverOptions()):
+                      options: LeaderSolverOptions = LeaderSolverOptions(), groups: torch.Tensor | None = None):
     """The refinement of :func:`solve_leader`: one candidate strategy per row.
 
     ``A, B [N, mL, mF]``, start points ``u [N, mL]`` on the simplex with their values ``fu [N]``.
     Each iteration keeps, per row, the best of the trial points if it gains; only rows that
     gained last time are worked on (one that did not would try the same points again).
+    ``groups [N]`` (optional) names rows of the same instance (equal A, B): a row whose first step
+    reaches exactly the point of an earlier row of its group (about half of them do: neighbouring
+    grid points step to the same vertex or face point) would repeat that row's steps, so it stops
+    there and takes that row's result at the end (the same result, computed once).
     Returns the refined ``(u [N, mL], fu [N])`` (new tensors).
     """
     u, fu = u.clone(), fu.clone()
-    mL = u.shape[-1]
+    N, mL = u.shape
     consts = [torch.tensor(c, dtype=A.dtype, device=A.device)
               for c in (options.steps, options.face_fractions, options.newton_shifts, options.newton_factors)]
-    active = torch.arange(u.shape[0], device=A.device)
-    for _ in range(options.iterations):
+    active = torch.arange(N, device=A.device)
+    alias = torch.arange(N, device=A.device)  # the row whose result each row takes
+    for it in range(options.iterations):
         if not active.numel():
             break
+        if groups is not None and it == 1:  # the first step sends neighbouring starts to the same point
+            active = _drop_repeats(active, groups, u, alias)
         Aa, Ba = A[active], B[active]
         cand = _trial_points(Aa, Ba, u[active], lam, *consts)  # [Na, mL, E]
         best_f, best_e = _objective_columns(Aa, Ba, cand, lam).max(-1)
@@ -260,7 +327,24 @@ def refine_candidates(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: tor
         active = active[better]
         u[active] = cand[better].gather(2, best_e[better].view(-1, 1, 1).expand(-1, mL, 1)).squeeze(2)
         fu[active] = best_f[better]
+    if groups is not None:
+        while not torch.equal(alias[alias], alias):  # an alias of an alias
+            alias = alias[alias]
+        u, fu = u[alias], fu[alias]
     return u, fu
+
+
+def _drop_repeats(active: torch.Tensor, groups: torch.Tensor, u: torch.Tensor, alias: torch.Tensor) -> torch.Tensor:
+    """``active`` without the rows that sit exactly where an earlier active row of their group
+    sits; ``alias`` (in place) points each dropped row at that earlier row."""
+    key = torch.cat([groups[active, None].to(u.dtype), u[active]], 1)
+    _, inverse = torch.unique(key, dim=0, return_inverse=True)
+    first = torch.full((int(inverse.max()) + 1,), active.numel(), dtype=torch.long, device=u.device)
+    first = first.scatter_reduce(0, inverse, torch.arange(active.numel(), device=u.device), "amin")
+    rep = first[inverse]  # position (in active) of the first row with the same key
+    repeat = rep != torch.arange(active.numel(), device=u.device)
+    alias[active[repeat]] = active[rep[repeat]]
+    return active[~repeat]
 
 
 def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
@@ -273,7 +357,8 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
         lam: bounded rationality lambda.
     Returns:
         ``(value [...], strategy [..., mL])``; every strategy lies on the simplex. Deterministic:
-        the same inputs give the same strategy (ties go to the earliest grid candidate).
+        the same inputs give the same strategy (ties go to the earliest of the best grid points,
+        then to the earliest of the other local maxima).
     """
     A, B = torch.broadcast_tensors(A, B)
     mL = A.shape[-2]
@@ -284,14 +369,24 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
     r = options.resolution or default_resolution(mL)
     grid = _grid_points(mL, r).to(dtype=A.dtype, device=A.device)  # [C, mL]
     f = _grid_values(A2, B2, grid, lam)  # [n, C]
-    k = min(options.top_k, grid.shape[0])
-    idx = _best_grid_points(f, k)  # [n, k], candidate order = grid order (deterministic ties)
-    u, fu = refine_candidates(A2.repeat_interleave(k, 0), B2.repeat_interleave(k, 0), grid[idx].reshape(n * k, mL),
-                              f.gather(1, idx).reshape(n * k), lam, options)
-    fu = fu.view(n, k)
-    best = _tie_key(fu).argmax(-1)  # the first of the (near-)maxima, in grid order
+    idx, keep = _basin_candidates(f, _grid_neighbours(mL, r).to(A.device), options.top_k, options.basins,
+                                  options.pool)
+    k = idx.shape[1]  # [n, k] candidates (deterministic order, see _basin_candidates); keep: which are used
+    rows = keep.flatten().nonzero().squeeze(-1)
+    inst = rows // k
+    u_c, f_c = refine_candidates(A2[inst], B2[inst], grid[idx.flatten()[rows]], f.gather(1, idx).flatten()[rows],
+                                 lam, options, groups=inst)
+    fu = f.gather(1, idx).flatten().index_copy(0, rows, f_c).view(n, k)
+    u = grid.new_zeros(n * k, mL).index_copy(0, rows, u_c).view(n, k, mL)
+    k0 = min(options.top_k, k)
+    best = _tie_key(fu[:, :k0]).argmax(-1)  # the first of the (near-)maxima, in grid order
+    if k > k0:  # another basin's maximum, if it is higher by more than basin_margin (relative)
+        others = torch.where(keep[:, k0:], fu[:, k0:], torch.full_like(fu[:, k0:], -math.inf))
+        alt_f, alt = others.max(-1)  # the first of equal ones
+        top_f = fu.gather(1, best[:, None]).squeeze(-1)
+        best = torch.where(alt_f > top_f + options.basin_margin * top_f.abs().clamp(min=1.0), alt + k0, best)
     value = fu.gather(-1, best[:, None]).squeeze(-1)
-    strategy = u.view(n, k, mL)[torch.arange(n, device=A.device), best]
+    strategy = u[torch.arange(n, device=A.device), best]
     return value.reshape(batch), strategy.reshape(*batch, mL)
 
 
