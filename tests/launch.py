@@ -1,9 +1,11 @@
 """Test helper: run a command that launches torch.distributed processes, once more if the launch fails.
 
-Gloo's connection set-up over loopback fails now and then on a loaded machine (upstream reports
-"connectFullMesh ... Connect timeout" and "Connection closed by peer"; here about once in a few
-hundred launches, in CI and once locally). A second failure is a real one and fails the test; a
-failed first try is reported as a warning with the workers' error, so it stays visible.
+A launch fails now and then inside the full test suite (once in CI, once in each of two local
+full runs: about one launch in 20-30 there), never in 146 launches run on their own; upstream
+reports rare gloo set-up failures over loopback ("connectFullMesh ... Connect timeout",
+"Connection closed by peer"). The cause is not found yet. A second failure is a real one and
+fails the test; a failed first try is reported as a warning naming the workers' error and a
+temp file with the launch's whole output, so that it stays visible.
 """
 import os
 import subprocess
