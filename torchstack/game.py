@@ -327,9 +327,7 @@ def refine_candidates(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: tor
         active = active[better]
         u[active] = cand[better].gather(2, best_e[better].view(-1, 1, 1).expand(-1, mL, 1)).squeeze(2)
         fu[active] = best_f[better]
-    if groups is not None:
-        while not torch.equal(alias[alias], alias):  # an alias of an alias
-            alias = alias[alias]
+    if groups is not None:  # repeats are dropped once, so an alias is never itself dropped
         u, fu = u[alias], fu[alias]
     return u, fu
 
@@ -339,10 +337,10 @@ def _drop_repeats(active: torch.Tensor, groups: torch.Tensor, u: torch.Tensor, a
     sits; ``alias`` (in place) points each dropped row at that earlier row."""
     key = torch.cat([groups[active, None].to(u.dtype), u[active]], 1)
     _, inverse = torch.unique(key, dim=0, return_inverse=True)
+    pos = torch.arange(active.numel(), device=u.device)
     first = torch.full((int(inverse.max()) + 1,), active.numel(), dtype=torch.long, device=u.device)
-    first = first.scatter_reduce(0, inverse, torch.arange(active.numel(), device=u.device), "amin")
-    rep = first[inverse]  # position (in active) of the first row with the same key
-    repeat = rep != torch.arange(active.numel(), device=u.device)
+    rep = first.scatter_reduce(0, inverse, pos, "amin")[inverse]  # position of the first row with the same key
+    repeat = rep != pos
     alias[active[repeat]] = active[rep[repeat]]
     return active[~repeat]
 
@@ -374,9 +372,9 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
     k = idx.shape[1]  # [n, k] candidates (deterministic order, see _basin_candidates); keep: which are used
     rows = keep.flatten().nonzero().squeeze(-1)
     inst = rows // k
-    u_c, f_c = refine_candidates(A2[inst], B2[inst], grid[idx.flatten()[rows]], f.gather(1, idx).flatten()[rows],
-                                 lam, options, groups=inst)
-    fu = f.gather(1, idx).flatten().index_copy(0, rows, f_c).view(n, k)
+    f_idx = f.gather(1, idx).flatten()
+    u_c, f_c = refine_candidates(A2[inst], B2[inst], grid[idx.flatten()[rows]], f_idx[rows], lam, options, groups=inst)
+    fu = f_idx.index_copy(0, rows, f_c).view(n, k)
     u = grid.new_zeros(n * k, mL).index_copy(0, rows, u_c).view(n, k, mL)
     k0 = min(options.top_k, k)
     best = _tie_key(fu[:, :k0]).argmax(-1)  # the first of the (near-)maxima, in grid order
