@@ -30,8 +30,9 @@ def parse_args(argv=None):
     p.add_argument("--start", help="start state p,y,v (default: the paper's start for this type)")
     p.add_argument("--iters", type=int, help="adaptation iterations C (default adapt.iterations = 20)")
     p.add_argument("--trees", type=int, help="trees per adaptation iteration K (default adapt.trees = 10)")
-    p.add_argument("--alpha", type=float, help="adaptation step size (default: adapt.alpha = 0.01, the paper's, for the "
-                                               "tabular model; adapt.features_alpha = 0.1 for the features model)")
+    p.add_argument("--alpha", type=float, help="adaptation step size of w (default adapt.features_alpha = 0.1; the "
+                                               "residual model's step on r is adapt.residual_alpha), or of the tabular "
+                                               "utility (adapt.alpha = 0.01, the paper's)")
     p.add_argument("--seed", type=int, help="seed of the tree sampling (default: the checkpoint's seed)")
     p.add_argument("--out", help="folder for the adapted utility and the figure (default: the checkpoint's)")
     add_common_args(p, checkpoint_config=True)
@@ -79,7 +80,7 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
     """Adaptation, the adapted checkpoint, the drive and its figure; only rank 0 prints and writes."""
     from torchstack.adaptation import adapt_parameters
     from torchstack.checkpoint import model_checkpoint, save_atomic
-    from torchstack.models import driver_model
+    from torchstack.models import driver_model, params_to
     from torchstack.planning import make_plan, run_episode
     from torchstack.plots import save_trajectory_figure
     from torchstack.scenario import action_name, build_tables, state_of
@@ -89,8 +90,9 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
     records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"), parallel)
     pool = training_pool(config, records).of_type(k)
     tables_d = tables.to(device)
-    model = driver_model(ck["model"], tables_d)
-    params = adapt_parameters(model, ck["params"].to(device), pool.to(device), ad, torch.Generator().manual_seed(seed),
+    model = driver_model(ck["model"], tables_d, config.train)
+    p_meta = params_to(ck["params"], device)
+    params = adapt_parameters(model, p_meta, pool.to(device), ad, torch.Generator().manual_seed(seed),
                               parallel=parallel)
     adapted_path = os.path.join(out, f"{stem}.type{k + 1}.adapted.pt")
     if parallel.is_writer:
@@ -101,8 +103,8 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
     ep = run_episode(tables_d, plan, k, start, config.plan.max_steps)
     say(f"{sc.driver_types[k].name}, {model.kind} model adapted with C={ad.iterations}, K={ad.trees}, "
         f"alpha={getattr(ad, step)}; goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
-    if model.kind == "features":
-        say(coefficient_report(tables_d, params, ck["params"].to(device), k))
+    if model.kind != "tabular":
+        say(coefficient_report(tables_d, model, params, p_meta, k))
     say(f"{'step':>4}  {'state [p,y,v]':<14} {'planner':<11} {'driver':<11} reward")
     for i, s in enumerate(ep.states):
         if i < ep.steps:
@@ -114,7 +116,7 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
         f"driver's accumulated reward: {ep.total_reward:.3f}")
     if model.kind == "tabular" and not ep.reached:
         say("why: the tabular model's per-(x, a) offsets are invisible to the data and steer the planner "
-            "(docs/results.md); train the identifiable model with: python train.py --set train.model=features")
+            "(docs/results.md); the default driver model learns what the data identify: python train.py")
     fig = os.path.join(out, f"{stem}.type{k + 1}.trajectory.png")
     if parallel.is_writer:
         save_trajectory_figure(fig, sc, [ep.states],
@@ -125,17 +127,30 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
     return 0
 
 
-def coefficient_report(tables, w, w_meta, k) -> str:
-    """The adapted coefficients beside the type's true ones and the meta ones, and the nearest type."""
+def coefficient_report(tables, model, params, p_meta, k) -> str:
+    """The adapted coefficients beside the type's true ones (where she has any) and the meta ones,
+    the nearest type, and the size of the residual model's r."""
     from torchstack.features import nearest_type, true_coefficients
     from torchstack.scenario import COEFFICIENTS
-    true = true_coefficients(tables)[k].tolist()
-    lines = ["coefficients (adapted, true, meta):"]
-    for name, a, t, m in zip(COEFFICIENTS, w.tolist(), true, w_meta.tolist()):
-        lines.append(f"  {name} = {a:.3f} (true {t:g}; meta {m:.3f})")
+    w, w_meta = model.coefficients(params), model.coefficients(p_meta)
+    driver = tables.config.driver_types[k]
+    if driver.has_coefficients:
+        true = true_coefficients(tables)[k].tolist()
+        lines = ["coefficients (adapted, true, meta):"]
+        lines += [f"  {name} = {a:.3f} (true {t:g}; meta {m:.3f})"
+                  for name, a, t, m in zip(COEFFICIENTS, w.tolist(), true, w_meta.tolist())]
+    else:
+        lines = [f"coefficients (adapted, meta): she is given by her utility table ({driver.utility}) and has no "
+                 "true coefficients (an out-of-family driver)"]
+        lines += [f"  {name} = {a:.3f} (meta {m:.3f})" for name, a, m in zip(COEFFICIENTS, w.tolist(), w_meta.tolist())]
+    if isinstance(params, tuple):
+        rms = lambda p: float(p[1].pow(2).mean().sqrt())  # noqa: E731
+        lines.append(f"residual r: rms {rms(params):.3f} (meta {rms(p_meta):.3f}), largest |r| "
+                     f"{float(params[1].abs().max()):.3f}")
     near = nearest_type(w, tables)
-    lines.append(f"nearest driver type: {near + 1} ({tables.config.driver_types[near].name})"
-                 + ("" if near == k else f"; adapted to type {k + 1}"))
+    if near is not None:
+        lines.append(f"nearest driver type: {near + 1} ({tables.config.driver_types[near].name})"
+                     + ("" if near == k else f"; adapted to type {k + 1}"))
     return "\n".join(lines)
 
 

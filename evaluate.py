@@ -109,37 +109,46 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
     """Adaptation, plans and drives of every (type, scheme, start); only rank 0 writes and prints."""
     from torchstack.adaptation import adapt_parameters
     from torchstack.meta import replace_row_means
-    from torchstack.models import driver_model
+    from torchstack.models import driver_model, params_to
     from torchstack.planning import make_plan, run_episode
     from torchstack.scenario import action_name, state_index, state_of
-    from torchstack.training import load_or_generate_data, training_pool
+    from torchstack.meta import predictive_loss
+    from torchstack.training import held_out, load_or_generate_data, training_pool
     records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"), parallel)
-    pool = training_pool(config, records)
+    pool, kept = training_pool(config, records), held_out(config, records).to(device)
     tables = tables.to(device)
-    model = driver_model(ck["model"], tables)
-    p_meta = ck["params"].to(device)
-    offsets = None if ck_f is None else (driver_model("features", tables), ck_f["params"].to(device))
+    model = driver_model(ck["model"], tables, config.train)
+    p_meta = params_to(ck["params"], device)
+    offsets = None if ck_f is None else (driver_model("features", tables, ck_f["config"].train),
+                                         params_to(ck_f["params"], device))
     gen = torch.Generator().manual_seed(seed)
     episodes, forced_runs, sweeps = [], [], []
-    paper_eps, coefficients = {}, {}
+    paper_eps, coefficients, cross_entropy = {}, {}, {}
     for k in types:
         mine = pool.of_type(k).to(device)
         models = {}
-        if "adapted" in schemes or k in forced_cases:
+        if {"adapted", "identifiable"} & set(schemes) or k in forced_cases:
             p_adapted = adapt_parameters(model, p_meta, mine, config.adapt, gen, parallel=parallel)
             models["adapted"] = model.utility(p_adapted)
-            if model.kind == "features":
-                coefficients[k + 1] = {"adapted": p_adapted.tolist(), "meta": p_meta.tolist()}
+            if model.kind != "tabular":
+                coefficients[k + 1] = {"adapted": model.coefficients(p_adapted).tolist(),
+                                       "meta": model.coefficients(p_meta).tolist()}
         if "scratch" in schemes:
             models["scratch"] = model.utility(adapt_parameters(model, model.uninformed(config.train, sc.seed), mine,
                                                                config.adapt, gen, parallel=parallel))
         models["meta"], models["oracle"], models["driver-only"] = model.utility(p_meta), tables.driver_reward[k], None
+        if "identifiable" in schemes:
+            models["identifiable"] = replace_row_means(tables.driver_reward[k], models["adapted"])
         if offsets is not None:  # the tabular utilities with the structured model's row means (adapted to k)
             f_model, w_meta = offsets
             g_w = f_model.utility(adapt_parameters(f_model, w_meta, mine, config.adapt, gen, parallel=parallel))
             for s in ("adapted", "meta", "scratch"):
                 if s in models:
                     models[s] = replace_row_means(models[s], g_w)
+        rows = kept.of_type(k)
+        if len(rows):  # how well each model predicts her held-out trees (the DP with the data-collection leader)
+            cross_entropy[k + 1] = {s: predictive_loss(tables, models[s], rows, parallel=parallel)
+                                    for s in ("adapted", "meta", "scratch", "oracle") if s in models}
         needed = sorted(set(schemes) | ({"adapted"} if k in forced_cases else set()))  # one order on every process
         plans = {s: make_plan(tables, models[s], k, parallel=parallel) for s in needed}
         n_eps = args.episodes if args.driver == "sample" else 1
@@ -168,7 +177,7 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
 
     summary = _summary(episodes)
     result = {"torchstack_version": ck.get("package_version"), "checkpoint": os.path.abspath(args.ckpt),
-              "model": model.kind, "coefficients": coefficients,
+              "model": model.kind, "coefficients": coefficients, "held_out_cross_entropy": cross_entropy,
               "offsets_from": os.path.abspath(args.offsets_from) if args.offsets_from else None, "config": config.to_dict(), "seed": seed, "driver": args.driver, "starts": args.starts,
               "summary": summary, "episodes": episodes, "forced": forced_runs, "sweep": _sweep_summary(sweeps)}
     if not parallel.is_writer:
@@ -264,9 +273,16 @@ def _markdown(r):
                   "| --- |" + " --- |" * len(names)]
         for t, c in r["coefficients"].items():
             true = sc["driver_types"][int(t) - 1]
-            tv = [*true["c1"], *true["c2"], true["c4"]]
-            lines.append(f"| {t} | " + " | ".join(f"{a:.2f} / {m:.2f} / {v:g}" for a, m, v in zip(c["adapted"], c["meta"], tv))
-                         + " |")
+            tv = [*true["c1"], *true["c2"], true["c4"]] if "c1" in true else ["none"] * len(names)  # utility drivers
+            lines.append(f"| {t} | " + " | ".join(f"{a:.2f} / {m:.2f} / {v if isinstance(v, str) else f'{v:g}'}"
+                                                  for a, m, v in zip(c["adapted"], c["meta"], tv)) + " |")
+    if r.get("held_out_cross_entropy"):
+        ce = r["held_out_cross_entropy"]
+        names = [s for s in ("adapted", "meta", "scratch", "oracle") if any(s in v for v in ce.values())]
+        lines += ["", "## Held-out cross-entropy per observed decision (oracle: her true utility)", "",
+                  "| type | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
+        for t, v in ce.items():
+            lines.append(f"| {t} | " + " | ".join(f"{v[s]:.3f}" if s in v else "-" for s in names) + " |")
     if r["forced"]:
         lines += ["", "## Forced deviations (paper Figs. 4-5)", "",
                   "| type | forced | baseline reached / steps | forced reached / steps | applied | notes |",

@@ -19,8 +19,9 @@ from torchstack.config import load_config
 
 def parse_args(argv=None):
     p = Parser(prog="train.py", description=__doc__.splitlines()[0])
-    p.add_argument("--iters", type=int, help="meta iterations (default: train.iterations = 1500 for the tabular "
-                                             "model, train.features_iterations = 300 for the features model)")
+    p.add_argument("--iters", type=int, help="meta iterations (default: train.features_iterations = 300 for the "
+                                             "residual and features models, train.iterations = 1500 for the tabular "
+                                             "model of configs/paper.toml)")
     p.add_argument("--seed", type=int, help="random seed of data, initial utility and sampling (default 768432)")
     p.add_argument("--first-order", action="store_true", help="first-order MAML (drop the Hessian term)")
     p.add_argument("--logdir", default="runs", help="TensorBoard folder; each run gets a subfolder (default runs/)")
@@ -83,7 +84,7 @@ def main(argv=None):
 def run(args, config, resume, device, parallel):
     """Data, state, logging and the training loop, on every process of a torchrun launch alike;
     only the writing process (rank 0) prints, logs and saves."""
-    from torchstack.models import model_of
+    from torchstack.models import model_of, params_to
     from torchstack.scenario import COEFFICIENTS, build_tables
     from torchstack.training import (
         Interrupted,
@@ -109,15 +110,15 @@ def run(args, config, resume, device, parallel):
         say(f"resuming {args.resume} at iteration {state.iteration} of {total}")
     else:
         state = fresh_state(config, tables)
-        state.params = state.params.to(device)
+        state.params = params_to(state.params, device)
 
     writer, run_dir = None, None
     if parallel.is_writer:
         from torch.utils.tensorboard import SummaryWriter
         run_name = (time.strftime("%Y%m%d-%H%M%S") + f"-seed{config.scenario.seed}"
-                    + ("-features" if config.train.model == "features" else "")
+                    + f"-{config.train.model}"
                     + ("-fo" if config.train.first_order else "")
-                    + ("-arrival" if config.scenario.goal_reward == "arrival" else ""))
+                    + ("-terminal" if config.scenario.goal_reward == "terminal" else ""))
         run_dir = os.path.join(args.logdir, run_name)
         n = 1
         while os.path.exists(run_dir):  # two runs started in the same second keep separate logs
@@ -160,8 +161,12 @@ def run(args, config, resume, device, parallel):
     last = sum(r["loss"] for r in h[-10:]) / max(len(h[-10:]), 1)
     say(f"done: {state.iteration} iterations in {time.time() - t0:.1f} s; test loss {first:.3f} (first 10) -> "
         f"{last:.3f} (last 10)")
-    if config.train.model == "features":
-        say("meta coefficients: " + ", ".join(f"{n} = {v:.3f}" for n, v in zip(COEFFICIENTS, state.params.tolist())))
+    model = model_of(config, tables)
+    if model.kind != "tabular":
+        say("meta coefficients: " + ", ".join(f"{n} = {v:.3f}" for n, v in
+                                              zip(COEFFICIENTS, model.coefficients(state.params).tolist())))
+    if isinstance(state.params, tuple):
+        say(f"meta residual r: rms {model.describe(state.params)['residual/rms']:.3f}")
     say(f"checkpoint: {args.ckpt}")
     if run_dir is not None:
         say(f"logs: {run_dir}  (tensorboard --logdir {args.logdir})")

@@ -6,6 +6,7 @@
     python benchmarks/bench.py --scale         # generated scenarios of 90..1200 states, 5..50 types
     python benchmarks/bench.py --profile       # where the time of one meta iteration goes
     python benchmarks/bench.py --device cuda   # the same on a GPU
+    python benchmarks/bench.py --env           # the gymnasium environment's steps/s (one thread)
 """
 import argparse
 import dataclasses
@@ -19,6 +20,8 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+PAPER = os.path.join(ROOT, "configs", "paper.toml")
+"""The paper's setting (tabular, terminal): what the comparisons with the paper's code measure."""
 
 import torch  # noqa: E402
 
@@ -70,12 +73,12 @@ def meta_stepper(config, tables, records, device, first_order=False, parallel=No
     with the driver model of ``config.train.model`` (states sharded by ``parallel`` if given)."""
     from torchstack.distributed import LOCAL
     from torchstack.data import TreeIndex
-    from torchstack.models import model_of
+    from torchstack.models import model_of, params_to
     from torchstack.training import fresh_state, sample_batch, training_pool
     state = fresh_state(config, tables)
     model = model_of(config, tables)
     alpha, beta, _ = model.steps(config.train)
-    g = state.params.to(device)
+    g = params_to(state.params, device)
     pool = TreeIndex.build(training_pool(config, records))
 
     def one():
@@ -126,14 +129,14 @@ def profile(config, tables, records, device, iterations):
 
 def paper(args, device):
     from torchstack.adaptation import adapt_utility
-    from torchstack.config import Config
+    from torchstack.config import load_config
     from torchstack.data import generate_dataset
     from torchstack.game import solve_leader
     from torchstack.planning import make_plan, run_episode
     from torchstack.scenario import build_tables, state_index
     from torchstack.training import fresh_state, train, training_pool
 
-    config = Config()
+    config = load_config(PAPER)
     tables = build_tables(config.scenario).to(device)
     out = {}
     t0 = time.perf_counter()
@@ -144,6 +147,8 @@ def paper(args, device):
     out["meta_iteration_ms_first_order"] = meta_iteration_ms(config, tables, records, device, True, args.repeat)
     features = dataclasses.replace(config, train=dataclasses.replace(config.train, model="features"))
     out["meta_iteration_ms_features"] = meta_iteration_ms(features, tables, records, device, False, args.repeat)
+    residual = dataclasses.replace(config, train=dataclasses.replace(config.train, model="residual"))
+    out["meta_iteration_ms_residual"] = meta_iteration_ms(residual, tables, records, device, False, args.repeat)
     g = torch.Generator().manual_seed(0)
     for n in (90, 1000):
         A = 3 * torch.randn(n, 6, 6, generator=g).to(device)
@@ -180,7 +185,8 @@ def scale_point(states, types, iters, device):
     from torchstack.data import generate_dataset
     from torchstack.scenario import build_tables
     sc = generated_scenario(states, types)
-    config = dataclasses.replace(Config(scenario=sc), train=dataclasses.replace(Config().train, trees_per_type=60),
+    config = dataclasses.replace(Config(scenario=sc), train=dataclasses.replace(Config().train, trees_per_type=60,
+                                                                                model="tabular"),
                                  adapt=dataclasses.replace(Config().adapt, held_out_trees=10)).validate()
     tables = build_tables(sc)
     t0 = time.perf_counter()
@@ -212,7 +218,8 @@ def dist_point(states, types, iters, device):
     from torchstack.training import training_pool
     parallel = from_environment(device)
     sc = generated_scenario(states, types)
-    config = dataclasses.replace(Config(scenario=sc), train=dataclasses.replace(Config().train, trees_per_type=60),
+    config = dataclasses.replace(Config(scenario=sc), train=dataclasses.replace(Config().train, trees_per_type=60,
+                                                                                model="tabular"),
                                  adapt=dataclasses.replace(Config().adapt, held_out_trees=10, iterations=1)).validate()
     tables = build_tables(sc)
     gen = torch.Generator().manual_seed(sc.seed)  # small chunks: the data's peak memory stays below the DP's
@@ -279,6 +286,76 @@ def distributed_column(args):
     return rows
 
 
+def env_throughput(steps: int = 200_000, figure: str | None = None) -> dict:
+    """Steps/s of the gymnasium environment (torchstack/env.py) for random actions on one thread:
+    the env itself, through ``gymnasium.make`` (with its checker wrappers), gymnasium's SyncVectorEnv
+    of 16 envs, and the numpy vector form for batches of 16 and 256 drivers; and the time of one
+    announcement (the driver's best-response DP). Optionally a bar chart of the steps/s."""
+    import gymnasium
+    import numpy as np
+
+    import torchstack.env as tenv
+    torch.set_num_threads(1)
+    tables = tenv.build_tables()
+
+    def single(env, n):
+        env.reset(seed=0)
+        env.action_space.seed(0)
+        t0 = time.perf_counter()
+        for _ in range(n):
+            _, _, term, trunc, _ = env.step(env.action_space.sample())
+            if term or trunc:
+                env.reset()
+        return n / (time.perf_counter() - t0)
+
+    def vector(venv, n):
+        venv.reset(seed=0)
+        rng = np.random.default_rng(0)
+        acts = rng.integers(6, size=(max(1, n // venv.num_envs), venv.num_envs))
+        t0 = time.perf_counter()
+        for a in acts:
+            venv.step(a)
+        return acts.size / (time.perf_counter() - t0)
+
+    out = {}
+    for driver in ("sample", "argmax"):
+        env = tenv.AssistiveDrivingEnv(driver_type=3, driver=driver, start="random", tables=tables)
+        out[f"env ({driver} driver)"] = single(env, steps)
+    out["gymnasium.make (sample driver)"] = single(
+        gymnasium.make(tenv.ENV_ID, driver_type=3, driver="sample", start="random"), steps)
+    sync_env = gymnasium.make_vec(tenv.ENV_ID, num_envs=16, vectorization_mode="sync", driver_type=3,
+                                  driver="sample", start="random")
+    out["SyncVectorEnv x16 (sample driver)"] = vector(sync_env, steps // 2)
+    for n in (16, 256):
+        venv = tenv.AssistiveDrivingVectorEnv(num_envs=n, driver_types=[1 + i % 5 for i in range(n)],
+                                              driver="sample", tables=tables)
+        out[f"vector form x{n} (sample driver, 5 types)"] = vector(venv, steps * (1 if n == 16 else 5))
+    rows = {k: round(v) for k, v in out.items()}
+    plan = tenv.StackelbergAssistant(tables, tables.driver_reward[2]).leader_policy
+    env = tenv.AssistiveDrivingEnv(driver_type=3, tables=tables)
+    t0 = time.perf_counter()
+    for _ in range(20):
+        env.announce(plan)
+    res = {"env_threads": torch.get_num_threads(), "env_steps_per_s": rows, "announce_ms": round((time.perf_counter() - t0) / 20 * 1e3, 3)}
+    if figure:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(figsize=(7, 3.2))
+        names = list(rows)
+        ax.barh(range(len(names)), [rows[k] for k in names], color="tab:blue")
+        ax.axvline(20_000, color="k", ls="--", lw=1, label="target 20,000 steps/s")
+        ax.set_yticks(range(len(names)), names, fontsize=8)
+        ax.invert_yaxis()
+        ax.set_xscale("log")
+        ax.set_xlabel("env steps per second (random actions, one thread)")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(figure, dpi=110)
+        plt.close(fig)
+    return res
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
@@ -296,6 +373,9 @@ def main():
                    help="states,types pairs of the distributed column (default '1200,50;10080,20')")
     p.add_argument("--dist-point", help=argparse.SUPPRESS)
     p.add_argument("--tmp", default="/tmp")
+    p.add_argument("--env", action="store_true", help="steps/s of the gymnasium environment (torchstack/env.py)")
+    p.add_argument("--env-steps", type=int, default=200_000, help="random steps timed per env variant (--env)")
+    p.add_argument("--env-figure", help="with --env: save a bar chart of the steps/s to this PNG")
     args = p.parse_args()
     torch.set_default_dtype(torch.float64)
     device = torch.device(args.device)
@@ -310,6 +390,13 @@ def main():
     info = {"device": str(device), "machine": platform.machine(), "cpus": os.cpu_count(),
             "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
             "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None}
+    if args.env:
+        res = env_throughput(args.env_steps, args.env_figure)
+        for k, v in res["env_steps_per_s"].items():
+            print(f"{k:>42}: {v:,} steps/s")
+        print(f"{'announce (her best-response DP)':>42}: {res['announce_ms']:.2f} ms")
+        print(json.dumps({**info, **res}))
+        return
     if args.scale and args.distributed:
         print(json.dumps({**info, "distributed": distributed_column(args)}))
         return
@@ -328,10 +415,10 @@ def main():
         print(json.dumps({**info, "scale": rows}))
         return
     if args.profile:
-        from torchstack.config import Config
+        from torchstack.config import load_config
         from torchstack.data import generate_dataset
         from torchstack.scenario import build_tables
-        config = Config()
+        config = load_config(PAPER)
         records = generate_dataset(build_tables(config.scenario), config.train.trees_per_type, config.scenario.seed)
         rows = profile(config, build_tables(config.scenario).to(device), records.to(device), device, args.repeat)
         for k, v in rows.items():

@@ -1,11 +1,13 @@
 #!/usr/bin/env python3
-"""Tabular against structured driver model, several seeds, both goal semantics, every start state.
+"""The driver models side by side, several seeds, both goal semantics, every start state.
 
-``python experiments/compare_models.py --seeds 5`` runs, for each model, goal semantics and seed
-(768432 + s), the package's own commands::
+``python experiments/compare_models.py --seeds 5`` runs, for each model (tabular, features,
+residual), goal semantics and seed (768432 + s), the package's own commands::
 
     python train.py --set train.model=M --set goal_reward=G --seed S --ckpt OUT/M-G-sS/meta.pt
     python evaluate.py --ckpt OUT/M-G-sS/meta.pt --starts all --no-figures --out OUT/M-G-sS
+
+``--set KEY=VALUE`` (repeatable) is passed on to train.py (e.g. a residual penalty to compare);
 
 (a run whose results.json exists is not repeated); the model ``tabular+offsets`` evaluates the
 tabular checkpoint with ``--offsets-from`` the features checkpoint of the same seed (both must have
@@ -34,8 +36,9 @@ def runs(args):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--models", default="tabular,features")
-    p.add_argument("--goals", default="terminal,arrival")
+    p.add_argument("--models", default="tabular,features,residual")
+    p.add_argument("--goals", default="arrival")
+    p.add_argument("--set", action="append", default=[], help="KEY=VALUE passed on to train.py")
     p.add_argument("--config", help="scenario file (default: the paper's scenario)")
     p.add_argument("--base-seed", type=int, default=768432)
     p.add_argument("--out", default="experiments/out/compare")
@@ -56,7 +59,8 @@ def main(argv=None):
                                check=True, stdout=subprocess.DEVNULL)
                 print(f"done: {folder}", flush=True)
                 continue
-            subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *common, "--set", f"train.model={model}",
+            extra = [x for kv in args.set for x in ("--set", kv)]
+            subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *common, *extra, "--set", f"train.model={model}",
                             "--set", f"goal_reward={goal}", "--seed", str(args.base_seed + s), "--ckpt", ck,
                             "--logdir", os.path.join(folder, "runs"), "--no-progress"], check=True)
             subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--ckpt", ck, *common, "--starts", "all",
@@ -76,13 +80,14 @@ def report(args) -> str:
                 continue
             res = [json.load(open(f)) for f in files]
             types = sorted({s["type"] for s in res[0]["summary"]})
-            schemes = [s for s in ("adapted", "meta", "oracle", "driver-only", "scratch")
+            schemes = [s for s in ("adapted", "meta", "scratch", "identifiable", "oracle", "driver-only")
                        if any(x["scheme"] == s for x in res[0]["summary"])]
             lines += ["", f"**{model} model, {goal}, all {res[0]['summary'][0]['episodes']} start states, "
                       f"{len(res)} seeds** (success rate / mean accumulated reward / mean regret against the oracle; "
                       "mean over seeds)", "",
-                      "| type | " + " | ".join(schemes) + " | adapted = oracle on reaching |",
-                      "| --- |" + " --- |" * (len(schemes) + 1)]
+                      "| type | " + " | ".join(schemes) + " | adapted = oracle on reaching | held-out CE adapted / "
+                      "meta / oracle |",
+                      "| --- |" + " --- |" * (len(schemes) + 2)]
             for t in types + ["all"]:
                 cells = []
                 for sch in schemes:
@@ -95,7 +100,10 @@ def report(args) -> str:
                     eps = {(e["type"], tuple(e["start"]), e["scheme"]): e["reached"] for e in r["episodes"]}
                     agree += [eps[(ty, st, "adapted")] == eps[(ty, st, "oracle")] for (ty, st, sch) in eps
                               if sch == "oracle" and (t == "all" or ty == t) and (ty, st, "adapted") in eps]
-                lines.append(f"| {t} | " + " | ".join(cells) + f" | {mean(agree):.2f} |")
+                ce = {s: mean([v[s] for r in res for ty, v in r.get("held_out_cross_entropy", {}).items()
+                               if s in v and (t == "all" or int(ty) == t)]) for s in ("adapted", "meta", "oracle")}
+                lines.append(f"| {t} | " + " | ".join(cells) + f" | {mean(agree):.2f} | "
+                             + " / ".join(f"{ce[s]:.3f}" for s in ("adapted", "meta", "oracle")) + " |")
     return "\n".join(lines)
 
 

@@ -27,7 +27,8 @@ def run_seed(s, args):
     from torchstack.scenario import build_tables
     from torchstack.training import fresh_state, load_or_generate_data, train
     over = [f"seed={768432 + s}", f"train.iterations={args.iters}"] + (["train.first_order=true"] if args.first_order else [])
-    config = load_config(None, over + list(args.set))
+    paper = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "paper.toml")
+    config = load_config(paper, over + list(args.set))  # Fig. 2a: the paper's setting (tabular, terminal)
     tables = build_tables(config.scenario)
     records, _, _ = load_or_generate_data(config, tables, args.data_dir)
     path = os.path.join(args.out, f"seed{s}{'-fo' if args.first_order else ''}.pt")

@@ -43,14 +43,16 @@ def test_train_writes_checkpoint_and_tensorboard_scalars(trained):
     d, r = trained
     assert "checkpoint: " in r.stdout and "logs: " in r.stdout
     ck = torch.load(d / "meta.pt", weights_only=True)
-    assert ck["iteration"] == 12 and ck["kind"] == "meta" and ck["config"]["train"]["iterations"] == 12
+    assert ck["iteration"] == 12 and ck["kind"] == "meta" and ck["config"]["train"]["features_iterations"] == 12
+    assert ck["model"] == "residual" and ck["config"]["goal_reward"] == "arrival"  # the defaults of SPEC 11
     assert ck["seed"] == 768432 and ck["package_version"] and ck["utility"].shape == (90, 6, 6)
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     run_dir = next((d / "runs").iterdir())
     acc = EventAccumulator(str(run_dir))
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
-    for tag in ("loss/test", "loss/state_0_0_0", "loss/state_0_2_0", "step_size/alpha", "step_size/beta"):
+    for tag in ("loss/test", "loss/state_0_0_0", "loss/state_0_2_0", "step_size/alpha_w", "step_size/beta_r",
+                "coefficients/c4", "residual/rms"):
         assert tag in tags, (tag, tags)
     assert any(t.startswith("loss/type_") for t in tags)
     losses = [e.value for e in acc.Scalars("loss/test")]
@@ -74,8 +76,7 @@ def test_adapt_every_type(trained, tmp_path, n):
             "--iters", 2)
     assert r.returncode == 0, r.stderr
     assert "reached goal: " in r.stdout and "driver's accumulated reward" in r.stdout
-    if "reached goal: no" in r.stdout:  # the tabular model says why, in one line, and what to try
-        assert "why: the tabular model's per-(x, a) offsets" in r.stdout and "train.model=features" in r.stdout
+    assert "why: the tabular model" not in r.stdout  # that explanation is the tabular model's alone
     assert (tmp_path / f"meta.type{n}.adapted.pt").is_file() and (tmp_path / f"meta.type{n}.trajectory.png").is_file()
     ad = torch.load(tmp_path / f"meta.type{n}.adapted.pt", weights_only=True)
     assert ad["kind"] == "adapted" and ad["driver_type"] == n
@@ -87,13 +88,14 @@ def test_evaluate_writes_results(trained, tmp_path):
             "--types", "3,5", "--set", "adapt.iterations=2", "--sweep")
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "results.json").read_text())
-    assert {e["scheme"] for e in res["episodes"]} == {"adapted", "meta", "driver-only", "oracle", "scratch"}
+    assert {e["scheme"] for e in res["episodes"]} == {"adapted", "meta", "driver-only", "oracle", "scratch",
+                                                      "identifiable"}
     assert {e["type"] for e in res["episodes"]} == {3, 5} and res["seed"] == 768432
     for e in res["episodes"]:
         assert len(e["states"]) == e["steps"] + 1 and e["reached"] == (e["states"][-1] == [9, 0, 0])
     assert (tmp_path / "results.md").is_file() and (tmp_path / "fig2b_type5_baselines.png").is_file()
     assert len(res["forced"]) == 2
-    assert len(res["sweep"]) == 2 * 5  # types x schemes, one start each
+    assert len(res["sweep"]) == 2 * 6  # types x schemes, one start each
     for w in res["sweep"]:
         assert w["deviations"] == 5 * w["baseline_steps"] and 0 <= w["recovered"] <= w["deviations"]
 
@@ -194,7 +196,7 @@ def test_non_finite_guard_stops_and_keeps_nothing_bad(trained, tmp_path):
     d, _ = trained
     ck = tmp_path / "nan.pt"
     r = run("train.py", "--iters", 3, "--ckpt", ck, "--logdir", tmp_path / "runs", "--data-dir", d / "data",
-            "--no-progress", *TINY, "--set", "train.init_noise=1e308")
+            "--no-progress", *TINY, "--set", "train.model=tabular", "--set", "train.init_noise=1e308")
     assert r.returncode == 1
     assert "non-finite at iteration 1" in r.stderr and "Traceback" not in r.stderr
     assert not ck.exists()
@@ -218,8 +220,10 @@ def test_guard_keeps_the_last_good_checkpoint(tmp_path):
     state = train(cfg, tables, records, state, path, progress=False, stop_after=3)
     good = torch.load(path, weights_only=True)
     assert good["iteration"] == 3
-    state.params = state.params.clone()
-    state.params[0, 0, 0] = float("nan")
+    w, r = state.params  # the default residual model: (w, r)
+    r = r.clone()
+    r[0, 0, 0] = float("nan")
+    state.params = (w, r)
     with pytest.raises(NonFiniteError, match="iteration 4"):
         train(cfg, tables, records, state, path, progress=False)
     kept = torch.load(path, weights_only=True)

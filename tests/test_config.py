@@ -22,6 +22,20 @@ def test_defaults_are_the_paper_scenario():
     assert (a.iterations, a.trees, a.alpha) == (20, 10, 0.01)
 
 
+def test_defaults_assist_and_the_paper_preset_is_the_papers_exact_setting():
+    """SPEC 11: arrival and the residual model by default; configs/paper.toml is the paper's setting
+    (tabular, terminal, the paper's step sizes) on the scenario of SPEC 1, nothing else changed."""
+    from pathlib import Path
+    c = Config()
+    assert c.scenario.goal_reward == "arrival" and c.train.model == "residual"
+    paper = load_config(Path(__file__).resolve().parents[1] / "configs" / "paper.toml")
+    assert paper.scenario.goal_reward == "terminal" and paper.train.model == "tabular"
+    assert (paper.train.alpha, paper.train.beta, paper.train.iterations, paper.adapt.alpha) == (0.01, 0.04, 1500, 0.01)
+    import dataclasses
+    assert dataclasses.replace(paper.scenario, goal_reward="arrival") == c.scenario
+    assert dataclasses.replace(paper.train, model="residual") == c.train and paper.adapt == c.adapt
+
+
 def test_json_and_toml_files_and_overrides(tmp_path):
     j = tmp_path / "c.json"
     j.write_text(json.dumps({"lam": 5, "obstacles": [[2, 1]], "train": {"iterations": 7}}))
@@ -56,6 +70,11 @@ def test_round_trip_through_dict():
     ({"gamma": 1.5}, r"^gamma: expected 0 < gamma <= 1"),
     ({"colour": "red"}, r"^unknown key 'colour'"),
     ({"train": {"itters": 3}}, r"^train: unknown key 'itters'"),
+    ({"train": {"model": "neural"}}, r"^train.model: expected one of 'residual', 'features', 'tabular', got 'neural'"),
+    ({"train": {"trust_region": -1}}, r"^train.trust_region: expected a number >= 0, got -1"),
+    ({"train": {"residual_penalty": 1.0}}, r"^train.residual_alpha 10 x train.residual_penalty 1 must be below 2"),
+    ({"train": {"residual_penalty": 0.1}, "adapt": {"residual_alpha": 30}},
+     r"^adapt.residual_alpha 30 x train.residual_penalty 0.1 must be below 2"),
     ({"leader_costs": {"c1": [0, 0], "c2": [1, 1, 1], "c9": 1}}, r"^leader_costs: unknown key 'c9'"),
     ({"driver_types": [{"c1": [1, 0, 3], "c2": [1, 1, 1]}], "type_probs": [1.0]},
      r"^driver_types\[0\]\.c1: expected 2 values"),

@@ -34,7 +34,8 @@ def test_recorded_action_is_the_most_likely_response(paper_tables):
     torch.randint(90, (5,), generator=g)
     u = torch.rand(5, cfg.horizon, 90, 6, generator=g)
     u = u / u.sum(-1, keepdim=True)
-    _, y = driver_best_response(t.next_state, t.driver_reward[0], t.terminal_reward, u, cfg.sigma, cfg.lam, cfg.gamma)
+    _, y = driver_best_response(t.next_state, t.driver_reward[0], t.terminal_reward, u, cfg.sigma, cfg.lam, cfg.gamma,
+                                t.arrival_goal)
     assert torch.equal(rec.action, y[rec.tree, rec.t, rec.state].argmax(-1))
     assert torch.allclose(rec.leader, u[rec.tree, rec.t, rec.state])
 

@@ -234,7 +234,7 @@ def test_a_four_type_scenario_runs_end_to_end(tmp_path):
 
 def test_config_checks_for_the_model_and_start_states():
     from torchstack.config import ConfigError, load_config
-    with pytest.raises(ConfigError, match="train.model: expected 'tabular' or 'features'"):
+    with pytest.raises(ConfigError, match="train.model: expected one of 'residual', 'features', 'tabular'"):
         load_config(None, ["train.model=neural"])
     with pytest.raises(ConfigError, match=r"driver_types\[0\].start: \[3, 0, 0\] is an obstacle cell"):
         load_config(None, ['driver_types=[{"c1": [1, 0], "c2": [1, 1, 1], "start": [3, 0, 0]}]', "type_probs=[1]"])
@@ -252,12 +252,16 @@ def test_replace_row_means_keeps_the_within_row_part():
 
 def test_evaluate_tabular_with_offsets_from_a_features_checkpoint(features_run, tmp_path):
     d, _ = features_run
-    tiny = TINY[:-2]  # the same, tabular
+    tiny = [*TINY[:-2], "--set", "train.model=tabular"]  # the same, tabular
     r = run("train.py", "--iters", 2, "--ckpt", tmp_path / "t.pt", "--logdir", tmp_path / "runs", "--data-dir", d / "data",
             "--no-progress", *tiny)
     assert r.returncode == 0, r.stderr
     common = ["--data-dir", d / "data", "--types", "1", "--schemes", "adapted,meta,oracle", "--set", "adapt.iterations=1",
               "--no-figures"]
+    r = run("adapt.py", "--type", 5, "--ckpt", tmp_path / "t.pt", "--data-dir", d / "data", "--out", tmp_path, "--iters", 1)
+    assert r.returncode == 0, r.stderr
+    if "reached goal: no" in r.stdout:  # the tabular model says why, in one line, and what to try
+        assert "why: the tabular model's per-(x, a) offsets" in r.stdout and "python train.py" in r.stdout
     r = run("evaluate.py", "--ckpt", tmp_path / "t.pt", "--offsets-from", d / "f.pt", "--out", tmp_path / "o", *common)
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "o" / "results.json").read_text())["offsets_from"].endswith("f.pt")

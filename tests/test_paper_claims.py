@@ -1,4 +1,5 @@
-"""SPEC 9: the paper's claims, checked from a fresh default training run (slow; run in CI).
+"""SPEC 9: the paper's claims, checked from a fresh training run of the paper's preset,
+``configs/paper.toml`` (slow; run in CI).
 
 Claims that reproduce are asserted; claims that do not are strict xfails, so that a change
 which makes one reproduce fails here until docs/results.md is updated.
@@ -19,7 +20,8 @@ pytestmark = pytest.mark.slow
 def paper_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("paper")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    r = subprocess.run([sys.executable, str(ROOT / "train.py"), "--ckpt", str(d / "meta.pt"), "--logdir",
+    r = subprocess.run([sys.executable, str(ROOT / "train.py"), "--config", str(ROOT / "configs" / "paper.toml"),
+                        "--ckpt", str(d / "meta.pt"), "--logdir",
                         str(d / "runs"), "--data-dir", str(d / "data"), "--no-progress"],
                        capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr

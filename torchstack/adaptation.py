@@ -7,6 +7,7 @@ from .config import AdaptConfig
 from .data import Records
 from .distributed import LOCAL
 from .game import LeaderSolverOptions
+from .meta import tree_map
 from .models import TabularModel
 from .scenario import Tables
 
@@ -17,8 +18,9 @@ def adapt_parameters(model, params_meta: torch.Tensor, pool: Records, options: A
     """Alg. 3 for any driver model (``torchstack.models``): C iterations, each on K trees drawn
     (without replacement) from ``pool``, the rows of one driver type.
 
-    ``params_meta`` (the tabular utility ``[S, mL, mF]`` or w ``[6]``) is not modified; the step
-    size is the model's (``adapt.alpha`` / ``adapt.features_alpha``) unless ``alpha`` is given.
+    ``params_meta`` (the tabular utility ``[S, mL, mF]``, w ``[6]`` or the residual model's (w, r))
+    is not modified; the step size is the model's (``adapt.alpha`` / ``adapt.features_alpha``,
+    with ``adapt.residual_alpha`` for r) unless ``alpha`` is given.
     ``parallel`` shards each iteration's DP (``torchstack.distributed``). Returns the adapted parameters.
     """
     trees = torch.unique(pool.tree)
@@ -26,7 +28,7 @@ def adapt_parameters(model, params_meta: torch.Tensor, pool: Records, options: A
         raise ValueError("adaptation needs at least one decision tree of the driver")
     alpha = model.adapt_alpha(options) if alpha is None else alpha
     k = min(options.trees, trees.numel())
-    p = params_meta.detach().clone()
+    p = tree_map(lambda t: t.detach().clone(), params_meta)
     for _ in range(options.iterations):
         chosen = trees[torch.randperm(trees.numel(), generator=generator)[:k].to(trees.device)]
         p = model.adapt_iteration(p, pool.select(torch.isin(pool.tree, chosen)), alpha, solver, parallel)

@@ -69,9 +69,10 @@ def make_checkpoint(kind: str, config: Config, utility: torch.Tensor, **extra) -
 def model_checkpoint(kind: str, config: Config, model, params: torch.Tensor, **extra) -> dict:
     """A checkpoint of a driver model's parameters (``torchstack.models``): the utility table it
     gives (``utility``, what the planner uses), the model's name (``model``) and, for the
-    structured model, its coefficients w (``coefficients [6]``, what adaptation starts from)."""
-    own = {"coefficients": params.detach().cpu()} if model.kind == "features" else {}
-    return make_checkpoint(kind, config, model.utility(params), model=model.kind, **own, **extra)
+    structured models, their coefficients w (``coefficients [6]``) and the residual model's
+    ``residual [S, mL, mF]`` (what adaptation starts from)."""
+    return make_checkpoint(kind, config, model.utility(params), model=model.kind, **model.checkpoint_fields(params),
+                           **extra)
 
 
 def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | None = None) -> dict:
@@ -104,11 +105,17 @@ def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | 
     if not isinstance(u, torch.Tensor) or tuple(u.shape) != (S, 6, 6):
         raise CheckpointError(f"checkpoint {path!r} holds no utility of shape [{S}, 6, 6]")
     ck.setdefault("model", "tabular")
-    if ck["model"] == "features":
+    if ck["model"] in ("features", "residual"):
         w = ck.get("coefficients")
         if not isinstance(w, torch.Tensor) or tuple(w.shape) != (6,) or not bool(torch.isfinite(w).all()):
-            raise CheckpointError(f"checkpoint {path!r} is a features checkpoint without valid coefficients")
+            raise CheckpointError(f"checkpoint {path!r} is a {ck['model']} checkpoint without valid coefficients")
         ck["params"] = w
+        if ck["model"] == "residual":
+            r = ck.get("residual")
+            if not isinstance(r, torch.Tensor) or tuple(r.shape) != (S, 6, 6) or not bool(torch.isfinite(r).all()):
+                raise CheckpointError(f"checkpoint {path!r} is a residual checkpoint without a valid residual "
+                                      f"[{S}, 6, 6]")
+            ck["params"] = (w, r)
     elif ck["model"] == "tabular":
         ck["params"] = u
     else:
@@ -127,7 +134,15 @@ def data_key(config: Config) -> str:
     key["trees_per_type"] = config.train.trees_per_type
     key["driver_action"] = config.train.driver_action
     key["format_version"] = FORMAT_VERSION
+    for t in key["driver_types"]:  # a utility table counts by its contents, not by where it is kept
+        if "utility" in t:
+            t["utility"] = _file_digest(t["utility"])
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _file_digest(path: str) -> str:
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
 
 
 def data_path(folder: str, config: Config) -> str:

@@ -17,6 +17,8 @@ from typing import Any
 ACTIONS = ("keep", "accelerate", "decelerate", "left", "right", "stop")
 """Action names, in table order (SPEC 1). Both players share them."""
 KEEP, ACCEL, DECEL, LEFT, RIGHT, STOP = range(6)
+MODELS = ("residual", "features", "tabular")
+"""The driver models ``train.model`` names (``torchstack.models``)."""
 
 
 class ConfigError(ValueError):
@@ -35,20 +37,60 @@ class Costs:
 
 @dataclass(frozen=True)
 class DriverType:
-    """One driver type theta and its ground-truth cost coefficients."""
+    """One driver type theta: her ground-truth cost coefficients, or her own utility table (SPEC 11)."""
 
     name: str
-    c1: tuple
-    c2: tuple
+    c1: tuple = ()
+    c2: tuple = ()
     c3: float = 10.0
     c4: float = 0.0
     start: tuple | None = None
     """Her start state [p, y, v] for the commands' default drive (None: the paper's start in the
     paper's scenario, else none; docs/configuration.md)."""
+    utility: str | None = None
+    """Absolute path of her stage utility table g^F ``[S, mL, mF]`` (``.pt`` or ``.npy``) when she is
+    given by it instead of coefficients: an out-of-family driver (SPEC 11). None: c1..c4 hold."""
+
+    @property
+    def has_coefficients(self) -> bool:
+        """False for a driver given by her own utility table (no true coefficients)."""
+        return self.utility is None
 
     @property
     def costs(self) -> Costs:
+        if not self.has_coefficients:
+            raise ValueError(f"driver {self.name!r} is given by a utility table and has no cost coefficients")
         return Costs(self.c1, self.c2, self.c3, self.c4)
+
+
+def load_utility_file(path: str, shape: tuple):
+    """A driver's utility table from ``path`` (``.pt``: a tensor; ``.npy``: an array) as a float64
+    tensor of ``shape`` ``[S, mL, mF]``; :class:`ConfigError` in one line if it is missing, of
+    another shape, or not finite."""
+    import numpy as np
+    import torch
+    if not os.path.isfile(path):
+        raise ConfigError(f"utility file {path!r} does not exist")
+    try:
+        if path.endswith(".npy"):
+            table = torch.from_numpy(np.load(path, allow_pickle=False))
+        elif path.endswith(".pt"):
+            table = torch.load(path, map_location="cpu", weights_only=True)
+        else:
+            raise ConfigError(f"utility file {path!r}: expected a .pt or .npy file")
+    except ConfigError:
+        raise
+    except Exception as e:  # truncated, corrupt, pickled objects
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:120]
+        raise ConfigError(f"utility file {path!r} could not be read ({first})") from None
+    if not isinstance(table, torch.Tensor) or not (table.is_floating_point() or table.dtype in (torch.int32, torch.int64)):
+        raise ConfigError(f"utility file {path!r} holds no numeric table")
+    if tuple(table.shape) != tuple(shape):
+        raise ConfigError(f"utility file {path!r}: expected shape {list(shape)} [S, mL, mF], got {list(table.shape)}")
+    table = table.to(torch.float64)
+    if not bool(torch.isfinite(table).all()):
+        raise ConfigError(f"utility file {path!r} holds non-finite values")
+    return table
 
 
 def _paper_types() -> tuple:
@@ -77,8 +119,9 @@ class ScenarioConfig:
     """Goal state (p, y, v)."""
     terminal_reward: float = 5.0
     """q(x_goal) for both players; q = 0 elsewhere."""
-    goal_reward: str = "terminal"
-    """``terminal`` (q paid at T, the paper's eq. 1) or ``arrival`` (paid once on arrival; SPEC 4a)."""
+    goal_reward: str = "arrival"
+    """``arrival`` (q paid once on arrival; SPEC 4a, the default from SPEC 11 on) or ``terminal``
+    (q paid at T, the paper's eq. 1; ``configs/paper.toml``)."""
     horizon: int = 5
     """Decision horizon T."""
     sigma: tuple = (1, 0, 0, 1, 0)
@@ -143,7 +186,13 @@ class ScenarioConfig:
         if len(self.driver_types) < 1:
             raise ConfigError("driver_types: expected at least one driver type")
         for i, d in enumerate(self.driver_types):
-            _check_costs(f"driver_types[{i}]", d.costs)
+            if d.has_coefficients:
+                _check_costs(f"driver_types[{i}]", d.costs)
+            else:
+                try:
+                    load_utility_file(d.utility, (self.num_states, len(ACTIONS), len(ACTIONS)))
+                except ConfigError as e:
+                    raise ConfigError(f"driver_types[{i}].{e}") from None
             if d.start is not None:
                 st = d.start
                 if len(st) != 3 or not (0 <= st[0] < self.positions and 0 <= st[1] < self.lanes
@@ -189,9 +238,10 @@ class TrainConfig:
     """Initial meta utility: leader utility + init_noise * uniform(0, 1)."""
     checkpoint_every: int = 100
     """Write a periodic checkpoint every so many iterations (0: only at the end)."""
-    model: str = "tabular"
-    """Driver model: ``tabular`` (the paper's per-(x, a, b) utility, SPEC 6) or ``features``
-    (the scenario's cost family with learned coefficients w, SPEC 10)."""
+    model: str = "residual"
+    """Driver model: ``residual`` (g_w plus a zero-row-mean residual r per (x, a, b), SPEC 11; the
+    default, docs/results.md), ``features`` (the scenario's cost family with learned coefficients
+    w, SPEC 10) or ``tabular`` (the paper's per-(x, a, b) utility, SPEC 6; ``configs/paper.toml``)."""
     features_alpha: float = 0.1
     """``features``: inner step size on w (docs/results.md, "Choosing the step sizes")."""
     features_beta: float = 0.04
@@ -200,6 +250,15 @@ class TrainConfig:
     """``features``: meta iterations."""
     features_init: float = 1.0
     """``features``: initial w, every coefficient uniform(0, features_init), seeded."""
+    trust_region: float = 1.0
+    """``features``, ``residual``: the longest step of w (Euclidean norm) in an inner, outer or
+    adaptation step; 0: no limit (docs/results.md, "Roads of other sizes")."""
+    residual_alpha: float = 10.0
+    """``residual``: inner step size on the residual r."""
+    residual_beta: float = 10.0
+    """``residual``: outer (meta) step size on r."""
+    residual_penalty: float = 0.1
+    """``residual``: (penalty / 2) ||r||^2 added to each task's loss, holding r to 0 where data are thin."""
 
 
 @dataclass(frozen=True)
@@ -215,7 +274,9 @@ class AdaptConfig:
     held_out_trees: int = 50
     """Trees of each type kept out of adaptation, for held-out evaluation."""
     features_alpha: float = 0.1
-    """``features`` model: step size of the gradient step on w (docs/results.md)."""
+    """``features`` and ``residual`` models: step size of the gradient step on w (docs/results.md)."""
+    residual_alpha: float = 10.0
+    """``residual`` model: step size of the gradient step on r."""
 
 
 @dataclass(frozen=True)
@@ -244,9 +305,17 @@ class Config:
         _check_positive_ints("train", self.train, ("iterations", "tasks_per_batch", "train_trees",
                                                    "test_trees", "trees_per_type", "features_iterations"))
         _check_positive_floats("train", self.train, ("alpha", "beta", "features_alpha", "features_beta",
-                                                     "features_init"))
-        if self.train.model not in ("tabular", "features"):
-            raise ConfigError(f"train.model: expected 'tabular' or 'features', got {self.train.model!r}")
+                                                     "features_init", "residual_alpha", "residual_beta"))
+        if self.train.model not in MODELS:
+            raise ConfigError(f"train.model: expected one of {', '.join(map(repr, MODELS))}, got {self.train.model!r}")
+        for k in ("trust_region", "residual_penalty"):
+            if not _finite(getattr(self.train, k)) or getattr(self.train, k) < 0:
+                raise ConfigError(f"train.{k}: expected a number >= 0, got {getattr(self.train, k)!r}")
+        for where, alpha in (("train.residual_alpha", self.train.residual_alpha),
+                             ("adapt.residual_alpha", self.adapt.residual_alpha)):
+            if _finite(alpha) and alpha * self.train.residual_penalty >= 2:  # r <- (1 - alpha penalty) r - ...
+                raise ConfigError(f"{where} {alpha:g} x train.residual_penalty {self.train.residual_penalty:g} must be "
+                                  "below 2, or each step on r overshoots 0 by more than it started and diverges")
         if self.train.checkpoint_every < 0:
             raise ConfigError(f"train.checkpoint_every: expected >= 0, got {self.train.checkpoint_every}")
         if not _finite(self.train.init_noise) or self.train.init_noise < 0:
@@ -261,7 +330,7 @@ class Config:
         _check_positive_ints("adapt", self.adapt, ("trees",))
         if self.adapt.iterations < 0:
             raise ConfigError(f"adapt.iterations: expected >= 0, got {self.adapt.iterations}")
-        _check_positive_floats("adapt", self.adapt, ("alpha", "features_alpha"))
+        _check_positive_floats("adapt", self.adapt, ("alpha", "features_alpha", "residual_alpha"))
         if self.adapt.held_out_trees < 0 or self.adapt.held_out_trees + self.adapt.trees > self.train.trees_per_type:
             raise ConfigError(f"adapt.held_out_trees: {self.adapt.held_out_trees} + adapt.trees "
                               f"{self.adapt.trees} must not exceed train.trees_per_type {self.train.trees_per_type}")
@@ -274,6 +343,11 @@ class Config:
         for t in d["driver_types"]:  # a type without a start state is written as before starts existed
             if t["start"] is None:
                 del t["start"]
+            if t["utility"] is None:
+                del t["utility"]
+            else:  # a driver given by her table has no coefficients
+                for k in ("c1", "c2", "c3", "c4"):
+                    del t[k]
         for name in ("train", "adapt", "plan"):
             d[name] = _plain(dataclasses.asdict(getattr(self, name)))
         return d
@@ -324,7 +398,7 @@ def _tuplify(v):
 
 
 _FLOAT_FIELDS = {"terminal_reward", "lam", "gamma", "alpha", "beta", "init_noise", "c3", "c4", "features_alpha",
-                 "features_beta", "features_init"}
+                 "features_beta", "features_init", "trust_region", "residual_alpha", "residual_beta", "residual_penalty"}
 
 
 def _coerce(section: str, key: str, value, default):
@@ -366,7 +440,7 @@ def _costs_from(where: str, raw, named: bool = False) -> dict:
     """Cost coefficients {c1, c2, c3, c4} of a table (c3, c4 default to 10 and 0)."""
     if not isinstance(raw, dict):
         raise ConfigError(f"{where}: expected a table with keys c1, c2, c3, c4, got {raw!r}")
-    allowed = {"c1", "c2", "c3", "c4"} | ({"name", "start"} if named else set())
+    allowed = {"c1", "c2", "c3", "c4"} | ({"name", "start", "utility"} if named else set())
     unknown = set(raw) - allowed
     if unknown:
         raise ConfigError(f"{where}: unknown key {sorted(unknown)[0]!r} (allowed: {', '.join(sorted(allowed))})")
@@ -389,8 +463,23 @@ def _section_from(section: str, cls, raw: dict, base):
     return dataclasses.replace(base, **vals)
 
 
-def config_from_dict(raw: dict, base: Config | None = None) -> Config:
-    """Build a validated :class:`Config` from the file layout, starting from ``base`` (defaults)."""
+def _driver_utility(where: str, d: dict, root: str | None) -> str:
+    """The absolute path of a driver's ``utility`` file (relative paths: from ``root``, the config
+    file's folder, else the working directory); she then gives no coefficients."""
+    mixed = sorted(k for k in ("c1", "c2", "c3", "c4") if k in d)
+    if mixed:
+        raise ConfigError(f"{where}: give either utility or coefficients, not both (remove {mixed[0]})")
+    path = d["utility"]
+    if not isinstance(path, str) or not path:
+        raise ConfigError(f"{where}.utility: expected a file name (.pt or .npy), got {path!r}")
+    return os.path.abspath(os.path.join(root or os.getcwd(), os.path.expanduser(path)))
+
+
+def config_from_dict(raw: dict, base: Config | None = None, root: str | None = None) -> Config:
+    """Build a validated :class:`Config` from the file layout, starting from ``base`` (defaults).
+
+    ``root``: the folder relative ``utility`` files of driver types are found from (the config
+    file's folder; default the working directory)."""
     base = base or Config()
     if not isinstance(raw, dict):
         raise ConfigError("config: expected a table of keys at top level")
@@ -414,7 +503,11 @@ def config_from_dict(raw: dict, base: Config | None = None) -> Config:
                 raise ConfigError(f"driver_types: expected a list of tables, got {v!r}")
             types = []
             for i, d in enumerate(v):
-                c = _costs_from(f"driver_types[{i}]", d, named=True)
+                if isinstance(d, dict) and "utility" in d:
+                    utility = _driver_utility(f"driver_types[{i}]", d, root)
+                    c = _costs_from(f"driver_types[{i}]", {"c1": (), "c2": (), **d}, named=True)
+                else:
+                    utility, c = None, _costs_from(f"driver_types[{i}]", d, named=True)
                 name = d.get("name", f"type {i + 1}")
                 if not isinstance(name, str):
                     raise ConfigError(f"driver_types[{i}].name: expected a string, got {name!r}")
@@ -424,7 +517,7 @@ def config_from_dict(raw: dict, base: Config | None = None) -> Config:
                             any(isinstance(x, bool) or not isinstance(x, int) for x in start):
                         raise ConfigError(f"driver_types[{i}].start: expected [p, y, v] (three integers), got {start!r}")
                     start = tuple(start)
-                types.append(DriverType(name, **c, start=start))
+                types.append(DriverType(name, **c, start=start, utility=utility))
             vals[k] = tuple(types)
         else:
             vals[k] = _coerce("", k, v, getattr(sc, k))
@@ -477,4 +570,4 @@ def load_config(path: str | os.PathLike | None = None, overrides: list[str] | No
             raw[parts[0]][parts[1]] = value
         else:
             raise ConfigError(f"override {item!r}: KEY must be a scenario key or train.KEY / adapt.KEY / plan.KEY")
-    return config_from_dict(raw)
+    return config_from_dict(raw, root=os.path.dirname(os.path.abspath(path)) if path is not None else None)

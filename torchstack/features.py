@@ -24,7 +24,9 @@ import torch
 from .data import Records
 from .distributed import LOCAL
 from .game import LeaderSolverOptions
-from .meta import MetaStats, inner_step, maml_grads, successive_dp
+from torch.func import vmap
+
+from .meta import MetaStats, per_leaf, inner_step, maml_grads, successive_dp, tree_map, trust_region
 from .scenario import COEFFICIENTS, CostTerms, Tables, coefficient_vector, cost_terms, utility_from_coefficients
 
 LOWER = torch.tensor([0.0, 0.0, 1e-3, 1e-3, 0.0, 0.0])
@@ -60,8 +62,11 @@ class FeatureModel:
 
 
 def true_coefficients(tables: Tables) -> torch.Tensor:
-    """``[N, 6]`` the coefficients of every driver type (type 1 first)."""
-    return torch.stack([coefficient_vector(d.costs) for d in tables.config.driver_types]).to(tables.next_state.device)
+    """``[N, 6]`` the coefficients of every driver type (type 1 first); NaN rows for drivers given by
+    a utility table (SPEC 11: out of family, no true coefficients)."""
+    nan = torch.full((len(COEFFICIENTS),), float("nan"), dtype=torch.float64)
+    return torch.stack([coefficient_vector(d.costs) if d.has_coefficients else nan
+                        for d in tables.config.driver_types]).to(tables.next_state.device)
 
 
 def effective_coefficients(w: torch.Tensor) -> torch.Tensor:
@@ -77,10 +82,14 @@ def effective_coefficients(w: torch.Tensor) -> torch.Tensor:
     return torch.stack([w[..., 0], w[..., 1], c21, c22, c23, w[..., 5]], -1)
 
 
-def nearest_type(w: torch.Tensor, tables: Tables) -> int:
-    """0-based driver type whose (effective) coefficients are nearest to ``w [6]`` (Euclidean)."""
+def nearest_type(w: torch.Tensor, tables: Tables) -> int | None:
+    """0-based driver type whose (effective) coefficients are nearest to ``w [6]`` (Euclidean), among
+    the types with coefficients; None if no type has any."""
     d = (effective_coefficients(true_coefficients(tables)) - effective_coefficients(w.to(tables.next_state.device)))
-    return int(d.norm(dim=-1).argmin())
+    dist = d.norm(dim=-1)
+    if bool(dist.isnan().all()):
+        return None
+    return int(torch.where(dist.isnan(), torch.full_like(dist, float("inf")), dist).argmin())
 
 
 def initial_coefficients(generator: torch.Generator, spread: float = 1.0) -> torch.Tensor:
@@ -100,7 +109,7 @@ def rows_of(model: FeatureModel, tables: Tables, tasks: list[Records], VF_next: 
     ``VF_next``: stage t -> V^F_{t+1} ``[S]`` from the DP under the current model. Returns
     ``(rows, count [J], state [J, N])``; ``rows`` is the tuple (a tree for ``torch.func``)
     ``(terms [J, N, mL, mF] per field, continuation [J, N, mL, mF], leader [J, N, mL],
-    action [J, N, mF] one-hot, weight [J, N])``, weight = 1/N_j on real rows, 0 on padding.
+    action [J, N, mF] one-hot, weight [J, N], state [J, N])``, weight = 1/N_j on real rows, 0 on padding.
     """
     ns, gamma = tables.next_state, tables.config.gamma
     mL, mF = ns.shape[1:]
@@ -130,23 +139,36 @@ def rows_of(model: FeatureModel, tables: Tables, tasks: list[Records], VF_next: 
         leader[j, :n] = rec.leader
         action[j, torch.arange(n, device=dev), rec.action] = 1.0
         weight[j, :n] = 1.0 / n
-    return (model.terms.at(state), cont, leader, action, weight), count, state
+    return (model.terms.at(state), cont, leader, action, weight, state), count, state
 
 
-def row_losses(w: torch.Tensor, terms: CostTerms, cont: torch.Tensor, leader: torch.Tensor, action: torch.Tensor,
-               model: FeatureModel, lam: float) -> torch.Tensor:
-    """-log y_n(b_n) of each row: B_n = g_w(x_n) + gamma V^F_{t_n+1}(f(x_n, ., .)) (the continuation
-    ``cont`` held fixed), y_n = softmax(lam B_n^T u_n). ``w [6]`` with rows ``[N, ...]`` -> ``[N]``,
-    or per-task ``w [J, 6]`` with rows ``[J, N, ...]`` -> ``[J, N]``."""
+def split(params):
+    """``(w, r)`` of a structured model's parameters: w alone (``features``, r None) or the residual
+    model's pair (``torchstack.residual``)."""
+    return (params, None) if isinstance(params, torch.Tensor) else params
+
+
+def row_losses(params, terms: CostTerms, cont: torch.Tensor, leader: torch.Tensor, action: torch.Tensor,
+               state: torch.Tensor, model: FeatureModel, lam: float) -> torch.Tensor:
+    """-log y_n(b_n) of each row: B_n = g_w(x_n) [+ r(x_n)] + gamma V^F_{t_n+1}(f(x_n, ., .)) (the
+    continuation ``cont`` held fixed), y_n = softmax(lam B_n^T u_n). ``params``: w ``[6]``, or the
+    residual model's ``(w [6], r [S, mL, mF])``; rows ``[N, ...]`` -> ``[N]``."""
+    w, r = split(params)
     B = utility_from_coefficients(terms, w, model.c3, model.obstacles) + cont
+    if r is not None:
+        B = B + r[state]
     logp = torch.log_softmax(lam * torch.einsum("...na,...nab->...nb", leader, B), dim=-1)
     return -(action * logp).sum(-1)
 
 
-def features_loss(w: torch.Tensor, terms: CostTerms, cont: torch.Tensor, leader: torch.Tensor,
-                  action: torch.Tensor, weight: torch.Tensor, model: FeatureModel, lam: float) -> torch.Tensor:
-    """Eq. (9) of one task over its rows: ``w [6]``, rows ``[N, ...]`` -> sum_n weight_n (-log y_n(b_n))."""
-    return (weight * row_losses(w, terms, cont, leader, action, model, lam)).sum()
+def features_loss(params, terms: CostTerms, cont: torch.Tensor, leader: torch.Tensor, action: torch.Tensor,
+                  weight: torch.Tensor, state: torch.Tensor, model: FeatureModel, lam: float,
+                  penalty: float = 0.0) -> torch.Tensor:
+    """Eq. (9) of one task over its rows, sum_n weight_n (-log y_n(b_n)); for the residual model
+    plus (penalty / 2) ||r||^2, which holds r to 0 where the data do not pull it away."""
+    ce = (weight * row_losses(params, terms, cont, leader, action, state, model, lam)).sum()
+    r = split(params)[1]
+    return ce if r is None or not penalty else ce + 0.5 * penalty * (r * r).sum()
 
 
 def stage_values(tables: Tables, g: torch.Tensor, options: LeaderSolverOptions = LeaderSolverOptions(),
@@ -163,69 +185,103 @@ def stage_values(tables: Tables, g: torch.Tensor, options: LeaderSolverOptions =
     return values
 
 
-def _loss_fn(model: FeatureModel, lam: float):
-    def loss(w, terms, cont, leader, action, weight):
-        return features_loss(w, terms, cont, leader, action, weight, model, lam)
-    return loss
+@dataclass(frozen=True)
+class Structure:
+    """How the MAML step treats one structured model's parameters (w, or the residual model's (w, r)).
+
+    The one place where the features and residual models differ inside meta-learning and adaptation:
+    the projection onto the valid range, the trust region on each leaf's step and the penalty on r.
+    """
+
+    radius: float = 0.0
+    """Trust region on each step of w (inner, outer and adaptation steps): ``train.trust_region``."""
+    penalty: float = 0.0
+    """(penalty / 2) ||r||^2 in the residual model's loss (``train.residual_penalty``)."""
+
+    def project(self, params):
+        w, r = split(params)
+        return project(w) if r is None else (project(w), r - r.mean(-1, keepdim=True))
+
+    def radii(self, params):
+        return self.radius if isinstance(params, torch.Tensor) else (self.radius, None)
+
+    def loss(self, model: FeatureModel, lam: float):
+        def loss(params, terms, cont, leader, action, weight, state):
+            return features_loss(params, terms, cont, leader, action, weight, state, model, lam, self.penalty)
+        return loss
 
 
-def features_meta_iteration(model: FeatureModel, tables: Tables, w_meta: torch.Tensor, train: list[Records],
-                            test: list[Records], alpha: float, beta: float, first_order: bool = False,
-                            watch=(), options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
-    """One iteration of Alg. 1-2 for the structured model (SPEC 10).
+def _expand(params, J: int):
+    return tree_map(lambda p: p.detach().expand(J, *p.shape), params)
+
+
+def features_meta_iteration(model: FeatureModel, tables: Tables, w_meta, train: list[Records],
+                            test: list[Records], alpha, beta, first_order: bool = False,
+                            watch=(), options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL,
+                            structure: Structure = Structure()):
+    """One iteration of Alg. 1-2 for a structured model (SPEC 10, and SPEC 11's residual model).
 
     One DP under ``w_meta`` gives the continuation values; each task's inner step
     w'_j = project(w - alpha grad L_train,j(w)) and the outer step
     w <- project(w - (beta / J) sum_j (I - alpha H_train,j) grad L_test,j(w'_j)) over the tasks
-    with training rows (a task with no test row uses its training rows). ``w_meta [6]`` is not
-    modified. Returns ``(w [6], MetaStats)``; the losses are post-inner-step test losses, mean
-    over rows (``loss_at``: over the rows at each watched state). ``parallel`` shards the DP's
-    leader subproblems (``torchstack.distributed``); the MAML step over a handful of tasks is
-    computed alike on every process.
+    with training rows (a task with no test row uses its training rows), each step of w within
+    the trust region ``structure.radius``. ``w_meta``: w ``[6]`` or ``(w, r)``, with ``alpha``,
+    ``beta`` one number or one per leaf; not modified. Returns ``(params, MetaStats)``; the losses
+    are post-inner-step test losses, mean over rows (``loss_at``: over the rows at each watched
+    state). ``parallel`` shards the DP's leader subproblems (``torchstack.distributed``); the MAML
+    step over a handful of tasks is computed alike on every process.
     """
     lam = tables.config.lam
-    VF = stage_values(tables, model.utility(w_meta), options, parallel)
+    VF = stage_values(tables, model.utility(split(w_meta)[0]) + _residual(w_meta), options, parallel)
     (tr, n_tr, s_tr), (te, n_te, s_te) = rows_of(model, tables, train, VF), rows_of(model, tables, test, VF)
-    tr, te, s_tr, s_te = _pad_to_same(tr, te, s_tr, s_te)
+    tr, te = _pad_to_same(tr, te)
     use_train = (n_te == 0) & (n_tr > 0)  # Alg. 2: a task without test rows is tested on its training rows
-    te, s_te = _where_task(use_train, tr, te), torch.where(use_train[:, None], s_tr, s_te)
+    te = _where_task(use_train, tr, te)
     J = len(train)
-    loss = _loss_fn(model, lam)
-    w0 = w_meta.detach()
-    grads, losses = maml_grads(loss, w0.expand(J, -1), tr, te, alpha, first_order, project)
-    has = (n_tr > 0).to(w0.dtype)
-    w_new = project(w0 - beta / J * (grads.detach() * has[:, None]).sum(0))
+    loss, radius = structure.loss(model, lam), structure.radii(w_meta)
+    p0 = tree_map(torch.Tensor.detach, w_meta)
+    grads, losses = maml_grads(loss, _expand(p0, J), tr, te, alpha, first_order, structure.project, radius)
+    has = (n_tr > 0).to(tables.terminal_reward.dtype)
+    step = tree_map(lambda g, b: b / J * (g.detach() * has.view(-1, *[1] * (g.dim() - 1))).sum(0), grads,
+                    per_leaf(beta, p0))
+    p_new = structure.project(tree_map(lambda p, d, r: p - trust_region(d, r), p0, step, per_leaf(radius, p0)))
     losses = losses.detach()
     n = max(float(has.sum()), 1.0)
     stats_loss = float((losses * has).sum()) / n if has.any() else float("nan")
     loss_at = {}
     if watch:  # the per-row test losses at the watched states, after each task's inner step
-        W = w0.expand(J, -1).clone().requires_grad_(True)
-        with torch.enable_grad():
-            g_in, = torch.autograd.grad((row_losses(W, *tr[:4], model, lam) * tr[4]).sum(), W)
-        per_row = row_losses(project(w0 - alpha * g_in), *te[:4], model, lam)
+        def per_row(p, train_rows, test_rows):
+            adapted = inner_step(loss, p, train_rows, alpha, first_order, structure.project, radius)
+            return row_losses(adapted, *test_rows[:4], test_rows[5], model, lam)
+        rows = vmap(per_row)(_expand(p0, J), tr, te)
+        s_te = te[5]
         for s in watch:
             m = (s_te == int(s)) & (te[4] > 0) & has.bool()[:, None]
-            loss_at[int(s)] = float(per_row[m].mean()) if m.any() else float("nan")
+            loss_at[int(s)] = float(rows[m].mean()) if m.any() else float("nan")
     types = [int(r.driver_type[0]) if len(r) else -1 for r in train]
     per_type = {}
     for j, k in enumerate(types):
         if k >= 0 and has[j]:
             per_type.setdefault(k, []).append(float(losses[j]))
-    return w_new, MetaStats(stats_loss, loss_at, {k: sum(v) / len(v) for k, v in per_type.items()})
+    return p_new, MetaStats(stats_loss, loss_at, {k: sum(v) / len(v) for k, v in per_type.items()})
 
 
-def _pad_to_same(a: tuple, b: tuple, sa: torch.Tensor, sb: torch.Tensor):
-    """Two row sets (and their states) padded with weight-0 rows to the same N."""
-    N = max(sa.shape[1], sb.shape[1])
+def _residual(params):
+    r = split(params)[1]
+    return 0.0 if r is None else r
+
+
+def _pad_to_same(a: tuple, b: tuple):
+    """Two row sets padded with weight-0 rows to the same N."""
+    N = max(a[1].shape[1], b[1].shape[1])
 
     def pad(t, n):
         return torch.cat([t, t.new_zeros(t.shape[0], n, *t.shape[2:])], 1) if n else t
 
-    def rows(r, n):
+    def rows(r):
+        n = N - r[1].shape[1]
         return (CostTerms(*(pad(t, n) for t in r[0])), *(pad(t, n) for t in r[1:]))
-    na, nb = N - sa.shape[1], N - sb.shape[1]
-    return rows(a, na), rows(b, nb), pad(sa, na), pad(sb, nb)
+    return rows(a), rows(b)
 
 
 def _where_task(mask: torch.Tensor, a: tuple, b: tuple) -> tuple:
@@ -237,11 +293,16 @@ def _where_task(mask: torch.Tensor, a: tuple, b: tuple) -> tuple:
     return (terms, *(pick(x, y) for x, y in zip(a[1:], b[1:])))
 
 
-def features_adapt_iteration(model: FeatureModel, tables: Tables, w: torch.Tensor, data: Records, alpha: float,
-                             options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL) -> torch.Tensor:
-    """One iteration of Alg. 3 for the structured model: the DP under ``w``, then one projected
-    gradient step on the loss of ``data`` (one driver's rows). Returns a new ``w [6]``."""
-    VF = stage_values(tables, model.utility(w), options, parallel)
+def features_adapt_iteration(model: FeatureModel, tables: Tables, w, data: Records, alpha,
+                             options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL,
+                             structure: Structure = Structure()):
+    """One iteration of Alg. 3 for a structured model: the DP under ``w`` (w ``[6]`` or ``(w, r)``),
+    then one projected gradient step (within the trust region) on the loss of ``data``, one
+    driver's rows. Returns the new parameters."""
+    VF = stage_values(tables, model.utility(split(w)[0]) + _residual(w), options, parallel)
     (terms, *rest), _, _ = rows_of(model, tables, [data], VF)
     one = (CostTerms(*(t[0] for t in terms)), *(t[0] for t in rest))  # the one task's rows
-    return inner_step(_loss_fn(model, tables.config.lam), w.detach(), one, alpha, project=project).detach()
+    p = tree_map(torch.Tensor.detach, w)
+    new = inner_step(structure.loss(model, tables.config.lam), p, one, alpha, project=structure.project,
+                     radius=structure.radii(p))
+    return tree_map(torch.Tensor.detach, new)

@@ -35,30 +35,58 @@ def stage_loss(B: torch.Tensor, leader: torch.Tensor, action: torch.Tensor, weig
     return -(weight * (action * logp).sum(-1)).sum()
 
 
-def inner_step(loss, params, train, alpha: float, first_order: bool = False, project=None):
+def tree_map(fn, *trees):
+    """``fn`` leaf by leaf over parameters that are a tensor or a tuple of tensors (a driver model's
+    parameters: the tabular utility, w, or the residual model's (w, r))."""
+    if isinstance(trees[0], tuple):
+        return tuple(tree_map(fn, *leaves) for leaves in zip(*trees))
+    return fn(*trees)
+
+
+def per_leaf(value, params):
+    """A step size (or any per-leaf setting) given once for all leaves, or per leaf as a tuple."""
+    if isinstance(params, tuple) and not isinstance(value, tuple):
+        return tuple(per_leaf(value, p) for p in params)
+    return value
+
+
+def trust_region(step: torch.Tensor, radius: float | None) -> torch.Tensor:
+    """``step`` scaled down to Euclidean norm ``radius`` where it is longer (item 5 of issue 17: a fixed
+    step that suits one road overshoots on a longer one); ``radius`` None or 0: unchanged. Where the
+    step is shorter it is returned exactly (scale 1.0), and the derivative stays finite at step = 0."""
+    if not radius:
+        return step
+    norm = torch.sqrt((step * step).sum() + 1e-30)
+    return step * (radius / torch.clamp(norm, min=radius))
+
+
+def inner_step(loss, params, train, alpha, first_order: bool = False, project=None, radius=None):
     """One inner gradient step params - alpha grad loss(params, *train) (eq. 10, Alg. 3).
 
-    ``loss(params, *data) -> scalar`` is a driver model's loss; ``project`` (optional) maps the
-    step back into the model's valid range. With ``first_order`` the gradient is a constant, so a
-    derivative taken through this step drops the Hessian term.
+    ``loss(params, *data) -> scalar`` is a driver model's loss; ``params`` a tensor or a tuple of
+    tensors; ``alpha`` a step size, or one per leaf; ``radius`` (optional, per leaf) a trust region on
+    each leaf's step (:func:`trust_region`); ``project`` (optional) maps the step back into the
+    model's valid range. With ``first_order`` the gradient is a constant, so a derivative taken
+    through this step drops the Hessian term.
     """
     g = grad(loss)(params, *train)
     if first_order:
-        g = g.detach()
-    new = params - alpha * g
+        g = tree_map(torch.Tensor.detach, g)
+    new = tree_map(lambda p, d, a, r: p - trust_region(a * d, r), params, g, per_leaf(alpha, params),
+                   per_leaf(radius, params))
     return new if project is None else project(new)
 
 
-def adapted_test_loss(params, train, test, alpha: float, first_order: bool = False, loss=None, project=None):
+def adapted_test_loss(params, train, test, alpha, first_order: bool = False, loss=None, project=None, radius=None):
     """L(params - alpha grad L(params; train); test): the MAML objective of one task (eqs. 10-11).
 
     ``loss(params, *data)`` is the model's loss (the tabular model: :func:`stage_loss` with lam
     bound); its gradient in ``params`` is the full second-order MAML gradient.
     """
-    return loss(inner_step(loss, params, train, alpha, first_order, project), *test)
+    return loss(inner_step(loss, params, train, alpha, first_order, project, radius), *test)
 
 
-def maml_grads(loss, params, train, test, alpha: float, first_order: bool = False, project=None):
+def maml_grads(loss, params, train, test, alpha, first_order: bool = False, project=None, radius=None):
     """Outer gradients and post-inner-step test losses of a batch of tasks, by one ``vmap``.
 
     ``params [P, ...]``: one copy per task (or per (task, state) pair); ``train``/``test``: tuples
@@ -66,8 +94,8 @@ def maml_grads(loss, params, train, test, alpha: float, first_order: bool = Fals
     grads_p = (I - alpha H_train,p) grad L_test,p(params'_p), the second-order term included
     unless ``first_order``. The one MAML step of the package: both driver models use it.
     """
-    per_task = vmap(grad_and_value(adapted_test_loss), in_dims=(0, 0, 0, None, None, None, None))
-    return per_task(params, train, test, alpha, first_order, loss, project)
+    per_task = vmap(grad_and_value(adapted_test_loss), in_dims=(0, 0, 0, None, None, None, None, None))
+    return per_task(params, train, test, alpha, first_order, loss, project, radius)
 
 
 def maml_task_grads(B: torch.Tensor, train: StageBatch, test: StageBatch, alpha: float, lam: float,

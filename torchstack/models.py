@@ -1,26 +1,43 @@
 """Driver models: what the planner learns of the driver, behind one small interface.
 
 A driver model is a pair of pure parts: its parameters (the tabular utility ``[S, mL, mF]`` of
-the paper, or the coefficient vector ``w [6]`` of SPEC 10) and a map from parameters to the
-utility table ``[S, mL, mF]`` that the DP and the planner use. The training loop, adaptation,
-checkpoints and the commands ask the model for these and never test which model it is.
+the paper, the coefficient vector ``w [6]`` of SPEC 10, or the residual model's pair
+``(w [6], r [S, mL, mF])`` of SPEC 11) and a map from parameters to the utility table
+``[S, mL, mF]`` that the DP and the planner use. The training loop, adaptation, checkpoints and
+the commands ask the model for these and never test which model it is.
 
-* :class:`TabularModel` (``train.model = "tabular"``, the default): SPEC 6-7, the paper's method.
+* :class:`ResidualModel` (``train.model = "residual"``, the default): SPEC 11, g_w + r.
 * :class:`StructuredModel` (``train.model = "features"``): SPEC 10, g_w from the scenario's costs.
+* :class:`TabularModel` (``train.model = "tabular"``, ``configs/paper.toml``): SPEC 6-7, the paper's method.
 """
 from __future__ import annotations
 
 import torch
 
-from .config import AdaptConfig, Config, TrainConfig
+from .config import MODELS, AdaptConfig, Config, TrainConfig
 from .data import Records
 from .distributed import LOCAL
-from .features import FeatureModel, features_adapt_iteration, features_meta_iteration, initial_coefficients
+from .features import (
+    FeatureModel,
+    Structure,
+    features_adapt_iteration,
+    features_meta_iteration,
+    initial_coefficients,
+)
 from .game import LeaderSolverOptions
-from .meta import adapt_iteration, initial_meta_utility, meta_iteration
+from .meta import adapt_iteration, initial_meta_utility, meta_iteration, tree_map
 from .scenario import COEFFICIENTS, Tables
 
-MODELS = ("tabular", "features")
+
+def params_to(params, device):
+    """A model's parameters (a tensor or a tuple of tensors) on ``device``."""
+    return tree_map(lambda p: p.to(device), params)
+
+
+def params_finite(params) -> bool:
+    """True when every number of a model's parameters is finite."""
+    leaves = params if isinstance(params, tuple) else (params,)
+    return all(bool(torch.isfinite(p).all()) for p in leaves)
 
 
 class _StepSizes:
@@ -48,7 +65,7 @@ class TabularModel(_StepSizes):
     train_keys = ("alpha", "beta", "iterations")
     adapt_key = "alpha"
 
-    def __init__(self, tables: Tables):
+    def __init__(self, tables: Tables, train: TrainConfig | None = None):
         self.tables = tables
 
     def initial(self, train: TrainConfig, generator: torch.Generator) -> torch.Tensor:
@@ -74,6 +91,10 @@ class TabularModel(_StepSizes):
         """Scalars to log besides the losses (none for the tabular model)."""
         return {}
 
+    def checkpoint_fields(self, params) -> dict:
+        """What a checkpoint keeps besides the utility table (the tabular model's parameters are it)."""
+        return {}
+
 
 class StructuredModel(_StepSizes):
     """SPEC 10: the parameters are w = (c11, c12, c21, c22, c23, c4); the utility is g_w."""
@@ -82,9 +103,11 @@ class StructuredModel(_StepSizes):
     train_keys = ("features_alpha", "features_beta", "features_iterations")
     adapt_key = "features_alpha"
 
-    def __init__(self, tables: Tables):
+    def __init__(self, tables: Tables, train: TrainConfig | None = None):
         self.tables = tables
         self.features = FeatureModel.of(tables)
+        train = train or TrainConfig()
+        self.structure = Structure(radius=train.trust_region, penalty=train.residual_penalty)
 
     def initial(self, train: TrainConfig, generator: torch.Generator) -> torch.Tensor:
         """Every coefficient uniform(0, train.features_init), seeded."""
@@ -100,28 +123,76 @@ class StructuredModel(_StepSizes):
     def meta_iteration(self, params, train, test, alpha, beta, first_order=False, watch=(),
                        options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
         return features_meta_iteration(self.features, self.tables, params, train, test, alpha, beta, first_order,
-                                       watch, options, parallel)
+                                       watch, options, parallel, self.structure)
 
     def adapt_iteration(self, params, data: Records, alpha: float,
                         options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
-        return features_adapt_iteration(self.features, self.tables, params, data, alpha, options, parallel)
+        return features_adapt_iteration(self.features, self.tables, params, data, alpha, options, parallel,
+                                        self.structure)
+
+    def coefficients(self, params) -> torch.Tensor:
+        """w ``[6]``: the cost coefficients the model has learned."""
+        return params
 
     def describe(self, params) -> dict:
-        return {f"coefficients/{name}": float(v) for name, v in zip(COEFFICIENTS, params.tolist())}
+        return {f"coefficients/{name}": float(v) for name, v in zip(COEFFICIENTS, self.coefficients(params).tolist())}
+
+    def checkpoint_fields(self, params) -> dict:
+        return {"coefficients": self.coefficients(params).detach().cpu()}
+
+
+class ResidualModel(StructuredModel):
+    """SPEC 11: g_hat = g_w + r, the parameters (w [6], r [S, mL, mF]); r has zero mean over the
+    driver's actions b in every (x, a) row (the offsets no data identify come from g_w), starts at
+    0 and is held to 0 by ``train.residual_penalty`` where the data are thin."""
+
+    kind = "residual"
+    train_keys = (("features_alpha", "residual_alpha"), ("features_beta", "residual_beta"), "features_iterations")
+    adapt_key = "features_alpha"
+
+    @classmethod
+    def steps(cls, train: TrainConfig) -> tuple:
+        """((alpha_w, alpha_r), (beta_w, beta_r), iterations)."""
+        pick = lambda k: tuple(getattr(train, n) for n in k) if isinstance(k, tuple) else getattr(train, k)  # noqa: E731
+        return tuple(pick(k) for k in cls.train_keys)
+
+    @classmethod
+    def adapt_alpha(cls, adapt: AdaptConfig) -> tuple:
+        return (adapt.features_alpha, adapt.residual_alpha)
+
+    def initial(self, train: TrainConfig, generator: torch.Generator):
+        """w as the features model's (seeded), r = 0."""
+        return (super().initial(train, generator), torch.zeros_like(self.tables.leader_reward))
+
+    def utility(self, params) -> torch.Tensor:
+        w, r = params
+        return self.features.utility(w) + r
+
+    def coefficients(self, params) -> torch.Tensor:
+        return params[0]
+
+    def describe(self, params) -> dict:
+        r = params[1]
+        return {**super().describe(params), "residual/rms": float(r.pow(2).mean().sqrt()),
+                "residual/max": float(r.abs().max())}
+
+    def checkpoint_fields(self, params) -> dict:
+        return {**super().checkpoint_fields(params), "residual": params[1].detach().cpu()}
 
 
 def model_class(kind: str):
     """The class of the driver model named ``kind`` (``train.model``)."""
-    classes = {cls.kind: cls for cls in (TabularModel, StructuredModel)}
+    classes = {cls.kind: cls for cls in (TabularModel, StructuredModel, ResidualModel)}
     if kind not in classes:
         raise ValueError(f"unknown driver model {kind!r} (choose from {', '.join(MODELS)})")
     return classes[kind]
 
 
-def driver_model(kind: str, tables: Tables):
-    """The driver model named ``kind`` (``train.model``) for a scenario's tables."""
-    return model_class(kind)(tables)
+def driver_model(kind: str, tables: Tables, train: TrainConfig | None = None):
+    """The driver model named ``kind`` (``train.model``) for a scenario's tables; ``train``: the run's
+    training options (the structured models' trust region and penalty; default: the defaults)."""
+    return model_class(kind)(tables, train)
 
 
 def model_of(config: Config, tables: Tables):
-    return driver_model(config.train.model, tables)
+    return driver_model(config.train.model, tables, config.train)

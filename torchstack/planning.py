@@ -21,9 +21,11 @@ from .distributed import LOCAL
 from .game import LeaderSolverOptions, driver_best_response, fse_dp
 from .scenario import Tables
 
-SCHEMES = ("adapted", "meta", "driver-only", "oracle", "scratch")
+SCHEMES = ("adapted", "meta", "driver-only", "oracle", "scratch", "identifiable")
 """adapted: the adapted utility; meta: the meta utility; driver-only: the planner announces and
-plays keep; oracle: the true utility; scratch: adapted from an uninformed (zero) utility."""
+plays keep; oracle: the true utility; scratch: adapted from an uninformed (zero) utility;
+identifiable: her true utility with its per-(x, a) row means (which no data identify, SPEC 10)
+replaced by the adapted model's, the best that her choices can teach (issue 17)."""
 
 PAPER_STARTS = {0: (0, 0, 0), 1: (0, 1, 0), 2: (0, 0, 0), 3: (0, 1, 0), 4: (0, 1, 0)}
 """Start state of each type in the paper's Fig. 3 (0-based type -> [p, y, v]; SPEC 9)."""

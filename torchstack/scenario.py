@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import torch
 
-from .config import ACCEL, ACTIONS, DECEL, LEFT, RIGHT, STOP, Costs, ScenarioConfig
+from .config import ACCEL, ACTIONS, DECEL, LEFT, RIGHT, STOP, Costs, ScenarioConfig, load_utility_file
 
 # Per-action contributions to velocity and lane (SPEC 2, step 3).
 _DV = torch.tensor([0, 1, -1, 0, 0, 0])
@@ -254,6 +254,14 @@ def utility_table(config: ScenarioConfig, costs: Costs, states: torch.Tensor | N
     return utility_from_coefficients(terms, coefficient_vector(costs), float(costs.c3), config.obstacles)
 
 
+def driver_utility(config: ScenarioConfig, driver, terms: CostTerms | None = None) -> torch.Tensor:
+    """``[S, mL, mF]`` the true stage utility g^F_theta of one driver type: from her coefficients
+    (SPEC 3), or her own table for a driver given by a utility file (SPEC 11)."""
+    if not driver.has_coefficients:
+        return load_utility_file(driver.utility, (config.num_states, NUM_ACTIONS, NUM_ACTIONS))
+    return utility_table(config, driver.costs, terms=terms)
+
+
 def build_tables(config: ScenarioConfig | None = None) -> Tables:
     """All tensors of a scenario (SPEC 2-3); the paper's scenario by default."""
     config = (config or ScenarioConfig()).validate()
@@ -265,7 +273,7 @@ def build_tables(config: ScenarioConfig | None = None) -> Tables:
         config=config,
         next_state=next_state_table(config, states),
         leader_reward=utility_table(config, config.leader_costs, terms=terms),
-        driver_reward=torch.stack([utility_table(config, d.costs, terms=terms) for d in config.driver_types]),
+        driver_reward=torch.stack([driver_utility(config, d, terms) for d in config.driver_types]),
         terminal_reward=q,
         states=states,
     )

@@ -16,7 +16,7 @@ from .checkpoint import data_path, load_records, model_checkpoint, save_atomic, 
 from .config import Config
 from .data import Records, TreeIndex, generate_dataset
 from .distributed import LOCAL
-from .models import model_of
+from .models import model_of, params_finite, params_to
 from .scenario import Tables, state_index
 
 WATCHED = ((0, 0, 0), (0, 2, 0))
@@ -65,8 +65,9 @@ def held_out(config: Config, records: Records) -> Records:
 class TrainState:
     """Everything a resumed run needs."""
 
-    params: torch.Tensor
-    """The meta parameters of the driver model: the tabular utility ``[S, mL, mF]`` or w ``[6]``."""
+    params: torch.Tensor | tuple
+    """The meta parameters of the driver model: the tabular utility ``[S, mL, mF]``, w ``[6]`` or
+    the residual model's ``(w, r)``."""
     generator: torch.Generator
     iteration: int = 0
     history: list = field(default_factory=list)
@@ -85,7 +86,7 @@ def fresh_state(config: Config, tables: Tables) -> TrainState:
 def state_from_checkpoint(ck: dict, device) -> TrainState:
     gen = torch.Generator()
     gen.set_state(ck["rng_state"])
-    return TrainState(ck["params"].to(device), gen, int(ck["iteration"]), list(ck.get("history", [])))
+    return TrainState(params_to(ck["params"], device), gen, int(ck["iteration"]), list(ck.get("history", [])))
 
 
 def _on_road(scenario, s) -> bool:
@@ -150,7 +151,7 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
             g, stats = model.meta_iteration(state.params, tr, te, alpha, beta, tc.first_order, watch,
                                             parallel=parallel)
             it = state.iteration
-            if not math.isfinite(stats.loss) or not bool(torch.isfinite(g).all()):
+            if not math.isfinite(stats.loss) or not params_finite(g):
                 raise NonFiniteError(f"the {'loss' if not math.isfinite(stats.loss) else 'meta utility'} became "
                                      f"non-finite at iteration {it + 1}")
             state.params, state.iteration, in_iteration = g, it + 1, False
@@ -166,8 +167,9 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
                         writer.add_scalar(f"loss/state_{s[0]}_{s[1]}_{s[2]}", stats.loss_at[w], it + 1)
                 for k, v in stats.loss_per_type.items():
                     writer.add_scalar(f"loss/type_{k + 1}", v, it + 1)
-                writer.add_scalar("step_size/alpha", alpha, it + 1)
-                writer.add_scalar("step_size/beta", beta, it + 1)
+                for name, value in (("alpha", alpha), ("beta", beta)):
+                    for suffix, v in (zip(("_w", "_r"), value) if isinstance(value, tuple) else (("", value),)):
+                        writer.add_scalar(f"step_size/{name}{suffix}", v, it + 1)
                 for name, v in extra.items():
                     writer.add_scalar(name, v, it + 1)
             bar.update(1)
