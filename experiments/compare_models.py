@@ -24,6 +24,7 @@ import subprocess
 import sys
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
 
 
 def runs(args):
@@ -104,7 +105,47 @@ def report(args) -> str:
                                if s in v and (t == "all" or int(ty) == t)]) for s in ("adapted", "meta", "oracle")}
                 lines.append(f"| {t} | " + " | ".join(cells) + f" | {mean(agree):.2f} | "
                              + " / ".join(f"{ce[s]:.3f}" for s in ("adapted", "meta", "oracle")) + " |")
+            lines += ["", per_driver(res, types)]
     return "\n".join(lines)
+
+
+def per_driver(res, types) -> str:
+    """Per driver: mean regret of adapted and meta with the standard error over seeds, whether
+    adaptation hurts beyond that noise (adapted > meta + 2 s.e. of the paired difference), the
+    identifiable reference, and for drivers with coefficients the effective coefficient error."""
+    import statistics
+
+    import torch
+
+    from torchstack.features import effective_coefficients
+
+    def regret(r, t, scheme):
+        return next(x["mean_regret"] for x in r["summary"] if x["type"] == t and x["scheme"] == scheme)
+
+    def se(xs):
+        return statistics.stdev(xs) / len(xs) ** 0.5 if len(xs) > 1 else float("nan")
+
+    out = ["| driver | adapted regret | meta regret | adapted - meta (s.e.) | hurts beyond noise | identifiable "
+           "| coefficient error adapted / meta |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for t in types:
+        a = [regret(r, t, "adapted") for r in res]
+        m = [regret(r, t, "meta") for r in res]
+        ident = [regret(r, t, "identifiable") for r in res if any(x["scheme"] == "identifiable" for x in r["summary"])]
+        d = [x - y for x, y in zip(a, m)]
+        hurts = statistics.mean(d) > 2 * se(d) if len(d) > 1 else statistics.mean(d) > 0
+        err = "-"
+        true = res[0]["config"]["driver_types"][t - 1]
+        if "c1" in true and all(str(t) in r["coefficients"] for r in res):
+            w = torch.tensor([*true["c1"], *true["c2"], true["c4"]], dtype=torch.float64)
+            e = {s: statistics.mean(float((effective_coefficients(torch.tensor(r["coefficients"][str(t)][s]))
+                                           - effective_coefficients(w)).norm()) for r in res)
+                 for s in ("adapted", "meta")}
+            err = f"{e['adapted']:.2f} / {e['meta']:.2f}"
+        out.append(f"| {t} | {statistics.mean(a):.2f} | {statistics.mean(m):.2f} | {statistics.mean(d):+.2f} ({se(d):.2f}) "
+                   f"| {'**yes**' if hurts else 'no'} | {statistics.mean(ident):.2f} | {err} |" if ident else
+                   f"| {t} | {statistics.mean(a):.2f} | {statistics.mean(m):.2f} | {statistics.mean(d):+.2f} ({se(d):.2f}) "
+                   f"| {'**yes**' if hurts else 'no'} | - | {err} |")
+    return "\n".join(out)
 
 
 if __name__ == "__main__":

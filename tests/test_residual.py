@@ -209,7 +209,7 @@ def test_adapt_on_a_utility_driver_says_she_has_no_true_coefficients(paper_table
     cfg.write_text('type_probs = [0.5, 0.5]\n[[driver_types]]\nname = "her"\nutility = "her.npy"\nstart = [0, 1, 0]\n'
                    '[[driver_types]]\nname = "type 1"\nc1 = [0.5, 0.01]\nc2 = [0.5, 1, 1.5]\n')
     tiny = ["--set", "train.trees_per_type=30", "--set", "adapt.held_out_trees=5", "--data-dir", tmp_path / "data"]
-    r = run("train.py", "--config", cfg, "--iters", 3, "--ckpt", tmp_path / "m.pt", "--logdir", tmp_path / "runs",
+    r = run("train.py", "--config", cfg, "--set", "train.model=residual", "--iters", 3, "--ckpt", tmp_path / "m.pt", "--logdir", tmp_path / "runs",
             "--no-progress", *tiny)
     assert r.returncode == 0, r.stderr
     r = run("adapt.py", "--type", 1, "--ckpt", tmp_path / "m.pt", "--set", "adapt.iterations=2", "--data-dir",
@@ -229,7 +229,8 @@ def test_evaluate_a_residual_checkpoint_every_scheme(tmp_path):
     oracle against predictive_loss of her true utility on those rows)."""
     import json
     tiny = ["--set", "train.trees_per_type=30", "--set", "adapt.held_out_trees=5", "--data-dir", tmp_path / "data"]
-    r = run("train.py", "--iters", 3, "--ckpt", tmp_path / "m.pt", "--logdir", tmp_path / "runs", "--no-progress", *tiny)
+    r = run("train.py", "--iters", 3, "--ckpt", tmp_path / "m.pt", "--logdir", tmp_path / "runs", "--no-progress",
+            "--set", "train.model=residual", *tiny)
     assert r.returncode == 0, r.stderr
     r = run("evaluate.py", "--ckpt", tmp_path / "m.pt", "--types", "2,4", "--set", "adapt.iterations=2", "--no-figures",
             "--out", tmp_path / "res", *tiny[4:])
