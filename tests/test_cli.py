@@ -44,15 +44,15 @@ def test_train_writes_checkpoint_and_tensorboard_scalars(trained):
     assert "checkpoint: " in r.stdout and "logs: " in r.stdout
     ck = torch.load(d / "meta.pt", weights_only=True)
     assert ck["iteration"] == 12 and ck["kind"] == "meta" and ck["config"]["train"]["features_iterations"] == 12
-    assert ck["model"] == "features" and ck["config"]["goal_reward"] == "arrival"  # the defaults of SPEC 11
+    assert ck["model"] == "residual" and ck["config"]["goal_reward"] == "arrival"  # the defaults of SPEC 11
     assert ck["seed"] == 768432 and ck["package_version"] and ck["utility"].shape == (90, 6, 6)
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     run_dir = next((d / "runs").iterdir())
     acc = EventAccumulator(str(run_dir))
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
-    for tag in ("loss/test", "loss/state_0_0_0", "loss/state_0_2_0", "step_size/alpha", "step_size/beta",
-                "coefficients/c4"):
+    for tag in ("loss/test", "loss/state_0_0_0", "loss/state_0_2_0", "step_size/alpha_w", "step_size/beta_r",
+                "coefficients/c4", "residual/rms"):
         assert tag in tags, (tag, tags)
     assert any(t.startswith("loss/type_") for t in tags)
     losses = [e.value for e in acc.Scalars("loss/test")]
@@ -220,8 +220,10 @@ def test_guard_keeps_the_last_good_checkpoint(tmp_path):
     state = train(cfg, tables, records, state, path, progress=False, stop_after=3)
     good = torch.load(path, weights_only=True)
     assert good["iteration"] == 3
-    state.params = state.params.clone()  # the default features model: w [6]
-    state.params[3] = float("nan")
+    w, r = state.params  # the default residual model: (w, r)
+    r = r.clone()
+    r[0, 0, 0] = float("nan")
+    state.params = (w, r)
     with pytest.raises(NonFiniteError, match="iteration 4"):
         train(cfg, tables, records, state, path, progress=False)
     kept = torch.load(path, weights_only=True)

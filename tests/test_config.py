@@ -27,13 +27,13 @@ def test_defaults_assist_and_the_paper_preset_is_the_papers_exact_setting():
     (tabular, terminal, the paper's step sizes) on the scenario of SPEC 1, nothing else changed."""
     from pathlib import Path
     c = Config()
-    assert c.scenario.goal_reward == "arrival" and c.train.model == "features"
+    assert c.scenario.goal_reward == "arrival" and c.train.model == "residual"
     paper = load_config(Path(__file__).resolve().parents[1] / "configs" / "paper.toml")
     assert paper.scenario.goal_reward == "terminal" and paper.train.model == "tabular"
     assert (paper.train.alpha, paper.train.beta, paper.train.iterations, paper.adapt.alpha) == (0.01, 0.04, 1500, 0.01)
     import dataclasses
     assert dataclasses.replace(paper.scenario, goal_reward="arrival") == c.scenario
-    assert dataclasses.replace(paper.train, model="features") == c.train and paper.adapt == c.adapt
+    assert dataclasses.replace(paper.train, model="residual") == c.train and paper.adapt == c.adapt
 
 
 def test_json_and_toml_files_and_overrides(tmp_path):

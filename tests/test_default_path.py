@@ -19,7 +19,7 @@ def default_run(tmp_path_factory):
 
 def test_the_default_checkpoint_is_the_assisting_setting(default_run):
     ck = torch.load(default_run / "meta.pt", weights_only=True)
-    assert ck["model"] == "features" and ck["config"]["goal_reward"] == "arrival"
+    assert ck["model"] == "residual" and ck["config"]["goal_reward"] == "arrival"
     assert ck["iteration"] == ck["config"]["train"]["features_iterations"] == 300
 
 

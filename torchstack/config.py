@@ -238,11 +238,10 @@ class TrainConfig:
     """Initial meta utility: leader utility + init_noise * uniform(0, 1)."""
     checkpoint_every: int = 100
     """Write a periodic checkpoint every so many iterations (0: only at the end)."""
-    model: str = "features"
-    """Driver model: ``features`` (the scenario's cost family with learned coefficients w, SPEC 10;
-    the default, the best measured in docs/results.md, "Defaults that assist"), ``residual`` (g_w
-    plus a zero-row-mean residual r per (x, a, b), SPEC 11) or ``tabular`` (the paper's
-    per-(x, a, b) utility, SPEC 6; ``configs/paper.toml``)."""
+    model: str = "residual"
+    """Driver model: ``residual`` (g_w plus a zero-row-mean residual r per (x, a, b), SPEC 11; the
+    default, docs/results.md), ``features`` (the scenario's cost family with learned coefficients
+    w, SPEC 10) or ``tabular`` (the paper's per-(x, a, b) utility, SPEC 6; ``configs/paper.toml``)."""
     features_alpha: float = 0.1
     """``features``: inner step size on w (docs/results.md, "Choosing the step sizes")."""
     features_beta: float = 0.04

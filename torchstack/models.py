@@ -6,8 +6,8 @@ the paper, the coefficient vector ``w [6]`` of SPEC 10, or the residual model's 
 ``[S, mL, mF]`` that the DP and the planner use. The training loop, adaptation, checkpoints and
 the commands ask the model for these and never test which model it is.
 
-* :class:`StructuredModel` (``train.model = "features"``, the default): SPEC 10, g_w from the scenario's costs.
-* :class:`ResidualModel` (``train.model = "residual"``): SPEC 11, g_w + r.
+* :class:`ResidualModel` (``train.model = "residual"``, the default): SPEC 11, g_w + r.
+* :class:`StructuredModel` (``train.model = "features"``): SPEC 10, g_w from the scenario's costs.
 * :class:`TabularModel` (``train.model = "tabular"``, ``configs/paper.toml``): SPEC 6-7, the paper's method.
 """
 from __future__ import annotations
