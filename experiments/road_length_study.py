@@ -102,7 +102,7 @@ def report(args) -> str:
     mean = lambda xs: sum(xs) / len(xs) if xs else float("nan")  # noqa: E731
     lines = ["| variant | positions | seeds whose loss falls | loss first 50 -> last 50 (mean over seeds) | "
              "largest adapted coefficient | held-out CE adapted / true utility, per type (worst seed) | "
-             "reached from her start (all seeds) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+             "reached from her start, adapted / oracle (all seeds) |", "| --- | --- | --- | --- | --- | --- | --- |"]
     curves = {}
     for variant in args.variants.split(","):
         for P in map(int, args.lengths.split(",")):
@@ -118,9 +118,11 @@ def report(args) -> str:
             types = sorted({int(t) for r in res for t in r["held_out_cross_entropy"]})
             ratio = [max(r["held_out_cross_entropy"][str(t)]["adapted"] / r["held_out_cross_entropy"][str(t)]["oracle"]
                          for r in res) for t in types]
-            reached = [e["reached"] for r in res for e in r["episodes"] if e["scheme"] == "adapted"]
+            reached = {s: [e["reached"] for r in res for e in r["episodes"] if e["scheme"] == s]
+                       for s in ("adapted", "oracle")}
             lines.append(f"| {variant} | {P} | {falls} of {len(hist)} | {first:.2f} -> {last:.2f} | {biggest:.2f} | "
-                         + ", ".join(f"{x:.2f}" for x in ratio) + f" | {sum(reached)} of {len(reached)} |")
+                         + ", ".join(f"{x:.2f}" for x in ratio) + f" | {sum(reached['adapted'])} / "
+                         f"{sum(reached['oracle'])} of {len(reached['adapted'])} |")
     if args.figure and curves:
         _figure(args.figure, curves, [int(x) for x in args.lengths.split(",")])
     return "\n".join(lines)
