@@ -144,8 +144,14 @@ def rows_of(model: FeatureModel, tables: Tables, tasks: list[Records], VF_next: 
 
 def split(params):
     """``(w, r)`` of a structured model's parameters: w alone (``features``, r None) or the residual
-    model's pair (``torchstack.residual``)."""
+    model's pair (:class:`torchstack.models.ResidualModel`)."""
     return (params, None) if isinstance(params, torch.Tensor) else params
+
+
+def structured_utility(model: FeatureModel, params) -> torch.Tensor:
+    """``[S, mL, mF]`` the utility of a structured model's parameters: g_w, or g_w + r."""
+    w, r = split(params)
+    return model.utility(w) if r is None else model.utility(w) + r
 
 
 def row_losses(params, terms: CostTerms, cont: torch.Tensor, leader: torch.Tensor, action: torch.Tensor,
@@ -232,7 +238,7 @@ def features_meta_iteration(model: FeatureModel, tables: Tables, w_meta, train: 
     step over a handful of tasks is computed alike on every process.
     """
     lam = tables.config.lam
-    VF = stage_values(tables, model.utility(split(w_meta)[0]) + _residual(w_meta), options, parallel)
+    VF = stage_values(tables, structured_utility(model, w_meta), options, parallel)
     (tr, n_tr, s_tr), (te, n_te, s_te) = rows_of(model, tables, train, VF), rows_of(model, tables, test, VF)
     tr, te = _pad_to_same(tr, te)
     use_train = (n_te == 0) & (n_tr > 0)  # Alg. 2: a task without test rows is tested on its training rows
@@ -266,11 +272,6 @@ def features_meta_iteration(model: FeatureModel, tables: Tables, w_meta, train: 
     return p_new, MetaStats(stats_loss, loss_at, {k: sum(v) / len(v) for k, v in per_type.items()})
 
 
-def _residual(params):
-    r = split(params)[1]
-    return 0.0 if r is None else r
-
-
 def _pad_to_same(a: tuple, b: tuple):
     """Two row sets padded with weight-0 rows to the same N."""
     N = max(a[1].shape[1], b[1].shape[1])
@@ -299,7 +300,7 @@ def features_adapt_iteration(model: FeatureModel, tables: Tables, w, data: Recor
     """One iteration of Alg. 3 for a structured model: the DP under ``w`` (w ``[6]`` or ``(w, r)``),
     then one projected gradient step (within the trust region) on the loss of ``data``, one
     driver's rows. Returns the new parameters."""
-    VF = stage_values(tables, model.utility(split(w)[0]) + _residual(w), options, parallel)
+    VF = stage_values(tables, structured_utility(model, w), options, parallel)
     (terms, *rest), _, _ = rows_of(model, tables, [data], VF)
     one = (CostTerms(*(t[0] for t in terms)), *(t[0] for t in rest))  # the one task's rows
     p = tree_map(torch.Tensor.detach, w)

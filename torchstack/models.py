@@ -23,6 +23,7 @@ from .features import (
     features_adapt_iteration,
     features_meta_iteration,
     initial_coefficients,
+    structured_utility,
 )
 from .game import LeaderSolverOptions
 from .meta import adapt_iteration, initial_meta_utility, meta_iteration, tree_map
@@ -165,8 +166,7 @@ class ResidualModel(StructuredModel):
         return (super().initial(train, generator), torch.zeros_like(self.tables.leader_reward))
 
     def utility(self, params) -> torch.Tensor:
-        w, r = params
-        return self.features.utility(w) + r
+        return structured_utility(self.features, params)
 
     def coefficients(self, params) -> torch.Tensor:
         return params[0]
