@@ -251,3 +251,21 @@ def test_evaluate_a_residual_checkpoint_every_scheme(tmp_path):
         k = int(t) - 1
         assert abs(ce["oracle"] - predictive_loss(tables, tables.driver_reward[k], kept.of_type(k))) < 1e-12
     assert "## Held-out cross-entropy" in (tmp_path / "res" / "results.md").read_text()
+
+
+def test_an_old_checkpoint_keeps_its_own_config(paper_tables, tmp_path):
+    """A checkpoint written before the defaults changed (no model key, a train table without the new
+    keys, terminal goal semantics) still loads as the tabular model under terminal, as it was made."""
+    from pathlib import Path
+
+    from torchstack.checkpoint import load_checkpoint, make_checkpoint, save_atomic
+    paper = load_config(Path(__file__).resolve().parents[1] / "configs" / "paper.toml")
+    ck = make_checkpoint("meta", paper, paper_tables.leader_reward, iteration=1)
+    for k in ("model", "trust_region", "residual_alpha", "residual_beta", "residual_penalty"):
+        del ck["config"]["train"][k]
+    del ck["config"]["adapt"]["residual_alpha"]
+    save_atomic(ck, str(tmp_path / "old.pt"))
+    got = load_checkpoint(str(tmp_path / "old.pt"), kind="meta")
+    assert got["model"] == "tabular" and got["config"].scenario.goal_reward == "terminal"
+    assert got["config"].train.model == "tabular"  # so a resumed run trains the model it holds
+    assert torch.equal(got["params"], paper_tables.leader_reward)

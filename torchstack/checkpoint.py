@@ -120,6 +120,9 @@ def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | 
         ck["params"] = u
     else:
         raise CheckpointError(f"checkpoint {path!r} holds an unknown driver model {ck['model']!r}")
+    if cfg.train.model != ck["model"]:  # a file from before train.model existed: its model is the one it holds
+        import dataclasses
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, model=ck["model"]))
     ck["config"] = cfg
     return ck
 
