@@ -143,10 +143,10 @@ def coefficient_report(tables, model, params, p_meta, k) -> str:
         lines = [f"coefficients (adapted, meta): she is given by her utility table ({driver.utility}) and has no "
                  "true coefficients (an out-of-family driver)"]
         lines += [f"  {name} = {a:.3f} (meta {m:.3f})" for name, a, m in zip(COEFFICIENTS, w.tolist(), w_meta.tolist())]
-    if isinstance(params, tuple):
-        rms = lambda p: float(p[1].pow(2).mean().sqrt())  # noqa: E731
-        lines.append(f"residual r: rms {rms(params):.3f} (meta {rms(p_meta):.3f}), largest |r| "
-                     f"{float(params[1].abs().max()):.3f}")
+    now, meta = model.describe(params), model.describe(p_meta)
+    if "residual/rms" in now:  # the residual model's r
+        lines.append(f"residual r: rms {now['residual/rms']:.3f} (meta {meta['residual/rms']:.3f}), largest |r| "
+                     f"{now['residual/max']:.3f}")
     near = nearest_type(w, tables)
     if near is not None:
         lines.append(f"nearest driver type: {near + 1} ({tables.config.driver_types[near].name})"

@@ -165,8 +165,9 @@ def run(args, config, resume, device, parallel):
     if model.kind != "tabular":
         say("meta coefficients: " + ", ".join(f"{n} = {v:.3f}" for n, v in
                                               zip(COEFFICIENTS, model.coefficients(state.params).tolist())))
-    if isinstance(state.params, tuple):
-        say(f"meta residual r: rms {model.describe(state.params)['residual/rms']:.3f}")
+    described = model.describe(state.params)
+    if "residual/rms" in described:
+        say(f"meta residual r: rms {described['residual/rms']:.3f}")
     say(f"checkpoint: {args.ckpt}")
     if run_dir is not None:
         say(f"logs: {run_dir}  (tensorboard --logdir {args.logdir})")

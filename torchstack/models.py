@@ -114,8 +114,8 @@ class StructuredModel(_StepSizes):
         """Every coefficient uniform(0, train.features_init), seeded."""
         return initial_coefficients(generator, train.features_init).to(self.tables.next_state.device)
 
-    def utility(self, params: torch.Tensor) -> torch.Tensor:
-        return self.features.utility(params)
+    def utility(self, params) -> torch.Tensor:
+        return structured_utility(self.features, params)
 
     def uninformed(self, train: TrainConfig, seed: int) -> torch.Tensor:
         """Where the ``scratch`` scheme adapts from: the initial w of meta-training with this seed."""
@@ -164,9 +164,6 @@ class ResidualModel(StructuredModel):
     def initial(self, train: TrainConfig, generator: torch.Generator):
         """w as the features model's (seeded), r = 0."""
         return (super().initial(train, generator), torch.zeros_like(self.tables.leader_reward))
-
-    def utility(self, params) -> torch.Tensor:
-        return structured_utility(self.features, params)
 
     def coefficients(self, params) -> torch.Tensor:
         return params[0]
