@@ -35,6 +35,13 @@ def parse_args(argv=None):
                                                "utility (adapt.alpha = 0.01, the paper's)")
     p.add_argument("--seed", type=int, help="seed of the tree sampling (default: the checkpoint's seed)")
     p.add_argument("--out", help="folder for the adapted utility and the figure (default: the checkpoint's)")
+    p.add_argument("--online", action="store_true",
+                   help="learn her from her own drives instead of decision trees (SPEC 12): adapt after every step "
+                        "and choose each announcement by online.explore (default: the information criterion)")
+    p.add_argument("--drives", type=int, help="--online: drives in a row (default 1)")
+    p.add_argument("--profile", help="--online: her driver profile; read if it exists, written (atomically) after "
+                                     "every drive")
+    p.add_argument("--logdir", help="--online: TensorBoard folder for the coefficients and the regret per drive")
     add_common_args(p, checkpoint_config=True)
     return p.parse_args(argv)
 
@@ -55,7 +62,12 @@ def main(argv=None):
                          f"(or set driver_types[{k}].start in the config)")
     start = parse_state(args.start or ",".join(map(str, start_of(sc, k))), sc)
     ad = config.adapt
-    for name, val, ok in (("--iters", args.iters, lambda v: v >= 0), ("--trees", args.trees, lambda v: v >= 1),
+    if not args.online:
+        for name in ("drives", "profile", "logdir"):
+            if getattr(args, name) is not None:
+                raise UsageError(f"--{name} needs --online")
+    for name, val, ok in (("--drives", args.drives, lambda v: v >= 1),
+                          ("--iters", args.iters, lambda v: v >= 0), ("--trees", args.trees, lambda v: v >= 1),
                           ("--alpha", args.alpha, lambda v: v > 0), ("--seed", args.seed, lambda v: v >= 0)):
         if val is not None and not ok(val):
             raise UsageError(f"{name} {val}: out of range")
@@ -71,6 +83,8 @@ def main(argv=None):
     from torchstack.distributed import from_environment, shutdown
     parallel = from_environment(device)  # torchrun: each DP stage's states are sharded (docs/performance.md)
     try:
+        if args.online:
+            return drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parallel)
         return drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, parallel)
     finally:
         shutdown(parallel)
@@ -123,6 +137,85 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
                                [f"type {k + 1}, adapted utility, start {list(state_of(sc, start))}: "
                                 f"{'reached' if ep.reached else 'did not reach'} the goal in {ep.steps} steps"])
     say(f"adapted utility: {adapted_path}")
+    say(f"figure: {fig}")
+    return 0
+
+
+def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parallel):
+    """--online: drive her ``--drives`` times from ``start``, learning from her rows as it goes (SPEC 12)."""
+    from torchstack.checkpoint import load_profile, save_profile
+    from torchstack.models import driver_model, params_to
+    from torchstack.online import OnlineAssistant
+    from torchstack.planning import make_plan, run_episode
+    from torchstack.plots import save_trajectory_figure
+    from torchstack.scenario import COEFFICIENTS, action_name, build_tables, state_of
+    say = print if parallel.is_writer else (lambda *a, **kw: None)
+    tables = build_tables(sc).to(device)
+    model = driver_model(ck["model"], tables, config.train)
+    prof = {}
+    if args.profile and os.path.exists(args.profile):
+        prof = load_profile(args.profile, model, tables, driver_type=k)
+        prof.pop("driver_type")
+    elif args.profile:
+        writable_dir(os.path.dirname(os.path.abspath(args.profile)), "profile folder")
+    assistant = OnlineAssistant(tables, model, params_to(ck["params"], device), config.online, config.adapt,
+                                config.plan, parallel=parallel, **prof)
+    o = config.online
+    say(f"{sc.driver_types[k].name}, {model.kind} model learning online from her drives (explore = {o.explore}"
+        + (f", weight {o.weight:g}" if o.explore == "info" else f", epsilon {o.epsilon:g}" if o.explore == "epsilon"
+           else "") + (", lambda estimated" if o.estimate_lam else "")
+        + (f"; profile {args.profile}: {assistant.drives} earlier drives, {len(assistant.rows)} rows" if prof else "")
+        + f"); goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
+    oracle = run_episode(tables, make_plan(tables, tables.driver_reward[k], k, parallel=parallel), k, start,
+                         config.plan.max_steps)
+    writer = None
+    if args.logdir and parallel.is_writer:
+        from torch.utils.tensorboard import SummaryWriter
+        writer = SummaryWriter(args.logdir)
+    gen = torch.Generator().manual_seed(seed)
+    trajectories, titles = [], []
+    try:
+        for d in range(args.drives or 1):
+            ep = assistant.drive(k, start, gen)
+            n = assistant.drives
+            say(f"drive {n}:")
+            say(f"{'step':>4}  {'state [p,y,v]':<14} {'planner':<11} {'driver':<11} {'explored':<8} coefficients"
+                + (" lambda" if o.estimate_lam else ""))
+            for i in range(ep.steps):
+                c = ep.coefficients[i]
+                say(f"{i:>4}  {str(list(state_of(sc, ep.states[i]))):<14} {action_name(ep.leader_actions[i]):<11} "
+                    f"{action_name(ep.driver_actions[i]):<11} {'yes' if ep.explored[i] else 'no':<8} "
+                    + ("-" if c is None else " ".join(f"{v:.2f}" for v in c))
+                    + (f" {ep.lam_hat[i]:.2f}" if o.estimate_lam else ""))
+            say(f"{ep.steps:>4}  {str(list(state_of(sc, ep.states[-1]))):<14}")
+            regret = oracle.total_reward - ep.total_reward
+            say(f"reached goal: {'yes' if ep.reached else 'no'}; steps: {ep.steps}; explored steps: {sum(ep.explored)}; "
+                f"driver's accumulated reward: {ep.total_reward:.3f} (oracle {oracle.total_reward:.3f}, regret "
+                f"{regret:.3f})")
+            if writer is not None:
+                writer.add_scalar("online/regret", regret, n)
+                writer.add_scalar("online/explored_steps", sum(ep.explored), n)
+                if ep.coefficients and ep.coefficients[-1] is not None:
+                    for name, v in zip(COEFFICIENTS, ep.coefficients[-1]):
+                        writer.add_scalar(f"online/coefficients/{name}", v, n)
+                writer.add_scalar("online/lambda_hat", assistant.lam_hat, n)
+            if args.profile and parallel.is_writer:
+                save_profile(args.profile, assistant, k, source=os.path.abspath(args.ckpt))
+            trajectories.append(ep.states)
+            titles.append(f"type {k + 1}, online, drive {n}: {'reached' if ep.reached else 'did not reach'} the goal "
+                          f"in {ep.steps} steps ({sum(ep.explored)} explored)")
+    finally:
+        if writer is not None:
+            writer.close()
+    c = assistant.coefficients()
+    if c is not None:
+        say("coefficients after the drives: " + ", ".join(f"{n} = {v:.3f}" for n, v in zip(COEFFICIENTS, c.tolist()))
+            + (f"; lambda-hat {assistant.lam_hat:.2f}" if o.estimate_lam else ""))
+    fig = os.path.join(out, f"{stem}.type{k + 1}.online.png")
+    if parallel.is_writer:
+        save_trajectory_figure(fig, sc, trajectories[-4:], titles[-4:])
+    if args.profile:
+        say(f"profile: {args.profile}")
     say(f"figure: {fig}")
     return 0
 

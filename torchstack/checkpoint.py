@@ -15,10 +15,11 @@ import tempfile
 import torch
 
 from . import __version__
-from .config import Config, ConfigError, config_from_json_dict
+from .config import SECTIONS, Config, ConfigError, config_from_json_dict
 from .data import Records
 
 CHECKPOINT_FORMAT = "torchstack-checkpoint"
+PROFILE_FORMAT = "torchstack-profile"
 DATA_FORMAT = "torchstack-trees"
 FORMAT_VERSION = 1
 
@@ -94,8 +95,8 @@ def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | 
     except (ConfigError, KeyError, TypeError) as e:
         raise CheckpointError(f"checkpoint {path!r} has an invalid config ({e})") from None
     if expect_scenario is not None:
-        mine = {k: v for k, v in cfg.to_dict().items() if k not in ("train", "adapt", "plan", "seed")}
-        want = {k: v for k, v in expect_scenario.items() if k not in ("train", "adapt", "plan", "seed")}
+        mine = {k: v for k, v in cfg.to_dict().items() if k not in (*SECTIONS, "seed")}
+        want = {k: v for k, v in expect_scenario.items() if k not in (*SECTIONS, "seed")}
         diff = sorted(k for k in set(mine) | set(want) if mine.get(k) != want.get(k))
         if diff:
             raise CheckpointError(f"checkpoint {path!r} was made for another scenario "
@@ -133,7 +134,7 @@ def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | 
 def data_key(config: Config) -> str:
     """Hash of everything the trees depend on: the scenario (seed included) and the tree options."""
     d = config.to_dict()
-    key = {k: v for k, v in d.items() if k not in ("train", "adapt", "plan")}
+    key = {k: v for k, v in d.items() if k not in SECTIONS}
     key["trees_per_type"] = config.train.trees_per_type
     key["driver_action"] = config.train.driver_action
     key["format_version"] = FORMAT_VERSION
@@ -165,3 +166,43 @@ def load_records(path: str, config: Config) -> Records:
     if d.get("key") != data_key(config):
         raise CheckpointError(f"data file {path!r} was made from another config")
     return Records(**d["records"])
+
+
+# --------------------------------------------------------------------------- driver profiles (SPEC 12)
+
+
+def save_profile(path: str, assistant, driver_type: int, source: str | None = None) -> None:
+    """One driver's profile, atomically: her rows (x, announced u, b) of every drive so far, the
+    parameters adapted on them (and log lambda-hat), and how many drives they come from; the next
+    drive starts from it (``--profile``). ``driver_type`` is 0-based; the file says it 1-based."""
+    params, log_lam = assistant.theta
+    leaves = params if isinstance(params, tuple) else (params,)
+    save_atomic({"format": PROFILE_FORMAT, "format_version": FORMAT_VERSION, "package_version": __version__,
+                 "model": assistant.model.kind, "scenario": _scenario_of(assistant.tables.config),
+                 "driver_type": driver_type + 1, "drives": assistant.drives, "source": source,
+                 "rows": {k: v.detach().cpu() for k, v in assistant.rows.to_dict().items()},
+                 "params": [p.detach().cpu() for p in leaves], "log_lam": log_lam.detach().cpu()}, path)
+
+
+def _scenario_of(scenario) -> dict:
+    return {k: v for k, v in Config(scenario=scenario).to_dict().items() if k not in (*SECTIONS, "seed")}
+
+
+def load_profile(path: str, model, tables, driver_type: int | None = None) -> dict:
+    """A profile written by :func:`save_profile`, checked against the driver model, the scenario and
+    (if given, 0-based) the driver type: ``{"rows": Records, "theta": (params, log_lam), "drives": n}``."""
+    d = _load(path, "profile")
+    if d.get("format") != PROFILE_FORMAT or d.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"profile {path!r} is not a torchstack driver profile of version {FORMAT_VERSION}")
+    if d.get("model") != model.kind:
+        raise CheckpointError(f"profile {path!r} was learned with the {d.get('model')} model, not {model.kind}")
+    if d.get("scenario") != _scenario_of(tables.config):
+        raise CheckpointError(f"profile {path!r} was made for another scenario")
+    if driver_type is not None and d.get("driver_type") != driver_type + 1:
+        raise CheckpointError(f"profile {path!r} is of driver type {d.get('driver_type')}, not {driver_type + 1}")
+    dev = tables.next_state.device
+    leaves = tuple(p.to(dev) for p in d["params"])
+    params = leaves if len(leaves) > 1 else leaves[0]
+    rows = Records(**{k: v.to(dev) for k, v in d["rows"].items()})
+    return {"rows": rows, "theta": (params, d["log_lam"].to(dev)), "drives": int(d["drives"]),
+            "driver_type": int(d["driver_type"]) - 1}

@@ -33,7 +33,8 @@ def add_common_args(p: argparse.ArgumentParser, checkpoint_config: bool) -> None
     if checkpoint_config:
         p.add_argument("--config", help="config file the checkpoint must match (its scenario is checked)")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                       help="override adapt.* / plan.* options, or scenario keys the checkpoint must match")
+                       help="override adapt.* / plan.* / online.* options, or scenario keys the checkpoint must "
+                            "match")
     else:
         p.add_argument("--config", help="JSON or TOML config file (scenario keys, [train], [adapt], [plan])")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -114,8 +115,8 @@ def writable_file(path: str, what: str) -> str:
 def load_meta_checkpoint(path: str, config_file: str | None, overrides: list[str]):
     """Load a meta checkpoint; with a config file or overrides, its scenario must match them.
 
-    Returns ``(checkpoint, config)``: the checkpoint's config with the ``adapt.*`` / ``plan.*``
-    overrides applied.
+    Returns ``(checkpoint, config)``: the checkpoint's config with the ``adapt.*`` / ``plan.*`` /
+    ``online.*`` overrides applied.
     """
     import dataclasses
 
@@ -124,16 +125,17 @@ def load_meta_checkpoint(path: str, config_file: str | None, overrides: list[str
     if not os.path.exists(path):
         raise UsageError(f"checkpoint {path!r} does not exist (train one with: python train.py)")
     expect = None
-    scenario_overrides = [o for o in overrides if not o.split("=", 1)[0].startswith(("adapt.", "plan.", "train."))]
+    scenario_overrides = [o for o in overrides if not o.split("=", 1)[0].startswith(("adapt.", "plan.", "online.", "train."))]
     if config_file or scenario_overrides:
         expect = load_config(config_file, scenario_overrides).to_dict()
     ck = load_checkpoint(path, expect_scenario=expect, kind="meta")
     config = ck["config"]
-    own = [o for o in overrides if o.split("=", 1)[0].startswith(("adapt.", "plan."))]
+    own = [o for o in overrides if o.split("=", 1)[0].startswith(("adapt.", "plan.", "online."))]
     if own:
         changed = load_config(None, own)
-        config = dataclasses.replace(config, adapt=_merge(config.adapt, changed.adapt, own, "adapt."),
-                                     plan=_merge(config.plan, changed.plan, own, "plan.")).validate()
+        config = dataclasses.replace(config, **{name: _merge(getattr(config, name), getattr(changed, name), own,
+                                                             name + ".") for name in ("adapt", "plan", "online")}
+                                     ).validate()
     return ck, config
 
 

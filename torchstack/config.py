@@ -291,6 +291,43 @@ class PlanConfig:
     """``argmax`` or ``sample`` from the driver's y^F_{0,x_t}."""
 
 
+EXPLORATION = ("info", "none", "epsilon")
+"""``online.explore``: the information criterion of SPEC 12, no exploration, or epsilon-mixing."""
+
+
+@dataclass(frozen=True)
+class OnlineConfig:
+    """Online adaptation from her own drives, with safe information gathering (SPEC 12, issue 18).
+
+    The defaults of ``explore`` and ``weight`` come from the study of docs/results.md ("Learning
+    from her own drives")."""
+
+    explore: str = "info"
+    """How each step's announcement is chosen: ``info`` (the plan's, or a mix of it with one other
+    action where the expected information about her parameters is worth its expected cost to her),
+    ``none`` (always the plan's) or ``epsilon`` (the plan's mixed with a random strategy)."""
+    weight: float = 1.0
+    """``info``: the value of one nat of expected information, in units of her utility."""
+    mixes: tuple = (0.1, 0.2, 0.3, 0.4)
+    """``info``: the weights eps of the candidate announcements (1 - eps) u* + eps e_a."""
+    epsilon: float = 0.5
+    """``epsilon``: the weight of the random strategy (uniform on the simplex) in every announcement."""
+    margin: float = 5.0
+    """Safety: an announcement other than the plan's is made only where every answer of hers that
+    would collide or leave the road (given the leader's action) is predicted worse than her best
+    answer by at least this much of her utility; the plan's own announcement is never refused."""
+    steps: int = 5
+    """Iterations of each adaptation on her rows (Gauss-Newton for w, from the previous step's estimate)."""
+    replan_tol: float = 1e-3
+    """A new plan is made when the model's utility (or lambda-hat) has moved by more than this."""
+    samples: int = 16
+    """``info``: posterior draws of her parameters over which the expected cost of a mix is averaged."""
+    prior: float = 1.0
+    """Prior standard deviation of each coefficient (and of log lambda), for the information criterion."""
+    estimate_lam: bool = False
+    """Estimate her rationality lambda with w (structured models) and plan with the estimate."""
+
+
 @dataclass(frozen=True)
 class Config:
     """Everything a run needs: the scenario and the options of each stage."""
@@ -299,6 +336,7 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     adapt: AdaptConfig = field(default_factory=AdaptConfig)
     plan: PlanConfig = field(default_factory=PlanConfig)
+    online: OnlineConfig = field(default_factory=OnlineConfig)
 
     def validate(self) -> "Config":
         self.scenario.validate()
@@ -335,7 +373,23 @@ class Config:
             raise ConfigError(f"adapt.held_out_trees: {self.adapt.held_out_trees} + adapt.trees "
                               f"{self.adapt.trees} must not exceed train.trees_per_type {self.train.trees_per_type}")
         _check_positive_ints("plan", self.plan, ("max_steps",))
+        self._validate_online()
         return self
+
+    def _validate_online(self) -> None:
+        o = self.online
+        if o.explore not in EXPLORATION:
+            raise ConfigError(f"online.explore: expected one of {', '.join(map(repr, EXPLORATION))}, got {o.explore!r}")
+        _check_positive_ints("online", o, ("steps", "samples"))
+        _check_positive_floats("online", o, ("prior",))
+        for k in ("weight", "margin", "replan_tol"):
+            if not _finite(getattr(o, k)) or getattr(o, k) < 0:
+                raise ConfigError(f"online.{k}: expected a number >= 0, got {getattr(o, k)!r}")
+        if not _finite(o.epsilon) or not 0 <= o.epsilon <= 1:
+            raise ConfigError(f"online.epsilon: expected a number in [0, 1], got {o.epsilon!r}")
+        if not o.mixes or any(not _finite(m) or not 0 < m < 0.5 for m in o.mixes):
+            raise ConfigError(f"online.mixes: expected numbers in (0, 0.5) (the plan's action keeps the larger "
+                              f"weight), got {list(o.mixes)!r}")
 
     def to_dict(self) -> dict:
         """Plain nested dict in the file layout (scenario keys at top level)."""
@@ -348,10 +402,13 @@ class Config:
             else:  # a driver given by her table has no coefficients
                 for k in ("c1", "c2", "c3", "c4"):
                     del t[k]
-        for name in ("train", "adapt", "plan"):
+        for name in SECTIONS:
             d[name] = _plain(dataclasses.asdict(getattr(self, name)))
         return d
 
+
+SECTIONS = ("train", "adapt", "plan", "online")
+"""The option tables of a config file, besides the scenario keys."""
 
 # --------------------------------------------------------------------------- loading
 
@@ -485,7 +542,7 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
         raise ConfigError("config: expected a table of keys at top level")
     raw = dict(raw)
     sections = {}
-    for name, cls in (("train", TrainConfig), ("adapt", AdaptConfig), ("plan", PlanConfig)):
+    for name, cls in (("train", TrainConfig), ("adapt", AdaptConfig), ("plan", PlanConfig), ("online", OnlineConfig)):
         sections[name] = _section_from(name, cls, raw.pop(name), getattr(base, name)) if name in raw \
             else getattr(base, name)
     sc = base.scenario
@@ -493,7 +550,7 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
     unknown = set(raw) - names
     if unknown:
         raise ConfigError(f"unknown key {sorted(unknown)[0]!r} (scenario keys: {', '.join(sorted(names))}; "
-                          "tables: train, adapt, plan)")
+                          "tables: train, adapt, plan, online)")
     vals = {}
     for k, v in raw.items():
         if k == "leader_costs":
@@ -563,11 +620,12 @@ def load_config(path: str | os.PathLike | None = None, overrides: list[str] | No
         parts = key.strip().split(".")
         if len(parts) == 1:
             raw[parts[0]] = value
-        elif len(parts) == 2 and parts[0] in ("train", "adapt", "plan"):
+        elif len(parts) == 2 and parts[0] in SECTIONS:
             raw.setdefault(parts[0], {})
             if not isinstance(raw[parts[0]], dict):
                 raise ConfigError(f"{parts[0]}: expected a table")
             raw[parts[0]][parts[1]] = value
         else:
-            raise ConfigError(f"override {item!r}: KEY must be a scenario key or train.KEY / adapt.KEY / plan.KEY")
+            raise ConfigError(f"override {item!r}: KEY must be a scenario key or train.KEY / adapt.KEY / plan.KEY / "
+                              "online.KEY")
     return config_from_dict(raw, root=os.path.dirname(os.path.abspath(path)) if path is not None else None)

@@ -23,11 +23,13 @@ from .features import (
     features_adapt_iteration,
     features_meta_iteration,
     initial_coefficients,
+    residual_penalty,
+    split,
     structured_utility,
 )
 from .game import LeaderSolverOptions
 from .meta import adapt_iteration, initial_meta_utility, meta_iteration, tree_map
-from .scenario import COEFFICIENTS, Tables
+from .scenario import COEFFICIENTS, Tables, utility_from_coefficients
 
 
 def params_to(params, device):
@@ -88,6 +90,26 @@ class TabularModel(_StepSizes):
                         options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
         return adapt_iteration(self.tables, params, data, alpha, options, parallel)
 
+    def utility_at(self, params, states: torch.Tensor) -> torch.Tensor:
+        """``[N, mL, mF]`` the utility's rows at ``states [N]`` (differentiable in ``params``)."""
+        return params[states]
+
+    def regularizer(self, params) -> torch.Tensor | float:
+        """What the model's loss adds to the cross-entropy (none here)."""
+        return 0.0
+
+    def prior_part(self, params) -> torch.Tensor:
+        """What online adaptation's prior holds near the meta parameters (SPEC 12): the table."""
+        return params
+
+    def project(self, params):
+        """The parameters mapped back into their valid range after a step (the tabular model has none)."""
+        return params
+
+    def radii(self, params):
+        """The trust region of each leaf's step (none for the tabular model)."""
+        return None
+
     def describe(self, params) -> dict:
         """Scalars to log besides the losses (none for the tabular model)."""
         return {}
@@ -135,6 +157,30 @@ class StructuredModel(_StepSizes):
         """w ``[6]``: the cost coefficients the model has learned."""
         return params
 
+    def with_coefficients(self, params, w: torch.Tensor):
+        """The parameters with w replaced (what the information criterion differentiates)."""
+        return w
+
+    def prior_part(self, params) -> torch.Tensor:
+        """What online adaptation's prior holds near the meta parameters: w (r has its penalty)."""
+        return self.coefficients(params)
+
+    def utility_at(self, params, states: torch.Tensor) -> torch.Tensor:
+        w, r = split(params)
+        f = self.features
+        g = utility_from_coefficients(f.terms.at(states), w, f.c3, f.obstacles)
+        return g if r is None else g + r[states]
+
+    def regularizer(self, params):
+        """(penalty / 2) ||r||^2 for the residual model (SPEC 11); none for w alone."""
+        return residual_penalty(params, self.structure.penalty)
+
+    def project(self, params):
+        return self.structure.project(params)
+
+    def radii(self, params):
+        return self.structure.radii(params)
+
     def describe(self, params) -> dict:
         return {f"coefficients/{name}": float(v) for name, v in zip(COEFFICIENTS, self.coefficients(params).tolist())}
 
@@ -167,6 +213,9 @@ class ResidualModel(StructuredModel):
 
     def coefficients(self, params) -> torch.Tensor:
         return params[0]
+
+    def with_coefficients(self, params, w: torch.Tensor):
+        return (w, params[1])
 
     def describe(self, params) -> dict:
         r = params[1]

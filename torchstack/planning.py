@@ -107,7 +107,8 @@ class Episode:
         return float(sum(self.rewards))
 
 
-def _pick(p: torch.Tensor, how: str, generator: torch.Generator | None) -> int:
+def pick(p: torch.Tensor, how: str, generator: torch.Generator | None) -> int:
+    """An action from the distribution ``p [m]``: its first maximum (``argmax``) or a sample."""
     if how == "argmax":
         return int(p.argmax())
     return int(torch.multinomial(p, 1, generator=generator))
@@ -131,8 +132,8 @@ def run_episode(tables: Tables, plan: Plan, true_type: int, start: int, max_step
     for step in range(max_steps):
         if ep.reached:
             break
-        a = _pick(plan.leader_policy[0, x], planner_action, generator)
-        b = _pick(plan.driver_response[0, x], driver_action, generator)
+        a = pick(plan.leader_policy[0, x], planner_action, generator)
+        b = pick(plan.driver_response[0, x], driver_action, generator)
         for f in pending:
             if f.get("state") == x or f.get("step") == step:
                 if b == f["action"]:

@@ -1,0 +1,189 @@
+#!/usr/bin/env python3
+"""Online adaptation from her own drives (issue 18, SPEC 12): the schemes side by side.
+
+For every driver set, seed, driver type and driver mode (argmax or sampled answers), one driver
+drives ``--drives`` times in a row, each drive from a start drawn (seeded) from all starts, under
+
+* ``info``: online adaptation with the information criterion (``online.weight``),
+* ``none``: online adaptation without exploration,
+* ``epsilon``: online adaptation with epsilon-mixing (``online.epsilon``),
+* ``meta``: the meta model, not adapted,
+* ``offline``: Alg. 3 on her decision trees (the privileged reference),
+
+and the oracle (her true utility) from the same starts gives the regret. Each record (one JSON
+line in OUT/records.jsonl) carries the drive index, start, reached, reward, regret, the number
+of explored steps and of explored steps that were unsafe, the coefficient error and lambda-hat.
+Meta checkpoints come from ``experiments/compare_models.py`` (residual, arrival):
+``--ckpts 'experiments/out/final/paper/residual-arrival-s{seed}/meta.pt'``.
+
+    python experiments/online_study.py --set-name paper --ckpts '.../s{seed}/meta.pt' --seeds 0,1,2,3,4
+    python experiments/online_study.py --report OUT   # the tables of docs/results.md and a figure
+"""
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
+
+import torch  # noqa: E402
+
+SCHEMES = ("info", "none", "epsilon", "meta", "offline")
+
+
+def run(args):
+    from dataclasses import replace
+
+    from torchstack.adaptation import adapt_parameters
+    from torchstack.checkpoint import load_checkpoint
+    from torchstack.config import load_config
+    from torchstack.features import effective_coefficients, true_coefficients
+    from torchstack.models import driver_model
+    from torchstack.online import OnlineAssistant
+    from torchstack.planning import make_plan, run_episode
+    from torchstack.scenario import build_tables, state_of
+    from torchstack.training import load_or_generate_data, training_pool
+
+    torch.set_default_dtype(torch.float64)
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, "records.jsonl")
+    done = set()
+    if os.path.isfile(path):
+        with open(path) as f:
+            for line in f:
+                r = json.loads(line)
+                done.add((r["set"], r["seed"], r["type"], r["mode"], r["scheme"]))
+    overrides = load_config(None, args.set).online if args.set else None
+    for seed in [int(s) for s in args.seeds.split(",")]:
+        ck = load_checkpoint(args.ckpts.format(seed=seed))
+        cfg = ck["config"]
+        online = overrides or cfg.online
+        sc = cfg.scenario
+        tables = build_tables(sc)
+        model = driver_model(ck["model"], tables, cfg.train)
+        records, _, _ = load_or_generate_data(cfg, tables, args.data_dir)
+        pool = training_pool(cfg, records)
+        obstacles = set(map(tuple, sc.obstacles))
+        every = [s for s in range(sc.num_states) if tuple(state_of(sc, s)[:2]) not in obstacles
+                 and s != tables.goal_index]
+        true_w = true_coefficients(tables)
+        types = range(sc.num_types) if args.types is None else [int(t) - 1 for t in args.types.split(",")]
+        for k in types:
+            for mode in args.modes.split(","):
+                g_starts = torch.Generator().manual_seed(1000 * seed + k)
+                starts = [every[int(i)] for i in torch.randint(len(every), (args.drives,), generator=g_starts)]
+                oracle = oracle_rewards(tables, k, starts, mode, cfg, args.oracle_samples, seed)
+                for scheme in args.schemes.split(","):
+                    if (args.set_name, seed, k + 1, mode, scheme) in done:
+                        continue
+                    gen = torch.Generator().manual_seed(7919 * seed + 31 * k + 1)
+                    t0 = time.time()
+                    out = []
+                    if scheme in ("meta", "offline"):
+                        params = ck["params"]
+                        if scheme == "offline":
+                            params = adapt_parameters(model, params, pool.of_type(k), cfg.adapt, gen)
+                        plan = make_plan(tables, model.utility(params), k)
+                        w = model.coefficients(params) if model.kind != "tabular" else None
+                        for d, s in enumerate(starts):
+                            ep = run_episode(tables, plan, k, s, cfg.plan.max_steps, cfg.plan.planner_action, mode, gen)
+                            out.append(dict(drive=d + 1, start=s, reached=ep.reached, reward=ep.total_reward,
+                                            steps=ep.steps, explored=0, unsafe_explored=0, w=None if w is None else w.tolist(),
+                                            lam_hat=sc.lam, rows=0))
+                    else:
+                        assistant = OnlineAssistant(tables, model, ck["params"], replace(online, explore=scheme),
+                                                    cfg.adapt, cfg.plan)
+                        for d, s in enumerate(starts):
+                            ep = assistant.drive(k, s, gen, mode)
+                            out.append(dict(drive=d + 1, start=s, reached=ep.reached, reward=ep.total_reward,
+                                            steps=ep.steps, explored=sum(ep.explored),
+                                            unsafe_explored=sum(e and u for e, u in zip(ep.explored, ep.unsafe)),
+                                            w=assistant.coefficients().tolist(), lam_hat=assistant.lam_hat,
+                                            rows=len(assistant.rows)))
+                    with open(path, "a") as f:
+                        for r in out:
+                            err = None
+                            if r["w"] is not None and not math.isnan(float(true_w[k, 0])):
+                                err = float((effective_coefficients(torch.tensor(r["w"]))
+                                             - effective_coefficients(true_w[k])).norm())
+                            f.write(json.dumps({"set": args.set_name, "seed": seed, "type": k + 1, "mode": mode,
+                                                "scheme": scheme, **r, "regret": oracle[r["drive"] - 1] - r["reward"],
+                                                "coef_error": err, "weight": online.weight}) + "\n")
+                    print(f"{args.set_name} s{seed} type {k + 1} {mode} {scheme}: cumulative regret "
+                          f"{sum(oracle[r['drive'] - 1] - r['reward'] for r in out):.2f}, "
+                          f"explored {sum(r['explored'] for r in out)}, {time.time() - t0:.0f}s", flush=True)
+
+
+def oracle_rewards(tables, k, starts, mode, cfg, samples, seed):
+    """Her reward under the oracle plan from each start: the drive itself (argmax), or the mean of
+    ``samples`` sampled drives (sampled answers: the regret is then against her expected reward)."""
+    from torchstack.planning import make_plan, run_episode
+    plan = make_plan(tables, tables.driver_reward[k], k)
+    gen = torch.Generator().manual_seed(seed)
+    n = 1 if mode == "argmax" else samples
+    return [sum(run_episode(tables, plan, k, s, cfg.plan.max_steps, cfg.plan.planner_action, mode, gen).total_reward
+                for _ in range(n)) / n for s in starts]
+
+
+def report(folder):
+    rows = []
+    for name in sorted(os.listdir(folder)):
+        p = os.path.join(folder, name, "records.jsonl") if os.path.isdir(os.path.join(folder, name)) else None
+        if p and os.path.isfile(p):
+            with open(p) as f:
+                rows += [json.loads(line) for line in f]
+    if os.path.isfile(os.path.join(folder, "records.jsonl")):
+        with open(os.path.join(folder, "records.jsonl")) as f:
+            rows += [json.loads(line) for line in f]
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["set"], r["mode"], r["type"], r["scheme"]), []).append(r)
+    print("| set | driver | type | scheme | seeds | cumulative regret (20 drives) | drive-20 regret | success | explored steps | unsafe explored | coef error at 20 |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for key in sorted(groups, key=lambda k: (k[0], k[1], k[2], SCHEMES.index(k[3]) if k[3] in SCHEMES else 9)):
+        g = groups[key]
+        seeds = sorted({r["seed"] for r in g})
+        cum = [sum(r["regret"] for r in g if r["seed"] == s) for s in seeds]
+        last = [r["regret"] for r in g if r["drive"] == max(x["drive"] for x in g)]
+        succ = sum(r["reached"] for r in g) / len(g)
+        errs = [r["coef_error"] for r in g if r["drive"] == max(x["drive"] for x in g) and r["coef_error"] is not None]
+        m, se = _mean_se(cum)
+        print(f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {len(seeds)} | {m:.2f} ± {se:.2f} | {sum(last) / len(last):.2f} "
+              f"| {succ:.3f} | {sum(r['explored'] for r in g)} | {sum(r['unsafe_explored'] for r in g)} | "
+              f"{(sum(errs) / len(errs)) if errs else float('nan'):.2f} |")
+    return groups
+
+
+def _mean_se(xs):
+    n = len(xs)
+    m = sum(xs) / n
+    se = math.sqrt(sum((x - m) ** 2 for x in xs) / (n - 1) / n) if n > 1 else float("nan")
+    return m, se
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--set-name", default="paper")
+    p.add_argument("--ckpts", help="meta checkpoint per seed, with {seed}")
+    p.add_argument("--seeds", default="0,1,2,3,4")
+    p.add_argument("--types", help="1-based types (default all)")
+    p.add_argument("--modes", default="argmax", help="argmax,sample")
+    p.add_argument("--schemes", default=",".join(SCHEMES))
+    p.add_argument("--drives", type=int, default=20)
+    p.add_argument("--oracle-samples", type=int, default=20)
+    p.add_argument("--set", action="append", default=[], help="online.KEY=VALUE")
+    p.add_argument("--data-dir", default="experiments/out/data")
+    p.add_argument("--out", default="experiments/out/online")
+    p.add_argument("--report", metavar="FOLDER")
+    args = p.parse_args(argv)
+    if args.report:
+        report(args.report)
+        return
+    run(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,200 @@
+"""Online adaptation from her own drives (SPEC 12, issue 18): the rows, the information criterion,
+safety, lambda-hat, the drive loop against Alg. 4's drives, and profiles."""
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+from torchstack.checkpoint import load_profile, save_profile
+from torchstack.config import AdaptConfig, ConfigError, OnlineConfig, TrainConfig
+from torchstack.features import true_coefficients
+from torchstack.models import driver_model
+from torchstack.online import (
+    OnlineAssistant,
+    adapt_online,
+    candidates,
+    choose,
+    drive_rows,
+    fisher,
+    information_gain,
+    online_loss,
+    safe,
+    unsafe_outcomes,
+)
+from torchstack.planning import make_plan, run_episode, start_of
+from torchstack.scenario import state_index
+
+
+@pytest.fixture(scope="module")
+def features(paper_tables):
+    return driver_model("features", paper_tables)
+
+
+def test_fisher_is_the_expected_outer_product_of_the_score(paper_tables, features):
+    """J^T (diag y - y y^T) J equals sum_b y_b s_b s_b^T, s_b = d log y_b / dv, by autograd per answer."""
+    g = torch.Generator().manual_seed(0)
+    w = true_coefficients(paper_tables)[2] * 0.7 + 0.1
+    theta = (w, torch.tensor(math.log(7.0)))
+    states = torch.tensor([1, 20, 31, 57])
+    cont = torch.randn(4, 6, 6, generator=g)
+    U = torch.softmax(torch.randn(4, 6, generator=g), -1)
+    for with_lam in (False, True):
+        F = fisher(features, theta, states, cont, U, with_lam)
+        for n in range(4):
+            def logp(v):
+                lam = torch.exp(v[6]) if with_lam else 7.0
+                B = features.utility_at(v[:6], states[n:n + 1])[0] + cont[n]
+                return torch.log_softmax(lam * U[n] @ B, -1)
+            v = torch.cat([w, theta[1].reshape(1)]) if with_lam else w.clone()
+            S = torch.autograd.functional.jacobian(logp, v)  # [mF, P]
+            y = logp(v).exp()
+            brute = torch.einsum("b,bp,bq->pq", y, S, S)
+            assert torch.allclose(F[n], brute, atol=1e-10), (n, with_lam)
+
+
+def test_information_gain_and_choice():
+    """The gain is 1/2 log det(I + P^-1 F) (checked on a diagonal case by hand), is 0 without
+    information, and the choice trades it against the expected cost, never taking an inadmissible one."""
+    P = torch.diag(torch.tensor([1.0, 4.0]))
+    F = torch.stack([torch.zeros(2, 2), torch.diag(torch.tensor([3.0, 0.0])), torch.diag(torch.tensor([0.0, 4.0]))])
+    gain = information_gain(P, F)
+    assert torch.allclose(gain, torch.tensor([0.0, 0.5 * math.log(4.0), 0.5 * math.log(2.0)]))
+    Q = torch.tensor([1.0, 0.5, 0.9])
+    ok = torch.tensor([True, True, True])
+    assert choose(Q, gain, ok, weight=0.0) == 0  # no value on information: the plan's announcement
+    assert choose(Q, gain, ok, weight=1.0) == 2  # 0.35 nats for 0.1 beats 0.69 for 0.5
+    assert choose(Q, gain, ok, weight=3.0) == 1  # at 3 per nat the larger gain is worth its cost
+    assert choose(Q, gain, torch.tensor([True, True, False]), weight=1.0) == 1
+    assert choose(Q, gain, torch.tensor([False, False, False]), weight=100.0) == 0  # u* is always admissible
+
+
+def test_candidates_keep_the_plans_action_on_top():
+    u = torch.nn.functional.one_hot(torch.tensor(2), 6).double()
+    U = candidates(u, (0.1, 0.4))
+    assert U.shape == (13, 6) and torch.equal(U[0], u)
+    assert torch.allclose(U.sum(-1), torch.ones(13)) and bool((U >= 0).all())
+    assert bool((U.argmax(-1) == 2).all())
+
+
+def test_safety_margin_on_a_hand_built_row():
+    """An answer that is unsafe under the played action must be predicted at least `margin` worse."""
+    B = torch.tensor([[0.0, -10.0], [0.0, 0.0]])  # action 0 played, answer 1 collides
+    unsafe = torch.tensor([[False, True], [False, False]])
+    U = torch.tensor([[1.0, 0.0], [0.6, 0.4], [0.3, 0.7]])
+    pi = torch.nn.functional.one_hot(U.argmax(-1), 2).double()
+    # gaps of answer 1: 10, 6, 3; the third plays action 1, under which nothing is unsafe
+    assert safe(B, U, pi, unsafe, 5.0).tolist() == [True, True, True]
+    assert safe(B, U, pi, unsafe, 7.0).tolist() == [True, False, True]
+    assert safe(B, U, U, unsafe, 7.0).tolist() == [True, False, False]  # sampled play: action 0 may be played
+
+
+def test_unsafe_outcomes_of_the_paper_road(paper_tables):
+    unsafe = unsafe_outcomes(paper_tables)
+    sc = paper_tables.config
+    right, left, keep = 4, 3, 0
+    assert bool(unsafe[state_index(sc, (0, 0, 0)), keep, right])  # off the road to the right
+    assert not bool(unsafe[state_index(sc, (0, 0, 0)), left, right])  # the two turns cancel
+    assert bool(unsafe[state_index(sc, (2, 0, 1)), keep, keep])  # into the obstacle at [3, 0]
+    assert not bool(unsafe[state_index(sc, (3, 0, 0))].any())  # already at the obstacle: nothing new
+
+
+def synthetic_rows(tables, model, w, lam, n, seed):
+    """Answers of a driver with utility g_w, sampled at random states to random announcements
+    (continuation 0), as drive rows would be recorded."""
+    from torchstack.data import Records
+    g = torch.Generator().manual_seed(seed)
+    S = tables.num_states
+    states = torch.randint(0, S, (n,), generator=g)
+    U = torch.softmax(2 * torch.randn(n, 6, generator=g), -1)
+    B = model.utility_at(w, states)
+    b = torch.multinomial(torch.softmax(lam * torch.einsum("na,nab->nb", U, B), -1), 1, generator=g)[:, 0]
+    z = torch.zeros(n, dtype=torch.long)
+    return Records(z, z, z, states, U, b)
+
+
+def test_lambda_hat_recovers_her_rationality(paper_tables, features):
+    """Fisher scoring on (w, log lambda) from lambda = 3 reaches the maximum likelihood estimate:
+    lambda-hat near her 10 and w near hers, from answers to random announcements."""
+    w = true_coefficients(paper_tables)[1]
+    rows = synthetic_rows(paper_tables, features, w, 10.0, 1000, seed=1)
+    data = drive_rows(rows, torch.zeros(paper_tables.num_states, 6, 6), 6)
+    theta0 = (w, torch.tensor(math.log(3.0)))
+    fitted = adapt_online(features, theta0, data, 30, prior=100.0, with_lam=True)
+    grid = torch.linspace(math.log(5.0), math.log(20.0), 301)  # the likelihood's maximum in lambda at the fitted w
+    mle = float(grid[torch.stack([online_loss(features, (fitted[0], g), *data) for g in grid]).argmin()].exp())
+    assert float(torch.exp(fitted[1])) == pytest.approx(mle, rel=0.01)
+    assert float(torch.exp(fitted[1])) == pytest.approx(10.0, rel=0.15)
+    assert float((fitted[0] - w).abs().max()) < 0.2
+    assert online_loss(features, fitted, *data) < online_loss(features, theta0, *data)
+
+
+def test_online_drive_without_learning_is_alg4s_drive(paper_tables, features):
+    """With no exploration and a prior that does not let w move, each drive equals run_episode of the meta
+    plan, step for step (her answer, the rewards, the goal), for every type from her paper start."""
+    sc = paper_tables.config
+    w_meta = true_coefficients(paper_tables)[0]
+    online = OnlineConfig(explore="none", steps=1, prior=1e-9)  # a prior that holds w at the meta model's
+    for k in range(5):
+        assistant = OnlineAssistant(paper_tables, features, w_meta, online, AdaptConfig())
+        start = state_index(sc, start_of(sc, k))
+        ref = run_episode(paper_tables, make_plan(paper_tables, features.utility(w_meta), k), k, start)
+        ep = assistant.drive(k, start)
+        assert ep.states == ref.states and ep.driver_actions == ref.driver_actions
+        assert ep.rewards == pytest.approx(ref.rewards, abs=1e-9) and ep.reached == ref.reached
+        assert not any(ep.explored) and len(assistant.rows) == ref.steps
+
+
+def test_exploration_teaches_her_coefficients_safely(paper_tables, features):
+    """Starting from type 1's coefficients, three drives of type 3 with the information criterion
+    move c11 toward hers (1.5) further than three drives without exploration; no explored step is
+    unsafe."""
+    sc = paper_tables.config
+    w0 = true_coefficients(paper_tables)[0]
+    start = state_index(sc, start_of(sc, 2))
+    moved = {}
+    for explore in ("none", "info"):
+        assistant = OnlineAssistant(paper_tables, features, w0, OnlineConfig(explore=explore, weight=1.0),
+                                    AdaptConfig())
+        explored = 0
+        for _ in range(3):
+            ep = assistant.drive(2, start, torch.Generator().manual_seed(0))
+            explored += sum(ep.explored)
+            assert not any(e and u for e, u in zip(ep.explored, ep.unsafe))
+        moved[explore] = (float(assistant.coefficients()[0]), explored)
+    assert moved["none"][1] == 0 and moved["info"][1] > 0
+    assert abs(moved["info"][0] - 1.5) < abs(moved["none"][0] - 1.5) - 0.05, moved
+
+
+def test_tabular_model_refuses_the_information_criterion(paper_tables):
+    tab = driver_model("tabular", paper_tables)
+    with pytest.raises(ConfigError, match="online.explore"):
+        OnlineAssistant(paper_tables, tab, paper_tables.leader_reward, OnlineConfig(), AdaptConfig())
+    with pytest.raises(ConfigError, match="estimate_lam"):
+        OnlineAssistant(paper_tables, tab, paper_tables.leader_reward,
+                        OnlineConfig(explore="none", estimate_lam=True), AdaptConfig())
+    # epsilon-mixing and no exploration work for it
+    a = OnlineAssistant(paper_tables, tab, paper_tables.driver_reward[0], OnlineConfig(explore="epsilon"), AdaptConfig())
+    ep = a.drive(0, state_index(paper_tables.config, (0, 0, 0)), torch.Generator().manual_seed(0), max_steps=2)
+    assert ep.steps == 2 and len(a.rows) == 2
+
+
+def test_profile_round_trip_continues_the_same_learning(paper_tables, tmp_path):
+    """Two drives in one session equal one drive, a profile written and read, then the second."""
+    model = driver_model("residual", paper_tables, TrainConfig())
+    params = (true_coefficients(paper_tables)[0], torch.zeros(paper_tables.num_states, 6, 6))
+    sc = paper_tables.config
+    online, adapt = OnlineConfig(weight=1.0), AdaptConfig()
+    start = state_index(sc, start_of(sc, 2))
+    one = OnlineAssistant(paper_tables, model, params, online, adapt)
+    one.drive(2, start, torch.Generator().manual_seed(3))
+    path = tmp_path / "her.pt"
+    save_profile(path, one, driver_type=2)
+    second_a = one.drive(2, start, torch.Generator().manual_seed(4))
+    prof = load_profile(path, model, paper_tables)
+    two = OnlineAssistant(paper_tables, model, params, online, adapt, rows=prof["rows"], theta=prof["theta"],
+                          drives=prof["drives"])
+    second_b = two.drive(2, start, torch.Generator().manual_seed(4))
+    assert second_a.states == second_b.states and second_a.explored == second_b.explored
+    assert second_a.coefficients[-1] == pytest.approx(second_b.coefficients[-1], abs=1e-12)
+    assert len(two.rows) == len(one.rows) and two.drives == 2
