@@ -29,10 +29,17 @@ def parse_args(argv=None):
     p = Parser(prog="evaluate.py", description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", required=True, help="meta checkpoint written by train.py")
     p.add_argument("--types", help="driver types, e.g. 3,5 (default: every type of the checkpoint's scenario)")
-    p.add_argument("--schemes", default=",".join(SCHEMES), help=f"comma list of {', '.join(SCHEMES)}")
-    p.add_argument("--starts", default="paper",
-                   help="'paper' (each type's start: in the paper, or her 'start' in the config), 'all' (every "
-                        "state off the obstacles and the goal) or a list like '0,1,0;2,2,0'")
+    p.add_argument("--schemes", default=",".join(SCHEMES),
+                   help=f"comma list of {', '.join(SCHEMES)}, or online (learning from her drives, SPEC 12; "
+                        "with --drives)")
+    p.add_argument("--starts",
+                   help="'paper' (each type's start: in the paper, or her 'start' in the config; the default), 'all' "
+                        "(every state off the obstacles and the goal; the default with --drives) or a list like "
+                        "'0,1,0;2,2,0'")
+    p.add_argument("--drives", type=int,
+                   help="per type, one driver drives D times in a row, each drive from a start drawn (seeded) from "
+                        "--starts, under every scheme (default 20 with --schemes online)")
+    p.add_argument("--logdir", help="--drives: TensorBoard folder for the regret and coefficients per drive")
     p.add_argument("--driver", choices=("argmax", "sample"), default="argmax", help="driver's action choice")
     p.add_argument("--episodes", type=int, default=1, help="episodes per case with --driver sample (default 1)")
     p.add_argument("--seed", type=int, help="seed of adaptation and sampling (default: the checkpoint's)")
@@ -62,8 +69,21 @@ def main(argv=None):
         types = [parse_type(t, sc.num_types) for t in args.types.split(",") if t.strip()]
     schemes = [s.strip() for s in args.schemes.split(",") if s.strip()]
     for s in schemes:
-        if s not in SCHEMES:
-            raise UsageError(f"--schemes: unknown scheme {s!r} (choose from {', '.join(SCHEMES)})")
+        if s not in (*SCHEMES, "online"):
+            raise UsageError(f"--schemes: unknown scheme {s!r} (choose from {', '.join(SCHEMES)}, online)")
+    if args.drives is None and "online" in schemes:
+        args.drives = 20
+    if args.drives is not None:
+        if args.drives < 1:
+            raise UsageError(f"--drives {args.drives}: expected a positive number")
+        if args.sweep:
+            raise UsageError("--sweep drives each start once; it does not go with --drives")
+        if "oracle" not in schemes:  # the regret of each drive is against the oracle from the same start
+            schemes.append("oracle")
+    elif args.logdir:
+        raise UsageError("--logdir needs --drives (or --schemes online)")
+    if args.starts is None:
+        args.starts = "all" if args.drives else "paper"
     ck_f = None
     if args.offsets_from:
         if ck["model"] != "tabular":
@@ -149,10 +169,16 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
         if len(rows):  # how well each model predicts her held-out trees (the DP with the data-collection leader)
             cross_entropy[k + 1] = {s: predictive_loss(tables, models[s], rows, parallel=parallel)
                                     for s in ("adapted", "meta", "scratch", "oracle") if s in models}
-        needed = sorted(set(schemes) | ({"adapted"} if k in forced_cases else set()))  # one order on every process
+        needed = sorted((set(schemes) - {"online"}) | ({"adapted"} if k in forced_cases else set()))  # one order
         plans = {s: make_plan(tables, models[s], k, parallel=parallel) for s in needed}
         n_eps = args.episodes if args.driver == "sample" else 1
-        for scheme in schemes:
+        if args.drives:  # one driver, D drives in a row from seeded starts, the same under every scheme
+            order = torch.randint(len(starts_of[k]), (args.drives,), generator=torch.Generator().manual_seed(seed + k))
+            drive_starts = [starts_of[k][int(i)] for i in order]
+            for scheme in schemes:
+                episodes += _drives(args, config, tables, model, p_meta, k, scheme, plans.get(scheme), drive_starts,
+                                    gen, parallel)
+        for scheme in schemes if not args.drives else ():
             for start in starts_of[k]:
                 for e in range(n_eps):
                     ep = run_episode(tables, plans[scheme], k, start, config.plan.max_steps,
@@ -175,10 +201,12 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
                                                    for s, a in forced_cases[k]]})
             paper_eps[(k, "forced-base")], paper_eps[(k, "forced")] = base, ep
 
+    if args.drives:
+        _drive_regrets(episodes, tables, args.logdir if parallel.is_writer else None)
     summary = _summary(episodes)
     result = {"torchstack_version": ck.get("package_version"), "checkpoint": os.path.abspath(args.ckpt),
               "model": model.kind, "coefficients": coefficients, "held_out_cross_entropy": cross_entropy,
-              "offsets_from": os.path.abspath(args.offsets_from) if args.offsets_from else None, "config": config.to_dict(), "seed": seed, "driver": args.driver, "starts": args.starts,
+              "offsets_from": os.path.abspath(args.offsets_from) if args.offsets_from else None, "config": config.to_dict(), "seed": seed, "driver": args.driver, "starts": args.starts, "drives": args.drives,
               "summary": summary, "episodes": episodes, "forced": forced_runs, "sweep": _sweep_summary(sweeps)}
     if not parallel.is_writer:
         return 0
@@ -189,9 +217,63 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
     os.replace(os.path.join(out, ".tmp-results.md"), os.path.join(out, "results.md"))
     if not args.no_figures:
         _figures(out, sc, paper_eps, types)
+        if args.drives:
+            _drive_figures(out, episodes)
     print(md.split("\n## Episodes")[0])
     print(f"results: {os.path.join(out, 'results.json')}, {os.path.join(out, 'results.md')}")
     return 0
+
+
+def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, parallel):
+    """The records of one driver's drives from ``starts`` in a row under one scheme: a fixed plan, or
+    ``online`` (SPEC 12: learning from her rows as she drives, :class:`torchstack.online.OnlineAssistant`)."""
+    from torchstack.online import OnlineAssistant
+    from torchstack.planning import run_episode
+    from torchstack.scenario import action_name, state_of
+    sc = config.scenario
+    assistant = None
+    if scheme == "online":
+        assistant = OnlineAssistant(tables, model, p_meta, config.online, config.adapt, config.plan, parallel=parallel)
+    out = []
+    for d, start in enumerate(starts):
+        if assistant is None:
+            ep = run_episode(tables, plan, k, start, config.plan.max_steps, config.plan.planner_action, args.driver, gen)
+            rec = _record(sc, k, scheme, start, ep, action_name, state_of)
+        else:
+            ep = assistant.drive(k, start, gen, args.driver)
+            rec = _record(sc, k, scheme, start, ep, action_name, state_of)
+            c = assistant.coefficients()
+            rec.update(explored=ep.explored, coefficients=None if c is None else c.tolist(), lam_hat=assistant.lam_hat,
+                       observed_steps=len(assistant.rows),
+                       unsafe_explored=sum(e and u for e, u in zip(ep.explored, ep.unsafe)))
+        rec["drive"] = d + 1
+        out.append(rec)
+    return out
+
+
+def _drive_regrets(episodes, tables, logdir):
+    """Each drive's regret against the oracle's drive from the same start (same type, same drive), and
+    for the online scheme its coefficient error (effective coefficients, where she has any); logged to
+    TensorBoard under ``logdir`` (if given)."""
+    from torchstack.features import effective_coefficients, true_coefficients
+    oracle = {(e["type"], e["drive"]): e["reward"] for e in episodes if e["scheme"] == "oracle"}
+    true = effective_coefficients(true_coefficients(tables).cpu())
+    for e in episodes:
+        e["regret"] = round(oracle[(e["type"], e["drive"])] - e["reward"], 6)
+        if e.get("coefficients") is not None and not bool(true[e["type"] - 1].isnan().any()):
+            err = effective_coefficients(torch.tensor(e["coefficients"])) - true[e["type"] - 1]
+            e["coefficient_error"] = round(float(err.norm()), 6)
+    if logdir:
+        from torch.utils.tensorboard import SummaryWriter
+        with SummaryWriter(logdir) as writer:
+            for e in episodes:
+                writer.add_scalar(f"type{e['type']}/{e['scheme']}/regret", e["regret"], e["drive"])
+                if e.get("coefficients") is not None:
+                    from torchstack.scenario import COEFFICIENTS
+                    for name, v in zip(COEFFICIENTS, e["coefficients"]):
+                        writer.add_scalar(f"type{e['type']}/online/coefficients/{name}", v, e["drive"])
+                    if "coefficient_error" in e:
+                        writer.add_scalar(f"type{e['type']}/online/coefficient_error", e["coefficient_error"], e["drive"])
 
 
 def _record(sc, k, scheme, start, ep, action_name, state_of, episode=0):
@@ -200,7 +282,7 @@ def _record(sc, k, scheme, start, ep, action_name, state_of, episode=0):
             "states": [list(state_of(sc, s)) for s in ep.states],
             "leader_actions": [action_name(a) for a in ep.leader_actions],
             "driver_actions": [action_name(b) for b in ep.driver_actions],
-            "forced_applied": ep.forced_applied, "notes": ep.notes}
+            "forced_applied": getattr(ep, "forced_applied", False), "notes": getattr(ep, "notes", [])}
 
 
 def _sweep(tables, plan, k, scheme, start, max_steps, sc, state_of):
@@ -234,7 +316,8 @@ def _sweep_summary(sweeps):
 def _summary(episodes):
     """Per (type, scheme): episodes, successes, mean steps and reward, and where the oracle ran from
     the same starts, the mean regret (the oracle's accumulated reward minus this scheme's)."""
-    oracle = {(e["type"], tuple(e["start"]), e["episode"]): e["reward"] for e in episodes if e["scheme"] == "oracle"}
+    oracle = {(e["type"], tuple(e["start"]), e["episode"], e.get("drive")): e["reward"] for e in episodes
+              if e["scheme"] == "oracle"}
     out = {}
     for e in episodes:
         key = f"type {e['type']} / {e['scheme']}"
@@ -244,7 +327,7 @@ def _summary(episodes):
         s["reached"] += int(e["reached"])
         s["steps"] += e["steps"]
         s["reward"] += e["reward"]
-        ref = oracle.get((e["type"], tuple(e["start"]), e["episode"]))
+        ref = oracle.get((e["type"], tuple(e["start"]), e["episode"], e.get("drive")))
         if ref is not None:
             s.setdefault("regret", 0.0)
             s["regret"] += ref - e["reward"]
@@ -283,6 +366,8 @@ def _markdown(r):
                   "| type | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
         for t, v in ce.items():
             lines.append(f"| {t} | " + " | ".join(f"{v[s]:.3f}" if s in v else "-" for s in names) + " |")
+    if r.get("drives"):
+        lines += _drives_markdown(r["episodes"], r["drives"])
     if r["forced"]:
         lines += ["", "## Forced deviations (paper Figs. 4-5)", "",
                   "| type | forced | baseline reached / steps | forced reached / steps | applied | notes |",
@@ -310,6 +395,43 @@ def _markdown(r):
                      f"{'reached' if e['reached'] else 'not reached'} in {e['steps']} steps, reward {e['reward']:.3f}: "
                      + " ".join(str(s) for s in e["states"]))
     return "\n".join(lines) + "\n"
+
+
+def _by_scheme_and_drive(episodes, key):
+    """scheme -> ``[types, drives]`` of ``key`` per record (drive mode), for tables and figures."""
+    out = {}
+    for e in episodes:
+        if key in e:
+            out.setdefault(e["scheme"], {}).setdefault(e["type"], {})[e["drive"]] = e[key]
+    return {s: [[v[d] for d in sorted(v)] for _, v in sorted(per.items())] for s, per in out.items()}
+
+
+def _drives_markdown(episodes, drives):
+    regret = _by_scheme_and_drive(episodes, "regret")
+    lines = ["", f"## {drives} drives in a row per type (regret against the oracle from the same start, mean over "
+             "types)", "", "| scheme | drive 1 | drive 5 | drive 10 | last drive | cumulative | success | explored steps "
+             "| unsafe explored |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for scheme, per_type in regret.items():
+        at = lambda d: sum(t[d - 1] for t in per_type if len(t) >= d) / len(per_type)  # noqa: E731
+        mine = [e for e in episodes if e["scheme"] == scheme]
+        cum = sum(sum(t) for t in per_type) / len(per_type)
+        explored = sum(sum(e.get("explored", [])) for e in mine)
+        unsafe = sum(e.get("unsafe_explored", 0) for e in mine)
+        lines.append(f"| {scheme} | {at(1):.3f} | {at(min(5, drives)):.3f} | {at(min(10, drives)):.3f} | {at(drives):.3f} "
+                     f"| {cum:.3f} | {sum(e['reached'] for e in mine) / len(mine):.2f} | "
+                     f"{explored if scheme == 'online' else '-'} | {unsafe if scheme == 'online' else '-'} |")
+    return lines
+
+
+def _drive_figures(out, episodes):
+    from torchstack.plots import save_curves_figure
+    regret = _by_scheme_and_drive(episodes, "regret")
+    save_curves_figure(os.path.join(out, "drives_regret.png"), regret, xlabel="drive", ylabel="regret per drive",
+                       title="regret against the oracle, drive by drive (over types)")
+    err = _by_scheme_and_drive(episodes, "coefficient_error")
+    if err:
+        save_curves_figure(os.path.join(out, "drives_coefficient_error.png"), err, xlabel="drive",
+                           ylabel="coefficient error", title="online: |w - w_true| (effective) after each drive")
 
 
 def _write_json(path, obj):

@@ -156,6 +156,7 @@ def paper(args, device):
         out[f"leader_subproblems_per_s_batch{n}"] = n / timed(lambda: solve_leader(A, B, 10.0), device, 5)
     model = tables.driver_reward[0]
     out["planning_step_ms"] = 1000 * timed(lambda: make_plan(tables, model, 0), device, 5)
+    out.update(online_step_ms(device))
     if not args.quick:
         t0 = time.perf_counter()
         records = generate_dataset(build_tables(config.scenario), config.train.trees_per_type, config.scenario.seed)
@@ -175,6 +176,36 @@ def paper(args, device):
         out["full_pipeline_meta_training_s"] = t_train - t0
     out["peak_memory_mb"] = peak_mb(device)
     return out
+
+
+def online_step_ms(device, drives: int = 3) -> dict:
+    """One online step of SPEC 12 (the announcement by the information criterion, the adaptation on
+    her rows so far, the next plan), averaged over the steps of ``drives`` drives of type 2 after
+    three drives of warm-up (her rows then number about 20-40): the residual model from type 1's
+    coefficients, the package's default online options."""
+    from torchstack.config import AdaptConfig, OnlineConfig, PlanConfig
+    from torchstack.features import true_coefficients
+    from torchstack.models import driver_model
+    from torchstack.online import OnlineAssistant
+    from torchstack.scenario import build_tables, state_index
+
+    tables = build_tables().to(device)
+    model = driver_model("residual", tables)
+    params = (true_coefficients(tables)[0], torch.zeros_like(tables.leader_reward))
+    assistant = OnlineAssistant(tables, model, params, OnlineConfig(), AdaptConfig(), PlanConfig())
+    start = state_index(tables.config, (0, 1, 0))
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        assistant.drive(1, start, gen)
+    steps, plans = 0, assistant.plans_made
+    sync(device)
+    t0 = time.perf_counter()
+    for _ in range(drives):
+        steps += assistant.drive(1, start, gen).steps
+    sync(device)
+    return {"online_step_ms": 1000 * (time.perf_counter() - t0) / max(steps, 1),
+            "online_plans_per_step": (assistant.plans_made - plans) / max(steps, 1),
+            "online_rows": len(assistant.rows)}
 
 
 def scale_point(states, types, iters, device):

@@ -53,6 +53,19 @@ def test_fisher_is_the_expected_outer_product_of_the_score(paper_tables, feature
             assert torch.allclose(F[n], brute, atol=1e-10), (n, with_lam)
 
 
+def test_coefficient_jacobian_equals_autograd(paper_tables, features):
+    """The closed-form d g_w / d w equals torch.func.jacrev of utility_from_coefficients, at
+    coefficients where the obstacle term is active (c21, c22 < 1) and where it is not."""
+    from torch.func import jacrev
+
+    from torchstack.scenario import coefficient_jacobian, utility_from_coefficients
+    f = features.features
+    states = torch.arange(paper_tables.num_states)
+    for w in (torch.tensor([0.7, 0.2, 0.4, 0.6, 1.3, 0.8]), torch.tensor([1.0, 0.1, 1.5, 2.5, 1.5, 0.0])):
+        auto = jacrev(lambda v: utility_from_coefficients(f.terms.at(states), v, f.c3, f.obstacles))(w)
+        assert torch.allclose(coefficient_jacobian(f.terms.at(states), w, f.obstacles), auto, atol=1e-12)
+
+
 def test_information_gain_and_choice():
     """The gain is 1/2 log det(I + P^-1 F) (checked on a diagonal case by hand), is 0 without
     information, and the choice trades it against the expected cost, never taking an inadmissible one."""

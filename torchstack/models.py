@@ -29,7 +29,7 @@ from .features import (
 )
 from .game import LeaderSolverOptions
 from .meta import adapt_iteration, initial_meta_utility, meta_iteration, tree_map
-from .scenario import COEFFICIENTS, Tables, utility_from_coefficients
+from .scenario import COEFFICIENTS, Tables, coefficient_jacobian, utility_from_coefficients
 
 
 def params_to(params, device):
@@ -170,6 +170,11 @@ class StructuredModel(_StepSizes):
         f = self.features
         g = utility_from_coefficients(f.terms.at(states), w, f.c3, f.obstacles)
         return g if r is None else g + r[states]
+
+    def coefficient_jacobian(self, params, states: torch.Tensor) -> torch.Tensor:
+        """d g_hat / d w ``[N, mL, mF, 6]`` at ``states [N]`` (r does not depend on w)."""
+        f = self.features
+        return coefficient_jacobian(f.terms.at(states), self.coefficients(params), f.obstacles)
 
     def regularizer(self, params):
         """(penalty / 2) ||r||^2 for the residual model (SPEC 11); none for w alone."""

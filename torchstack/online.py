@@ -43,7 +43,7 @@ import math
 from dataclasses import dataclass, field
 
 import torch
-from torch.func import grad, jacfwd
+from torch.func import grad
 
 from .config import KEEP, AdaptConfig, ConfigError, OnlineConfig, PlanConfig
 from .data import Records
@@ -216,19 +216,17 @@ def safe(B: torch.Tensor, U: torch.Tensor, pi: torch.Tensor, unsafe: torch.Tenso
 
 def fisher(model, theta, states: torch.Tensor, cont: torch.Tensor, U: torch.Tensor, with_lam: bool) -> torch.Tensor:
     """Fisher information ``[N, P, P]`` of her answer at each (x_n, u_n) about v = w (P = 6), or
-    (w, log lam) (P = 7) ``with_lam``: J^T (diag y - y y^T) J, J = d(lam B_n^T u_n)/dv.
-    ``states [N]``, ``cont [N, mL, mF]``, ``U [N, mL]``."""
+    (w, log lam) (P = 7) ``with_lam``: J^T (diag y - y y^T) J, J = d(lam B_n^T u_n)/dv, from the
+    closed-form d g_w / d w (:func:`torchstack.scenario.coefficient_jacobian`; d/d log lam of the
+    logits is the logits). ``states [N]``, ``cont [N, mL, mF]``, ``U [N, mL]``."""
     params, log_lam = theta
-    w = model.coefficients(params).detach()
-
-    def logits(v):
-        lam = torch.exp(v[-1]) if with_lam else torch.exp(log_lam.detach())
-        B = model.utility_at(model.with_coefficients(params, v[:w.shape[0]]), states) + cont
-        return lam * torch.einsum("na,nab->nb", U, B)
-
-    v = torch.cat([w, log_lam.detach().reshape(1)]) if with_lam else w
-    J = jacfwd(logits)(v)  # [N, mF, P]
-    y = torch.softmax(logits(v), dim=-1)
+    params, lam = tree_map(torch.Tensor.detach, params), torch.exp(log_lam.detach())
+    dg = model.coefficient_jacobian(params, states)  # [N, mL, mF, 6]
+    J = lam * torch.einsum("na,nabp->nbp", U, dg)
+    z = lam * torch.einsum("na,nab->nb", U, model.utility_at(params, states) + cont)
+    if with_lam:
+        J = torch.cat([J, z.unsqueeze(-1)], -1)
+    y = torch.softmax(z, dim=-1)
     D = torch.diag_embed(y) - y.unsqueeze(-1) * y.unsqueeze(-2)
     return torch.einsum("nbp,nbc,ncq->npq", J, D, J)
 

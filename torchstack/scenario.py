@@ -247,6 +247,26 @@ def utility_from_coefficients(terms: CostTerms, w: torch.Tensor, c3, obstacles) 
     return -torch.where(terms.at_obstacle, obstacle_cost, cost)
 
 
+def coefficient_jacobian(terms: CostTerms, w: torch.Tensor, obstacles) -> torch.Tensor:
+    """d g_w / d w ``[..., S, mL, mF, 6]`` of :func:`utility_from_coefficients` at one ``w [6]``, in
+    closed form: -(|p' - p_goal|, |y' - y_goal|, ., ., ., turning) for the linear terms and, where
+    0 < d < 1 for an obstacle, c23 dp^2 / d, c23 dy^2 / d and log d for c21, c22 and c23 (the rows
+    of an obstacle cell are constants)."""
+    c21, c22, c23 = w[2], w[3], w[4]
+    zero = torch.zeros_like(terms.penalty)
+    d21, d22, d23 = zero, zero, zero
+    for op, oy in obstacles:
+        dp2, dy2 = (terms.next_p - op) ** 2, (terms.next_y - oy) ** 2
+        d = c21 * dp2 + c22 * dy2
+        near = (d > 0) & (d < 1)
+        safe_d = torch.where(near, d, torch.ones_like(d))
+        d21 = d21 + torch.where(near, c23 * dp2 / safe_d, zero)
+        d22 = d22 + torch.where(near, c23 * dy2 / safe_d, zero)
+        d23 = d23 + torch.where(near, torch.log(safe_d), zero)
+    J = torch.stack([-terms.distance_p, -terms.distance_y, d21, d22, d23, -terms.turning], -1)
+    return torch.where(terms.at_obstacle.unsqueeze(-1), torch.zeros_like(J), J)
+
+
 def utility_table(config: ScenarioConfig, costs: Costs, states: torch.Tensor | None = None,
                   terms: CostTerms | None = None) -> torch.Tensor:
     """``[S, mL, mF]`` float64 stage utility g(x, a, b) = -cost of one player (SPEC 3)."""
