@@ -100,6 +100,51 @@ def test_evaluate_writes_results(trained, tmp_path):
         assert w["deviations"] == 5 * w["baseline_steps"] and 0 <= w["recovered"] <= w["deviations"]
 
 
+def test_adapt_online_drives_and_keeps_her_profile(trained, tmp_path):
+    """adapt.py --online drives her, prints each step (state, both actions, explored, coefficients),
+    writes her profile, and the next run starts from it; a profile of another type is refused."""
+    d, _ = trained
+    prof = tmp_path / "her.pt"
+    args = ["--type", 2, "--ckpt", d / "meta.pt", "--data-dir", d / "data", "--out", tmp_path, "--online",
+            "--profile", prof]
+    r = run("adapt.py", *args, "--drives", 2, "--logdir", tmp_path / "tb")
+    assert r.returncode == 0, r.stderr
+    assert "drive 1:" in r.stdout and "drive 2:" in r.stdout and "explored" in r.stdout
+    assert r.stdout.count("reached goal:") == 2 and "regret" in r.stdout
+    assert prof.is_file() and any((tmp_path / "tb").iterdir())
+    first = torch.load(prof, weights_only=True)
+    assert first["drives"] == 2 and first["driver_type"] == 2 and len(first["rows"]["state"]) > 0
+    r = run("adapt.py", *args)
+    assert r.returncode == 0, r.stderr
+    assert "2 earlier drives" in r.stdout and "drive 3:" in r.stdout
+    again = torch.load(prof, weights_only=True)
+    assert again["drives"] == 3 and len(again["rows"]["state"]) > len(first["rows"]["state"])
+    _bad("adapt.py", ["--type", 3, *args[2:]], "is of driver type 2, not 3", d)
+    _bad("adapt.py", ["--type", 2, "--ckpt", d / "meta.pt", "--drives", 2], "--drives needs --online", d)
+    _bad("adapt.py", [*args, "--set", "online.explore=greedy"], "online.explore", d)
+
+
+def test_evaluate_drives_in_a_row_with_the_online_scheme(trained, tmp_path):
+    d, _ = trained
+    r = run("evaluate.py", "--ckpt", d / "meta.pt", "--data-dir", d / "data", "--out", tmp_path, "--types", "3",
+            "--schemes", "online,meta", "--drives", 3, "--set", "adapt.iterations=1")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["drives"] == 3 and res["starts"] == "all"
+    by = {}
+    for e in res["episodes"]:
+        by.setdefault(e["scheme"], []).append(e)
+    assert set(by) == {"online", "meta", "oracle"}  # the oracle gives each drive's regret
+    for scheme, eps in by.items():
+        assert [e["drive"] for e in eps] == [1, 2, 3]
+        assert [e["start"] for e in eps] == [e["start"] for e in by["oracle"]]  # the same starts
+        for e, o in zip(eps, by["oracle"]):
+            assert e["regret"] == pytest.approx(o["reward"] - e["reward"], abs=1e-6)
+            assert {"reached", "reward", "start"} <= set(e)
+    assert all("coefficient_error" in e and len(e["explored"]) == e["steps"] for e in by["online"])
+    assert (tmp_path / "drives_regret.png").is_file() and "drives in a row" in (tmp_path / "results.md").read_text()
+
+
 def _bad(script, args, message, folder):
     before = snapshot(folder)
     r = run(script, *args)
