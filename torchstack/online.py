@@ -146,8 +146,9 @@ def adapt_online(model, theta_meta, rows: tuple, steps: int, prior: float = 1.0,
     step's estimate: the objective is the same, only the path to it is shorter).
 
     Structured models: Gauss-Newton (Fisher scoring) steps on v = w (and log lambda ``with_lam``),
-    v <- project(v - P^-1 grad), P from :func:`posterior_precision`, each step within the model's
-    trust region, until a step is below ``tol`` (max norm); the residual model's r stays at the meta model's (a per-(x, a, b) table is not
+    v <- project(v - t P^-1 grad), P from :func:`posterior_precision`, each step within the model's
+    trust region and t halved until the projected point lowers the loss (a clipped Newton step need
+    not), until a step is below ``tol`` (max norm); the residual model's r stays at the meta model's (a per-(x, a, b) table is not
     learned from a few drives). The tabular model: plain gradient steps of size ``alpha`` on its table."""
     anchor = tree_map(torch.Tensor.detach, theta_meta)
     theta = anchor if start is None else tree_map(torch.Tensor.detach, start)
@@ -167,10 +168,22 @@ def adapt_online(model, theta_meta, rows: tuple, steps: int, prior: float = 1.0,
                                prior=prior)
         v = torch.cat([w, log_lam.reshape(1)]) if with_lam else w
         step = torch.linalg.solve(posterior_precision(model, theta, rows, prior, with_lam), grad(loss_v)(v))
-        w_new = w - trust_region(step[:6], radius)
-        lam_new = (log_lam - step[6].clamp(-1.0, 1.0)) if with_lam else log_lam
-        theta = tree_map(torch.Tensor.detach, project_theta(model, (model.with_coefficients(params, w_new), lam_new)))
-        if float(step.abs().max()) < tol:
+        step = torch.cat([trust_region(step[:6], radius), step[6:].clamp(-1.0, 1.0)])
+        now, t = float(loss_v(v)), 1.0
+        for _ in range(8):  # backtracking: a step is taken only where the projected point lowers the loss
+            w_new = w - t * step[:6]
+            lam_new = (log_lam - t * step[6]) if with_lam else log_lam
+            trial = project_theta(model, (model.with_coefficients(params, w_new), lam_new))
+            trial_v = torch.cat([model.coefficients(trial[0]), trial[1].reshape(1)]) if with_lam \
+                else model.coefficients(trial[0])
+            if float(loss_v(trial_v)) <= now:
+                break
+            t *= 0.5
+        else:
+            break  # no step lowers the loss: theta is (within 2^-8 of the step) a minimum on its range
+        moved = float((trial_v - v).abs().max())
+        theta = tree_map(torch.Tensor.detach, trial)
+        if moved < tol:
             break
     return theta
 
