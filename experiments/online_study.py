@@ -157,6 +157,30 @@ def report(folder):
     return groups
 
 
+def figures(groups, folder):
+    """Per driver set and mode: regret and coefficient error per drive (mean over seeds and types)."""
+    from torchstack.plots import save_curves_figure
+    sets = sorted({(k[0], k[1]) for k in groups})
+    for name, mode in sets:
+        for key, label, fname in (("regret", "regret per drive", "regret"),
+                                  ("coef_error", "coefficient error (effective)", "coefficients"),
+                                  ("lam_hat", "lambda-hat", "lambda")):
+            curves = {}
+            for (s, m, t, scheme), rows in groups.items():
+                if (s, m) != (name, mode) or any(r.get(key) is None for r in rows):
+                    continue
+                if key != "regret" and scheme in ("meta", "offline"):
+                    continue
+                for seed in sorted({r["seed"] for r in rows}):
+                    series = [r[key] for r in sorted(rows, key=lambda r: r["drive"]) if r["seed"] == seed]
+                    curves.setdefault(scheme, []).append(series)
+            if curves and (key != "lam_hat" or any(len({round(x, 6) for c in v for x in c}) > 1 for v in curves.values())):
+                n = min(len(c) for v in curves.values() for c in v)
+                save_curves_figure(os.path.join(folder, f"{name}-{mode}-{fname}.png"),
+                                   {k: [c[:n] for c in v] for k, v in curves.items()}, xlabel="drive", ylabel=label,
+                                   title=f"{name}, {mode} driver: {label} (over seeds and types)")
+
+
 def _mean_se(xs):
     n = len(xs)
     m = sum(xs) / n
@@ -180,7 +204,7 @@ def main(argv=None):
     p.add_argument("--report", metavar="FOLDER")
     args = p.parse_args(argv)
     if args.report:
-        report(args.report)
+        figures(report(args.report), args.report)
         return
     run(args)
 

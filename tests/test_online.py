@@ -113,33 +113,52 @@ def test_unsafe_outcomes_of_the_paper_road(paper_tables):
 
 
 def synthetic_rows(tables, model, w, lam, n, seed):
-    """Answers of a driver with utility g_w, sampled at random states to random announcements
-    (continuation 0), as drive rows would be recorded."""
-    from torchstack.data import Records
+    """Answers of a driver with utility g_w at random states to random announcements, under a
+    random announced plan (her continuation is her DP against it), as the loss takes them."""
+    from torchstack.data import Records, random_leader_policies
+    from torchstack.online import row_continuations
     g = torch.Generator().manual_seed(seed)
     S = tables.num_states
+    plans = random_leader_policies(1, len(tables.config.sigma), S, 6, g)
     states = torch.randint(0, S, (n,), generator=g)
     U = torch.softmax(2 * torch.randn(n, 6, generator=g), -1)
-    B = model.utility_at(w, states)
+    which = torch.zeros(n, dtype=torch.long)
+    util = model.utility(w)
+    B = util[states] + row_continuations(tables, util, lam, plans, which, states)
     b = torch.multinomial(torch.softmax(lam * torch.einsum("na,nab->nb", U, B), -1), 1, generator=g)[:, 0]
-    z = torch.zeros(n, dtype=torch.long)
-    return Records(z, z, z, states, U, b)
+    return drive_rows(Records(which, which, which, states, U, b), plans, which, 6)
 
 
 def test_lambda_hat_recovers_her_rationality(paper_tables, features):
     """Fisher scoring on (w, log lambda) from lambda = 3 reaches the maximum likelihood estimate:
     lambda-hat near her 10 and w near hers, from answers to random announcements."""
     w = true_coefficients(paper_tables)[1]
-    rows = synthetic_rows(paper_tables, features, w, 10.0, 1000, seed=1)
-    data = drive_rows(rows, torch.zeros(paper_tables.num_states, 6, 6), 6)
+    data = synthetic_rows(paper_tables, features, w, 10.0, 3000, seed=1)
     theta0 = (w, torch.tensor(math.log(3.0)))
-    fitted = adapt_online(features, theta0, data, 30, prior=100.0, with_lam=True)
+    fitted = adapt_online(features, paper_tables, theta0, data, 30, prior=100.0, with_lam=True)
     grid = torch.linspace(math.log(5.0), math.log(20.0), 301)  # the likelihood's maximum in lambda at the fitted w
-    mle = float(grid[torch.stack([online_loss(features, (fitted[0], g), *data) for g in grid]).argmin()].exp())
+    mle = float(grid[torch.stack([online_loss(features, paper_tables, (fitted[0], g), *data) for g in grid]).argmin()].exp())
     assert float(torch.exp(fitted[1])) == pytest.approx(mle, rel=0.01)
     assert float(torch.exp(fitted[1])) == pytest.approx(10.0, rel=0.15)
     assert float((fitted[0] - w).abs().max()) < 0.2
-    assert online_loss(features, fitted, *data) < online_loss(features, theta0, *data)
+    assert online_loss(features, paper_tables, fitted, *data) < online_loss(features, paper_tables, theta0, *data)
+
+
+def test_online_loss_gradient_through_her_continuation(paper_tables):
+    """The posterior loss's gradient in w, through her stage utility and her DP against the announced
+    plans, equals central finite differences (residual model, r held)."""
+    model = driver_model("residual", paper_tables, TrainConfig())
+    w = true_coefficients(paper_tables)[3] * 0.8 + 0.05
+    r = 0.1 * torch.randn(paper_tables.num_states, 6, 6, generator=torch.Generator().manual_seed(2))
+    r = r - r.mean(-1, keepdim=True)
+    data = synthetic_rows(paper_tables, model, (w, r), 10.0, 60, seed=4)
+    anchor = ((w + 0.1, r), torch.tensor(math.log(10.0)))
+    f = lambda v: online_loss(model, paper_tables, ((v, r), torch.tensor(math.log(10.0))), *data, anchor=anchor)  # noqa: E731
+    g = torch.func.grad(f)(w)
+    for i in range(6):
+        e = torch.zeros(6)
+        e[i] = 1e-6
+        assert float(g[i]) == pytest.approx(float((f(w + e) - f(w - e)) / 2e-6), rel=1e-5, abs=1e-6), i
 
 
 def test_online_drive_without_learning_is_alg4s_drive(paper_tables, features):
@@ -205,8 +224,8 @@ def test_profile_round_trip_continues_the_same_learning(paper_tables, tmp_path):
     save_profile(path, one, driver_type=2)
     second_a = one.drive(2, start, torch.Generator().manual_seed(4))
     prof = load_profile(path, model, paper_tables)
-    two = OnlineAssistant(paper_tables, model, params, online, adapt, rows=prof["rows"], theta=prof["theta"],
-                          drives=prof["drives"])
+    prof.pop("driver_type")
+    two = OnlineAssistant(paper_tables, model, params, online, adapt, **prof)
     second_b = two.drive(2, start, torch.Generator().manual_seed(4))
     assert second_a.states == second_b.states and second_a.explored == second_b.explored
     assert second_a.coefficients[-1] == pytest.approx(second_b.coefficients[-1], abs=1e-12)

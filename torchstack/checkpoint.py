@@ -172,8 +172,9 @@ def load_records(path: str, config: Config) -> Records:
 
 
 def save_profile(path: str, assistant, driver_type: int, source: str | None = None) -> None:
-    """One driver's profile, atomically: her rows (x, announced u, b) of every drive so far, the
-    parameters adapted on them (and log lambda-hat), and how many drives they come from; the next
+    """One driver's profile, atomically: her rows (x, announced u, b) of every drive so far with the
+    plans they were answered under, the parameters adapted on them (and log lambda-hat), and how
+    many drives they come from; the next
     drive starts from it (``--profile``). ``driver_type`` is 0-based; the file says it 1-based."""
     params, log_lam = assistant.theta
     leaves = params if isinstance(params, tuple) else (params,)
@@ -181,7 +182,8 @@ def save_profile(path: str, assistant, driver_type: int, source: str | None = No
                  "model": assistant.model.kind, "scenario": _scenario_of(assistant.tables.config),
                  "driver_type": driver_type + 1, "drives": assistant.drives, "source": source,
                  "rows": {k: v.detach().cpu() for k, v in assistant.rows.to_dict().items()},
-                 "params": [p.detach().cpu() for p in leaves], "log_lam": log_lam.detach().cpu()}, path)
+                 "params": [p.detach().cpu() for p in leaves], "log_lam": log_lam.detach().cpu(),
+                 "policies": assistant.policies.detach().cpu(), "row_plan": assistant.row_plan.cpu()}, path)
 
 
 def _scenario_of(scenario) -> dict:
@@ -190,7 +192,8 @@ def _scenario_of(scenario) -> dict:
 
 def load_profile(path: str, model, tables, driver_type: int | None = None) -> dict:
     """A profile written by :func:`save_profile`, checked against the driver model, the scenario and
-    (if given, 0-based) the driver type: ``{"rows": Records, "theta": (params, log_lam), "drives": n}``."""
+    (if given, 0-based) the driver type: ``{"rows": Records, "theta": (params, log_lam), "drives": n,
+    "policies": [P, T, S, mL], "row_plan": [N], "driver_type": k}``."""
     d = _load(path, "profile")
     if d.get("format") != PROFILE_FORMAT or d.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"profile {path!r} is not a torchstack driver profile of version {FORMAT_VERSION}")
@@ -205,4 +208,4 @@ def load_profile(path: str, model, tables, driver_type: int | None = None) -> di
     params = leaves if len(leaves) > 1 else leaves[0]
     rows = Records(**{k: v.to(dev) for k, v in d["rows"].items()})
     return {"rows": rows, "theta": (params, d["log_lam"].to(dev)), "drives": int(d["drives"]),
-            "driver_type": int(d["driver_type"]) - 1}
+            "driver_type": int(d["driver_type"]) - 1, "policies": d["policies"].to(dev), "row_plan": d["row_plan"].to(dev)}

@@ -96,26 +96,48 @@ def unsafe_outcomes(tables: Tables) -> torch.Tensor:
 # --------------------------------------------------------------------------- rows and adaptation
 
 
-def drive_rows(rows: Records, cont: torch.Tensor, mF: int):
-    """The loss rows of observed steps: ``(cont [N, mL, mF], leader [N, mL], action [N, mF] one-hot,
-    state [N])`` with ``cont``: gamma V^F_1(f(x, ., .)) ``[S, mL, mF]`` under the current model."""
+def row_continuations(tables: Tables, utility: torch.Tensor, lam, plans: torch.Tensor, which: torch.Tensor,
+                      states: torch.Tensor) -> torch.Tensor:
+    """gamma V^F_1(f(x_n, ., .)) ``[N, mL, mF]`` of each of her rows under the driver model
+    ``utility [S, mL, mF]`` and rationality ``lam``: her DP against the plan the assistant had
+    announced when she answered (``plans [P, T, S, mL]``, ``which [N]`` each row's plan), for she
+    weighed the future announced then. A softmax DP per plan, differentiable in the model."""
+    cfg = tables.config
+    ns = tables.next_state
+    if not states.numel():
+        return torch.zeros(0, *ns.shape[1:], dtype=utility.dtype, device=utility.device)
+    V, _ = driver_best_response(ns, utility, tables.terminal_reward, plans, cfg.sigma, lam, cfg.gamma,
+                                tables.arrival_goal)  # [P, T+1, S]
+    return cfg.gamma * V[:, 1][which[:, None, None], ns[states]]
+
+
+def drive_rows(rows: Records, policies: torch.Tensor, row_plan: torch.Tensor, mF: int):
+    """Her observed steps as the loss's rows: ``(plans [P, T, S, mL] the plans they were answered
+    under, which [N] each row's, leader [N, mL] the announced u, action [N, mF] one-hot, state [N])``
+    from ``policies [*, T, S, mL]`` (every plan announced) and ``row_plan [N]`` (indices into it)."""
+    used, which = torch.unique(row_plan, return_inverse=True)
     action = torch.nn.functional.one_hot(rows.action, mF).to(rows.leader.dtype)
-    return cont[rows.state], rows.leader, action, rows.state
+    return policies[used], which, rows.leader, action, rows.state
 
 
-def online_loss(model, theta, cont: torch.Tensor, leader: torch.Tensor, action: torch.Tensor,
-                state: torch.Tensor, anchor=None, prior: float = 1.0) -> torch.Tensor:
+def online_loss(model, tables: Tables, theta, plans: torch.Tensor, which: torch.Tensor, leader: torch.Tensor,
+                action: torch.Tensor, state: torch.Tensor, anchor=None, prior: float = 1.0) -> torch.Tensor:
     """The negative log-posterior of her rows: -sum_n log y_n(b_n) + the model's regularizer +
-    1/(2 prior^2) ||v - v_meta||^2, with y_n = softmax(lam B_n^T u_n), B_n = g_hat(x_n) + cont_n,
-    lam = exp(log_lam) and v = (the model's :meth:`prior_part`, log lam) (``anchor``: v_meta; None: no
-    prior term).
+    1/(2 prior^2) ||v - v_meta||^2, with y_n = softmax(lam B_n^T u_n),
+    B_n = g_hat(x_n) + gamma V^F_1(f(x_n, ., .)) (:func:`row_continuations`, a function of the model
+    too), lam = exp(log_lam) and v = (the model's :meth:`prior_part`, log lam) (``anchor``: v_meta;
+    None: no prior term).
 
     Eq. (9) summed, not averaged, with a Gaussian prior at the meta parameters: her answers are
     near-deterministic, so a few rows alone have their maximum likelihood at extreme coefficients,
-    and as her on-policy rows pile up a mean would shrink the pull of the informative ones."""
+    and as her on-policy rows pile up a mean would shrink the pull of the informative ones. Her
+    continuation is differentiated, not held fixed: it moves with the coefficients as much as her
+    stage utility does, and a loss with it held fixed has its minimum elsewhere after each update."""
     params, log_lam = theta
-    B = model.utility_at(params, state) + cont
-    logp = torch.log_softmax(torch.exp(log_lam) * torch.einsum("na,nab->nb", leader, B), dim=-1)
+    lam = torch.exp(log_lam)
+    g = model.utility(params)
+    B = g[state] + row_continuations(tables, g, lam, plans, which, state)
+    logp = torch.log_softmax(lam * torch.einsum("na,nab->nb", leader, B), dim=-1)
     loss = -(action * logp).sum() + model.regularizer(params)
     if anchor is not None:
         d = model.prior_part(params) - model.prior_part(anchor[0])
@@ -129,17 +151,21 @@ def project_theta(model, theta):
     return model.project(params), log_lam.clamp(*LOG_LAM_RANGE)
 
 
-def posterior_precision(model, theta, rows: tuple, prior: float, with_lam: bool) -> torch.Tensor:
+def posterior_precision(model, tables: Tables, theta, rows: tuple, prior: float, with_lam: bool) -> torch.Tensor:
     """``[P, P]`` the precision of the Laplace posterior of v = w (or (w, log lam)) after her rows:
-    1/prior^2 I plus the sum of their Fisher information (:func:`fisher`), which is also the
-    Gauss-Newton Hessian of :func:`online_loss` in v."""
-    cont, leader, _, state = rows
+    1/prior^2 I plus the sum of their Fisher information (:func:`fisher`, with each row's
+    continuation at theta), the Gauss-Newton Hessian of :func:`online_loss` in v (its stage part)."""
+    plans, which, leader, _, state = rows
     P = 6 + int(with_lam)
-    prec = torch.eye(P, dtype=cont.dtype, device=cont.device) / prior ** 2
-    return prec + fisher(model, theta, state, cont, leader, with_lam).sum(0) if state.numel() else prec
+    prec = torch.eye(P, dtype=leader.dtype, device=leader.device) / prior ** 2
+    if not state.numel():
+        return prec
+    params, log_lam = tree_map(torch.Tensor.detach, theta)
+    cont = row_continuations(tables, model.utility(params), torch.exp(log_lam), plans, which, state)
+    return prec + fisher(model, theta, state, cont, leader, with_lam).sum(0)
 
 
-def adapt_online(model, theta_meta, rows: tuple, steps: int, prior: float = 1.0, start=None,
+def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, prior: float = 1.0, start=None,
                  with_lam: bool = False, alpha: float = 0.01, tol: float = 1e-6):
     """The maximum a posteriori parameters on her rows (:func:`online_loss`, prior centred at
     ``theta_meta``), by ``steps`` iterations from ``start`` (default ``theta_meta``; the previous
@@ -153,7 +179,7 @@ def adapt_online(model, theta_meta, rows: tuple, steps: int, prior: float = 1.0,
     anchor = tree_map(torch.Tensor.detach, theta_meta)
     theta = anchor if start is None else tree_map(torch.Tensor.detach, start)
     if model.kind == "tabular":
-        loss = lambda th, *data: online_loss(model, th, *data, anchor=anchor, prior=prior)  # noqa: E731
+        loss = lambda th, *data: online_loss(model, tables, th, *data, anchor=anchor, prior=prior)  # noqa: E731
         for _ in range(steps):
             theta = tree_map(torch.Tensor.detach, inner_step(loss, theta, rows, (alpha, 0.0)))
         return theta
@@ -164,10 +190,10 @@ def adapt_online(model, theta_meta, rows: tuple, steps: int, prior: float = 1.0,
 
         def loss_v(v):
             lam_part = v[6] if with_lam else log_lam
-            return online_loss(model, (model.with_coefficients(params, v[:6]), lam_part), *rows, anchor=anchor,
-                               prior=prior)
+            return online_loss(model, tables, (model.with_coefficients(params, v[:6]), lam_part), *rows,
+                               anchor=anchor, prior=prior)
         v = torch.cat([w, log_lam.reshape(1)]) if with_lam else w
-        step = torch.linalg.solve(posterior_precision(model, theta, rows, prior, with_lam), grad(loss_v)(v))
+        step = torch.linalg.solve(posterior_precision(model, tables, theta, rows, prior, with_lam), grad(loss_v)(v))
         step = torch.cat([trust_region(step[:6], radius), step[6:].clamp(-1.0, 1.0)])
         now, t = float(loss_v(v)), 1.0
         for _ in range(8):  # backtracking: a step is taken only where the projected point lowers the loss
@@ -301,7 +327,8 @@ class OnlineAssistant:
 
     def __init__(self, tables: Tables, model, params_meta, online: OnlineConfig, adapt: AdaptConfig,
                  plan: PlanConfig = PlanConfig(), options: LeaderSolverOptions = LeaderSolverOptions(),
-                 parallel=LOCAL, rows: Records | None = None, theta=None, drives: int = 0):
+                 parallel=LOCAL, rows: Records | None = None, theta=None, drives: int = 0,
+                 policies: torch.Tensor | None = None, row_plan: torch.Tensor | None = None):
         self.tables, self.model, self.online, self.plan_cfg = tables, model, online, plan
         self.options, self.parallel = options, parallel
         dtype, dev = tables.terminal_reward.dtype, tables.next_state.device
@@ -309,6 +336,12 @@ class OnlineAssistant:
                            torch.tensor(math.log(tables.config.lam), dtype=dtype, device=dev))
         self.adapt = adapt
         self.rows = empty_rows(tables) if rows is None else rows
+        shape = (0, len(tables.config.sigma), *tables.next_state.shape[:2])
+        self.policies = torch.zeros(shape, dtype=dtype, device=dev) if policies is None else policies
+        """``[P, T, S, mL]`` every plan announced so far (her rows' continuations are taken against them)."""
+        self.row_plan = torch.zeros(0, dtype=torch.long, device=dev) if row_plan is None else row_plan
+        """``[N]`` the plan each of her rows was answered under."""
+        self._rows_cache = None
         self.theta = self.theta_meta if theta is None else theta
         self.drives = drives
         self.unsafe_table = unsafe_outcomes(tables)
@@ -343,7 +376,15 @@ class OnlineAssistant:
         self._plan = plan_of(self.tables, g, lam, self.options, self.parallel)
         self._planned = (g, lam)
         self.plans_made += 1
+        self.policies = torch.cat([self.policies, self._plan[0][None]])
         return self._plan
+
+    def rows_now(self):
+        """Her rows for the loss (:func:`drive_rows`), kept while no row is added."""
+        if self._rows_cache is None or self._rows_cache[0] != len(self.rows):
+            self._rows_cache = (len(self.rows), drive_rows(self.rows, self.policies, self.row_plan,
+                                                           self.tables.next_state.shape[2]))
+        return self._rows_cache[1]
 
     def her_continuation(self, k: int) -> torch.Tensor:
         """Her own gamma V^F_1 ``[S, mL, mF]`` against the current plan (kept while the plan is)."""
@@ -367,7 +408,7 @@ class OnlineAssistant:
             return (u, True) if ok else (u_star, False)
         U = candidates(u_star, o.mixes)
         pi = leader_play(U, how)
-        precision = self.precision(cont)
+        precision = self.precision()
         Bs, lams = self.posterior_rows(x, cont, precision)  # [M, mL, mF], [M]
         Q = expected_value(Bs, U, pi, lams).mean(0)
         admissible = safe(B, U, pi, unsafe, o.margin) & safe(Bs, U, pi, unsafe, o.margin)
@@ -393,19 +434,23 @@ class OnlineAssistant:
         lams = torch.exp(draws[:, 6].clamp(*LOG_LAM_RANGE)) if o.estimate_lam else torch.full((o.samples,), self.lam_hat)
         return Bs.detach(), lams
 
-    def precision(self, cont: torch.Tensor) -> torch.Tensor:
+    def precision(self) -> torch.Tensor:
         """The Laplace posterior precision of v after her rows so far (:func:`posterior_precision`)."""
-        rows = drive_rows(self.rows, cont, self.tables.next_state.shape[2])
-        return posterior_precision(self.model, self.theta, rows, self.online.prior, self.online.estimate_lam)
+        return posterior_precision(self.model, self.tables, self.theta, self.rows_now(), self.online.prior,
+                                   self.online.estimate_lam)
 
-    def observe(self, x: int, u: torch.Tensor, b: int, k: int, cont: torch.Tensor) -> None:
-        """Add her answer ``b`` to ``u`` at ``x`` and adapt from the meta parameters on all her rows."""
+    def observe(self, x: int, u: torch.Tensor, b: int, k: int) -> None:
+        """Add her answer ``b`` to ``u`` at ``x`` (under the current plan) and adapt on all her rows: from
+        the previous estimate and from the meta parameters, keeping the one with the lower loss."""
         one = lambda v: torch.tensor([v], device=u.device)  # noqa: E731
         self.rows = Records.cat([self.rows, Records(one(k), one(self.drives), one(0), one(x), u[None].detach(), one(b))])
-        rows = drive_rows(self.rows, cont, self.tables.next_state.shape[2])
-        o = self.online
-        self.theta = adapt_online(self.model, self.theta_meta, rows, o.steps, o.prior, start=self.theta,
-                                  with_lam=o.estimate_lam, alpha=self.adapt.alpha)
+        self.row_plan = torch.cat([self.row_plan, one(self.policies.shape[0] - 1)])
+        o, rows = self.online, self.rows_now()
+        fits = [adapt_online(self.model, self.tables, self.theta_meta, rows, o.steps, o.prior, start=start,
+                             with_lam=o.estimate_lam, alpha=self.adapt.alpha) for start in (self.theta, None)]
+        losses = [float(online_loss(self.model, self.tables, th, *rows, anchor=self.theta_meta, prior=o.prior))
+                  for th in fits]
+        self.theta = fits[int(losses[1] < losses[0])]  # the better of the warm and the meta start (the loss is not convex)
 
     def drive(self, k: int, start: int, generator: torch.Generator | None = None, driver_action: str | None = None,
               max_steps: int | None = None) -> OnlineEpisode:
@@ -440,7 +485,7 @@ class OnlineAssistant:
             ep.explored.append(bool(explored))
             ep.unsafe.append(bool(self.unsafe_table[x, a, b]))
             if cfg.sigma[0]:
-                self.observe(x, u, b, k, cont)
+                self.observe(x, u, b, k)
             c = self.coefficients()
             ep.coefficients.append(None if c is None else c.tolist())
             ep.lam_hat.append(self.lam_hat)
