@@ -316,7 +316,7 @@ class OnlineConfig:
     """Safety: an announcement other than the plan's is made only where every answer of hers that
     would collide or leave the road (given the leader's action) is predicted worse than her best
     answer by at least this much of her utility; the plan's own announcement is never refused."""
-    steps: int = 5
+    steps: int = 3
     """Iterations of each adaptation on her rows (Gauss-Newton for w, from the previous step's estimate)."""
     replan_tol: float = 1e-3
     """A new plan is made when the model's utility (or lambda-hat) has moved by more than this."""

@@ -439,18 +439,20 @@ class OnlineAssistant:
         return posterior_precision(self.model, self.tables, self.theta, self.rows_now(), self.online.prior,
                                    self.online.estimate_lam)
 
-    def observe(self, x: int, u: torch.Tensor, b: int, k: int) -> None:
-        """Add her answer ``b`` to ``u`` at ``x`` (under the current plan) and adapt on all her rows: from
-        the previous estimate and from the meta parameters, keeping the one with the lower loss."""
+    def observe(self, x: int, u: torch.Tensor, b: int, k: int, first_of_drive: bool = False) -> None:
+        """Add her answer ``b`` to ``u`` at ``x`` (under the current plan) and adapt on all her rows from
+        the previous estimate; at a drive's first step also from the meta parameters, keeping the one
+        with the lower loss (the loss is not convex; once a drive bounds the cost of a second fit)."""
         one = lambda v: torch.tensor([v], device=u.device)  # noqa: E731
         self.rows = Records.cat([self.rows, Records(one(k), one(self.drives), one(0), one(x), u[None].detach(), one(b))])
         self.row_plan = torch.cat([self.row_plan, one(self.policies.shape[0] - 1)])
         o, rows = self.online, self.rows_now()
+        starts = (self.theta, None) if first_of_drive else (self.theta,)
         fits = [adapt_online(self.model, self.tables, self.theta_meta, rows, o.steps, o.prior, start=start,
-                             with_lam=o.estimate_lam, alpha=self.adapt.alpha) for start in (self.theta, None)]
+                             with_lam=o.estimate_lam, alpha=self.adapt.alpha) for start in starts]
         losses = [float(online_loss(self.model, self.tables, th, *rows, anchor=self.theta_meta, prior=o.prior))
                   for th in fits]
-        self.theta = fits[int(losses[1] < losses[0])]  # the better of the warm and the meta start (the loss is not convex)
+        self.theta = fits[int(losses[-1] < losses[0])]  # the better of the warm and the meta start (not convex)
 
     def drive(self, k: int, start: int, generator: torch.Generator | None = None, driver_action: str | None = None,
               max_steps: int | None = None) -> OnlineEpisode:
@@ -485,7 +487,7 @@ class OnlineAssistant:
             ep.explored.append(bool(explored))
             ep.unsafe.append(bool(self.unsafe_table[x, a, b]))
             if cfg.sigma[0]:
-                self.observe(x, u, b, k)
+                self.observe(x, u, b, k, first_of_drive=ep.steps == 1)
             c = self.coefficients()
             ep.coefficients.append(None if c is None else c.tolist())
             ep.lam_hat.append(self.lam_hat)
