@@ -306,7 +306,7 @@ class OnlineConfig:
     """How each step's announcement is chosen: ``info`` (the plan's, or a mix of it with one other
     action where the expected information about her parameters is worth its expected cost to her),
     ``none`` (always the plan's) or ``epsilon`` (the plan's mixed with a random strategy)."""
-    weight: float = 1.0
+    weight: float = 0.1
     """``info``: the value of one nat of expected information, in units of her utility."""
     mixes: tuple = (0.1, 0.2, 0.3, 0.4)
     """``info``: the weights eps of the candidate announcements (1 - eps) u* + eps e_a."""
@@ -318,6 +318,9 @@ class OnlineConfig:
     answer by at least this much of her utility; the plan's own announcement is never refused."""
     steps: int = 3
     """Iterations of each adaptation on her rows (Gauss-Newton for w, from the previous step's estimate)."""
+    guard: bool = True
+    """Where the adapted model's own plan does not bring her to the goal within the steps left (as
+    it predicts her) and the meta model's plan does, the step uses the meta model's plan."""
     replan_tol: float = 1e-3
     """A new plan is made when the model's utility (or lambda-hat) has moved by more than this."""
     samples: int = 16

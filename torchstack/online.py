@@ -63,11 +63,24 @@ LOG_LAM_RANGE = (math.log(0.1), math.log(1000.0))
 def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSolverOptions = LeaderSolverOptions(),
             parallel=LOCAL):
     """The planner's FSE with driver model ``utility [S, mL, mF]`` as both players' utility (Alg. 4)
-    and rationality ``lam``: ``(announced y^L [T, S, mL], her V^F under the model [T+1, S])``."""
+    and rationality ``lam``: ``(announced y^L [T, S, mL], her V^F under the model [T+1, S], her
+    predicted response y^F [T, S, mF])``."""
     cfg = tables.config
     fse = fse_dp(tables.next_state, utility, utility, tables.terminal_reward, cfg.sigma, lam, cfg.gamma,
                  tables.arrival_goal, options, parallel)
-    return fse.leader_policy, fse.driver_value
+    return fse.leader_policy, fse.driver_value, fse.driver_response
+
+
+def reaches(tables: Tables, policy: torch.Tensor, response: torch.Tensor, x: int, steps: int) -> bool:
+    """Whether the drive from ``x`` that a plan predicts (both players' first maxima at stage 0 of
+    ``policy [T, S, mL]`` and ``response [T, S, mF]``) reaches the goal within ``steps`` steps."""
+    goal = tables.goal_index
+    lead, her = policy[0].argmax(-1), response[0].argmax(-1)
+    for _ in range(steps):
+        if x == goal:
+            return True
+        x = int(tables.next_state[x, lead[x], her[x]])
+    return x == goal
 
 
 def continuation(tables: Tables, VF1: torch.Tensor) -> torch.Tensor:
@@ -300,6 +313,8 @@ class OnlineEpisode:
     announced: list = field(default_factory=list)
     explored: list = field(default_factory=list)
     unsafe: list = field(default_factory=list)
+    fallback: list = field(default_factory=list)
+    """Per step: the step used the meta model's plan (``online.guard``)."""
     coefficients: list = field(default_factory=list)
     lam_hat: list = field(default_factory=list)
     reached: bool = False
@@ -345,7 +360,7 @@ class OnlineAssistant:
         self.theta = self.theta_meta if theta is None else theta
         self.drives = drives
         self.unsafe_table = unsafe_outcomes(tables)
-        self._plan, self._planned, self._true = None, None, None
+        self._plan, self._planned, self._true, self._meta = None, None, None, None
         self.plans_made = 0
         structured = model.kind != "tabular"
         if not structured and (online.explore == "info" or online.estimate_lam):
@@ -366,7 +381,8 @@ class OnlineAssistant:
         return self.model.coefficients(self.params) if self.model.kind != "tabular" else None
 
     def plan(self):
-        """``(policy [T, S, mL], V^F [T+1, S])`` under the current parameters. A plan is kept until
+        """``(policy [T, S, mL], V^F [T+1, S], her predicted y^F [T, S, mF])`` under the current
+        parameters (its index in ``policies``: ``_plan_index``). A plan is kept until
         the model's utility or lambda-hat moves by more than ``online.replan_tol`` (max norm)."""
         g, lam = self.model.utility(self.params).detach(), self.lam_hat
         if self._planned is not None:
@@ -377,6 +393,7 @@ class OnlineAssistant:
         self._planned = (g, lam)
         self.plans_made += 1
         self.policies = torch.cat([self.policies, self._plan[0][None]])
+        self._plan_index = self.policies.shape[0] - 1
         return self._plan
 
     def rows_now(self):
@@ -386,13 +403,21 @@ class OnlineAssistant:
                                                            self.tables.next_state.shape[2]))
         return self._rows_cache[1]
 
-    def her_continuation(self, k: int) -> torch.Tensor:
-        """Her own gamma V^F_1 ``[S, mL, mF]`` against the current plan (kept while the plan is)."""
-        policy = self.plan()[0]
-        key = (k, self.plans_made)
-        if self._true is None or self._true[0] != key:
-            self._true = (key, true_continuation(self.tables, k, policy))
+    def her_continuation(self, k: int, index: int) -> torch.Tensor:
+        """Her own gamma V^F_1 ``[S, mL, mF]`` against announced plan ``index`` (kept while it is the same)."""
+        if self._true is None or self._true[0] != (k, index):
+            self._true = ((k, index), true_continuation(self.tables, k, self.policies[index]))
         return self._true[1]
+
+    def meta_plan(self):
+        """The meta model's plan (with the scenario's lambda) and its index among the announced plans:
+        the fallback of ``online.guard``."""
+        if self._meta is None:
+            plan = plan_of(self.tables, self.model.utility(self.theta_meta[0]).detach(), float(torch.exp(self.theta_meta[1])),
+                           self.options, self.parallel)
+            self.policies = torch.cat([self.policies, plan[0][None]])
+            self._meta = (plan, self.policies.shape[0] - 1)
+        return self._meta
 
     def announce(self, x: int, policy: torch.Tensor, cont: torch.Tensor, generator: torch.Generator | None):
         """The announcement at ``x`` (``online.explore``) and whether it differs from the plan's."""
@@ -439,13 +464,13 @@ class OnlineAssistant:
         return posterior_precision(self.model, self.tables, self.theta, self.rows_now(), self.online.prior,
                                    self.online.estimate_lam)
 
-    def observe(self, x: int, u: torch.Tensor, b: int, k: int, first_of_drive: bool = False) -> None:
-        """Add her answer ``b`` to ``u`` at ``x`` (under the current plan) and adapt on all her rows from
+    def observe(self, x: int, u: torch.Tensor, b: int, k: int, index: int, first_of_drive: bool = False) -> None:
+        """Add her answer ``b`` to ``u`` at ``x`` (under announced plan ``index``) and adapt on all her rows from
         the previous estimate; at a drive's first step also from the meta parameters, keeping the one
         with the lower loss (the loss is not convex; once a drive bounds the cost of a second fit)."""
         one = lambda v: torch.tensor([v], device=u.device)  # noqa: E731
         self.rows = Records.cat([self.rows, Records(one(k), one(self.drives), one(0), one(x), u[None].detach(), one(b))])
-        self.row_plan = torch.cat([self.row_plan, one(self.policies.shape[0] - 1)])
+        self.row_plan = torch.cat([self.row_plan, one(index)])
         o, rows = self.online, self.rows_now()
         starts = (self.theta, None) if first_of_drive else (self.theta,)
         fits = [adapt_online(self.model, self.tables, self.theta_meta, rows, o.steps, o.prior, start=start,
@@ -466,12 +491,17 @@ class OnlineAssistant:
         for _ in range(max_steps):
             if ep.reached:
                 break
-            policy, VF = self.plan()
+            (policy, VF, response), index = self.plan(), self._plan_index
+            fallback = False
+            if self.online.guard and not reaches(tables, policy, response, x, max_steps - ep.steps):
+                meta, meta_index = self.meta_plan()
+                if reaches(tables, meta[0], meta[2], x, max_steps - ep.steps):
+                    (policy, VF, response), index, fallback = meta, meta_index, True
             cont = continuation(tables, VF[1])
-            u, explored = self.announce(x, policy, cont, generator)
+            u, explored = (policy[0, x], False) if fallback else self.announce(x, policy, cont, generator)
             a = pick(u, self.plan_cfg.planner_action, generator)
             if cfg.sigma[0]:
-                y = torch.softmax(cfg.lam * u @ (g_true[x] + self.her_continuation(k)[x]), dim=-1)
+                y = torch.softmax(cfg.lam * u @ (g_true[x] + self.her_continuation(k, index)[x]), dim=-1)
                 b = pick(y, how_b, generator)
             else:
                 b = KEEP
@@ -486,8 +516,9 @@ class OnlineAssistant:
             ep.announced.append(u.tolist())
             ep.explored.append(bool(explored))
             ep.unsafe.append(bool(self.unsafe_table[x, a, b]))
+            ep.fallback.append(fallback)
             if cfg.sigma[0]:
-                self.observe(x, u, b, k, first_of_drive=ep.steps == 1)
+                self.observe(x, u, b, k, index, first_of_drive=ep.steps == 1)
             c = self.coefficients()
             ep.coefficients.append(None if c is None else c.tolist())
             ep.lam_hat.append(self.lam_hat)
