@@ -282,7 +282,7 @@ def _record(sc, k, scheme, start, ep, action_name, state_of, episode=0):
             "states": [list(state_of(sc, s)) for s in ep.states],
             "leader_actions": [action_name(a) for a in ep.leader_actions],
             "driver_actions": [action_name(b) for b in ep.driver_actions],
-            "forced_applied": getattr(ep, "forced_applied", False), "notes": getattr(ep, "notes", [])}
+            "forced_applied": ep.forced_applied, "notes": ep.notes}
 
 
 def _sweep(tables, plan, k, scheme, start, max_steps, sc, state_of):

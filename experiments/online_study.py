@@ -129,21 +129,26 @@ def oracle_rewards(tables, k, starts, mode, cfg, samples, seed):
 
 
 def report(folder):
+    """The table of every run under ``folder`` (one sub-folder per run: a driver set with its options);
+    a run's schemes are told apart by the sub-folder's last part (``paper-argmax-lam``: ``info+lam``)."""
     rows = []
     for name in sorted(os.listdir(folder)):
-        p = os.path.join(folder, name, "records.jsonl") if os.path.isdir(os.path.join(folder, name)) else None
-        if p and os.path.isfile(p):
+        p = os.path.join(folder, name, "records.jsonl")
+        if os.path.isfile(p):
+            tag = name.rsplit("-", 1)[-1]
             with open(p) as f:
-                rows += [json.loads(line) for line in f]
-    if os.path.isfile(os.path.join(folder, "records.jsonl")):
-        with open(os.path.join(folder, "records.jsonl")) as f:
-            rows += [json.loads(line) for line in f]
+                for line in f:
+                    r = json.loads(line)
+                    if tag not in ("main", "eps") and "-" in name:
+                        r["scheme"] = f"{r['scheme']}+{tag}"
+                    rows.append(r)
     groups = {}
     for r in rows:
         groups.setdefault((r["set"], r["mode"], r["type"], r["scheme"]), []).append(r)
     print("| set | driver | type | scheme | seeds | cumulative regret (20 drives) | drive-20 regret | success | explored steps | unsafe explored | coef error at 20 |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    for key in sorted(groups, key=lambda k: (k[0], k[1], k[2], SCHEMES.index(k[3]) if k[3] in SCHEMES else 9)):
+    order = lambda k: (k[0], k[1], k[2], SCHEMES.index(k[3]) if k[3] in SCHEMES else 9, k[3])  # noqa: E731
+    for key in sorted(groups, key=order):
         g = groups[key]
         seeds = sorted({r["seed"] for r in g})
         cum = [sum(r["regret"] for r in g if r["seed"] == s) for s in seeds]
@@ -155,6 +160,45 @@ def report(folder):
               f"| {succ:.3f} | {sum(r['explored'] for r in g)} | {sum(r['unsafe_explored'] for r in g)} | "
               f"{(sum(errs) / len(errs)) if errs else float('nan'):.2f} |")
     return groups
+
+
+def targets(groups, scheme="info"):
+    """The issue's targets per driver set and mode, for ``scheme`` against meta and offline: per driver
+    (mean over seeds) the cumulative regret over the drives; for drivers whose meta regret is >= 0.3
+    per drive, whether ``scheme``'s is at most half of meta's; for the others, what it costs over
+    meta in all; drive-20 regret against offline's; the worst per-drive success gap to meta; unsafe
+    explored steps."""
+    def mean_cum(rows):
+        seeds = sorted({r["seed"] for r in rows})
+        return sum(r["regret"] for r in rows) / len(seeds), seeds
+    print(f"\n| set | driver | type | meta regret per drive | {scheme} cumulative / meta cumulative | target | met "
+          f"| last-drive regret {scheme} / offline | worst success gap per drive (points) | unsafe explored |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for (name, mode, t, sch) in sorted(groups):
+        if sch != scheme or (name, mode, t, "meta") not in groups:
+            continue
+        mine, meta = groups[(name, mode, t, sch)], groups[(name, mode, t, "meta")]
+        seeds = sorted({r["seed"] for r in mine})
+        meta = [r for r in meta if r["seed"] in seeds]
+        c_mine, _ = mean_cum(mine)
+        c_meta, _ = mean_cum(meta)
+        D = max(r["drive"] for r in mine)
+        per_drive_meta = c_meta / D
+        if per_drive_meta >= 0.3:
+            goal, met = "<= half of meta", c_mine <= 0.5 * c_meta
+        else:
+            goal, met = "costs <= 1.0 over meta", c_mine - c_meta <= 1.0
+        off = [r for r in groups.get((name, mode, t, "offline"), []) if r["seed"] in seeds and r["drive"] == D]
+        last = [r["regret"] for r in mine if r["drive"] == D]
+        last_s = f"{sum(last) / len(last):.2f} / " + (f"{sum(r['regret'] for r in off) / len(off):.2f}" if off else "-")
+        gaps = []
+        for d in range(1, D + 1):
+            a = [r["reached"] for r in mine if r["drive"] == d]
+            b = [r["reached"] for r in meta if r["drive"] == d]
+            if a and b:
+                gaps.append(100 * (sum(b) / len(b) - sum(a) / len(a)))
+        print(f"| {name} | {mode} | {t} | {per_drive_meta:.2f} | {c_mine:.2f} / {c_meta:.2f} | {goal} | "
+              f"{'yes' if met else 'no'} | {last_s} | {max(gaps):.0f} | {sum(r['unsafe_explored'] for r in mine)} |")
 
 
 def figures(groups, folder):
@@ -204,7 +248,10 @@ def main(argv=None):
     p.add_argument("--report", metavar="FOLDER")
     args = p.parse_args(argv)
     if args.report:
-        figures(report(args.report), args.report)
+        groups = report(args.report)
+        for scheme in sorted({k[3] for k in groups} - {"meta", "offline"}):
+            targets(groups, scheme)
+        figures(groups, args.report)
         return
     run(args)
 

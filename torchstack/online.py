@@ -3,20 +3,26 @@
 
 What an assistant sees of her is her drives: at every step the state x, the strategy u it
 announced there and her action b, a row at stage 0. After every step the driver model is
-adapted from the meta parameters on all her rows so far, and the next step is planned with it.
+adapted on all her rows so far (the posterior mode under a Gaussian prior at the meta
+parameters), and the next step is planned with it.
 
 The functional core (tensors in, tensors out; ``theta = (params, log_lam)``, a driver model's
 parameters and the log of her rationality):
 
-* :func:`plan_of` -- the FSE under a driver model (Alg. 4): the announcement and her V^F;
-* :func:`drive_rows` / :func:`online_loss` / :func:`adapt_online` -- the rows of observed steps with
-  their continuation values, the log-likelihood of eq. (9) over them, and C projected gradient
-  steps from the meta parameters;
-* :func:`candidates`, :func:`expected_value`, :func:`safe`, :func:`fisher`, :func:`information_gain`,
-  :func:`choose` -- the announcement of one step (the information criterion below).
+* :func:`plan_of`, :func:`reaches` -- the FSE under a driver model (Alg. 4): the announcement, her
+  V^F and predicted response; whether the drive it predicts reaches the goal;
+* :func:`row_continuations`, :func:`drive_rows`, :func:`online_loss`, :func:`adapt_online` -- her
+  rows with her continuation against the plan announced when she answered (differentiable in the
+  model), the negative log-posterior of eq. (9) over them, and its minimum by Fisher scoring;
+* :func:`candidates`, :func:`expected_value`, :func:`safe`, :func:`fisher`,
+  :func:`posterior_precision`, :func:`information_gain`, :func:`choose` -- the announcement of one
+  step (the information criterion below).
 
-:class:`OnlineAssistant` is the shell: it keeps one driver's rows, the adapted parameters and the
-plan across steps and drives; :func:`save_profile` / :func:`load_profile` carry them between runs.
+:class:`OnlineAssistant` is the shell: it keeps one driver's rows, the plans they were answered
+under, the adapted parameters and the plan across steps and drives;
+:func:`torchstack.checkpoint.save_profile` / :func:`~torchstack.checkpoint.load_profile` carry them
+between runs. ``online.guard``: where the adapted model's own plan no longer brings her to the goal
+in the steps left (as it predicts her) and the meta model's does, the step uses the meta model's.
 
 The information criterion (``online.explore = "info"``). At state x the plan announces u*. The
 candidates are u* and its mixes (1 - eps) u* + eps e_a with one other action a (eps < 1/2, so the
@@ -50,7 +56,7 @@ from .data import Records
 from .distributed import LOCAL
 from .game import LeaderSolverOptions, driver_best_response, fse_dp
 from .meta import inner_step, tree_map, trust_region
-from .planning import pick
+from .planning import Episode, pick
 from .scenario import Tables, cost_terms
 
 LOG_LAM_RANGE = (math.log(0.1), math.log(1000.0))
@@ -302,30 +308,17 @@ def choose(Q: torch.Tensor, gain: torch.Tensor, admissible: torch.Tensor, weight
 
 
 @dataclass
-class OnlineEpisode:
-    """One drive of the online assistant: states x_0..x_n, both players' actions, her rewards, and
-    per step the announcement, whether it explored, and the coefficients after the step's adaptation."""
+class OnlineEpisode(Episode):
+    """One drive of the online assistant (a :class:`torchstack.planning.Episode`) and, per step, the
+    announcement, whether it explored, whether her answer was unsafe, whether the guard used the
+    meta model's plan, and the coefficients and lambda-hat after the step's adaptation."""
 
-    states: list
-    leader_actions: list = field(default_factory=list)
-    driver_actions: list = field(default_factory=list)
-    rewards: list = field(default_factory=list)
     announced: list = field(default_factory=list)
     explored: list = field(default_factory=list)
     unsafe: list = field(default_factory=list)
     fallback: list = field(default_factory=list)
-    """Per step: the step used the meta model's plan (``online.guard``)."""
     coefficients: list = field(default_factory=list)
     lam_hat: list = field(default_factory=list)
-    reached: bool = False
-
-    @property
-    def steps(self) -> int:
-        return len(self.leader_actions)
-
-    @property
-    def total_reward(self) -> float:
-        return float(sum(self.rewards))
 
 
 def empty_rows(tables: Tables) -> Records:
@@ -487,7 +480,7 @@ class OnlineAssistant:
         max_steps = max_steps or self.plan_cfg.max_steps
         goal, g_true, ns = tables.goal_index, tables.driver_reward[k], tables.next_state
         x = int(start)
-        ep = OnlineEpisode([x], reached=(x == goal))
+        ep = OnlineEpisode([x], [], [], [], reached=(x == goal))
         for _ in range(max_steps):
             if ep.reached:
                 break
