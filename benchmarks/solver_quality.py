@@ -86,7 +86,7 @@ def main():
     from slsqp_reference import slsqp_best
 
     import torchstack
-    import torchstack.game as game
+    import torchstack.solver as game
     from torchstack.game import LeaderSolverOptions, solve_leader
     tables = torchstack.build_tables()
     A1, B1 = slsqp_instances(tables)

@@ -24,7 +24,7 @@ import torch  # noqa: E402
 def warm_solve(A, B, lam, start, options, cold, check_resolution=4):
     """Refine ``start [n, mL]`` on the instances ``A, B [n, mL, mF]``; cold solve where a point
     of the coarse grid is better than the refined start. Returns (value [n], strategy [n, mL])."""
-    import torchstack.game as game
+    import torchstack.solver as game
     mL = A.shape[1]
     fu = game._objective_columns(A, B, start.unsqueeze(-1), lam).squeeze(-1)
     u, fu = game.refine_candidates(A, B, start, fu, lam, options)

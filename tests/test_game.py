@@ -9,8 +9,6 @@ import torch
 import torchstack
 from torchstack.game import (
     LeaderSolverOptions,
-    _best_grid_points,
-    _grid_points,
     composite,
     driver_best_response,
     driver_value,
@@ -21,6 +19,7 @@ from torchstack.game import (
     quantal_response,
     solve_leader,
 )
+from torchstack.solver import _best_grid_points, _grid_points
 
 
 def _dp_instances(tables, n_per_stage, seed):
@@ -89,7 +88,7 @@ def test_project_simplex_matches_brute_force():
 
 @pytest.mark.parametrize("m, resolution", [(2, 4000), (3, 300)])
 def test_solver_beats_exhaustive_fine_grid(m, resolution):
-    from torchstack.game import _grid_points
+    from torchstack.solver import _grid_points
     grid = _grid_points(m, resolution)
     for A, B in _random_instances(40, seed=m, m=m):
         v, u = solve_leader(A, B, 10.0)
@@ -165,7 +164,7 @@ def test_solver_reaches_the_reference_maximum_on_3200_instances():
 def test_candidates_that_meet_take_the_same_result():
     """Refinement with ``groups``: a candidate whose first step lands where an earlier one of its
     instance landed stops and takes that one's result, which is the result it would have reached."""
-    from torchstack.game import _best_grid_points, _grid_points, _grid_values, refine_candidates
+    from torchstack.solver import _best_grid_points, _grid_points, _grid_values, refine_candidates
     g = torch.Generator().manual_seed(8)
     A, B = -10 * torch.rand(30, 6, 6, generator=g), -10 * torch.rand(30, 6, 6, generator=g)
     grid = _grid_points(6, 10)
@@ -181,7 +180,7 @@ def test_candidates_that_meet_take_the_same_result():
 def test_candidates_are_the_best_points_and_other_grid_local_maxima():
     """Candidates: the 8 best grid points (as before issue 13), then the 4 best other grid points
     among the 64 best that are at least as good as their 30 grid neighbours (brute force)."""
-    from torchstack.game import _basin_candidates, _best_grid_points, _grid_neighbours, _grid_points, _grid_values
+    from torchstack.solver import _basin_candidates, _best_grid_points, _grid_neighbours, _grid_points, _grid_values
     g = torch.Generator().manual_seed(4)
     A, B = -10 * torch.rand(40, 6, 6, generator=g), -30 * torch.rand(40, 6, 6, generator=g)
     grid = _grid_points(6, 10)
