@@ -2,6 +2,7 @@
 """The leader subproblem's reference set (issue 13): instances and their reference maxima.
 
     python benchmarks/leader_reference.py      # needs scipy; about 6 minutes on 2 cores
+    python benchmarks/leader_reference.py --lambdas   # the set at lam = 1, 30, 100, 1000 (issue 20)
 
 3,200 instances of max_u u^T A y(u), y = softmax(10 B^T u), 6 x 6, from four families:
 * ``random`` (1,000): A, B = -10 U(0, 1);
@@ -16,6 +17,13 @@ SLSQP solves (the paper's method, given the exact gradient; ``tests/slsqp_refere
 package's solver (grid 1/13, its 32 best points and up to 64 other local maxima among its 512 best,
 300 iterations), which shares no start points with SLSQP. Written to
 ``tests/data/leader_reference.npz``; ``tests/test_game.py`` checks the default solver against it.
+
+``--lambdas`` (issue 20) writes ``tests/data/leader_reference_lambdas.npz``: at each of lam = 1,
+30, 100 and 1000, 150 instances, 100 ``normal`` (A = N(0, 1), B = 3 N(0, 1)) and 50 ``paper DP``.
+Its reference adds a third method: SLSQP started from each optimum of the Conitzer-Sandholm
+linear programs (the strong Stackelberg strategies, one per driver action), moved 1e-3 toward
+the simplex's centre; at large lam the leader's maximum sits in a narrow basin next to one of
+them that random starts and grids can miss.
 """
 import argparse
 import os
@@ -70,6 +78,59 @@ def instances(seed=13):
     return torch.cat(As).float(), torch.cat(Bs).float(), np.array(fam)
 
 
+LAMBDAS = (1.0, 30.0, 100.0, 1000.0)
+
+
+def lambda_instances(seed=20):
+    """``(A, B [N, 6, 6] float32, family [N] int, lam [N])`` of the reference set of ``--lambdas``."""
+    import torchstack
+    gen = torch.Generator().manual_seed(seed)
+    paper = torchstack.build_tables()
+    As, Bs, fam, lams = [], [], [], []
+    for lam in LAMBDAS:
+        As.append(torch.randn(100, 6, 6, generator=gen))
+        Bs.append(3 * torch.randn(100, 6, 6, generator=gen))
+        A, B = dp_instances(paper, 50, gen)
+        As.append(A)
+        Bs.append(B)
+        fam += [0] * 100 + [1] * 50
+        lams += [lam] * 150
+    return torch.cat(As).float(), torch.cat(Bs).float(), np.array(fam), np.array(lams)
+
+
+def _slsqp_lp(args):
+    from slsqp_reference import polish_from_optima, slsqp_best, strong_stackelberg
+    i, a, b, lam = args
+    _, optima = strong_stackelberg(a, b)
+    return (slsqp_best(a, b, lam, starts=150, seed=2000 + i, exact_gradient=True),
+            polish_from_optima(a, b, lam, [u for _, u in optima]))
+
+
+def main_lambdas(out, processes):
+    from tqdm import tqdm
+
+    from torchstack.game import LeaderSolverOptions, solve_leader
+    A32, B32, fam, lams = lambda_instances()
+    A, B = A32.double(), B32.double()
+    heavy = np.concatenate([solve_leader(A[lams == lam], B[lams == lam], lam, LeaderSolverOptions(**HEAVY))[0].numpy()
+                            for lam in LAMBDAS])
+    jobs = [(i, A[i].numpy(), B[i].numpy(), float(lams[i])) for i in range(A.shape[0])]
+    with Pool(processes) as pool:
+        both = np.array(list(tqdm(pool.imap(_slsqp_lp, jobs, chunksize=4), total=len(jobs), desc="SLSQP")))
+    slsqp, polish = both[:, 0], both[:, 1]
+    reference = np.maximum(np.maximum(heavy, slsqp), polish)
+    for lam in LAMBDAS:
+        m = lams == lam
+        print(f"lam {lam:g}: heavy run short of the reference by > 1e-4 on {(heavy[m] < reference[m] - 1e-4).sum()}, "
+              f"150-start SLSQP on {(slsqp[m] < reference[m] - 1e-4).sum()}, the LP polish on "
+              f"{(polish[m] < reference[m] - 1e-4).sum()} (of {m.sum()})")
+    tmp = out + ".part.npz"
+    np.savez_compressed(tmp, A=A32.numpy(), B=B32.numpy(), family=fam, families=np.array(["normal", "paper DP"]),
+                        lam=lams, slsqp=slsqp, polish=polish, heavy=heavy, reference=reference)
+    os.replace(tmp, out)
+    print(f"wrote {out}")
+
+
 def _slsqp(args):
     from slsqp_reference import slsqp_best
     i, a, b = args
@@ -80,8 +141,11 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default=os.path.join(ROOT, "tests", "data", "leader_reference.npz"))
     p.add_argument("--processes", type=int, default=2)
+    p.add_argument("--lambdas", action="store_true", help="the set at lam = 1, 30, 100, 1000 (issue 20)")
     args = p.parse_args()
     torch.set_default_dtype(torch.float64)
+    if args.lambdas:
+        return main_lambdas(os.path.join(ROOT, "tests", "data", "leader_reference_lambdas.npz"), args.processes)
     from tqdm import tqdm
 
     from torchstack.game import LeaderSolverOptions, solve_leader

@@ -338,3 +338,44 @@ def test_best_response_to_the_equilibrium_policy_reproduces_the_driver_values():
                                 r.leader_policy, c.sigma, c.lam, c.gamma)
     assert torch.allclose(V, r.driver_value, atol=1e-10)
     assert torch.allclose(y, r.driver_response, atol=1e-10)
+
+
+def test_value_tends_to_the_strong_stackelberg_value_from_below():
+    """Issue 20, a known answer no code of this package computes: as lam grows, the quantal
+    response tends to the best response and the leader's value tends, from below, to the strong
+    Stackelberg value of the same (A, B), computed by the multiple linear programs of Conitzer and
+    Sandholm (one scipy linprog per driver action, tests/slsqp_reference.py)."""
+    from slsqp_reference import strong_stackelberg
+    g = torch.Generator().manual_seed(60)
+    A = torch.randn(60, 6, 6, generator=g, dtype=torch.float64)
+    B = 3 * torch.randn(60, 6, 6, generator=g, dtype=torch.float64)
+    lp = torch.tensor([strong_stackelberg(A[i].numpy(), B[i].numpy())[0] for i in range(60)])
+    gaps = []
+    for lam in (10.0, 100.0, 1000.0):
+        gap = solve_leader(A, B, lam)[0] - lp
+        # from below, up to the weight that y(u) puts on responses better for the leader than the best
+        # response (not a bound: with one leader action the value is above; here at most 4.2e-7)
+        assert float(gap.max()) <= 1e-6
+        gaps.append(float(gap.mean()))
+    # measured: -0.090, -0.014, -0.0015: about 1/lam
+    assert gaps[0] < gaps[1] < gaps[2] and -0.15 < gaps[0] < -0.04 and -0.003 < gaps[2] < 0
+
+
+REFERENCE_LAMBDAS = Path(__file__).resolve().parent / "data" / "leader_reference_lambdas.npz"
+
+
+@pytest.mark.parametrize("lam", [1.0, 30.0, pytest.param(100.0, marks=pytest.mark.xfail(
+    strict=True, reason="instance 123 (paper DP): a basin next to a strong Stackelberg strategy with three "
+                        "driver actions tied, which no candidate reaches (short by 0.53; docs/solver.md)")), 1000.0])
+def test_solver_reaches_the_reference_maximum_at_other_lambdas(lam):
+    """Issue 20: the quality bar at every lam a config accepts, not only the paper's 10: 150
+    instances at each of lam = 1, 30, 100, 1000 (benchmarks/leader_reference.py --lambdas), whose
+    reference also polishes the strong Stackelberg strategies with SLSQP."""
+    ref = np.load(REFERENCE_LAMBDAS)
+    assert sorted(set(ref["lam"].tolist())) == [1.0, 30.0, 100.0, 1000.0]
+    m = ref["lam"] == lam
+    A, B = torch.from_numpy(ref["A"][m]).double(), torch.from_numpy(ref["B"][m]).double()
+    v, u = solve_leader(A, B, lam)
+    gap = v.numpy() - ref["reference"][m]
+    assert torch.allclose(u.sum(-1), torch.ones(int(m.sum())), atol=1e-12) and bool((u >= 0).all())
+    assert gap.min() >= -1e-4, f"lam {lam}: instance {int(gap.argmin())} short by {-gap.min():.3g}"
