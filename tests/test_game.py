@@ -162,7 +162,7 @@ def test_solver_reaches_the_reference_maximum_on_3200_instances():
 
 
 def test_candidates_that_meet_take_the_same_result():
-    """Refinement with ``groups``: a candidate whose first step lands where an earlier one of its
+    """Refinement with ``group``: a candidate whose first step lands where an earlier one of its
     instance landed stops and takes that one's result, which is the result it would have reached."""
     from torchstack.solver import _best_grid_points, _grid_points, _grid_values, refine_candidates
     g = torch.Generator().manual_seed(8)
@@ -173,8 +173,12 @@ def test_candidates_that_meet_take_the_same_result():
     inst = torch.arange(30).repeat_interleave(8)
     args = (A[inst], B[inst], grid[idx.flatten()], f.gather(1, idx).flatten(), 10.0)
     u0, f0 = refine_candidates(*args)
-    u1, f1 = refine_candidates(*args, groups=inst)
+    u1, f1 = refine_candidates(*args, group=8)
     assert torch.equal(u0, u1) and torch.allclose(f0, f1, rtol=0, atol=1e-12)  # values: to rounding (batching)
+    from torchstack.solver import _repeats
+    U = torch.tensor([[1.0, 0.0], [0.5, 0.5], [1.0, 0.0], [0.0, 1.0], [0.0, 1.0], [0.0, 1.0]])
+    alias, repeat = _repeats(U, 3, torch.tensor([True, True, True, False, True, True]))
+    assert alias.tolist() == [0, 1, 0, 4, 4, 4] and repeat.tolist() == [False, False, True, True, False, True]
 
 
 def test_candidates_are_the_best_points_and_other_grid_local_maxima():
@@ -234,8 +238,8 @@ def test_each_refinement_step_kind_is_needed():
     v, u = solve_leader(A, B, 10.0)
     assert torch.allclose(u.sum(-1), torch.ones(len(inst))) and (u >= 0).all()
     v_grad_only, _ = solve_leader(A, B, 10.0, LeaderSolverOptions(face_fractions=(), newton_shifts=()))
-    assert (v >= v_grad_only - 1e-12).all()
-    assert (v > v_grad_only + 1e-9).any()
+    assert (v >= v_grad_only - 1e-9 * v.abs().clamp(min=1.0)).all()  # to the stopping tolerance
+    assert (v > v_grad_only + 1e-7).any()
 
 
 def test_solver_is_deterministic_and_batch_independent():
