@@ -93,6 +93,17 @@ def test_adaptation_and_planning_under_torchrun_equal_one_process(tmp_path, scri
         assert torch.equal(a["coefficients"], b["coefficients"])
 
 
+@pytest.mark.parametrize("mistake", [["--iters", "0"], pytest.param(["--no-such-option"], marks=pytest.mark.slow)])
+def test_a_user_mistake_under_torchrun_prints_its_line_once(mistake):
+    """Issue 20: every process meets the same mistake; rank 0 alone prints its one line."""
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           str(ROOT / "train.py"), *mistake]
+    r = subprocess.run(cmd, env=dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1"),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0
+    assert r.stderr.count("train.py: error: ") == 1, r.stderr
+
+
 def _workers(launcher_pid):
     out = subprocess.run(["pgrep", "-P", str(launcher_pid)], capture_output=True, text=True).stdout.split()
     return [int(p) for p in out]

@@ -21,7 +21,8 @@ class Parser(argparse.ArgumentParser):
     """argparse that reports a bad argument in one line (no usage dump) with exit status 2."""
 
     def error(self, message):
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+        from .distributed import is_first_process
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n" if is_first_process() else None)
 
 
 def add_common_args(p: argparse.ArgumentParser, checkpoint_config: bool) -> None:
@@ -43,14 +44,26 @@ def add_common_args(p: argparse.ArgumentParser, checkpoint_config: bool) -> None
 
 
 def run_main(prog: str, main) -> None:
-    """Call ``main()``; turn user mistakes into one line on stderr and exit status 2."""
+    """Call ``main()``; turn user mistakes into one line on stderr and exit status 2.
+
+    Under torchrun every process meets the same mistake; only rank 0 prints it. A process of a
+    launch then ends with ``os._exit`` once its streams are flushed (its process group is already
+    destroyed): the interpreter's finalization, where a native thread of torch.distributed still
+    alive aborts the process ("terminate called without an active exception", SIGABRT), is not run.
+    """
     from .checkpoint import CheckpointError
+    from .distributed import is_first_process, is_worker_of_many
     try:
-        code = main()
+        code = main() or 0
     except (UsageError, ConfigError, CheckpointError) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        sys.exit(EXIT_USAGE)
-    sys.exit(code or 0)
+        if is_first_process():
+            print(f"{prog}: error: {e}", file=sys.stderr)
+        code = EXIT_USAGE
+    if is_worker_of_many():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
 
 
 def device_of(name: str) -> torch.device:

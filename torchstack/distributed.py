@@ -130,6 +130,26 @@ def root_cause(stderr: str) -> str:
     return (workers or errors or lines or ["?"])[-1]
 
 
+def is_worker_of_many() -> bool:
+    """True in a process of a torchrun launch with more than one process."""
+    return launched_by_torchrun()
+
+
+def is_first_process() -> bool:
+    """True in plain ``python`` and on rank 0 of a launch (the process that prints one-line errors)."""
+    return int(os.environ.get("RANK", "0")) == 0
+
+
 def shutdown(parallel) -> None:
+    """End the process group of :func:`from_environment` (nothing for :data:`LOCAL`).
+
+    Called from a ``finally``: on the normal path every rank first waits at a barrier, so that no
+    rank tears the group down (closing its connections) while another still uses it, and all
+    leave together; while an exception propagates (one rank may have failed alone) it does not
+    wait, which could hang, and only destroys this rank's side.
+    """
+    import sys
     if isinstance(parallel, Sharded) and parallel.dist.is_initialized():
+        if sys.exc_info()[0] is None:
+            parallel.barrier()
         parallel.dist.destroy_process_group()
