@@ -150,6 +150,18 @@ class LeaderSolverOptions:
     tolerance: float = 1e-9
     """A step is taken only if it gains more than this (relative); a candidate stops when none does
     (1e-12 before issue 20: the last steps gained less than 1e-9 and cost a fifth of a DP stage)."""
+    lp_from: float = 20.0
+    """From this lam on, the strong Stackelberg strategies (:func:`stackelberg_lp_optima`) are
+    candidates too (issue 20: at large lam the maximum can sit in a basin next to one of them,
+    thinner than the grid spacing). inf: never."""
+    lp_candidates: int = 2
+    """The best this many of the mF programs (by their LP value) are refined."""
+    lp_iterations: int = 20
+    """Simplex pivots of :func:`stackelberg_lp_optima`."""
+    lp_nudge: float = 1e-5
+    """The LP optima are moved this far toward the simplex's centre (they sit where driver actions
+    tie, on a face). Not more: at 1e-3 the start of reference instance 123 at lam = 100 lies
+    outside its basin (docs/solver.md)."""
     grid_dtype: torch.dtype | None = torch.float32
     """The grid values (step 1, which only picks the candidates) in this precision; the candidates'
     values and the refinement are in the input's. None: the input's (the solver before issue 20)."""
@@ -333,6 +345,60 @@ def _repeats(u: torch.Tensor, group: int, active: torch.Tensor | None):
     return alias, alias != torch.arange(u.shape[0], device=u.device)
 
 
+def stackelberg_lp_optima(A: torch.Tensor, B: torch.Tensor, iterations: int = 20):
+    """The strong Stackelberg strategies of the bimatrix game (A, B), batched: for each driver
+    action j the linear program of Conitzer and Sandholm, max u^T A e_j over the simplex subject
+    to j being a best response (u^T (B e_k - B e_j) <= 0 for every k).
+
+    ``A, B [n, mL, mF]`` -> ``(u [n, mF, mL], value [n, mF], feasible [n, mF])``. A dense-tableau
+    simplex method, all ``n * mF`` programs at once in a fixed shape: slacks s_k for the k != j
+    rows, an artificial variable for 1^T u = 1 (big M: u = 0, s = 0 is the first basis), Dantzig's
+    entering rule and ``iterations`` pivots (20 reach the optimum on the 600 instances of the
+    reference set at other lambdas; a program not finished gives a feasible vertex, a candidate
+    still). ``feasible`` is False where j is a best response nowhere (or not reached).
+    """
+    n, m, k = A.shape
+    N, R, C = n * k, k, m + k + 1  # programs; rows: k - 1 best-response rows, the sum row; columns: u, s, a, rhs
+    dev, dt = A.device, A.dtype
+    j = torch.arange(k, device=dev).repeat(n)
+    Bn = B.repeat_interleave(k, 0)  # [N, m, k]
+    c = A.transpose(1, 2).reshape(N, m)  # the objective u^T A e_j of each program
+    G = (Bn - Bn.gather(2, j.view(N, 1, 1).expand(N, m, 1))).transpose(1, 2)  # [N, k, m]: rows B e_k - B e_j
+    G = G[torch.arange(k, device=dev) != j.unsqueeze(1)].view(N, k - 1, m)
+    T = torch.zeros(N, R, C, dtype=dt, device=dev)
+    T[:, :k - 1, :m] = G
+    T[:, :k - 1, m:m + k - 1] = torch.eye(k - 1, dtype=dt, device=dev)
+    T[:, k - 1, :m] = 1.0
+    T[:, k - 1, m + k - 1:] = 1.0  # the artificial variable and the right-hand side 1
+    big = 1e3 * (1.0 + c.abs().amax(-1, keepdim=True))  # [N, 1]
+    cost = torch.cat([c, torch.zeros_like(c[:, :k - 1]), -big, torch.zeros_like(big)], 1)  # [N, C]
+    z = -big * T[:, k - 1] - cost  # reduced costs (last entry: the objective)
+    z[:, m + k - 1] = 0.0
+    basis = torch.arange(m, m + k, device=dev).repeat(N, 1)
+    rows = torch.arange(N, device=dev)
+    for _ in range(iterations):
+        e = z[:, :-1].argmin(-1)  # entering column: the most negative reduced cost
+        col = T.gather(2, e.view(N, 1, 1).expand(N, R, 1)).squeeze(2)  # [N, R]
+        pos = col > 1e-9
+        ratio = torch.where(pos, T[:, :, -1] / col.clamp(min=1e-9), torch.full_like(col, math.inf))
+        leave = ratio.argmin(-1)  # the first row of the minimum ratio
+        go = (z[rows, e] < -1e-12 * big.squeeze(1)) & pos.any(-1)
+        pivot = T[rows, leave] / torch.where(go, col[rows, leave], torch.ones_like(z[:, 0])).unsqueeze(-1)
+        Tn = T - col.unsqueeze(-1) * pivot.unsqueeze(1)
+        Tn[rows, leave] = pivot
+        T = torch.where(go.view(N, 1, 1), Tn, T)
+        z = torch.where(go.view(N, 1), z - z[rows, e].unsqueeze(-1) * pivot, z)
+        basis = torch.where(go.view(N, 1) & (torch.arange(R, device=dev) == leave.unsqueeze(1)), e.unsqueeze(1), basis)
+    rhs = T[:, :, -1]
+    x = torch.zeros(N, C - 1, dtype=dt, device=dev).scatter(1, basis, rhs)
+    u = x[:, :m].clamp(min=0.0)
+    total = u.sum(-1, keepdim=True)
+    u = u / total.clamp(min=1e-300)
+    z_br = torch.bmm(u.unsqueeze(1), Bn).squeeze(1)  # [N, k]: is j a best response at u?
+    feasible = (x[:, m + k - 1] < 1e-9) & (total.squeeze(-1) > 0.5) & (z_br[rows, j] >= z_br.amax(-1) - 1e-7)
+    return u.view(n, k, m), (u * c).sum(-1).view(n, k), feasible.view(n, k)
+
+
 def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
                  options: LeaderSolverOptions = LeaderSolverOptions()):
     """Solve max_{u in simplex} u^T A y(u), y(u) = softmax(lam B^T u), for a whole batch (eq. 8).
@@ -363,6 +429,19 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
     inst = torch.arange(n, device=A.device).repeat_interleave(k)
     Ai, Bi, u0 = A2[inst], B2[inst], grid[idx.flatten()]
     f0 = _objective_columns(Ai, Bi, u0.unsqueeze(-1), lam).squeeze(-1) if low else f.gather(1, idx).flatten()
+    if lam >= options.lp_from and options.lp_candidates > 0:  # the strong Stackelberg strategies, nudged inside
+        u_lp, v_lp, ok = stackelberg_lp_optima(A2, B2, options.lp_iterations)
+        top = torch.topk(torch.where(ok, v_lp, torch.full_like(v_lp, -math.inf)), min(options.lp_candidates, v_lp.shape[1]),
+                         dim=-1).indices.sort(-1).values  # the best programs, in driver-action order
+        u_lp = (1 - options.lp_nudge) * u_lp.gather(1, top.unsqueeze(-1).expand(-1, -1, mL)) + options.lp_nudge / mL
+        q = top.shape[1]
+        f_lp = _objective_columns(A2, B2, u_lp.transpose(1, 2), lam)  # [n, q]
+        u0 = torch.cat([u0.view(n, k, mL), u_lp], 1).flatten(0, 1)
+        f0 = torch.cat([f0.view(n, k), f_lp], 1).flatten()
+        keep = torch.cat([keep, ok.gather(1, top)], 1)
+        k += q
+        inst = torch.arange(n, device=A.device).repeat_interleave(k)
+        Ai, Bi = A2[inst], B2[inst]
     u, fu = refine_candidates(Ai, Bi, u0, f0, lam, options, group=k, active=keep.flatten())
     u, fu = u.view(n, k, mL), fu.view(n, k)
     k0 = min(options.top_k, k)
