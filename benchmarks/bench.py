@@ -39,14 +39,19 @@ def sync(device):
         torch.cuda.synchronize(device)
 
 
+CLOCK = time.perf_counter
+"""What :func:`timed` measures: wall time, or with ``--clock cpu`` this process's CPU time (on a
+machine shared with other work, where wall time counts the waiting; one thread per process)."""
+
+
 def timed(fn, device, repeat):
     fn()
     sync(device)
-    t0 = time.perf_counter()
+    t0 = CLOCK()
     for _ in range(repeat):
         fn()
     sync(device)
-    return (time.perf_counter() - t0) / repeat
+    return (CLOCK() - t0) / repeat
 
 
 def generated_scenario(states: int, types: int, seed: int = 0):
@@ -96,11 +101,11 @@ def meta_iteration_ms(config, tables, records, device, first_order, repeat):
 PROFILED = (  # (label, module file suffix, function name), for --profile
     ("meta iteration (all of it)", "meta.py", "meta_iteration"),
     ("  batch sampling (sample_batch)", "training.py", "sample_batch"),
-    ("  leader subproblem, stage t = 3 (solve_leader)", "game.py", "solve_leader"),
-    ("    grid values, 3003 points x 90 states", "game.py", "_grid_values"),
-    ("    candidates: the 8 best grid points and other local maxima", "game.py", "_basin_candidates"),
-    ("    refinement: trial points (gradient, Hessian, Newton solves, projection)", "game.py", "_trial_points"),
-    ("    refinement: objective at the trial points", "game.py", "_objective_columns"),
+    ("  leader subproblem, stage t = 3 (solve_leader)", "solver.py", "solve_leader"),
+    ("    grid values, 3003 points x 90 states", "solver.py", "_grid_values"),
+    ("    candidates: the 8 best grid points and other local maxima", "solver.py", "_basin_candidates"),
+    ("    refinement: trial points (gradient, Hessian, Newton solves, projection)", "solver.py", "_trial_points"),
+    ("    refinement: objective at the trial points", "solver.py", "_objective_columns"),
     ("  MAML step at t = 3 and t = 0 (maml_update, torch.func)", "meta.py", "maml_update"),
     ("  packing the stage batches (pack_stage)", "data.py", "pack_stage"),
 )
@@ -127,6 +132,42 @@ def profile(config, tables, records, device, iterations):
     return rows
 
 
+SOLVERS = ("before", "now")
+"""``--solver``: ``before`` is benchmarks/solver_before.py (the leader solver before issue 20), ``now`` the package's."""
+
+
+def use_solver(name):
+    """Make the DP (``game.follower_stage``) call the named leader solver; returns that solver."""
+    import torchstack.game as game
+    import torchstack.solver as solver
+    if name == "before":
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        import solver_before
+        game.solve_leader = solver_before.solve_leader
+    else:
+        game.solve_leader = solver.solve_leader
+    return game.solve_leader
+
+
+def use_solver_fn():
+    """The leader solver the DP calls now (set by :func:`use_solver`)."""
+    import torchstack.game as game
+    return game.solve_leader
+
+
+def side_by_side(fn, solvers, rounds=2):
+    """``{solver: min over rounds of fn()}``, the solvers taking turns within each round (this
+    machine's speed drifts within minutes, so figures of one run are compared, never of two)."""
+    best = {}
+    for _ in range(rounds):
+        for name in solvers:
+            use_solver(name)
+            t = fn()
+            best[name] = min(best.get(name, float("inf")), t)
+    use_solver("now")
+    return best
+
+
 def paper(args, device):
     from torchstack.adaptation import adapt_utility
     from torchstack.config import load_config
@@ -143,19 +184,27 @@ def paper(args, device):
     records = generate_dataset(build_tables(config.scenario), config.train.trees_per_type, config.scenario.seed)
     out["data_s"] = time.perf_counter() - t0
     records = records.to(device)
-    out["meta_iteration_ms_second_order"] = meta_iteration_ms(config, tables, records, device, False, args.repeat)
-    out["meta_iteration_ms_first_order"] = meta_iteration_ms(config, tables, records, device, True, args.repeat)
+    solvers = SOLVERS if args.solver == "both" else (args.solver,)
+
+    def record(key, fn):
+        for name, v in side_by_side(fn, solvers).items():
+            out[key if name == "now" else f"{key}_{name}"] = v
+
+    record("meta_iteration_ms_second_order", lambda: meta_iteration_ms(config, tables, records, device, False, args.repeat))
+    record("meta_iteration_ms_first_order", lambda: meta_iteration_ms(config, tables, records, device, True, args.repeat))
     features = dataclasses.replace(config, train=dataclasses.replace(config.train, model="features"))
-    out["meta_iteration_ms_features"] = meta_iteration_ms(features, tables, records, device, False, args.repeat)
+    record("meta_iteration_ms_features", lambda: meta_iteration_ms(features, tables, records, device, False, args.repeat))
     residual = dataclasses.replace(config, train=dataclasses.replace(config.train, model="residual"))
-    out["meta_iteration_ms_residual"] = meta_iteration_ms(residual, tables, records, device, False, args.repeat)
+    record("meta_iteration_ms_residual", lambda: meta_iteration_ms(residual, tables, records, device, False, args.repeat))
     g = torch.Generator().manual_seed(0)
     for n in (90, 1000):
         A = 3 * torch.randn(n, 6, 6, generator=g).to(device)
         B = 3 * torch.randn(n, 6, 6, generator=g).to(device)
-        out[f"leader_subproblems_per_s_batch{n}"] = n / timed(lambda: solve_leader(A, B, 10.0), device, 5)
+        for name, v in side_by_side(lambda: timed(lambda: use_solver_fn()(A, B, 10.0), device, 3), solvers).items():
+            out[f"leader_subproblems_per_s_batch{n}" + ("" if name == "now" else f"_{name}")] = n / v
     model = tables.driver_reward[0]
-    out["planning_step_ms"] = 1000 * timed(lambda: make_plan(tables, model, 0), device, 5)
+    record("planning_step_ms", lambda: 1000 * timed(lambda: make_plan(tables, model, 0), device, 5))
+    use_solver(args.solver if args.solver != "both" else "now")
     if not args.quick:
         t0 = time.perf_counter()
         records = generate_dataset(build_tables(config.scenario), config.train.trees_per_type, config.scenario.seed)
@@ -360,6 +409,12 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
     p.add_argument("--quick", action="store_true", help="skip the full pipeline")
+    p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                   help="time the figures of the paper's scenario by wall clock (default) or by this process's "
+                        "CPU time (a shared machine; set OMP_NUM_THREADS=1)")
+    p.add_argument("--solver", choices=("both",) + SOLVERS, default="both",
+                   help="leader solver: before (issue 20's baseline, benchmarks/solver_before.py), now, or both "
+                        "side by side (default; the full pipeline and --profile use now unless told)")
     p.add_argument("--repeat", type=int, default=20, help="meta iterations timed (default 20)")
     p.add_argument("--scale", action="store_true", help="scaling mode")
     p.add_argument("--profile", action="store_true", help="where the time of a meta iteration goes (cProfile)")
@@ -379,6 +434,8 @@ def main():
     args = p.parse_args()
     torch.set_default_dtype(torch.float64)
     device = torch.device(args.device)
+    global CLOCK
+    CLOCK = time.process_time if args.clock == "cpu" else time.perf_counter
     if args.point:
         s, t = map(int, args.point.split(","))
         print(json.dumps(scale_point(s, t, args.scale_iters, device)))
@@ -387,7 +444,7 @@ def main():
         s, t = map(int, args.dist_point.split(","))
         dist_point(s, t, args.scale_iters, device)
         return
-    info = {"device": str(device), "machine": platform.machine(), "cpus": os.cpu_count(),
+    info = {"device": str(device), "clock": args.clock, "machine": platform.machine(), "cpus": os.cpu_count(),
             "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
             "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None}
     if args.env:
@@ -426,8 +483,16 @@ def main():
         print(json.dumps({**info, "profile_ms_per_iteration": rows}))
         return
     out = paper(args, device)
-    for k, v in out.items():
-        print(f"{k:>42}: {v:,.2f}")
+    if args.solver == "both":
+        for k, v in out.items():
+            if k.endswith("_before"):
+                continue
+            before = out.get(f"{k}_before")
+            side = f"   (before: {before:,.2f}; {before / v if 'per_s' not in k else v / before:.2f}x)" if before else ""
+            print(f"{k:>42}: {v:,.2f}{side}")
+    else:
+        for k, v in out.items():
+            print(f"{k:>42}: {v:,.2f}")
     print(json.dumps({**info, **out}))
 
 
