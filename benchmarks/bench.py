@@ -132,8 +132,12 @@ def profile(config, tables, records, device, iterations):
     return rows
 
 
-SOLVERS = ("before", "now")
-"""``--solver``: ``before`` is benchmarks/solver_before.py (the leader solver before issue 20), ``now`` the package's."""
+SOLVERS = ("before", "now", "fast")
+"""``--solver``: ``before`` is benchmarks/solver_before.py (the leader solver before issue 20), ``now``
+the package's with its defaults, ``fast`` the package's with the settings measured in issue 20 and
+not made the default because results move (float32 grid values, stopping tolerance 1e-9;
+docs/solver.md)."""
+FAST = dict(tolerance=1e-9, grid_dtype=torch.float32)
 
 
 def use_solver(name):
@@ -144,6 +148,9 @@ def use_solver(name):
         sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
         import solver_before
         game.solve_leader = solver_before.solve_leader
+    elif name == "fast":
+        game.solve_leader = lambda A, B, lam, options=solver.LeaderSolverOptions(): solver.solve_leader(
+            A, B, lam, dataclasses.replace(options, **FAST))
     else:
         game.solve_leader = solver.solve_leader
     return game.solve_leader
@@ -184,7 +191,7 @@ def paper(args, device):
     records = generate_dataset(build_tables(config.scenario), config.train.trees_per_type, config.scenario.seed)
     out["data_s"] = time.perf_counter() - t0
     records = records.to(device)
-    solvers = SOLVERS if args.solver == "both" else (args.solver,)
+    solvers = SOLVERS if args.solver == "all" else (args.solver,)
 
     def record(key, fn):
         for name, v in side_by_side(fn, solvers).items():
@@ -204,7 +211,7 @@ def paper(args, device):
             out[f"leader_subproblems_per_s_batch{n}" + ("" if name == "now" else f"_{name}")] = n / v
     model = tables.driver_reward[0]
     record("planning_step_ms", lambda: 1000 * timed(lambda: make_plan(tables, model, 0), device, 5))
-    use_solver(args.solver if args.solver != "both" else "now")
+    use_solver(args.solver if args.solver != "all" else "now")
     if not args.quick:
         t0 = time.perf_counter()
         records = generate_dataset(build_tables(config.scenario), config.train.trees_per_type, config.scenario.seed)
@@ -412,9 +419,10 @@ def main():
     p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                    help="time the figures of the paper's scenario by wall clock (default) or by this process's "
                         "CPU time (a shared machine; set OMP_NUM_THREADS=1)")
-    p.add_argument("--solver", choices=("both",) + SOLVERS, default="both",
-                   help="leader solver: before (issue 20's baseline, benchmarks/solver_before.py), now, or both "
-                        "side by side (default; the full pipeline and --profile use now unless told)")
+    p.add_argument("--solver", choices=("all",) + SOLVERS, default="all",
+                   help="leader solver: before (issue 20's baseline, benchmarks/solver_before.py), now (the "
+                        "package's defaults), fast (float32 grid, tolerance 1e-9), or all side by side (default; "
+                        "the full pipeline uses now unless told)")
     p.add_argument("--repeat", type=int, default=20, help="meta iterations timed (default 20)")
     p.add_argument("--scale", action="store_true", help="scaling mode")
     p.add_argument("--profile", action="store_true", help="where the time of a meta iteration goes (cProfile)")
@@ -483,12 +491,15 @@ def main():
         print(json.dumps({**info, "profile_ms_per_iteration": rows}))
         return
     out = paper(args, device)
-    if args.solver == "both":
+    if args.solver == "all":
         for k, v in out.items():
-            if k.endswith("_before"):
+            if k.endswith(("_before", "_fast")):
                 continue
-            before = out.get(f"{k}_before")
-            side = f"   (before: {before:,.2f}; {before / v if 'per_s' not in k else v / before:.2f}x)" if before else ""
+            side = ""
+            for other in ("before", "fast"):
+                w = out.get(f"{k}_{other}")
+                if w:
+                    side += f"   {other}: {w:,.2f} (now {w / v if 'per_s' not in k else v / w:.2f}x faster)"
             print(f"{k:>42}: {v:,.2f}{side}")
     else:
         for k, v in out.items():

@@ -145,15 +145,17 @@ def test_the_best_grid_points_miss_the_basin_of_issue_13():
 REFERENCE = Path(__file__).resolve().parent / "data" / "leader_reference.npz"
 
 
-def test_solver_reaches_the_reference_maximum_on_3200_instances():
+@pytest.mark.parametrize("settings", [{}, {"tolerance": 1e-9, "grid_dtype": torch.float32}], ids=["default", "fast"])
+def test_solver_reaches_the_reference_maximum_on_3200_instances(settings):
     """Issue 13: on every instance of the reference set (random, sharp, and DP-derived from the
     paper's and the four-lane scenario; benchmarks/leader_reference.py), the value is at least the
     best of 150-start SLSQP and a heavy multistart run, less 1e-4, and it is the objective at the
-    returned strategy, which lies on the simplex."""
+    returned strategy, which lies on the simplex. Also with issue 20's faster settings (float32
+    grid values, stopping tolerance 1e-9; not the default: results move)."""
     ref = np.load(REFERENCE)
     A, B = torch.from_numpy(ref["A"]).double(), torch.from_numpy(ref["B"]).double()
     assert A.shape == (3200, 6, 6) and set(ref["family"].tolist()) == {0, 1, 2, 3}
-    v, u = solve_leader(A, B, float(ref["lam"]))
+    v, u = solve_leader(A, B, float(ref["lam"]), LeaderSolverOptions(**settings))
     gap = v.numpy() - ref["reference"]
     worst = int(gap.argmin())
     assert gap.min() >= -1e-4, f"instance {worst} ({ref['families'][ref['family'][worst]]}) short by {-gap.min():.3g}"
@@ -162,7 +164,7 @@ def test_solver_reaches_the_reference_maximum_on_3200_instances():
 
 
 def test_candidates_that_meet_take_the_same_result():
-    """Refinement with ``group``: a candidate whose first step lands where an earlier one of its
+    """Refinement with ``groups``: a candidate whose first step lands where an earlier one of its
     instance landed stops and takes that one's result, which is the result it would have reached."""
     from torchstack.solver import _best_grid_points, _grid_points, _grid_values, refine_candidates
     g = torch.Generator().manual_seed(8)
@@ -173,12 +175,8 @@ def test_candidates_that_meet_take_the_same_result():
     inst = torch.arange(30).repeat_interleave(8)
     args = (A[inst], B[inst], grid[idx.flatten()], f.gather(1, idx).flatten(), 10.0)
     u0, f0 = refine_candidates(*args)
-    u1, f1 = refine_candidates(*args, group=8)
+    u1, f1 = refine_candidates(*args, groups=inst)
     assert torch.equal(u0, u1) and torch.allclose(f0, f1, rtol=0, atol=1e-12)  # values: to rounding (batching)
-    from torchstack.solver import _repeats
-    U = torch.tensor([[1.0, 0.0], [0.5, 0.5], [1.0, 0.0], [0.0, 1.0], [0.0, 1.0], [0.0, 1.0]])
-    alias, repeat = _repeats(U, 3, torch.tensor([True, True, True, False, True, True]))
-    assert alias.tolist() == [0, 1, 0, 4, 4, 4] and repeat.tolist() == [False, False, True, True, False, True]
 
 
 def test_candidates_are_the_best_points_and_other_grid_local_maxima():

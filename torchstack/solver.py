@@ -27,25 +27,18 @@ def leader_derivatives(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, lam: f
     With y = softmax(lam B^T u), D = diag(y) - y y^T, w = A^T u and r = D w = y * (w - f):
     grad = A y + lam B r and Hess = lam (A D B^T + B D A^T) + lam^2 B M B^T,
     M = diag(r) - r y^T - y r^T (the derivative of D w in z = lam B^T u at fixed w).
-    Computed as A D B^T = (A diag(y)) B^T - (A y)(B y)^T and
-    B M B^T = (B diag(r)) B^T - (B r)(B y)^T - (B y)(B r)^T (no [mF, mF] matrices).
     Returns ``(f [N], grad [N, mL], Hess [N, mL, mL])``.
     """
-    mL = A.shape[1]
-    uu = u.unsqueeze(1)  # [N, 1, mL]
-    y = torch.softmax(lam * torch.bmm(uu, B).squeeze(1), dim=-1)  # [N, mF]
-    w = torch.bmm(uu, A).squeeze(1)
+    y = torch.softmax(lam * torch.einsum("nab,na->nb", B, u), dim=-1)
+    w = torch.einsum("nab,na->nb", A, u)
     f = (w * y).sum(-1)
     r = y * (w - f.unsqueeze(-1))
-    AB = torch.cat([A, B], 1)  # [N, 2 mL, mF]
-    prods = torch.bmm(AB, torch.stack([y, r], -1))  # [N, 2 mL, 2]: A y, A r, B y, B r
-    Ay, By, Br = prods[:, :mL, 0], prods[:, mL:, 0], prods[:, mL:, 1]
-    grad = Ay + lam * Br
+    grad = torch.einsum("nab,nb->na", A, y) + lam * torch.einsum("nab,nb->na", B, r)
     Bt = B.transpose(1, 2)
-    P = torch.bmm(A * y.unsqueeze(1), Bt) - Ay.unsqueeze(-1) * By.unsqueeze(-2)
-    ByBr = By.unsqueeze(-1) * Br.unsqueeze(-2)
-    Q = torch.bmm(B * r.unsqueeze(1), Bt) - ByBr - ByBr.transpose(1, 2)
-    hess = lam * (P + P.transpose(1, 2)) + (lam * lam) * Q
+    D = torch.diag_embed(y) - y.unsqueeze(-1) * y.unsqueeze(-2)
+    ADB = lam * (A @ D @ Bt)
+    M = torch.diag_embed(r) - r.unsqueeze(-1) * y.unsqueeze(-2) - y.unsqueeze(-1) * r.unsqueeze(-2)
+    hess = ADB + ADB.transpose(1, 2) + lam * lam * (B @ M @ Bt)
     return f, grad, hess
 
 
@@ -147,9 +140,13 @@ class LeaderSolverOptions:
     """Newton steps within the face with the Hessian shifted by -mu I, mu = shift * max|H|."""
     newton_factors: tuple = (1.0, 0.5)
     """Each Newton step is tried at these multiples."""
-    tolerance: float = 1e-9
-    """A step is taken only if it gains more than this (relative); a candidate stops when none does
-    (1e-12 before issue 20: the last steps gained less than 1e-9 and cost a fifth of a DP stage)."""
+    tolerance: float = 1e-12
+    """A step is taken only if it gains more than this (relative); a candidate stops when none does.
+    (1e-9 was measured in issue 20: 1.2-1.3x on a DP stage's solve, but results move; docs/solver.md.)"""
+    grid_dtype: torch.dtype | None = None
+    """The grid values (step 1, which only picks the candidates) in this precision, the candidates'
+    values then again in the input's; None: the input's. (torch.float32 was measured in issue 20:
+    about 2x on the grid values, the same answers to 1e-9 on the reference set, but results move.)"""
     lp_from: float = 20.0
     """From this lam on, the strong Stackelberg strategies (:func:`stackelberg_lp_optima`) are
     candidates too (issue 20: at large lam the maximum can sit in a basin next to one of them,
@@ -162,9 +159,6 @@ class LeaderSolverOptions:
     """The LP optima are moved this far toward the simplex's centre (they sit where driver actions
     tie, on a face). Not more: at 1e-3 the start of reference instance 123 at lam = 100 lies
     outside its basin (docs/solver.md)."""
-    grid_dtype: torch.dtype | None = torch.float32
-    """The grid values (step 1, which only picks the candidates) in this precision; the candidates'
-    values and the refinement are in the input's. None: the input's (the solver before issue 20)."""
 
 
 _ZERO = 1e-15  # coordinates at or below this are on the face's boundary (projection rounding)
@@ -227,26 +221,27 @@ def _face_newton_directions(grad, hess, free, shifts):
     On the face (coordinates ``free`` [N, m] as 0/1), solve (H - mu I) d + nu 1 = -grad with
     1^T d = 0 and d = 0 off the face, mu = shift * max|H_face|: shift 0 is Newton's step, larger
     shifts bend it toward the face gradient (a trust region in one batched solve). Directions
-    are scaled to max|d| <= 1; a singular system gives d = 0. Returns ``[N, R, m]``.
+    are scaled to max|d| <= 1; a singular system gives d = 0. Returns ``[N, m, R]``.
     """
     N, m = grad.shape
-    Hf = hess * (free.unsqueeze(-1) * free.unsqueeze(-2))
+    R = shifts.numel()
+    mask2 = free.unsqueeze(-1) * free.unsqueeze(-2)
+    Hf = hess * mask2
     mu = Hf.abs().amax((-1, -2)).clamp(min=1e-12)[:, None] * shifts  # [N, R]
-    K0 = torch.cat([torch.cat([Hf + torch.diag_embed(1 - free), free.unsqueeze(-1)], -1),
-                    torch.cat([free, torch.zeros_like(free[:, :1])], -1).unsqueeze(1)], 1)  # [N, m + 1, m + 1]
-    shift = torch.diag_embed(torch.cat([free, torch.zeros_like(free[:, :1])], -1))  # mu applies on the face only
-    K = K0.unsqueeze(1) - mu[..., None, None] * shift.unsqueeze(1)  # [N, R, m + 1, m + 1]
-    rhs = torch.cat([-grad * free, torch.zeros_like(grad[:, :1])], -1)
-    sol, info = torch.linalg.solve_ex(K, rhs.unsqueeze(1).expand(N, shifts.numel(), m + 1))
+    K = torch.zeros(N, R, m + 1, m + 1, dtype=grad.dtype, device=grad.device)
+    K[..., :m, :m] = (Hf + torch.diag_embed(1 - free)).unsqueeze(1) - mu[..., None, None] * torch.diag_embed(free).unsqueeze(1)
+    K[..., :m, m] = free.unsqueeze(1)
+    K[..., m, :m] = free.unsqueeze(1)
+    rhs = torch.cat([-grad * free, torch.zeros_like(grad[:, :1])], -1).unsqueeze(1).expand(N, R, m + 1)
+    sol, info = torch.linalg.solve_ex(K, rhs)
     d = sol[..., :m] * free.unsqueeze(1)
-    d = torch.where((info == 0).unsqueeze(-1) & torch.isfinite(d).all(-1, keepdim=True), d, torch.zeros_like(d))
-    return d / d.abs().amax(-1, keepdim=True).clamp(min=1.0)
+    ok = (info == 0).unsqueeze(-1) & torch.isfinite(d).all(-1, keepdim=True)
+    d = torch.where(ok, d, torch.zeros_like(d))
+    return (d / d.abs().amax(-1, keepdim=True).clamp(min=1.0)).transpose(1, 2)
 
 
 def _trial_points(A, B, u, lam, steps, fractions, shifts, factors):
-    """The refinement's trial points for candidates ``u [N, m]``: ``[N, m, E]`` on the simplex
-    (E = len(steps) + len(fractions) + len(shifts) * len(factors); the short action axis is not
-    the last: softmax and reductions over a short last axis are slow on CPU)."""
+    """The refinement's trial points for candidates ``u [N, m]``: ``[N, m, E]`` on the simplex."""
     _, grad, hess = leader_derivatives(A, B, u, lam)
     free = (u > _ZERO).to(u.dtype)
     g_face = (grad - (grad * free).sum(-1, keepdim=True) / free.sum(-1, keepdim=True)) * free
@@ -254,12 +249,12 @@ def _trial_points(A, B, u, lam, steps, fractions, shifts, factors):
     reach = torch.where(g_face < 0, u / (-g_face).clamp(min=1e-300), torch.full_like(u, float("inf")))
     t_max = reach.amin(-1, keepdim=True)
     t_max = torch.where(torch.isfinite(t_max), t_max, torch.zeros_like(t_max))
-    ue = u.unsqueeze(1)
-    parts = [ue + steps[:, None] * grad.unsqueeze(1), ue + (t_max * fractions).unsqueeze(-1) * g_face.unsqueeze(1)]
+    ue = u.unsqueeze(-1)
+    parts = [ue + grad.unsqueeze(-1) * steps, ue + g_face.unsqueeze(-1) * (t_max * fractions).unsqueeze(1)]
     if shifts.numel():
-        d = _face_newton_directions(grad, hess, free, shifts)  # [N, R, m]
-        parts.append((ue.unsqueeze(1) + factors[:, None, None] * d.unsqueeze(1)).flatten(1, 2))
-    trial = project_simplex(torch.cat(parts, 1)).transpose(1, 2)
+        d = _face_newton_directions(grad, hess, free, shifts)  # [N, m, R]
+        parts.append((ue.unsqueeze(-1) + d.unsqueeze(-1) * factors).flatten(2))
+    trial = project_simplex(torch.cat(parts, -1).transpose(1, 2)).transpose(1, 2)
     return torch.where(trial > _ZERO, trial, torch.zeros_like(trial))
 
 
@@ -291,58 +286,53 @@ def _grid_values(A, B, grid, lam, chunk_elements: int = 1 << 18):
 
 
 def refine_candidates(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: torch.Tensor, lam: float,
-                      options: LeaderSolverOptions = LeaderSolverOptions(), group: int = 1,
-                      active: torch.Tensor | None = None):
+                      options: LeaderSolverOptions = LeaderSolverOptions(), groups: torch.Tensor | None = None):
     """The refinement of :func:`solve_leader`: one candidate strategy per row.
 
     ``A, B [N, mL, mF]``, start points ``u [N, mL]`` on the simplex with their values ``fu [N]``.
-    Each iteration keeps, per row, the best of the trial points if it gains more than
-    ``tolerance`` (relative); only rows that gained last time are worked on (one that did not
-    would try the same points again). ``active [N]`` (optional): the rows to refine (the others
-    are returned as given). ``group``: rows come in consecutive groups of this many candidates of
-    the same instance (equal A, B); a row whose first step reaches exactly the point of an earlier
-    row of its group (about half of them do: neighbouring grid points step to the same vertex or
-    face point) would repeat that row's steps, so it stops there and takes that row's result at
-    the end (the same result, computed once).
+    Each iteration keeps, per row, the best of the trial points if it gains; only rows that
+    gained last time are worked on (one that did not would try the same points again).
+    ``groups [N]`` (optional) names rows of the same instance (equal A, B): a row whose first step
+    reaches exactly the point of an earlier row of its group (about half of them do: neighbouring
+    grid points step to the same vertex or face point) would repeat that row's steps, so it stops
+    there and takes that row's result at the end (the same result, computed once).
     Returns the refined ``(u [N, mL], fu [N])`` (new tensors).
     """
     u, fu = u.clone(), fu.clone()
     N, mL = u.shape
     consts = [torch.tensor(c, dtype=A.dtype, device=A.device)
               for c in (options.steps, options.face_fractions, options.newton_shifts, options.newton_factors)]
-    rows = torch.arange(N, device=A.device) if active is None else active.nonzero().squeeze(-1)
-    alias = None
+    active = torch.arange(N, device=A.device)
+    alias = torch.arange(N, device=A.device)  # the row whose result each row takes
     for it in range(options.iterations):
-        if not rows.numel():
+        if not active.numel():
             break
-        if it == 1 and group > 1:  # the first step sends neighbouring starts to the same point
-            alias, repeat = _repeats(u, group, active)
-            rows = rows[~repeat[rows]]
-        Aa, Ba = A[rows], B[rows]
-        cand = _trial_points(Aa, Ba, u[rows], lam, *consts)  # [Na, mL, E]
+        if groups is not None and it == 1:  # the first step sends neighbouring starts to the same point
+            active = _drop_repeats(active, groups, u, alias)
+        Aa, Ba = A[active], B[active]
+        cand = _trial_points(Aa, Ba, u[active], lam, *consts)  # [Na, mL, E]
         best_f, best_e = _objective_columns(Aa, Ba, cand, lam).max(-1)
-        fa = fu[rows]
+        fa = fu[active]
         better = best_f > fa + options.tolerance * fa.abs().clamp(min=1.0)
-        rows = rows[better]
-        u[rows] = cand[better].gather(2, best_e[better].view(-1, 1, 1).expand(-1, mL, 1)).squeeze(2)
-        fu[rows] = best_f[better]
-    if alias is not None:  # repeats are found once, so an alias is never itself a repeat
+        active = active[better]
+        u[active] = cand[better].gather(2, best_e[better].view(-1, 1, 1).expand(-1, mL, 1)).squeeze(2)
+        fu[active] = best_f[better]
+    if groups is not None:  # repeats are dropped once, so an alias is never itself dropped
         u, fu = u[alias], fu[alias]
     return u, fu
 
 
-def _repeats(u: torch.Tensor, group: int, active: torch.Tensor | None):
-    """For rows ``u [N, m]`` in consecutive groups of ``group``: ``alias [N]``, the first row of the
-    group (among the ``active`` ones) at exactly the same point, and ``repeat [N]``, True where that
-    is an earlier row."""
-    n = u.shape[0] // group
-    U = u.view(n, group, -1)
-    same = (U.unsqueeze(2) == U.unsqueeze(1)).all(-1)  # [n, g, g]: row i of the group sits where row j does
-    if active is not None:
-        same &= active.view(n, 1, group)
-    first = same.to(torch.int8).argmax(-1)  # the earliest such j (i itself if none is earlier)
-    alias = (first + torch.arange(n, device=u.device).unsqueeze(-1) * group).flatten()
-    return alias, alias != torch.arange(u.shape[0], device=u.device)
+def _drop_repeats(active: torch.Tensor, groups: torch.Tensor, u: torch.Tensor, alias: torch.Tensor) -> torch.Tensor:
+    """``active`` without the rows that sit exactly where an earlier active row of their group
+    sits; ``alias`` (in place) points each dropped row at that earlier row."""
+    key = torch.cat([groups[active, None].to(u.dtype), u[active]], 1)
+    _, inverse = torch.unique(key, dim=0, return_inverse=True)
+    pos = torch.arange(active.numel(), device=u.device)
+    first = torch.full((int(inverse.max()) + 1,), active.numel(), dtype=torch.long, device=u.device)
+    rep = first.scatter_reduce(0, inverse, pos, "amin")[inverse]  # position of the first row with the same key
+    repeat = rep != pos
+    alias[active[repeat]] = active[rep[repeat]]
+    return active[~repeat]
 
 
 def stackelberg_lp_optima(A: torch.Tensor, B: torch.Tensor, iterations: int = 20):
@@ -426,24 +416,23 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
     idx, keep = _basin_candidates(f, _grid_neighbours(mL, r).to(A.device), options.top_k, options.basins,
                                   options.pool)
     k = idx.shape[1]  # [n, k] candidates (deterministic order, see _basin_candidates); keep: which are used
-    inst = torch.arange(n, device=A.device).repeat_interleave(k)
-    Ai, Bi, u0 = A2[inst], B2[inst], grid[idx.flatten()]
-    f0 = _objective_columns(Ai, Bi, u0.unsqueeze(-1), lam).squeeze(-1) if low else f.gather(1, idx).flatten()
+    u_all = grid[idx]  # [n, k, mL]
+    f_all = _objective_columns(A2, B2, u_all.transpose(1, 2), lam) if low else f.gather(1, idx)  # [n, k]
     if lam >= options.lp_from and options.lp_candidates > 0:  # the strong Stackelberg strategies, nudged inside
         u_lp, v_lp, ok = stackelberg_lp_optima(A2, B2, options.lp_iterations)
         top = torch.topk(torch.where(ok, v_lp, torch.full_like(v_lp, -math.inf)), min(options.lp_candidates, v_lp.shape[1]),
                          dim=-1).indices.sort(-1).values  # the best programs, in driver-action order
         u_lp = (1 - options.lp_nudge) * u_lp.gather(1, top.unsqueeze(-1).expand(-1, -1, mL)) + options.lp_nudge / mL
-        q = top.shape[1]
-        f_lp = _objective_columns(A2, B2, u_lp.transpose(1, 2), lam)  # [n, q]
-        u0 = torch.cat([u0.view(n, k, mL), u_lp], 1).flatten(0, 1)
-        f0 = torch.cat([f0.view(n, k), f_lp], 1).flatten()
+        u_all = torch.cat([u_all, u_lp], 1)
+        f_all = torch.cat([f_all, _objective_columns(A2, B2, u_lp.transpose(1, 2), lam)], 1)
         keep = torch.cat([keep, ok.gather(1, top)], 1)
-        k += q
-        inst = torch.arange(n, device=A.device).repeat_interleave(k)
-        Ai, Bi = A2[inst], B2[inst]
-    u, fu = refine_candidates(Ai, Bi, u0, f0, lam, options, group=k, active=keep.flatten())
-    u, fu = u.view(n, k, mL), fu.view(n, k)
+        k = u_all.shape[1]
+    rows = keep.flatten().nonzero().squeeze(-1)
+    inst = rows // k
+    f_idx = f_all.flatten()
+    u_c, f_c = refine_candidates(A2[inst], B2[inst], u_all.flatten(0, 1)[rows], f_idx[rows], lam, options, groups=inst)
+    fu = f_idx.index_copy(0, rows, f_c).view(n, k)
+    u = grid.new_zeros(n * k, mL).index_copy(0, rows, u_c).view(n, k, mL)
     k0 = min(options.top_k, k)
     best = _tie_key(fu[:, :k0]).argmax(-1)  # the first of the (near-)maxima, in grid order
     if k > k0:  # another basin's maximum, if it is higher by more than basin_margin (relative)
