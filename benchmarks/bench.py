@@ -496,11 +496,12 @@ def main():
             if k.endswith(("_before", "_fast")):
                 continue
             side = ""
-            for other in ("before", "fast"):
-                w = out.get(f"{k}_{other}")
-                if w:
-                    side += f"   {other}: {w:,.2f} (now {w / v if 'per_s' not in k else v / w:.2f}x faster)"
-            print(f"{k:>42}: {v:,.2f}{side}")
+            before = out.get(f"{k}_before")
+            for other, w in (("now", v), ("fast", out.get(f"{k}_fast"))):
+                if before and w:  # speed-up over the solver before issue 20
+                    side += f"   {other}: {before / w if 'per_s' not in k else w / before:.2f}x"
+            extra = "".join(f"   {o}: {out[f'{k}_{o}']:,.2f}" for o in ("before", "fast") if f"{k}_{o}" in out)
+            print(f"{k:>42}: {v:,.2f}{extra}{'   (speed-up over before:' + side + ')' if side else ''}")
     else:
         for k, v in out.items():
             print(f"{k:>42}: {v:,.2f}")
