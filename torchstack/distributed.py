@@ -64,6 +64,18 @@ class Sharded(Local):
         self.rank, self.world_size = dist.get_rank(), dist.get_world_size()
         self.comm_seconds = 0.0
         """Seconds spent in collectives (all_gather, all_reduce) so far."""
+        self.broken = False
+        """True once a collective failed (a process died): :func:`shutdown` then does not wait for the others."""
+
+    def _collective(self, collective, *args, **kw):
+        t0 = time.perf_counter()
+        try:
+            collective(*args, **kw)
+        except Exception:
+            self.broken = True
+            raise
+        finally:
+            self.comm_seconds += time.perf_counter() - t0
 
     def bounds(self, n: int, rank: int) -> tuple:
         """Rows lo..hi-1 of n owned by ``rank``: contiguous shards of ceil(n / world_size)."""
@@ -85,20 +97,16 @@ class Sharded(Local):
         if pad:
             x = torch.cat([x, x.new_zeros(pad, *x.shape[1:])])
         parts = [torch.empty_like(x) for _ in range(self.world_size)]
-        t0 = time.perf_counter()
-        self.dist.all_gather(parts, x.contiguous())
-        self.comm_seconds += time.perf_counter() - t0
+        self._collective(self.dist.all_gather, parts, x.contiguous())
         return torch.cat(parts)[:n]
 
     def any(self, flag: bool) -> bool:
         t = torch.tensor([1 if flag else 0], device=self.device)
-        t0 = time.perf_counter()
-        self.dist.all_reduce(t, op=self.dist.ReduceOp.MAX)
-        self.comm_seconds += time.perf_counter() - t0
+        self._collective(self.dist.all_reduce, t, op=self.dist.ReduceOp.MAX)
         return bool(t.item())
 
     def barrier(self) -> None:
-        self.dist.barrier()
+        self._collective(self.dist.barrier)
 
 
 def launched_by_torchrun() -> bool:
@@ -145,11 +153,12 @@ def shutdown(parallel) -> None:
 
     Called from a ``finally``: on the normal path every rank first waits at a barrier, so that no
     rank tears the group down (closing its connections) while another still uses it, and all
-    leave together; while an exception propagates (one rank may have failed alone) it does not
-    wait, which could hang, and only destroys this rank's side.
+    leave together; while an exception propagates (one rank may have failed alone), or once a
+    collective failed (a process died; ``train.py`` then ends with its one line), it does not wait,
+    which could hang, and only destroys this rank's side.
     """
     import sys
     if isinstance(parallel, Sharded) and parallel.dist.is_initialized():
-        if sys.exc_info()[0] is None:
+        if sys.exc_info()[0] is None and not parallel.broken:
             parallel.barrier()
         parallel.dist.destroy_process_group()
