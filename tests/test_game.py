@@ -9,8 +9,6 @@ import torch
 import torchstack
 from torchstack.game import (
     LeaderSolverOptions,
-    _best_grid_points,
-    _grid_points,
     composite,
     driver_best_response,
     driver_value,
@@ -21,6 +19,7 @@ from torchstack.game import (
     quantal_response,
     solve_leader,
 )
+from torchstack.solver import _best_grid_points, _grid_points
 
 
 def _dp_instances(tables, n_per_stage, seed):
@@ -89,7 +88,7 @@ def test_project_simplex_matches_brute_force():
 
 @pytest.mark.parametrize("m, resolution", [(2, 4000), (3, 300)])
 def test_solver_beats_exhaustive_fine_grid(m, resolution):
-    from torchstack.game import _grid_points
+    from torchstack.solver import _grid_points
     grid = _grid_points(m, resolution)
     for A, B in _random_instances(40, seed=m, m=m):
         v, u = solve_leader(A, B, 10.0)
@@ -146,15 +145,17 @@ def test_the_best_grid_points_miss_the_basin_of_issue_13():
 REFERENCE = Path(__file__).resolve().parent / "data" / "leader_reference.npz"
 
 
-def test_solver_reaches_the_reference_maximum_on_3200_instances():
+@pytest.mark.parametrize("settings", [{}, {"tolerance": 1e-9, "grid_dtype": torch.float32}], ids=["default", "fast"])
+def test_solver_reaches_the_reference_maximum_on_3200_instances(settings):
     """Issue 13: on every instance of the reference set (random, sharp, and DP-derived from the
     paper's and the four-lane scenario; benchmarks/leader_reference.py), the value is at least the
     best of 150-start SLSQP and a heavy multistart run, less 1e-4, and it is the objective at the
-    returned strategy, which lies on the simplex."""
+    returned strategy, which lies on the simplex. Also with issue 20's faster settings (float32
+    grid values, stopping tolerance 1e-9; not the default: results move)."""
     ref = np.load(REFERENCE)
     A, B = torch.from_numpy(ref["A"]).double(), torch.from_numpy(ref["B"]).double()
     assert A.shape == (3200, 6, 6) and set(ref["family"].tolist()) == {0, 1, 2, 3}
-    v, u = solve_leader(A, B, float(ref["lam"]))
+    v, u = solve_leader(A, B, float(ref["lam"]), LeaderSolverOptions(**settings))
     gap = v.numpy() - ref["reference"]
     worst = int(gap.argmin())
     assert gap.min() >= -1e-4, f"instance {worst} ({ref['families'][ref['family'][worst]]}) short by {-gap.min():.3g}"
@@ -165,7 +166,7 @@ def test_solver_reaches_the_reference_maximum_on_3200_instances():
 def test_candidates_that_meet_take_the_same_result():
     """Refinement with ``groups``: a candidate whose first step lands where an earlier one of its
     instance landed stops and takes that one's result, which is the result it would have reached."""
-    from torchstack.game import _best_grid_points, _grid_points, _grid_values, refine_candidates
+    from torchstack.solver import _best_grid_points, _grid_points, _grid_values, refine_candidates
     g = torch.Generator().manual_seed(8)
     A, B = -10 * torch.rand(30, 6, 6, generator=g), -10 * torch.rand(30, 6, 6, generator=g)
     grid = _grid_points(6, 10)
@@ -181,7 +182,7 @@ def test_candidates_that_meet_take_the_same_result():
 def test_candidates_are_the_best_points_and_other_grid_local_maxima():
     """Candidates: the 8 best grid points (as before issue 13), then the 4 best other grid points
     among the 64 best that are at least as good as their 30 grid neighbours (brute force)."""
-    from torchstack.game import _basin_candidates, _best_grid_points, _grid_neighbours, _grid_points, _grid_values
+    from torchstack.solver import _basin_candidates, _best_grid_points, _grid_neighbours, _grid_points, _grid_values
     g = torch.Generator().manual_seed(4)
     A, B = -10 * torch.rand(40, 6, 6, generator=g), -30 * torch.rand(40, 6, 6, generator=g)
     grid = _grid_points(6, 10)
@@ -235,8 +236,8 @@ def test_each_refinement_step_kind_is_needed():
     v, u = solve_leader(A, B, 10.0)
     assert torch.allclose(u.sum(-1), torch.ones(len(inst))) and (u >= 0).all()
     v_grad_only, _ = solve_leader(A, B, 10.0, LeaderSolverOptions(face_fractions=(), newton_shifts=()))
-    assert (v >= v_grad_only - 1e-12).all()
-    assert (v > v_grad_only + 1e-9).any()
+    assert (v >= v_grad_only - 1e-9 * v.abs().clamp(min=1.0)).all()  # to the stopping tolerance
+    assert (v > v_grad_only + 1e-7).any()
 
 
 def test_solver_is_deterministic_and_batch_independent():
@@ -339,3 +340,66 @@ def test_best_response_to_the_equilibrium_policy_reproduces_the_driver_values():
                                 r.leader_policy, c.sigma, c.lam, c.gamma)
     assert torch.allclose(V, r.driver_value, atol=1e-10)
     assert torch.allclose(y, r.driver_response, atol=1e-10)
+
+
+def test_value_tends_to_the_strong_stackelberg_value_from_below():
+    """Issue 20, a known answer no code of this package computes: as lam grows, the quantal
+    response tends to the best response and the leader's value tends, from below, to the strong
+    Stackelberg value of the same (A, B), computed by the multiple linear programs of Conitzer and
+    Sandholm (one scipy linprog per driver action, tests/slsqp_reference.py)."""
+    from slsqp_reference import strong_stackelberg
+    g = torch.Generator().manual_seed(60)
+    A = torch.randn(60, 6, 6, generator=g, dtype=torch.float64)
+    B = 3 * torch.randn(60, 6, 6, generator=g, dtype=torch.float64)
+    lp = torch.tensor([strong_stackelberg(A[i].numpy(), B[i].numpy())[0] for i in range(60)])
+    gaps = []
+    for lam in (10.0, 100.0, 1000.0):
+        gap = solve_leader(A, B, lam)[0] - lp
+        # from below, up to the weight that y(u) puts on responses better for the leader than the best
+        # response (not a bound: with one leader action the value is above; here at most 4.2e-7)
+        assert float(gap.max()) <= 1e-6
+        gaps.append(float(gap.mean()))
+    # measured: -0.090, -0.014, -0.0015: about 1/lam
+    assert gaps[0] < gaps[1] < gaps[2] and -0.15 < gaps[0] < -0.04 and -0.003 < gaps[2] < 0
+
+
+def test_batched_lp_optima_match_scipy_linprog():
+    """The solver's strong Stackelberg candidates (a batched simplex method in torch) have the
+    optimal values of scipy's linprog, program by program, and are feasible where it is."""
+    from scipy.optimize import linprog
+
+    from torchstack.solver import stackelberg_lp_optima
+    g = torch.Generator().manual_seed(61)
+    A = torch.randn(40, 6, 6, generator=g, dtype=torch.float64)
+    B = 3 * torch.randn(40, 6, 6, generator=g, dtype=torch.float64)
+    A[:20] = -10 * torch.rand(20, 6, 6, generator=g, dtype=torch.float64)  # and the reference set's families
+    B[:20] = -30 * torch.rand(20, 6, 6, generator=g, dtype=torch.float64)
+    u, v, ok = stackelberg_lp_optima(A, B)
+    assert torch.allclose(u.sum(-1)[ok], torch.ones(int(ok.sum()))) and bool((u >= 0).all())
+    for i in range(40):
+        a, b = A[i].numpy(), B[i].numpy()
+        for j in range(6):
+            o = [k for k in range(6) if k != j]
+            r = linprog(-a[:, j], A_ub=(b[:, o] - b[:, [j]]).T, b_ub=np.zeros(5), A_eq=np.ones((1, 6)), b_eq=[1.0],
+                        bounds=[(0, None)] * 6, method="highs")
+            assert bool(ok[i, j]) == (r.status == 0), (i, j)
+            if r.status == 0:
+                assert abs(float(v[i, j]) + r.fun) < 1e-7, (i, j)
+
+
+REFERENCE_LAMBDAS = Path(__file__).resolve().parent / "data" / "leader_reference_lambdas.npz"
+
+
+@pytest.mark.parametrize("lam", [1.0, 30.0, 100.0, 1000.0])
+def test_solver_reaches_the_reference_maximum_at_other_lambdas(lam):
+    """Issue 20: the quality bar at every lam a config accepts, not only the paper's 10: 150
+    instances at each of lam = 1, 30, 100, 1000 (benchmarks/leader_reference.py --lambdas), whose
+    reference also polishes the strong Stackelberg strategies with SLSQP."""
+    ref = np.load(REFERENCE_LAMBDAS)
+    assert sorted(set(ref["lam"].tolist())) == [1.0, 30.0, 100.0, 1000.0]
+    m = ref["lam"] == lam
+    A, B = torch.from_numpy(ref["A"][m]).double(), torch.from_numpy(ref["B"][m]).double()
+    v, u = solve_leader(A, B, lam)
+    gap = v.numpy() - ref["reference"][m]
+    assert torch.allclose(u.sum(-1), torch.ones(int(m.sum())), atol=1e-12) and bool((u >= 0).all())
+    assert gap.min() >= -1e-4, f"lam {lam}: instance {int(gap.argmin())} short by {-gap.min():.3g}"
