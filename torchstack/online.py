@@ -49,7 +49,7 @@ import math
 from dataclasses import dataclass, field
 
 import torch
-from torch.func import grad
+from torch.func import grad_and_value
 
 from .config import KEEP, AdaptConfig, ConfigError, OnlineConfig, PlanConfig
 from .data import Records
@@ -212,9 +212,10 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
             return online_loss(model, tables, (model.with_coefficients(params, v[:6]), lam_part), *rows,
                                anchor=anchor, prior=prior)
         v = torch.cat([w, log_lam.reshape(1)]) if with_lam else w
-        step = torch.linalg.solve(posterior_precision(model, tables, theta, rows, prior, with_lam), grad(loss_v)(v))
+        g, now = grad_and_value(loss_v)(v)
+        step = torch.linalg.solve(posterior_precision(model, tables, theta, rows, prior, with_lam), g)
         step = torch.cat([trust_region(step[:6], radius), step[6:].clamp(-1.0, 1.0)])
-        now, t = float(loss_v(v)), 1.0
+        now, t = float(now), 1.0
         for _ in range(8):  # backtracking: a step is taken only where the projected point lowers the loss
             w_new = w - t * step[:6]
             lam_new = (log_lam - t * step[6]) if with_lam else log_lam
@@ -385,9 +386,18 @@ class OnlineAssistant:
         self._plan = plan_of(self.tables, g, lam, self.options, self.parallel)
         self._planned = (g, lam)
         self.plans_made += 1
-        self.policies = torch.cat([self.policies, self._plan[0][None]])
-        self._plan_index = self.policies.shape[0] - 1
+        self._plan_index = self._announced_index(self._plan[0])
         return self._plan
+
+    def _announced_index(self, policy: torch.Tensor) -> int:
+        """The index of ``policy [T, S, mL]`` among the plans announced so far, added if new (an
+        earlier plan announced again, such as the guard's, shares its DP in the loss)."""
+        if self.policies.shape[0]:
+            same = (self.policies - policy).abs().flatten(1).amax(1) <= 1e-12
+            if bool(same.any()):
+                return int(same.nonzero()[0, 0])
+        self.policies = torch.cat([self.policies, policy[None]])
+        return self.policies.shape[0] - 1
 
     def rows_now(self):
         """Her rows for the loss (:func:`drive_rows`), kept while no row is added."""
@@ -408,8 +418,7 @@ class OnlineAssistant:
         if self._meta is None:
             plan = plan_of(self.tables, self.model.utility(self.theta_meta[0]).detach(), float(torch.exp(self.theta_meta[1])),
                            self.options, self.parallel)
-            self.policies = torch.cat([self.policies, plan[0][None]])
-            self._meta = (plan, self.policies.shape[0] - 1)
+            self._meta = (plan, self._announced_index(plan[0]))
         return self._meta
 
     def announce(self, x: int, policy: torch.Tensor, cont: torch.Tensor, generator: torch.Generator | None):
