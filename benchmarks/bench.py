@@ -482,6 +482,8 @@ def main():
     if args.dist_point:
         s, t = map(int, args.dist_point.split(","))
         dist_point(s, t, args.scale_iters, device)
+        from torchstack.cli import end_worker
+        end_worker(0)  # as the commands do (torchstack.cli.run_main): no finalization with gloo's threads alive
         return
     info = {"device": str(device), "clock": args.clock, "machine": platform.machine(), "cpus": os.cpu_count(),
             "torch_threads": torch.get_num_threads(), "torch": torch.__version__,

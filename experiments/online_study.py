@@ -142,9 +142,12 @@ def report(folder):
                     if tag not in ("main", "eps") and "-" in name:
                         r["scheme"] = f"{r['scheme']}+{tag}"
                     rows.append(r)
-    groups = {}
-    for r in rows:
-        groups.setdefault((r["set"], r["mode"], r["type"], r["scheme"]), []).append(r)
+    groups, seen = {}, set()
+    for r in rows:  # a record written twice (two runs of the same case side by side) counts once
+        key = (r["set"], r["mode"], r["type"], r["scheme"], r["seed"], r["drive"])
+        if key not in seen:
+            seen.add(key)
+            groups.setdefault(key[:4], []).append(r)
     print("| set | driver | type | scheme | seeds | cumulative regret (20 drives) | drive-20 regret | success | explored steps | unsafe explored | coef error at 20 |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     order = lambda k: (k[0], k[1], k[2], SCHEMES.index(k[3]) if k[3] in SCHEMES else 9, k[3])  # noqa: E731
@@ -160,6 +163,27 @@ def report(folder):
               f"| {succ:.3f} | {sum(r['explored'] for r in g)} | {sum(r['unsafe_explored'] for r in g)} | "
               f"{(sum(errs) / len(errs)) if errs else float('nan'):.2f} |")
     return groups
+
+
+def compact(groups):
+    """One row per driver: the cumulative regret over the drives per scheme (mean ± standard error
+    over seeds, [seeds]), the lowest success per drive of ``info``, and its explored and unsafe steps."""
+    schemes = [x for x in (*SCHEMES, "info+lam") if any(k[3] == x for k in groups)]
+    print("\n| set | driver | type | " + " | ".join(schemes) + " | info: explored steps / unsafe |")
+    print("| --- | --- | --- | " + " | ".join("---" for _ in schemes) + " | --- |")
+    for name, mode, t in sorted({k[:3] for k in groups}):
+        cells = []
+        for sch in schemes:
+            rows = groups.get((name, mode, t, sch))
+            if not rows:
+                cells.append("-")
+                continue
+            seeds = sorted({r["seed"] for r in rows})
+            m, se = _mean_se([sum(r["regret"] for r in rows if r["seed"] == x) for x in seeds])
+            cells.append(f"{m:.1f} ± {se:.1f} [{len(seeds)}]" if len(seeds) > 1 else f"{m:.1f} [1]")
+        info = groups.get((name, mode, t, "info"), [])
+        extra = f"{sum(r['explored'] for r in info)} / {sum(r['unsafe_explored'] for r in info)}" if info else "-"
+        print(f"| {name} | {mode} | {t} | " + " | ".join(cells) + f" | {extra} |")
 
 
 def targets(groups, scheme="info"):
@@ -249,6 +273,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.report:
         groups = report(args.report)
+        compact(groups)
         for scheme in sorted({k[3] for k in groups} - {"meta", "offline"}):
             targets(groups, scheme)
         figures(groups, args.report)

@@ -214,7 +214,7 @@ def _wait_for_checkpoint(path, proc, min_iter, timeout=300):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_interrupted_and_resumed_run_equals_straight_run(trained, tmp_path, sig):
     d, _ = trained
-    iters = 25
+    iters = 40  # the 35 iterations after the first checkpoint leave the signal time to arrive under load
     straight = tmp_path / "straight.pt"
     r = subprocess.run(_train_cmd(d, straight, iters), capture_output=True, text=True,
                        env=dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1"))

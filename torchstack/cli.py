@@ -22,7 +22,32 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message):
         from .distributed import is_first_process
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n" if is_first_process() else None)
+        if not is_first_process():
+            end_worker(EXIT_USAGE, quiet=True)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+USAGE_GRACE_S = 60
+"""How long a process of a launch other than rank 0 waits before it leaves on a user mistake:
+rank 0 prints the mistake and leaves first, and torchrun then ends the others. Had one of them
+left first, torchrun would have ended rank 0 before it printed (seen under load in CI)."""
+
+
+def end_worker(code: int, quiet: bool = False) -> None:
+    """Leave a process of a torchrun launch: its streams flushed, by ``os._exit`` (the interpreter's
+    finalization, where a native thread of torch.distributed still alive aborts the process with
+    "terminate called without an active exception", is not run; its process group is already
+    destroyed). ``quiet``: a rank other than 0 on a user mistake, which waits for torchrun to end it
+    (:data:`USAGE_GRACE_S`). In plain python it returns."""
+    from .distributed import is_worker_of_many
+    if not is_worker_of_many():
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if quiet:
+        import time
+        time.sleep(USAGE_GRACE_S)
+    os._exit(code)
 
 
 def add_common_args(p: argparse.ArgumentParser, checkpoint_config: bool) -> None:
@@ -47,23 +72,19 @@ def add_common_args(p: argparse.ArgumentParser, checkpoint_config: bool) -> None
 def run_main(prog: str, main) -> None:
     """Call ``main()``; turn user mistakes into one line on stderr and exit status 2.
 
-    Under torchrun every process meets the same mistake; only rank 0 prints it. A process of a
-    launch then ends with ``os._exit`` once its streams are flushed (its process group is already
-    destroyed): the interpreter's finalization, where a native thread of torch.distributed still
-    alive aborts the process ("terminate called without an active exception", SIGABRT), is not run.
+    Under torchrun every process meets the same mistake; only rank 0 prints it, and the others wait
+    for torchrun to end them (:func:`end_worker`). A process of a launch ends by :func:`end_worker`.
     """
     from .checkpoint import CheckpointError
-    from .distributed import is_first_process, is_worker_of_many
+    from .distributed import is_first_process
     try:
         code = main() or 0
     except (UsageError, ConfigError, CheckpointError) as e:
-        if is_first_process():
-            print(f"{prog}: error: {e}", file=sys.stderr)
+        if not is_first_process():
+            end_worker(EXIT_USAGE, quiet=True)
+        print(f"{prog}: error: {e}", file=sys.stderr)
         code = EXIT_USAGE
-    if is_worker_of_many():
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
+    end_worker(code)
     sys.exit(code)
 
 
