@@ -487,9 +487,9 @@ class OnlineAssistant:
         tables, cfg = self.tables, self.tables.config
         how_b = driver_action or self.plan_cfg.driver_action
         max_steps = max_steps or self.plan_cfg.max_steps
-        goal, g_true, ns = tables.goal_index, tables.driver_reward[k], tables.next_state
+        g_true = tables.driver_reward[k]
         x = int(start)
-        ep = OnlineEpisode([x], [], [], [], reached=(x == goal))
+        ep = OnlineEpisode([x], [], [], [], reached=(x == tables.goal_index))
         for _ in range(max_steps):
             if ep.reached:
                 break
@@ -507,14 +507,7 @@ class OnlineAssistant:
                 b = pick(y, how_b, generator)
             else:
                 b = KEEP
-            x2 = int(ns[x, a, b])
-            r = float(g_true[x, a, b])
-            if x2 == goal:
-                r += float(tables.terminal_reward[goal])
-                ep.reached = True
-            ep.leader_actions.append(a)
-            ep.driver_actions.append(b)
-            ep.rewards.append(r)
+            x2 = ep.step(tables, g_true, x, a, b)
             ep.announced.append(u.tolist())
             ep.explored.append(bool(explored))
             ep.unsafe.append(bool(self.unsafe_table[x, a, b]))
@@ -524,7 +517,6 @@ class OnlineAssistant:
             c = self.coefficients()
             ep.coefficients.append(None if c is None else c.tolist())
             ep.lam_hat.append(self.lam_hat)
-            ep.states.append(x2)
             x = x2
         self.drives += 1
         return ep

@@ -106,6 +106,20 @@ class Episode:
     def total_reward(self) -> float:
         return float(sum(self.rewards))
 
+    def step(self, tables: Tables, driver_reward: torch.Tensor, x: int, a: int, b: int) -> int:
+        """Add the step (x, a, b) with her reward g^F(x, a, b) (plus q on reaching the goal) from
+        ``driver_reward [S, mL, mF]``; returns the next state f(x, a, b)."""
+        x2 = int(tables.next_state[x, a, b])
+        r = float(driver_reward[x, a, b])
+        if x2 == tables.goal_index:
+            r += float(tables.terminal_reward[x2])
+            self.reached = True
+        self.leader_actions.append(a)
+        self.driver_actions.append(b)
+        self.rewards.append(r)
+        self.states.append(x2)
+        return x2
+
 
 def pick(p: torch.Tensor, how: str, generator: torch.Generator | None) -> int:
     """An action from the distribution ``p [m]``: its first maximum (``argmax``) or a sample."""
@@ -142,16 +156,7 @@ def run_episode(tables: Tables, plan: Plan, true_type: int, start: int, max_step
                 ep.forced_applied = True
                 pending.remove(f)
                 break
-        x2 = int(tables.next_state[x, a, b])
-        r = float(g_true[x, a, b])
-        if x2 == goal:
-            r += float(tables.terminal_reward[goal])
-            ep.reached = True
-        ep.leader_actions.append(a)
-        ep.driver_actions.append(b)
-        ep.rewards.append(r)
-        ep.states.append(x2)
-        x = x2
+        x = ep.step(tables, g_true, x, a, b)
     for f in pending:
         ep.notes.append(f"forced action {f} never applied: the drive did not visit that state/step")
     return ep
