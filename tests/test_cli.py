@@ -21,6 +21,12 @@ def run(script, *args, cwd=None, timeout=600):
                           capture_output=True, text=True, timeout=timeout)
 
 
+def default_sigint():
+    """In the child: SIGINT back to its default. A suite started in the background of a shell without
+    job control runs with SIGINT ignored, which its children inherit: Ctrl-C could not be tested."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def snapshot(folder):
     out = {}
     for p in sorted(Path(folder).rglob("*")):
@@ -221,7 +227,7 @@ def test_interrupted_and_resumed_run_equals_straight_run(trained, tmp_path, sig)
     assert r.returncode == 0, r.stderr
     ckpt = tmp_path / "cut.pt"
     proc = subprocess.Popen(_train_cmd(d, ckpt, iters), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1"))
+                            env=dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1"), preexec_fn=default_sigint)
     _wait_for_checkpoint(ckpt, proc, 5)
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=120)

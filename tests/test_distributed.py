@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from launch import run_launch  # noqa: E402  (tests/ is on sys.path)
-from test_cli import _wait_for_checkpoint, run  # noqa: E402
+from test_cli import _wait_for_checkpoint, default_sigint, run  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--set", "train.trees_per_type=40", "--set", "adapt.held_out_trees=10", "--no-progress"]
@@ -21,7 +21,8 @@ def torchrun(*args, nproc=2, timeout=600, script="train.py", **popen):
            str(ROOT / script), *map(str, args)]
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
     if popen:
-        return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=default_sigint)
     return run_launch(cmd, env=env, timeout=timeout)
 
 
