@@ -62,7 +62,7 @@ def add_common_args(p: argparse.ArgumentParser, checkpoint_config: bool) -> None
                        help="override adapt.* / plan.* / online.* options, or scenario keys the checkpoint must "
                             "match")
     else:
-        p.add_argument("--config", help="JSON or TOML config file (scenario keys, [train], [adapt], [plan])")
+        p.add_argument("--config", help="JSON or TOML config file (scenario keys, [train], [adapt], [plan], [online])")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a config value, e.g. --set lam=5 --set train.alpha=0.02 (repeatable)")
     p.add_argument("--data-dir", default="data", help="where the decision trees are cached (default data/)")

@@ -2,7 +2,7 @@
 
 Every number of the paper's scenario is a default here, never a constant in code.
 A config file (JSON or TOML) holds the scenario keys at top level and the run
-options in the tables ``train``, ``adapt`` and ``plan``; unknown keys are refused.
+options in the tables ``train``, ``adapt``, ``plan`` and ``online``; unknown keys are refused.
 Values are validated once, here, with a one-line :class:`ConfigError` naming the field.
 """
 from __future__ import annotations
