@@ -173,13 +173,8 @@ def features_loss(params, terms: CostTerms, cont: torch.Tensor, leader: torch.Te
     """Eq. (9) of one task over its rows, sum_n weight_n (-log y_n(b_n)); for the residual model
     plus (penalty / 2) ||r||^2, which holds r to 0 where the data do not pull it away."""
     ce = (weight * row_losses(params, terms, cont, leader, action, state, model, lam)).sum()
-    return ce + residual_penalty(params, penalty)
-
-
-def residual_penalty(params, penalty: float):
-    """(penalty / 2) ||r||^2 of the residual model's r (SPEC 11); 0 for w alone or penalty 0."""
     r = split(params)[1]
-    return 0.0 if r is None or not penalty else 0.5 * penalty * (r * r).sum()
+    return ce if r is None or not penalty else ce + 0.5 * penalty * (r * r).sum()
 
 
 def stage_values(tables: Tables, g: torch.Tensor, options: LeaderSolverOptions = LeaderSolverOptions(),

@@ -23,7 +23,6 @@ from .features import (
     features_adapt_iteration,
     features_meta_iteration,
     initial_coefficients,
-    residual_penalty,
     split,
     structured_utility,
 )
@@ -94,21 +93,9 @@ class TabularModel(_StepSizes):
         """``[N, mL, mF]`` the utility's rows at ``states [N]`` (differentiable in ``params``)."""
         return params[states]
 
-    def regularizer(self, params) -> torch.Tensor | float:
-        """What the model's loss adds to the cross-entropy (none here)."""
-        return 0.0
-
     def prior_part(self, params) -> torch.Tensor:
         """What online adaptation's prior holds near the meta parameters (SPEC 12): the table."""
         return params
-
-    def project(self, params):
-        """The parameters mapped back into their valid range after a step (the tabular model has none)."""
-        return params
-
-    def radii(self, params):
-        """The trust region of each leaf's step (none for the tabular model)."""
-        return None
 
     def describe(self, params) -> dict:
         """Scalars to log besides the losses (none for the tabular model)."""
@@ -176,15 +163,8 @@ class StructuredModel(_StepSizes):
         f = self.features
         return coefficient_jacobian(f.terms.at(states), self.coefficients(params), f.obstacles)
 
-    def regularizer(self, params):
-        """(penalty / 2) ||r||^2 for the residual model (SPEC 11); none for w alone."""
-        return residual_penalty(params, self.structure.penalty)
-
     def project(self, params):
         return self.structure.project(params)
-
-    def radii(self, params):
-        return self.structure.radii(params)
 
     def describe(self, params) -> dict:
         return {f"coefficients/{name}": float(v) for name, v in zip(COEFFICIENTS, self.coefficients(params).tolist())}

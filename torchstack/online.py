@@ -141,8 +141,7 @@ def drive_rows(rows: Records, policies: torch.Tensor, row_plan: torch.Tensor, mF
 
 def online_loss(model, tables: Tables, theta, plans: torch.Tensor, which: torch.Tensor, leader: torch.Tensor,
                 action: torch.Tensor, state: torch.Tensor, anchor=None, prior: float = 1.0) -> torch.Tensor:
-    """The negative log-posterior of her rows: -sum_n log y_n(b_n) + the model's regularizer +
-    1/(2 prior^2) ||v - v_meta||^2, with y_n = softmax(lam B_n^T u_n),
+    """The negative log-posterior of her rows: -sum_n log y_n(b_n) + 1/(2 prior^2) ||v - v_meta||^2, with y_n = softmax(lam B_n^T u_n),
     B_n = g_hat(x_n) + gamma V^F_1(f(x_n, ., .)) (:func:`row_continuations`, a function of the model
     too), lam = exp(log_lam) and v = (the model's :meth:`prior_part`, log lam) (``anchor``: v_meta;
     None: no prior term).
@@ -157,7 +156,7 @@ def online_loss(model, tables: Tables, theta, plans: torch.Tensor, which: torch.
     g = model.utility(params)
     B = g[state] + row_continuations(tables, g, lam, plans, which, state)
     logp = torch.log_softmax(lam * torch.einsum("na,nab->nb", leader, B), dim=-1)
-    loss = -(action * logp).sum() + model.regularizer(params)
+    loss = -(action * logp).sum()
     if anchor is not None:
         d = model.prior_part(params) - model.prior_part(anchor[0])
         loss = loss + (0.5 / prior ** 2) * ((d * d).sum() + (log_lam - anchor[1]) ** 2)
