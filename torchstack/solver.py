@@ -29,11 +29,12 @@ def leader_derivatives(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, lam: f
     M = diag(r) - r y^T - y r^T (the derivative of D w in z = lam B^T u at fixed w).
     Returns ``(f [N], grad [N, mL], Hess [N, mL, mL])``.
     """
-    y = torch.softmax(lam * torch.einsum("nab,na->nb", B, u), dim=-1)
-    w = torch.einsum("nab,na->nb", A, u)
+    ur = u.unsqueeze(1)
+    y = torch.softmax(torch.bmm(ur, B).squeeze(1).mul_(lam), dim=-1)
+    w = torch.bmm(ur, A).squeeze(1)
     f = (w * y).sum(-1)
     r = y * (w - f.unsqueeze(-1))
-    grad = torch.einsum("nab,nb->na", A, y) + lam * torch.einsum("nab,nb->na", B, r)
+    grad = torch.bmm(A, y.unsqueeze(-1)).squeeze(-1) + lam * torch.bmm(B, r.unsqueeze(-1)).squeeze(-1)
     Bt = B.transpose(1, 2)
     D = torch.diag_embed(y) - y.unsqueeze(-1) * y.unsqueeze(-2)
     ADB = lam * (A @ D @ Bt)
@@ -145,8 +146,10 @@ class LeaderSolverOptions:
     (1e-9 was measured in issue 20: 1.2-1.3x on a DP stage's solve, but results move; docs/solver.md.)"""
     grid_dtype: torch.dtype | None = None
     """The grid values (step 1, which only picks the candidates) in this precision, the candidates'
-    values then again in the input's; None: the input's. (torch.float32 was measured in issue 20:
-    about 2x on the grid values, the same answers to 1e-9 on the reference set, but results move.)"""
+    values then again in the input's; None: the input's. (torch.float32, measured in issue 20: about
+    2x on the grid values, 11-13 % on a DP stage; the reference sets hold, `python train.py
+    --config configs/paper.toml` writes the same checkpoint to the bit, but near-flat optima of the
+    four-lane road get other strategies, so results move: docs/solver.md.)"""
     lp_from: float = 20.0
     """From this lam on, the strong Stackelberg strategies (:func:`stackelberg_lp_optima`) are
     candidates too (issue 20: at large lam the maximum can sit in a basin next to one of them,
@@ -221,23 +224,23 @@ def _face_newton_directions(grad, hess, free, shifts):
     On the face (coordinates ``free`` [N, m] as 0/1), solve (H - mu I) d + nu 1 = -grad with
     1^T d = 0 and d = 0 off the face, mu = shift * max|H_face|: shift 0 is Newton's step, larger
     shifts bend it toward the face gradient (a trust region in one batched solve). Directions
-    are scaled to max|d| <= 1; a singular system gives d = 0. Returns ``[N, m, R]``.
+    are scaled to max|d| <= 1; a singular system gives d = 0. Returns ``[N, R, m]``.
     """
     N, m = grad.shape
-    R = shifts.numel()
-    mask2 = free.unsqueeze(-1) * free.unsqueeze(-2)
-    Hf = hess * mask2
+    Hf = hess * (free.unsqueeze(-1) * free.unsqueeze(-2))
     mu = Hf.abs().amax((-1, -2)).clamp(min=1e-12)[:, None] * shifts  # [N, R]
-    K = torch.zeros(N, R, m + 1, m + 1, dtype=grad.dtype, device=grad.device)
-    K[..., :m, :m] = (Hf + torch.diag_embed(1 - free)).unsqueeze(1) - mu[..., None, None] * torch.diag_embed(free).unsqueeze(1)
-    K[..., :m, m] = free.unsqueeze(1)
-    K[..., m, :m] = free.unsqueeze(1)
-    rhs = torch.cat([-grad * free, torch.zeros_like(grad[:, :1])], -1).unsqueeze(1).expand(N, R, m + 1)
+    K0 = grad.new_zeros(N, m + 1, m + 1)
+    K0[:, :m, :m] = Hf + torch.diag_embed(1 - free)
+    K0[:, :m, m] = free
+    K0[:, m, :m] = free
+    E = torch.diag_embed(torch.cat([free, torch.zeros_like(free[:, :1])], -1)).unsqueeze(1)  # [N, 1, m+1, m+1]
+    K = K0.unsqueeze(1) - mu[..., None, None] * E
+    rhs = torch.cat([-grad * free, torch.zeros_like(grad[:, :1])], -1).unsqueeze(1).expand(N, shifts.numel(), m + 1)
     sol, info = torch.linalg.solve_ex(K, rhs)
     d = sol[..., :m] * free.unsqueeze(1)
     ok = (info == 0).unsqueeze(-1) & torch.isfinite(d).all(-1, keepdim=True)
     d = torch.where(ok, d, torch.zeros_like(d))
-    return (d / d.abs().amax(-1, keepdim=True).clamp(min=1.0)).transpose(1, 2)
+    return d / d.abs().amax(-1, keepdim=True).clamp(min=1.0)
 
 
 def _trial_points(A, B, u, lam, steps, fractions, shifts, factors):
@@ -252,7 +255,7 @@ def _trial_points(A, B, u, lam, steps, fractions, shifts, factors):
     ue = u.unsqueeze(-1)
     parts = [ue + grad.unsqueeze(-1) * steps, ue + g_face.unsqueeze(-1) * (t_max * fractions).unsqueeze(1)]
     if shifts.numel():
-        d = _face_newton_directions(grad, hess, free, shifts)  # [N, m, R]
+        d = _face_newton_directions(grad, hess, free, shifts).transpose(1, 2)  # [N, m, R]
         parts.append((ue.unsqueeze(-1) + d.unsqueeze(-1) * factors).flatten(2))
     trial = project_simplex(torch.cat(parts, -1).transpose(1, 2)).transpose(1, 2)
     return torch.where(trial > _ZERO, trial, torch.zeros_like(trial))
