@@ -392,6 +392,26 @@ def stackelberg_lp_optima(A: torch.Tensor, B: torch.Tensor, iterations: int = 20
     return u.view(n, k, m), (u * c).sum(-1).view(n, k), feasible.view(n, k)
 
 
+def _distinct_instances(A: torch.Tensor, B: torch.Tensor):
+    """``(first [d], inverse [n])`` where ``A, B [n, mL, mF]`` repeat instances (A and B both equal):
+    the first row of each distinct instance, in row order, and which of them each row is;
+    ``(None, None)`` where all rows are distinct. (In the planner's DP stages about 1 state in 11
+    has the composites of another: the same road ahead and the same values.)"""
+    n = A.shape[0]
+    if n < 2:
+        return None, None
+    _, inverse = torch.unique(torch.cat([A.detach().flatten(1), B.detach().flatten(1)], 1), dim=0,
+                              return_inverse=True)
+    d = int(inverse.max()) + 1
+    if d == n:
+        return None, None
+    rows = torch.arange(n, device=A.device)
+    first = torch.full((d,), n, dtype=torch.long, device=A.device).scatter_reduce(0, inverse, rows, "amin")
+    order = torch.argsort(first)  # the distinct instances in the order of their first rows
+    rank = torch.empty_like(order).scatter_(0, order, torch.arange(d, device=A.device))
+    return first[order], rank[inverse]
+
+
 def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
                  options: LeaderSolverOptions = LeaderSolverOptions()):
     """Solve max_{u in simplex} u^T A y(u), y(u) = softmax(lam B^T u), for a whole batch (eq. 8).
@@ -403,13 +423,17 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
     Returns:
         ``(value [...], strategy [..., mL])``; every strategy lies on the simplex. Deterministic:
         the same inputs give the same strategy (ties go to the earliest of the best grid points,
-        then to the earliest of the other local maxima).
+        then to the earliest of the other local maxima). Equal instances of the batch are solved once.
     """
     A, B = torch.broadcast_tensors(A, B)
     mL = A.shape[-2]
     batch = A.shape[:-2]
     A2 = A.reshape(-1, *A.shape[-2:])
     B2 = B.reshape(-1, *B.shape[-2:])
+    first, inverse = _distinct_instances(A2, B2)
+    if first is not None:  # equal instances are solved once: each row's arithmetic is its own
+        value, strategy = solve_leader(A2[first], B2[first], lam, options)
+        return value[inverse].reshape(batch), strategy[inverse].reshape(*batch, mL)
     n = A2.shape[0]
     r = options.resolution or default_resolution(mL)
     grid = _grid_points(mL, r).to(dtype=A.dtype, device=A.device)  # [C, mL]
