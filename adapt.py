@@ -107,13 +107,13 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
     model = driver_model(ck["model"], tables_d, config.train)
     p_meta = params_to(ck["params"], device)
     params = adapt_parameters(model, p_meta, pool.to(device), ad, torch.Generator().manual_seed(seed),
-                              parallel=parallel)
+                              config.solver.options(), parallel=parallel)
     adapted_path = os.path.join(out, f"{stem}.type{k + 1}.adapted.pt")
     if parallel.is_writer:
         save_atomic(model_checkpoint("adapted", config, model, params, driver_type=k + 1,
                                      source=os.path.abspath(args.ckpt), adapt_seed=seed), adapted_path)
 
-    plan = make_plan(tables_d, model.utility(params), k, parallel=parallel)
+    plan = make_plan(tables_d, model.utility(params), k, config.solver.options(), parallel=parallel)
     ep = run_episode(tables_d, plan, k, start, config.plan.max_steps)
     say(f"{sc.driver_types[k].name}, {model.kind} model adapted with C={ad.iterations}, K={ad.trees}, "
         f"alpha={getattr(ad, step)}; goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
@@ -159,15 +159,15 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
     elif args.profile:
         writable_dir(os.path.dirname(os.path.abspath(args.profile)), "profile folder")
     assistant = OnlineAssistant(tables, model, params_to(ck["params"], device), config.online, config.adapt,
-                                config.plan, parallel=parallel, **prof)
+                                config.plan, config.solver.options(), parallel=parallel, **prof)
     o = config.online
     say(f"{sc.driver_types[k].name}, {model.kind} model learning online from her drives (explore = {o.explore}"
         + (f", weight {o.weight:g}" if o.explore == "info" else f", epsilon {o.epsilon:g}" if o.explore == "epsilon"
            else "") + (", lambda estimated" if o.estimate_lam else "")
         + (f"; profile {args.profile}: {assistant.drives} earlier drives, {len(assistant.rows)} rows" if prof else "")
         + f"); goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
-    oracle = run_episode(tables, make_plan(tables, tables.driver_reward[k], k, parallel=parallel), k, start,
-                         config.plan.max_steps)
+    oracle = run_episode(tables, make_plan(tables, tables.driver_reward[k], k, config.solver.options(), parallel=parallel),
+                         k, start, config.plan.max_steps)
     writer = None
     if args.logdir and parallel.is_writer:
         from torch.utils.tensorboard import SummaryWriter

@@ -142,35 +142,36 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
     offsets = None if ck_f is None else (driver_model("features", tables, ck_f["config"].train),
                                          params_to(ck_f["params"], device))
     gen = torch.Generator().manual_seed(seed)
+    solver = config.solver.options()
     episodes, forced_runs, sweeps = [], [], []
     paper_eps, coefficients, cross_entropy = {}, {}, {}
     for k in types:
         mine = pool.of_type(k).to(device)
         models = {}
         if {"adapted", "identifiable"} & set(schemes) or k in forced_cases:
-            p_adapted = adapt_parameters(model, p_meta, mine, config.adapt, gen, parallel=parallel)
+            p_adapted = adapt_parameters(model, p_meta, mine, config.adapt, gen, solver, parallel=parallel)
             models["adapted"] = model.utility(p_adapted)
             if model.kind != "tabular":
                 coefficients[k + 1] = {"adapted": model.coefficients(p_adapted).tolist(),
                                        "meta": model.coefficients(p_meta).tolist()}
         if "scratch" in schemes:
             models["scratch"] = model.utility(adapt_parameters(model, model.uninformed(config.train, sc.seed), mine,
-                                                               config.adapt, gen, parallel=parallel))
+                                                               config.adapt, gen, solver, parallel=parallel))
         models["meta"], models["oracle"], models["driver-only"] = model.utility(p_meta), tables.driver_reward[k], None
         if "identifiable" in schemes:
             models["identifiable"] = replace_row_means(tables.driver_reward[k], models["adapted"])
         if offsets is not None:  # the tabular utilities with the structured model's row means (adapted to k)
             f_model, w_meta = offsets
-            g_w = f_model.utility(adapt_parameters(f_model, w_meta, mine, config.adapt, gen, parallel=parallel))
+            g_w = f_model.utility(adapt_parameters(f_model, w_meta, mine, config.adapt, gen, solver, parallel=parallel))
             for s in ("adapted", "meta", "scratch"):
                 if s in models:
                     models[s] = replace_row_means(models[s], g_w)
         rows = kept.of_type(k)
         if len(rows):  # how well each model predicts her held-out trees (the DP with the data-collection leader)
-            cross_entropy[k + 1] = {s: predictive_loss(tables, models[s], rows, parallel=parallel)
+            cross_entropy[k + 1] = {s: predictive_loss(tables, models[s], rows, solver, parallel=parallel)
                                     for s in ("adapted", "meta", "scratch", "oracle") if s in models}
         needed = sorted((set(schemes) - {"online"}) | ({"adapted"} if k in forced_cases else set()))  # one order
-        plans = {s: make_plan(tables, models[s], k, parallel=parallel) for s in needed}
+        plans = {s: make_plan(tables, models[s], k, solver, parallel=parallel) for s in needed}
         n_eps = args.episodes if args.driver == "sample" else 1
         if args.drives:  # one driver, D drives in a row from seeded starts, the same under every scheme
             order = torch.randint(len(starts_of[k]), (args.drives,), generator=torch.Generator().manual_seed(seed + k))
@@ -233,7 +234,8 @@ def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, p
     sc = config.scenario
     assistant = None
     if scheme == "online":
-        assistant = OnlineAssistant(tables, model, p_meta, config.online, config.adapt, config.plan, parallel=parallel)
+        assistant = OnlineAssistant(tables, model, p_meta, config.online, config.adapt, config.plan,
+                                    config.solver.options(), parallel=parallel)
     out = []
     for d, start in enumerate(starts):
         if assistant is None:

@@ -151,6 +151,22 @@ def test_evaluate_drives_in_a_row_with_the_online_scheme(trained, tmp_path):
     assert (tmp_path / "drives_regret.png").is_file() and "drives in a row" in (tmp_path / "results.md").read_text()
 
 
+def test_solver_settings_from_the_command_line(trained, tmp_path):
+    """Issue 20: --set solver.KEY=VALUE reaches the leader solver of train.py (recorded in the
+    checkpoint's config, so evaluate.py and adapt.py use it too) and can be overridden there."""
+    d, _ = trained
+    r = run("train.py", "--iters", 2, "--ckpt", tmp_path / "fast.pt", "--logdir", tmp_path / "runs", "--data-dir",
+            d / "data", "--no-progress", "--set", "solver.grid=float32", "--set", "solver.tolerance=1e-9", *TINY)
+    assert r.returncode == 0, r.stderr
+    ck = torch.load(tmp_path / "fast.pt", weights_only=True)
+    assert ck["config"]["solver"]["grid"] == "float32" and ck["config"]["solver"]["tolerance"] == 1e-9
+    r = run("evaluate.py", "--ckpt", tmp_path / "fast.pt", "--data-dir", d / "data", "--out", tmp_path / "res",
+            "--types", "2", "--schemes", "meta", "--no-figures", "--set", "solver.iterations=30")
+    assert r.returncode == 0, r.stderr
+    _bad("train.py", ["--iters", 2, "--set", "solver.grid=float16", *TINY], "solver.grid", d)
+    _bad("evaluate.py", ["--ckpt", tmp_path / "fast.pt", "--set", "solver.top_k=0"], "solver.top_k", d)
+
+
 def _bad(script, args, message, folder):
     before = snapshot(folder)
     r = run(script, *args)

@@ -52,8 +52,24 @@ def test_json_and_toml_files_and_overrides(tmp_path):
 
 
 def test_round_trip_through_dict():
-    c = load_config(None, ["lam=3", "adapt.iterations=4"])
+    c = load_config(None, ["lam=3", "adapt.iterations=4", "solver.grid=float32", "solver.lp_from=Infinity"])
     assert config_from_dict(json.loads(json.dumps(c.to_dict()))) == c
+
+
+def test_the_solver_table_is_the_leader_solvers_options():
+    """Issue 20: [solver] defaults are the solver's own (the settings docs/results.md was computed
+    with), and each key reaches LeaderSolverOptions."""
+    import math
+
+    import torch
+
+    from torchstack.solver import LeaderSolverOptions
+    assert Config().solver.options() == LeaderSolverOptions()
+    o = load_config(None, ["solver.grid=float32", "solver.tolerance=1e-9", "solver.iterations=12", "solver.top_k=6",
+                           "solver.basins=0", "solver.pool=64", "solver.resolution=8", "solver.lp_from=Infinity"]
+                    ).solver.options()
+    assert (o.grid_dtype, o.tolerance, o.iterations, o.top_k, o.basins, o.pool, o.resolution) == \
+        (torch.float32, 1e-9, 12, 6, 0, 64, 8) and math.isinf(o.lp_from)
 
 
 @pytest.mark.parametrize("raw, message", [
@@ -82,6 +98,13 @@ def test_round_trip_through_dict():
     ({"goal_reward": "sometimes"}, r"^goal_reward: expected 'terminal' or 'arrival'"),
     ({"train": {"alpha": -1}}, r"^train\.alpha: expected a number > 0"),
     ({"train": {"driver_action": "guess"}}, r"^train\.driver_action: expected 'argmax' or 'sample'"),
+    ({"solver": {"grid": "float16"}}, r"^solver\.grid: expected one of 'float64', 'float32', got 'float16'"),
+    ({"solver": {"tolerance": 0}}, r"^solver\.tolerance: expected a number in \(0, 1\)"),
+    ({"solver": {"top_k": 0}}, r"^solver\.top_k: expected a positive integer"),
+    ({"solver": {"basins": -1}}, r"^solver\.basins: expected an integer >= 0"),
+    ({"solver": {"resolution": 40}}, r"^solver\.resolution: expected 0 \(automatic\) to 20"),
+    ({"solver": {"lp_from": -1}}, r"^solver\.lp_from: expected a number > 0"),
+    ({"solver": {"newton": 1}}, r"^solver: unknown key 'newton'"),
 ])
 def test_invalid_values_are_refused_with_the_field_named(raw, message):
     with pytest.raises(ConfigError, match=message) as e:

@@ -54,15 +54,17 @@ def add_common_args(p: argparse.ArgumentParser, checkpoint_config: bool) -> None
     """--config, --set, --data-dir and --device, shared by the commands.
 
     With ``checkpoint_config`` (adapt.py, evaluate.py) the scenario comes from the checkpoint and
-    --config/--set scenario keys are only checked against it; adapt.* / plan.* keys override.
+    --config/--set scenario keys are only checked against it; adapt.* / plan.* / online.* / solver.* keys
+    override.
     """
     if checkpoint_config:
         p.add_argument("--config", help="config file the checkpoint must match (its scenario is checked)")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                       help="override adapt.* / plan.* / online.* options, or scenario keys the checkpoint must "
-                            "match")
+                       help="override adapt.* / plan.* / online.* / solver.* options, or scenario keys the "
+                            "checkpoint must match")
     else:
-        p.add_argument("--config", help="JSON or TOML config file (scenario keys, [train], [adapt], [plan], [online])")
+        p.add_argument("--config", help="JSON or TOML config file (scenario keys, [train], [adapt], [plan], [online], "
+                                             "[solver])")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a config value, e.g. --set lam=5 --set train.alpha=0.02 (repeatable)")
     p.add_argument("--data-dir", default="data", help="where the decision trees are cached (default data/)")
@@ -150,7 +152,7 @@ def load_meta_checkpoint(path: str, config_file: str | None, overrides: list[str
     """Load a meta checkpoint; with a config file or overrides, its scenario must match them.
 
     Returns ``(checkpoint, config)``: the checkpoint's config with the ``adapt.*`` / ``plan.*`` /
-    ``online.*`` overrides applied.
+    ``online.*`` / ``solver.*`` overrides applied.
     """
     import dataclasses
 
@@ -159,16 +161,17 @@ def load_meta_checkpoint(path: str, config_file: str | None, overrides: list[str
     if not os.path.exists(path):
         raise UsageError(f"checkpoint {path!r} does not exist (train one with: python train.py)")
     expect = None
-    scenario_overrides = [o for o in overrides if not o.split("=", 1)[0].startswith(("adapt.", "plan.", "online.", "train."))]
+    scenario_overrides = [o for o in overrides
+                          if not o.split("=", 1)[0].startswith(("adapt.", "plan.", "online.", "solver.", "train."))]
     if config_file or scenario_overrides:
         expect = load_config(config_file, scenario_overrides).to_dict()
     ck = load_checkpoint(path, expect_scenario=expect, kind="meta")
     config = ck["config"]
-    own = [o for o in overrides if o.split("=", 1)[0].startswith(("adapt.", "plan.", "online."))]
+    own = [o for o in overrides if o.split("=", 1)[0].startswith(("adapt.", "plan.", "online.", "solver."))]
     if own:
         changed = load_config(None, own)
         config = dataclasses.replace(config, **{name: _merge(getattr(config, name), getattr(changed, name), own,
-                                                             name + ".") for name in ("adapt", "plan", "online")}
+                                                             name + ".") for name in ("adapt", "plan", "online", "solver")}
                                      ).validate()
     return ck, config
 

@@ -2,7 +2,7 @@
 
 Every number of the paper's scenario is a default here, never a constant in code.
 A config file (JSON or TOML) holds the scenario keys at top level and the run
-options in the tables ``train``, ``adapt``, ``plan`` and ``online``; unknown keys are refused.
+options in the tables ``train``, ``adapt``, ``plan``, ``online`` and ``solver``; unknown keys are refused.
 Values are validated once, here, with a one-line :class:`ConfigError` naming the field.
 """
 from __future__ import annotations
@@ -331,6 +331,45 @@ class OnlineConfig:
     """Estimate her rationality lambda with w (structured models) and plan with the estimate."""
 
 
+GRID_PRECISIONS = ("float64", "float32")
+"""``solver.grid``: the precision of the leader solver's grid values."""
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """The global solve of the leader subproblem (SPEC 4, paper eq. 8; docs/solver.md), used by the
+    DP of training, adaptation, planning and evaluation. The defaults are the solver's (and
+    docs/results.md's); ``grid = "float32"`` with ``tolerance = 1e-9`` is the faster setting that
+    issue 20 measured (1.1-1.2x, docs/performance.md), with which results move."""
+
+    grid: str = "float64"
+    """Precision of the grid values, which only pick the candidates (their values are computed again
+    in float64): ``float64`` or ``float32``."""
+    tolerance: float = 1e-12
+    """A refinement step is taken only if it gains more than this (relative)."""
+    iterations: int = 60
+    """Refinement iterations at most."""
+    top_k: int = 8
+    """The best grid points refined per instance."""
+    basins: int = 4
+    """At most this many other grid local maxima refined as well (0: none)."""
+    pool: int = 128
+    """The best grid points among which the other local maxima are looked for."""
+    resolution: int = 0
+    """Grid spacing 1/resolution; 0: the finest grid of at most ~3500 points (10 for 6 leader actions)."""
+    lp_from: float = 20.0
+    """From this lambda on, the strong Stackelberg strategies are candidates too (inf: never)."""
+
+    def options(self):
+        """These settings as :class:`torchstack.solver.LeaderSolverOptions`."""
+        import torch
+
+        from .solver import LeaderSolverOptions
+        return LeaderSolverOptions(resolution=self.resolution or None, top_k=self.top_k, basins=self.basins,
+                                   pool=self.pool, iterations=self.iterations, tolerance=self.tolerance,
+                                   grid_dtype=None if self.grid == "float64" else torch.float32, lp_from=self.lp_from)
+
+
 @dataclass(frozen=True)
 class Config:
     """Everything a run needs: the scenario and the options of each stage."""
@@ -340,6 +379,7 @@ class Config:
     adapt: AdaptConfig = field(default_factory=AdaptConfig)
     plan: PlanConfig = field(default_factory=PlanConfig)
     online: OnlineConfig = field(default_factory=OnlineConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
 
     def validate(self) -> "Config":
         self.scenario.validate()
@@ -377,7 +417,25 @@ class Config:
                               f"{self.adapt.trees} must not exceed train.trees_per_type {self.train.trees_per_type}")
         _check_positive_ints("plan", self.plan, ("max_steps",))
         self._validate_online()
+        self._validate_solver()
         return self
+
+    def _validate_solver(self) -> None:
+        c = self.solver
+        if c.grid not in GRID_PRECISIONS:
+            raise ConfigError(f"solver.grid: expected one of {', '.join(map(repr, GRID_PRECISIONS))}, got {c.grid!r}")
+        _check_positive_ints("solver", c, ("iterations", "top_k", "pool"))
+        for k in ("basins", "resolution"):
+            v = getattr(c, k)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ConfigError(f"solver.{k}: expected an integer >= 0, got {v!r}")
+        if c.resolution > 20:  # 1/20 is 53,130 grid points for 6 leader actions, about 15 times the default
+            raise ConfigError(f"solver.resolution: expected 0 (automatic) to 20, got {c.resolution}")
+        if not _finite(c.tolerance) or not 0 < c.tolerance < 1:
+            raise ConfigError(f"solver.tolerance: expected a number in (0, 1), got {c.tolerance!r}")
+        if isinstance(c.lp_from, bool) or not isinstance(c.lp_from, (int, float)) or math.isnan(c.lp_from) \
+                or c.lp_from <= 0:
+            raise ConfigError(f"solver.lp_from: expected a number > 0 (inf: never), got {c.lp_from!r}")
 
     def _validate_online(self) -> None:
         o = self.online
@@ -410,7 +468,7 @@ class Config:
         return d
 
 
-SECTIONS = ("train", "adapt", "plan", "online")
+SECTIONS = ("train", "adapt", "plan", "online", "solver")
 """The option tables of a config file, besides the scenario keys."""
 
 # --------------------------------------------------------------------------- loading
@@ -458,7 +516,8 @@ def _tuplify(v):
 
 
 _FLOAT_FIELDS = {"terminal_reward", "lam", "gamma", "alpha", "beta", "init_noise", "c3", "c4", "features_alpha",
-                 "features_beta", "features_init", "trust_region", "residual_alpha", "residual_beta", "residual_penalty"}
+                 "features_beta", "features_init", "trust_region", "residual_alpha", "residual_beta", "residual_penalty",
+                 "tolerance", "lp_from"}
 
 
 def _coerce(section: str, key: str, value, default):
@@ -545,7 +604,8 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
         raise ConfigError("config: expected a table of keys at top level")
     raw = dict(raw)
     sections = {}
-    for name, cls in (("train", TrainConfig), ("adapt", AdaptConfig), ("plan", PlanConfig), ("online", OnlineConfig)):
+    for name, cls in (("train", TrainConfig), ("adapt", AdaptConfig), ("plan", PlanConfig), ("online", OnlineConfig),
+                      ("solver", SolverConfig)):
         sections[name] = _section_from(name, cls, raw.pop(name), getattr(base, name)) if name in raw \
             else getattr(base, name)
     sc = base.scenario
@@ -553,7 +613,7 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
     unknown = set(raw) - names
     if unknown:
         raise ConfigError(f"unknown key {sorted(unknown)[0]!r} (scenario keys: {', '.join(sorted(names))}; "
-                          "tables: train, adapt, plan, online)")
+                          "tables: train, adapt, plan, online, solver)")
     vals = {}
     for k, v in raw.items():
         if k == "leader_costs":
@@ -630,5 +690,5 @@ def load_config(path: str | os.PathLike | None = None, overrides: list[str] | No
             raw[parts[0]][parts[1]] = value
         else:
             raise ConfigError(f"override {item!r}: KEY must be a scenario key or train.KEY / adapt.KEY / plan.KEY / "
-                              "online.KEY")
+                              "online.KEY / solver.KEY")
     return config_from_dict(raw, root=os.path.dirname(os.path.abspath(path)) if path is not None else None)

@@ -401,7 +401,8 @@ class StackelbergAssistant:
         """An assistant with a checkpoint's driver model (any model: ``driver_model(ck["model"], tables)
         .utility(ck["params"])``); with ``adapt``, first adapted to driver type ``driver_type`` (1..N)
         by Alg. 3 on her decision trees (from ``data_dir``, made there if missing), with
-        ``seed`` (default: the scenario's). ``config``: the checkpoint's own if None. The result's
+        ``seed`` (default: the scenario's). ``config``: the checkpoint's own if None (its ``solver``
+        table gives the leader solver's settings unless ``options`` is passed). The result's
         ``config`` and ``tables`` are what to build the env with."""
         from .adaptation import adapt_parameters
         from .checkpoint import load_checkpoint
@@ -420,7 +421,8 @@ class StackelbergAssistant:
             pool = training_pool(config, records).of_type(int(driver_type) - 1)
             gen = torch.Generator().manual_seed(config.scenario.seed if seed is None else seed)
             rows = adaptation_rows(pool, config.adapt, gen)
-            params = adapt_parameters(model, params, pool, config.adapt, gen)
+            params = adapt_parameters(model, params, pool, config.adapt, gen, config.solver.options())
+        kwargs.setdefault("options", config.solver.options())
         assistant = cls(tables, model.utility(params), **kwargs)
         assistant.config, assistant.params, assistant.adaptation_rows = config, params, rows
         return assistant

@@ -127,6 +127,7 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
     tc = config.train
     model = model_of(config, tables)
     alpha, beta, total = model.steps(tc)
+    solver = config.solver.options()
     pool = TreeIndex.build(training_pool(config, records))
     watched = [(s, state_index(config.scenario, s)) for s in WATCHED if _on_road(config.scenario, s)]
     watch = [w for _, w in watched]
@@ -148,7 +149,7 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
             rng_before = state.generator.get_state()  # restored if this iteration is interrupted
             in_iteration = True
             types, tr, te = sample_batch(config, pool, state.generator)
-            g, stats = model.meta_iteration(state.params, tr, te, alpha, beta, tc.first_order, watch,
+            g, stats = model.meta_iteration(state.params, tr, te, alpha, beta, tc.first_order, watch, solver,
                                             parallel=parallel)
             it = state.iteration
             if not math.isfinite(stats.loss) or not params_finite(g):
