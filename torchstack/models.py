@@ -126,6 +126,11 @@ class StructuredModel(_StepSizes):
     def utility(self, params) -> torch.Tensor:
         return structured_utility(self.features, params)
 
+    @property
+    def step_radius(self) -> float:
+        """The trust region on each step of the coefficients w (``train.trust_region``; 0: none)."""
+        return self.structure.radius
+
     def uninformed(self, train: TrainConfig, seed: int) -> torch.Tensor:
         """Where the ``scratch`` scheme adapts from: the initial w of meta-training with this seed."""
         return self.initial(train, torch.Generator().manual_seed(seed))

@@ -201,7 +201,7 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
         for _ in range(steps):
             theta = tree_map(torch.Tensor.detach, inner_step(loss, theta, rows, (alpha, 0.0)))
         return theta
-    radius = model.structure.radius
+    radius = model.step_radius
     for _ in range(steps):
         params, log_lam = theta
         w = model.coefficients(params)
