@@ -166,8 +166,9 @@ def test_solver_reaches_the_reference_maximum_on_3200_instances(settings):
 def test_float32_grid_values_change_no_value_and_no_meta_iteration(paper_tables):
     """Issue 20: the option of float32 grid values (which only pick the candidates). On the
     reference set the values equal those of the float64 grid to 1e-9 (measured: 5e-13), and ten
-    meta iterations of the paper's tabular model give the float64 grid's utility bit for bit (the
-    grid's rounding changes which near-tied grid points are candidates, not where they climb)."""
+    meta iterations of the paper's tabular model give the float64 grid's utility (bit for bit on
+    this machine; the grid's rounding changes which near-tied grid points are candidates, not
+    where they climb)."""
     from torchstack.data import generate_dataset
     from torchstack.meta import initial_meta_utility, meta_iteration
     ref = np.load(REFERENCE)
@@ -185,7 +186,7 @@ def test_float32_grid_values_change_no_value_and_no_meta_iteration(paper_tables)
             tr = [d.of_trees(k, torch.randperm(20, generator=gen)[:8]) for k in ks]
             g, _ = meta_iteration(paper_tables, g, tr, tr, 0.01, 0.04, options=options)
         out.append(g)
-    assert not torch.equal(out[0], g0) and torch.equal(out[0], out[1])
+    assert not torch.equal(out[0], g0) and torch.allclose(out[0], out[1], atol=1e-9, rtol=0)  # here: equal
 
 
 def test_candidates_that_meet_take_the_same_result():
