@@ -340,7 +340,8 @@ class SolverConfig:
     """The global solve of the leader subproblem (SPEC 4, paper eq. 8; docs/solver.md), used by the
     DP of training, adaptation, planning and evaluation. The defaults are the solver's (and
     docs/results.md's); ``grid = "float32"`` with ``tolerance = 1e-9`` is the faster setting that
-    issue 20 measured (1.1-1.2x, docs/performance.md), with which results move."""
+    issue 20 measured (1.05-1.18x on a meta iteration or a planning step, docs/performance.md), with
+    which results move."""
 
     grid: str = "float64"
     """Precision of the grid values, which only pick the candidates (their values are computed again

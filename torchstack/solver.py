@@ -224,7 +224,7 @@ def _face_newton_directions(grad, hess, free, shifts):
     On the face (coordinates ``free`` [N, m] as 0/1), solve (H - mu I) d + nu 1 = -grad with
     1^T d = 0 and d = 0 off the face, mu = shift * max|H_face|: shift 0 is Newton's step, larger
     shifts bend it toward the face gradient (a trust region in one batched solve). Directions
-    are scaled to max|d| <= 1; a singular system gives d = 0. Returns ``[N, R, m]``.
+    are scaled to max|d| <= 1; a singular system gives d = 0. Returns ``[N, m, R]``.
     """
     N, m = grad.shape
     Hf = hess * (free.unsqueeze(-1) * free.unsqueeze(-2))
@@ -240,7 +240,7 @@ def _face_newton_directions(grad, hess, free, shifts):
     d = sol[..., :m] * free.unsqueeze(1)
     ok = (info == 0).unsqueeze(-1) & torch.isfinite(d).all(-1, keepdim=True)
     d = torch.where(ok, d, torch.zeros_like(d))
-    return d / d.abs().amax(-1, keepdim=True).clamp(min=1.0)
+    return (d / d.abs().amax(-1, keepdim=True).clamp(min=1.0)).transpose(1, 2)
 
 
 def _trial_points(A, B, u, lam, steps, fractions, shifts, factors):
@@ -255,7 +255,7 @@ def _trial_points(A, B, u, lam, steps, fractions, shifts, factors):
     ue = u.unsqueeze(-1)
     parts = [ue + grad.unsqueeze(-1) * steps, ue + g_face.unsqueeze(-1) * (t_max * fractions).unsqueeze(1)]
     if shifts.numel():
-        d = _face_newton_directions(grad, hess, free, shifts).transpose(1, 2)  # [N, m, R]
+        d = _face_newton_directions(grad, hess, free, shifts)  # [N, m, R]
         parts.append((ue.unsqueeze(-1) + d.unsqueeze(-1) * factors).flatten(2))
     trial = project_simplex(torch.cat(parts, -1).transpose(1, 2)).transpose(1, 2)
     return torch.where(trial > _ZERO, trial, torch.zeros_like(trial))
