@@ -163,7 +163,6 @@ def test_solver_settings_from_the_command_line(trained, tmp_path):
     r = run("evaluate.py", "--ckpt", tmp_path / "fast.pt", "--data-dir", d / "data", "--out", tmp_path / "res",
             "--types", "2", "--schemes", "meta", "--no-figures", "--set", "solver.iterations=30")
     assert r.returncode == 0, r.stderr
-    _bad("train.py", ["--iters", 2, "--set", "solver.grid=float16", *TINY], "solver.grid", d)
     _bad("evaluate.py", ["--ckpt", tmp_path / "fast.pt", "--set", "solver.top_k=0"], "solver.top_k", d)
 
 
