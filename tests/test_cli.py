@@ -180,36 +180,39 @@ def test_bad_inputs_get_one_line_and_exit_2(trained, tmp_path):
     d, _ = trained
     ck = d / "meta.pt"
     data = ["--data-dir", d / "data"]
-    folder = d
-    _bad("adapt.py", ["--type", 0, "--ckpt", ck, *data], "--type 0: expected a driver type number 1..5", folder)
-    _bad("adapt.py", ["--type", 6, "--ckpt", ck, *data], "--type 6: expected a driver type number 1..5", folder)
-    _bad("adapt.py", ["--type", "x", "--ckpt", ck, *data], "--type 'x'", folder)
-    _bad("adapt.py", ["--type", 3, "--ckpt", d / "missing.pt", *data], "does not exist", folder)
     trunc = tmp_path / "trunc.pt"
     trunc.write_bytes(ck.read_bytes()[:500])
-    _bad("adapt.py", ["--type", 3, "--ckpt", trunc, *data], "truncated or corrupt", folder)
     junk = tmp_path / "junk.pt"
     junk.write_bytes(os.urandom(2000))
-    _bad("evaluate.py", ["--ckpt", junk, *data, "--out", tmp_path / "o"], "truncated or corrupt", folder)
     payload = torch.load(ck, weights_only=True)
-    old = dict(payload, format_version=99)
-    torch.save(old, tmp_path / "v99.pt")
-    _bad("adapt.py", ["--type", 3, "--ckpt", tmp_path / "v99.pt", *data], "format version 99", folder)
-    _bad("adapt.py", ["--type", 3, "--ckpt", ck, "--set", "lam=5", *data], "made for another scenario", folder)
-    _bad("adapt.py", ["--type", 3, "--ckpt", ck, "--start", "12,0,0", *data], "off the road", folder)
-    _bad("adapt.py", ["--type", 3, "--ckpt", ck, "--start", "4,1,0", *data], "inside an obstacle", folder)
-    _bad("evaluate.py", ["--ckpt", ck, "--starts", "3,0,1", *data, "--out", tmp_path / "o"], "inside an obstacle",
-         folder)
-    cfg = tmp_path / "bad.json"
-    cfg.write_text(json.dumps({"lam": -1}))
-    _bad("train.py", ["--config", cfg, "--ckpt", tmp_path / "x.pt"], "lam: expected lambda > 0", folder)
-    cfg.write_text(json.dumps({"colour": 1}))
-    _bad("train.py", ["--config", cfg, "--ckpt", tmp_path / "x.pt"], "unknown key 'colour'", folder)
+    torch.save(dict(payload, format_version=99), tmp_path / "v99.pt")
+    negative, colour = tmp_path / "negative.json", tmp_path / "colour.json"
+    negative.write_text(json.dumps({"lam": -1}))
+    colour.write_text(json.dumps({"colour": 1}))
     blocker = tmp_path / "afile"
     blocker.write_text("")
-    _bad("train.py", ["--ckpt", blocker / "meta.pt", "--logdir", tmp_path / "r"], "cannot be created", folder)
-    _bad("evaluate.py", ["--ckpt", ck, *data, "--out", blocker / "out"], "cannot be created", folder)
-    _bad("train.py", ["--iters", "ten"], "invalid int value", folder)
+    cases = [
+        ("adapt.py", ["--type", 0, "--ckpt", ck, *data], "--type 0: expected a driver type number 1..5"),
+        ("adapt.py", ["--type", 6, "--ckpt", ck, *data], "--type 6: expected a driver type number 1..5"),
+        ("adapt.py", ["--type", "x", "--ckpt", ck, *data], "--type 'x'"),
+        ("adapt.py", ["--type", 3, "--ckpt", d / "missing.pt", *data], "does not exist"),
+        ("adapt.py", ["--type", 3, "--ckpt", trunc, *data], "truncated or corrupt"),
+        ("evaluate.py", ["--ckpt", junk, *data, "--out", tmp_path / "o"], "truncated or corrupt"),
+        ("adapt.py", ["--type", 3, "--ckpt", tmp_path / "v99.pt", *data], "format version 99"),
+        ("adapt.py", ["--type", 3, "--ckpt", ck, "--set", "lam=5", *data], "made for another scenario"),
+        ("adapt.py", ["--type", 3, "--ckpt", ck, "--start", "12,0,0", *data], "off the road"),
+        ("adapt.py", ["--type", 3, "--ckpt", ck, "--start", "4,1,0", *data], "inside an obstacle"),
+        ("evaluate.py", ["--ckpt", ck, "--starts", "3,0,1", *data, "--out", tmp_path / "o"], "inside an obstacle"),
+        ("train.py", ["--config", negative, "--ckpt", tmp_path / "x.pt"], "lam: expected lambda > 0"),
+        ("train.py", ["--config", colour, "--ckpt", tmp_path / "x.pt"], "unknown key 'colour'"),
+        ("train.py", ["--ckpt", blocker / "meta.pt", "--logdir", tmp_path / "r"], "cannot be created"),
+        ("evaluate.py", ["--ckpt", ck, *data, "--out", blocker / "out"], "cannot be created"),
+        ("train.py", ["--iters", "ten"], "invalid int value"),
+    ]
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(2) as pool:  # two commands at a time (each mostly starts Python and torch)
+        for f in [pool.submit(_bad, script, args, message, d) for script, args, message in cases]:
+            f.result()
     assert not (tmp_path / "x.pt").exists() and not (tmp_path / "o").exists()
 
 
