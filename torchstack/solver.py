@@ -431,16 +431,23 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
     A2 = A.reshape(-1, *A.shape[-2:])
     B2 = B.reshape(-1, *B.shape[-2:])
     first, inverse = _distinct_instances(A2, B2)
-    if first is not None:  # equal instances are solved once: each row's arithmetic is its own
-        value, strategy = solve_leader(A2[first], B2[first], lam, options)
-        return value[inverse].reshape(batch), strategy[inverse].reshape(*batch, mL)
-    n = A2.shape[0]
+    if first is None:
+        value, strategy = _solve_rows(A2, B2, lam, options)
+    else:  # equal instances are solved once: each row's arithmetic is its own
+        value, strategy = _solve_rows(A2[first], B2[first], lam, options)
+        value, strategy = value[inverse], strategy[inverse]
+    return value.reshape(batch), strategy.reshape(*batch, mL)
+
+
+def _solve_rows(A2: torch.Tensor, B2: torch.Tensor, lam: float, options: LeaderSolverOptions):
+    """:func:`solve_leader` for ``A2, B2 [n, mL, mF]``: ``(value [n], strategy [n, mL])``."""
+    n, mL = A2.shape[:2]
     r = options.resolution or default_resolution(mL)
-    grid = _grid_points(mL, r).to(dtype=A.dtype, device=A.device)  # [C, mL]
-    low = options.grid_dtype is not None and options.grid_dtype != A.dtype
-    gdt = options.grid_dtype if low else A.dtype
+    grid = _grid_points(mL, r).to(dtype=A2.dtype, device=A2.device)  # [C, mL]
+    low = options.grid_dtype is not None and options.grid_dtype != A2.dtype
+    gdt = options.grid_dtype if low else A2.dtype
     f = _grid_values(A2.to(gdt), B2.to(gdt), grid.to(gdt), lam)  # [n, C]
-    idx, keep = _basin_candidates(f, _grid_neighbours(mL, r).to(A.device), options.top_k, options.basins,
+    idx, keep = _basin_candidates(f, _grid_neighbours(mL, r).to(A2.device), options.top_k, options.basins,
                                   options.pool)
     k = idx.shape[1]  # [n, k] candidates (deterministic order, see _basin_candidates); keep: which are used
     u_all = grid[idx]  # [n, k, mL]
@@ -468,5 +475,5 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
         top_f = fu.gather(1, best[:, None]).squeeze(-1)
         best = torch.where(alt_f > top_f + options.basin_margin * top_f.abs().clamp(min=1.0), alt + k0, best)
     value = fu.gather(-1, best[:, None]).squeeze(-1)
-    strategy = u[torch.arange(n, device=A.device), best]
-    return value.reshape(batch), strategy.reshape(*batch, mL)
+    strategy = u[torch.arange(n, device=A2.device), best]
+    return value, strategy
