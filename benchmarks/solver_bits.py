@@ -105,12 +105,11 @@ def main():
         sets.append((f"reference set, lam {lam:g}", torch.from_numpy(refl["A"][m]), torch.from_numpy(refl["B"][m]),
                      lam, refl["reference"][m]))
     stages = dp_stages()
-    groups = [(f"DP stages ({len(stages)})", stages)]
     print(f"{'instances':40s} {'equal':>13s} {'max |dv|':>9s} {'max |du|':>9s} {'short':>6s}")
     for name, A, B, lam, best in sets:
         report(name, [(A, B, lam)], solve_leader, other.solve_leader, options, best)
-    for name, st in groups:
-        report(name, [(A, B, lam) for _, A, B, lam in st], solve_leader, other.solve_leader, options, None)
+    report(f"DP stages ({len(stages)})", [(A, B, lam) for _, A, B, lam in stages], solve_leader, other.solve_leader,
+           options, None)
     mine, theirs = float("inf"), float("inf")
     for _ in range(3):  # CPU time on the DP stages, the two in turn
         t = time.process_time()
