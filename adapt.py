@@ -51,7 +51,7 @@ def main(argv=None):
     torch.set_default_dtype(torch.float64)
     from dataclasses import replace
 
-    from torchstack.planning import start_of
+    from torchstack.drive.planning import start_of
 
     device = device_of(args.device)
     ck, config = load_meta_checkpoint(args.ckpt, args.config, args.set)
@@ -71,7 +71,7 @@ def main(argv=None):
                           ("--alpha", args.alpha, lambda v: v > 0), ("--seed", args.seed, lambda v: v >= 0)):
         if val is not None and not ok(val):
             raise UsageError(f"{name} {val}: out of range")
-    from torchstack.models import model_class
+    from torchstack.learn.models import model_class
     step = model_class(ck["model"]).adapt_key  # the model's step size
     ad = replace(ad, iterations=args.iters if args.iters is not None else ad.iterations,
                  trees=args.trees or ad.trees, **{step: args.alpha or getattr(ad, step)})
@@ -80,7 +80,7 @@ def main(argv=None):
     out = writable_dir(args.out or os.path.dirname(os.path.abspath(args.ckpt)), "output folder")
     stem = os.path.splitext(os.path.basename(args.ckpt))[0]
 
-    from torchstack.distributed import from_environment, shutdown
+    from torchstack.game.distributed import from_environment, shutdown
     parallel = from_environment(device)  # torchrun: each DP stage's states are sharded (docs/performance.md)
     try:
         if args.online:
@@ -92,12 +92,13 @@ def main(argv=None):
 
 def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, parallel):
     """Adaptation, the adapted checkpoint, the drive and its figure; only rank 0 prints and writes."""
-    from torchstack.adaptation import adapt_parameters
+    from torchstack.learn.adaptation import adapt_parameters
     from torchstack.checkpoint import model_checkpoint, save_atomic
-    from torchstack.models import driver_model, params_to
-    from torchstack.planning import make_plan, run_episode
+    from torchstack.learn.models import driver_model, params_to
+    from torchstack.drive.planning import make_plan, run_episode
     from torchstack.plots import save_trajectory_figure
-    from torchstack.scenario import action_name, build_tables, state_of
+    from torchstack.game.scenario import action_name, build_tables, state_of
+    from torchstack.game.solver import LeaderSolverOptions
     from torchstack.training import load_or_generate_data, training_pool
     say = print if parallel.is_writer else (lambda *a, **kw: None)
     tables = build_tables(sc)
@@ -107,13 +108,13 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
     model = driver_model(ck["model"], tables_d, config.train)
     p_meta = params_to(ck["params"], device)
     params = adapt_parameters(model, p_meta, pool.to(device), ad, torch.Generator().manual_seed(seed),
-                              config.solver.options(), parallel=parallel)
+                              LeaderSolverOptions.from_config(config.solver), parallel=parallel)
     adapted_path = os.path.join(out, f"{stem}.type{k + 1}.adapted.pt")
     if parallel.is_writer:
         save_atomic(model_checkpoint("adapted", config, model, params, driver_type=k + 1,
                                      source=os.path.abspath(args.ckpt), adapt_seed=seed), adapted_path)
 
-    plan = make_plan(tables_d, model.utility(params), k, config.solver.options(), parallel=parallel)
+    plan = make_plan(tables_d, model.utility(params), k, LeaderSolverOptions.from_config(config.solver), parallel=parallel)
     ep = run_episode(tables_d, plan, k, start, config.plan.max_steps)
     say(f"{sc.driver_types[k].name}, {model.kind} model adapted with C={ad.iterations}, K={ad.trees}, "
         f"alpha={getattr(ad, step)}; goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
@@ -144,11 +145,12 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
 def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parallel):
     """--online: drive her ``--drives`` times from ``start``, learning from her rows as it goes (SPEC 12)."""
     from torchstack.checkpoint import load_profile, save_profile
-    from torchstack.models import driver_model, params_to
-    from torchstack.online import OnlineAssistant
-    from torchstack.planning import make_plan, run_episode
+    from torchstack.learn.models import driver_model, params_to
+    from torchstack.drive.online_assistant import OnlineAssistant
+    from torchstack.game.solver import LeaderSolverOptions
+    from torchstack.drive.planning import make_plan, run_episode
     from torchstack.plots import save_trajectory_figure
-    from torchstack.scenario import COEFFICIENTS, action_name, build_tables, state_of
+    from torchstack.game.scenario import COEFFICIENTS, action_name, build_tables, state_of
     say = print if parallel.is_writer else (lambda *a, **kw: None)
     tables = build_tables(sc).to(device)
     model = driver_model(ck["model"], tables, config.train)
@@ -159,14 +161,14 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
     elif args.profile:
         writable_dir(os.path.dirname(os.path.abspath(args.profile)), "profile folder")
     assistant = OnlineAssistant(tables, model, params_to(ck["params"], device), config.online, config.adapt,
-                                config.plan, config.solver.options(), parallel=parallel, **prof)
+                                config.plan, LeaderSolverOptions.from_config(config.solver), parallel=parallel, **prof)
     o = config.online
     say(f"{sc.driver_types[k].name}, {model.kind} model learning online from her drives (explore = {o.explore}"
         + (f", weight {o.weight:g}" if o.explore == "info" else f", epsilon {o.epsilon:g}" if o.explore == "epsilon"
            else "") + (", lambda estimated" if o.estimate_lam else "")
         + (f"; profile {args.profile}: {assistant.drives} earlier drives, {len(assistant.rows)} rows" if prof else "")
         + f"); goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
-    oracle = run_episode(tables, make_plan(tables, tables.driver_reward[k], k, config.solver.options(), parallel=parallel),
+    oracle = run_episode(tables, make_plan(tables, tables.driver_reward[k], k, LeaderSolverOptions.from_config(config.solver), parallel=parallel),
                          k, start, config.plan.max_steps)
     writer = None
     if args.logdir and parallel.is_writer:
@@ -223,8 +225,8 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
 def coefficient_report(tables, model, params, p_meta, k) -> str:
     """The adapted coefficients beside the type's true ones (where she has any) and the meta ones,
     the nearest type, and the size of the residual model's r."""
-    from torchstack.features import nearest_type, true_coefficients
-    from torchstack.scenario import COEFFICIENTS
+    from torchstack.learn.features import nearest_type, true_coefficients
+    from torchstack.game.scenario import COEFFICIENTS
     w, w_meta = model.coefficients(params), model.coefficients(p_meta)
     driver = tables.config.driver_types[k]
     if driver.has_coefficients:

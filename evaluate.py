@@ -22,7 +22,7 @@ from torchstack.cli import (
     run_main,
     writable_dir,
 )
-from torchstack.planning import SCHEMES  # noqa: E402
+from torchstack.drive.planning import SCHEMES  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -57,8 +57,8 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     torch.set_default_dtype(torch.float64)
-    from torchstack.planning import forced_deviations, start_of
-    from torchstack.scenario import build_tables, state_index, state_of
+    from torchstack.drive.planning import forced_deviations, start_of
+    from torchstack.game.scenario import build_tables, state_index, state_of
 
     device = device_of(args.device)
     ck, config = load_meta_checkpoint(args.ckpt, args.config, args.set)
@@ -115,7 +115,7 @@ def main(argv=None):
         starts_of = {k: lst for k in types}
     out = writable_dir(args.out, "output folder")
 
-    from torchstack.distributed import from_environment, shutdown
+    from torchstack.game.distributed import from_environment, shutdown
     parallel = from_environment(device)  # torchrun: each DP stage's states are sharded (docs/performance.md)
     try:
         return evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of, own_start, forced_cases,
@@ -127,12 +127,13 @@ def main(argv=None):
 def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of, own_start, forced_cases, out,
              device, parallel):
     """Adaptation, plans and drives of every (type, scheme, start); only rank 0 writes and prints."""
-    from torchstack.adaptation import adapt_parameters
-    from torchstack.meta import replace_row_means
-    from torchstack.models import driver_model, params_to
-    from torchstack.planning import make_plan, run_episode
-    from torchstack.scenario import action_name, state_index, state_of
-    from torchstack.meta import predictive_loss
+    from torchstack.learn.adaptation import adapt_parameters
+    from torchstack.learn.meta import replace_row_means
+    from torchstack.learn.models import driver_model, params_to
+    from torchstack.drive.planning import make_plan, run_episode
+    from torchstack.game.scenario import action_name, state_index, state_of
+    from torchstack.game.solver import LeaderSolverOptions
+    from torchstack.learn.meta import predictive_loss
     from torchstack.training import held_out, load_or_generate_data, training_pool
     records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"), parallel)
     pool, kept = training_pool(config, records), held_out(config, records).to(device)
@@ -142,7 +143,7 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
     offsets = None if ck_f is None else (driver_model("features", tables, ck_f["config"].train),
                                          params_to(ck_f["params"], device))
     gen = torch.Generator().manual_seed(seed)
-    solver = config.solver.options()
+    solver = LeaderSolverOptions.from_config(config.solver)
     episodes, forced_runs, sweeps = [], [], []
     paper_eps, coefficients, cross_entropy = {}, {}, {}
     for k in types:
@@ -227,15 +228,16 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
 
 def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, parallel):
     """The records of one driver's drives from ``starts`` in a row under one scheme: a fixed plan, or
-    ``online`` (SPEC 12: learning from her rows as she drives, :class:`torchstack.online.OnlineAssistant`)."""
-    from torchstack.online import OnlineAssistant
-    from torchstack.planning import run_episode
-    from torchstack.scenario import action_name, state_of
+    ``online`` (SPEC 12: learning from her rows as she drives, :class:`torchstack.drive.online_assistant.OnlineAssistant`)."""
+    from torchstack.drive.online_assistant import OnlineAssistant
+    from torchstack.game.solver import LeaderSolverOptions
+    from torchstack.drive.planning import run_episode
+    from torchstack.game.scenario import action_name, state_of
     sc = config.scenario
     assistant = None
     if scheme == "online":
         assistant = OnlineAssistant(tables, model, p_meta, config.online, config.adapt, config.plan,
-                                    config.solver.options(), parallel=parallel)
+                                    LeaderSolverOptions.from_config(config.solver), parallel=parallel)
     out = []
     for d, start in enumerate(starts):
         if assistant is None:
@@ -257,7 +259,7 @@ def _drive_regrets(episodes, tables, logdir):
     """Each drive's regret against the oracle's drive from the same start (same type, same drive), and
     for the online scheme its coefficient error (effective coefficients, where she has any); logged to
     TensorBoard under ``logdir`` (if given)."""
-    from torchstack.features import effective_coefficients, true_coefficients
+    from torchstack.learn.features import effective_coefficients, true_coefficients
     oracle = {(e["type"], e["drive"]): e["reward"] for e in episodes if e["scheme"] == "oracle"}
     true = effective_coefficients(true_coefficients(tables).cpu())
     for e in episodes:
@@ -271,7 +273,7 @@ def _drive_regrets(episodes, tables, logdir):
             for e in episodes:
                 writer.add_scalar(f"type{e['type']}/{e['scheme']}/regret", e["regret"], e["drive"])
                 if e.get("coefficients") is not None:
-                    from torchstack.scenario import COEFFICIENTS
+                    from torchstack.game.scenario import COEFFICIENTS
                     for name, v in zip(COEFFICIENTS, e["coefficients"]):
                         writer.add_scalar(f"type{e['type']}/online/coefficients/{name}", v, e["drive"])
                     if "coefficient_error" in e:
@@ -289,7 +291,7 @@ def _record(sc, k, scheme, start, ep, action_name, state_of, episode=0):
 
 def _sweep(tables, plan, k, scheme, start, max_steps, sc, state_of):
     """Every single deviation of one baseline drive: at each step, each other driver action, once."""
-    from torchstack.planning import run_episode
+    from torchstack.drive.planning import run_episode
     base = run_episode(tables, plan, k, start, max_steps)
     cases = []
     for step, own in enumerate(base.driver_actions):

@@ -66,14 +66,14 @@ def main(argv=None):
         config = load_config(args.config, overrides)
     if args.iters is not None:  # the iteration count of the model being trained
         from dataclasses import replace
-        from torchstack.models import model_class
+        from torchstack.learn.models import model_class
         key = model_class(config.train.model).train_keys[2]
         config = replace(config, train=replace(config.train, **{key: args.iters}))
     writable_file(args.ckpt, "checkpoint")
     writable_dir(args.logdir, "log folder")
     writable_dir(args.data_dir, "data folder")
 
-    from torchstack.distributed import from_environment, shutdown
+    from torchstack.game.distributed import from_environment, shutdown
     parallel = from_environment(device)
     try:
         return run(args, config, resume, device, parallel)
@@ -84,8 +84,8 @@ def main(argv=None):
 def run(args, config, resume, device, parallel):
     """Data, state, logging and the training loop, on every process of a torchrun launch alike;
     only the writing process (rank 0) prints, logs and saves."""
-    from torchstack.models import model_of, params_to
-    from torchstack.scenario import COEFFICIENTS, build_tables
+    from torchstack.learn.models import model_of, params_to
+    from torchstack.game.scenario import COEFFICIENTS, build_tables
     from torchstack.training import (
         Interrupted,
         NonFiniteError,

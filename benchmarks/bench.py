@@ -76,9 +76,9 @@ def generated_scenario(states: int, types: int, seed: int = 0):
 def meta_stepper(config, tables, records, device, first_order=False, parallel=None):
     """A function that runs one meta iteration (batch sampling included) from a fresh start,
     with the driver model of ``config.train.model`` (states sharded by ``parallel`` if given)."""
-    from torchstack.distributed import LOCAL
-    from torchstack.data import TreeIndex
-    from torchstack.models import model_of, params_to
+    from torchstack.game.distributed import LOCAL
+    from torchstack.learn.data import TreeIndex
+    from torchstack.learn.models import model_of, params_to
     from torchstack.training import fresh_state, sample_batch, training_pool
     state = fresh_state(config, tables)
     model = model_of(config, tables)
@@ -142,8 +142,8 @@ FAST = dict(tolerance=1e-9, grid_dtype=torch.float32)
 
 def use_solver(name):
     """Make the DP (``game.follower_stage``) call the named leader solver; returns that solver."""
-    import torchstack.game as game
-    import torchstack.solver as solver
+    import torchstack.game.fse as game
+    import torchstack.game.solver as solver
     if name == "before":
         sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
         import solver_before
@@ -158,7 +158,7 @@ def use_solver(name):
 
 def use_solver_fn():
     """The leader solver the DP calls now (set by :func:`use_solver`)."""
-    import torchstack.game as game
+    import torchstack.game.fse as game
     return game.solve_leader
 
 
@@ -176,12 +176,12 @@ def side_by_side(fn, solvers, rounds=2):
 
 
 def paper(args, device):
-    from torchstack.adaptation import adapt_utility
+    from torchstack.learn.adaptation import adapt_utility
     from torchstack.config import load_config
-    from torchstack.data import generate_dataset
-    from torchstack.game import solve_leader
-    from torchstack.planning import make_plan, run_episode
-    from torchstack.scenario import build_tables, state_index
+    from torchstack.learn.data import generate_dataset
+    from torchstack.game.solver import solve_leader
+    from torchstack.drive.planning import make_plan, run_episode
+    from torchstack.game.scenario import build_tables, state_index
     from torchstack.training import fresh_state, train, training_pool
 
     config = load_config(PAPER)
@@ -240,10 +240,10 @@ def online_step_ms(device, drives: int = 3) -> dict:
     three drives of warm-up (her rows then number about 20-40): the residual model from type 1's
     coefficients, the package's default online options."""
     from torchstack.config import AdaptConfig, OnlineConfig, PlanConfig
-    from torchstack.features import true_coefficients
-    from torchstack.models import driver_model
-    from torchstack.online import OnlineAssistant
-    from torchstack.scenario import build_tables, state_index
+    from torchstack.learn.features import true_coefficients
+    from torchstack.learn.models import driver_model
+    from torchstack.drive.online_assistant import OnlineAssistant
+    from torchstack.game.scenario import build_tables, state_index
 
     tables = build_tables().to(device)
     model = driver_model("residual", tables)
@@ -269,8 +269,8 @@ def scale_point(states, types, iters, device):
     import dataclasses
 
     from torchstack.config import Config
-    from torchstack.data import generate_dataset
-    from torchstack.scenario import build_tables
+    from torchstack.learn.data import generate_dataset
+    from torchstack.game.scenario import build_tables
     sc = generated_scenario(states, types)
     config = dataclasses.replace(Config(scenario=sc), train=dataclasses.replace(Config().train, trees_per_type=60,
                                                                                 model="tabular"),
@@ -295,13 +295,13 @@ def dist_point(states, types, iters, device):
     time, and whether the sharded planner DP and adaptation equal those of one process."""
     import dataclasses
 
-    from torchstack.adaptation import adapt_parameters
+    from torchstack.learn.adaptation import adapt_parameters
     from torchstack.config import Config
-    from torchstack.data import Records, generate_trees
-    from torchstack.distributed import LOCAL, from_environment, shutdown
-    from torchstack.models import TabularModel
-    from torchstack.planning import make_plan
-    from torchstack.scenario import build_tables
+    from torchstack.learn.data import Records, generate_trees
+    from torchstack.game.distributed import LOCAL, from_environment, shutdown
+    from torchstack.learn.models import TabularModel
+    from torchstack.drive.planning import make_plan
+    from torchstack.game.scenario import build_tables
     from torchstack.training import training_pool
     parallel = from_environment(device)
     sc = generated_scenario(states, types)
@@ -360,7 +360,7 @@ def distributed_column(args):
             r = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
             if r.returncode != 0:  # torchrun's own summary ends with a rule: name the workers' error
                 sys.stderr.write(r.stderr[-8000:])
-                from torchstack.distributed import root_cause
+                from torchstack.game.distributed import root_cause
                 raise SystemExit(f"distributed point {pt} with {n} processes failed: {root_cause(r.stderr)}")
             row = json.loads(r.stdout.strip().splitlines()[-1])
             rows.append(row)
@@ -374,14 +374,14 @@ def distributed_column(args):
 
 
 def env_throughput(steps: int = 200_000, figure: str | None = None) -> dict:
-    """Steps/s of the gymnasium environment (torchstack/env.py) for random actions on one thread:
+    """Steps/s of the gymnasium environment (torchstack/drive/env.py) for random actions on one thread:
     the env itself, through ``gymnasium.make`` (with its checker wrappers), gymnasium's SyncVectorEnv
     of 16 envs, and the numpy vector form for batches of 16 and 256 drivers; and the time of one
     announcement (the driver's best-response DP). Optionally a bar chart of the steps/s."""
     import gymnasium
     import numpy as np
 
-    import torchstack.env as tenv
+    import torchstack.drive.env as tenv
     torch.set_num_threads(1)
     tables = tenv.build_tables()
 
@@ -467,7 +467,7 @@ def main():
                    help="states,types pairs of the distributed column (default '1200,50;10080,20')")
     p.add_argument("--dist-point", help=argparse.SUPPRESS)
     p.add_argument("--tmp", default="/tmp")
-    p.add_argument("--env", action="store_true", help="steps/s of the gymnasium environment (torchstack/env.py)")
+    p.add_argument("--env", action="store_true", help="steps/s of the gymnasium environment (torchstack/drive/env.py)")
     p.add_argument("--env-steps", type=int, default=200_000, help="random steps timed per env variant (--env)")
     p.add_argument("--env-figure", help="with --env: save a bar chart of the steps/s to this PNG")
     args = p.parse_args()
@@ -514,8 +514,8 @@ def main():
         return
     if args.profile:
         from torchstack.config import load_config
-        from torchstack.data import generate_dataset
-        from torchstack.scenario import build_tables
+        from torchstack.learn.data import generate_dataset
+        from torchstack.game.scenario import build_tables
         config = load_config(PAPER)
         records = generate_dataset(build_tables(config.scenario), config.train.trees_per_type, config.scenario.seed)
         rows = profile(config, build_tables(config.scenario).to(device), records.to(device), device, args.repeat)

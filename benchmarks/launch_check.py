@@ -28,7 +28,7 @@ def main() -> int:
                                                         "again whenever it ends")
     p.add_argument("--logs", default=None, help="folder for the output of failed launches (default: a temp folder)")
     args = p.parse_args()
-    from torchstack.distributed import root_cause
+    from torchstack.game.distributed import root_cause
     work = tempfile.mkdtemp(prefix="torchstack-launches-")
     logs = args.logs or work
     os.makedirs(logs, exist_ok=True)

@@ -45,7 +45,7 @@ LAM = 10.0
 
 def dp_instances(tables, n, gen):
     """``n`` composite utilities (A, B) of random states of ``tables``, random V at the next states."""
-    from torchstack.game import composite
+    from torchstack.game.fse import composite
     S = tables.next_state.shape[0]
     K = tables.driver_reward.shape[0]
     gamma = tables.config.gamma
@@ -109,7 +109,7 @@ def _slsqp_lp(args):
 def main_lambdas(out, processes):
     from tqdm import tqdm
 
-    from torchstack.game import LeaderSolverOptions, solve_leader
+    from torchstack.game.solver import LeaderSolverOptions, solve_leader
     A32, B32, fam, lams = lambda_instances()
     A, B = A32.double(), B32.double()
     heavy = np.concatenate([solve_leader(A[lams == lam], B[lams == lam], lam, LeaderSolverOptions(**HEAVY))[0].numpy()
@@ -148,7 +148,7 @@ def main():
         return main_lambdas(os.path.join(ROOT, "tests", "data", "leader_reference_lambdas.npz"), args.processes)
     from tqdm import tqdm
 
-    from torchstack.game import LeaderSolverOptions, solve_leader
+    from torchstack.game.solver import LeaderSolverOptions, solve_leader
     A32, B32, fam = instances()
     A, B = A32.double(), B32.double()
     t0 = time.time()

@@ -1,4 +1,4 @@
-"""The leader solver as it was before issue 20 (torchstack/solver.py at the move out of game.py), kept for
+"""The leader solver as it was before issue 20 (torchstack/game/solver.py at the move out of game.py), kept for
 bench.py --solver before: the side-by-side baseline of docs/performance.md. Not used by the package.
 
 The leader subproblem of SPEC.md section 4 (paper eq. 8), solved globally in a batch.

@@ -2,7 +2,7 @@
 """Is another leader solver bit for bit the package's? (issue 20; docs/solver.md, "Second round")
 
     python benchmarks/solver_bits.py                                  # against benchmarks/solver_before.py
-    git show 4d366d9:torchstack/solver.py > /tmp/old_solver.py        # or the solver of any commit
+    git show 4d366d9:torchstack/game/solver.py > /tmp/old_solver.py        # or the solver of any commit
     python benchmarks/solver_bits.py --against /tmp/old_solver.py --set grid_dtype=float32
 
 Both solvers get the same instances: the 3,200 of ``tests/data/leader_reference.npz`` (lam = 10),
@@ -41,11 +41,11 @@ def load_solver(path: str):
 
 def dp_stages():
     """``[(name, A, B, lam)]``: the leader subproblems of meta iterations and of the planner's DP."""
-    import torchstack.game as game
+    import torchstack.game.fse as game
     from torchstack.config import load_config
-    from torchstack.data import generate_dataset
-    from torchstack.planning import make_plan
-    from torchstack.scenario import build_tables
+    from torchstack.learn.data import generate_dataset
+    from torchstack.drive.planning import make_plan
+    from torchstack.game.scenario import build_tables
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     from bench import meta_stepper
     seen, solve = [], game.solve_leader
@@ -82,7 +82,7 @@ def main():
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="a LeaderSolverOptions field for the package's solver, e.g. grid_dtype=float32, tolerance=1e-9")
     args = p.parse_args()
-    from torchstack.solver import LeaderSolverOptions, solve_leader
+    from torchstack.game.solver import LeaderSolverOptions, solve_leader
     changes = {}
     for item in args.set:
         key, _, text = item.partition("=")

@@ -47,7 +47,7 @@ SETTINGS = {
 
 def dp_stage_instances(tables, utilities):
     """Every state's (A, B) at t = 0 and t = 3 of the DP with each driver utility: [n, 90, 6, 6]."""
-    from torchstack.game import composite, fse_dp
+    from torchstack.game.fse import composite, fse_dp
     c = tables.config
     r = fse_dp(tables.next_state, tables.leader_reward, utilities, tables.terminal_reward, c.sigma, c.lam, c.gamma)
     As, Bs = [], []
@@ -70,7 +70,7 @@ def slsqp_instances(tables):
 
 def corpus(tables):
     from torchstack.config import TrainConfig
-    from torchstack.meta import initial_meta_utility
+    from torchstack.learn.meta import initial_meta_utility
     g0 = initial_meta_utility(tables, TrainConfig().init_noise, torch.Generator().manual_seed(tables.config.seed))
     As, Bs = dp_stage_instances(tables, torch.cat([tables.driver_reward, g0[None]]))
     g = torch.Generator().manual_seed(5)
@@ -86,8 +86,8 @@ def main():
     from slsqp_reference import slsqp_best
 
     import torchstack
-    import torchstack.solver as game
-    from torchstack.game import LeaderSolverOptions, solve_leader
+    import torchstack.game.solver as game
+    from torchstack.game.solver import LeaderSolverOptions, solve_leader
     tables = torchstack.build_tables()
     A1, B1 = slsqp_instances(tables)
     t0 = time.time()

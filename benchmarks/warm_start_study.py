@@ -24,7 +24,7 @@ import torch  # noqa: E402
 def warm_solve(A, B, lam, start, options, cold, check_resolution=4):
     """Refine ``start [n, mL]`` on the instances ``A, B [n, mL, mF]``; cold solve where a point
     of the coarse grid is better than the refined start. Returns (value [n], strategy [n, mL])."""
-    import torchstack.solver as game
+    import torchstack.game.solver as game
     mL = A.shape[1]
     fu = game._objective_columns(A, B, start.unsqueeze(-1), lam).squeeze(-1)
     u, fu = game.refine_candidates(A, B, start, fu, lam, options)
@@ -40,11 +40,11 @@ def main():
     p.add_argument("--iters", type=int, default=300)
     args = p.parse_args()
     torch.set_default_dtype(torch.float64)
-    import torchstack.game as game
-    import torchstack.meta as meta
+    import torchstack.game.fse as game
+    import torchstack.learn.meta as meta
     from torchstack.config import Config
-    from torchstack.data import TreeIndex
-    from torchstack.scenario import build_tables
+    from torchstack.learn.data import TreeIndex
+    from torchstack.game.scenario import build_tables
     from torchstack.training import fresh_state, load_or_generate_data, sample_batch, training_pool
 
     config = Config()

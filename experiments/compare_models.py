@@ -117,7 +117,7 @@ def per_driver(res, types) -> str:
 
     import torch
 
-    from torchstack.features import effective_coefficients
+    from torchstack.learn.features import effective_coefficients
 
     def regret(r, t, scheme):
         return next(x["mean_regret"] for x in r["summary"] if x["type"] == t and x["scheme"] == scheme)

@@ -14,7 +14,7 @@ meta-learning buys over a pooled maximum-likelihood fit.
 3. adaptation (Alg. 3, C and K from the config) of the chosen meta w and of the pooled w, for
    every adaptation step size of its grid, ``--draws`` draws per type (different tree samples):
    held-out cross-entropy, the coefficient error |w - c_true| (on the effective coefficients,
-   ``torchstack.features.effective_coefficients``), whether the adapted w is nearest its own type,
+   ``torchstack.learn.features.effective_coefficients``), whether the adapted w is nearest its own type,
    and the planning outcome from every start state.
 
 Writes ``OUT/study.json`` and prints the tables of docs/results.md ("The structured driver model").
@@ -29,14 +29,14 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from torchstack.adaptation import adapt_parameters  # noqa: E402
+from torchstack.learn.adaptation import adapt_parameters  # noqa: E402
 from torchstack.config import load_config  # noqa: E402
-from torchstack.data import TreeIndex  # noqa: E402
-from torchstack.features import effective_coefficients, nearest_type, true_coefficients  # noqa: E402
-from torchstack.meta import predictive_loss  # noqa: E402
-from torchstack.models import StructuredModel  # noqa: E402
-from torchstack.planning import make_plan, run_episode  # noqa: E402
-from torchstack.scenario import build_tables, state_of  # noqa: E402
+from torchstack.learn.data import TreeIndex  # noqa: E402
+from torchstack.learn.features import effective_coefficients, nearest_type, true_coefficients  # noqa: E402
+from torchstack.learn.meta import predictive_loss  # noqa: E402
+from torchstack.learn.models import StructuredModel  # noqa: E402
+from torchstack.drive.planning import make_plan, run_episode  # noqa: E402
+from torchstack.game.scenario import build_tables, state_of  # noqa: E402
 from torchstack.training import fresh_state, held_out, load_or_generate_data, sample_batch, training_pool  # noqa: E402
 
 
@@ -181,7 +181,7 @@ def figure(r, path):
     """True, meta and adapted coefficients per type at the chosen adaptation step size."""
     from torchstack.config import config_from_json_dict
     from torchstack.plots import save_coefficient_figure
-    from torchstack.scenario import COEFFICIENTS, coefficient_vector
+    from torchstack.game.scenario import COEFFICIENTS, coefficient_vector
     cfg = config_from_json_dict(r["config"])
     true = [coefficient_vector(d.costs).tolist() for d in cfg.scenario.driver_types]
     d = r["draws"]

@@ -25,7 +25,7 @@ utility (the mean over b of every (x, a) row removed, since the quantal response
 means) by the centred g_w, over every non-obstacle state. For fixed (c21, c22), g_w is affine in
 (c11, c12, c23, c4), so the fit is an exact non-negative least-squares problem in those four
 (every support solved, the best feasible kept); (c21, c22) in [1e-3, 1]^2 (every c21 >= 1 gives
-the same utility as 1, likewise c22: ``torchstack.features.effective_coefficients``) are searched
+the same utility as 1, likewise c22: ``torchstack.learn.features.effective_coefficients``) are searched
 on a grid and refined by a compass search from the best grid points. The objective is continuous
 in (c21, c22) (-log d -> 0 as d -> 1), so the refinement converges; in-family utilities are
 recovered to ~1e-9 (tests/test_out_of_family.py).
@@ -46,9 +46,8 @@ ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), 
 sys.path.insert(0, ROOT)
 
 from torchstack.config import DECEL, KEEP, STOP, ScenarioConfig, load_config  # noqa: E402
-from torchstack.game import driver_best_response  # noqa: E402
-from torchstack.scenario import (all_states, cost_terms, next_state_table, state_index,  # noqa: E402
-                                 utility_from_coefficients, utility_table)
+from torchstack.game.fse import driver_best_response  # noqa: E402
+from torchstack.game.scenario import all_states, cost_terms, next_state_table, state_index, utility_from_coefficients, utility_table  # noqa: E402
 
 CONFIGS = os.path.join(ROOT, "configs")
 OUT_DIR = "out_of_family"

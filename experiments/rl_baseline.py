@@ -4,7 +4,7 @@
 ``python experiments/rl_baseline.py --ckpt /tmp/env_ckpt/features.pt --data-dir /tmp/env_ckpt/data``
 (needs the ``rl`` extra: ``pip install -e .[rl]``, Stable-Baselines3). For each driver type:
 
-* the assistant (``torchstack.env.StackelbergAssistant``) with the checkpoint's meta model and with
+* the assistant (``torchstack.drive.assistant.StackelbergAssistant``) with the checkpoint's meta model and with
   the model adapted to her (Alg. 3), and the oracle (her true utility), drive her from every start
   state in the env (argmax driver by default): success rate, her mean accumulated reward, her mean
   regret (the oracle's reward from the same start minus the scheme's); the interactions with her
@@ -58,7 +58,7 @@ def drive_all(tables, env, act_table, starts, oracle=None):
     """Drive from every start with the state -> action table ``act_table`` (list over flat states).
 
     Returns per start: (reached, reward). ``oracle``: per start its reward, to get regrets."""
-    from torchstack.scenario import state_index
+    from torchstack.game.scenario import state_index
     out = []
     for s in starts:
         obs, _ = env.reset(options={"start": tuple(tables.states[s].tolist())})
@@ -79,9 +79,10 @@ def summary(drives, oracle_rewards):
 
 def assistants_of(args, config, k):
     """The meta, adapted and oracle assistants for 0-based type k, and the rows adaptation looked at."""
-    from torchstack.env import StackelbergAssistant
-    meta = StackelbergAssistant.from_checkpoint(args.ckpt)
-    adapted = StackelbergAssistant.from_checkpoint(args.ckpt, driver_type=k + 1, adapt=True, data_dir=args.data_dir)
+    from torchstack.assistants import load_assistant
+    from torchstack.drive.assistant import StackelbergAssistant
+    meta = load_assistant(args.ckpt)
+    adapted = load_assistant(args.ckpt, driver_type=k + 1, adapt=True, data_dir=args.data_dir)
     oracle = StackelbergAssistant(meta.tables, meta.tables.driver_reward[k])
     return {"meta": meta, "adapted": adapted, "oracle": oracle}
 
@@ -121,7 +122,7 @@ def train_agent(args, config, tables, k, seed, starts, oracle_rewards, eval_env)
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
 
-    from torchstack.env import AssistiveDrivingEnv
+    from torchstack.drive.env import AssistiveDrivingEnv
     torch.set_num_threads(1)
     eval_env.unwrapped.announce(None)  # a new agent has announced nothing yet
 
@@ -273,7 +274,7 @@ def main(argv=None):
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
     from torchstack.checkpoint import load_checkpoint
-    from torchstack.env import AssistiveDrivingEnv, start_states
+    from torchstack.drive.env import AssistiveDrivingEnv, start_states
     config = load_checkpoint(args.ckpt)["config"]
     n_types = config.scenario.num_types
     types = list(range(n_types)) if not args.types else [int(t) - 1 for t in args.types.split(",")]

@@ -24,7 +24,7 @@ import torch  # noqa: E402
 
 def run_seed(s, args):
     from torchstack.config import load_config
-    from torchstack.scenario import build_tables
+    from torchstack.game.scenario import build_tables
     from torchstack.training import fresh_state, load_or_generate_data, train
     over = [f"seed={768432 + s}", f"train.iterations={args.iters}"] + (["train.first_order=true"] if args.first_order else [])
     paper = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "paper.toml")

@@ -12,7 +12,7 @@ import subprocess
 import tempfile
 import warnings
 
-from torchstack.distributed import root_cause
+from torchstack.game.distributed import root_cause
 
 
 def run_launch(cmd, **kw) -> subprocess.CompletedProcess:

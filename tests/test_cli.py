@@ -276,7 +276,7 @@ def test_guard_keeps_the_last_good_checkpoint(tmp_path):
     import dataclasses
 
     from torchstack.config import Config
-    from torchstack.scenario import build_tables
+    from torchstack.game.scenario import build_tables
     from torchstack.training import NonFiniteError, fresh_state, load_or_generate_data, train
     cfg = Config()
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, trees_per_type=40, iterations=6,

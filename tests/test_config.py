@@ -63,11 +63,11 @@ def test_the_solver_table_is_the_leader_solvers_options():
 
     import torch
 
-    from torchstack.solver import LeaderSolverOptions
-    assert Config().solver.options() == LeaderSolverOptions()
-    o = load_config(None, ["solver.grid=float32", "solver.tolerance=1e-9", "solver.iterations=12", "solver.top_k=6",
-                           "solver.basins=0", "solver.pool=64", "solver.resolution=8", "solver.lp_from=Infinity"]
-                    ).solver.options()
+    from torchstack.game.solver import LeaderSolverOptions
+    assert LeaderSolverOptions.from_config(Config().solver) == LeaderSolverOptions()
+    o = LeaderSolverOptions.from_config(load_config(None, [
+        "solver.grid=float32", "solver.tolerance=1e-9", "solver.iterations=12", "solver.top_k=6", "solver.basins=0",
+        "solver.pool=64", "solver.resolution=8", "solver.lp_from=Infinity"]).solver)
     assert (o.grid_dtype, o.tolerance, o.iterations, o.top_k, o.basins, o.pool, o.resolution) == \
         (torch.float32, 1e-9, 12, 6, 0, 64, 8) and math.isinf(o.lp_from)
 

@@ -1,4 +1,4 @@
-"""The gymnasium environment (SPEC 13, torchstack/env.py): API, semantics, the assistant's drives."""
+"""The gymnasium environment (SPEC 13, torchstack/drive/env.py): API, semantics, the assistant's drives."""
 import dataclasses
 
 import numpy as np
@@ -8,17 +8,12 @@ import torch
 import gymnasium  # noqa: E402  (a pinned requirement)
 
 from torchstack import Config, ScenarioConfig, build_tables, state_index  # noqa: E402
-from torchstack.env import (  # noqa: E402
-    ENV_ID,
-    AssistiveDrivingEnv,
-    AssistiveDrivingVectorEnv,
-    StackelbergAssistant,
-    keep_policy,
-    response_table,
-    start_states,
-)
-from torchstack.features import FeatureModel  # noqa: E402
-from torchstack.planning import make_plan, run_episode  # noqa: E402
+from torchstack.drive.env import ENV_ID, AssistiveDrivingEnv, keep_policy, response_table, start_states  # noqa: E402
+from torchstack.drive.vector_env import AssistiveDrivingVectorEnv  # noqa: E402
+from torchstack.drive.assistant import StackelbergAssistant  # noqa: E402
+from torchstack.assistants import load_assistant  # noqa: E402
+from torchstack.learn.features import FeatureModel  # noqa: E402
+from torchstack.drive.planning import make_plan, run_episode  # noqa: E402
 
 W_MODEL = torch.tensor([0.41, 0.07, 0.43, 0.68, 1.82, 0.5])
 """A structured model's w (about what features meta-training gives), a planner model unlike every type."""
@@ -75,7 +70,7 @@ def test_step_follows_the_tables(tables):
 def test_response_is_her_quantal_response_to_the_action_or_strategy(tables):
     """SPEC 13: softmax(lam B(x, a, .)) with B = g^F + gamma V^F_1; with a pure announcement it is
     the same under both response modes; with a mixed one, "strategy" answers the strategy."""
-    from torchstack.game import composite, driver_best_response
+    from torchstack.game.fse import composite, driver_best_response
     cfg = tables.config
     g = tables.driver_reward[4]
     policy = keep_policy(tables)
@@ -118,15 +113,15 @@ def test_assistant_episodes_equal_run_episode_for_every_type(tables, goal_reward
 
 def test_assistant_from_checkpoint_uses_the_models_utility(tables, tmp_path):
     from torchstack.checkpoint import model_checkpoint, save_atomic
-    from torchstack.models import driver_model
+    from torchstack.learn.models import driver_model
     model = driver_model("features", tables)
     path = str(tmp_path / "f.pt")
     save_atomic(model_checkpoint("meta", Config(), model, W_MODEL), path)
-    assistant = StackelbergAssistant.from_checkpoint(path)
+    assistant = load_assistant(path)
     assert torch.equal(assistant.utility, model.utility(W_MODEL))
     assert torch.equal(assistant.leader_policy, make_plan(tables, model.utility(W_MODEL), 0).leader_policy)
     with pytest.raises(ValueError, match="driver_type"):
-        StackelbergAssistant.from_checkpoint(path, adapt=True)
+        load_assistant(path, adapt=True)
 
 
 def test_driver_utility_replaces_the_table(tables):
@@ -284,12 +279,12 @@ def test_where_she_does_not_decide_she_keeps(tables):
 
 
 def test_assistant_adapts_to_her_trees(tmp_path):
-    """from_checkpoint(adapt=True) is Alg. 3 on her training trees, and counts the rows it looked at."""
-    from torchstack.adaptation import adapt_parameters
+    """load_assistant(adapt=True) is Alg. 3 on her training trees, and counts the rows it looked at."""
+    from torchstack.learn.adaptation import adapt_parameters
     from torchstack.checkpoint import model_checkpoint, save_atomic
     from torchstack.config import AdaptConfig, TrainConfig
-    from torchstack.data import generate_dataset
-    from torchstack.models import driver_model
+    from torchstack.learn.data import generate_dataset
+    from torchstack.learn.models import driver_model
     from torchstack.training import training_pool
     config = Config(train=dataclasses.replace(TrainConfig(), trees_per_type=16),
                     adapt=dataclasses.replace(AdaptConfig(), held_out_trees=2, trees=3, iterations=2)).validate()
@@ -297,7 +292,7 @@ def test_assistant_adapts_to_her_trees(tmp_path):
     model = driver_model("features", tables)
     path = str(tmp_path / "f.pt")
     save_atomic(model_checkpoint("meta", config, model, W_MODEL), path)
-    assistant = StackelbergAssistant.from_checkpoint(path, driver_type=3, adapt=True, data_dir=str(tmp_path / "data"))
+    assistant = load_assistant(path, driver_type=3, adapt=True, data_dir=str(tmp_path / "data"))
     records = generate_dataset(tables, 16, config.scenario.seed, config.train.driver_action)
     pool = training_pool(config, records).of_type(2)
     gen = torch.Generator().manual_seed(config.scenario.seed)

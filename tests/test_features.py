@@ -6,21 +6,10 @@ import torch
 from torch.autograd.functional import hessian, jacobian
 
 from torchstack.config import Config
-from torchstack.data import generate_dataset
-from torchstack.features import (
-    FeatureModel,
-    effective_coefficients,
-    features_adapt_iteration,
-    features_loss,
-    features_meta_iteration,
-    nearest_type,
-    project,
-    rows_of,
-    stage_values,
-    true_coefficients,
-)
-from torchstack.meta import maml_grads, predictive_loss
-from torchstack.scenario import coefficient_vector
+from torchstack.learn.data import generate_dataset
+from torchstack.learn.features import FeatureModel, effective_coefficients, features_adapt_iteration, features_loss, features_meta_iteration, nearest_type, project, rows_of, stage_values, true_coefficients
+from torchstack.learn.meta import maml_grads, predictive_loss
+from torchstack.game.scenario import coefficient_vector
 
 from test_cli import run  # noqa: E402  (the commands as subprocesses, tests/ is on sys.path)
 
@@ -157,7 +146,7 @@ def test_features_resume_equals_straight_run(features_run, tmp_path):
     d, _ = features_run
     from torchstack.checkpoint import load_checkpoint
     from torchstack.config import load_config
-    from torchstack.scenario import build_tables
+    from torchstack.game.scenario import build_tables
     from torchstack.training import fresh_state, load_or_generate_data, state_from_checkpoint, train
     cfg = load_config(None, ["train.trees_per_type=40", "adapt.held_out_trees=10", "train.model=features",
                              "train.features_iterations=6", "train.checkpoint_every=0"])
@@ -242,7 +231,7 @@ def test_config_checks_for_the_model_and_start_states():
 
 
 def test_replace_row_means_keeps_the_within_row_part():
-    from torchstack.meta import offset_free_distance, replace_row_means
+    from torchstack.learn.meta import offset_free_distance, replace_row_means
     g = torch.randn(7, 6, 6, generator=torch.Generator().manual_seed(1))
     src = torch.randn(7, 6, 6, generator=torch.Generator().manual_seed(2))
     out = replace_row_means(g, src)

@@ -7,19 +7,9 @@ import pytest
 import torch
 
 import torchstack
-from torchstack.game import (
-    LeaderSolverOptions,
-    composite,
-    driver_best_response,
-    driver_value,
-    fse_dp,
-    leader_derivatives,
-    leader_objective,
-    project_simplex,
-    quantal_response,
-    solve_leader,
-)
-from torchstack.solver import _best_grid_points, _grid_points
+from torchstack.game.solver import LeaderSolverOptions, leader_derivatives, leader_objective, project_simplex, solve_leader
+from torchstack.game.fse import composite, driver_best_response, driver_value, fse_dp, quantal_response
+from torchstack.game.grid import _best_grid_points, _grid_points
 
 
 def _dp_instances(tables, n_per_stage, seed):
@@ -88,7 +78,7 @@ def test_project_simplex_matches_brute_force():
 
 @pytest.mark.parametrize("m, resolution", [(2, 4000), (3, 300)])
 def test_solver_beats_exhaustive_fine_grid(m, resolution):
-    from torchstack.solver import _grid_points
+    from torchstack.game.grid import _grid_points
     grid = _grid_points(m, resolution)
     for A, B in _random_instances(40, seed=m, m=m):
         v, u = solve_leader(A, B, 10.0)
@@ -169,8 +159,8 @@ def test_float32_grid_values_change_no_value_and_no_meta_iteration(paper_tables)
     meta iterations of the paper's tabular model give the float64 grid's utility (bit for bit on
     this machine; the grid's rounding changes which near-tied grid points are candidates, not
     where they climb)."""
-    from torchstack.data import generate_dataset
-    from torchstack.meta import initial_meta_utility, meta_iteration
+    from torchstack.learn.data import generate_dataset
+    from torchstack.learn.meta import initial_meta_utility, meta_iteration
     ref = np.load(REFERENCE)
     A, B = torch.from_numpy(ref["A"]).double(), torch.from_numpy(ref["B"]).double()
     v32, _ = solve_leader(A, B, float(ref["lam"]), LeaderSolverOptions(grid_dtype=torch.float32))
@@ -192,7 +182,8 @@ def test_float32_grid_values_change_no_value_and_no_meta_iteration(paper_tables)
 def test_candidates_that_meet_take_the_same_result():
     """Refinement with ``groups``: a candidate whose first step lands where an earlier one of its
     instance landed stops and takes that one's result, which is the result it would have reached."""
-    from torchstack.solver import _best_grid_points, _grid_points, _grid_values, refine_candidates
+    from torchstack.game.grid import _best_grid_points, _grid_points, _grid_values
+    from torchstack.game.solver import refine_candidates
     g = torch.Generator().manual_seed(8)
     A, B = -10 * torch.rand(30, 6, 6, generator=g), -10 * torch.rand(30, 6, 6, generator=g)
     grid = _grid_points(6, 10)
@@ -208,7 +199,7 @@ def test_candidates_that_meet_take_the_same_result():
 def test_candidates_are_the_best_points_and_other_grid_local_maxima():
     """Candidates: the 8 best grid points (as before issue 13), then the 4 best other grid points
     among the 64 best that are at least as good as their 30 grid neighbours (brute force)."""
-    from torchstack.solver import _basin_candidates, _best_grid_points, _grid_neighbours, _grid_points, _grid_values
+    from torchstack.game.grid import _basin_candidates, _best_grid_points, _grid_neighbours, _grid_points, _grid_values
     g = torch.Generator().manual_seed(4)
     A, B = -10 * torch.rand(40, 6, 6, generator=g), -30 * torch.rand(40, 6, 6, generator=g)
     grid = _grid_points(6, 10)
@@ -286,7 +277,7 @@ def test_solver_is_deterministic_and_batch_independent():
 def test_equal_instances_are_solved_once_with_the_same_answer(monkeypatch):
     """Issue 20: a batch that repeats instances (as the planner's DP stages do) solves each once;
     every row gets its instance's answer, the one the batch without repeats gives, bit for bit."""
-    import torchstack.solver as solver
+    import torchstack.game.solver as solver
     inst = _random_instances(6, seed=21) + _dp_instances(torchstack.build_tables(), 2, seed=22)
     A0, B0 = torch.stack([a for a, _ in inst]), torch.stack([b for _, b in inst])
     v0, u0 = solve_leader(A0, B0, 10.0)
@@ -410,7 +401,7 @@ def test_batched_lp_optima_match_scipy_linprog():
     optimal values of scipy's linprog, program by program, and are feasible where it is."""
     from scipy.optimize import linprog
 
-    from torchstack.solver import stackelberg_lp_optima
+    from torchstack.game.stackelberg_lp import stackelberg_lp_optima
     g = torch.Generator().manual_seed(61)
     A = torch.randn(40, 6, 6, generator=g, dtype=torch.float64)
     B = 3 * torch.randn(40, 6, 6, generator=g, dtype=torch.float64)

@@ -2,8 +2,8 @@
 import torch
 from torch.autograd.functional import hessian, jacobian
 
-from torchstack.data import generate_dataset, pack_stage, stage_states
-from torchstack.meta import adapt_iteration, initial_meta_utility, maml_update, meta_iteration, predictive_loss
+from torchstack.learn.data import generate_dataset, pack_stage, stage_states
+from torchstack.learn.meta import adapt_iteration, initial_meta_utility, maml_update, meta_iteration, predictive_loss
 
 LAM, ALPHA, BETA = 10.0, 0.01, 0.04
 
@@ -101,8 +101,8 @@ def test_short_meta_training_lowers_the_test_loss_and_adaptation_helps(paper_tab
 
 
 def test_quantal_response_cannot_see_per_row_offsets_and_the_distance_ignores_them(paper_tables):
-    from torchstack.game import quantal_response
-    from torchstack.meta import offset_free_distance
+    from torchstack.game.fse import quantal_response
+    from torchstack.learn.meta import offset_free_distance
     g = torch.Generator().manual_seed(3)
     B = torch.randn(40, 6, 6, generator=g)
     u = torch.rand(40, 6, generator=g)

@@ -8,22 +8,13 @@ import torch
 
 from torchstack.checkpoint import load_profile, save_profile
 from torchstack.config import AdaptConfig, ConfigError, OnlineConfig, TrainConfig
-from torchstack.features import true_coefficients
-from torchstack.models import driver_model
-from torchstack.online import (
-    OnlineAssistant,
-    adapt_online,
-    candidates,
-    choose,
-    drive_rows,
-    fisher,
-    information_gain,
-    online_loss,
-    safe,
-    unsafe_outcomes,
-)
-from torchstack.planning import make_plan, run_episode, start_of
-from torchstack.scenario import state_index
+from torchstack.learn.features import true_coefficients
+from torchstack.learn.models import driver_model
+from torchstack.drive.online_assistant import OnlineAssistant
+from torchstack.drive.online import adapt_online, drive_rows, online_loss
+from torchstack.drive.information import candidates, choose, fisher, information_gain, safe, unsafe_outcomes
+from torchstack.drive.planning import make_plan, run_episode, start_of
+from torchstack.game.scenario import state_index
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +49,7 @@ def test_coefficient_jacobian_equals_autograd(paper_tables, features):
     coefficients where the obstacle term is active (c21, c22 < 1) and where it is not."""
     from torch.func import jacrev
 
-    from torchstack.scenario import coefficient_jacobian, utility_from_coefficients
+    from torchstack.game.scenario import coefficient_jacobian, utility_from_coefficients
     f = features.features
     states = torch.arange(paper_tables.num_states)
     for w in (torch.tensor([0.7, 0.2, 0.4, 0.6, 1.3, 0.8]), torch.tensor([1.0, 0.1, 1.5, 2.5, 1.5, 0.0])):
@@ -115,8 +106,8 @@ def test_unsafe_outcomes_of_the_paper_road(paper_tables):
 def synthetic_rows(tables, model, w, lam, n, seed):
     """Answers of a driver with utility g_w at random states to random announcements, under a
     random announced plan (her continuation is her DP against it), as the loss takes them."""
-    from torchstack.data import Records, random_leader_policies
-    from torchstack.online import row_continuations
+    from torchstack.learn.data import Records, random_leader_policies
+    from torchstack.drive.online import row_continuations
     g = torch.Generator().manual_seed(seed)
     S = tables.num_states
     plans = random_leader_policies(1, len(tables.config.sigma), S, 6, g)

@@ -21,7 +21,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 
 import make_out_of_family as mof  # noqa: E402
 
-from torchstack.scenario import coefficient_vector, utility_from_coefficients, utility_table  # noqa: E402
+from torchstack.game.scenario import coefficient_vector, utility_from_coefficients, utility_table  # noqa: E402
 
 SCENARIOS = {"paper": (mof.paper_scenario, "out_of_family.toml", 5),
              "four_lanes": (mof.four_lanes_scenario, "four_lanes_out_of_family.toml", 3)}

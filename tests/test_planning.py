@@ -5,7 +5,7 @@ import pytest
 
 import torchstack
 from torchstack.config import KEEP, STOP
-from torchstack.planning import make_plan, run_episode
+from torchstack.drive.planning import make_plan, run_episode
 
 
 def _min_steps(tables, start):

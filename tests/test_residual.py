@@ -5,10 +5,10 @@ import pytest
 import torch
 
 from torchstack.config import ConfigError, load_config
-from torchstack.data import generate_dataset
-from torchstack.features import FeatureModel, Structure, features_loss, features_meta_iteration, rows_of, stage_values
-from torchstack.meta import maml_grads, trust_region
-from torchstack.models import ResidualModel, StructuredModel
+from torchstack.learn.data import generate_dataset
+from torchstack.learn.features import FeatureModel, Structure, features_loss, features_meta_iteration, rows_of, stage_values
+from torchstack.learn.meta import maml_grads, trust_region
+from torchstack.learn.models import ResidualModel, StructuredModel
 
 from test_cli import run  # noqa: E402  (the commands as subprocesses, tests/ is on sys.path)
 
@@ -62,7 +62,7 @@ def test_residual_outer_gradient_equals_finite_differences(paper_tables):
     trj, tej = _task(tr, 0), _task(te, 0)
 
     def objective(w, r):
-        from torchstack.meta import adapted_test_loss
+        from torchstack.learn.meta import adapted_test_loss
         return adapted_test_loss((w, r), trj, tej, alpha, False, loss, st.project, (0.0, None))
 
     (gw, gr), _ = maml_grads(loss, (W[None], r0[None]), _task_batch(tr), _task_batch(te), alpha, False, st.project,
@@ -130,7 +130,7 @@ def test_trust_region_bounds_adaptation_on_a_long_road():
     the trust region, and without it a step can be longer."""
     cfg = load_config(None, ["positions=40", "goal=[39,0,0]", "type_probs=[1.0]",
                              'driver_types=[{"c1": [1.5, 0.1], "c2": [1.5, 2.5, 1.5]}]'])  # type 3 alone
-    from torchstack.scenario import build_tables
+    from torchstack.game.scenario import build_tables
     tables = build_tables(cfg.scenario)
     mine = generate_dataset(tables, 4, seed=0)
     w = torch.full((6,), 0.2)
@@ -156,7 +156,7 @@ def test_a_driver_given_by_her_table_equals_the_driver_with_those_coefficients(p
     """Type 3's own table as a file: the same utility, the same trees; the file's path is read from
     the config file's folder, and the data key follows the contents, not the path."""
     from torchstack.checkpoint import data_key
-    from torchstack.scenario import build_tables
+    from torchstack.game.scenario import build_tables
     (tmp_path / "sub").mkdir()
     _write_table(tmp_path / "sub" / f"her{ext}", paper_tables.driver_reward[2])
     (tmp_path / "c.toml").write_text('type_probs = [1.0]\n[[driver_types]]\nname = "her"\n'
@@ -240,8 +240,8 @@ def test_evaluate_a_residual_checkpoint_every_scheme(tmp_path):
     assert {s["scheme"] for s in res["summary"]} == {"adapted", "meta", "driver-only", "oracle", "scratch",
                                                      "identifiable"}
     from torchstack.checkpoint import load_checkpoint
-    from torchstack.meta import predictive_loss
-    from torchstack.scenario import build_tables
+    from torchstack.learn.meta import predictive_loss
+    from torchstack.game.scenario import build_tables
     from torchstack.training import held_out, load_or_generate_data
     cfg = load_checkpoint(str(tmp_path / "m.pt"))["config"]
     tables = build_tables(cfg.scenario)

@@ -13,8 +13,9 @@ from .config import (
                      TrainConfig,
                      load_config,
 )
-from .game import FSE, LeaderSolverOptions, driver_best_response, driver_value, fse_dp, quantal_response, solve_leader
-from .scenario import Tables, action_name, build_tables, state_index, state_of
+from .game.fse import FSE, driver_best_response, driver_value, fse_dp, quantal_response
+from .game.scenario import Tables, action_name, build_tables, state_index, state_of
+from .game.solver import LeaderSolverOptions, solve_leader
 
 __all__ = [
     "ACTIONS", "AdaptConfig", "Config", "ConfigError", "Costs", "DriverType", "PlanConfig", "ScenarioConfig",

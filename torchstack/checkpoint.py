@@ -16,7 +16,7 @@ import torch
 
 from . import __version__
 from .config import SECTIONS, Config, ConfigError, config_from_json_dict
-from .data import Records
+from .learn.data import Records
 
 CHECKPOINT_FORMAT = "torchstack-checkpoint"
 PROFILE_FORMAT = "torchstack-profile"
@@ -68,7 +68,7 @@ def make_checkpoint(kind: str, config: Config, utility: torch.Tensor, **extra) -
 
 
 def model_checkpoint(kind: str, config: Config, model, params: torch.Tensor, **extra) -> dict:
-    """A checkpoint of a driver model's parameters (``torchstack.models``): the utility table it
+    """A checkpoint of a driver model's parameters (``torchstack.learn.models``): the utility table it
     gives (``utility``, what the planner uses), the model's name (``model``) and, for the
     structured models, their coefficients w (``coefficients [6]``) and the residual model's
     ``residual [S, mL, mF]`` (what adaptation starts from)."""

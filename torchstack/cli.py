@@ -8,7 +8,7 @@ import sys
 import torch
 
 from .config import ConfigError
-from .scenario import state_index
+from .game.scenario import state_index
 
 EXIT_USAGE = 2
 
@@ -21,7 +21,7 @@ class Parser(argparse.ArgumentParser):
     """argparse that reports a bad argument in one line (no usage dump) with exit status 2."""
 
     def error(self, message):
-        from .distributed import is_first_process
+        from .game.distributed import is_first_process
         if not is_first_process():
             end_worker(EXIT_USAGE, quiet=True)
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
@@ -39,7 +39,7 @@ def end_worker(code: int, quiet: bool = False) -> None:
     "terminate called without an active exception", is not run; its process group is already
     destroyed). ``quiet``: a rank other than 0 on a user mistake, which waits for torchrun to end it
     (:data:`USAGE_GRACE_S`). In plain python it returns."""
-    from .distributed import is_worker_of_many
+    from .game.distributed import is_worker_of_many
     if not is_worker_of_many():
         return
     sys.stdout.flush()
@@ -78,7 +78,7 @@ def run_main(prog: str, main) -> None:
     for torchrun to end them (:func:`end_worker`). A process of a launch ends by :func:`end_worker`.
     """
     from .checkpoint import CheckpointError
-    from .distributed import is_first_process
+    from .game.distributed import is_first_process
     try:
         code = main() or 0
     except (UsageError, ConfigError, CheckpointError) as e:

@@ -10,30 +10,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .scenario import state_of  # noqa: E402
-
-
-def _road(ax, scenario):
-    P, L = scenario.positions, scenario.lanes
-    for y in range(L + 1):
-        ax.axhline(y - 0.5, color="0.6", lw=1, ls="-" if y in (0, L) else "--")
-    for op, oy in scenario.obstacles:
-        ax.add_patch(plt.Rectangle((op - 0.45, oy - 0.45), 0.9, 0.9, color="0.25"))
-    gp, gy, _ = scenario.goal
-    ax.plot([gp], [gy], marker="*", ms=18, color="gold", mec="k", zorder=5)
-    ax.set_xlim(-0.6, P - 0.4)
-    ax.set_ylim(-0.6, L - 0.4)
-    ax.set_xticks(range(P))
-    ax.set_yticks(range(L))
-    ax.set_xlabel("position p")
-    ax.set_ylabel("lane y")
-    ax.set_aspect("equal")
+from .drive.render import draw_road  # noqa: E402
+from .game.scenario import state_of  # noqa: E402
 
 
 def draw_trajectory(ax, scenario, states, label=None, color="tab:blue", title=None):
     """Trajectory of flat states on the road. At each state visited: its velocity (o for v = 0,
     > for v = 1, >> for v = 2) and the steps at which the car was there."""
-    _road(ax, scenario)
+    draw_road(ax, scenario)
     pts = np.array([state_of(scenario, s) for s in states])
     ax.plot(pts[:, 0], pts[:, 1], "-", color=color, lw=2, alpha=0.7, label=label)
     seen = {}

@@ -1,4 +1,4 @@
-"""The meta-training loop (a shell around :func:`torchstack.meta.meta_iteration`).
+"""The meta-training loop (a shell around :func:`torchstack.learn.meta.meta_iteration`).
 
 Owns the seeded generator, batch sampling, TensorBoard scalars, the progress bar, periodic and
 final checkpoints, Ctrl-C handling and the numerical guard. Resuming restores the utility and
@@ -14,10 +14,11 @@ import torch
 
 from .checkpoint import data_path, load_records, model_checkpoint, save_atomic, save_records
 from .config import Config
-from .data import Records, TreeIndex, generate_dataset
-from .distributed import LOCAL
-from .models import model_of, params_finite, params_to
-from .scenario import Tables, state_index
+from .learn.data import Records, TreeIndex, generate_dataset
+from .game.distributed import LOCAL
+from .learn.models import model_of, params_finite, params_to
+from .game.scenario import Tables, state_index
+from .game.solver import LeaderSolverOptions
 
 WATCHED = ((0, 0, 0), (0, 2, 0))
 """States whose loss is logged on its own (paper Fig. 2a)."""
@@ -117,7 +118,7 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
     saves one and raises :class:`Interrupted`; on a non-finite loss or utility keeps the last
     good checkpoint and raises :class:`NonFiniteError`. ``stop_after`` ends early (for tests).
 
-    With several processes (``parallel``, ``torchstack.distributed``) every process runs this loop
+    With several processes (``parallel``, ``torchstack.game.distributed``) every process runs this loop
     on the same batches and only the writing one saves checkpoints, logs and shows the bar;
     ``stop_requested()`` (set by a signal handler) is then polled by all processes together at
     the start of each iteration, so that they all stop after the same iteration.
@@ -127,7 +128,7 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
     tc = config.train
     model = model_of(config, tables)
     alpha, beta, total = model.steps(tc)
-    solver = config.solver.options()
+    solver = LeaderSolverOptions.from_config(config.solver)
     pool = TreeIndex.build(training_pool(config, records))
     watched = [(s, state_index(config.scenario, s)) for s in WATCHED if _on_road(config.scenario, s)]
     watch = [w for _, w in watched]

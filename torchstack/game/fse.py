@@ -7,7 +7,7 @@ a leader mixed strategy ``u`` is ``[..., mL]``, a driver response ``y`` is ``[..
 * :func:`quantal_response` -- eq. (7): y(u) = softmax(lam * B^T u).
 * :func:`driver_value` -- the entropy-regularized value u^T B y + H(y)/lam of eq. (5).
 * :func:`solve_leader` -- eq. (8): max over the simplex of u^T A y(u), globally, in a batch
-  (``torchstack.solver``; re-exported here).
+  (:mod:`torchstack.game.solver`).
 * :func:`fse_dp` -- the backward DP of eqs. (2)-(8) with the decision indicator sigma.
 * :func:`driver_best_response` -- the driver's DP against an announced leader policy.
 """
@@ -17,17 +17,9 @@ from dataclasses import dataclass
 
 import torch
 
-from .config import KEEP
+from ..config import KEEP
 from .distributed import LOCAL
-from .solver import (  # noqa: F401  (the leader subproblem's names, imported from here by callers)
-    LeaderSolverOptions,
-    default_resolution,
-    leader_derivatives,
-    leader_objective,
-    project_simplex,
-    refine_candidates,
-    solve_leader,
-)
+from .solver import LeaderSolverOptions, solve_leader
 
 # --------------------------------------------------------------------------- quantal response
 
@@ -119,7 +111,7 @@ def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward:
         terminal_reward: ``[S]`` q, paid to both players at T.
         sigma: decision indicator, length T.
         arrival_goal: flat goal index under ``arrival`` semantics (SPEC 4a); None for ``terminal``.
-        parallel: where each stage's states are solved (``torchstack.distributed``); a batch of
+        parallel: where each stage's states are solved (``torchstack.game.distributed``); a batch of
             utilities (leading dimensions) is solved in this process.
     """
     T = len(sigma)

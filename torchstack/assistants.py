@@ -1,0 +1,43 @@
+"""Assistants built from checkpoints: a checkpoint's driver model, optionally adapted to one type."""
+from __future__ import annotations
+
+import torch
+
+from .checkpoint import load_checkpoint
+from .config import Config
+from .drive.assistant import StackelbergAssistant, adaptation_rows
+from .game.scenario import build_tables
+from .game.solver import LeaderSolverOptions
+from .learn.adaptation import adapt_parameters
+from .learn.models import driver_model
+from .training import load_or_generate_data, training_pool
+
+
+def load_assistant(path: str, driver_type: int | None = None, adapt: bool = False, data_dir: str = "data",
+                   seed: int | None = None, config: Config | None = None, cls=StackelbergAssistant,
+                   **kwargs) -> StackelbergAssistant:
+    """An assistant with a checkpoint's driver model (any model: ``driver_model(ck["model"], tables)
+    .utility(ck["params"])``); with ``adapt``, first adapted to driver type ``driver_type`` (1..N)
+    by Alg. 3 on her decision trees (from ``data_dir``, made there if missing), with
+    ``seed`` (default: the scenario's). ``config``: the checkpoint's own if None (its ``solver``
+    table gives the leader solver's settings unless ``options`` is passed). The result's
+    ``config`` and ``tables`` are what to build the env with; ``cls``: the assistant's class."""
+    ck = load_checkpoint(path)
+    config = ck["config"] if config is None else config
+    tables = build_tables(config.scenario)
+    model = driver_model(ck["model"], tables, config.train)
+    params = ck["params"]
+    options = LeaderSolverOptions.from_config(config.solver)
+    rows = 0
+    if adapt:
+        if driver_type is None or not 1 <= int(driver_type) <= config.scenario.num_types:
+            raise ValueError(f"driver_type {driver_type!r}: adaptation needs a type 1..{config.scenario.num_types}")
+        records, _, _ = load_or_generate_data(config, tables, data_dir)
+        pool = training_pool(config, records).of_type(int(driver_type) - 1)
+        gen = torch.Generator().manual_seed(config.scenario.seed if seed is None else seed)
+        rows = adaptation_rows(pool, config.adapt, gen)
+        params = adapt_parameters(model, params, pool, config.adapt, gen, options)
+    kwargs.setdefault("options", options)
+    assistant = cls(tables, model.utility(params), **kwargs)
+    assistant.config, assistant.params, assistant.adaptation_rows = config, params, rows
+    return assistant

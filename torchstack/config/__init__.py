@@ -1,0 +1,36 @@
+"""Typed configuration: the scenario, the run options, and loading them from files and ``--set``.
+
+A leaf of the package: it imports nothing else of torchstack, and every layer reads it.
+"""
+from .loading import SECTIONS, Config, config_from_dict, config_from_json_dict, load_config
+from .options import (
+    EXPLORATION,
+    GRID_PRECISIONS,
+    MODELS,
+    AdaptConfig,
+    OnlineConfig,
+    PlanConfig,
+    SolverConfig,
+    TrainConfig,
+)
+from .scenario import (
+    ACCEL,
+    ACTIONS,
+    DECEL,
+    KEEP,
+    LEFT,
+    RIGHT,
+    STOP,
+    ConfigError,
+    Costs,
+    DriverType,
+    ScenarioConfig,
+    load_utility_file,
+)
+
+__all__ = [
+    "ACCEL", "ACTIONS", "DECEL", "KEEP", "LEFT", "RIGHT", "STOP", "EXPLORATION", "GRID_PRECISIONS", "MODELS",
+    "SECTIONS", "AdaptConfig", "Config", "ConfigError", "Costs", "DriverType", "OnlineConfig", "PlanConfig",
+    "ScenarioConfig", "SolverConfig", "TrainConfig", "config_from_dict", "config_from_json_dict", "load_config",
+    "load_utility_file",
+]

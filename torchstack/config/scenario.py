@@ -1,0 +1,234 @@
+"""The scenario's typed configuration (SPEC.md section 1): the road, the players, the game.
+
+Every number of the paper's scenario is a default here, never a constant in code. Values are
+validated once, with a one-line :class:`ConfigError` naming the field. This package (``config/``)
+imports nothing else of torchstack: every layer reads it (docs/architecture.md).
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+
+ACTIONS = ("keep", "accelerate", "decelerate", "left", "right", "stop")
+"""Action names, in table order (SPEC 1). Both players share them."""
+KEEP, ACCEL, DECEL, LEFT, RIGHT, STOP = range(6)
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message names the field."""
+
+
+@dataclass(frozen=True)
+class Costs:
+    """Cost coefficients of one player (SPEC 3): c1 distance, c2 obstacle, c3 collision, c4 turning."""
+
+    c1: tuple = (0.0, 0.0)
+    c2: tuple = (0.5, 1.0, 1.5)
+    c3: float = 10.0
+    c4: float = 0.0
+
+
+@dataclass(frozen=True)
+class DriverType:
+    """One driver type theta: her ground-truth cost coefficients, or her own utility table (SPEC 11)."""
+
+    name: str
+    c1: tuple = ()
+    c2: tuple = ()
+    c3: float = 10.0
+    c4: float = 0.0
+    start: tuple | None = None
+    """Her start state [p, y, v] for the commands' default drive (None: the paper's start in the
+    paper's scenario, else none; docs/configuration.md)."""
+    utility: str | None = None
+    """Absolute path of her stage utility table g^F ``[S, mL, mF]`` (``.pt`` or ``.npy``) when she is
+    given by it instead of coefficients: an out-of-family driver (SPEC 11). None: c1..c4 hold."""
+
+    @property
+    def has_coefficients(self) -> bool:
+        """False for a driver given by her own utility table (no true coefficients)."""
+        return self.utility is None
+
+    @property
+    def costs(self) -> Costs:
+        if not self.has_coefficients:
+            raise ValueError(f"driver {self.name!r} is given by a utility table and has no cost coefficients")
+        return Costs(self.c1, self.c2, self.c3, self.c4)
+
+
+def load_utility_file(path: str, shape: tuple):
+    """A driver's utility table from ``path`` (``.pt``: a tensor; ``.npy``: an array) as a float64
+    tensor of ``shape`` ``[S, mL, mF]``; :class:`ConfigError` in one line if it is missing, of
+    another shape, or not finite."""
+    import numpy as np
+    import torch
+    if not os.path.isfile(path):
+        raise ConfigError(f"utility file {path!r} does not exist")
+    try:
+        if path.endswith(".npy"):
+            table = torch.from_numpy(np.load(path, allow_pickle=False))
+        elif path.endswith(".pt"):
+            table = torch.load(path, map_location="cpu", weights_only=True)
+        else:
+            raise ConfigError(f"utility file {path!r}: expected a .pt or .npy file")
+    except ConfigError:
+        raise
+    except Exception as e:  # truncated, corrupt, pickled objects
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:120]
+        raise ConfigError(f"utility file {path!r} could not be read ({first})") from None
+    if not isinstance(table, torch.Tensor) or not (table.is_floating_point() or table.dtype in (torch.int32, torch.int64)):
+        raise ConfigError(f"utility file {path!r} holds no numeric table")
+    if tuple(table.shape) != tuple(shape):
+        raise ConfigError(f"utility file {path!r}: expected shape {list(shape)} [S, mL, mF], got {list(table.shape)}")
+    table = table.to(torch.float64)
+    if not bool(torch.isfinite(table).all()):
+        raise ConfigError(f"utility file {path!r} holds non-finite values")
+    return table
+
+
+def _paper_types() -> tuple:
+    return (
+        DriverType("type 1", (0.5, 0.01), (0.5, 1.0, 1.5), 10.0, 0.0),
+        DriverType("type 2 (aggressive)", (1.0, 0.1), (1.0, 2.0, 1.5), 10.0, 0.0),
+        DriverType("type 3 (aggressive)", (1.5, 0.1), (1.5, 2.5, 1.5), 10.0, 0.0),
+        DriverType("type 4 (careful)", (0.5, 0.0), (0.5, 0.6, 1.5), 10.0, 1.0),
+        DriverType("type 5 (careful)", (0.5, 0.01), (0.5, 0.5, 1.5), 10.0, 1.0),
+    )
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """The road, the players and the game (SPEC 1). Defaults: the paper's scenario."""
+
+    positions: int = 10
+    """Number of road positions p (``dimx``)."""
+    lanes: int = 3
+    """Number of lanes y."""
+    velocities: int = 3
+    """Number of velocity levels v."""
+    obstacles: tuple = ((3, 0), (4, 1), (8, 1))
+    """Obstacle cells as (p, y)."""
+    goal: tuple = (9, 0, 0)
+    """Goal state (p, y, v)."""
+    terminal_reward: float = 5.0
+    """q(x_goal) for both players; q = 0 elsewhere."""
+    goal_reward: str = "arrival"
+    """``arrival`` (q paid once on arrival; SPEC 4a, the default from SPEC 11 on) or ``terminal``
+    (q paid at T, the paper's eq. 1; ``configs/paper.toml``)."""
+    horizon: int = 5
+    """Decision horizon T."""
+    sigma: tuple = (1, 0, 0, 1, 0)
+    """Decision indicator sigma(t), t = 0..T-1: 1 where the driver decides."""
+    lam: float = 10.0
+    """Bounded rationality lambda of the quantal response."""
+    gamma: float = 0.7
+    """Discount factor."""
+    leader_costs: Costs = Costs()
+    """The planner's cost coefficients during data collection and meta-learning."""
+    driver_types: tuple = field(default_factory=_paper_types)
+    """Driver types 1..N with their ground-truth costs."""
+    type_probs: tuple = (0.2, 0.3, 0.1, 0.2, 0.2)
+    """Type distribution mu."""
+    seed: int = 768432
+    """Random seed of everything derived from this scenario."""
+
+    @property
+    def num_states(self) -> int:
+        return self.positions * self.lanes * self.velocities
+
+    @property
+    def num_types(self) -> int:
+        return len(self.driver_types)
+
+    def validate(self) -> "ScenarioConfig":
+        """Raise :class:`ConfigError` on the first invalid field; return self."""
+        for name in ("positions", "lanes", "velocities", "horizon"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ConfigError(f"{name}: expected a positive integer, got {v!r}")
+        if self.velocities < 2:
+            raise ConfigError(f"velocities: expected at least 2 levels, got {self.velocities}")
+        if len(self.sigma) != self.horizon:
+            raise ConfigError(
+                f"sigma: expected {self.horizon} values (one per step of the horizon), got {len(self.sigma)}")
+        if any(s not in (0, 1) or isinstance(s, float) and s != int(s) for s in self.sigma):
+            raise ConfigError(f"sigma: values must be 0 or 1, got {list(self.sigma)}")
+        if not _finite(self.lam) or self.lam <= 0:
+            raise ConfigError(f"lam: expected lambda > 0, got {self.lam!r}")
+        if not _finite(self.gamma) or not 0 < self.gamma <= 1:
+            raise ConfigError(f"gamma: expected 0 < gamma <= 1, got {self.gamma!r}")
+        if not _finite(self.terminal_reward):
+            raise ConfigError(f"terminal_reward: expected a finite number, got {self.terminal_reward!r}")
+        if self.goal_reward not in ("terminal", "arrival"):
+            raise ConfigError(f"goal_reward: expected 'terminal' or 'arrival', got {self.goal_reward!r}")
+        for i, o in enumerate(self.obstacles):
+            if len(o) != 2 or not (0 <= o[0] < self.positions and 0 <= o[1] < self.lanes):
+                raise ConfigError(
+                    f"obstacles[{i}]: {list(o)} is off the road (p in 0..{self.positions - 1}, "
+                    f"y in 0..{self.lanes - 1})")
+        if len(set(map(tuple, self.obstacles))) != len(self.obstacles):
+            raise ConfigError("obstacles: the same cell is listed twice")
+        g = self.goal
+        if len(g) != 3 or not (0 <= g[0] < self.positions and 0 <= g[1] < self.lanes
+                               and 0 <= g[2] < self.velocities):
+            raise ConfigError(f"goal: {list(g)} is off the road (p in 0..{self.positions - 1}, "
+                              f"y in 0..{self.lanes - 1}, v in 0..{self.velocities - 1})")
+        if tuple(g[:2]) in set(map(tuple, self.obstacles)):
+            raise ConfigError(f"goal: {list(g)} is an obstacle cell")
+        _check_costs("leader_costs", self.leader_costs)
+        if len(self.driver_types) < 1:
+            raise ConfigError("driver_types: expected at least one driver type")
+        for i, d in enumerate(self.driver_types):
+            if d.has_coefficients:
+                _check_costs(f"driver_types[{i}]", d.costs)
+            else:
+                try:
+                    load_utility_file(d.utility, (self.num_states, len(ACTIONS), len(ACTIONS)))
+                except ConfigError as e:
+                    raise ConfigError(f"driver_types[{i}].{e}") from None
+            if d.start is not None:
+                st = d.start
+                if len(st) != 3 or not (0 <= st[0] < self.positions and 0 <= st[1] < self.lanes
+                                        and 0 <= st[2] < self.velocities):
+                    raise ConfigError(f"driver_types[{i}].start: {list(st)} is off the road")
+                if tuple(st[:2]) in set(map(tuple, self.obstacles)):
+                    raise ConfigError(f"driver_types[{i}].start: {list(st)} is an obstacle cell")
+        if len(self.type_probs) != len(self.driver_types):
+            raise ConfigError(f"type_probs: expected {len(self.driver_types)} values (one per driver type), "
+                              f"got {len(self.type_probs)}")
+        if any(not _finite(p) or p < 0 for p in self.type_probs):
+            raise ConfigError(f"type_probs: values must be >= 0, got {list(self.type_probs)}")
+        if abs(sum(self.type_probs) - 1.0) > 1e-6:
+            raise ConfigError(f"type_probs: must sum to 1, got sum {sum(self.type_probs):.6g}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            raise ConfigError(f"seed: expected a non-negative integer, got {self.seed!r}")
+        return self
+
+
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _check_costs(where: str, c: Costs) -> None:
+    if len(c.c1) != 2:
+        raise ConfigError(f"{where}.c1: expected 2 values [c11, c12], got {list(c.c1)}")
+    if len(c.c2) != 3:
+        raise ConfigError(f"{where}.c2: expected 3 values [c21, c22, c23], got {list(c.c2)}")
+    for name, vals in (("c1", c.c1), ("c2", c.c2), ("c3", (c.c3,)), ("c4", (c.c4,))):
+        if any(not _finite(v) for v in vals):
+            raise ConfigError(f"{where}.{name}: expected finite numbers, got {vals}")
+
+
+def _check_positive_ints(section, cfg, names):
+    for n in names:
+        v = getattr(cfg, n)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ConfigError(f"{section}.{n}: expected a positive integer, got {v!r}")
+
+
+def _check_positive_floats(section, cfg, names):
+    for n in names:
+        v = getattr(cfg, n)
+        if not _finite(v) or v <= 0:
+            raise ConfigError(f"{section}.{n}: expected a number > 0, got {v!r}")

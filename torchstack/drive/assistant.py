@@ -1,0 +1,75 @@
+"""The Stackelberg assistant: the planner of Alg. 4 as an agent of the gymnasium env (SPEC 13).
+
+It announces its plan and plays argmax y^L_{0,x}; with the argmax driver its episodes equal
+:func:`torchstack.drive.planning.run_episode`'s step for step. One built from a checkpoint (its
+driver model, optionally adapted to one type): :func:`torchstack.assistants.load_assistant`.
+"""
+from __future__ import annotations
+
+import torch
+
+from ..game.scenario import Tables, state_index
+from ..game.solver import LeaderSolverOptions
+from .env import DRIVERS
+from .planning import Episode, make_plan
+
+
+class StackelbergAssistant:
+    """The planner of Alg. 4 as an agent of :class:`AssistiveDrivingEnv`.
+
+    It plans the FSE once with its driver model ``utility [S, mL, mF]`` (as :func:`make_plan`; None:
+    driver-only, keep everywhere), announces ``leader_policy [T, S, mL]`` to the env and plays
+    argmax y^L_{0,x} (``action="sample"``: a draw, from its own ``generator``).
+    """
+
+    def __init__(self, tables: Tables, utility: torch.Tensor | None, action: str = "argmax",
+                 options: LeaderSolverOptions = LeaderSolverOptions(), generator: torch.Generator | None = None):
+        if action not in DRIVERS:
+            raise ValueError(f"action {action!r}: expected one of {', '.join(DRIVERS)}")
+        self.tables, self.action, self.generator = tables, action, generator
+        self.utility = utility
+        self.leader_policy = make_plan(tables, utility, 0, options).leader_policy  # only the announcement is used
+        self.actions = self.leader_policy[0].argmax(-1).tolist()
+        """argmax y^L_{0,x} at every flat state x: what it plays (``action="argmax"``)."""
+
+    def announce(self, env) -> None:
+        """Announce the plan to ``env`` (any wrapper of an :class:`AssistiveDrivingEnv`)."""
+        env.unwrapped.announce(self.leader_policy)
+
+    def act(self, observation) -> int:
+        """The action at observation [p, y, v]."""
+        x = state_index(self.tables.config, observation)
+        if self.action == "argmax":
+            return self.actions[x]
+        return int(torch.multinomial(self.leader_policy[0, x], 1, generator=self.generator))
+
+    def drive(self, env, seed: int | None = None, options: dict | None = None) -> Episode:
+        """Announce, reset and drive one episode; returns it as a :class:`~torchstack.drive.planning.Episode`."""
+        self.announce(env)
+        obs, _ = env.reset(seed=seed, options=options)
+        x = state_index(self.tables.config, obs)
+        ep = Episode([x], [], [], [], reached=False)
+        done = False
+        while not done:
+            a = self.act(obs)
+            obs, r, terminated, truncated, info = env.step(a)
+            ep.leader_actions.append(a)
+            ep.driver_actions.append(int(info["driver_action"]))
+            ep.rewards.append(float(r))
+            ep.states.append(state_index(self.tables.config, obs))
+            ep.reached = bool(info["reached"])
+            done = terminated or truncated
+        return ep
+
+
+def adaptation_rows(pool, adapt, generator: torch.Generator) -> int:
+    """How many of the driver's decision-tree rows Alg. 3 looks at (the distinct trees its C
+    iterations draw, as :func:`~torchstack.learn.adaptation.adapt_parameters` draws them with a generator in
+    this state; the generator itself is not advanced)."""
+    trees = torch.unique(pool.tree)
+    gen = torch.Generator().set_state(generator.get_state())
+    k = min(adapt.trees, trees.numel())
+    used = set()
+    for _ in range(adapt.iterations):
+        used.update(trees[torch.randperm(trees.numel(), generator=gen)[:k]].tolist())
+    return int(torch.isin(pool.tree, torch.tensor(sorted(used), dtype=pool.tree.dtype)).sum())

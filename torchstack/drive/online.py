@@ -1,0 +1,198 @@
+"""Learning the driver from her own drives: online adaptation (SPEC.md section 12, issue 18).
+
+What an assistant sees of her is her drives: at every step the state x, the strategy u it
+announced there and her action b, a row at stage 0. After every step the driver model is
+adapted on all her rows so far (the posterior mode under a Gaussian prior at the meta
+parameters), and the next step is planned with it.
+
+The functional core (tensors in, tensors out; ``theta = (params, log_lam)``, a driver model's
+parameters and the log of her rationality):
+
+* :func:`plan_of`, :func:`reaches` -- the FSE under a driver model (Alg. 4): the announcement, her
+  V^F and predicted response; whether the drive it predicts reaches the goal;
+* :func:`row_continuations`, :func:`drive_rows`, :func:`online_loss`, :func:`adapt_online` -- her
+  rows with her continuation against the plan announced when she answered (differentiable in the
+  model), the negative log-posterior of eq. (9) over them, and its minimum by Fisher scoring;
+  :func:`posterior_precision`, the Laplace posterior's precision after her rows.
+
+What each step announces (the information criterion) is :mod:`torchstack.drive.information`'s;
+the shell that keeps one driver's rows, plans and parameters across steps and drives is
+:class:`torchstack.drive.online_assistant.OnlineAssistant`.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch.func import grad_and_value
+
+from ..game.distributed import LOCAL
+from ..game.fse import driver_best_response, fse_dp
+from ..game.scenario import Tables
+from ..game.solver import LeaderSolverOptions
+from ..learn.data import Records
+from ..learn.meta import inner_step, tree_map, trust_region
+from .information import fisher
+
+LOG_LAM_RANGE = (math.log(0.1), math.log(1000.0))
+"""The range an estimated log lambda is kept in."""
+
+
+# --------------------------------------------------------------------------- plans and outcomes
+
+
+def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSolverOptions = LeaderSolverOptions(),
+            parallel=LOCAL):
+    """The planner's FSE with driver model ``utility [S, mL, mF]`` as both players' utility (Alg. 4)
+    and rationality ``lam``: ``(announced y^L [T, S, mL], her V^F under the model [T+1, S], her
+    predicted response y^F [T, S, mF])``."""
+    cfg = tables.config
+    fse = fse_dp(tables.next_state, utility, utility, tables.terminal_reward, cfg.sigma, lam, cfg.gamma,
+                 tables.arrival_goal, options, parallel)
+    return fse.leader_policy, fse.driver_value, fse.driver_response
+
+
+def reaches(tables: Tables, policy: torch.Tensor, response: torch.Tensor, x: int, steps: int) -> bool:
+    """Whether the drive from ``x`` that a plan predicts (both players' first maxima at stage 0 of
+    ``policy [T, S, mL]`` and ``response [T, S, mF]``) reaches the goal within ``steps`` steps."""
+    goal = tables.goal_index
+    lead, her = policy[0].argmax(-1), response[0].argmax(-1)
+    for _ in range(steps):
+        if x == goal:
+            return True
+        x = int(tables.next_state[x, lead[x], her[x]])
+    return x == goal
+
+
+def continuation(tables: Tables, VF1: torch.Tensor) -> torch.Tensor:
+    """gamma V^F_1(f(x, a, b)) ``[S, mL, mF]`` from her values at stage 1 ``[S]``."""
+    return tables.config.gamma * VF1[tables.next_state]
+
+
+def true_continuation(tables: Tables, k: int, policy: torch.Tensor) -> torch.Tensor:
+    """Her own gamma V^F_1(f(x, ., .)) ``[S, mL, mF]``: driver ``k`` (0-based) best-responding to the
+    announced ``policy [T, S, mL]`` with her true utility and the scenario's lambda."""
+    cfg = tables.config
+    V, _ = driver_best_response(tables.next_state, tables.driver_reward[k], tables.terminal_reward, policy,
+                                cfg.sigma, cfg.lam, cfg.gamma, tables.arrival_goal)
+    return continuation(tables, V[1])
+
+# --------------------------------------------------------------------------- rows and adaptation
+
+
+def row_continuations(tables: Tables, utility: torch.Tensor, lam, plans: torch.Tensor, which: torch.Tensor,
+                      states: torch.Tensor) -> torch.Tensor:
+    """gamma V^F_1(f(x_n, ., .)) ``[N, mL, mF]`` of each of her rows under the driver model
+    ``utility [S, mL, mF]`` and rationality ``lam``: her DP against the plan the assistant had
+    announced when she answered (``plans [P, T, S, mL]``, ``which [N]`` each row's plan), for she
+    weighed the future announced then. A softmax DP per plan, differentiable in the model."""
+    cfg = tables.config
+    ns = tables.next_state
+    if not states.numel():
+        return torch.zeros(0, *ns.shape[1:], dtype=utility.dtype, device=utility.device)
+    V, _ = driver_best_response(ns, utility, tables.terminal_reward, plans, cfg.sigma, lam, cfg.gamma,
+                                tables.arrival_goal)  # [P, T+1, S]
+    return cfg.gamma * V[:, 1][which[:, None, None], ns[states]]
+
+
+def drive_rows(rows: Records, policies: torch.Tensor, row_plan: torch.Tensor, mF: int):
+    """Her observed steps as the loss's rows: ``(plans [P, T, S, mL] the plans they were answered
+    under, which [N] each row's, leader [N, mL] the announced u, action [N, mF] one-hot, state [N])``
+    from ``policies [*, T, S, mL]`` (every plan announced) and ``row_plan [N]`` (indices into it)."""
+    used, which = torch.unique(row_plan, return_inverse=True)
+    action = torch.nn.functional.one_hot(rows.action, mF).to(rows.leader.dtype)
+    return policies[used], which, rows.leader, action, rows.state
+
+
+def online_loss(model, tables: Tables, theta, plans: torch.Tensor, which: torch.Tensor, leader: torch.Tensor,
+                action: torch.Tensor, state: torch.Tensor, anchor=None, prior: float = 1.0) -> torch.Tensor:
+    """The negative log-posterior of her rows: -sum_n log y_n(b_n) + 1/(2 prior^2) ||v - v_meta||^2, with y_n = softmax(lam B_n^T u_n),
+    B_n = g_hat(x_n) + gamma V^F_1(f(x_n, ., .)) (:func:`row_continuations`, a function of the model
+    too), lam = exp(log_lam) and v = (the model's :meth:`prior_part`, log lam) (``anchor``: v_meta;
+    None: no prior term).
+
+    Eq. (9) summed, not averaged, with a Gaussian prior at the meta parameters: her answers are
+    near-deterministic, so a few rows alone have their maximum likelihood at extreme coefficients,
+    and as her on-policy rows pile up a mean would shrink the pull of the informative ones. Her
+    continuation is differentiated, not held fixed: it moves with the coefficients as much as her
+    stage utility does, and a loss with it held fixed has its minimum elsewhere after each update."""
+    params, log_lam = theta
+    lam = torch.exp(log_lam)
+    g = model.utility(params)
+    B = g[state] + row_continuations(tables, g, lam, plans, which, state)
+    logp = torch.log_softmax(lam * torch.einsum("na,nab->nb", leader, B), dim=-1)
+    loss = -(action * logp).sum()
+    if anchor is not None:
+        d = model.prior_part(params) - model.prior_part(anchor[0])
+        loss = loss + (0.5 / prior ** 2) * ((d * d).sum() + (log_lam - anchor[1]) ** 2)
+    return loss
+
+
+def project_theta(model, theta):
+    """theta mapped into its valid range: the model's projection, log lambda clipped to its range."""
+    params, log_lam = theta
+    return model.project(params), log_lam.clamp(*LOG_LAM_RANGE)
+
+
+def posterior_precision(model, tables: Tables, theta, rows: tuple, prior: float, with_lam: bool) -> torch.Tensor:
+    """``[P, P]`` the precision of the Laplace posterior of v = w (or (w, log lam)) after her rows:
+    1/prior^2 I plus the sum of their Fisher information (:func:`fisher`, with each row's
+    continuation at theta), the Gauss-Newton Hessian of :func:`online_loss` in v (its stage part)."""
+    plans, which, leader, _, state = rows
+    P = 6 + int(with_lam)
+    prec = torch.eye(P, dtype=leader.dtype, device=leader.device) / prior ** 2
+    if not state.numel():
+        return prec
+    params, log_lam = tree_map(torch.Tensor.detach, theta)
+    cont = row_continuations(tables, model.utility(params), torch.exp(log_lam), plans, which, state)
+    return prec + fisher(model, theta, state, cont, leader, with_lam).sum(0)
+
+
+def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, prior: float = 1.0, start=None,
+                 with_lam: bool = False, alpha: float = 0.01, tol: float = 1e-6):
+    """The maximum a posteriori parameters on her rows (:func:`online_loss`, prior centred at
+    ``theta_meta``), by ``steps`` iterations from ``start`` (default ``theta_meta``; the previous
+    step's estimate: the objective is the same, only the path to it is shorter).
+
+    Structured models: Gauss-Newton (Fisher scoring) steps on v = w (and log lambda ``with_lam``),
+    v <- project(v - t P^-1 grad), P from :func:`posterior_precision`, each step within the model's
+    trust region and t halved until the projected point lowers the loss (a clipped Newton step need
+    not), until a step is below ``tol`` (max norm); the residual model's r stays at the meta model's (a per-(x, a, b) table is not
+    learned from a few drives). The tabular model: plain gradient steps of size ``alpha`` on its table."""
+    anchor = tree_map(torch.Tensor.detach, theta_meta)
+    theta = anchor if start is None else tree_map(torch.Tensor.detach, start)
+    if model.kind == "tabular":
+        loss = lambda th, *data: online_loss(model, tables, th, *data, anchor=anchor, prior=prior)  # noqa: E731
+        for _ in range(steps):
+            theta = tree_map(torch.Tensor.detach, inner_step(loss, theta, rows, (alpha, 0.0)))
+        return theta
+    radius = model.step_radius
+    for _ in range(steps):
+        params, log_lam = theta
+        w = model.coefficients(params)
+
+        def loss_v(v):
+            lam_part = v[6] if with_lam else log_lam
+            return online_loss(model, tables, (model.with_coefficients(params, v[:6]), lam_part), *rows,
+                               anchor=anchor, prior=prior)
+        v = torch.cat([w, log_lam.reshape(1)]) if with_lam else w
+        g, now = grad_and_value(loss_v)(v)
+        step = torch.linalg.solve(posterior_precision(model, tables, theta, rows, prior, with_lam), g)
+        step = torch.cat([trust_region(step[:6], radius), step[6:].clamp(-1.0, 1.0)])
+        now, t = float(now), 1.0
+        for _ in range(8):  # backtracking: a step is taken only where the projected point lowers the loss
+            w_new = w - t * step[:6]
+            lam_new = (log_lam - t * step[6]) if with_lam else log_lam
+            trial = project_theta(model, (model.with_coefficients(params, w_new), lam_new))
+            trial_v = torch.cat([model.coefficients(trial[0]), trial[1].reshape(1)]) if with_lam \
+                else model.coefficients(trial[0])
+            if float(loss_v(trial_v)) <= now:
+                break
+            t *= 0.5
+        else:
+            break  # no step lowers the loss: theta is (within 2^-8 of the step) a minimum on its range
+        moved = float((trial_v - v).abs().max())
+        theta = tree_map(torch.Tensor.detach, trial)
+        if moved < tol:
+            break
+    return theta

@@ -1,0 +1,249 @@
+"""One driver's online assistant (SPEC 12): her rows, the parameters adapted on them, the plan.
+
+The shell around :mod:`torchstack.drive.online` (the adaptation) and
+:mod:`torchstack.drive.information` (what each step announces): it keeps her rows, the plans they
+were answered under, the adapted parameters and the plan across steps and drives;
+:func:`torchstack.checkpoint.save_profile` / :func:`~torchstack.checkpoint.load_profile` carry them
+between runs. ``online.guard``: where the adapted model's own plan no longer brings her to the goal
+in the steps left (as it predicts her) and the meta model's does, the step uses the meta model's.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from ..config import KEEP, AdaptConfig, ConfigError, OnlineConfig, PlanConfig
+from ..game.distributed import LOCAL
+from ..game.scenario import Tables
+from ..game.solver import LeaderSolverOptions
+from ..learn.data import Records
+from ..learn.meta import tree_map
+from .information import candidates, choose, expected_value, fisher, information_gain, leader_play, safe, unsafe_outcomes
+from .online import (
+    LOG_LAM_RANGE,
+    adapt_online,
+    continuation,
+    drive_rows,
+    online_loss,
+    plan_of,
+    posterior_precision,
+    reaches,
+    true_continuation,
+)
+from .planning import Episode, pick
+
+
+@dataclass
+class OnlineEpisode(Episode):
+    """One drive of the online assistant (a :class:`torchstack.drive.planning.Episode`) and, per step, the
+    announcement, whether it explored, whether her answer was unsafe, whether the guard used the
+    meta model's plan, and the coefficients and lambda-hat after the step's adaptation."""
+
+    announced: list = field(default_factory=list)
+    explored: list = field(default_factory=list)
+    unsafe: list = field(default_factory=list)
+    fallback: list = field(default_factory=list)
+    coefficients: list = field(default_factory=list)
+    lam_hat: list = field(default_factory=list)
+
+
+def empty_rows(tables: Tables) -> Records:
+    dev, mL = tables.next_state.device, tables.next_state.shape[1]
+    z = torch.zeros(0, dtype=torch.long, device=dev)
+    return Records(z, z, z, z, torch.zeros(0, mL, dtype=tables.terminal_reward.dtype, device=dev), z)
+
+
+class OnlineAssistant:
+    """One driver's online assistant (SPEC 12): her rows, the parameters adapted on them, the plan.
+
+    ``params_meta``: the driver model's meta parameters (``torchstack.learn.models``); ``rows`` and
+    ``theta``: where a profile left off (default: no rows, the meta parameters)."""
+
+    def __init__(self, tables: Tables, model, params_meta, online: OnlineConfig, adapt: AdaptConfig,
+                 plan: PlanConfig = PlanConfig(), options: LeaderSolverOptions = LeaderSolverOptions(),
+                 parallel=LOCAL, rows: Records | None = None, theta=None, drives: int = 0,
+                 policies: torch.Tensor | None = None, row_plan: torch.Tensor | None = None):
+        self.tables, self.model, self.online, self.plan_cfg = tables, model, online, plan
+        self.options, self.parallel = options, parallel
+        dtype, dev = tables.terminal_reward.dtype, tables.next_state.device
+        self.theta_meta = (tree_map(torch.Tensor.detach, params_meta),
+                           torch.tensor(math.log(tables.config.lam), dtype=dtype, device=dev))
+        self.adapt = adapt
+        self.rows = empty_rows(tables) if rows is None else rows
+        shape = (0, len(tables.config.sigma), *tables.next_state.shape[:2])
+        self.policies = torch.zeros(shape, dtype=dtype, device=dev) if policies is None else policies
+        """``[P, T, S, mL]`` every plan announced so far (her rows' continuations are taken against them)."""
+        self.row_plan = torch.zeros(0, dtype=torch.long, device=dev) if row_plan is None else row_plan
+        """``[N]`` the plan each of her rows was answered under."""
+        self._rows_cache = None
+        self.theta = self.theta_meta if theta is None else theta
+        self.drives = drives
+        self.unsafe_table = unsafe_outcomes(tables)
+        self._plan, self._planned, self._true, self._meta = None, None, None, None
+        self.plans_made = 0
+        structured = model.kind != "tabular"
+        if not structured and (online.explore == "info" or online.estimate_lam):
+            what = "online.explore = 'info'" if online.explore == "info" else "online.estimate_lam"
+            raise ConfigError(f"{what} needs a driver model with coefficients (train.model = features or residual); "
+                              "for the tabular model use --set online.explore=none or epsilon")
+
+    @property
+    def params(self):
+        """The driver model's current (adapted) parameters."""
+        return self.theta[0]
+
+    @property
+    def lam_hat(self) -> float:
+        return float(torch.exp(self.theta[1]))
+
+    def coefficients(self):
+        return self.model.coefficients(self.params) if self.model.kind != "tabular" else None
+
+    def plan(self):
+        """``(policy [T, S, mL], V^F [T+1, S], her predicted y^F [T, S, mF])`` under the current
+        parameters (its index in ``policies``: ``_plan_index``). A plan is kept until
+        the model's utility or lambda-hat moves by more than ``online.replan_tol`` (max norm)."""
+        g, lam = self.model.utility(self.params).detach(), self.lam_hat
+        if self._planned is not None:
+            g0, lam0 = self._planned
+            if float((g - g0).abs().max()) <= self.online.replan_tol and abs(lam - lam0) <= self.online.replan_tol:
+                return self._plan
+        self._plan = plan_of(self.tables, g, lam, self.options, self.parallel)
+        self._planned = (g, lam)
+        self.plans_made += 1
+        self._plan_index = self._announced_index(self._plan[0])
+        return self._plan
+
+    def _announced_index(self, policy: torch.Tensor) -> int:
+        """The index of ``policy [T, S, mL]`` among the plans announced so far, added if new (an
+        earlier plan announced again, such as the guard's, shares its DP in the loss)."""
+        if self.policies.shape[0]:
+            same = (self.policies - policy).abs().flatten(1).amax(1) <= 1e-12
+            if bool(same.any()):
+                return int(same.nonzero()[0, 0])
+        self.policies = torch.cat([self.policies, policy[None]])
+        return self.policies.shape[0] - 1
+
+    def rows_now(self):
+        """Her rows for the loss (:func:`drive_rows`), kept while no row is added."""
+        if self._rows_cache is None or self._rows_cache[0] != len(self.rows):
+            self._rows_cache = (len(self.rows), drive_rows(self.rows, self.policies, self.row_plan,
+                                                           self.tables.next_state.shape[2]))
+        return self._rows_cache[1]
+
+    def her_continuation(self, k: int, index: int) -> torch.Tensor:
+        """Her own gamma V^F_1 ``[S, mL, mF]`` against announced plan ``index`` (kept while it is the same)."""
+        if self._true is None or self._true[0] != (k, index):
+            self._true = ((k, index), true_continuation(self.tables, k, self.policies[index]))
+        return self._true[1]
+
+    def meta_plan(self):
+        """The meta model's plan (with the scenario's lambda) and its index among the announced plans:
+        the fallback of ``online.guard``."""
+        if self._meta is None:
+            plan = plan_of(self.tables, self.model.utility(self.theta_meta[0]).detach(), float(torch.exp(self.theta_meta[1])),
+                           self.options, self.parallel)
+            self._meta = (plan, self._announced_index(plan[0]))
+        return self._meta
+
+    def announce(self, x: int, policy: torch.Tensor, cont: torch.Tensor, generator: torch.Generator | None):
+        """The announcement at ``x`` (``online.explore``) and whether it differs from the plan's."""
+        o, u_star = self.online, policy[0, x]
+        if o.explore == "none":
+            return u_star, False
+        B = self.model.utility_at(self.params, torch.tensor([x], device=cont.device))[0].detach() + cont[x]
+        unsafe, lam, how = self.unsafe_table[x], self.lam_hat, self.plan_cfg.planner_action
+        if o.explore == "epsilon":
+            d = -torch.log(torch.rand(u_star.shape[-1], generator=generator, dtype=u_star.dtype)).to(u_star.device)
+            u = (1 - o.epsilon) * u_star + o.epsilon * d / d.sum()
+            ok = bool(safe(B, u[None], leader_play(u[None], how), unsafe, o.margin)[0])
+            return (u, True) if ok else (u_star, False)
+        U = candidates(u_star, o.mixes)
+        pi = leader_play(U, how)
+        precision = self.precision()
+        Bs, lams = self.posterior_rows(x, cont, precision)  # [M, mL, mF], [M]
+        Q = expected_value(Bs, U, pi, lams).mean(0)
+        admissible = safe(B, U, pi, unsafe, o.margin) & safe(Bs, U, pi, unsafe, o.margin)
+        states = torch.full((U.shape[0],), x, dtype=torch.long, device=U.device)
+        F = fisher(self.model, self.theta, states, cont[x].expand(U.shape[0], *cont.shape[1:]), U, o.estimate_lam)
+        c = choose(Q, information_gain(precision, F), admissible, o.weight)
+        return U[c], c != 0 and not torch.equal(U[c], u_star)
+
+    def posterior_rows(self, x: int, cont: torch.Tensor, precision: torch.Tensor):
+        """Her composite at ``x`` ``[M, mL, mF]`` and lambda ``[M]`` under ``online.samples`` draws of v
+        from the Laplace posterior N(v-hat, P^-1) (projected into the valid range), seeded by the
+        number of her rows, so that a drive is reproducible."""
+        o, params, log_lam = self.online, self.params, self.theta[1]
+        w = self.model.coefficients(params)
+        v = torch.cat([w, log_lam.reshape(1)]) if o.estimate_lam else w
+        L = torch.linalg.cholesky(torch.linalg.inv(precision))
+        g = torch.Generator().manual_seed(1 + len(self.rows))
+        z = torch.randn(o.samples, v.shape[0], generator=g, dtype=v.dtype).to(v.device)
+        draws = v + z @ L.T
+        W = self.model.project(self.model.with_coefficients(params, draws[:, :6]))
+        here = torch.tensor([x], device=cont.device)
+        Bs = self.model.utility_at(W, here)[:, 0] + cont[x]
+        lams = torch.exp(draws[:, 6].clamp(*LOG_LAM_RANGE)) if o.estimate_lam else torch.full((o.samples,), self.lam_hat)
+        return Bs.detach(), lams
+
+    def precision(self) -> torch.Tensor:
+        """The Laplace posterior precision of v after her rows so far (:func:`posterior_precision`)."""
+        return posterior_precision(self.model, self.tables, self.theta, self.rows_now(), self.online.prior,
+                                   self.online.estimate_lam)
+
+    def observe(self, x: int, u: torch.Tensor, b: int, k: int, index: int, first_of_drive: bool = False) -> None:
+        """Add her answer ``b`` to ``u`` at ``x`` (under announced plan ``index``) and adapt on all her rows from
+        the previous estimate; at a drive's first step also from the meta parameters, keeping the one
+        with the lower loss (the loss is not convex; once a drive bounds the cost of a second fit)."""
+        one = lambda v: torch.tensor([v], device=u.device)  # noqa: E731
+        self.rows = Records.cat([self.rows, Records(one(k), one(self.drives), one(0), one(x), u[None].detach(), one(b))])
+        self.row_plan = torch.cat([self.row_plan, one(index)])
+        o, rows = self.online, self.rows_now()
+        starts = (self.theta, None) if first_of_drive else (self.theta,)
+        fits = [adapt_online(self.model, self.tables, self.theta_meta, rows, o.steps, o.prior, start=start,
+                             with_lam=o.estimate_lam, alpha=self.adapt.alpha) for start in starts]
+        losses = [float(online_loss(self.model, self.tables, th, *rows, anchor=self.theta_meta, prior=o.prior))
+                  for th in fits]
+        self.theta = fits[int(losses[-1] < losses[0])]  # the better of the warm and the meta start (not convex)
+
+    def drive(self, k: int, start: int, generator: torch.Generator | None = None, driver_action: str | None = None,
+              max_steps: int | None = None) -> OnlineEpisode:
+        """One drive of driver ``k`` (0-based) from flat state ``start``, learning at every step."""
+        tables, cfg = self.tables, self.tables.config
+        how_b = driver_action or self.plan_cfg.driver_action
+        max_steps = max_steps or self.plan_cfg.max_steps
+        g_true = tables.driver_reward[k]
+        x = int(start)
+        ep = OnlineEpisode([x], [], [], [], reached=(x == tables.goal_index))
+        for _ in range(max_steps):
+            if ep.reached:
+                break
+            (policy, VF, response), index = self.plan(), self._plan_index
+            fallback = False
+            if self.online.guard and not reaches(tables, policy, response, x, max_steps - ep.steps):
+                meta, meta_index = self.meta_plan()
+                if reaches(tables, meta[0], meta[2], x, max_steps - ep.steps):
+                    (policy, VF, response), index, fallback = meta, meta_index, True
+            cont = continuation(tables, VF[1])
+            u, explored = (policy[0, x], False) if fallback else self.announce(x, policy, cont, generator)
+            a = pick(u, self.plan_cfg.planner_action, generator)
+            if cfg.sigma[0]:
+                y = torch.softmax(cfg.lam * u @ (g_true[x] + self.her_continuation(k, index)[x]), dim=-1)
+                b = pick(y, how_b, generator)
+            else:
+                b = KEEP
+            x2 = ep.step(tables, g_true, x, a, b)
+            ep.announced.append(u.tolist())
+            ep.explored.append(bool(explored))
+            ep.unsafe.append(bool(self.unsafe_table[x, a, b]))
+            ep.fallback.append(fallback)
+            if cfg.sigma[0]:
+                self.observe(x, u, b, k, index, first_of_drive=ep.steps == 1)
+            c = self.coefficients()
+            ep.coefficients.append(None if c is None else c.tolist())
+            ep.lam_hat.append(self.lam_hat)
+            x = x2
+        self.drives += 1
+        return ep

@@ -1,0 +1,87 @@
+"""Drawing the road and a drive on it (matplotlib, Agg): the panels of the figures, the env's frames
+and its text rendering. Views of a state, never a second copy of the dynamics."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..config import ACTIONS, ScenarioConfig
+from ..game.scenario import state_of
+
+
+def draw_road(ax, scenario):
+    """The road of ``scenario`` on matplotlib axes: lanes, obstacles, the goal (a star)."""
+    import matplotlib.pyplot as plt
+    P, L = scenario.positions, scenario.lanes
+    for y in range(L + 1):
+        ax.axhline(y - 0.5, color="0.6", lw=1, ls="-" if y in (0, L) else "--")
+    for op, oy in scenario.obstacles:
+        ax.add_patch(plt.Rectangle((op - 0.45, oy - 0.45), 0.9, 0.9, color="0.25"))
+    gp, gy, _ = scenario.goal
+    ax.plot([gp], [gy], marker="*", ms=18, color="gold", mec="k", zorder=5)
+    ax.set_xlim(-0.6, P - 0.4)
+    ax.set_ylim(-0.6, L - 0.4)
+    ax.set_xticks(range(P))
+    ax.set_yticks(range(L))
+    ax.set_xlabel("position p")
+    ax.set_ylabel("lane y")
+    ax.set_aspect("equal")
+
+
+def render_text(scenario: ScenarioConfig, trail: list, step: int, last) -> str:
+    """A text road: one line per lane (the top lane first), ``#`` obstacles, ``G`` the goal, ``*``
+    cells driven through, the car as its velocity ``0``/``1``/``2`` (``X`` in an obstacle)."""
+    obstacles = set(map(tuple, scenario.obstacles))
+    gp, gy, _ = scenario.goal
+    p, y, v = state_of(scenario, trail[-1]) if trail else (None, None, None)
+    seen = {state_of(scenario, s)[:2] for s in trail[:-1]}
+    lines = []
+    for lane in reversed(range(scenario.lanes)):
+        row = []
+        for pos in range(scenario.positions):
+            if (pos, lane) == (p, y):
+                row.append("X" if (pos, lane) in obstacles else str(v))
+            elif (pos, lane) in obstacles:
+                row.append("#")
+            elif (pos, lane) == (gp, gy):
+                row.append("G")
+            else:
+                row.append("*" if (pos, lane) in seen else ".")
+        lines.append(f"{lane} |{' '.join(row)}|")
+    head = f"step {step}: x = [{p}, {y}, {v}]"
+    if last is not None:
+        a, b, r = last
+        head += f", assistant {ACTIONS[a]}, driver {ACTIONS[b]}, reward {r:.3f}"
+    return head + "\n" + "\n".join(lines) + "\n"
+
+
+def new_figure(scenario: ScenarioConfig):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    dpi = 80
+    w = 2 * round((0.75 * scenario.positions + 1.5) * dpi / 2)  # even sizes, as video codecs want
+    h = 2 * round((0.75 * scenario.lanes * 0.85 + 1.3) * dpi / 2)
+    return plt.figure(figsize=(w / dpi, h / dpi), dpi=dpi)
+
+
+def render_frame(fig, scenario: ScenarioConfig, trail: list, step: int, last) -> np.ndarray:
+    """``[H, W, 3]`` uint8: the road (:func:`draw_road`) with the drive so far and the car."""
+    import matplotlib.pyplot as plt
+    fig.clf()
+    ax = fig.add_subplot(1, 1, 1)
+    draw_road(ax, scenario)
+    if trail:
+        pts = np.array([state_of(scenario, s) for s in trail])
+        ax.plot(pts[:, 0], pts[:, 1], "-", color="tab:blue", lw=2, alpha=0.5)
+        p, y, v = pts[-1]
+        ax.add_patch(plt.Rectangle((p - 0.35, y - 0.22), 0.7, 0.44, color="tab:blue", zorder=6))
+        ax.annotate(">" * int(v) if v else "o", (p, y), ha="center", va="center", color="white", fontsize=9,
+                    fontweight="bold", zorder=7)
+    title = f"step {step}"
+    if last is not None:
+        a, b, r = last
+        title += f": assistant {ACTIONS[a]}, driver {ACTIONS[b]}, reward {r:.2f}"
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.canvas.draw()
+    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()

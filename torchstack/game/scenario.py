@@ -1,0 +1,299 @@
+"""The scenario as tensors: dynamics and stage utilities (SPEC.md sections 2-3).
+
+:func:`build_tables` turns a :class:`~torchstack.config.ScenarioConfig` into
+
+* ``next_state``  ``[S, mL, mF]`` int64: the deterministic dynamics f(x, a, b) as flat indices
+  (never a dense ``[S, S, mL, mF]`` transition tensor: expectations are gathers);
+* ``leader_reward`` ``[S, mL, mF]`` and ``driver_reward`` ``[N, S, mL, mF]`` (type 1 at index 0):
+  the stage utilities g = -cost of the paper's Sec. 5;
+* ``terminal_reward`` ``[S]``: q(x);
+* ``states`` ``[S, 3]``: the [p, y, v] of each flat index ``s = (p * lanes + y) * velocities + v``.
+
+Everything is vectorized over (s, a, b); memory is linear in S.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+
+from ..config import ACCEL, ACTIONS, DECEL, LEFT, RIGHT, STOP, Costs, ScenarioConfig, load_utility_file
+
+# Per-action contributions to velocity and lane (SPEC 2, step 3).
+_DV = torch.tensor([0, 1, -1, 0, 0, 0])
+_DY = torch.tensor([0, 0, 0, 1, -1, 0])
+NUM_ACTIONS = len(ACTIONS)
+
+
+@dataclass(frozen=True)
+class Tables:
+    """The scenario's tensors (see the module docstring for shapes)."""
+
+    config: ScenarioConfig
+    next_state: torch.Tensor
+    leader_reward: torch.Tensor
+    driver_reward: torch.Tensor
+    terminal_reward: torch.Tensor
+    states: torch.Tensor
+
+    @property
+    def num_states(self) -> int:
+        return self.next_state.shape[0]
+
+    @property
+    def goal_index(self) -> int:
+        return state_index(self.config, self.config.goal)
+
+    @property
+    def arrival_goal(self) -> int | None:
+        """The flat goal index under ``arrival`` goal semantics (SPEC 4a), None under ``terminal``:
+        the ``arrival_goal`` argument of the DP functions."""
+        return self.goal_index if self.config.goal_reward == "arrival" else None
+
+    def obstacle_mask(self) -> torch.Tensor:
+        """``[S]`` bool: True at states whose (p, y) is an obstacle cell."""
+        return _obstacle_mask(self.config, self.states)
+
+    def to(self, device) -> "Tables":
+        return Tables(self.config, *(t.to(device) for t in (
+            self.next_state, self.leader_reward, self.driver_reward, self.terminal_reward, self.states)))
+
+
+def state_index(config: ScenarioConfig, pyv) -> int:
+    """Flat index of a state [p, y, v]."""
+    p, y, v = (int(c) for c in pyv)
+    if not (0 <= p < config.positions and 0 <= y < config.lanes and 0 <= v < config.velocities):
+        raise ValueError(f"state {[p, y, v]} is off the road (p in 0..{config.positions - 1}, "
+                         f"y in 0..{config.lanes - 1}, v in 0..{config.velocities - 1})")
+    return (p * config.lanes + y) * config.velocities + v
+
+
+def state_of(config: ScenarioConfig, index: int) -> tuple:
+    """[p, y, v] of a flat index, as a tuple."""
+    index = int(index)
+    v = index % config.velocities
+    y = (index // config.velocities) % config.lanes
+    p = index // (config.velocities * config.lanes)
+    return (p, y, v)
+
+
+def action_name(a: int) -> str:
+    """Name of an action index (0 keep, 1 accelerate, 2 decelerate, 3 left, 4 right, 5 stop)."""
+    return ACTIONS[int(a)]
+
+
+def all_states(config: ScenarioConfig) -> torch.Tensor:
+    """``[S, 3]`` int64: [p, y, v] of every flat index (v fastest, then y, then p)."""
+    p, y, v = torch.meshgrid(torch.arange(config.positions), torch.arange(config.lanes),
+                             torch.arange(config.velocities), indexing="ij")
+    return torch.stack([p.reshape(-1), y.reshape(-1), v.reshape(-1)], dim=1)
+
+
+def _obstacle_mask(config: ScenarioConfig, states: torch.Tensor) -> torch.Tensor:
+    mask = torch.zeros(states.shape[0], dtype=torch.bool)
+    for op, oy in config.obstacles:
+        mask |= (states[:, 0] == op) & (states[:, 1] == oy)
+    return mask
+
+
+def _move(config: ScenarioConfig, states: torch.Tensor, raw: bool):
+    """Steps 2-4 of SPEC 2 for every (s, a, b): returns p', y', v' each ``[S, mL, mF]``.
+
+    With ``raw`` the lane is not clipped and p' is not capped (the state that costs see).
+    """
+    p = states[:, 0].view(-1, 1, 1)
+    y = states[:, 1].view(-1, 1, 1)
+    v = states[:, 2].view(-1, 1, 1)
+    a = torch.arange(NUM_ACTIONS).view(1, -1, 1)
+    b = torch.arange(NUM_ACTIONS).view(1, 1, -1)
+    stop = (a == STOP) | (b == STOP)
+    dy = _DY.view(1, -1, 1) + _DY.view(1, 1, -1)
+    dv = _DV.view(1, -1, 1) + _DV.view(1, 1, -1)
+    y2 = y + dy
+    if not raw:
+        y2 = y2.clamp(0, config.lanes - 1)
+    v2 = (v + dv).clamp(0, config.velocities - 1)
+    p2 = p + v2
+    if not raw:
+        p2 = p2.clamp(max=config.positions - 1)
+    shape = stop.shape[1:]
+    p2 = torch.where(stop, p.expand(-1, *shape), p2)
+    y2 = torch.where(stop, y.expand(-1, *shape), y2)
+    v2 = torch.where(stop, torch.zeros_like(v2), v2)
+    p, y, v = (t.expand_as(p2) for t in (p, y, v))
+    # Step 4: no jumping over an obstacle, forward (nearest obstacle first) or sideways.
+    fast = (v >= 2) | (v2 >= 2)
+    hit = torch.zeros_like(stop.expand_as(p2))
+    hp, hy = p2.clone(), y2.clone()
+    for op, oy in sorted(config.obstacles, key=lambda o: -o[0]):  # nearest last, so it wins
+        jump = fast & (y == oy) & (y2 == oy) & (p < op) & (op < p2)
+        hit |= jump
+        hp = torch.where(jump, torch.full_like(hp, op), hp)
+        hy = torch.where(jump, torch.full_like(hy, oy), hy)
+    for op, oy in config.obstacles:
+        side = ~hit & (p == op) & (p2 == op) & (y < oy) & (oy < y2)
+        hit |= side
+        hp = torch.where(side, torch.full_like(hp, op), hp)
+        hy = torch.where(side, torch.full_like(hy, oy), hy)
+    v2 = torch.where(hit, torch.zeros_like(v2), v2)
+    return hp, hy, v2
+
+
+def next_state_table(config: ScenarioConfig, states: torch.Tensor | None = None) -> torch.Tensor:
+    """``[S, mL, mF]`` int64 flat next states f(x, a, b) (SPEC 2); obstacle cells are absorbing."""
+    states = all_states(config) if states is None else states
+    p2, y2, v2 = _move(config, states, raw=False)
+    nxt = (p2 * config.lanes + y2) * config.velocities + v2
+    own = torch.arange(states.shape[0]).view(-1, 1, 1)
+    at_obstacle = _obstacle_mask(config, states).view(-1, 1, 1)
+    absorbed = (own - states[:, 2].view(-1, 1, 1)).expand_as(nxt)  # [p, y, 0]
+    return torch.where(at_obstacle, absorbed, nxt)
+
+
+COEFFICIENTS = ("c11", "c12", "c21", "c22", "c23", "c4")
+"""The cost coefficients a structured driver model learns (SPEC 10), in the order of a vector w."""
+
+
+def coefficient_vector(costs: Costs, dtype=torch.float64) -> torch.Tensor:
+    """``[6]`` the learnable coefficients (c11, c12, c21, c22, c23, c4) of ``costs``."""
+    return torch.tensor([*costs.c1, *costs.c2, costs.c4], dtype=dtype)
+
+
+class CostTerms(NamedTuple):
+    """What SPEC 3's cost needs of the raw next states, computed once per scenario.
+
+    Every field is ``[S, mL, mF]``. The cost is linear in the coefficients except the obstacle
+    term, which :func:`utility_from_coefficients` evaluates from the raw next position, one
+    obstacle at a time (memory O(S), not O(S x obstacles)). A NamedTuple, so that ``torch.func``
+    transforms take it as a tree of tensors; ``terms.at(states)`` keeps the rows of some states
+    (any leading shape).
+    """
+
+    distance_p: torch.Tensor
+    """|p' - p_goal| on the road, else 0."""
+    distance_y: torch.Tensor
+    """|y' - y_goal| on the road, else 0."""
+    next_p: torch.Tensor
+    """p' of the raw next state (float64), for the obstacle term."""
+    next_y: torch.Tensor
+    """y' of the raw next state (float64), for the obstacle term."""
+    off_road: torch.Tensor
+    """1 where the raw next state is off the road (f3 pays c3 there)."""
+    turning: torch.Tensor
+    """1 where a or b is left or right (f4 pays c4)."""
+    penalty: torch.Tensor
+    """The +1 speed and stop penalties, summed."""
+    at_obstacle: torch.Tensor
+    """bool: x is an obstacle cell (cost c3 except (stop, stop), which costs 0)."""
+    both_stop: torch.Tensor
+    """bool: a = b = stop."""
+
+    def at(self, states: torch.Tensor) -> "CostTerms":
+        return CostTerms(*(t[states] for t in self))
+
+    def to(self, device) -> "CostTerms":
+        return CostTerms(*(t.to(device) for t in self))
+
+
+def cost_terms(config: ScenarioConfig, states: torch.Tensor | None = None) -> CostTerms:
+    """The coefficient-free parts of SPEC 3's cost for every (s, a, b) of the scenario."""
+    states = all_states(config) if states is None else states
+    p2, y2, _ = _move(config, states, raw=True)
+    p2, y2 = p2.double(), y2.double()
+    pg, yg, _ = config.goal
+    on_road = (y2 >= 0) & (y2 < config.lanes) & (p2 >= 0) & (p2 < config.positions)
+    zero = torch.zeros_like(p2)
+    a = torch.arange(NUM_ACTIONS).view(1, -1, 1)
+    b = torch.arange(NUM_ACTIONS).view(1, 1, -1)
+    turning = ((a == LEFT) | (a == RIGHT) | (b == LEFT) | (b == RIGHT)).double().expand_as(p2)
+    v = states[:, 2].view(-1, 1, 1)
+    penalty = (((v == config.velocities - 1) & ((a == ACCEL) | (b == ACCEL))).double()
+               + ((v == 0) & ((a == DECEL) | (b == DECEL))).double()
+               + ((a == STOP) | (b == STOP)).double()).expand_as(p2)
+    return CostTerms(
+        distance_p=torch.where(on_road, (p2 - pg).abs(), zero),
+        distance_y=torch.where(on_road, (y2 - yg).abs(), zero),
+        next_p=p2, next_y=y2,
+        off_road=(~on_road).double(),
+        turning=turning.contiguous(), penalty=penalty.contiguous(),
+        at_obstacle=_obstacle_mask(config, states).view(-1, 1, 1).expand_as(p2),
+        both_stop=((a == STOP) & (b == STOP)).expand_as(p2),
+    )
+
+
+def utility_from_coefficients(terms: CostTerms, w: torch.Tensor, c3, obstacles) -> torch.Tensor:
+    """g_w = -cost(x, a, b; w) of SPEC 3 for coefficients ``w [..., 6]`` = (c11, c12, c21, c22, c23, c4).
+
+    The one implementation of SPEC 3's cost: :func:`utility_table` calls it with a player's fixed
+    coefficients, the structured driver model (SPEC 10) with a learned, differentiable ``w``.
+    ``c3`` (collision cost) is fixed; ``obstacles``: the scenario's (p, y) cells. Returns
+    ``[..., S, mL, mF]``.
+
+    The obstacle term c23 (-log d) is differentiated only where 0 < d < 1 (the d >= 1 and d = 0
+    branches are constants); the log is taken of a safe argument there, so no branch that is
+    not chosen feeds an infinite derivative into a higher-order gradient.
+    """
+    c = w.unsqueeze(-1).unsqueeze(-1).unsqueeze(-1)  # [..., 6, 1, 1, 1]
+    c11, c12, c21, c22, c23, c4 = c.unbind(-4)
+    cost = c11 * terms.distance_p + c12 * terms.distance_y
+    for op, oy in obstacles:
+        d = c21 * (terms.next_p - op) ** 2 + c22 * (terms.next_y - oy) ** 2
+        near = (d > 0) & (d < 1)
+        log_d = torch.log(torch.where(near, d, torch.ones_like(d)))
+        cost = cost + torch.where(near, -c23 * log_d, torch.where(d == 0, torch.full_like(d, c3), torch.zeros_like(d)))
+    cost = cost + c3 * terms.off_road + c4 * terms.turning + terms.penalty
+    obstacle_cost = torch.where(terms.both_stop, torch.zeros_like(terms.penalty), torch.full_like(terms.penalty, c3))
+    return -torch.where(terms.at_obstacle, obstacle_cost, cost)
+
+
+def coefficient_jacobian(terms: CostTerms, w: torch.Tensor, obstacles) -> torch.Tensor:
+    """d g_w / d w ``[..., S, mL, mF, 6]`` of :func:`utility_from_coefficients` at one ``w [6]``, in
+    closed form: -(|p' - p_goal|, |y' - y_goal|, ., ., ., turning) for the linear terms and, where
+    0 < d < 1 for an obstacle, c23 dp^2 / d, c23 dy^2 / d and log d for c21, c22 and c23 (the rows
+    of an obstacle cell are constants)."""
+    c21, c22, c23 = w[2], w[3], w[4]
+    zero = torch.zeros_like(terms.penalty)
+    d21, d22, d23 = zero, zero, zero
+    for op, oy in obstacles:
+        dp2, dy2 = (terms.next_p - op) ** 2, (terms.next_y - oy) ** 2
+        d = c21 * dp2 + c22 * dy2
+        near = (d > 0) & (d < 1)
+        safe_d = torch.where(near, d, torch.ones_like(d))
+        d21 = d21 + torch.where(near, c23 * dp2 / safe_d, zero)
+        d22 = d22 + torch.where(near, c23 * dy2 / safe_d, zero)
+        d23 = d23 + torch.where(near, torch.log(safe_d), zero)
+    J = torch.stack([-terms.distance_p, -terms.distance_y, d21, d22, d23, -terms.turning], -1)
+    return torch.where(terms.at_obstacle.unsqueeze(-1), torch.zeros_like(J), J)
+
+
+def utility_table(config: ScenarioConfig, costs: Costs, states: torch.Tensor | None = None,
+                  terms: CostTerms | None = None) -> torch.Tensor:
+    """``[S, mL, mF]`` float64 stage utility g(x, a, b) = -cost of one player (SPEC 3)."""
+    terms = cost_terms(config, states) if terms is None else terms
+    return utility_from_coefficients(terms, coefficient_vector(costs), float(costs.c3), config.obstacles)
+
+
+def driver_utility(config: ScenarioConfig, driver, terms: CostTerms | None = None) -> torch.Tensor:
+    """``[S, mL, mF]`` the true stage utility g^F_theta of one driver type: from her coefficients
+    (SPEC 3), or her own table for a driver given by a utility file (SPEC 11)."""
+    if not driver.has_coefficients:
+        return load_utility_file(driver.utility, (config.num_states, NUM_ACTIONS, NUM_ACTIONS))
+    return utility_table(config, driver.costs, terms=terms)
+
+
+def build_tables(config: ScenarioConfig | None = None) -> Tables:
+    """All tensors of a scenario (SPEC 2-3); the paper's scenario by default."""
+    config = (config or ScenarioConfig()).validate()
+    states = all_states(config)
+    q = torch.zeros(states.shape[0], dtype=torch.float64)
+    q[state_index(config, config.goal)] = config.terminal_reward
+    terms = cost_terms(config, states)
+    return Tables(
+        config=config,
+        next_state=next_state_table(config, states),
+        leader_reward=utility_table(config, config.leader_costs, terms=terms),
+        driver_reward=torch.stack([driver_utility(config, d, terms) for d in config.driver_types]),
+        terminal_reward=q,
+        states=states,
+    )
