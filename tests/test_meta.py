@@ -1,4 +1,5 @@
 """SPEC 6-7: the MAML step against an independent Hessian, and meta-learning / adaptation behaviour."""
+import pytest
 import torch
 from torch.autograd.functional import hessian, jacobian
 
@@ -82,6 +83,7 @@ def _short_training(tables, iters, seed=0, first_order=False):
     return d, g, losses
 
 
+@pytest.mark.slow  # one of the two slowest of the default suite, which ran 6 min on a fresh clone (target 5)
 def test_short_meta_training_lowers_the_test_loss_and_adaptation_helps(paper_tables):
     t = paper_tables
     d, g_meta, losses = _short_training(t, 50)

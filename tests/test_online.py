@@ -168,6 +168,7 @@ def test_online_drive_without_learning_is_alg4s_drive(paper_tables, features):
         assert not any(ep.explored) and len(assistant.rows) == ref.steps
 
 
+@pytest.mark.slow  # one of the two slowest of the default suite, which ran 6 min on a fresh clone (target 5)
 def test_exploration_teaches_her_coefficients_safely(paper_tables, features):
     """Starting from type 1's coefficients, three drives of type 3 with the information criterion
     move c11 toward hers (1.5) further than three drives without exploration; no explored step is
