@@ -62,6 +62,8 @@ def main(argv=None):
                          f"(or set driver_types[{k}].start in the config)")
     start = parse_state(args.start or ",".join(map(str, start_of(sc, k))), sc)
     ad = config.adapt
+    if args.online and sc.traffic:
+        raise UsageError("--online does not take traffic yet (issue 26): adapt from her trees (without --online)")
     if not args.online:
         for name in ("drives", "profile", "logdir"):
             if getattr(args, name) is not None:
@@ -114,8 +116,18 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
         save_atomic(model_checkpoint("adapted", config, model, params, driver_type=k + 1,
                                      source=os.path.abspath(args.ckpt), adapt_seed=seed), adapted_path)
 
-    plan = make_plan(tables_d, model.utility(params), k, LeaderSolverOptions.from_config(config.solver), parallel=parallel)
-    ep = run_episode(tables_d, plan, k, start, config.plan.max_steps)
+    solver, pc = LeaderSolverOptions.from_config(config.solver), config.plan
+    if sc.traffic:  # a new plan at every step, with the vehicles where they will be (SPEC 14)
+        from torchstack.drive.traffic import Road, leader_coefficients, run_traffic_episode, traffic_planner
+        road = Road(tables_d)
+        w = model.coefficients(params) if model.kind != "tabular" else leader_coefficients(tables_d)
+        planner = traffic_planner(road, model.utility(params), w, k, solver, parallel, pc.terminal_value,
+                                  pc.terminal_stages, local=True)  # one drive: each plan on X_set
+        ep = run_traffic_episode(road, planner, k, start, config.step_limit)
+    else:
+        plan = make_plan(tables_d, model.utility(params), k, solver, parallel=parallel, terminal=pc.terminal_value,
+                         terminal_stages=pc.terminal_stages)
+        ep = run_episode(tables_d, plan, k, start, config.step_limit)
     say(f"{sc.driver_types[k].name}, {model.kind} model adapted with C={ad.iterations}, K={ad.trees}, "
         f"alpha={getattr(ad, step)}; goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
     if model.kind != "tabular":
@@ -127,16 +139,20 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
                 f"{action_name(ep.driver_actions[i]):<11} {ep.rewards[i]:+.3f}")
         else:
             say(f"{i:>4}  {str(list(state_of(sc, s))):<14}")
-    say(f"reached goal: {'yes' if ep.reached else 'no'}; steps: {ep.steps}; "
+    say(f"reached goal: {'yes' if ep.reached else 'no'}; " + ("crashed; " if ep.crashed else "") + f"steps: {ep.steps}; "
         f"driver's accumulated reward: {ep.total_reward:.3f}")
     if model.kind == "tabular" and not ep.reached:
         say("why: the tabular model's per-(x, a) offsets are invisible to the data and steer the planner "
             "(docs/results.md); the default driver model learns what the data identify: python train.py")
     fig = os.path.join(out, f"{stem}.type{k + 1}.trajectory.png")
-    if parallel.is_writer:
-        save_trajectory_figure(fig, sc, [ep.states],
-                               [f"type {k + 1}, adapted utility, start {list(state_of(sc, start))}: "
-                                f"{'reached' if ep.reached else 'did not reach'} the goal in {ep.steps} steps"])
+    caption = (f"type {k + 1}, adapted utility, start {list(state_of(sc, start))}: "
+               f"{'reached' if ep.reached else 'crashed before' if ep.crashed else 'did not reach'} the goal "
+               f"in {ep.steps} steps")
+    if parallel.is_writer and sc.traffic:  # the vehicles move: a frame per step
+        from torchstack.plots import save_drive_strip
+        save_drive_strip(fig, sc, ep.states, caption)
+    elif parallel.is_writer:
+        save_trajectory_figure(fig, sc, [ep.states], [caption])
     say(f"adapted utility: {adapted_path}")
     say(f"figure: {fig}")
     return 0
@@ -169,7 +185,7 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
         + (f"; profile {args.profile}: {assistant.drives} earlier drives, {len(assistant.rows)} rows" if prof else "")
         + f"); goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
     oracle = run_episode(tables, make_plan(tables, tables.driver_reward[k], k, LeaderSolverOptions.from_config(config.solver), parallel=parallel),
-                         k, start, config.plan.max_steps)
+                         k, start, config.step_limit)
     writer = None
     if args.logdir and parallel.is_writer:
         from torch.utils.tensorboard import SummaryWriter

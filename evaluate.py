@@ -59,6 +59,7 @@ def main(argv=None):
     torch.set_default_dtype(torch.float64)
     from torchstack.drive.planning import forced_deviations, start_of
     from torchstack.game.scenario import build_tables, state_index, state_of
+    from torchstack.game.traffic import collisions
 
     device = device_of(args.device)
     ck, config = load_meta_checkpoint(args.ckpt, args.config, args.set)
@@ -104,11 +105,17 @@ def main(argv=None):
         raise UsageError(f"--starts paper: type {missing[0]} has no start state in this scenario "
                          f"(set driver_types[{missing[0] - 1}].start in the config, or use --starts all or a list)")
     own_start = {k: state_index(sc, start_of(sc, k)) for k in types if start_of(sc, k) is not None}
-    forced_cases = {k: v for k, v in forced_deviations(sc).items() if k in types}
+    forced_cases = {k: v for k, v in forced_deviations(sc).items() if k in types and not sc.traffic}
+    if sc.traffic and (args.drives or args.sweep or "online" in schemes):
+        raise UsageError("--drives, --sweep and the online scheme do not take traffic yet (issue 26): "
+                         "evaluate this scenario with the other schemes")
     if args.starts == "paper":
         starts_of = {k: [own_start[k]] for k in types}
     elif args.starts == "all":
-        every = [s for s in range(sc.num_states) if tuple(state_of(sc, s)[:2]) not in obstacles and s != tables.goal_index]
+        cars = {tuple(c[:2]) for c in sc.traffic}  # no drive starts inside a vehicle, or where every move meets one
+        doomed = set(collisions(sc, 0).flatten(1).all(1).nonzero().flatten().tolist()) if sc.traffic else set()
+        every = [s for s in range(sc.num_states) if tuple(state_of(sc, s)[:2]) not in obstacles | cars
+                 and s != tables.goal_index and s not in doomed]
         starts_of = {k: every for k in types}
     else:
         lst = [parse_state(x, sc) for x in args.starts.split(";") if x.strip()]
@@ -134,6 +141,7 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
     from torchstack.game.scenario import action_name, state_index, state_of
     from torchstack.game.solver import LeaderSolverOptions
     from torchstack.learn.meta import predictive_loss
+    from torchstack.drive.traffic import Road, run_traffic_episode, traffic_planner
     from torchstack.training import held_out, load_or_generate_data, training_pool
     records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"), parallel)
     pool, kept = training_pool(config, records), held_out(config, records).to(device)
@@ -145,6 +153,8 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
     gen = torch.Generator().manual_seed(seed)
     solver = LeaderSolverOptions.from_config(config.solver)
     episodes, forced_runs, sweeps = [], [], []
+    road = Road(tables) if sc.traffic else None
+    p_adapted = None
     paper_eps, coefficients, cross_entropy = {}, {}, {}
     for k in types:
         mine = pool.of_type(k).to(device)
@@ -155,9 +165,11 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
             if model.kind != "tabular":
                 coefficients[k + 1] = {"adapted": model.coefficients(p_adapted).tolist(),
                                        "meta": model.coefficients(p_meta).tolist()}
+        p_scratch = None
         if "scratch" in schemes:
-            models["scratch"] = model.utility(adapt_parameters(model, model.uninformed(config.train, sc.seed), mine,
-                                                               config.adapt, gen, solver, parallel=parallel))
+            p_scratch = adapt_parameters(model, model.uninformed(config.train, sc.seed), mine, config.adapt, gen, solver,
+                                         parallel=parallel)
+            models["scratch"] = model.utility(p_scratch)
         models["meta"], models["oracle"], models["driver-only"] = model.utility(p_meta), tables.driver_reward[k], None
         if "identifiable" in schemes:
             models["identifiable"] = replace_row_means(tables.driver_reward[k], models["adapted"])
@@ -172,7 +184,13 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
             cross_entropy[k + 1] = {s: predictive_loss(tables, models[s], rows, solver, parallel=parallel)
                                     for s in ("adapted", "meta", "scratch", "oracle") if s in models}
         needed = sorted((set(schemes) - {"online"}) | ({"adapted"} if k in forced_cases else set()))  # one order
-        plans = {s: make_plan(tables, models[s], k, solver, parallel=parallel) for s in needed}
+        if road is not None:  # traffic: a new plan at every step of every drive (SPEC 14)
+            w_of = _traffic_coefficients(model, k, tables, p_meta, p_adapted if "adapted" in models else None, p_scratch)
+            plans = {s: traffic_planner(road, models[s], w_of.get(s), k, solver, parallel, config.plan.terminal_value,
+                                        config.plan.terminal_stages) for s in needed}
+        else:
+            plans = {s: make_plan(tables, models[s], k, solver, parallel=parallel, terminal=config.plan.terminal_value,
+                                  terminal_stages=config.plan.terminal_stages) for s in needed}
         n_eps = args.episodes if args.driver == "sample" else 1
         if args.drives:  # one driver, D drives in a row from seeded starts, the same under every scheme
             order = torch.randint(len(starts_of[k]), (args.drives,), generator=torch.Generator().manual_seed(seed + k))
@@ -183,20 +201,24 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
         for scheme in schemes if not args.drives else ():
             for start in starts_of[k]:
                 for e in range(n_eps):
-                    ep = run_episode(tables, plans[scheme], k, start, config.plan.max_steps,
-                                     config.plan.planner_action, args.driver, gen)
+                    if road is not None:
+                        ep = run_traffic_episode(road, plans[scheme], k, start, config.step_limit,
+                                                 config.plan.planner_action, args.driver, gen)
+                    else:
+                        ep = run_episode(tables, plans[scheme], k, start, config.step_limit,
+                                         config.plan.planner_action, args.driver, gen)
                     episodes.append(_record(sc, k, scheme, start, ep, action_name, state_of, e))
                     if start == own_start.get(k) and e == 0:
                         paper_eps[(k, scheme)] = ep
         if args.sweep:
             for scheme in schemes:
                 for start in starts_of[k]:
-                    sweeps.append(_sweep(tables, plans[scheme], k, scheme, start, config.plan.max_steps, sc, state_of))
+                    sweeps.append(_sweep(tables, plans[scheme], k, scheme, start, config.step_limit, sc, state_of))
         if k in forced_cases:
             start = own_start[k]
             force = [{"state": state_index(sc, s), "action": a} for s, a in forced_cases[k]]
-            base = run_episode(tables, plans["adapted"], k, start, config.plan.max_steps)
-            ep = run_episode(tables, plans["adapted"], k, start, config.plan.max_steps, force=force)
+            base = run_episode(tables, plans["adapted"], k, start, config.step_limit)
+            ep = run_episode(tables, plans["adapted"], k, start, config.step_limit, force=force)
             forced_runs.append({"baseline": _record(sc, k, "adapted", start, base, action_name, state_of),
                                 "forced": _record(sc, k, "adapted", start, ep, action_name, state_of),
                                 "forced_actions": [{"state": list(s), "action": action_name(a)}
@@ -241,7 +263,7 @@ def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, p
     out = []
     for d, start in enumerate(starts):
         if assistant is None:
-            ep = run_episode(tables, plan, k, start, config.plan.max_steps, config.plan.planner_action, args.driver, gen)
+            ep = run_episode(tables, plan, k, start, config.step_limit, config.plan.planner_action, args.driver, gen)
             rec = _record(sc, k, scheme, start, ep, action_name, state_of)
         else:
             ep = assistant.drive(k, start, gen, args.driver)
@@ -280,9 +302,20 @@ def _drive_regrets(episodes, tables, logdir):
                         writer.add_scalar(f"type{e['type']}/online/coefficient_error", e["coefficient_error"], e["drive"])
 
 
+def _traffic_coefficients(model, k, tables, p_meta, p_adapted, p_scratch) -> dict:
+    """Per scheme, the coefficients the planner sees the vehicles with (drive/traffic.py): the model's
+    own (a structured model's w), her true ones for the oracle, the leader's for the tabular model."""
+    from torchstack.drive.traffic import driver_coefficients, leader_coefficients
+    out = {"oracle": driver_coefficients(tables, k), "identifiable": driver_coefficients(tables, k)}
+    for scheme, params in (("meta", p_meta), ("adapted", p_adapted), ("scratch", p_scratch)):
+        out[scheme] = model.coefficients(params) if model.kind != "tabular" and params is not None \
+            else leader_coefficients(tables)
+    return out
+
+
 def _record(sc, k, scheme, start, ep, action_name, state_of, episode=0):
     return {"type": k + 1, "start": list(state_of(sc, start)), "scheme": scheme, "episode": episode,
-            "reached": ep.reached, "steps": ep.steps, "reward": round(ep.total_reward, 6),
+            "reached": ep.reached, "crashed": ep.crashed, "steps": ep.steps, "reward": round(ep.total_reward, 6),
             "states": [list(state_of(sc, s)) for s in ep.states],
             "leader_actions": [action_name(a) for a in ep.leader_actions],
             "driver_actions": [action_name(b) for b in ep.driver_actions],
@@ -326,9 +359,10 @@ def _summary(episodes):
     for e in episodes:
         key = f"type {e['type']} / {e['scheme']}"
         s = out.setdefault(key, {"type": e["type"], "scheme": e["scheme"], "episodes": 0, "reached": 0,
-                                 "steps": 0.0, "reward": 0.0})
+                                 "crashed": 0, "steps": 0.0, "reward": 0.0})
         s["episodes"] += 1
         s["reached"] += int(e["reached"])
+        s["crashed"] += int(e.get("crashed", False))
         s["steps"] += e["steps"]
         s["reward"] += e["reward"]
         ref = oracle.get((e["type"], tuple(e["start"]), e["episode"], e.get("drive")))
@@ -348,12 +382,12 @@ def _markdown(r):
     offsets = f", row means from {r['offsets_from']}" if r.get("offsets_from") else ""
     lines = [f"# Evaluation ({r['model']} model{offsets}, {sc['goal_reward']} goal reward, driver {r['driver']}, "
              f"starts {r['starts']})", "",
-             "| type | scheme | episodes | reached | success rate | mean steps | mean reward | mean regret |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| type | scheme | episodes | reached | crashed | success rate | mean steps | mean reward | mean regret |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for s in r["summary"]:
         regret = "-" if s["mean_regret"] is None else f"{s['mean_regret']:.3f}"
-        lines.append(f"| {s['type']} | {s['scheme']} | {s['episodes']} | {s['reached']} | {s['success_rate']:.2f} | "
-                     f"{s['mean_steps']:.2f} | {s['mean_reward']:.3f} | {regret} |")
+        lines.append(f"| {s['type']} | {s['scheme']} | {s['episodes']} | {s['reached']} | {s['crashed']} | "
+                     f"{s['success_rate']:.2f} | {s['mean_steps']:.2f} | {s['mean_reward']:.3f} | {regret} |")
     if r["coefficients"]:
         names = ("c11", "c12", "c21", "c22", "c23", "c4")
         lines += ["", "## Coefficients (adapted / meta / true)", "", "| type | " + " | ".join(names) + " |",

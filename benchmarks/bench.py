@@ -443,6 +443,53 @@ def env_throughput(steps: int = 200_000, figure: str | None = None) -> dict:
     return res
 
 
+def traffic_planning(repeat: int = 5) -> dict:
+    """ms per planning step on the paper's road without traffic (``make_plan``) and with traffic on roads
+    of 10 to 60 positions (SPEC 14, issue 26): a plan with its per-stage tables and her answer, on the
+    states reachable from the car within the horizon (one drive's step) and over every state."""
+    import dataclasses
+
+    from torchstack.config import ScenarioConfig
+    from torchstack.drive.planning import make_plan
+    from torchstack.drive.traffic import Road, driver_coefficients, traffic_plan
+    from torchstack.game.scenario import build_tables, state_index
+
+    def road(P):
+        obstacles = tuple((p + 10 * k, y) for k in range((P + 9) // 10) for p, y in ((3, 0), (4, 1), (8, 1))
+                          if p + 10 * k < P - 1)
+        cars = tuple((p + 10 * k, y, v) for k in range((P + 9) // 10) for p, y, v in ((1, 2, 1), (6, 0, 1))
+                     if p + 10 * k < P - 1)
+        return dataclasses.replace(ScenarioConfig(), positions=P, goal=(P - 1, 0, 0), obstacles=obstacles, traffic=cars)
+    out = {}
+    t = build_tables()
+    out["planning_step_ms_paper_road"] = 1000 * _best_of(lambda: make_plan(t, t.driver_reward[2], 2, terminal="team"),
+                                                         repeat)
+    for P in (10, 20, 40, 60):
+        sc = road(P)
+        tt = build_tables(sc)
+        w = driver_coefficients(tt, 2)
+        steps = iter(range(10 ** 6))  # a new episode step each time: nothing cached between them
+
+        def every_state():
+            traffic_plan(Road(tt), tt.driver_reward[2], w, 2, next(steps), terminal="team")
+
+        def reachable_only():  # one drive's step (adapt.py): the plan on the states reachable from x
+            traffic_plan(Road(tt), tt.driver_reward[2], w, 2, next(steps), terminal="team", at=x)
+        x = int(state_index(sc, (P // 2, 1, 1)))
+        out[f"planning_step_ms_traffic_P{P}_all_states"] = 1000 * _best_of(every_state, repeat)
+        out[f"planning_step_ms_traffic_P{P}"] = 1000 * _best_of(reachable_only, repeat)
+    return out
+
+
+def _best_of(fn, repeat: int) -> float:
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
@@ -467,6 +514,7 @@ def main():
                    help="states,types pairs of the distributed column (default '1200,50;10080,20')")
     p.add_argument("--dist-point", help=argparse.SUPPRESS)
     p.add_argument("--tmp", default="/tmp")
+    p.add_argument("--traffic", action="store_true", help="the planning step among traffic as the road grows (SPEC 14)")
     p.add_argument("--env", action="store_true", help="steps/s of the gymnasium environment (torchstack/drive/env.py)")
     p.add_argument("--env-steps", type=int, default=200_000, help="random steps timed per env variant (--env)")
     p.add_argument("--env-figure", help="with --env: save a bar chart of the steps/s to this PNG")
@@ -488,6 +536,12 @@ def main():
     info = {"device": str(device), "clock": args.clock, "machine": platform.machine(), "cpus": os.cpu_count(),
             "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
             "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None}
+    if args.traffic:
+        res = traffic_planning()
+        for k, v in res.items():
+            print(f"{k:>42}: {v:,.1f} ms")
+        print(json.dumps({**info, **res}))
+        return
     if args.env:
         res = env_throughput(args.env_steps, args.env_figure)
         for k, v in res["env_steps_per_s"].items():

@@ -141,13 +141,13 @@ def main():
                       if tuple(state_of(cfg.scenario, s)[:2]) not in obst and s != tables.goal_index]
             for k in types:
                 base = {"ckpt": f, "seed": cfg.scenario.seed, "type": k + 1}
-                plans.append({**base, "scheme": "meta", **planning_outcome(tables, ck["utility"], k, starts, cfg.plan.max_steps)})
-                plans.append({**base, "scheme": "oracle", **planning_outcome(tables, tables.driver_reward[k], k, starts, cfg.plan.max_steps)})
-                plans.append({**base, "scheme": "driver-only", **planning_outcome(tables, None, k, starts, cfg.plan.max_steps)})
+                plans.append({**base, "scheme": "meta", **planning_outcome(tables, ck["utility"], k, starts, cfg.step_limit)})
+                plans.append({**base, "scheme": "oracle", **planning_outcome(tables, tables.driver_reward[k], k, starts, cfg.step_limit)})
+                plans.append({**base, "scheme": "driver-only", **planning_outcome(tables, None, k, starts, cfg.step_limit)})
                 for r in rows:
                     if r["ckpt"] == f and r["type"] == k + 1 and (r["K"] == 10 or r["alpha"] in (0.01, best_alpha)):
                         name = f"{'adapted' if r['init'] == 'meta' else 'scratch'} alpha={r['alpha']} K={r['K']}"
-                        plans.append({**base, "scheme": name, **planning_outcome(tables, r["_g"], k, starts, cfg.plan.max_steps)})
+                        plans.append({**base, "scheme": name, **planning_outcome(tables, r["_g"], k, starts, cfg.step_limit)})
             print(f"  planning {os.path.basename(f)} done ({time.time() - t_start:.0f} s)", flush=True)
     for r in rows:
         r.pop("_g", None)

@@ -147,8 +147,8 @@ def main(argv=None):
             for k in range(config.scenario.num_types):
                 err0 = float((effective_coefficients(w0) - effective_coefficients(truth[k])).norm())
                 ce0 = predictive_loss(tables, model.utility(w0), hold.of_type(k))
-                sr0, rw0 = success(tables, model, w0, k, starts, config.plan.max_steps)
-                sro, rwo = success(tables, model, truth[k], k, starts, config.plan.max_steps)
+                sr0, rw0 = success(tables, model, w0, k, starts, config.step_limit)
+                sro, rwo = success(tables, model, truth[k], k, starts, config.step_limit)
                 draws.append({"seed": s, "init": init, "type": k + 1, "adapt_alpha": 0.0, "draw": 0, "w": w0.tolist(),
                               "error": err0, "nearest_own": nearest_type(w0, tables) == k, "held_out_ce": ce0,
                               "success": sr0, "reward": rw0, "oracle_success": sro, "oracle_reward": rwo})
@@ -156,7 +156,7 @@ def main(argv=None):
                     for d in range(args.draws):
                         gen = torch.Generator().manual_seed(1000 * s + d)
                         w = adapt_parameters(model, w0, pool.of_type(k), config.adapt, gen, alpha=aa)
-                        sr, rw = success(tables, model, w, k, starts, config.plan.max_steps)
+                        sr, rw = success(tables, model, w, k, starts, config.step_limit)
                         draws.append({"seed": s, "init": init, "type": k + 1, "adapt_alpha": aa, "draw": d,
                                       "w": w.tolist(),
                                       "error": float((effective_coefficients(w) - effective_coefficients(truth[k])).norm()),

@@ -77,13 +77,14 @@ class OutOfFamilyDriver(NamedTuple):
 
 
 def paper_scenario() -> ScenarioConfig:
-    """The paper's scenario (every key at its default) under ``arrival`` goal semantics."""
-    return dataclasses.replace(ScenarioConfig(), goal_reward="arrival").validate()
+    """The paper's scenario (every key at its default) under ``arrival`` goal semantics, with SPEC 3's
+    costs as written (``crash_cost = "paper"``: the drivers were made, and are shipped, under them)."""
+    return dataclasses.replace(ScenarioConfig(), goal_reward="arrival", crash_cost="paper").validate()
 
 
 def four_lanes_scenario() -> ScenarioConfig:
-    """The scenario of ``configs/four_lanes.toml`` (its own ``arrival``)."""
-    return load_config(os.path.join(CONFIGS, "four_lanes.toml")).scenario
+    """The scenario of ``configs/four_lanes.toml`` (its own ``arrival``), with SPEC 3's costs as written."""
+    return dataclasses.replace(load_config(os.path.join(CONFIGS, "four_lanes.toml")).scenario, crash_cost="paper")
 
 
 def scenario_name(config: ScenarioConfig) -> str:
@@ -507,6 +508,8 @@ def config_text(name: str, config: ScenarioConfig, drivers: list[OutOfFamilyDriv
                   "obstacles = [" + ", ".join(_toml_list(o) for o in c.obstacles) + "]",
                   f"goal = {_toml_list(c.goal)}", f'goal_reward = "{c.goal_reward}"',
                   f"horizon = {c.horizon}", f"sigma = {_toml_list(c.sigma)}"]
+    lines += ["# SPEC 3's costs as written, under which the drivers were made (not SPEC 14's default).",
+              'crash_cost = "paper"']
     probs = [round(1.0 / n, 12)] * n
     probs[-1] = round(1.0 - sum(probs[:-1]), 12)
     lines.append("type_probs = [" + ", ".join(repr(p) for p in probs) + "]")

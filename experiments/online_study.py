@@ -89,7 +89,7 @@ def run(args):
                         plan = make_plan(tables, model.utility(params), k)
                         w = model.coefficients(params) if model.kind != "tabular" else None
                         for d, s in enumerate(starts):
-                            ep = run_episode(tables, plan, k, s, cfg.plan.max_steps, cfg.plan.planner_action, mode, gen)
+                            ep = run_episode(tables, plan, k, s, cfg.step_limit, cfg.plan.planner_action, mode, gen)
                             out.append(dict(drive=d + 1, start=s, reached=ep.reached, reward=ep.total_reward,
                                             steps=ep.steps, explored=0, unsafe_explored=0, w=None if w is None else w.tolist(),
                                             lam_hat=sc.lam, rows=0))
@@ -124,7 +124,7 @@ def oracle_rewards(tables, k, starts, mode, cfg, samples, seed):
     plan = make_plan(tables, tables.driver_reward[k], k)
     gen = torch.Generator().manual_seed(seed)
     n = 1 if mode == "argmax" else samples
-    return [sum(run_episode(tables, plan, k, s, cfg.plan.max_steps, cfg.plan.planner_action, mode, gen).total_reward
+    return [sum(run_episode(tables, plan, k, s, cfg.step_limit, cfg.plan.planner_action, mode, gen).total_reward
                 for _ in range(n)) / n for s in starts]
 
 

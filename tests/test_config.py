@@ -32,7 +32,8 @@ def test_defaults_assist_and_the_paper_preset_is_the_papers_exact_setting():
     assert paper.scenario.goal_reward == "terminal" and paper.train.model == "tabular"
     assert (paper.train.alpha, paper.train.beta, paper.train.iterations, paper.adapt.alpha) == (0.01, 0.04, 1500, 0.01)
     import dataclasses
-    assert dataclasses.replace(paper.scenario, goal_reward="arrival") == c.scenario
+    assert dataclasses.replace(paper.scenario, goal_reward="arrival", crash_cost="distance") == c.scenario
+    assert paper.scenario.crash_cost == "paper"  # SPEC 3's costs as written (the default: SPEC 14's)
     assert dataclasses.replace(paper.train, model="residual") == c.train and paper.adapt == c.adapt
 
 

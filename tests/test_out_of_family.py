@@ -81,13 +81,14 @@ def test_config_entries_point_at_the_files(bench):
         assert (CONFIGS / entry["utility"]).is_file()  # relative to the config's folder
         assert Path(entry["utility"]).name == d.file
         assert tuple(entry["start"]) == d.start == mof.base_start(bench["config"], d.base)
+    assert raw["crash_cost"] == "paper"  # SPEC 3's costs, under which the drivers were made (SPEC 14)
     if bench["name"] == "paper":  # every other scenario key at its default
-        assert set(raw) == {"goal_reward", "type_probs", "driver_types"}
+        assert set(raw) == {"goal_reward", "crash_cost", "type_probs", "driver_types"}
     else:  # the scenario keys of configs/four_lanes.toml
         with open(CONFIGS / "four_lanes.toml", "rb") as f:
             base = tomllib.load(f)
         keys = set(base) - {"driver_types", "type_probs"}
-        assert set(raw) == keys | {"driver_types", "type_probs"}
+        assert set(raw) == keys | {"driver_types", "type_probs", "crash_cost"}
         assert all(raw[k] == base[k] for k in keys)
 
 

@@ -135,10 +135,10 @@ def test_trust_region_bounds_adaptation_on_a_long_road():
     mine = generate_dataset(tables, 4, seed=0)
     w = torch.full((6,), 0.2)
     lengths = {}
-    for radius in (0.0, 0.25):
+    for radius in (0.0, 0.1):
         m = StructuredModel(tables, load_config(None, [f"train.trust_region={radius}"]).train)
         lengths[radius] = float((m.adapt_iteration(w, mine, 0.1) - w).norm())
-    assert lengths[0.25] <= 0.25 + 1e-12 and lengths[0.0] > 0.25
+    assert lengths[0.1] <= 0.1 + 1e-12 and lengths[0.0] > 0.1
 
 
 # --------------------------------------------------------------------------- drivers given by a table
@@ -166,7 +166,8 @@ def test_a_driver_given_by_her_table_equals_the_driver_with_those_coefficients(p
     assert not d.has_coefficients and d.utility == str(tmp_path / "sub" / f"her{ext}")
     t = build_tables(cfg.scenario)
     assert torch.equal(t.driver_reward[0], paper_tables.driver_reward[2])
-    coeff = load_config(None, ["type_probs=[1.0]", 'driver_types=[{"c1": [1.5, 0.1], "c2": [1.5, 2.5, 1.5]}]'])
+    coeff = load_config(None, ["type_probs=[1.0]", 'driver_types=[{"c1": [1.5, 0.1], "c2": [1.5, 2.5, 1.5]}]',
+                               "crash_cost=paper"])  # her table is paper_tables' (SPEC 3's costs as written)
     a = generate_dataset(t, 5, seed=1)
     b = generate_dataset(build_tables(coeff.scenario), 5, seed=1)
     assert torch.equal(a.action, b.action) and torch.equal(a.state, b.state)
@@ -219,8 +220,9 @@ def test_adapt_on_a_utility_driver_says_she_has_no_true_coefficients(paper_table
     assert "nearest driver type: 2" in r.stdout  # the only type with coefficients
     ck = torch.load(tmp_path / "m.type1.adapted.pt", weights_only=True)
     assert ck["model"] == "residual" and ck["residual"].shape == (90, 6, 6)
-    assert torch.allclose(ck["utility"], FeatureModel.of(paper_tables).utility(ck["coefficients"]) + ck["residual"],
-                          atol=0, rtol=0)
+    from torchstack.game.scenario import build_tables
+    model = FeatureModel.of(build_tables(load_config(cfg).scenario))
+    assert torch.allclose(ck["utility"], model.utility(ck["coefficients"]) + ck["residual"], atol=0, rtol=0)
 
 
 def test_evaluate_a_residual_checkpoint_every_scheme(tmp_path):

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .drive.render import draw_road  # noqa: E402
+from .drive.render import draw_road, draw_vehicles  # noqa: E402
 from .game.scenario import state_of  # noqa: E402
 
 
@@ -40,6 +40,33 @@ def save_trajectory_figure(path, scenario, episodes, titles=None):
                              squeeze=False)
     for i, states in enumerate(episodes):
         draw_trajectory(axes[i, 0], scenario, states, title=(titles or [None] * n)[i])
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def save_drive_strip(path, scenario, states, title=None, columns: int = 3):
+    """A drive among traffic as a strip of frames (SPEC 14): one road panel per step, the vehicles where
+    they are at that step, the car (blue) and its trail; saved as PNG."""
+    n = len(states)
+    rows = (n + columns - 1) // columns
+    w, h = 0.45 * scenario.positions + 1.0, 0.5 * scenario.lanes + 0.9
+    fig, axes = plt.subplots(rows, columns, figsize=(w * columns, h * rows), squeeze=False)
+    pts = np.array([state_of(scenario, s) for s in states])
+    for i, ax in enumerate(axes.flat):
+        if i >= n:
+            ax.axis("off")
+            continue
+        draw_road(ax, scenario)
+        draw_vehicles(ax, scenario, i)
+        ax.plot(pts[:i + 1, 0], pts[:i + 1, 1], "-", color="tab:blue", lw=1.5, alpha=0.5)
+        p, y, v = pts[i]
+        ax.add_patch(plt.Rectangle((p - 0.35, y - 0.22), 0.7, 0.44, color="tab:blue", zorder=6))
+        ax.set_title(f"step {i}: [{p}, {y}, {v}]", fontsize=8)
+        ax.set_xlabel("")
+        ax.set_ylabel("")
+        ax.tick_params(labelsize=6)
+    if title:
+        fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     _save(fig, path)
 

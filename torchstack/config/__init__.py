@@ -7,11 +7,14 @@ from .options import (
     EXPLORATION,
     GRID_PRECISIONS,
     MODELS,
+    TERMINAL_VALUES,
     AdaptConfig,
     OnlineConfig,
     PlanConfig,
     SolverConfig,
     TrainConfig,
+    step_limit,
+    terminal_stages,
 )
 from .scenario import (
     ACCEL,
@@ -21,6 +24,7 @@ from .scenario import (
     LEFT,
     RIGHT,
     STOP,
+    CRASH_COSTS,
     ConfigError,
     Costs,
     DriverType,
@@ -29,8 +33,8 @@ from .scenario import (
 )
 
 __all__ = [
-    "ACCEL", "ACTIONS", "DECEL", "KEEP", "LEFT", "RIGHT", "STOP", "EXPLORATION", "GRID_PRECISIONS", "MODELS",
+    "ACCEL", "ACTIONS", "DECEL", "KEEP", "LEFT", "RIGHT", "STOP", "CRASH_COSTS", "EXPLORATION", "GRID_PRECISIONS", "MODELS", "TERMINAL_VALUES",
     "SECTIONS", "AdaptConfig", "Config", "ConfigError", "Costs", "DriverType", "OnlineConfig", "PlanConfig",
     "ScenarioConfig", "SolverConfig", "TrainConfig", "config_from_dict", "config_from_json_dict", "load_config",
-    "load_utility_file",
+    "load_utility_file", "step_limit", "terminal_stages",
 ]

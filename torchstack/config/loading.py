@@ -12,7 +12,7 @@ import os
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from .options import AdaptConfig, OnlineConfig, PlanConfig, SolverConfig, TrainConfig
+from .options import AdaptConfig, OnlineConfig, PlanConfig, SolverConfig, TrainConfig, step_limit
 from .scenario import ConfigError, Costs, DriverType, ScenarioConfig, _finite
 
 
@@ -40,6 +40,11 @@ class Config:
             raise ConfigError(f"adapt.held_out_trees: {self.adapt.held_out_trees} + adapt.trees "
                               f"{self.adapt.trees} must not exceed train.trees_per_type {self.train.trees_per_type}")
         return self
+
+    @property
+    def step_limit(self) -> int:
+        """The step limit of one drive (``plan.max_steps``, or from the road's length)."""
+        return step_limit(self.plan, self.scenario)
 
     def to_dict(self) -> dict:
         """Plain nested dict in the file layout (scenario keys at top level)."""
@@ -208,7 +213,13 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
 
 
 def config_from_json_dict(d: dict) -> Config:
-    """Inverse of :meth:`Config.to_dict` (used by checkpoints and data files)."""
+    """Inverse of :meth:`Config.to_dict` (used by checkpoints and data files). A file written before
+    a key existed gets the behaviour it was made with: ``crash_cost = "paper"``, ``plan.terminal_value
+    = "none"`` (issue 26)."""
+    d = dict(d)
+    d.setdefault("crash_cost", "paper")
+    if isinstance(d.get("plan"), dict):
+        d["plan"] = {"terminal_value": "none", **d["plan"]}
     return config_from_dict(d, Config())
 
 

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 from .scenario import ConfigError, _check_positive_floats, _check_positive_ints, _finite
 
 MODELS = ("residual", "features", "tabular")
+TERMINAL_VALUES = ("none", "team", "steps")
+"""``plan.terminal_value``: the planner's value beyond its horizon (:mod:`torchstack.game.horizon`)."""
 """The driver models ``train.model`` names (``torchstack.learn.models``)."""
 
 
@@ -91,6 +93,7 @@ class TrainConfig:
         _check_choice("train.driver_action", self.driver_action, ("argmax", "sample"))
         return self
 
+
 @dataclass(frozen=True)
 class AdaptConfig:
     """Adaptation to one driver (SPEC 7, paper Alg. 3)."""
@@ -117,22 +120,46 @@ class AdaptConfig:
             raise ConfigError(f"adapt.held_out_trees: expected >= 0, got {self.held_out_trees}")
         return self
 
+
 @dataclass(frozen=True)
 class PlanConfig:
     """Receding-horizon shared control (SPEC 8, paper Alg. 4)."""
 
-    max_steps: int = 15
-    """Step limit of one episode."""
+    max_steps: int = 0
+    """Step limit of one episode; 0 (the default): follows the road, max(15, ceil(1.5 positions)) (15 on
+    the paper's road; SPEC 14: a 60-position road takes more than 15 steps), :func:`step_limit`."""
     planner_action: str = "argmax"
     """``argmax`` or ``sample`` from y^L_{0,x_t}."""
     driver_action: str = "argmax"
     """``argmax`` or ``sample`` from the driver's y^F_{0,x_t}."""
+    terminal_value: str = "team"
+    """What the planner's DP takes as V_T beyond its horizon (SPEC 14, :mod:`torchstack.game.horizon`):
+    ``team`` (the default: the best joint play under its model, over ``terminal_stages`` stages; the
+    study of docs/results.md, "Roads longer than the horizon"), ``none`` (q, SPEC 8;
+    ``configs/paper.toml``) or ``steps`` (gamma^n q, n the fewest steps to the goal)."""
+    terminal_stages: int = 0
+    """Stages of the ``team`` value; 0: twice the road's positions."""
 
     def validate(self) -> "PlanConfig":
         _check_choice("plan.driver_action", self.driver_action, ("argmax", "sample"))
         _check_choice("plan.planner_action", self.planner_action, ("argmax", "sample"))
-        _check_positive_ints("plan", self, ("max_steps",))
+        _check_choice("plan.terminal_value", self.terminal_value, TERMINAL_VALUES)
+        for k in ("max_steps", "terminal_stages"):
+            v = getattr(self, k)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ConfigError(f"plan.{k}: expected an integer >= 0 (0: from the road), got {v!r}")
         return self
+
+
+def step_limit(plan: PlanConfig, scenario) -> int:
+    """The step limit of one drive: ``plan.max_steps``, or where it is 0 max(15, ceil(1.5 positions))."""
+    return plan.max_steps or max(15, math.ceil(1.5 * scenario.positions))
+
+
+def terminal_stages(plan: PlanConfig, scenario) -> int:
+    """Stages of the ``team`` value beyond the horizon: ``plan.terminal_stages``, or 2 positions."""
+    return plan.terminal_stages or 2 * scenario.positions
+
 
 EXPLORATION = ("info", "none", "epsilon")
 """``online.explore``: the information criterion of SPEC 12, no exploration, or epsilon-mixing."""
@@ -188,6 +215,7 @@ class OnlineConfig:
             raise ConfigError(f"online.mixes: expected numbers in (0, 0.5) (the plan's action keeps the larger "
                               f"weight), got {list(self.mixes)!r}")
         return self
+
 
 GRID_PRECISIONS = ("float64", "float32")
 """``solver.grid``: the precision of the leader solver's grid values."""

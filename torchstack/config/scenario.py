@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 ACTIONS = ("keep", "accelerate", "decelerate", "left", "right", "stop")
 """Action names, in table order (SPEC 1). Both players share them."""
 KEEP, ACCEL, DECEL, LEFT, RIGHT, STOP = range(6)
+CRASH_COSTS = ("distance", "paper")
+"""``crash_cost``: what a state off the road or in a crash pays (SPEC 14, "Long roads")."""
 
 
 class ConfigError(ValueError):
@@ -109,6 +111,9 @@ class ScenarioConfig:
     """Number of velocity levels v."""
     obstacles: tuple = ((3, 0), (4, 1), (8, 1))
     """Obstacle cells as (p, y)."""
+    traffic: tuple = ()
+    """Other vehicles (SPEC 14) as (p, y, v): at cell [p, y] at episode step 0, driving v >= 0 cells a
+    step in lane y (at step k at [p + k v, y]; past the last position it has left the road)."""
     goal: tuple = (9, 0, 0)
     """Goal state (p, y, v)."""
     terminal_reward: float = 5.0
@@ -116,6 +121,11 @@ class ScenarioConfig:
     goal_reward: str = "arrival"
     """``arrival`` (q paid once on arrival; SPEC 4a, the default from SPEC 11 on) or ``terminal``
     (q paid at T, the paper's eq. 1; ``configs/paper.toml``)."""
+    crash_cost: str = "distance"
+    """``distance`` (the default, SPEC 14): a state off the road or in a crash pays the distance term
+    too, at the clipped position, so that no crash and no press against the road's edge is ever
+    cheaper than driving on, on a road of any length; ``paper``: SPEC 3 as written (f1 = 0 off the road,
+    a crash cell costs c3, or 0 under (stop, stop); ``configs/paper.toml``)."""
     horizon: int = 5
     """Decision horizon T."""
     sigma: tuple = (1, 0, 0, 1, 0)
@@ -162,6 +172,8 @@ class ScenarioConfig:
             raise ConfigError(f"terminal_reward: expected a finite number, got {self.terminal_reward!r}")
         if self.goal_reward not in ("terminal", "arrival"):
             raise ConfigError(f"goal_reward: expected 'terminal' or 'arrival', got {self.goal_reward!r}")
+        if self.crash_cost not in CRASH_COSTS:
+            raise ConfigError(f"crash_cost: expected {' or '.join(map(repr, CRASH_COSTS))}, got {self.crash_cost!r}")
         for i, o in enumerate(self.obstacles):
             if len(o) != 2 or not (0 <= o[0] < self.positions and 0 <= o[1] < self.lanes):
                 raise ConfigError(
@@ -169,6 +181,19 @@ class ScenarioConfig:
                     f"y in 0..{self.lanes - 1})")
         if len(set(map(tuple, self.obstacles))) != len(self.obstacles):
             raise ConfigError("obstacles: the same cell is listed twice")
+        blocked = set(map(tuple, self.obstacles))
+        for i, c in enumerate(self.traffic):
+            if len(c) != 3 or any(isinstance(x, bool) or not isinstance(x, int) for x in c):
+                raise ConfigError(f"traffic[{i}]: expected [p, y, v] (three integers), got {list(c)}")
+            if not (0 <= c[0] < self.positions and 0 <= c[1] < self.lanes):
+                raise ConfigError(f"traffic[{i}]: {list(c)} is off the road (p in 0..{self.positions - 1}, "
+                                  f"y in 0..{self.lanes - 1})")
+            if c[2] < 0:
+                raise ConfigError(f"traffic[{i}]: speed v = {c[2]} must be >= 0 (vehicles drive forward or stand)")
+            if tuple(c[:2]) in blocked:
+                raise ConfigError(f"traffic[{i}]: {list(c)} is on an obstacle cell")
+            if tuple(c[:2]) == tuple(self.goal[:2]):
+                raise ConfigError(f"traffic[{i}]: {list(c)} is on the goal cell")
         g = self.goal
         if len(g) != 3 or not (0 <= g[0] < self.positions and 0 <= g[1] < self.lanes
                                and 0 <= g[2] < self.velocities):

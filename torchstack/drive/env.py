@@ -20,7 +20,7 @@ the env. One step at state x:
 3. the car moves to f(x, a, b) (``next_state[x, a, b]``);
 4. the reward is her stage utility g^F(x, a, b), plus q at the goal: the assistant's aim is the
    driver's own reward. ``terminated`` at the goal, ``truncated`` at the step limit
-   (``config.plan.max_steps``). ``info``: ``driver_action`` (b), ``reached`` (the goal),
+   (``config.step_limit``). ``info``: ``driver_action`` (b), ``reached`` (the goal),
    ``driver_utility`` (g^F(x, a, b), without q).
 
 The observation is the state [p, y, v] as ``MultiDiscrete([positions, lanes, velocities])``
@@ -197,7 +197,7 @@ class AssistiveDrivingEnv(gymnasium.Env):
         start: ``"random"`` (uniform over :func:`start_states` at each reset), a state [p, y, v], or
             None: her type's start state (:func:`torchstack.drive.planning.start_of`), else random.
             ``reset(options={"start": ...})`` overrides it for one episode.
-        max_steps: the step limit (default ``config.plan.max_steps``).
+        max_steps: the step limit (default ``config.step_limit``).
         render_mode: None, ``"rgb_array"`` (the road, obstacles, goal and car, ``torchstack.plots``
             style) or ``"ansi"`` (a text road).
         tables: the scenario's tables, if already built (they must be ``config``'s).
@@ -209,6 +209,8 @@ class AssistiveDrivingEnv(gymnasium.Env):
                  response: str = "strategy", start=None, max_steps: int | None = None,
                  render_mode: str | None = None, tables: Tables | None = None):
         self.config = as_config(config)
+        if self.config.scenario.traffic:
+            raise ValueError("the environment does not take traffic yet (issue 26): use a scenario without vehicles")
         self.tables = build_tables(self.config.scenario) if tables is None else tables
         if driver not in DRIVERS:
             raise ValueError(f"driver {driver!r}: expected one of {', '.join(DRIVERS)}")
@@ -216,7 +218,7 @@ class AssistiveDrivingEnv(gymnasium.Env):
             raise ValueError(f"response {response!r}: expected one of {', '.join(RESPONSES)}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r}: expected None, 'rgb_array' or 'ansi'")
-        self.max_steps = self.config.plan.max_steps if max_steps is None else int(max_steps)
+        self.max_steps = self.config.step_limit if max_steps is None else int(max_steps)
         if self.max_steps < 1:
             raise ValueError(f"max_steps {max_steps}: expected a positive number")
         self.driver_utility, self.driver_index = _driver_table(self.tables, driver_type, driver_utility)

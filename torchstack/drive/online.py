@@ -33,6 +33,7 @@ from ..game.solver import LeaderSolverOptions
 from ..learn.data import Records
 from ..learn.meta import inner_step, tree_map, trust_region
 from .information import fisher
+from .planning import planner_terminal
 
 LOG_LAM_RANGE = (math.log(0.1), math.log(1000.0))
 """The range an estimated log lambda is kept in."""
@@ -42,12 +43,14 @@ LOG_LAM_RANGE = (math.log(0.1), math.log(1000.0))
 
 
 def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSolverOptions = LeaderSolverOptions(),
-            parallel=LOCAL):
+            parallel=LOCAL, terminal: str = "none", terminal_stages: int = 0):
     """The planner's FSE with driver model ``utility [S, mL, mF]`` as both players' utility (Alg. 4)
     and rationality ``lam``: ``(announced y^L [T, S, mL], her V^F under the model [T+1, S], her
-    predicted response y^F [T, S, mF])``."""
+    predicted response y^F [T, S, mF])``; ``terminal``: its value beyond the horizon
+    (:func:`~torchstack.drive.planning.planner_terminal`)."""
     cfg = tables.config
-    fse = fse_dp(tables.next_state, utility, utility, tables.terminal_reward, cfg.sigma, lam, cfg.gamma,
+    VT = planner_terminal(tables, utility, terminal, terminal_stages)
+    fse = fse_dp(tables.next_state, utility, utility, VT, cfg.sigma, lam, cfg.gamma,
                  tables.arrival_goal, options, parallel)
     return fse.leader_policy, fse.driver_value, fse.driver_response
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ..config import KEEP, AdaptConfig, ConfigError, OnlineConfig, PlanConfig
+from ..config import KEEP, AdaptConfig, ConfigError, OnlineConfig, PlanConfig, step_limit
 from ..game.distributed import LOCAL
 from ..game.scenario import Tables
 from ..game.solver import LeaderSolverOptions
@@ -65,6 +65,8 @@ class OnlineAssistant:
                  plan: PlanConfig = PlanConfig(), options: LeaderSolverOptions = LeaderSolverOptions(),
                  parallel=LOCAL, rows: Records | None = None, theta=None, drives: int = 0,
                  policies: torch.Tensor | None = None, row_plan: torch.Tensor | None = None):
+        if tables.config.traffic:
+            raise ConfigError("online adaptation does not take traffic yet (issue 26): use a scenario without vehicles")
         self.tables, self.model, self.online, self.plan_cfg = tables, model, online, plan
         self.options, self.parallel = options, parallel
         dtype, dev = tables.terminal_reward.dtype, tables.next_state.device
@@ -110,7 +112,8 @@ class OnlineAssistant:
             g0, lam0 = self._planned
             if float((g - g0).abs().max()) <= self.online.replan_tol and abs(lam - lam0) <= self.online.replan_tol:
                 return self._plan
-        self._plan = plan_of(self.tables, g, lam, self.options, self.parallel)
+        self._plan = plan_of(self.tables, g, lam, self.options, self.parallel, self.plan_cfg.terminal_value,
+                             self.plan_cfg.terminal_stages)
         self._planned = (g, lam)
         self.plans_made += 1
         self._plan_index = self._announced_index(self._plan[0])
@@ -144,7 +147,7 @@ class OnlineAssistant:
         the fallback of ``online.guard``."""
         if self._meta is None:
             plan = plan_of(self.tables, self.model.utility(self.theta_meta[0]).detach(), float(torch.exp(self.theta_meta[1])),
-                           self.options, self.parallel)
+                           self.options, self.parallel, self.plan_cfg.terminal_value, self.plan_cfg.terminal_stages)
             self._meta = (plan, self._announced_index(plan[0]))
         return self._meta
 
@@ -213,7 +216,7 @@ class OnlineAssistant:
         """One drive of driver ``k`` (0-based) from flat state ``start``, learning at every step."""
         tables, cfg = self.tables, self.tables.config
         how_b = driver_action or self.plan_cfg.driver_action
-        max_steps = max_steps or self.plan_cfg.max_steps
+        max_steps = max_steps or step_limit(self.plan_cfg, tables.config)
         g_true = tables.driver_reward[k]
         x = int(start)
         ep = OnlineEpisode([x], [], [], [], reached=(x == tables.goal_index))

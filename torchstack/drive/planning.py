@@ -19,6 +19,7 @@ import torch
 from ..config import KEEP, ScenarioConfig
 from ..game.distributed import LOCAL
 from ..game.fse import driver_best_response, fse_dp
+from ..game.horizon import terminal_value
 from ..game.solver import LeaderSolverOptions
 from ..game.scenario import Tables
 
@@ -69,10 +70,22 @@ class Plan:
     """``[T, S, mF]`` the true driver's best response y^F to it."""
 
 
+def planner_terminal(tables: Tables, model: torch.Tensor, terminal: str = "none", stages: int = 0) -> torch.Tensor:
+    """V_T ``[S]`` of the planner whose driver model (and own utility, Alg. 4) is ``model [S, mL, mF]``:
+    q (``none``) or an estimate of the value beyond the horizon (``plan.terminal_value``, SPEC 14;
+    ``stages`` 0: twice the road's positions)."""
+    cfg = tables.config
+    return terminal_value(terminal, tables.next_state, model, tables.terminal_reward, cfg.gamma, tables.goal_index,
+                          stages or 2 * cfg.positions, tables.arrival_goal)
+
+
 def make_plan(tables: Tables, model: torch.Tensor | None, true_type: int,
-              options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL) -> Plan:
+              options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, terminal: str = "none",
+              terminal_stages: int = 0) -> Plan:
     """The planner's announcement with driver model ``model [S, mL, mF]`` (None: driver-only,
-    the planner announces keep everywhere) and the answer of the driver of 0-based ``true_type``."""
+    the planner announces keep everywhere) and the answer of the driver of 0-based ``true_type``.
+    ``terminal``: the planner's value beyond its horizon (:func:`planner_terminal`); she answers with
+    the scenario's q (SPEC 8)."""
     cfg = tables.config
     ns, q = tables.next_state, tables.terminal_reward
     S, mL, _ = ns.shape
@@ -81,7 +94,8 @@ def make_plan(tables: Tables, model: torch.Tensor | None, true_type: int,
         policy = torch.zeros(cfg.horizon, S, mL, dtype=q.dtype, device=q.device)
         policy[..., KEEP] = 1.0
     else:
-        policy = fse_dp(ns, model, model, q, cfg.sigma, cfg.lam, cfg.gamma, arrival, options, parallel).leader_policy
+        VT = planner_terminal(tables, model, terminal, terminal_stages)
+        policy = fse_dp(ns, model, model, VT, cfg.sigma, cfg.lam, cfg.gamma, arrival, options, parallel).leader_policy
     _, response = driver_best_response(ns, tables.driver_reward[true_type], q, policy, cfg.sigma, cfg.lam,
                                        cfg.gamma, arrival)
     return Plan(policy, response)
@@ -98,6 +112,8 @@ class Episode:
     reached: bool
     forced_applied: bool = False
     notes: list = field(default_factory=list)
+    crashed: bool = False
+    """The drive entered an obstacle cell (SPEC 2: a collision is absorbing)."""
 
     @property
     def steps(self) -> int:
@@ -115,6 +131,7 @@ class Episode:
         if x2 == tables.goal_index:
             r += float(tables.terminal_reward[x2])
             self.reached = True
+        self.crashed = self.crashed or x2 in tables.crash_states
         self.leader_actions.append(a)
         self.driver_actions.append(b)
         self.rewards.append(r)

@@ -27,6 +27,16 @@ def draw_road(ax, scenario):
     ax.set_aspect("equal")
 
 
+def draw_vehicles(ax, scenario, step: int):
+    """The other vehicles (SPEC 14) where they are at episode ``step``: red boxes with their speed."""
+    import matplotlib.pyplot as plt
+    for p, y, v in scenario.traffic:
+        q = p + step * v
+        if q < scenario.positions:
+            ax.add_patch(plt.Rectangle((q - 0.35, y - 0.22), 0.7, 0.44, color="tab:red", zorder=6))
+            ax.annotate(">" * v if v else "o", (q, y), ha="center", va="center", color="white", fontsize=8, zorder=7)
+
+
 def render_text(scenario: ScenarioConfig, trail: list, step: int, last) -> str:
     """A text road: one line per lane (the top lane first), ``#`` obstacles, ``G`` the goal, ``*``
     cells driven through, the car as its velocity ``0``/``1``/``2`` (``X`` in an obstacle)."""

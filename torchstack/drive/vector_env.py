@@ -42,11 +42,13 @@ class AssistiveDrivingVectorEnv(VectorEnv):
             raise ValueError("the vector form does not render: use AssistiveDrivingEnv")
         self.num_envs = E = int(num_envs)
         self.config = as_config(config)
+        if self.config.scenario.traffic:
+            raise ValueError("the environment does not take traffic yet (issue 26): use a scenario without vehicles")
         self.tables = build_tables(self.config.scenario) if tables is None else tables
         if driver not in DRIVERS:
             raise ValueError(f"driver {driver!r}: expected one of {', '.join(DRIVERS)}")
         self.driver, self.response = driver, response
-        self.max_steps = self.config.plan.max_steps if max_steps is None else int(max_steps)
+        self.max_steps = self.config.step_limit if max_steps is None else int(max_steps)
         if self.max_steps < 1:
             raise ValueError(f"max_steps {max_steps}: expected a positive number")
         shape = tuple(self.tables.next_state.shape)

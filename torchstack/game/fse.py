@@ -59,12 +59,24 @@ class FSE:
     """``[..., T, S, mF]`` y^F_{t,x} (one-hot on keep where sigma(t) = 0)."""
 
 
-def composite(g: torch.Tensor, V_next: torch.Tensor, next_state: torch.Tensor, gamma: float) -> torch.Tensor:
+def composite(g: torch.Tensor, V_next: torch.Tensor, next_state: torch.Tensor, gamma: float,
+              alive: torch.Tensor | None = None) -> torch.Tensor:
     """Composite utility g(x, a, b) + gamma V_{t+1}(f(x, a, b)) (eq. 6).
 
     ``g [..., S, mL, mF]``, ``V_next [..., S]``, ``next_state [S, mL, mF]`` -> ``[..., S, mL, mF]``.
+    ``alive [S, mL, mF]`` (traffic, SPEC 14): where False the move ends the episode (a collision),
+    and nothing follows it.
     """
-    return g + gamma * V_next[..., next_state]
+    if alive is None:
+        return g + gamma * V_next[..., next_state]
+    V = V_next[..., next_state]
+    return g + gamma * torch.where(alive, V, torch.zeros_like(V))
+
+
+def at_stage(g, t: int) -> torch.Tensor:
+    """The stage-t utility of ``g``: ``g`` itself (``[..., S, mL, mF]``, the same at every stage) or
+    ``g[t]`` of a sequence of T per-stage utilities (traffic, SPEC 14: time is data)."""
+    return g[t] if isinstance(g, (list, tuple)) else g
 
 
 def follower_stage(A: torch.Tensor, B: torch.Tensor, decide: bool, lam: float,
@@ -102,12 +114,14 @@ def apply_arrival(V: torch.Tensor, goal: int | None, q: torch.Tensor) -> torch.T
 def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward: torch.Tensor,
            terminal_reward: torch.Tensor, sigma, lam: float, gamma: float,
            arrival_goal: int | None = None,
-           options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL) -> FSE:
+           options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, alive=None) -> FSE:
     """Feedback Stackelberg equilibrium by backward DP, batched over all states (SPEC 4).
 
     Args:
         next_state: ``[S, mL, mF]`` int64 dynamics.
-        leader_reward, driver_reward: ``[..., S, mL, mF]`` stage utilities g^L, g^F.
+        leader_reward, driver_reward: ``[..., S, mL, mF]`` stage utilities g^L, g^F, or each a
+            sequence of T of them, one per stage (:func:`at_stage`; traffic, SPEC 14).
+        alive: None, or ``[T, S, mL, mF]`` bool: False where a move ends the episode (traffic).
         terminal_reward: ``[S]`` q, paid to both players at T.
         sigma: decision indicator, length T.
         arrival_goal: flat goal index under ``arrival`` semantics (SPEC 4a); None for ``terminal``.
@@ -115,13 +129,14 @@ def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward:
             utilities (leading dimensions) is solved in this process.
     """
     T = len(sigma)
-    batch = torch.broadcast_shapes(leader_reward.shape[:-3], driver_reward.shape[:-3])
+    batch = torch.broadcast_shapes(at_stage(leader_reward, 0).shape[:-3], at_stage(driver_reward, 0).shape[:-3])
     S = next_state.shape[0]
     q = terminal_reward.expand(*batch, S)
     VL, VF, UL, YF = [q] * 1, [q] * 1, [], []
     for t in reversed(range(T)):
-        A = composite(leader_reward, VL[0], next_state, gamma)
-        B = composite(driver_reward, VF[0], next_state, gamma)
+        live = None if alive is None else alive[t]
+        A = composite(at_stage(leader_reward, t), VL[0], next_state, gamma, live)
+        B = composite(at_stage(driver_reward, t), VF[0], next_state, gamma, live)
         A, B = torch.broadcast_tensors(A, B)
         if batch:
             vl, vf, u, y = follower_stage(A, B, bool(sigma[t]), lam, options)
@@ -137,22 +152,23 @@ def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward:
 
 def driver_best_response(next_state: torch.Tensor, driver_reward: torch.Tensor, terminal_reward: torch.Tensor,
                          leader_policy: torch.Tensor, sigma, lam: float, gamma: float,
-                         arrival_goal: int | None = None):
+                         arrival_goal: int | None = None, alive=None):
     """The driver's DP against an announced leader policy u_{t,x} (SPEC 4, last paragraph).
 
     Args:
-        driver_reward: ``[..., S, mL, mF]`` her true stage utility.
+        driver_reward: ``[..., S, mL, mF]`` her true stage utility (or T of them, :func:`at_stage`).
         leader_policy: ``[..., T, S, mL]`` the announced y^L.
+        alive: as :func:`fse_dp`'s.
     Returns:
         ``(V^F [..., T+1, S], y^F [..., T, S, mF])``.
     """
     T = len(sigma)
     S, mL, mF = next_state.shape
-    batch = torch.broadcast_shapes(driver_reward.shape[:-3], leader_policy.shape[:-3])
+    batch = torch.broadcast_shapes(at_stage(driver_reward, 0).shape[:-3], leader_policy.shape[:-3])
     q = terminal_reward.expand(*batch, S)
     V, Y = [q], []
     for t in reversed(range(T)):
-        B = composite(driver_reward, V[0], next_state, gamma)
+        B = composite(at_stage(driver_reward, t), V[0], next_state, gamma, None if alive is None else alive[t])
         u = leader_policy[..., t, :, :]
         if sigma[t]:
             y = quantal_response(B, u, lam)

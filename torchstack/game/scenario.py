@@ -14,6 +14,7 @@ Everything is vectorized over (s, a, b); memory is linear in S.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import NamedTuple
 
 import torch
@@ -54,6 +55,11 @@ class Tables:
     def obstacle_mask(self) -> torch.Tensor:
         """``[S]`` bool: True at states whose (p, y) is an obstacle cell."""
         return _obstacle_mask(self.config, self.states)
+
+    @cached_property
+    def crash_states(self) -> frozenset:
+        """The flat states in an obstacle cell (a drive that enters one has crashed; SPEC 2, step 1)."""
+        return frozenset(self.obstacle_mask().nonzero().flatten().tolist())
 
     def to(self, device) -> "Tables":
         return Tables(self.config, *(t.to(device) for t in (
@@ -97,10 +103,11 @@ def _obstacle_mask(config: ScenarioConfig, states: torch.Tensor) -> torch.Tensor
     return mask
 
 
-def _move(config: ScenarioConfig, states: torch.Tensor, raw: bool):
+def _move(config: ScenarioConfig, states: torch.Tensor, raw: bool, jumps: bool = True):
     """Steps 2-4 of SPEC 2 for every (s, a, b): returns p', y', v' each ``[S, mL, mF]``.
 
-    With ``raw`` the lane is not clipped and p' is not capped (the state that costs see).
+    With ``raw`` the lane is not clipped and p' is not capped (the state that costs see); without
+    ``jumps``, steps 2-3 only (the move that traffic collisions look at, SPEC 14).
     """
     p = states[:, 0].view(-1, 1, 1)
     y = states[:, 1].view(-1, 1, 1)
@@ -122,6 +129,8 @@ def _move(config: ScenarioConfig, states: torch.Tensor, raw: bool):
     y2 = torch.where(stop, y.expand(-1, *shape), y2)
     v2 = torch.where(stop, torch.zeros_like(v2), v2)
     p, y, v = (t.expand_as(p2) for t in (p, y, v))
+    if not jumps:
+        return p2, y2, v2
     # Step 4: no jumping over an obstacle, forward (nearest obstacle first) or sideways.
     fast = (v >= 2) | (v2 >= 2)
     hit = torch.zeros_like(stop.expand_as(p2))
@@ -163,9 +172,9 @@ def coefficient_vector(costs: Costs, dtype=torch.float64) -> torch.Tensor:
 class CostTerms(NamedTuple):
     """What SPEC 3's cost needs of the raw next states, computed once per scenario.
 
-    Every field is ``[S, mL, mF]``. The cost is linear in the coefficients except the obstacle
-    term, which :func:`utility_from_coefficients` evaluates from the raw next position, one
-    obstacle at a time (memory O(S), not O(S x obstacles)). A NamedTuple, so that ``torch.func``
+    Every field is ``[S, mL, mF]`` (``here_p``, ``here_y``: ``[S, 1, 1]``). The cost is linear in the
+    coefficients except the obstacle term, which :func:`utility_from_coefficients` evaluates from the
+    raw next position, one obstacle at a time (memory O(S), not O(S x obstacles)). A NamedTuple, so that ``torch.func``
     transforms take it as a tree of tensors; ``terms.at(states)`` keeps the rows of some states
     (any leading shape).
     """
@@ -185,9 +194,14 @@ class CostTerms(NamedTuple):
     penalty: torch.Tensor
     """The +1 speed and stop penalties, summed."""
     at_obstacle: torch.Tensor
-    """bool: x is an obstacle cell (cost c3 except (stop, stop), which costs 0)."""
+    """bool: x is an obstacle cell (cost c3, except (stop, stop) under ``crash_cost = "paper"``)."""
     both_stop: torch.Tensor
-    """bool: a = b = stop."""
+    """bool: a = b = stop, where that costs 0 in an obstacle cell (``crash_cost = "paper"``; else False)."""
+    here_p: torch.Tensor
+    """``[S, 1, 1]``: |p - p_goal| at x itself where x is an obstacle cell and ``crash_cost = "distance"`` (a crash pays
+    the distance term too), else 0."""
+    here_y: torch.Tensor
+    """|y - y_goal|, likewise."""
 
     def at(self, states: torch.Tensor) -> "CostTerms":
         return CostTerms(*(t[states] for t in self))
@@ -204,6 +218,18 @@ def cost_terms(config: ScenarioConfig, states: torch.Tensor | None = None) -> Co
     pg, yg, _ = config.goal
     on_road = (y2 >= 0) & (y2 < config.lanes) & (p2 >= 0) & (p2 < config.positions)
     zero = torch.zeros_like(p2)
+    at_obstacle = _obstacle_mask(config, states).view(-1, 1, 1).expand_as(p2)
+    if config.crash_cost == "distance":  # SPEC 14: off the road at the clipped position; a crash at its cell
+        dist_p = (p2.clamp(0, config.positions - 1) - pg).abs()
+        dist_y = (y2.clamp(0, config.lanes - 1) - yg).abs()
+        here = at_obstacle.double()
+        here_p = here * (states[:, 0].view(-1, 1, 1).double() - pg).abs()
+        here_y = here * (states[:, 1].view(-1, 1, 1).double() - yg).abs()
+        free_stop = torch.zeros_like(at_obstacle)
+    else:  # SPEC 3 as written
+        dist_p, dist_y = torch.where(on_road, (p2 - pg).abs(), zero), torch.where(on_road, (y2 - yg).abs(), zero)
+        here_p = here_y = torch.zeros(states.shape[0], 1, 1, dtype=p2.dtype)
+        free_stop = None
     a = torch.arange(NUM_ACTIONS).view(1, -1, 1)
     b = torch.arange(NUM_ACTIONS).view(1, 1, -1)
     turning = ((a == LEFT) | (a == RIGHT) | (b == LEFT) | (b == RIGHT)).double().expand_as(p2)
@@ -212,13 +238,13 @@ def cost_terms(config: ScenarioConfig, states: torch.Tensor | None = None) -> Co
                + ((v == 0) & ((a == DECEL) | (b == DECEL))).double()
                + ((a == STOP) | (b == STOP)).double()).expand_as(p2)
     return CostTerms(
-        distance_p=torch.where(on_road, (p2 - pg).abs(), zero),
-        distance_y=torch.where(on_road, (y2 - yg).abs(), zero),
+        distance_p=dist_p, distance_y=dist_y,
         next_p=p2, next_y=y2,
         off_road=(~on_road).double(),
         turning=turning.contiguous(), penalty=penalty.contiguous(),
-        at_obstacle=_obstacle_mask(config, states).view(-1, 1, 1).expand_as(p2),
-        both_stop=((a == STOP) & (b == STOP)).expand_as(p2),
+        at_obstacle=at_obstacle,
+        both_stop=((a == STOP) & (b == STOP)).expand_as(p2) if free_stop is None else free_stop,
+        here_p=here_p, here_y=here_y,
     )
 
 
@@ -244,6 +270,7 @@ def utility_from_coefficients(terms: CostTerms, w: torch.Tensor, c3, obstacles) 
         cost = cost + torch.where(near, -c23 * log_d, torch.where(d == 0, torch.full_like(d, c3), torch.zeros_like(d)))
     cost = cost + c3 * terms.off_road + c4 * terms.turning + terms.penalty
     obstacle_cost = torch.where(terms.both_stop, torch.zeros_like(terms.penalty), torch.full_like(terms.penalty, c3))
+    obstacle_cost = obstacle_cost + c11 * terms.here_p + c12 * terms.here_y  # 0 under crash_cost = "paper"
     return -torch.where(terms.at_obstacle, obstacle_cost, cost)
 
 
@@ -264,7 +291,8 @@ def coefficient_jacobian(terms: CostTerms, w: torch.Tensor, obstacles) -> torch.
         d22 = d22 + torch.where(near, c23 * dy2 / safe_d, zero)
         d23 = d23 + torch.where(near, torch.log(safe_d), zero)
     J = torch.stack([-terms.distance_p, -terms.distance_y, d21, d22, d23, -terms.turning], -1)
-    return torch.where(terms.at_obstacle.unsqueeze(-1), torch.zeros_like(J), J)
+    here = torch.stack([zero - terms.here_p, zero - terms.here_y, zero, zero, zero, zero], -1)  # an obstacle cell's row
+    return torch.where(terms.at_obstacle.unsqueeze(-1), here, J)
 
 
 def utility_table(config: ScenarioConfig, costs: Costs, states: torch.Tensor | None = None,

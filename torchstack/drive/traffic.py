@@ -1,0 +1,172 @@
+"""Alg. 4 among traffic (SPEC 14): a new plan at every episode step, with the vehicles where they will be.
+
+At episode step k the planner builds the per-stage utilities of its model for stages tau = 0..T-1
+(the vehicles of step k + tau, :func:`torchstack.game.traffic.stage_tables`), solves the FSE with
+them and announces its plan; she answers with her own per-stage utility; the car moves; a move
+that meets a vehicle ends the drive, ``crashed``. The vehicles' part of a utility comes from cost
+coefficients w: the model's own (a structured model's w), her true ones for the oracle and for her
+own answer, and the leader's (``leader_costs``) for a model or a driver without coefficients
+(the tabular model, a driver given by her utility table).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from ..config import KEEP
+from ..game.distributed import LOCAL
+from ..game.fse import driver_best_response, fse_dp
+from ..game.scenario import CostTerms, Tables, coefficient_vector, cost_terms
+from ..game.solver import LeaderSolverOptions
+from ..game.traffic import StageTables, stage_tables, traffic_utility
+from .planning import Episode, Plan, pick, planner_terminal
+
+
+def leader_coefficients(tables: Tables) -> torch.Tensor:
+    """``[6]``: the leader's coefficients, what a model or a driver without coefficients sees vehicles with."""
+    return coefficient_vector(tables.config.leader_costs).to(tables.terminal_reward.device)
+
+
+def driver_coefficients(tables: Tables, k: int) -> torch.Tensor:
+    """``[6]``: driver ``k``'s (0-based) true coefficients, or the leader's for one given by her table."""
+    d = tables.config.driver_types[k]
+    return coefficient_vector(d.costs).to(tables.terminal_reward.device) if d.has_coefficients \
+        else leader_coefficients(tables)
+
+
+@dataclass
+class Road:
+    """One scenario's traffic, its tables cached per episode step (the layout of step k is the same
+    for every drive, every scheme and every type)."""
+
+    tables: Tables
+    terms: CostTerms = None
+    _stages: dict = field(default_factory=dict)
+    _hers: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.terms is None:
+            self.terms = cost_terms(self.tables.config, self.tables.states.cpu()).to(self.tables.next_state.device)
+
+    def stages(self, step: int) -> StageTables:
+        if step not in self._stages:
+            st = stage_tables(self.tables.config, step, self.tables.states.cpu())
+            self._stages[step] = st.to(self.tables.next_state.device)
+        return self._stages[step]
+
+    def utility(self, g: torch.Tensor, w: torch.Tensor, step: int) -> tuple:
+        """The T per-stage utilities ``[S, mL, mF]`` of a player with static utility ``g`` and
+        coefficients ``w [6]`` for a plan made at ``step``."""
+        cfg = self.tables.config
+        extra = traffic_utility(self.terms, self.stages(step), w, float(cfg.leader_costs.c3), cfg.gamma)
+        return tuple(g + extra[tau] for tau in range(cfg.horizon))
+
+
+    def her_utility(self, k: int, step: int) -> tuple:
+        """Driver ``k``'s (0-based) own T per-stage utilities for a plan made at ``step`` (kept)."""
+        if (k, step) not in self._hers:
+            self._hers[(k, step)] = self.utility(self.tables.driver_reward[k], driver_coefficients(self.tables, k), step)
+        return self._hers[(k, step)]
+
+
+def reachable(next_state: torch.Tensor, x: int, steps: int) -> torch.Tensor:
+    """``[n]`` int64, sorted: the states reachable from ``x`` in at most ``steps`` steps (SPEC 8's X_set)."""
+    seen = torch.zeros(next_state.shape[0], dtype=torch.bool, device=next_state.device)
+    seen[x] = True
+    frontier = seen.clone()
+    for _ in range(steps):
+        nxt = torch.zeros_like(seen)
+        nxt[next_state[frontier].flatten()] = True
+        frontier = nxt & ~seen
+        seen |= nxt
+    return seen.nonzero().flatten()
+
+
+def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor | None, true_type: int, step: int,
+                 options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, terminal: str = "none",
+                 terminal_stages: int = 0, at: int | None = None) -> Plan:
+    """:func:`~torchstack.drive.planning.make_plan` at episode ``step`` among traffic: the planner's model
+    ``model [S, mL, mF]`` with coefficients ``w_model [6]`` for the vehicles (None: driver-only, keep
+    everywhere), and the answer of driver ``true_type`` with her own utility among them.
+
+    ``at``: solve only on the states reachable from state ``at`` within the horizon (SPEC 8's X_set;
+    the plan and her answer at ``at`` are the same, and its cost no longer grows with the road); the
+    plan's other states then announce keep."""
+    tables = road.tables
+    cfg, ns, q = tables.config, tables.next_state, tables.terminal_reward
+    alive = road.stages(step).alive
+    S, mL, mF = ns.shape
+    her = road.her_utility(true_type, step)
+    VT = q if model is None else planner_terminal(tables, model, terminal, terminal_stages)
+    g = None if model is None else road.utility(model, w_model, step)
+    goal = tables.arrival_goal
+    if at is not None:  # the sub-game on X_set, and one absorbing state of value 0 for what leaves it
+        X = reachable(ns, at, cfg.horizon)
+        local = torch.full((S,), X.numel(), dtype=torch.long, device=ns.device)
+        local[X] = torch.arange(X.numel(), device=ns.device)
+        sub = lambda t: torch.cat([t[..., X, :, :], torch.zeros_like(t[..., :1, :, :])], -3)  # noqa: E731
+        ns = torch.cat([local[ns[X]], torch.full((1, mL, mF), X.numel(), device=ns.device)])
+        alive = torch.cat([alive[:, X], torch.ones_like(alive[:, :1])], 1)
+        q_s, VT = (torch.cat([v[X], torch.zeros_like(v[:1])]) for v in (q, VT))
+        her = tuple(sub(h) for h in her)
+        g = None if g is None else tuple(sub(h) for h in g)
+        goal = int(local[goal]) if goal is not None and int(local[goal]) < X.numel() else None
+    else:
+        q_s = q
+    n = ns.shape[0]
+    if g is None:
+        policy = torch.zeros(cfg.horizon, n, mL, dtype=q.dtype, device=q.device)
+        policy[..., KEEP] = 1.0
+    else:
+        policy = fse_dp(ns, g, g, VT, cfg.sigma, cfg.lam, cfg.gamma, goal, options, parallel, alive=alive).leader_policy
+    _, response = driver_best_response(ns, her, q_s, policy, cfg.sigma, cfg.lam, cfg.gamma, goal, alive=alive)
+    if at is None:
+        return Plan(policy, response)
+    full_policy = torch.zeros(cfg.horizon, S, mL, dtype=q.dtype, device=q.device)
+    full_policy[..., KEEP] = 1.0
+    full_response = torch.zeros(cfg.horizon, S, mF, dtype=q.dtype, device=q.device)
+    full_response[..., KEEP] = 1.0
+    full_policy[:, X], full_response[:, X] = policy[:, :-1], response[:, :-1]
+    return Plan(full_policy, full_response)
+
+
+def traffic_planner(road: Road, model: torch.Tensor | None, w_model: torch.Tensor | None, true_type: int,
+                    options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, terminal: str = "none",
+                    terminal_stages: int = 0, local: bool = False):
+    """``(step, x) -> Plan``: :func:`traffic_plan` of one planner model and one driver. By default each
+    step's plan is made once, over every state (the vehicles of step k are where they are in every
+    drive, so every drive from every start shares it: what an evaluation over many starts wants);
+    ``local``: a plan on the states reachable from x at every step (one drive: its cost does not grow
+    with the road)."""
+    plans = {}
+
+    def plan(step: int, x: int) -> Plan:
+        if local:
+            return traffic_plan(road, model, w_model, true_type, step, options, parallel, terminal, terminal_stages, x)
+        if step not in plans:
+            plans[step] = traffic_plan(road, model, w_model, true_type, step, options, parallel, terminal,
+                                       terminal_stages)
+        return plans[step]
+    return plan
+
+
+def run_traffic_episode(road: Road, planner, true_type: int, start: int, max_steps: int,
+                        planner_action: str = "argmax", driver_action: str = "argmax",
+                        generator: torch.Generator | None = None) -> Episode:
+    """Drive from flat state ``start`` among the traffic (Alg. 4 with a new plan every step):
+    ``planner(step, x) -> Plan`` (:func:`traffic_planner`); ends at the goal, at a collision with a vehicle (``crashed``) or after
+    ``max_steps``. Her reward at each step is her stage-0 utility among the vehicles (plus q at the goal)."""
+    tables = road.tables
+    x = int(start)
+    ep = Episode([x], [], [], [], reached=(x == tables.goal_index))
+    for step in range(max_steps):
+        if ep.reached or ep.crashed:
+            break
+        plan = planner(step, x)
+        a = pick(plan.leader_policy[0, x], planner_action, generator)
+        b = pick(plan.driver_response[0, x], driver_action, generator)
+        hit = bool(road.stages(step).collide[0, x, a, b])
+        x = ep.step(tables, road.her_utility(true_type, step)[0], x, a, b)
+        ep.crashed = ep.crashed or hit
+    return ep

@@ -1,0 +1,111 @@
+"""Traffic: other vehicles on the road, and the per-stage tables of a plan among them (SPEC 14).
+
+A vehicle (p, y, v) is at cell [p + k v, y] at episode step k. A plan made at episode step k sees,
+at its stage tau, the vehicles of step k + tau (exact for constant-speed vehicles). What that adds
+to the game, for every (x, a, b) of one stage (``[S, mL, mF]``; the stage axis first: ``[T, ...]``):
+
+* :func:`collisions` -- the move from step k to k + 1 meets a vehicle: the ego goes from [p, y] to
+  [p', y'] (SPEC 2, steps 2-3), the vehicle from q to q + v in its lane; they collide where y' is its
+  lane and [min(p, p'), max(p, p')] meets [q, q + v] (she drives into it, it drives into her, or
+  they pass through each other), or where she crosses its lane sideways within [q, q + v]. A
+  collision ends the episode (the DP's continuation there is 0: ``alive`` False).
+* :func:`traffic_utility` -- what the vehicles cost at a stage under coefficients w: the obstacle
+  term f2 of SPEC 3 at each vehicle's next position q + v, and at a collision c3 plus the value of
+  a crash ever after, gamma / (1 - gamma) (c3 + c11 |p' - p_goal| + c12 |y' - y_goal|): what a
+  crash in an obstacle cell costs under ``crash_cost = "distance"`` (SPEC 14: a crash is never
+  cheaper than driving on).
+
+:func:`stage_tables` puts them together for one plan. A scenario without traffic has no stage
+tables: its DP is exactly the one of SPEC 4.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..config import ScenarioConfig
+from .scenario import CostTerms, _move, all_states
+
+
+def vehicles_at(config: ScenarioConfig, k: int) -> torch.Tensor:
+    """``[n, 3]`` int64 (q, y, v) of the vehicles at episode step ``k`` that are still on the road."""
+    if not config.traffic:
+        return torch.zeros(0, 3, dtype=torch.long)
+    c = torch.tensor(config.traffic, dtype=torch.long).view(-1, 3)
+    q = c[:, 0] + k * c[:, 2]
+    on = q < config.positions
+    return torch.stack([q, c[:, 1], c[:, 2]], 1)[on]
+
+
+def collisions(config: ScenarioConfig, k: int, states: torch.Tensor | None = None) -> torch.Tensor:
+    """``[S, mL, mF]`` bool: the move of (x, a, b) from episode step ``k`` to k + 1 meets a vehicle
+    (module docstring); False from an obstacle cell (the car does not move there)."""
+    states = all_states(config) if states is None else states
+    p2, y2, _ = _move(config, states, raw=False, jumps=False)
+    p = states[:, 0].view(-1, 1, 1).expand_as(p2)
+    y = states[:, 1].view(-1, 1, 1).expand_as(y2)
+    lo, hi = torch.minimum(p, p2), torch.maximum(p, p2)
+    hit = torch.zeros_like(p2, dtype=torch.bool)
+    for q, yj, v in vehicles_at(config, k).tolist():
+        meets = (lo <= q + v) & (hi >= q)
+        across = ((y < yj) & (yj < y2)) | ((y > yj) & (yj > y2))
+        hit |= meets & ((y2 == yj) | across)
+    blocked = torch.zeros(states.shape[0], dtype=torch.bool)
+    for op, oy in config.obstacles:
+        blocked |= (states[:, 0] == op) & (states[:, 1] == oy)
+    return hit & ~blocked.view(-1, 1, 1)
+
+
+@dataclass(frozen=True)
+class StageTables:
+    """What traffic adds to the T stages of a plan made at episode step ``step``."""
+
+    step: int
+    collide: torch.Tensor
+    """``[T, S, mL, mF]`` bool: the move collides with a vehicle (the episode ends)."""
+    vehicles: tuple
+    """Per stage, ``[n, 2]`` float64: the vehicles' next cells (q + v, y), where f2 looks for them."""
+
+    @property
+    def alive(self) -> torch.Tensor:
+        """``[T, S, mL, mF]`` bool: the episode goes on after the move."""
+        return ~self.collide
+
+    def to(self, device) -> "StageTables":
+        return StageTables(self.step, self.collide.to(device), tuple(v.to(device) for v in self.vehicles))
+
+
+def stage_tables(config: ScenarioConfig, step: int, states: torch.Tensor | None = None) -> StageTables | None:
+    """The traffic of a plan made at episode step ``step`` (stage tau: the vehicles of step + tau);
+    None for a scenario without traffic."""
+    if not config.traffic:
+        return None
+    states = all_states(config) if states is None else states
+    T = config.horizon
+    collide = torch.stack([collisions(config, step + tau, states) for tau in range(T)])
+    vehicles = []
+    for tau in range(T):
+        c = vehicles_at(config, step + tau)
+        vehicles.append(torch.stack([(c[:, 0] + c[:, 2]).double(), c[:, 1].double()], 1))
+    return StageTables(step, collide, tuple(vehicles))
+
+
+def traffic_utility(terms: CostTerms, stages: StageTables, w: torch.Tensor, c3: float, gamma: float) -> torch.Tensor:
+    """``[T, S, mL, mF]`` (``[..., T, S, mL, mF]`` for ``w [..., 6]``): minus what the vehicles cost at
+    each stage (module docstring), differentiable in w = (c11, c12, c21, c22, c23, c4)."""
+    c = w.unsqueeze(-1).unsqueeze(-1).unsqueeze(-1)
+    c11, c12, c21, c22, c23, _ = c.unbind(-4)
+    out = []
+    for tau, vehicles in enumerate(stages.vehicles):
+        cost = torch.zeros_like(c11 * terms.next_p)
+        for qv, yj in vehicles.tolist():
+            d = c21 * (terms.next_p - qv) ** 2 + c22 * (terms.next_y - yj) ** 2
+            near = (d > 0) & (d < 1)
+            log_d = torch.log(torch.where(near, d, torch.ones_like(d)))
+            cost = cost + torch.where(near, -c23 * log_d, torch.where(d == 0, torch.full_like(d, c3), torch.zeros_like(d)))
+        crash = c3 + gamma / (1 - gamma) * (c3 + c11 * terms.distance_p + c12 * terms.distance_y)
+        cost = cost + torch.where(stages.collide[tau], crash, torch.zeros_like(crash))
+        cost = torch.where(terms.at_obstacle, torch.zeros_like(cost), cost)  # a crashed car meets no one
+        out.append(-cost)
+    return torch.stack(out, -4)
