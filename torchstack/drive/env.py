@@ -61,16 +61,19 @@ RESPONSES = ("strategy", "action")
 
 
 def as_config(config) -> Config:
-    """A :class:`Config` from None (the defaults), a Config, a ScenarioConfig or a config file path."""
+    """A :class:`Config` from None (the defaults), a Config, a ScenarioConfig or a config file path; a
+    scenario with traffic is refused (the env does not model the vehicles yet)."""
     if config is None:
-        return Config().validate()
-    if isinstance(config, Config):
-        return config
-    if isinstance(config, ScenarioConfig):
-        return Config(scenario=config).validate()
-    if isinstance(config, (str, os.PathLike)):
-        return load_config(config)
-    raise ValueError(f"config: expected a Config, a ScenarioConfig, a file path or None, got {type(config).__name__}")
+        config = Config().validate()
+    elif isinstance(config, ScenarioConfig):
+        config = Config(scenario=config).validate()
+    elif isinstance(config, (str, os.PathLike)):
+        config = load_config(config)
+    elif not isinstance(config, Config):
+        raise ValueError(f"config: expected a Config, a ScenarioConfig, a file path or None, got {type(config).__name__}")
+    if config.scenario.traffic:
+        raise ValueError("the environment does not take traffic yet (issue 26): use a scenario without vehicles")
+    return config
 
 
 def keep_policy(tables: Tables) -> torch.Tensor:
@@ -209,8 +212,6 @@ class AssistiveDrivingEnv(gymnasium.Env):
                  response: str = "strategy", start=None, max_steps: int | None = None,
                  render_mode: str | None = None, tables: Tables | None = None):
         self.config = as_config(config)
-        if self.config.scenario.traffic:
-            raise ValueError("the environment does not take traffic yet (issue 26): use a scenario without vehicles")
         self.tables = build_tables(self.config.scenario) if tables is None else tables
         if driver not in DRIVERS:
             raise ValueError(f"driver {driver!r}: expected one of {', '.join(DRIVERS)}")

@@ -8,7 +8,9 @@ and plays from her y^F_{0, x_t}.
 The DP runs over all states at once, which gives the same y^L_{0, x_t} as a DP restricted to
 the states reachable from x_t (X_set of Alg. 4 is only a saving). Since the scenario is
 time-invariant, the announced policy does not depend on the step, so one plan serves every
-step of every episode with the same driver model: :func:`make_plan` computes it once.
+step of every episode with the same driver model: :func:`make_plan` computes it once (a road with
+traffic is not time-invariant: :mod:`torchstack.drive.traffic` plans at every step). The planner's
+value beyond its horizon (``plan.terminal_value``, SPEC 14) is :func:`planner_terminal`'s.
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ to the game, for every (x, a, b) of one stage (``[S, mL, mF]``; the stage axis f
   collision ends the episode (the DP's continuation there is 0: ``alive`` False).
 * :func:`traffic_utility` -- what the vehicles cost at a stage under coefficients w: the obstacle
   term f2 of SPEC 3 at each vehicle's next position q + v, and at a collision c3 plus the value of
-  a crash ever after, gamma / (1 - gamma) (c3 + c11 |p' - p_goal| + c12 |y' - y_goal|): what a
+  a crash ever after, gamma / (1 - gamma) (c3 + c11 |p' - p_goal| + c12 |y' - y_goal|) (1000 for gamma = 1): what a
   crash in an obstacle cell costs under ``crash_cost = "distance"`` (SPEC 14: a crash is never
   cheaper than driving on).
 
@@ -96,6 +96,7 @@ def traffic_utility(terms: CostTerms, stages: StageTables, w: torch.Tensor, c3: 
     each stage (module docstring), differentiable in w = (c11, c12, c21, c22, c23, c4)."""
     c = w.unsqueeze(-1).unsqueeze(-1).unsqueeze(-1)
     c11, c12, c21, c22, c23, _ = c.unbind(-4)
+    future = gamma / (1 - gamma) if gamma < 1 else 1e3  # the discounted steps after a crash (gamma = 1: many)
     out = []
     for tau, vehicles in enumerate(stages.vehicles):
         cost = torch.zeros_like(c11 * terms.next_p)
@@ -104,7 +105,7 @@ def traffic_utility(terms: CostTerms, stages: StageTables, w: torch.Tensor, c3: 
             near = (d > 0) & (d < 1)
             log_d = torch.log(torch.where(near, d, torch.ones_like(d)))
             cost = cost + torch.where(near, -c23 * log_d, torch.where(d == 0, torch.full_like(d, c3), torch.zeros_like(d)))
-        crash = c3 + gamma / (1 - gamma) * (c3 + c11 * terms.distance_p + c12 * terms.distance_y)
+        crash = c3 + future * (c3 + c11 * terms.distance_p + c12 * terms.distance_y)
         cost = cost + torch.where(stages.collide[tau], crash, torch.zeros_like(crash))
         cost = torch.where(terms.at_obstacle, torch.zeros_like(cost), cost)  # a crashed car meets no one
         out.append(-cost)
