@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 
 from ..config import ScenarioConfig
-from .scenario import CostTerms, _move, all_states
+from .scenario import CostTerms, _move, _obstacle_mask, all_states
 
 
 def vehicles_at(config: ScenarioConfig, k: int) -> torch.Tensor:
@@ -51,10 +51,7 @@ def collisions(config: ScenarioConfig, k: int, states: torch.Tensor | None = Non
         meets = (lo <= q + v) & (hi >= q)
         across = ((y < yj) & (yj < y2)) | ((y > yj) & (yj > y2))
         hit |= meets & ((y2 == yj) | across)
-    blocked = torch.zeros(states.shape[0], dtype=torch.bool)
-    for op, oy in config.obstacles:
-        blocked |= (states[:, 0] == op) & (states[:, 1] == oy)
-    return hit & ~blocked.view(-1, 1, 1)
+    return hit & ~_obstacle_mask(config, states).view(-1, 1, 1)
 
 
 @dataclass(frozen=True)
