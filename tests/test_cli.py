@@ -235,7 +235,7 @@ def _wait_for_checkpoint(path, proc, min_iter, timeout=300):
     raise AssertionError("no checkpoint in time")
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+@pytest.mark.parametrize("sig", [signal.SIGINT, pytest.param(signal.SIGKILL, marks=pytest.mark.slow)])
 def test_interrupted_and_resumed_run_equals_straight_run(trained, tmp_path, sig):
     d, _ = trained
     iters = 40  # the 35 iterations after the first checkpoint leave the signal time to arrive under load

@@ -86,6 +86,7 @@ def test_solver_beats_exhaustive_fine_grid(m, resolution):
         assert v >= best - 1e-6
 
 
+@pytest.mark.slow  # among the slowest of the default suite (which ran 11.7 min on a fresh clone today; target 5 min)
 def test_solver_at_least_multistart_slsqp():
     """The quality bar of SPEC 4 on random and DP-derived instances (reduced count; see the slow test)."""
     pytest.importorskip("scipy")
@@ -153,6 +154,7 @@ def test_solver_reaches_the_reference_maximum_on_3200_instances(settings):
     assert torch.allclose(v, leader_objective(A, B, u, float(ref["lam"])), atol=1e-12, rtol=0)
 
 
+@pytest.mark.slow  # among the slowest of the default suite (which ran 11.7 min on a fresh clone today; target 5 min)
 def test_float32_grid_values_change_no_value_and_no_meta_iteration(paper_tables):
     """Issue 20: the option of float32 grid values (which only pick the candidates). On the
     reference set the values equal those of the float64 grid to 1e-9 (measured: 5e-13), and ten

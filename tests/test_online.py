@@ -120,6 +120,7 @@ def synthetic_rows(tables, model, w, lam, n, seed):
     return drive_rows(Records(which, which, which, states, U, b), plans, which, 6)
 
 
+@pytest.mark.slow  # among the slowest of the default suite (which ran 11.7 min on a fresh clone today; target 5 min)
 def test_lambda_hat_recovers_her_rationality(paper_tables, features):
     """Fisher scoring on (w, log lambda) from lambda = 3 reaches the maximum likelihood estimate:
     lambda-hat near her 10 and w near hers, from answers to random announcements."""
@@ -203,6 +204,7 @@ def test_tabular_model_refuses_the_information_criterion(paper_tables):
     assert ep.steps == 2 and len(a.rows) == 2
 
 
+@pytest.mark.slow  # among the slowest of the default suite (which ran 11.7 min on a fresh clone today; target 5 min)
 def test_profile_round_trip_continues_the_same_learning(paper_tables, tmp_path):
     """Two drives in one session equal one drive, a profile written and read, then the second."""
     model = driver_model("residual", paper_tables, TrainConfig())

@@ -201,6 +201,7 @@ def test_a_plan_on_the_reachable_states_is_the_plan_at_its_state():
     assert reach.states == everywhere.states and reach.reached and not reach.crashed
 
 
+@pytest.mark.slow  # among the slowest of the default suite (which ran 11.7 min on a fresh clone today; target 5 min)
 def test_the_commands_drive_among_traffic_and_refuse_what_does_not_take_it(tmp_path):
     """train.py, adapt.py and evaluate.py on a scenario with traffic: adapt.py drives her with a new plan
     every step and saves a strip of frames; evaluate.py counts crashes and leaves out the starts where
