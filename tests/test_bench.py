@@ -4,9 +4,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow  # end to end, among the slowest of the default suite (10 min on a fresh clone today; target 5)
 def test_scaling_mode_runs_on_a_small_generated_scenario():
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench.py"), "--scale", "--scale-points",
                         "90,3;180,4", "--scale-iters", "2"], capture_output=True, text=True, timeout=600)
@@ -43,6 +46,7 @@ def test_profile_mode_accounts_for_the_meta_iteration():
         "    refinement: trial points (gradient, Hessian, Newton solves, projection)"] < solve
 
 
+@pytest.mark.slow  # end to end, among the slowest of the default suite (10 min on a fresh clone today; target 5)
 def test_distributed_column_shards_planning_and_adaptation_exactly():
     """Two gloo processes: the sharded planner DP and adaptation equal one process's, bit for bit."""
     from launch import run_launch  # tests/ is on sys.path

@@ -106,6 +106,7 @@ def test_evaluate_writes_results(trained, tmp_path):
         assert w["deviations"] == 5 * w["baseline_steps"] and 0 <= w["recovered"] <= w["deviations"]
 
 
+@pytest.mark.slow  # end to end, among the slowest of the default suite (10 min on a fresh clone today; target 5)
 def test_adapt_online_drives_and_keeps_her_profile(trained, tmp_path):
     """adapt.py --online drives her, prints each step (state, both actions, explored, coefficients),
     writes her profile, and the next run starts from it; a profile of another type is refused."""
@@ -235,7 +236,8 @@ def _wait_for_checkpoint(path, proc, min_iter, timeout=300):
     raise AssertionError("no checkpoint in time")
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, pytest.param(signal.SIGKILL, marks=pytest.mark.slow)])
+@pytest.mark.slow  # end to end, among the slowest of the default suite (10 min on a fresh clone today; target 5)
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_interrupted_and_resumed_run_equals_straight_run(trained, tmp_path, sig):
     d, _ = trained
     iters = 40  # the 35 iterations after the first checkpoint leave the signal time to arrive under load
@@ -299,6 +301,7 @@ def test_guard_keeps_the_last_good_checkpoint(tmp_path):
     assert kept["iteration"] == 3 and torch.equal(kept["utility"], good["utility"])
 
 
+@pytest.mark.slow  # end to end, among the slowest of the default suite (10 min on a fresh clone today; target 5)
 def test_same_seed_same_outputs_bit_for_bit(tmp_path):
     outs = []
     for i in range(2):

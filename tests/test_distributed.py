@@ -36,7 +36,8 @@ def _generated_scenario(path):
     return ["--config", path]
 
 
-@pytest.mark.parametrize("case", ["paper-tabular", "paper-features", "generated-tabular"])
+@pytest.mark.parametrize("case", [pytest.param("paper-tabular", marks=pytest.mark.slow), "paper-features",
+                                  pytest.param("generated-tabular", marks=pytest.mark.slow)])
 def test_two_processes_give_the_same_meta_model_as_one(tmp_path, case):
     extra = list(SMALL)
     if case.endswith("features"):
@@ -57,6 +58,7 @@ def test_two_processes_give_the_same_meta_model_as_one(tmp_path, case):
     assert len(list((tmp_path / "r2").iterdir())) == 1  # one TensorBoard run, from rank 0
 
 
+@pytest.mark.slow  # end to end, among the slowest of the default suite (10 min on a fresh clone today; target 5)
 def test_distributed_resume_equals_a_straight_single_process_run(tmp_path):
     data = ["--data-dir", tmp_path / "data"]
     straight = run("train.py", "--iters", 6, "--ckpt", tmp_path / "s.pt", "--logdir", tmp_path / "r", *data, *SMALL)
@@ -69,7 +71,8 @@ def test_distributed_resume_equals_a_straight_single_process_run(tmp_path):
     assert b["iteration"] == 6 and torch.equal(a["utility"], b["utility"])
 
 
-@pytest.mark.parametrize("script", ["evaluate.py", pytest.param("adapt.py", marks=pytest.mark.slow)])
+@pytest.mark.slow  # end to end, among the slowest of the default suite (10 min on a fresh clone today; target 5)
+@pytest.mark.parametrize("script", ["evaluate.py", "adapt.py"])
 def test_adaptation_and_planning_under_torchrun_equal_one_process(tmp_path, script):
     """evaluate.py / adapt.py with 2 processes: the same adaptation, plans and drives as one."""
     data = ["--data-dir", tmp_path / "data"]

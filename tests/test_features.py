@@ -193,6 +193,7 @@ def test_train_refuses_to_resume_a_features_checkpoint_as_tabular(features_run, 
     assert r.returncode == 2 and "Traceback" not in r.stderr and "features model" in r.stderr, r.stderr
 
 
+@pytest.mark.slow  # end to end, among the slowest of the default suite (10 min on a fresh clone today; target 5)
 def test_a_four_type_scenario_runs_end_to_end(tmp_path):
     """Every type of the checkpoint's scenario by default, and no silent paper start state."""
     cfg = {"positions": 8, "lanes": 2, "velocities": 3, "obstacles": [[4, 0]], "goal": [7, 1, 0],
@@ -239,6 +240,7 @@ def test_replace_row_means_keeps_the_within_row_part():
     assert offset_free_distance(out, g, torch.arange(7)) < 1e-12
 
 
+@pytest.mark.slow  # end to end, among the slowest of the default suite (10 min on a fresh clone today; target 5)
 def test_evaluate_tabular_with_offsets_from_a_features_checkpoint(features_run, tmp_path):
     d, _ = features_run
     tiny = [*TINY[:-2], "--set", "train.model=tabular"]  # the same, tabular

@@ -96,7 +96,7 @@ def test_team_value_is_the_best_joint_play_by_brute_force():
     pairs = list(itertools.product(range(6), range(6)))
     for k in (1, 2, 3):
         V = team_value(ns, g, q, gamma, k)
-        for x in range(0, t.num_states, 7):
+        for x in range(0, t.num_states, 7 if k < 3 else 25):  # 36^3 sequences a state at k = 3
             best = -float("inf")
             for seq in itertools.product(pairs, repeat=k):
                 s, total = x, 0.0
