@@ -96,7 +96,7 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
     """Adaptation, the adapted checkpoint, the drive and its figure; only rank 0 prints and writes."""
     from torchstack.learn.adaptation import adapt_parameters
     from torchstack.checkpoint import model_checkpoint, save_atomic
-    from torchstack.learn.models import driver_model, params_to
+    from torchstack.learn.models import model_of, params_to
     from torchstack.drive.planning import make_plan, run_episode
     from torchstack.plots import save_trajectory_figure
     from torchstack.game.scenario import action_name, build_tables, state_of
@@ -107,7 +107,7 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
     records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"), parallel)
     pool = training_pool(config, records).of_type(k)
     tables_d = tables.to(device)
-    model = driver_model(ck["model"], tables_d, config.train)
+    model = model_of(config, tables_d)  # her trees may be drawn among traffic (SPEC 14)
     p_meta = params_to(ck["params"], device)
     params = adapt_parameters(model, p_meta, pool.to(device), ad, torch.Generator().manual_seed(seed),
                               LeaderSolverOptions.from_config(config.solver), parallel=parallel)

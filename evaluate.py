@@ -136,7 +136,7 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
     """Adaptation, plans and drives of every (type, scheme, start); only rank 0 writes and prints."""
     from torchstack.learn.adaptation import adapt_parameters
     from torchstack.learn.meta import replace_row_means
-    from torchstack.learn.models import driver_model, params_to
+    from torchstack.learn.models import driver_model, model_of, params_to
     from torchstack.drive.planning import make_plan, run_episode
     from torchstack.game.scenario import action_name, state_index, state_of
     from torchstack.game.solver import LeaderSolverOptions
@@ -146,7 +146,7 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
     records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"), parallel)
     pool, kept = training_pool(config, records), held_out(config, records).to(device)
     tables = tables.to(device)
-    model = driver_model(ck["model"], tables, config.train)
+    model = model_of(config, tables)  # her trees may be drawn among traffic (SPEC 14)
     p_meta = params_to(ck["params"], device)
     offsets = None if ck_f is None else (driver_model("features", tables, ck_f["config"].train),
                                          params_to(ck_f["params"], device))
@@ -180,7 +180,11 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
                 if s in models:
                     models[s] = replace_row_means(models[s], g_w)
         rows = kept.of_type(k)
-        if len(rows):  # how well each model predicts her held-out trees (the DP with the data-collection leader)
+        if len(rows) and model.roads is not None:  # her trees among traffic: each row on its own road and step
+            cross_entropy[k + 1] = _road_cross_entropy(model, tables, k, rows, solver, parallel,
+                                                       {"adapted": p_adapted if "adapted" in models else None,
+                                                        "meta": p_meta, "scratch": p_scratch})
+        elif len(rows):  # how well each model predicts her held-out trees (the DP with the data-collection leader)
             cross_entropy[k + 1] = {s: predictive_loss(tables, models[s], rows, solver, parallel=parallel)
                                     for s in ("adapted", "meta", "scratch", "oracle") if s in models}
         needed = sorted((set(schemes) - {"online"}) | ({"adapted"} if k in forced_cases else set()))  # one order
@@ -300,6 +304,19 @@ def _drive_regrets(episodes, tables, logdir):
                         writer.add_scalar(f"type{e['type']}/online/coefficients/{name}", v, e["drive"])
                     if "coefficient_error" in e:
                         writer.add_scalar(f"type{e['type']}/online/coefficient_error", e["coefficient_error"], e["drive"])
+
+
+def _road_cross_entropy(model, tables, k, rows, solver, parallel, params: dict) -> dict:
+    """Held-out cross-entropy per scheme of a structured model whose trees were drawn on roads (SPEC 14);
+    the oracle is her true coefficients (none for a driver given by her table)."""
+    from torchstack.learn.layouts import roads_predictive_loss
+    if model.kind == "tabular":
+        return {}
+    if tables.config.driver_types[k].has_coefficients:
+        from torchstack.drive.traffic import driver_coefficients
+        params = {**params, "oracle": driver_coefficients(tables, k)}
+    return {s: roads_predictive_loss(model.roads, model.features.c3, p, rows, solver, parallel)
+            for s, p in params.items() if p is not None}
 
 
 def _traffic_coefficients(model, k, tables, p_meta, p_adapted, p_scratch) -> dict:

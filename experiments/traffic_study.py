@@ -1,20 +1,26 @@
 #!/usr/bin/env python3
-"""Driving among traffic (SPEC 14, issue 26): success, crashes, steps and regret over seeds.
+"""Driving among traffic and on layouts never seen (SPEC 14, issue 26): success, crashes, steps, regret.
 
 For each seed it runs the package's own commands on a scenario with traffic (default
 ``configs/traffic.toml``)::
 
-    python train.py --config CONFIG --seed S --ckpt OUT/sS.pt --no-progress
+    python train.py --config CONFIG --seed S [--set KEY=VALUE ...] --ckpt OUT/sS.pt --no-progress
     python evaluate.py --ckpt OUT/sS.pt --starts all --schemes adapted,meta,oracle,driver-only --no-figures --out OUT/sS
 
-(a seed whose results.json exists is not run again), then prints per type and scheme: the share of
-drives that reach the goal and that crash, the mean steps and the mean regret against the oracle
-(with its standard error over seeds), and the issue's targets (adapted: >= 97 % success per type,
-crashes <= 0.5 %).
+With ``--unseen N`` the model is meta-trained on the random layouts that ``--set layouts.*`` asks for
+and evaluated instead on N other random layouts (drawn with the same ranges and ``--unseen-seed``; none
+is a training layout), each by ``evaluate.py --set obstacles=... --set traffic=...`` into
+``OUT/sS/L{i}``. A run whose results.json exists is not run again. It then prints per type and scheme:
+the share of drives that reach the goal and that crash, the mean steps and the mean regret against the
+oracle (with its standard error over seeds), and the issue's targets (adapted, among traffic: >= 97 %
+success per type, crashes <= 0.5 %; on layouts never seen: >= 95 %, <= 1 %).
 
     python experiments/traffic_study.py --seeds 5 --out experiments/out/traffic
+    python experiments/traffic_study.py --seeds 5 --unseen 3 --out experiments/out/layouts \\
+        --set layouts.count=16 --set layouts.obstacles=[2,4] --set layouts.vehicles=[1,3]
 """
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -22,45 +28,81 @@ import subprocess
 import sys
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
 SCHEMES = "adapted,meta,oracle,driver-only"
 
 
-def run(args):
+def unseen_layouts(args) -> list:
+    """``--unseen`` layouts: drawn like the training ones with another seed, none a training layout."""
+    from torchstack.config import load_config
+    from torchstack.game.layouts import draw_layouts
+    config = load_config(args.config, args.set)
+    seen = set(draw_layouts(config.scenario, config.layouts))
+    pool = draw_layouts(config.scenario, dataclasses.replace(config.layouts, count=args.unseen + len(seen),
+                                                             seed=args.unseen_seed))
+    return [lay for lay in pool if lay not in seen][:args.unseen]
+
+
+def runs(args) -> list:
+    """``(checkpoint, output folder, evaluate's extra arguments)`` of every evaluation."""
+    out = []
+    layouts = unseen_layouts(args) if args.unseen else [None]
     for s in range(args.seeds):
-        ck, out = os.path.join(args.out, f"s{s}.pt"), os.path.join(args.out, f"s{s}")
+        ck = os.path.join(args.out, f"s{s}.pt")
+        for i, lay in enumerate(layouts):
+            extra = [] if lay is None else ["--set", f"obstacles={json.dumps([list(o) for o in lay.obstacles])}",
+                                            "--set", f"traffic={json.dumps([list(c) for c in lay.traffic])}"]
+            out.append((s, ck, os.path.join(args.out, f"s{s}", *([f"L{i}"] if lay is not None else [])), extra))
+    return out
+
+
+def run(args):
+    common = ["--data-dir", os.path.join(args.out, "data")]
+    sets = [x for kv in args.set for x in ("--set", kv)]
+    for s, ck, out, extra in runs(args):
         if os.path.exists(os.path.join(out, "results.json")):
             continue
-        common = ["--data-dir", os.path.join(args.out, "data")]
-        subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--config", args.config, "--seed", str(s),
-                        "--ckpt", ck, "--no-progress", "--logdir", os.path.join(args.out, "runs"), *common], check=True)
-        subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--ckpt", ck, "--starts", args.starts,
-                        "--schemes", SCHEMES, "--no-figures", "--out", out, *common], check=True,
-                       stdout=subprocess.DEVNULL)
+        if not os.path.exists(ck):  # trained under another name first: a killed run leaves no checkpoint here
+            part = ck + ".partial"
+            subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--config", args.config, "--seed", str(s),
+                            *sets, "--ckpt", part, "--no-progress", "--logdir", os.path.join(args.out, "runs"),
+                            *common], check=True)
+            os.replace(part, ck)
+        subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--ckpt", ck, "--config", args.config,
+                        *extra, "--starts", args.starts, "--schemes", SCHEMES, "--no-figures", "--out", out, *common],
+                       check=True, stdout=subprocess.DEVNULL)
 
 
 def report(args):
     rows = {}
-    for s in range(args.seeds):
-        path = os.path.join(args.out, f"s{s}", "results.json")
+    for s, _, out, _ in runs(args):
+        path = os.path.join(out, "results.json")
         if not os.path.exists(path):
             continue
         for r in json.load(open(path))["summary"]:
-            rows.setdefault((r["type"], r["scheme"]), []).append(r)
-    print(f"| type | scheme | seeds | success | crashed | mean steps | mean regret (± s.e. over seeds) |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+            rows.setdefault((r["type"], r["scheme"]), {}).setdefault(s, []).append(r)
+    print("| type | scheme | seeds | drives | success | crashed | mean steps | mean regret (± s.e. over seeds) |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     misses = []
-    for (k, scheme), rs in sorted(rows.items(), key=lambda kv: (kv[0][0], SCHEMES.split(",").index(kv[0][1]))):
+    ok_min, crash_max = (0.95, 0.01) if args.unseen else (0.97, 0.005)
+    for (k, scheme), by_seed in sorted(rows.items(), key=lambda kv: (kv[0][0], SCHEMES.split(",").index(kv[0][1]))):
+        rs = [r for v in by_seed.values() for r in v]
         n = sum(r["episodes"] for r in rs)
         ok, crash = sum(r["reached"] for r in rs) / n, sum(r.get("crashed", 0) for r in rs) / n
         steps = sum(r["mean_steps"] * r["episodes"] for r in rs) / n
-        reg = [r["mean_regret"] for r in rs if r["mean_regret"] is not None]
+        reg = []  # per seed: the mean regret over its drives on every layout
+        for v in by_seed.values():
+            m_eps = [(r["mean_regret"], r["episodes"]) for r in v if r["mean_regret"] is not None]
+            if m_eps:
+                reg.append(sum(m * e for m, e in m_eps) / sum(e for _, e in m_eps))
         m = sum(reg) / len(reg) if reg else float("nan")
         se = math.sqrt(sum((x - m) ** 2 for x in reg) / (len(reg) - 1) / len(reg)) if len(reg) > 1 else float("nan")
-        print(f"| {k} | {scheme} | {len(rs)} | {100 * ok:.1f} % | {100 * crash:.2f} % | {steps:.2f} | {m:.3f} ± {se:.3f} |")
-        if scheme == "adapted" and (ok < 0.97 or crash > 0.005):
+        print(f"| {k} | {scheme} | {len(by_seed)} | {n} | {100 * ok:.1f} % | {100 * crash:.2f} % | {steps:.2f} | "
+              f"{m:.3f} ± {se:.3f} |")
+        if scheme == "adapted" and (ok < ok_min or crash > crash_max):
             misses.append(f"type {k}: success {100 * ok:.1f} %, crashes {100 * crash:.2f} %")
-    print("\ntargets (adapted: success >= 97 %, crashes <= 0.5 % per type):", "met" if not misses else
-          "missed for " + "; ".join(misses))
+    print(f"\ntargets (adapted: success >= {100 * ok_min:.0f} %, crashes <= {100 * crash_max:.1f} % per type):",
+          "met" if not misses else "missed for " + "; ".join(misses))
 
 
 def main(argv=None):
@@ -68,8 +110,11 @@ def main(argv=None):
     p.add_argument("--config", default=os.path.join(ROOT, "configs", "traffic.toml"))
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--starts", default="all")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="train.py's --set (repeatable)")
+    p.add_argument("--unseen", type=int, default=0, help="evaluate on this many random layouts never seen")
+    p.add_argument("--unseen-seed", type=int, default=999, help="seed of the layouts never seen")
     p.add_argument("--out", default=os.path.join(ROOT, "experiments", "out", "traffic"))
-    p.add_argument("--report", action="store_true", help="print the tables of the finished seeds and stop")
+    p.add_argument("--report", action="store_true", help="print the tables of the finished runs and stop")
     args = p.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     if not args.report:

@@ -9,7 +9,7 @@ from .drive.assistant import StackelbergAssistant, adaptation_rows
 from .game.scenario import build_tables
 from .game.solver import LeaderSolverOptions
 from .learn.adaptation import adapt_parameters
-from .learn.models import driver_model
+from .learn.models import model_of
 from .training import load_or_generate_data, training_pool
 
 
@@ -25,7 +25,7 @@ def load_assistant(path: str, driver_type: int | None = None, adapt: bool = Fals
     ck = load_checkpoint(path)
     config = ck["config"] if config is None else config
     tables = build_tables(config.scenario)
-    model = driver_model(ck["model"], tables, config.train)
+    model = model_of(config, tables)
     params = ck["params"]
     options = LeaderSolverOptions.from_config(config.solver)
     rows = 0

@@ -76,8 +76,16 @@ def model_checkpoint(kind: str, config: Config, model, params: torch.Tensor, **e
                            **extra)
 
 
+LAYOUT_KEYS = ("obstacles", "traffic")
+"""The scenario keys of a layout: a checkpoint meta-trained on random layouts (``layouts.count`` > 0) is
+used on any layout, so these may differ from its own (docs/configuration.md)."""
+
+
 def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | None = None) -> dict:
     """Load and check a checkpoint; returns the payload with ``config`` as a :class:`Config`.
+
+    ``expect_scenario`` (a config's dict): the scenario it must have been made for; the layout
+    (:data:`LAYOUT_KEYS`) may differ where it was meta-trained on random layouts.
 
     ``model`` is ``tabular`` for files written before there were two models; ``params`` is what
     the driver model works on: the ``coefficients`` of a ``features`` checkpoint, else the utility.
@@ -95,8 +103,9 @@ def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | 
     except (ConfigError, KeyError, TypeError) as e:
         raise CheckpointError(f"checkpoint {path!r} has an invalid config ({e})") from None
     if expect_scenario is not None:
-        mine = {k: v for k, v in cfg.to_dict().items() if k not in (*SECTIONS, "seed")}
-        want = {k: v for k, v in expect_scenario.items() if k not in (*SECTIONS, "seed")}
+        free = (*SECTIONS, "seed", *(LAYOUT_KEYS if cfg.layouts.count else ()))
+        mine = {k: v for k, v in cfg.to_dict().items() if k not in free}
+        want = {k: v for k, v in expect_scenario.items() if k not in free}
         diff = sorted(k for k in set(mine) | set(want) if mine.get(k) != want.get(k))
         if diff:
             raise CheckpointError(f"checkpoint {path!r} was made for another scenario "
@@ -137,6 +146,8 @@ def data_key(config: Config) -> str:
     key = {k: v for k, v in d.items() if k not in SECTIONS}
     key["trees_per_type"] = config.train.trees_per_type
     key["driver_action"] = config.train.driver_action
+    if config.layouts.active or config.scenario.traffic:  # where the trees are drawn, among the vehicles since
+        key["layouts"] = d["layouts"]                      # issue 26 (a still road keeps the keys of earlier files)
     key["format_version"] = FORMAT_VERSION
     for t in key["driver_types"]:  # a utility table counts by its contents, not by where it is kept
         if "utility" in t:

@@ -149,24 +149,33 @@ def writable_file(path: str, what: str) -> str:
 
 
 def load_meta_checkpoint(path: str, config_file: str | None, overrides: list[str]):
-    """Load a meta checkpoint; with a config file or overrides, its scenario must match them.
+    """Load a meta checkpoint; with a config file or overrides, its scenario must match them (a
+    checkpoint meta-trained on random layouts: but for the layout, ``obstacles`` and ``traffic``, which
+    the command then drives on). Scenario overrides without a config file change the checkpoint's own.
 
     Returns ``(checkpoint, config)``: the checkpoint's config with the ``adapt.*`` / ``plan.*`` /
-    ``online.*`` / ``solver.*`` overrides applied.
+    ``online.*`` / ``solver.*`` overrides applied, the layout given, and ``layouts.count`` 0: her trees
+    are drawn on the road she drives.
     """
     import dataclasses
 
-    from .checkpoint import load_checkpoint
+    from .checkpoint import LAYOUT_KEYS, load_checkpoint
     from .config import load_config
     if not os.path.exists(path):
         raise UsageError(f"checkpoint {path!r} does not exist (train one with: python train.py)")
     expect = None
     scenario_overrides = [o for o in overrides
-                          if not o.split("=", 1)[0].startswith(("adapt.", "plan.", "online.", "solver.", "train."))]
+                          if not o.split("=", 1)[0].startswith(("adapt.", "plan.", "online.", "solver.", "train.",
+                                                                "layouts."))]
     if config_file or scenario_overrides:
-        expect = load_config(config_file, scenario_overrides).to_dict()
-    ck = load_checkpoint(path, expect_scenario=expect, kind="meta")
+        own = None if config_file else load_checkpoint(path, kind="meta")["config"]
+        expect = load_config(config_file, scenario_overrides, base=own)
+    ck = load_checkpoint(path, expect_scenario=None if expect is None else expect.to_dict(), kind="meta")
     config = ck["config"]
+    if expect is not None and config.layouts.count:  # a road it never saw
+        config = dataclasses.replace(config, scenario=dataclasses.replace(
+            config.scenario, **{k: getattr(expect.scenario, k) for k in LAYOUT_KEYS}).validate())
+    config = dataclasses.replace(config, layouts=dataclasses.replace(config.layouts, count=0))
     own = [o for o in overrides if o.split("=", 1)[0].startswith(("adapt.", "plan.", "online.", "solver."))]
     if own:
         changed = load_config(None, own)

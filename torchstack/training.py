@@ -16,6 +16,7 @@ from .checkpoint import data_path, load_records, model_checkpoint, save_atomic, 
 from .config import Config
 from .learn.data import Records, TreeIndex, generate_dataset
 from .game.distributed import LOCAL
+from .game.layouts import draws_on_roads, training_roads
 from .learn.models import model_of, params_finite, params_to
 from .game.scenario import Tables, state_index
 from .game.solver import LeaderSolverOptions
@@ -45,8 +46,9 @@ def load_or_generate_data(config: Config, tables: Tables, folder: str = "data",
     if reloaded:
         records = load_records(path, config)
     else:
+        roads = training_roads(config, tables) if draws_on_roads(config) else None
         records = generate_dataset(tables, config.train.trees_per_type, config.scenario.seed,
-                                   config.train.driver_action)
+                                   config.train.driver_action, roads, config.layouts.start_steps)
         save_records(path, records, config)
     parallel.barrier()
     return records, path, reloaded
@@ -96,14 +98,20 @@ def _on_road(scenario, s) -> bool:
 
 def sample_batch(config: Config, pool: TreeIndex, generator: torch.Generator):
     """Alg. 1, line 4 and 6: tasks drawn from mu with replacement; for each, disjoint training and
-    test trees of that type. ``pool``: the training pool's :class:`TreeIndex`."""
+    test trees of that type (trees drawn on roads: of that type on one road at one start step, drawn
+    uniformly among those it has). ``pool``: the training pool's :class:`TreeIndex`."""
     tc = config.train
     probs = torch.tensor(config.scenario.type_probs, dtype=torch.float64)
     types = torch.multinomial(probs, tc.tasks_per_batch, replacement=True, generator=generator).tolist()
     n_pool = config.train.trees_per_type - config.adapt.held_out_trees
     train, test = [], []
     for k in types:
-        perm = torch.randperm(n_pool, generator=generator)
+        if draws_on_roads(config):  # a task is a driver on one road at one start step (SPEC 14, "Layouts")
+            sites = pool.sites(k)
+            trees = pool.trees_at(k, sites[int(torch.randint(len(sites), (), generator=generator))])
+            perm = trees[torch.randperm(trees.numel(), generator=generator)]
+        else:
+            perm = torch.randperm(n_pool, generator=generator)
         train.append(pool.of_trees(k, perm[: tc.train_trees]))
         test.append(pool.of_trees(k, perm[tc.train_trees: tc.train_trees + tc.test_trees]))
     return types, train, test

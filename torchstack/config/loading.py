@@ -1,7 +1,7 @@
 """A run's whole configuration (:class:`Config`), read from a file and ``--set`` overrides.
 
 A config file (JSON or TOML) holds the scenario keys at top level and the run options in the
-tables ``train``, ``adapt``, ``plan``, ``online`` and ``solver``; unknown keys are refused.
+tables ``train``, ``adapt``, ``plan``, ``online``, ``solver`` and ``layouts``; unknown keys are refused.
 Values are checked against their defaults' types here, and validated once (:meth:`Config.validate`).
 """
 from __future__ import annotations
@@ -12,6 +12,7 @@ import os
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from .layouts import LayoutsConfig
 from .options import AdaptConfig, OnlineConfig, PlanConfig, SolverConfig, TrainConfig, step_limit
 from .scenario import ConfigError, Costs, DriverType, ScenarioConfig, _finite
 
@@ -26,11 +27,12 @@ class Config:
     plan: PlanConfig = field(default_factory=PlanConfig)
     online: OnlineConfig = field(default_factory=OnlineConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
+    layouts: LayoutsConfig = field(default_factory=LayoutsConfig)
 
     def validate(self) -> "Config":
         """Raise :class:`ConfigError` on the first invalid value (each table's own checks, then the
         checks that join two tables); return self."""
-        for part in (self.scenario, self.train, self.adapt, self.plan, self.online, self.solver):
+        for part in (self.scenario, self.train, self.adapt, self.plan, self.online, self.solver, self.layouts):
             part.validate()
         alpha = self.adapt.residual_alpha
         if _finite(alpha) and alpha * self.train.residual_penalty >= 2:  # r <- (1 - alpha penalty) r - ...
@@ -39,6 +41,12 @@ class Config:
         if self.adapt.held_out_trees + self.adapt.trees > self.train.trees_per_type:
             raise ConfigError(f"adapt.held_out_trees: {self.adapt.held_out_trees} + adapt.trees "
                               f"{self.adapt.trees} must not exceed train.trees_per_type {self.train.trees_per_type}")
+        if self.layouts.active and self.train.model == "tabular":
+            raise ConfigError("layouts: the tabular model's per-(x, a, b) table belongs to one layout at one step "
+                              "(SPEC 14); draw trees on other layouts with train.model = 'features' or 'residual'")
+        if self.layouts.count and not all(d.has_coefficients for d in self.scenario.driver_types):
+            raise ConfigError("layouts.count: a driver given by her utility table has it for one layout only; "
+                              "random layouts need drivers given by coefficients")
         return self
 
     @property
@@ -62,7 +70,7 @@ class Config:
         return d
 
 
-SECTIONS = ("train", "adapt", "plan", "online", "solver")
+SECTIONS = ("train", "adapt", "plan", "online", "solver", "layouts")
 """The option tables of a config file, besides the scenario keys."""
 
 # --------------------------------------------------------------------------- loading
@@ -171,7 +179,7 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
     raw = dict(raw)
     sections = {}
     for name, cls in (("train", TrainConfig), ("adapt", AdaptConfig), ("plan", PlanConfig), ("online", OnlineConfig),
-                      ("solver", SolverConfig)):
+                      ("solver", SolverConfig), ("layouts", LayoutsConfig)):
         sections[name] = _section_from(name, cls, raw.pop(name), getattr(base, name)) if name in raw \
             else getattr(base, name)
     sc = base.scenario
@@ -179,7 +187,7 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
     unknown = set(raw) - names
     if unknown:
         raise ConfigError(f"unknown key {sorted(unknown)[0]!r} (scenario keys: {', '.join(sorted(names))}; "
-                          "tables: train, adapt, plan, online, solver)")
+                          "tables: train, adapt, plan, online, solver, layouts)")
     vals = {}
     for k, v in raw.items():
         if k == "leader_costs":
@@ -223,11 +231,13 @@ def config_from_json_dict(d: dict) -> Config:
     return config_from_dict(d, Config())
 
 
-def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None) -> Config:
+def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None,
+                base: Config | None = None) -> Config:
     """Load a JSON or TOML config file (or the defaults) and apply ``KEY=VALUE`` overrides.
 
     An override's KEY is a scenario key (``lam=5``) or ``table.key`` (``train.alpha=0.02``);
     VALUE is parsed as JSON where it can be (``sigma=[1,0,1,0,0]``), else taken as a string.
+    ``base``: what the file and the overrides change (default: the defaults).
     """
     raw: dict[str, Any] = {}
     if path is not None:
@@ -262,5 +272,5 @@ def load_config(path: str | os.PathLike | None = None, overrides: list[str] | No
             raw[parts[0]][parts[1]] = value
         else:
             raise ConfigError(f"override {item!r}: KEY must be a scenario key or train.KEY / adapt.KEY / plan.KEY / "
-                              "online.KEY / solver.KEY")
-    return config_from_dict(raw, root=os.path.dirname(os.path.abspath(path)) if path is not None else None)
+                              "online.KEY / solver.KEY / layouts.KEY")
+    return config_from_dict(raw, base, root=os.path.dirname(os.path.abspath(path)) if path is not None else None)

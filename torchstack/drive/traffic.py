@@ -10,64 +10,14 @@ own answer, and the leader's (``leader_costs``) for a model or a driver without 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import torch
 
 from ..config import KEEP
 from ..game.distributed import LOCAL
 from ..game.fse import driver_best_response, fse_dp
-from ..game.scenario import CostTerms, Tables, coefficient_vector, cost_terms
 from ..game.solver import LeaderSolverOptions
-from ..game.traffic import StageTables, stage_tables, traffic_utility
+from ..game.layouts import Road, driver_coefficients, leader_coefficients  # noqa: F401 (the commands' names)
 from .planning import Episode, Plan, pick, planner_terminal
-
-
-def leader_coefficients(tables: Tables) -> torch.Tensor:
-    """``[6]``: the leader's coefficients, what a model or a driver without coefficients sees vehicles with."""
-    return coefficient_vector(tables.config.leader_costs).to(tables.terminal_reward.device)
-
-
-def driver_coefficients(tables: Tables, k: int) -> torch.Tensor:
-    """``[6]``: driver ``k``'s (0-based) true coefficients, or the leader's for one given by her table."""
-    d = tables.config.driver_types[k]
-    return coefficient_vector(d.costs).to(tables.terminal_reward.device) if d.has_coefficients \
-        else leader_coefficients(tables)
-
-
-@dataclass
-class Road:
-    """One scenario's traffic, its tables cached per episode step (the layout of step k is the same
-    for every drive, every scheme and every type)."""
-
-    tables: Tables
-    terms: CostTerms = None
-    _stages: dict = field(default_factory=dict)
-    _hers: dict = field(default_factory=dict)
-
-    def __post_init__(self):
-        if self.terms is None:
-            self.terms = cost_terms(self.tables.config, self.tables.states.cpu()).to(self.tables.next_state.device)
-
-    def stages(self, step: int) -> StageTables:
-        if step not in self._stages:
-            st = stage_tables(self.tables.config, step, self.tables.states.cpu())
-            self._stages[step] = st.to(self.tables.next_state.device)
-        return self._stages[step]
-
-    def utility(self, g: torch.Tensor, w: torch.Tensor, step: int) -> tuple:
-        """The T per-stage utilities ``[S, mL, mF]`` of a player with static utility ``g`` and
-        coefficients ``w [6]`` for a plan made at ``step``."""
-        cfg = self.tables.config
-        extra = traffic_utility(self.terms, self.stages(step), w, float(cfg.leader_costs.c3), cfg.gamma)
-        return tuple(g + extra[tau] for tau in range(cfg.horizon))
-
-
-    def her_utility(self, k: int, step: int) -> tuple:
-        """Driver ``k``'s (0-based) own T per-stage utilities for a plan made at ``step`` (kept)."""
-        if (k, step) not in self._hers:
-            self._hers[(k, step)] = self.utility(self.tables.driver_reward[k], driver_coefficients(self.tables, k), step)
-        return self._hers[(k, step)]
 
 
 def reachable(next_state: torch.Tensor, x: int, steps: int) -> torch.Tensor:

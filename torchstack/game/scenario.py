@@ -248,12 +248,37 @@ def cost_terms(config: ScenarioConfig, states: torch.Tensor | None = None) -> Co
     )
 
 
+FAR = -1.0e4
+"""A padding cell's coordinates: so far off the road that its obstacle term is 0 for every w in range."""
+
+
+def cells_of(obstacles):
+    """The (p, y) of each obstacle: the cells of a tuple, or of a tensor ``[..., M, 2]`` (one set per row;
+    each coordinate then ``[..., 1, 1]``, broadcast over (a, b))."""
+    if isinstance(obstacles, torch.Tensor):
+        return [(obstacles[..., m, 0, None, None], obstacles[..., m, 1, None, None]) for m in range(obstacles.shape[-2])]
+    return obstacles
+
+
+def obstacle_term(terms: CostTerms, c21, c22, c23, c3, obstacles, cost=None) -> torch.Tensor:
+    """``cost`` (default 0) plus f2 of SPEC 3 for each of ``obstacles`` (:func:`cells_of`) in turn: at the
+    raw next position, -c23 log d where 0 < d < 1, c3 where d = 0 (on the cell), d = c21 dp^2 + c22 dy^2."""
+    cost = torch.zeros_like(c21 * terms.next_p) if cost is None else cost
+    for op, oy in cells_of(obstacles):
+        d = c21 * (terms.next_p - op) ** 2 + c22 * (terms.next_y - oy) ** 2
+        near = (d > 0) & (d < 1)
+        log_d = torch.log(torch.where(near, d, torch.ones_like(d)))
+        cost = cost + torch.where(near, -c23 * log_d, torch.where(d == 0, torch.full_like(d, c3), torch.zeros_like(d)))
+    return cost
+
+
 def utility_from_coefficients(terms: CostTerms, w: torch.Tensor, c3, obstacles) -> torch.Tensor:
     """g_w = -cost(x, a, b; w) of SPEC 3 for coefficients ``w [..., 6]`` = (c11, c12, c21, c22, c23, c4).
 
     The one implementation of SPEC 3's cost: :func:`utility_table` calls it with a player's fixed
     coefficients, the structured driver model (SPEC 10) with a learned, differentiable ``w``.
-    ``c3`` (collision cost) is fixed; ``obstacles``: the scenario's (p, y) cells. Returns
+    ``c3`` (collision cost) is fixed; ``obstacles``: the scenario's (p, y) cells, or a tensor ``[..., M, 2]``
+    of cells per row of ``terms`` (rows drawn on different layouts; pad with :data:`FAR` cells). Returns
     ``[..., S, mL, mF]``.
 
     The obstacle term c23 (-log d) is differentiated only where 0 < d < 1 (the d >= 1 and d = 0
@@ -263,11 +288,7 @@ def utility_from_coefficients(terms: CostTerms, w: torch.Tensor, c3, obstacles) 
     c = w.unsqueeze(-1).unsqueeze(-1).unsqueeze(-1)  # [..., 6, 1, 1, 1]
     c11, c12, c21, c22, c23, c4 = c.unbind(-4)
     cost = c11 * terms.distance_p + c12 * terms.distance_y
-    for op, oy in obstacles:
-        d = c21 * (terms.next_p - op) ** 2 + c22 * (terms.next_y - oy) ** 2
-        near = (d > 0) & (d < 1)
-        log_d = torch.log(torch.where(near, d, torch.ones_like(d)))
-        cost = cost + torch.where(near, -c23 * log_d, torch.where(d == 0, torch.full_like(d, c3), torch.zeros_like(d)))
+    cost = obstacle_term(terms, c21, c22, c23, c3, obstacles, cost)
     cost = cost + c3 * terms.off_road + c4 * terms.turning + terms.penalty
     obstacle_cost = torch.where(terms.both_stop, torch.zeros_like(terms.penalty), torch.full_like(terms.penalty, c3))
     obstacle_cost = obstacle_cost + c11 * terms.here_p + c12 * terms.here_y  # 0 under crash_cost = "paper"

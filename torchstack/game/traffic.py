@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 
 from ..config import ScenarioConfig
-from .scenario import CostTerms, _move, _obstacle_mask, all_states
+from .scenario import CostTerms, _move, _obstacle_mask, all_states, obstacle_term
 
 
 def vehicles_at(config: ScenarioConfig, k: int) -> torch.Tensor:
@@ -88,22 +88,24 @@ def stage_tables(config: ScenarioConfig, step: int, states: torch.Tensor | None 
     return StageTables(step, collide, tuple(vehicles))
 
 
+def crash_utility(terms: CostTerms, collide: torch.Tensor, w: torch.Tensor, c3: float, gamma: float) -> torch.Tensor:
+    """Minus what a collision with a vehicle costs where ``collide`` (``[..., S, mL, mF]`` bool): c3 and a
+    crash's future (module docstring), 0 elsewhere and in an obstacle cell; differentiable in ``w``."""
+    c = w.unsqueeze(-1).unsqueeze(-1).unsqueeze(-1)
+    c11, c12 = c.unbind(-4)[:2]
+    future = gamma / (1 - gamma) if gamma < 1 else 1e3  # the discounted steps after a crash (gamma = 1: many)
+    crash = c3 + future * (c3 + c11 * terms.distance_p + c12 * terms.distance_y)
+    return -torch.where(collide & ~terms.at_obstacle, crash, torch.zeros_like(crash))
+
+
 def traffic_utility(terms: CostTerms, stages: StageTables, w: torch.Tensor, c3: float, gamma: float) -> torch.Tensor:
     """``[T, S, mL, mF]`` (``[..., T, S, mL, mF]`` for ``w [..., 6]``): minus what the vehicles cost at
     each stage (module docstring), differentiable in w = (c11, c12, c21, c22, c23, c4)."""
     c = w.unsqueeze(-1).unsqueeze(-1).unsqueeze(-1)
-    c11, c12, c21, c22, c23, _ = c.unbind(-4)
-    future = gamma / (1 - gamma) if gamma < 1 else 1e3  # the discounted steps after a crash (gamma = 1: many)
+    _, _, c21, c22, c23, _ = c.unbind(-4)
     out = []
     for tau, vehicles in enumerate(stages.vehicles):
-        cost = torch.zeros_like(c11 * terms.next_p)
-        for qv, yj in vehicles.tolist():
-            d = c21 * (terms.next_p - qv) ** 2 + c22 * (terms.next_y - yj) ** 2
-            near = (d > 0) & (d < 1)
-            log_d = torch.log(torch.where(near, d, torch.ones_like(d)))
-            cost = cost + torch.where(near, -c23 * log_d, torch.where(d == 0, torch.full_like(d, c3), torch.zeros_like(d)))
-        crash = c3 + future * (c3 + c11 * terms.distance_p + c12 * terms.distance_y)
-        cost = cost + torch.where(stages.collide[tau], crash, torch.zeros_like(crash))
+        cost = obstacle_term(terms, c21, c22, c23, c3, vehicles.tolist())
         cost = torch.where(terms.at_obstacle, torch.zeros_like(cost), cost)  # a crashed car meets no one
-        out.append(-cost)
+        out.append(crash_utility(terms, stages.collide[tau], w, c3, gamma) - cost)
     return torch.stack(out, -4)

@@ -10,11 +10,13 @@ rows of several tasks at one stage t into padded, weighted batches for the losse
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
 
 from ..game.fse import driver_best_response
+from ..game.layouts import Road
 from ..game.scenario import Tables
 
 
@@ -34,6 +36,16 @@ class Records:
     """``[N, mL]`` the announced leader strategy u_{t,x}."""
     action: torch.Tensor
     """``[N]`` int64 the driver's recorded pure action b_{t,x} (keep where sigma(t) = 0)."""
+    layout: torch.Tensor | None = None
+    """``[N]`` int64 the road the tree was drawn on (an index into the run's roads,
+    :func:`torchstack.game.layouts.training_roads`; 0: the scenario's own). Zeros when not given."""
+    step: torch.Tensor | None = None
+    """``[N]`` int64 the episode step the tree starts at (its stage t sees the vehicles of step + t). Zeros when not given."""
+
+    def __post_init__(self):
+        for name in ("layout", "step"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, torch.zeros_like(self.tree))
 
     def __len__(self) -> int:
         return self.tree.shape[0]
@@ -60,7 +72,10 @@ class Records:
         return Records(*(torch.cat([getattr(p, f) for p in parts]) for f in _FIELDS))
 
 
-_FIELDS = ("driver_type", "tree", "t", "state", "leader", "action")
+_STEPS = 2 ** 20
+"""Start steps per layout in a :class:`TreeIndex` site number."""
+
+_FIELDS = ("driver_type", "tree", "t", "state", "leader", "action", "layout", "step")
 
 
 @dataclass(frozen=True)
@@ -75,6 +90,8 @@ class TreeIndex:
     """``[types, trees]`` first position in ``order`` of each tree's rows."""
     count: torch.Tensor
     """``[types, trees]`` rows of each tree."""
+    site: torch.Tensor = None
+    """``[types, trees]`` where each tree was drawn: its (``layout``, ``step``) as one number (:meth:`sites`)."""
 
     @staticmethod
     def build(records: Records) -> "TreeIndex":
@@ -84,7 +101,17 @@ class TreeIndex:
         order = torch.argsort(key, stable=True)
         count = torch.bincount(key, minlength=n_types * n_trees).view(n_types, n_trees)
         start = (torch.cumsum(count.flatten(), 0) - count.flatten()).view(n_types, n_trees)
-        return TreeIndex(records, order, start, count)
+        site = torch.full((n_types * n_trees,), -1, dtype=torch.long)
+        site[key.cpu()] = (records.layout * _STEPS + records.step).cpu()  # every row of a tree says the same
+        return TreeIndex(records, order, start, count, site.view(n_types, n_trees))
+
+    def sites(self, driver_type: int) -> list:
+        """The distinct places (layout * 2**20 + step) where trees of one type were drawn."""
+        return torch.unique(self.site[driver_type][self.site[driver_type] >= 0]).tolist()
+
+    def trees_at(self, driver_type: int, site: int) -> torch.Tensor:
+        """``[n]`` the trees of one type drawn at one place (:meth:`sites`)."""
+        return (self.site[driver_type] == site).nonzero().flatten()
 
     def of_trees(self, driver_type: int, trees: torch.Tensor) -> Records:
         """The rows of the given (distinct) trees of one type, in the order of
@@ -104,15 +131,19 @@ def random_leader_policies(n: int, T: int, S: int, mL: int, generator: torch.Gen
 
 
 def generate_trees(tables: Tables, type_index: int, n_trees: int, generator: torch.Generator,
-                   driver_action: str = "argmax", chunk: int = 256) -> Records:
+                   driver_action: str = "argmax", chunk: int = 256, road: Road | None = None, step: int = 0) -> Records:
     """Decision trees of one driver type (SPEC 5). ``type_index`` is 0-based (type 1 is 0).
 
-    Trees are made ``chunk`` at a time, so memory stays bounded (``[chunk, T, S, mL]``)."""
+    ``road`` (optional, a :class:`~torchstack.game.layouts.Road` of ``tables``): with traffic, the trees
+    start at episode ``step``; she answers with her per-stage utilities among the vehicles, and a move
+    that meets one ends the tree's branch (SPEC 14). Trees are made ``chunk`` at a time, so memory stays
+    bounded (``[chunk, T, S, mL]``)."""
     if n_trees > chunk:
         parts, done = [], 0
         while done < n_trees:
-            part = generate_trees(tables, type_index, min(chunk, n_trees - done), generator, driver_action, chunk)
-            parts.append(Records(part.driver_type, part.tree + done, part.t, part.state, part.leader, part.action))
+            part = generate_trees(tables, type_index, min(chunk, n_trees - done), generator, driver_action, chunk,
+                                  road, step)
+            parts.append(dataclasses.replace(part, tree=part.tree + done))
             done += min(chunk, n_trees - done)
         return Records.cat(parts)
     cfg = tables.config
@@ -122,8 +153,10 @@ def generate_trees(tables: Tables, type_index: int, n_trees: int, generator: tor
     x0 = torch.randint(S, (n_trees,), generator=generator)
     u = random_leader_policies(n_trees, T, S, mL, generator)
     arrival = tables.arrival_goal
-    _, y = driver_best_response(ns, tables.driver_reward[type_index], tables.terminal_reward, u,
-                                cfg.sigma, cfg.lam, cfg.gamma, arrival)  # y [n, T, S, mF]
+    her = tables.driver_reward[type_index] if road is None else road.her_utility(type_index, step)
+    alive = None if road is None else road.alive(step)
+    _, y = driver_best_response(ns, her, tables.terminal_reward, u, cfg.sigma, cfg.lam, cfg.gamma, arrival,
+                                alive=alive)  # y [n, T, S, mF]
     if driver_action == "argmax":
         b = y.argmax(-1)
     elif driver_action == "sample":
@@ -138,19 +171,38 @@ def generate_trees(tables: Tables, type_index: int, n_trees: int, generator: tor
         rows.append((tree_idx, torch.full_like(x, t), x, u[tree_idx, t, x], b[tree_idx, t, x]))
         if t + 1 < T:
             # every leader action a with u > 0 (all of them: uniform entries are positive)
-            nxt = ns[x, :, b[tree_idx, t, x]]  # [rows, mL]
+            bt = b[tree_idx, t, x]
+            nxt = ns[x, :, bt]  # [rows, mL]
+            goes_on = torch.ones(()) if alive is None else alive[t][x, :, bt].to(torch.get_default_dtype())
             reached = torch.zeros(n_trees, S)
-            reached.index_put_((tree_idx.unsqueeze(1).expand_as(nxt), nxt), torch.ones(()), accumulate=True)
+            reached.index_put_((tree_idx.unsqueeze(1).expand_as(nxt), nxt), goes_on.expand(nxt.shape), accumulate=True)
             member = reached > 0
     tree, tt, state, leader, action = (torch.cat(c) for c in zip(*rows))
-    return Records(torch.full_like(tree, type_index), tree, tt, state, leader, action)
+    return Records(torch.full_like(tree, type_index), tree, tt, state, leader, action, step=torch.full_like(tree, step))
 
 
-def generate_dataset(tables: Tables, trees_per_type: int, seed: int, driver_action: str = "argmax") -> Records:
-    """Decision trees for every driver type from one seeded generator (types in order 1..N)."""
+def generate_dataset(tables: Tables, trees_per_type: int, seed: int, driver_action: str = "argmax",
+                     roads: tuple | None = None, start_steps: int = 1) -> Records:
+    """Decision trees for every driver type from one seeded generator (types in order 1..N).
+
+    ``roads`` (:func:`torchstack.game.layouts.training_roads`) and ``start_steps``: each tree is drawn on
+    a road and at a start step drawn uniformly (SPEC 14, "Layouts"); its rows say which
+    (``layout``, ``step``). Without them, on ``tables``' own layout at step 0 (the paper's data, exactly)."""
     g = torch.Generator().manual_seed(seed)
-    return Records.cat([generate_trees(tables, k, trees_per_type, g, driver_action)
-                        for k in range(tables.config.num_types)])
+    if roads is None and start_steps == 1 and not tables.config.traffic:
+        return Records.cat([generate_trees(tables, k, trees_per_type, g, driver_action)
+                            for k in range(tables.config.num_types)])
+    roads = roads or (Road(tables),)
+    parts = []
+    for k in range(tables.config.num_types):
+        where = torch.randint(len(roads), (trees_per_type,), generator=g)
+        when = torch.randint(start_steps, (trees_per_type,), generator=g)
+        for c in torch.unique(where * start_steps + when).tolist():
+            ids = ((where * start_steps + when) == c).nonzero().flatten()  # the trees drawn there keep their numbers
+            lay, st = divmod(c, start_steps)
+            part = generate_trees(roads[lay].tables, k, ids.numel(), g, driver_action, road=roads[lay], step=st)
+            parts.append(dataclasses.replace(part, tree=ids[part.tree], layout=torch.full_like(part.tree, lay)))
+    return Records.cat(parts)
 
 
 @dataclass(frozen=True)

@@ -178,16 +178,17 @@ def features_loss(params, terms: CostTerms, cont: torch.Tensor, leader: torch.Te
 
 
 def stage_values(tables: Tables, g: torch.Tensor, options: LeaderSolverOptions = LeaderSolverOptions(),
-                 parallel=LOCAL) -> dict:
+                 parallel=LOCAL, leader=None, alive=None) -> dict:
     """V^F_{t+1} ``[S]`` at every sigma = 1 stage t, from the DP with driver model ``g [S, mL, mF]``
-    and the data-collection leader utility (the values the successive estimation sees)."""
+    and the data-collection leader utility (the values the successive estimation sees); among traffic
+    per-stage ``g`` and ``leader`` and ``alive`` (:func:`~torchstack.learn.meta.successive_dp`)."""
     values = {}
 
     def record(t, B, VF):
         values[t] = VF
         return None
 
-    successive_dp(tables, g, record, options, parallel)
+    successive_dp(tables, g, record, options, parallel, leader, alive)
     return values
 
 
@@ -239,15 +240,31 @@ def features_meta_iteration(model: FeatureModel, tables: Tables, w_meta, train: 
     """
     lam = tables.config.lam
     VF = stage_values(tables, structured_utility(model, w_meta), options, parallel)
-    (tr, n_tr, s_tr), (te, n_te, s_te) = rows_of(model, tables, train, VF), rows_of(model, tables, test, VF)
+    (tr, n_tr, _), (te, n_te, _) = rows_of(model, tables, train, VF), rows_of(model, tables, test, VF)
+    loss = structure.loss(model, lam)
+
+    def per_row(params, rows):
+        return row_losses(params, *rows[:4], rows[5], model, lam)
+    return maml_rows_step(loss, per_row, w_meta, train, (tr, n_tr), (te, n_te), alpha, beta, first_order, watch,
+                          structure)
+
+
+def maml_rows_step(loss, per_row, w_meta, train: list[Records], tr_rows, te_rows, alpha, beta, first_order, watch,
+                   structure: Structure):
+    """The MAML step of a structured model over the rows of J tasks (:func:`features_meta_iteration`'s).
+
+    ``loss(params, *rows)`` a task's loss, ``per_row(params, rows) -> [N]`` its per-row losses (for
+    ``watch``); ``tr_rows``, ``te_rows``: ``(rows, count [J])``, rows a tuple whose fields 4 and 5 are
+    the weights and states ``[J, N]``. Returns ``(params, MetaStats)``."""
+    (tr, n_tr), (te, n_te) = tr_rows, te_rows
     tr, te = _pad_to_same(tr, te)
     use_train = (n_te == 0) & (n_tr > 0)  # Alg. 2: a task without test rows is tested on its training rows
     te = _where_task(use_train, tr, te)
     J = len(train)
-    loss, radius = structure.loss(model, lam), structure.radii(w_meta)
+    radius = structure.radii(w_meta)
     p0 = tree_map(torch.Tensor.detach, w_meta)
     grads, losses = maml_grads(loss, _expand(p0, J), tr, te, alpha, first_order, structure.project, radius)
-    has = (n_tr > 0).to(tables.terminal_reward.dtype)
+    has = (n_tr > 0).to(te[4].dtype)
     step = tree_map(lambda g, b: b / J * (g.detach() * has.view(-1, *[1] * (g.dim() - 1))).sum(0), grads,
                     per_leaf(beta, p0))
     p_new = structure.project(tree_map(lambda p, d, r: p - trust_region(d, r), p0, step, per_leaf(radius, p0)))
@@ -256,10 +273,9 @@ def features_meta_iteration(model: FeatureModel, tables: Tables, w_meta, train: 
     stats_loss = float((losses * has).sum()) / n if has.any() else float("nan")
     loss_at = {}
     if watch:  # the per-row test losses at the watched states, after each task's inner step
-        def per_row(p, train_rows, test_rows):
-            adapted = inner_step(loss, p, train_rows, alpha, first_order, structure.project, radius)
-            return row_losses(adapted, *test_rows[:4], test_rows[5], model, lam)
-        rows = vmap(per_row)(_expand(p0, J), tr, te)
+        def one(p, train_rows, test_rows):
+            return per_row(inner_step(loss, p, train_rows, alpha, first_order, structure.project, radius), test_rows)
+        rows = vmap(one)(_expand(p0, J), tr, te)
         s_te = te[5]
         for s in watch:
             m = (s_te == int(s)) & (te[4] > 0) & has.bool()[:, None]

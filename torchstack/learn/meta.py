@@ -18,7 +18,7 @@ from torch.func import grad, grad_and_value, vmap
 
 from .data import Records, StageBatch, pack_stage, stage_states
 from ..game.distributed import LOCAL
-from ..game.fse import apply_arrival, composite, follower_stage
+from ..game.fse import apply_arrival, at_stage, composite, follower_stage
 from ..game.solver import LeaderSolverOptions
 from ..game.scenario import Tables
 
@@ -182,7 +182,8 @@ class MetaStats:
 
 
 def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
-                  options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL) -> torch.Tensor:
+                  options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, leader=None,
+                  alive=None) -> torch.Tensor:
     """The backward DP of Alg. 1 and Alg. 3 with a driver model that is estimated on the way.
 
     At each sigma = 1 stage t, ``estimate(t, B, VF_next)`` may return ``(X, B_new)``: new composites
@@ -191,15 +192,19 @@ def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
     leader's utility is the data-collection g^L. Returns the new ``g [S, mL, mF]`` (a copy);
     the values of stage 0 are not part of the result, so the last stage's subproblem is skipped.
     ``parallel`` (``torchstack.game.distributed``) says where each stage's leader subproblems are solved.
+    Among traffic (SPEC 14) ``g`` and ``leader`` (default g^L) may be T per-stage utilities and ``alive``
+    ``[T, S, mL, mF]`` says where a move ends the episode; ``estimate`` then sees them and changes nothing.
     """
     cfg = tables.config
-    ns, gL, q = tables.next_state, tables.leader_reward, tables.terminal_reward
+    ns, q = tables.next_state, tables.terminal_reward
+    gL = tables.leader_reward if leader is None else leader
     arrival = tables.arrival_goal
-    g = g.detach().clone()
+    g = g.detach().clone() if isinstance(g, torch.Tensor) else g
     VL, VF = q, q
     for t in reversed(range(cfg.horizon)):
-        A = composite(gL, VL, ns, cfg.gamma)
-        B = composite(g, VF, ns, cfg.gamma)
+        live = None if alive is None else alive[t]
+        A = composite(at_stage(gL, t), VL, ns, cfg.gamma, live)
+        B = composite(at_stage(g, t), VF, ns, cfg.gamma, live)
         if cfg.sigma[t] and estimate is not None:
             update = estimate(t, B, VF)
             if update is not None:

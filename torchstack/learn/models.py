@@ -26,7 +26,9 @@ from .features import (
     split,
     structured_utility,
 )
+from ..game.layouts import draws_on_roads, training_roads
 from ..game.solver import LeaderSolverOptions
+from .layouts import roads_adapt_iteration, roads_meta_iteration
 from .meta import adapt_iteration, initial_meta_utility, meta_iteration, tree_map
 from ..game.scenario import COEFFICIENTS, Tables, coefficient_jacobian, utility_from_coefficients
 
@@ -67,7 +69,7 @@ class TabularModel(_StepSizes):
     train_keys = ("alpha", "beta", "iterations")
     adapt_key = "alpha"
 
-    def __init__(self, tables: Tables, train: TrainConfig | None = None):
+    def __init__(self, tables: Tables, train: TrainConfig | None = None, roads: tuple | None = None):
         self.tables = tables
 
     def initial(self, train: TrainConfig, generator: torch.Generator) -> torch.Tensor:
@@ -113,11 +115,14 @@ class StructuredModel(_StepSizes):
     train_keys = ("features_alpha", "features_beta", "features_iterations")
     adapt_key = "features_alpha"
 
-    def __init__(self, tables: Tables, train: TrainConfig | None = None):
+    def __init__(self, tables: Tables, train: TrainConfig | None = None, roads: tuple | None = None):
         self.tables = tables
         self.features = FeatureModel.of(tables)
         train = train or TrainConfig()
         self.structure = Structure(radius=train.trust_region, penalty=train.residual_penalty)
+        self.roads = roads
+        """The roads its trees are drawn on (``torchstack.learn.layouts``), or None: the scenario's own
+        road without traffic, every tree at step 0 (SPEC 10's rows)."""
 
     def initial(self, train: TrainConfig, generator: torch.Generator) -> torch.Tensor:
         """Every coefficient uniform(0, train.features_init), seeded."""
@@ -137,11 +142,17 @@ class StructuredModel(_StepSizes):
 
     def meta_iteration(self, params, train, test, alpha, beta, first_order=False, watch=(),
                        options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
+        if self.roads is not None:
+            return roads_meta_iteration(self.roads, self.features.c3, params, train, test, alpha, beta, first_order,
+                                        watch, options, parallel, self.structure)
         return features_meta_iteration(self.features, self.tables, params, train, test, alpha, beta, first_order,
                                        watch, options, parallel, self.structure)
 
     def adapt_iteration(self, params, data: Records, alpha: float,
                         options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
+        if self.roads is not None:
+            return roads_adapt_iteration(self.roads, self.features.c3, params, data, alpha, options, parallel,
+                                         self.structure)
         return features_adapt_iteration(self.features, self.tables, params, data, alpha, options, parallel,
                                         self.structure)
 
@@ -224,11 +235,15 @@ def model_class(kind: str):
     return classes[kind]
 
 
-def driver_model(kind: str, tables: Tables, train: TrainConfig | None = None):
+def driver_model(kind: str, tables: Tables, train: TrainConfig | None = None, roads: tuple | None = None):
     """The driver model named ``kind`` (``train.model``) for a scenario's tables; ``train``: the run's
-    training options (the structured models' trust region and penalty; default: the defaults)."""
-    return model_class(kind)(tables, train)
+    training options (the structured models' trust region and penalty; default: the defaults); ``roads``:
+    those its trees are drawn on (:func:`model_of`)."""
+    return model_class(kind)(tables, train, roads)
 
 
 def model_of(config: Config, tables: Tables):
-    return driver_model(config.train.model, tables, config.train)
+    """The run's driver model, learning from trees drawn where ``config`` draws them: on the scenario's own
+    road (``tables``) or its random ``[layouts]``, at the layouts' start steps, among the traffic."""
+    roads = training_roads(config, tables) if draws_on_roads(config) else None
+    return driver_model(config.train.model, tables, config.train, roads)

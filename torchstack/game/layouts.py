@@ -1,0 +1,151 @@
+"""Layouts: the roads one driver drives on (SPEC 14, "Layouts").
+
+A layout is a scenario's static obstacles and traffic; the driver is the same person on each. A
+:class:`Road` is one layout's tables with what its traffic adds at each episode step (the per-stage
+utilities of a plan made there, cached); :func:`draw_layouts` draws random layouts for the training
+trees (the ``[layouts]`` table); :func:`training_roads` is the list of roads a run's trees are drawn on.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+
+from ..config import Config, ConfigError, LayoutsConfig, ScenarioConfig
+from .scenario import CostTerms, Tables, build_tables, coefficient_vector, cost_terms
+from .traffic import StageTables, stage_tables, traffic_utility
+
+
+def leader_coefficients(tables: Tables) -> torch.Tensor:
+    """``[6]``: the leader's coefficients, what a model or a driver without coefficients sees vehicles with."""
+    return coefficient_vector(tables.config.leader_costs).to(tables.terminal_reward.device)
+
+
+def driver_coefficients(tables: Tables, k: int) -> torch.Tensor:
+    """``[6]``: driver ``k``'s (0-based) true coefficients, or the leader's for one given by her table."""
+    d = tables.config.driver_types[k]
+    return coefficient_vector(d.costs).to(tables.terminal_reward.device) if d.has_coefficients \
+        else leader_coefficients(tables)
+
+
+@dataclass
+class Road:
+    """One layout's tables, with its traffic's stage tables cached per episode step (the layout of step
+    k is the same for every drive, every scheme and every type)."""
+
+    tables: Tables
+    terms: CostTerms = None
+    _stages: dict = field(default_factory=dict)
+    _hers: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.terms is None:
+            self.terms = cost_terms(self.tables.config, self.tables.states.cpu()).to(self.tables.next_state.device)
+
+    @property
+    def has_traffic(self) -> bool:
+        return bool(self.tables.config.traffic)
+
+    def stages(self, step: int) -> StageTables | None:
+        """What the traffic adds to a plan made at episode ``step`` (None without traffic)."""
+        if not self.has_traffic:
+            return None
+        if step not in self._stages:
+            st = stage_tables(self.tables.config, step, self.tables.states.cpu())
+            self._stages[step] = st.to(self.tables.next_state.device)
+        return self._stages[step]
+
+    def alive(self, step: int) -> torch.Tensor | None:
+        """``[T, S, mL, mF]`` bool, False where a move of a plan made at ``step`` meets a vehicle (None: no traffic)."""
+        st = self.stages(step)
+        return None if st is None else st.alive
+
+    def utility(self, g: torch.Tensor, w: torch.Tensor, step: int):
+        """The T per-stage utilities ``[S, mL, mF]`` of a player with static utility ``g`` and
+        coefficients ``w [6]`` for a plan made at ``step``; ``g`` itself without traffic."""
+        if not self.has_traffic:
+            return g
+        cfg = self.tables.config
+        extra = traffic_utility(self.terms, self.stages(step), w, float(cfg.leader_costs.c3), cfg.gamma)
+        return tuple(g + extra[tau] for tau in range(cfg.horizon))
+
+    def her_utility(self, k: int, step: int):
+        """Driver ``k``'s (0-based) own per-stage utilities for a plan made at ``step`` (kept)."""
+        if (k, step) not in self._hers:
+            self._hers[(k, step)] = self.utility(self.tables.driver_reward[k], driver_coefficients(self.tables, k), step)
+        return self._hers[(k, step)]
+
+    def leader_utility(self, step: int):
+        """The data-collection leader's per-stage utilities (g^L among the vehicles) at ``step``."""
+        return self.utility(self.tables.leader_reward, leader_coefficients(self.tables), step)
+
+
+@dataclass(frozen=True)
+class RoadUnion(Tables):
+    """Several roads' games as one game of K * S states (road k's state x is k * S + x): the DP of each
+    road, solved in one batch. ``goals [K]``: each road's goal (its ``arrival_goal``)."""
+
+    goals: torch.Tensor = None
+
+    @property
+    def arrival_goal(self):
+        return self.goals if self.config.goal_reward == "arrival" else None
+
+
+def road_union(tables: list) -> RoadUnion:
+    """The :class:`RoadUnion` of roads of one size (their dynamics, utilities and q side by side)."""
+    S = tables[0].num_states
+    cat = lambda f: torch.cat([getattr(t, f) for t in tables], -3)  # noqa: E731
+    ns = torch.cat([t.next_state + k * S for k, t in enumerate(tables)])
+    goals = torch.tensor([t.goal_index + k * S for k, t in enumerate(tables)], device=ns.device)
+    return RoadUnion(tables[0].config, ns, cat("leader_reward"), cat("driver_reward"),
+                     torch.cat([t.terminal_reward for t in tables]), torch.cat([t.states for t in tables]), goals)
+
+
+def draw_layouts(scenario: ScenarioConfig, layouts: LayoutsConfig, tries: int = 1000) -> tuple:
+    """``layouts.count`` random layouts of ``scenario``: each the scenario with new ``obstacles`` and
+    ``traffic`` (counts uniform in their ``[lo, hi]`` ranges, cells uniform among those off the goal,
+    off the drivers' start cells and off each other, speeds uniform in ``layouts.speeds``), seeded by
+    ``layouts.seed``. A layout whose obstacles close every lane at one position is drawn again."""
+    g = torch.Generator().manual_seed(layouts.seed)
+    P, L = scenario.positions, scenario.lanes
+    forbidden = {tuple(scenario.goal[:2])} | {tuple(d.start[:2]) for d in scenario.driver_types if d.start}
+    cells = [(p, y) for p in range(P) for y in range(L) if (p, y) not in forbidden]
+
+    def count(lo_hi):
+        lo, hi = lo_hi
+        return lo + int(torch.randint(hi - lo + 1, (), generator=g))
+
+    out = []
+    for i in range(layouts.count):
+        for _ in range(tries):
+            n_o, n_v = count(layouts.obstacles), count(layouts.vehicles)
+            if n_o + n_v > len(cells):
+                raise ConfigError(f"layouts: {n_o} obstacles and {n_v} vehicles do not fit on the road's "
+                                  f"{len(cells)} free cells")
+            pick = [cells[j] for j in torch.randperm(len(cells), generator=g)[:n_o + n_v].tolist()]
+            obstacles = tuple(sorted(pick[:n_o]))
+            closed = any(sum((p, y) in obstacles for y in range(L)) == L for p in range(P))
+            if not closed:
+                break
+        else:
+            raise ConfigError(f"layouts: no layout with {list(layouts.obstacles)} obstacles leaves the road open "
+                              f"after {tries} tries")
+        speeds = [layouts.speeds[j] for j in torch.randint(len(layouts.speeds), (n_v,), generator=g).tolist()]
+        traffic = tuple(sorted((p, y, v) for (p, y), v in zip(pick[n_o:], speeds)))
+        out.append(dataclasses.replace(scenario, obstacles=obstacles, traffic=traffic).validate())
+    return tuple(out)
+
+
+def draws_on_roads(config: Config) -> bool:
+    """The run's trees are drawn on roads (:func:`training_roads`) rather than on the still road of SPEC 5."""
+    return config.layouts.active or bool(config.scenario.traffic)
+
+
+def training_roads(config: Config, tables: Tables) -> tuple:
+    """The roads a run's trees are drawn on: the scenario's own (``tables``), or its random layouts."""
+    if not config.layouts.count:
+        return (Road(tables),)
+    dev = tables.next_state.device
+    return tuple(Road(build_tables(sc).to(dev)) for sc in draw_layouts(config.scenario, config.layouts))
