@@ -15,7 +15,8 @@ from torchstack.learn.layouts import road_rows, road_utility, road_values, roads
 from torchstack.learn.models import model_of
 
 SMALL = ["positions=8", "obstacles=[[3,1]]", "goal=[7,0,0]", "traffic=[[4,0,1],[1,2,1]]"]
-LAYOUTS = ["layouts.count=3", "layouts.obstacles=[1,2]", "layouts.vehicles=[1,2]", "layouts.start_steps=2",
+LAYOUTS = ["layouts.count=3", "layouts.obstacles=[1,2]", "layouts.vehicles=[1,2]", "layouts.trees_among_traffic=true",
+           "layouts.start_steps=2",
            "train.trees_per_type=12", "train.train_trees=6", "train.test_trees=3", "adapt.held_out_trees=2",
            "adapt.trees=5"]
 
@@ -47,6 +48,7 @@ def test_layouts_are_drawn_in_range_reproducibly_and_leave_the_road_open():
 def test_the_layouts_table_is_validated_in_one_line():
     for bad, match in ((["layouts.vehicles=[3,1]"], "layouts.vehicles"), (["layouts.speeds=[]"], "layouts.speeds"),
                        (["layouts.start_steps=0"], "layouts.start_steps"),
+                       (["layouts.start_steps=2"], "trees_among_traffic"),
                        (["layouts.count=2", "train.model=tabular"], "tabular"),
                        (["layouts.nope=1"], "unknown key 'nope'")):
         with pytest.raises(ConfigError, match=match) as e:
@@ -63,6 +65,26 @@ def test_the_paper_default_draws_its_trees_as_before():
     a, b = generate_dataset(t, 6, 1), generate_dataset(t, 6, 1, roads=None, start_steps=1)
     assert all(torch.equal(x, y) for x, y in zip(a.to_dict().values(), b.to_dict().values()))
     assert not a.layout.any() and not a.step.any()
+
+
+def test_by_default_the_trees_are_drawn_on_the_road_without_its_vehicles():
+    """A scenario with traffic, or random layouts with vehicles: the trees are the still road's (the paper's
+    data on that road) unless layouts.trees_among_traffic; the vehicles' layout is then only the planner's."""
+    config = load_config(None, SMALL)
+    tables = build_tables(config.scenario)
+    assert not draws_on_roads(config) and model_of(config, tables).roads is None
+    from torchstack.training import load_or_generate_data
+    import tempfile
+    with tempfile.TemporaryDirectory() as folder:
+        got, _, _ = load_or_generate_data(dataclasses.replace(config, train=dataclasses.replace(
+            config.train, trees_per_type=15)), tables, folder)
+    still = build_tables(dataclasses.replace(config.scenario, traffic=()))
+    want = generate_dataset(still, 15, config.scenario.seed)
+    assert all(torch.equal(a, b) for a, b in zip(got.to_dict().values(), want.to_dict().values()))
+    lay = load_config(None, SMALL + ["layouts.count=2", "layouts.vehicles=[1,2]"])
+    roads = training_roads(lay, tables)
+    assert draws_on_roads(lay) and all(not r.has_traffic for r in roads)
+    assert [r.tables.config.obstacles for r in roads] == [s.obstacles for s in draw_layouts(lay.scenario, lay.layouts)]
 
 
 def test_trees_among_traffic_are_her_answers_at_their_start_step_and_stop_at_a_collision(small):

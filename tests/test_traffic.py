@@ -236,4 +236,40 @@ def test_the_commands_drive_among_traffic_and_refuse_what_does_not_take_it(tmp_p
 
     import torchstack.drive.env  # noqa: F401  (registers the env)
     with pytest.raises(ValueError, match="traffic"):
-        gymnasium.make("torchstack/AssistiveDriving-v0", config=sc, driver_type=1)
+        gymnasium.make_vec("torchstack/AssistiveDriving-v0", 2, vectorization_mode="vector_entry_point", config=sc,
+                           driver_type=1)
+
+
+def test_the_env_among_traffic_observes_the_vehicles_and_the_assistant_drives_as_alg_4():
+    """The observation carries each vehicle (q, y, v) at the current step (q = positions once it has left);
+    with the argmax driver the assistant's episode is run_traffic_episode's with a plan from the car's
+    state at every step; a collision ends the episode with info crashed."""
+    import gymnasium
+    import numpy as np
+
+    import torchstack.drive.env  # noqa: F401  (registers the env)
+    from torchstack.drive.assistant import StackelbergAssistant
+    sc = scenario()
+    t = build_tables(sc)
+    env = gymnasium.make("torchstack/AssistiveDriving-v0", config=sc, driver_type=3, driver="argmax",
+                         render_mode="rgb_array")
+    assert env.observation_space.nvec.tolist() == [10, 3, 3] + [11, 3, 3] * 4
+    obs, _ = env.reset(seed=0, options={"start": [0, 0, 0]})
+    assert obs.tolist() == [0, 0, 0, 5, 0, 1, 1, 2, 1, 7, 2, 0, 0, 1, 2]
+    assert env.observation_space.contains(obs)
+    road = Road(t)
+    for k in (2, 0):  # the oracle and her own answer; type 1
+        agent = StackelbergAssistant(t, t.driver_reward[k], coefficients=driver_coefficients(t, k))
+        env = gymnasium.make("torchstack/AssistiveDriving-v0", config=sc, driver_type=k + 1, driver="argmax")
+        for start in ([0, 0, 0], [2, 1, 1]):
+            ep = agent.drive(env, options={"start": start})
+            ref = run_traffic_episode(road, traffic_planner(road, t.driver_reward[k], driver_coefficients(t, k), k,
+                                                            local=True), k, state_index(sc, start), 15)
+            assert ep.states == ref.states and ep.driver_actions == ref.driver_actions
+            assert ep.crashed == ref.crashed and ep.reached == ref.reached
+            assert np.allclose(ep.rewards, ref.rewards)
+    env = gymnasium.make("torchstack/AssistiveDriving-v0", config=sc, driver_type=1, driver="argmax")
+    env.reset(options={"start": [6, 0, 0]})  # the vehicle [5, 0, 1] drives into her if she stays
+    env.unwrapped.announce(None)
+    _, _, terminated, truncated, info = env.step(5)  # stop: she stays, and it meets her
+    assert info["crashed"] and terminated and not truncated

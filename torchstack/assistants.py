@@ -38,6 +38,8 @@ def load_assistant(path: str, driver_type: int | None = None, adapt: bool = Fals
         rows = adaptation_rows(pool, config.adapt, gen)
         params = adapt_parameters(model, params, pool, config.adapt, gen, options)
     kwargs.setdefault("options", options)
+    if config.scenario.traffic and model.kind != "tabular":  # it sees the vehicles with the coefficients it learned
+        kwargs.setdefault("coefficients", model.coefficients(params))
     assistant = cls(tables, model.utility(params), **kwargs)
     assistant.config, assistant.params, assistant.adaptation_rows = config, params, rows
     return assistant

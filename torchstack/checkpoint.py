@@ -146,8 +146,8 @@ def data_key(config: Config) -> str:
     key = {k: v for k, v in d.items() if k not in SECTIONS}
     key["trees_per_type"] = config.train.trees_per_type
     key["driver_action"] = config.train.driver_action
-    if config.layouts.active or config.scenario.traffic:  # where the trees are drawn, among the vehicles since
-        key["layouts"] = d["layouts"]                      # issue 26 (a still road keeps the keys of earlier files)
+    if config.layouts.active:  # where the trees are drawn (the scenario's own still road keeps earlier files' keys)
+        key["layouts"] = d["layouts"]
     key["format_version"] = FORMAT_VERSION
     for t in key["driver_types"]:  # a utility table counts by its contents, not by where it is kept
         if "utility" in t:

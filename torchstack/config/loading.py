@@ -41,7 +41,7 @@ class Config:
         if self.adapt.held_out_trees + self.adapt.trees > self.train.trees_per_type:
             raise ConfigError(f"adapt.held_out_trees: {self.adapt.held_out_trees} + adapt.trees "
                               f"{self.adapt.trees} must not exceed train.trees_per_type {self.train.trees_per_type}")
-        if self.layouts.active and self.train.model == "tabular":
+        if self.layouts.active and self.train.model == "tabular" and (self.layouts.count or self.scenario.traffic):
             raise ConfigError("layouts: the tabular model's per-(x, a, b) table belongs to one layout at one step "
                               "(SPEC 14); draw trees on other layouts with train.model = 'features' or 'residual'")
         if self.layouts.count and not all(d.has_coefficients for d in self.scenario.driver_types):

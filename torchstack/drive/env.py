@@ -24,7 +24,10 @@ the env. One step at state x:
    ``driver_utility`` (g^F(x, a, b), without q).
 
 The observation is the state [p, y, v] as ``MultiDiscrete([positions, lanes, velocities])``
-(int64), what off-the-shelf agents take (Stable-Baselines3 one-hot encodes it). The driver's
+(int64), what off-the-shelf agents take (Stable-Baselines3 one-hot encodes it). Among traffic (SPEC 14)
+each vehicle's (q, y, v) at the current step follows (q = positions once it has left the road); her
+answer and her reward are among the vehicles of the step, and a move that meets one ends the episode
+(``info["crashed"]``; docs/environment.md). The driver's
 responses are precomputed per announced policy (one DP), so a step is a few table look-ups.
 
 The driver is any ``[S, mL, mF]`` stage utility: a type of the scenario (``driver_type`` 1..N, her
@@ -40,148 +43,30 @@ drawing is :mod:`torchstack.drive.render`'s. ``docs/environment.md`` has the det
 from __future__ import annotations
 
 import bisect
-import os
 
 import gymnasium
 import numpy as np
-import torch
 from gymnasium import spaces
 
-from ..config import ACTIONS, KEEP, Config, ScenarioConfig, load_config
-from ..game.fse import composite, driver_best_response, quantal_response
-from ..game.scenario import Tables, build_tables, state_index
+from ..config import ACTIONS
+from ..game.layouts import Road, driver_coefficients, leader_coefficients
+from ..game.scenario import Tables, build_tables
 from .planning import start_of
 from .render import new_figure, render_frame, render_text
+from .responses import (  # noqa: F401  (the env's names since issue 13)
+    DRIVERS,
+    RESPONSES,
+    _cumulative,
+    _driver_table,
+    _start_index,
+    as_config,
+    check_policy,
+    keep_policy,
+    response_table,
+    start_states,
+)
 
 ENV_ID = "torchstack/AssistiveDriving-v0"
-DRIVERS = ("argmax", "sample")
-RESPONSES = ("strategy", "action")
-
-# --------------------------------------------------------------------------- pure parts
-
-
-def as_config(config) -> Config:
-    """A :class:`Config` from None (the defaults), a Config, a ScenarioConfig or a config file path; a
-    scenario with traffic is refused (the env does not model the vehicles yet)."""
-    if config is None:
-        config = Config().validate()
-    elif isinstance(config, ScenarioConfig):
-        config = Config(scenario=config).validate()
-    elif isinstance(config, (str, os.PathLike)):
-        config = load_config(config)
-    elif not isinstance(config, Config):
-        raise ValueError(f"config: expected a Config, a ScenarioConfig, a file path or None, got {type(config).__name__}")
-    if config.scenario.traffic:
-        raise ValueError("the environment does not take traffic yet (issue 26): use a scenario without vehicles")
-    return config
-
-
-def keep_policy(tables: Tables) -> torch.Tensor:
-    """``[T, S, mL]`` the announcement "keep everywhere" (what driver-only announces)."""
-    S, mL, _ = tables.next_state.shape
-    policy = torch.zeros(tables.config.horizon, S, mL, dtype=tables.terminal_reward.dtype)
-    policy[..., KEEP] = 1.0
-    return policy
-
-
-def check_policy(tables: Tables, policy) -> torch.Tensor:
-    """``policy`` as a float64 ``[T, S, mL]`` tensor, or ValueError if it is not an announcement."""
-    T, (S, mL, _) = tables.config.horizon, tables.next_state.shape
-    policy = torch.as_tensor(policy, dtype=torch.float64)
-    if tuple(policy.shape) != (T, S, mL):
-        raise ValueError(f"leader policy: expected shape [{T}, {S}, {mL}] (T, S, mL), got {list(policy.shape)}")
-    if not bool(torch.isfinite(policy).all()) or bool((policy < 0).any()) or \
-            not torch.allclose(policy.sum(-1), policy.new_ones(()), atol=1e-9):
-        raise ValueError("leader policy: every row [t, x] must be a probability vector over the 6 actions")
-    return policy
-
-
-def response_table(tables: Tables, driver_utility: torch.Tensor, policy: torch.Tensor,
-                   response: str = "strategy") -> torch.Tensor:
-    """The driver's answer at every (x, a) to an announced leader policy: ``[..., S, mL, mF]``.
-
-    ``driver_utility [..., S, mL, mF]`` her true g^F, ``policy [T, S, mL]`` (or ``[..., T, S, mL]``)
-    the announcement. With B = g^F + gamma V^F_1 (V^F: her DP against ``policy``) and u = policy[0]:
-
-    * ``response="strategy"`` (the default): y(x, a) = softmax(lam B(x)^T u_x), her response to
-      the announced strategy, for every a the strategy plays (u_x(a) > 0), bit for bit the
-      ``driver_response[0, x]`` of :func:`~torchstack.drive.planning.make_plan`; for an action outside the
-      announcement's support, softmax(lam B(x, a, .)), her response to the action she sees.
-    * ``response="action"``: softmax(lam B(x, a, .)) for every a (SPEC 13's formula); the same as
-      ``"strategy"`` wherever the announcement is pure.
-
-    Where sigma(0) = 0 she does not decide and plays keep.
-    """
-    if response not in RESPONSES:
-        raise ValueError(f"response {response!r}: expected one of {', '.join(RESPONSES)}")
-    cfg = tables.config
-    ns, q = tables.next_state, tables.terminal_reward
-    V, Y = driver_best_response(ns, driver_utility, q, policy, cfg.sigma, cfg.lam, cfg.gamma, tables.arrival_goal)
-    B0 = composite(driver_utility, V[..., 1, :], ns, cfg.gamma)  # [..., S, mL, mF]
-    mL = ns.shape[1]
-    to_action = quantal_response(B0.unsqueeze(-3), torch.eye(mL, dtype=B0.dtype), cfg.lam)  # [..., S, mL, mF]: u = e_a
-    if not cfg.sigma[0]:
-        return Y[..., 0, :, :].unsqueeze(-2).expand_as(to_action).clone()  # keep, whatever a
-    if response == "action":
-        return to_action
-    in_support = (policy[..., 0, :, :] > 0).unsqueeze(-1)  # [..., S, mL, 1]
-    return torch.where(in_support, Y[..., 0, :, :].unsqueeze(-2), to_action)
-
-
-def start_states(tables: Tables) -> list[int]:
-    """Every flat state a drive may start from: off the obstacles and not the goal (``evaluate.py
-    --starts all``)."""
-    obstacles = tables.obstacle_mask()
-    return [s for s in range(tables.num_states) if not bool(obstacles[s]) and s != tables.goal_index]
-
-
-def _start_index(tables: Tables, start) -> int | str:
-    """A start spec as a flat index, or ``"random"``; ValueError for a state no drive starts from."""
-    if isinstance(start, str):
-        if start != "random":
-            raise ValueError(f"start {start!r}: expected 'random' or a state [p, y, v]")
-        return start
-    try:
-        pyv = [int(c) for c in start]
-    except TypeError:
-        raise ValueError(f"start {start!r}: expected 'random' or a state [p, y, v]") from None
-    if len(pyv) != 3:
-        raise ValueError(f"start {start!r}: expected 'random' or a state [p, y, v]")
-    s = state_index(tables.config, pyv)
-    if s not in start_states(tables):
-        raise ValueError(f"start {pyv}: a drive cannot start at the goal or in an obstacle")
-    return s
-
-
-def _driver_table(tables: Tables, driver_type, driver_utility) -> tuple[torch.Tensor, int | None]:
-    """Her ``[S, mL, mF]`` utility and her 0-based type (None for a given table)."""
-    N = tables.driver_reward.shape[0]
-    k = None
-    if driver_type is not None:
-        if isinstance(driver_type, bool) or not isinstance(driver_type, (int, np.integer)) or not 1 <= driver_type <= N:
-            raise ValueError(f"driver_type {driver_type!r}: expected a type 1..{N}")
-        k = int(driver_type) - 1
-    if driver_utility is None:
-        if k is None:
-            raise ValueError("give the driver: driver_type (1..N) or driver_utility [S, mL, mF]")
-        return tables.driver_reward[k], k
-    g = torch.as_tensor(driver_utility, dtype=torch.float64).detach()
-    if tuple(g.shape) != tuple(tables.next_state.shape):
-        raise ValueError(f"driver_utility: expected shape {list(tables.next_state.shape)} (S, mL, mF), "
-                         f"got {list(g.shape)}")
-    if not bool(torch.isfinite(g).all()):
-        raise ValueError("driver_utility: every entry must be finite")
-    return g, k
-
-
-def _cumulative(y: np.ndarray) -> np.ndarray:
-    """``[..., mF]`` cumulative probabilities for inverse-CDF sampling (b = the number of entries
-    <= u): +inf from the last action with mass on, so that a draw past the rounding of the sum falls on
-    that action, never on one without mass."""
-    mass = y > 0
-    last = mass.shape[-1] - 1 - np.argmax(mass[..., ::-1], -1)
-    return np.where(np.arange(y.shape[-1]) >= last[..., None], np.inf, np.cumsum(y, -1))
-
 
 # --------------------------------------------------------------------------- the environment
 
@@ -228,9 +113,14 @@ class AssistiveDrivingEnv(gymnasium.Env):
         if start is None:
             own = start_of(sc, self.driver_index) if self.driver_index is not None else None
             start = own if own is not None else "random"
+        self.road = Road(self.tables) if sc.traffic else None
+        if self.road is not None:  # the vehicles' part of her utility: her coefficients (a table: the leader's)
+            self._w = driver_coefficients(self.tables, self.driver_index) if driver_utility is None \
+                and self.driver_index is not None else leader_coefficients(self.tables)
         self.start = _start_index(self.tables, start)
-        self._starts = start_states(self.tables)
-        self.observation_space = spaces.MultiDiscrete([sc.positions, sc.lanes, sc.velocities], dtype=np.int64)
+        self._starts = [s for s in start_states(self.tables) if self.road is None or s not in self._inside_vehicles()]
+        cars = [n for c in sc.traffic for n in (sc.positions + 1, sc.lanes, max(v for _, _, v in sc.traffic) + 1)]
+        self.observation_space = spaces.MultiDiscrete([sc.positions, sc.lanes, sc.velocities, *cars], dtype=np.int64)
         self.action_space = spaces.Discrete(len(ACTIONS))
         self._obs = self.tables.states.numpy().astype(np.int64)
         self._next = self.tables.next_state.tolist()
@@ -246,12 +136,40 @@ class AssistiveDrivingEnv(gymnasium.Env):
 
     def announce(self, leader_policy=None) -> None:
         """The assistant announces ``leader_policy [T, S, mL]`` (None: keep everywhere); the driver
-        computes her best response to it once (one DP), and answers from it at every step."""
+        computes her best response to it once (one DP), and answers from it at every step. Among traffic
+        her answer depends on the episode step too: she computes it at each step for the vehicles then
+        (an assistant announces a new plan at every step)."""
         policy = keep_policy(self.tables) if leader_policy is None else check_policy(self.tables, leader_policy)
         self.leader_policy = policy
-        self.responses = response_table(self.tables, self.driver_utility, policy, self.response)  # [S, mL, mF]
+        self._answered = None
+        if self.road is None:
+            self._answer(policy, self.driver_utility, None)
+
+    def _answer(self, policy, utility, alive) -> None:
+        self.responses = response_table(self.tables, utility, policy, self.response, alive)  # [S, mL, mF]
         self._argmax = self.responses.argmax(-1).tolist()  # torch's first maximum, as run_episode's
         self._cum = _cumulative(self.responses.numpy()).tolist()  # per (x, a), for bisect (~0.2 us a draw)
+
+    def her_utility(self, step: int):
+        """Her per-stage utilities for a plan made at episode ``step`` among the vehicles (traffic), else
+        her ``[S, mL, mF]`` table."""
+        if self.road is None:
+            return self.driver_utility
+        return self.road.utility(self.driver_utility, self._w, step)
+
+    def _inside_vehicles(self) -> set:
+        st = self.tables.states
+        cells = {tuple(c[:2]) for c in self.config.scenario.traffic}
+        return {s for s in range(self.tables.num_states) if (int(st[s, 0]), int(st[s, 1])) in cells}
+
+    def _observe(self, x: int) -> np.ndarray:
+        """[p, y, v] of state x, then (q, y, v) of each vehicle at the current step (q = positions once
+        it has left the road)."""
+        if self.road is None:
+            return self._obs[x].copy()
+        sc = self.config.scenario
+        cars = [(min(p + self._t * v, sc.positions), y, v) for p, y, v in sc.traffic]
+        return np.array([*self._obs[x], *(n for c in cars for n in c)], dtype=np.int64)
 
     # ---------------------------------------------------------------- gymnasium API
 
@@ -266,7 +184,7 @@ class AssistiveDrivingEnv(gymnasium.Env):
             start = self._starts[int(self.np_random.integers(len(self._starts)))]
         self._x, self._t, self._done = start, 0, False
         self._trail, self._last = [start], None
-        return self._obs[start].copy(), {"state": start}
+        return self._observe(start), {"state": start}
 
     def step(self, action):
         if self._done:
@@ -275,21 +193,36 @@ class AssistiveDrivingEnv(gymnasium.Env):
         if not 0 <= a < 6:
             raise ValueError(f"action {action!r}: expected 0..5 ({', '.join(ACTIONS)})")
         x = self._x
+        crashed = False
+        if self.road is not None:  # her answer to the announcement among the vehicles of this step
+            if self._answered != self._t:
+                self._answer(self.leader_policy, self.her_utility(self._t), self.road.alive(self._t))
+                self._answered = self._t
         if self.driver == "argmax":
             b = self._argmax[x][a]
         else:
             b = bisect.bisect_right(self._cum[x][a], self.np_random.random())
         x2 = self._next[x][a][b]
-        g = self._reward[x][a][b]
+        if self.road is None:
+            g = self._reward[x][a][b]
+        else:
+            g = float(self.her_utility(self._t)[0][x, a, b])
+            crashed = bool(self.road.stages(self._t).collide[0, x, a, b])
+        crashed = crashed or x2 in self.tables.crash_states
         reached = x2 == self._goal
         self._x, self._t = x2, self._t + 1
-        terminated = reached
-        truncated = not reached and self._t >= self.max_steps
+        terminated = reached or (crashed and self.road is not None)  # a collision with a vehicle ends the drive
+        truncated = not terminated and self._t >= self.max_steps
         self._done = terminated or truncated
         self._trail.append(x2)
         self._last = (a, b, g + self._q * reached)
-        return (self._obs[x2].copy(), g + self._q * reached, terminated, truncated,
-                {"driver_action": b, "reached": reached, "driver_utility": g})
+        return (self._observe(x2), g + self._q * reached, terminated, truncated,
+                {"driver_action": b, "reached": reached, "driver_utility": g, "crashed": crashed})
+
+    @property
+    def episode_step(self) -> int:
+        """Steps taken in this episode (the vehicles are where they are at this step)."""
+        return self._t
 
     @property
     def state(self) -> int | None:

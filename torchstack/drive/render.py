@@ -38,9 +38,11 @@ def draw_vehicles(ax, scenario, step: int):
 
 
 def render_text(scenario: ScenarioConfig, trail: list, step: int, last) -> str:
-    """A text road: one line per lane (the top lane first), ``#`` obstacles, ``G`` the goal, ``*``
-    cells driven through, the car as its velocity ``0``/``1``/``2`` (``X`` in an obstacle)."""
+    """A text road: one line per lane (the top lane first), ``#`` obstacles, ``V`` the other vehicles
+    where they are at ``step``, ``G`` the goal, ``*`` cells driven through, the car as its velocity
+    ``0``/``1``/``2`` (``X`` in an obstacle or a vehicle)."""
     obstacles = set(map(tuple, scenario.obstacles))
+    cars = {(q + step * w, lane) for q, lane, w in scenario.traffic}
     gp, gy, _ = scenario.goal
     p, y, v = state_of(scenario, trail[-1]) if trail else (None, None, None)
     seen = {state_of(scenario, s)[:2] for s in trail[:-1]}
@@ -49,9 +51,11 @@ def render_text(scenario: ScenarioConfig, trail: list, step: int, last) -> str:
         row = []
         for pos in range(scenario.positions):
             if (pos, lane) == (p, y):
-                row.append("X" if (pos, lane) in obstacles else str(v))
+                row.append("X" if (pos, lane) in obstacles | cars else str(v))
             elif (pos, lane) in obstacles:
                 row.append("#")
+            elif (pos, lane) in cars:
+                row.append("V")
             elif (pos, lane) == (gp, gy):
                 row.append("G")
             else:
@@ -80,6 +84,7 @@ def render_frame(fig, scenario: ScenarioConfig, trail: list, step: int, last) ->
     fig.clf()
     ax = fig.add_subplot(1, 1, 1)
     draw_road(ax, scenario)
+    draw_vehicles(ax, scenario, step)
     if trail:
         pts = np.array([state_of(scenario, s) for s in trail])
         ax.plot(pts[:, 0], pts[:, 1], "-", color="tab:blue", lw=2, alpha=0.5)

@@ -33,13 +33,14 @@ def reachable(next_state: torch.Tensor, x: int, steps: int) -> torch.Tensor:
     return seen.nonzero().flatten()
 
 
-def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor | None, true_type: int, step: int,
+def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor | None, true_type: int | None, step: int,
                  options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, terminal: str = "none",
                  terminal_stages: int = 0, at: int | None = None) -> Plan:
     """:func:`~torchstack.drive.planning.make_plan` at episode ``step`` among traffic: the planner's model
     ``model [S, mL, mF]`` with coefficients ``w_model [6]`` for the vehicles (None: driver-only, keep
     everywhere), and the answer of driver ``true_type`` with her own utility among them.
 
+    ``true_type`` None: no answer is computed (the plan's response is keep; an assistant that only announces).
     ``at``: solve only on the states reachable from state ``at`` within the horizon (SPEC 8's X_set;
     the plan and her answer at ``at`` are the same, and its cost no longer grows with the road); the
     plan's other states then announce keep."""
@@ -47,7 +48,7 @@ def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor |
     cfg, ns, q = tables.config, tables.next_state, tables.terminal_reward
     alive = road.stages(step).alive
     S, mL, mF = ns.shape
-    her = road.her_utility(true_type, step)
+    her = None if true_type is None else road.her_utility(true_type, step)
     VT = q if model is None else planner_terminal(tables, model, terminal, terminal_stages)
     g = None if model is None else road.utility(model, w_model, step)
     goal = tables.arrival_goal
@@ -59,7 +60,7 @@ def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor |
         ns = torch.cat([local[ns[X]], torch.full((1, mL, mF), X.numel(), device=ns.device)])
         alive = torch.cat([alive[:, X], torch.ones_like(alive[:, :1])], 1)
         q_s, VT = (torch.cat([v[X], torch.zeros_like(v[:1])]) for v in (q, VT))
-        her = tuple(sub(h) for h in her)
+        her = None if her is None else tuple(sub(h) for h in her)
         g = None if g is None else tuple(sub(h) for h in g)
         goal = int(local[goal]) if goal is not None and int(local[goal]) < X.numel() else None
     else:
@@ -70,7 +71,11 @@ def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor |
         policy[..., KEEP] = 1.0
     else:
         policy = fse_dp(ns, g, g, VT, cfg.sigma, cfg.lam, cfg.gamma, goal, options, parallel, alive=alive).leader_policy
-    _, response = driver_best_response(ns, her, q_s, policy, cfg.sigma, cfg.lam, cfg.gamma, goal, alive=alive)
+    if her is None:
+        response = torch.zeros(cfg.horizon, n, mF, dtype=q.dtype, device=q.device)
+        response[..., KEEP] = 1.0
+    else:
+        _, response = driver_best_response(ns, her, q_s, policy, cfg.sigma, cfg.lam, cfg.gamma, goal, alive=alive)
     if at is None:
         return Plan(policy, response)
     full_policy = torch.zeros(cfg.horizon, S, mL, dtype=q.dtype, device=q.device)

@@ -42,6 +42,8 @@ class AssistiveDrivingVectorEnv(VectorEnv):
             raise ValueError("the vector form does not render: use AssistiveDrivingEnv")
         self.num_envs = E = int(num_envs)
         self.config = as_config(config)
+        if self.config.scenario.traffic:
+            raise ValueError("the vector form does not take traffic yet: use AssistiveDrivingEnv, which does")
         self.tables = build_tables(self.config.scenario) if tables is None else tables
         if driver not in DRIVERS:
             raise ValueError(f"driver {driver!r}: expected one of {', '.join(DRIVERS)}")

@@ -139,13 +139,19 @@ def draw_layouts(scenario: ScenarioConfig, layouts: LayoutsConfig, tries: int = 
 
 
 def draws_on_roads(config: Config) -> bool:
-    """The run's trees are drawn on roads (:func:`training_roads`) rather than on the still road of SPEC 5."""
-    return config.layouts.active or bool(config.scenario.traffic)
+    """The run's trees are drawn on roads (:func:`training_roads`) rather than on the scenario's own still road
+    (SPEC 5): on random layouts, or among the vehicles (``layouts.trees_among_traffic``)."""
+    return bool(config.layouts.count) or (config.layouts.trees_among_traffic and bool(config.scenario.traffic))
 
 
 def training_roads(config: Config, tables: Tables) -> tuple:
-    """The roads a run's trees are drawn on: the scenario's own (``tables``), or its random layouts."""
+    """The roads a run's trees are drawn on: the scenario's own (``tables``), or its random layouts; each
+    without its vehicles unless ``layouts.trees_among_traffic``."""
+    among = config.layouts.trees_among_traffic
     if not config.layouts.count:
-        return (Road(tables),)
+        own = tables if among or not tables.config.traffic else \
+            build_tables(dataclasses.replace(tables.config, traffic=())).to(tables.next_state.device)
+        return (Road(own),)
     dev = tables.next_state.device
-    return tuple(Road(build_tables(sc).to(dev)) for sc in draw_layouts(config.scenario, config.layouts))
+    return tuple(Road(build_tables(sc if among else dataclasses.replace(sc, traffic=())).to(dev))
+                 for sc in draw_layouts(config.scenario, config.layouts))

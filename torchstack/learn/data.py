@@ -186,13 +186,13 @@ def generate_dataset(tables: Tables, trees_per_type: int, seed: int, driver_acti
     """Decision trees for every driver type from one seeded generator (types in order 1..N).
 
     ``roads`` (:func:`torchstack.game.layouts.training_roads`) and ``start_steps``: each tree is drawn on
-    a road and at a start step drawn uniformly (SPEC 14, "Layouts"); its rows say which
-    (``layout``, ``step``). Without them, on ``tables``' own layout at step 0 (the paper's data, exactly)."""
+    a road (among its vehicles, if it has any) and at a start step drawn uniformly (SPEC 14, "Layouts"); its
+    rows say which (``layout``, ``step``). Without ``roads``, on ``tables``' own road without its vehicles
+    at step 0 (the paper's data, exactly)."""
     g = torch.Generator().manual_seed(seed)
-    if roads is None and start_steps == 1 and not tables.config.traffic:
+    if roads is None:
         return Records.cat([generate_trees(tables, k, trees_per_type, g, driver_action)
                             for k in range(tables.config.num_types)])
-    roads = roads or (Road(tables),)
     parts = []
     for k in range(tables.config.num_types):
         where = torch.randint(len(roads), (trees_per_type,), generator=g)
