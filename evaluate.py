@@ -106,9 +106,9 @@ def main(argv=None):
                          f"(set driver_types[{missing[0] - 1}].start in the config, or use --starts all or a list)")
     own_start = {k: state_index(sc, start_of(sc, k)) for k in types if start_of(sc, k) is not None}
     forced_cases = {k: v for k, v in forced_deviations(sc).items() if k in types and not sc.traffic}
-    if sc.traffic and (args.drives or args.sweep or "online" in schemes):
-        raise UsageError("--drives, --sweep and the online scheme do not take traffic yet (issue 26): "
-                         "evaluate this scenario with the other schemes")
+    if sc.traffic and (args.sweep or "online" in schemes):
+        raise UsageError("--sweep and the online scheme do not take traffic yet (issue 26): "
+                         "evaluate this scenario with the other schemes (--drives takes it)")
     if args.starts == "paper":
         starts_of = {k: [own_start[k]] for k in types}
     elif args.starts == "all":
@@ -201,7 +201,7 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
             drive_starts = [starts_of[k][int(i)] for i in order]
             for scheme in schemes:
                 episodes += _drives(args, config, tables, model, p_meta, k, scheme, plans.get(scheme), drive_starts,
-                                    gen, parallel)
+                                    gen, parallel, road)
         for scheme in schemes if not args.drives else ():
             for start in starts_of[k]:
                 for e in range(n_eps):
@@ -252,9 +252,11 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
     return 0
 
 
-def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, parallel):
-    """The records of one driver's drives from ``starts`` in a row under one scheme: a fixed plan, or
-    ``online`` (SPEC 12: learning from her rows as she drives, :class:`torchstack.drive.online_assistant.OnlineAssistant`)."""
+def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, parallel, road=None):
+    """The records of one driver's drives from ``starts`` in a row under one scheme: a fixed plan (among
+    traffic, ``road``: a planner of a new plan every step), or ``online`` (SPEC 12: learning from her rows as
+    she drives, :class:`torchstack.drive.online_assistant.OnlineAssistant`)."""
+    from torchstack.drive.traffic import run_traffic_episode
     from torchstack.drive.online_assistant import OnlineAssistant
     from torchstack.game.solver import LeaderSolverOptions
     from torchstack.drive.planning import run_episode
@@ -266,7 +268,11 @@ def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, p
                                     LeaderSolverOptions.from_config(config.solver), parallel=parallel)
     out = []
     for d, start in enumerate(starts):
-        if assistant is None:
+        if assistant is None and road is not None:
+            ep = run_traffic_episode(road, plan, k, start, config.step_limit, config.plan.planner_action, args.driver,
+                                     gen)
+            rec = _record(sc, k, scheme, start, ep, action_name, state_of)
+        elif assistant is None:
             ep = run_episode(tables, plan, k, start, config.step_limit, config.plan.planner_action, args.driver, gen)
             rec = _record(sc, k, scheme, start, ep, action_name, state_of)
         else:

@@ -230,6 +230,14 @@ def test_the_commands_drive_among_traffic_and_refuse_what_does_not_take_it(tmp_p
     assert all("crashed" in e for e in res["episodes"]) and all("crashed" in s for s in res["summary"])
     oracle = [e for e in res["episodes"] if e["scheme"] == "oracle"]
     assert not any(e["reached"] and e["crashed"] for e in oracle)
+    r = run("evaluate.py", "--ckpt", tmp_path / "m.pt", "--types", 3, "--schemes", "meta", "--drives", 3,
+            "--no-figures", "--data-dir", tmp_path / "data", "--out", tmp_path / "drives")
+    assert r.returncode == 0, r.stderr
+    eps = json.loads((tmp_path / "drives" / "results.json").read_text())["episodes"]
+    assert sorted(e["drive"] for e in eps if e["scheme"] == "meta") == [1, 2, 3]
+    assert all("crashed" in e and "regret" in e for e in eps)
+    r = run("evaluate.py", "--ckpt", tmp_path / "m.pt", "--schemes", "online", "--data-dir", tmp_path / "data")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "traffic" in r.stderr
     r = run("adapt.py", "--type", 3, "--ckpt", tmp_path / "m.pt", "--online", "--data-dir", tmp_path / "data")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "traffic" in r.stderr
     import gymnasium

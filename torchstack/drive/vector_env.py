@@ -8,17 +8,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 from ..config import ACTIONS
 from ..game.scenario import Tables, build_tables
-from .env import (
-    DRIVERS,
-    _cumulative,
-    _driver_table,
-    _start_index,
-    as_config,
-    check_policy,
-    keep_policy,
-    response_table,
-    start_states,
-)
+from .responses import (DRIVERS, _cumulative, _driver_table, _start_index, as_config, check_policy, keep_policy,
+                        response_table, start_states)
 
 
 class AssistiveDrivingVectorEnv(VectorEnv):
