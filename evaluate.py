@@ -503,9 +503,14 @@ def _write_json(path, obj):
 
 
 def _figures(out, sc, eps, types):
-    from torchstack.plots import save_reward_figure, save_trajectory_figure
+    from torchstack.plots import save_drive_strip, save_reward_figure, save_trajectory_figure
     for k in types:  # paper Fig. 3, with the oracle (true utility) below the adapted drive for comparison
         panels = [(s, eps[(k, s)]) for s in ("adapted", "oracle") if (k, s) in eps]
+        if panels and sc.traffic:  # the vehicles move: a strip of frames, one per step (SPEC 14)
+            s, e = panels[0]
+            save_drive_strip(os.path.join(out, f"drive_type{k + 1}_{s}.png"), sc, e.states,
+                             f"type {k + 1}, {s}: {'crashed' if e.crashed else 'reached' if e.reached else 'not reached'}"
+                             f", {e.steps} steps")
         if panels:
             save_trajectory_figure(os.path.join(out, f"fig3_type{k + 1}_adapted.png"), sc, [e.states for _, e in panels],
                                    [f"type {k + 1}, {s}: {'reached' if e.reached else 'not reached'}, {e.steps} steps"
