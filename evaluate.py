@@ -106,9 +106,9 @@ def main(argv=None):
                          f"(set driver_types[{missing[0] - 1}].start in the config, or use --starts all or a list)")
     own_start = {k: state_index(sc, start_of(sc, k)) for k in types if start_of(sc, k) is not None}
     forced_cases = {k: v for k, v in forced_deviations(sc).items() if k in types and not sc.traffic}
-    if sc.traffic and (args.sweep or "online" in schemes):
-        raise UsageError("--sweep and the online scheme do not take traffic yet (issue 26): "
-                         "evaluate this scenario with the other schemes (--drives takes it)")
+    if sc.traffic and "online" in schemes:
+        raise UsageError("the online scheme does not take traffic yet (issue 26): evaluate this scenario with the "
+                         "other schemes (--drives and --sweep take it)")
     if args.starts == "paper":
         starts_of = {k: [own_start[k]] for k in types}
     elif args.starts == "all":
@@ -217,7 +217,8 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
         if args.sweep:
             for scheme in schemes:
                 for start in starts_of[k]:
-                    sweeps.append(_sweep(tables, plans[scheme], k, scheme, start, config.step_limit, sc, state_of))
+                    sweeps.append(_sweep(tables, plans[scheme], k, scheme, start, config.step_limit, sc, state_of,
+                                         road))
         if k in forced_cases:
             start = own_start[k]
             force = [{"state": state_index(sc, s), "action": a} for s, a in forced_cases[k]]
@@ -345,17 +346,24 @@ def _record(sc, k, scheme, start, ep, action_name, state_of, episode=0):
             "forced_applied": ep.forced_applied, "notes": ep.notes}
 
 
-def _sweep(tables, plan, k, scheme, start, max_steps, sc, state_of):
-    """Every single deviation of one baseline drive: at each step, each other driver action, once."""
+def _sweep(tables, plan, k, scheme, start, max_steps, sc, state_of, road=None):
+    """Every single deviation of one baseline drive: at each step, each other driver action, once (among
+    traffic, ``road``: a new plan every step; a case records whether the drive crashed)."""
     from torchstack.drive.planning import run_episode
-    base = run_episode(tables, plan, k, start, max_steps)
+    from torchstack.drive.traffic import run_traffic_episode
+
+    def drive(force=None):
+        if road is not None:
+            return run_traffic_episode(road, plan, k, start, max_steps, force=force)
+        return run_episode(tables, plan, k, start, max_steps, force=force)
+    base = drive()
     cases = []
     for step, own in enumerate(base.driver_actions):
         for b in range(tables.next_state.shape[2]):
             if b == own:
                 continue
-            ep = run_episode(tables, plan, k, start, max_steps, force=[{"step": step, "action": b}])
-            cases.append({"step": step, "action": b, "reached": ep.reached,
+            ep = drive([{"step": step, "action": b}])
+            cases.append({"step": step, "action": b, "reached": ep.reached, "crashed": ep.crashed,
                           "delay": ep.steps - base.steps if ep.reached and base.reached else None})
     return {"type": k + 1, "scheme": scheme, "start": list(state_of(sc, start)), "baseline_reached": base.reached,
             "baseline_steps": base.steps, "cases": cases}

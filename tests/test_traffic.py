@@ -236,10 +236,13 @@ def test_the_commands_drive_among_traffic_and_refuse_what_does_not_take_it(tmp_p
     eps = json.loads((tmp_path / "drives" / "results.json").read_text())["episodes"]
     assert sorted(e["drive"] for e in eps if e["scheme"] == "meta") == [1, 2, 3]
     assert all("crashed" in e and "regret" in e for e in eps)
-    r = run("evaluate.py", "--ckpt", tmp_path / "m.pt", "--types", 3, "--schemes", "oracle", "--data-dir",
+    r = run("evaluate.py", "--ckpt", tmp_path / "m.pt", "--types", 3, "--schemes", "oracle", "--sweep", "--data-dir",
             tmp_path / "data", "--out", tmp_path / "fig")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "fig" / "drive_type3_oracle.png").stat().st_size > 10_000  # the drive as a strip of frames
+    sweep = json.loads((tmp_path / "fig" / "results.json").read_text())["sweep"]
+    assert sweep and all("crashed" in c for sw in sweep for c in sw["cases"])
+    assert sum(len(sw["cases"]) for sw in sweep) == 5 * sum(sw["baseline_steps"] for sw in sweep)
     r = run("evaluate.py", "--ckpt", tmp_path / "m.pt", "--schemes", "online", "--data-dir", tmp_path / "data")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "traffic" in r.stderr
     r = run("adapt.py", "--type", 3, "--ckpt", tmp_path / "m.pt", "--online", "--data-dir", tmp_path / "data")

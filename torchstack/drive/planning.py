@@ -167,16 +167,25 @@ def run_episode(tables: Tables, plan: Plan, true_type: int, start: int, max_step
         if ep.reached:
             break
         a = pick(plan.leader_policy[0, x], planner_action, generator)
-        b = pick(plan.driver_response[0, x], driver_action, generator)
-        for f in pending:
-            if f.get("state") == x or f.get("step") == step:
-                if b == f["action"]:
-                    ep.notes.append(f"forced action {f['action']} equals the driver's own choice at step {step}")
-                b = int(f["action"])
-                ep.forced_applied = True
-                pending.remove(f)
-                break
+        b = forced(pending, ep, x, step, pick(plan.driver_response[0, x], driver_action, generator))
         x = ep.step(tables, g_true, x, a, b)
+    return unforced(pending, ep)
+
+
+def forced(pending: list, ep: Episode, x: int, step: int, b: int) -> int:
+    """Her action b, or the first pending forced action of state ``x`` or ``step`` (then no longer pending)."""
+    for f in pending:
+        if f.get("state") == x or f.get("step") == step:
+            if b == f["action"]:
+                ep.notes.append(f"forced action {f['action']} equals the driver's own choice at step {step}")
+            ep.forced_applied = True
+            pending.remove(f)
+            return int(f["action"])
+    return b
+
+
+def unforced(pending: list, ep: Episode) -> Episode:
+    """``ep``, with a note for each forced action that never applied."""
     for f in pending:
         ep.notes.append(f"forced action {f} never applied: the drive did not visit that state/step")
     return ep

@@ -17,7 +17,7 @@ from ..game.distributed import LOCAL
 from ..game.fse import driver_best_response, fse_dp
 from ..game.solver import LeaderSolverOptions
 from ..game.layouts import Road, driver_coefficients, leader_coefficients  # noqa: F401 (the commands' names)
-from .planning import Episode, Plan, pick, planner_terminal
+from .planning import Episode, Plan, forced, pick, planner_terminal, unforced
 
 
 def reachable(next_state: torch.Tensor, x: int, steps: int) -> torch.Tensor:
@@ -108,20 +108,22 @@ def traffic_planner(road: Road, model: torch.Tensor | None, w_model: torch.Tenso
 
 def run_traffic_episode(road: Road, planner, true_type: int, start: int, max_steps: int,
                         planner_action: str = "argmax", driver_action: str = "argmax",
-                        generator: torch.Generator | None = None) -> Episode:
+                        generator: torch.Generator | None = None, force=None) -> Episode:
     """Drive from flat state ``start`` among the traffic (Alg. 4 with a new plan every step):
     ``planner(step, x) -> Plan`` (:func:`traffic_planner`); ends at the goal, at a collision with a vehicle (``crashed``) or after
-    ``max_steps``. Her reward at each step is her stage-0 utility among the vehicles (plus q at the goal)."""
+    ``max_steps``. Her reward at each step is her stage-0 utility among the vehicles (plus q at the goal).
+    ``force``: forced driver actions, as :func:`~torchstack.drive.planning.run_episode`'s."""
     tables = road.tables
     x = int(start)
     ep = Episode([x], [], [], [], reached=(x == tables.goal_index))
+    pending = [dict(f) for f in (force or [])]
     for step in range(max_steps):
         if ep.reached or ep.crashed:
             break
         plan = planner(step, x)
         a = pick(plan.leader_policy[0, x], planner_action, generator)
-        b = pick(plan.driver_response[0, x], driver_action, generator)
+        b = forced(pending, ep, x, step, pick(plan.driver_response[0, x], driver_action, generator))
         hit = bool(road.stages(step).collide[0, x, a, b])
         x = ep.step(tables, road.her_utility(true_type, step)[0], x, a, b)
         ep.crashed = ep.crashed or hit
-    return ep
+    return unforced(pending, ep)
