@@ -1,6 +1,8 @@
 """Assistants built from checkpoints: a checkpoint's driver model, optionally adapted to one type."""
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
 from .checkpoint import load_checkpoint
@@ -24,6 +26,8 @@ def load_assistant(path: str, driver_type: int | None = None, adapt: bool = Fals
     ``config`` and ``tables`` are what to build the env with; ``cls``: the assistant's class."""
     ck = load_checkpoint(path)
     config = ck["config"] if config is None else config
+    # her trees are drawn on the road she drives, not on the random layouts of meta-training (as the commands do)
+    config = dataclasses.replace(config, layouts=dataclasses.replace(config.layouts, count=0))
     tables = build_tables(config.scenario)
     model = model_of(config, tables)
     params = ck["params"]
