@@ -143,3 +143,15 @@ def test_a_drive_into_an_obstacle_is_crashed():
     assert ep.crashed == any(s in t.crash_states for s in ep.states)
     forced = run_episode(t, plan, 0, x, 2, force=[{"step": 0, "action": 0}])
     assert forced.states[1] in t.crash_states and forced.crashed
+
+
+def test_the_shipped_long_roads_are_the_paper_road_repeated():
+    """configs/long_road.toml and experiments/configs/long{40,100}.toml (docs/results.md's long roads): the
+    paper's three obstacles in every block of 10 positions, the goal at the far end, the step limit 1.5 P."""
+    from torchstack.config import load_config
+    for path, P in (("configs/long_road.toml", 60), ("experiments/configs/long40.toml", 40),
+                    ("experiments/configs/long100.toml", 100)):
+        c = load_config(path)
+        assert c.scenario.positions == P and tuple(c.scenario.goal) == (P - 1, 0, 0) and c.step_limit == 3 * P // 2
+        assert sorted(map(tuple, c.scenario.obstacles)) == sorted((10 * b + p, y) for b in range(P // 10)
+                                                                   for p, y in ((3, 0), (4, 1), (8, 1)))
