@@ -12,7 +12,7 @@ from torchstack.game.scenario import build_tables, coefficient_vector, state_of
 from torchstack.learn.data import TreeIndex, generate_dataset, generate_trees, random_leader_policies
 from torchstack.learn.features import stage_values
 from torchstack.learn.layouts import road_rows, road_utility, road_values, roads_predictive_loss
-from torchstack.learn.models import model_of
+from torchstack.learn.models import driver_model, model_of
 
 SMALL = ["positions=8", "obstacles=[[3,1]]", "goal=[7,0,0]", "traffic=[[4,0,1],[1,2,1]]"]
 LAYOUTS = ["layouts.count=3", "layouts.obstacles=[1,2]", "layouts.vehicles=[1,2]", "layouts.trees_among_traffic=true",
@@ -61,6 +61,7 @@ def test_the_layouts_table_is_validated_in_one_line():
 
 def test_the_paper_default_draws_its_trees_as_before():
     assert not draws_on_roads(Config())
+    assert all(driver_model(kind, build_tables()).roads is None for kind in ("tabular", "features", "residual"))
     t = build_tables()
     a, b = generate_dataset(t, 6, 1), generate_dataset(t, 6, 1, roads=None, start_steps=1)
     assert all(torch.equal(x, y) for x, y in zip(a.to_dict().values(), b.to_dict().values()))

@@ -71,6 +71,7 @@ class TabularModel(_StepSizes):
 
     def __init__(self, tables: Tables, train: TrainConfig | None = None, roads: tuple | None = None):
         self.tables = tables
+        self.roads = None  # its table is of one road without vehicles: [layouts] and trees among traffic refuse it
 
     def initial(self, train: TrainConfig, generator: torch.Generator) -> torch.Tensor:
         """g^L + init_noise * uniform(0, 1) (SPEC 6)."""
