@@ -81,6 +81,17 @@ LAYOUT_KEYS = ("obstacles", "traffic")
 used on any layout, so these may differ from its own (docs/configuration.md)."""
 
 
+def check_scenario(path: str, cfg: Config, expect_scenario: dict) -> None:
+    """Refuse (one line) a checkpoint whose config ``cfg`` was made for another scenario than
+    ``expect_scenario`` (a config's dict); the layout may differ where it was meta-trained on random layouts."""
+    free = (*SECTIONS, "seed", *(LAYOUT_KEYS if cfg.layouts.count else ()))
+    mine = {k: v for k, v in cfg.to_dict().items() if k not in free}
+    want = {k: v for k, v in expect_scenario.items() if k not in free}
+    diff = sorted(k for k in set(mine) | set(want) if mine.get(k) != want.get(k))
+    if diff:
+        raise CheckpointError(f"checkpoint {path!r} was made for another scenario (differs in: {', '.join(diff)})")
+
+
 def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | None = None) -> dict:
     """Load and check a checkpoint; returns the payload with ``config`` as a :class:`Config`.
 
@@ -103,13 +114,7 @@ def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | 
     except (ConfigError, KeyError, TypeError) as e:
         raise CheckpointError(f"checkpoint {path!r} has an invalid config ({e})") from None
     if expect_scenario is not None:
-        free = (*SECTIONS, "seed", *(LAYOUT_KEYS if cfg.layouts.count else ()))
-        mine = {k: v for k, v in cfg.to_dict().items() if k not in free}
-        want = {k: v for k, v in expect_scenario.items() if k not in free}
-        diff = sorted(k for k in set(mine) | set(want) if mine.get(k) != want.get(k))
-        if diff:
-            raise CheckpointError(f"checkpoint {path!r} was made for another scenario "
-                                  f"(differs in: {', '.join(diff)})")
+        check_scenario(path, cfg, expect_scenario)
     u = ck.get("utility")
     S = cfg.scenario.num_states
     if not isinstance(u, torch.Tensor) or tuple(u.shape) != (S, 6, 6):

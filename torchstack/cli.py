@@ -159,7 +159,7 @@ def load_meta_checkpoint(path: str, config_file: str | None, overrides: list[str
     """
     import dataclasses
 
-    from .checkpoint import LAYOUT_KEYS, load_checkpoint
+    from .checkpoint import LAYOUT_KEYS, check_scenario, load_checkpoint
     from .config import load_config
     if not os.path.exists(path):
         raise UsageError(f"checkpoint {path!r} does not exist (train one with: python train.py)")
@@ -167,11 +167,11 @@ def load_meta_checkpoint(path: str, config_file: str | None, overrides: list[str
     scenario_overrides = [o for o in overrides
                           if not o.split("=", 1)[0].startswith(("adapt.", "plan.", "online.", "solver.", "train.",
                                                                 "layouts."))]
-    if config_file or scenario_overrides:
-        own = None if config_file else load_checkpoint(path, kind="meta")["config"]
-        expect = load_config(config_file, scenario_overrides, base=own)
-    ck = load_checkpoint(path, expect_scenario=None if expect is None else expect.to_dict(), kind="meta")
+    ck = load_checkpoint(path, kind="meta")
     config = ck["config"]
+    if config_file or scenario_overrides:
+        expect = load_config(config_file, scenario_overrides, base=None if config_file else config)
+        check_scenario(path, config, expect.to_dict())
     if expect is not None and config.layouts.count:  # a road it never saw
         config = dataclasses.replace(config, scenario=dataclasses.replace(
             config.scenario, **{k: getattr(expect.scenario, k) for k in LAYOUT_KEYS}).validate())
