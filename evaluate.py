@@ -320,7 +320,7 @@ def _road_cross_entropy(model, tables, k, rows, solver, parallel, params: dict) 
     if model.kind == "tabular":
         return {}
     if tables.config.driver_types[k].has_coefficients:
-        from torchstack.drive.traffic import driver_coefficients
+        from torchstack.game.layouts import driver_coefficients
         params = {**params, "oracle": driver_coefficients(tables, k)}
     return {s: roads_predictive_loss(model.roads, model.features.c3, p, rows, solver, parallel)
             for s, p in params.items() if p is not None}

@@ -114,11 +114,13 @@ class AssistiveDrivingEnv(gymnasium.Env):
             own = start_of(sc, self.driver_index) if self.driver_index is not None else None
             start = own if own is not None else "random"
         self.road = Road(self.tables) if sc.traffic else None
+        self._her = None
         if self.road is not None:  # the vehicles' part of her utility: her coefficients (a table: the leader's)
             self._w = driver_coefficients(self.tables, self.driver_index) if driver_utility is None \
                 and self.driver_index is not None else leader_coefficients(self.tables)
         self.start = _start_index(self.tables, start)
-        self._starts = [s for s in start_states(self.tables) if self.road is None or s not in self._inside_vehicles()]
+        inside = self._inside_vehicles() if self.road is not None else set()
+        self._starts = [s for s in start_states(self.tables) if s not in inside]
         cars = [n for c in sc.traffic for n in (sc.positions + 1, sc.lanes, max(v for _, _, v in sc.traffic) + 1)]
         self.observation_space = spaces.MultiDiscrete([sc.positions, sc.lanes, sc.velocities, *cars], dtype=np.int64)
         self.action_space = spaces.Discrete(len(ACTIONS))
@@ -151,11 +153,13 @@ class AssistiveDrivingEnv(gymnasium.Env):
         self._cum = _cumulative(self.responses.numpy()).tolist()  # per (x, a), for bisect (~0.2 us a draw)
 
     def her_utility(self, step: int):
-        """Her per-stage utilities for a plan made at episode ``step`` among the vehicles (traffic), else
-        her ``[S, mL, mF]`` table."""
+        """Her per-stage utilities for a plan made at episode ``step`` among the vehicles (traffic; the last
+        step's kept, as a step asks for them twice), else her ``[S, mL, mF]`` table."""
         if self.road is None:
             return self.driver_utility
-        return self.road.utility(self.driver_utility, self._w, step)
+        if self._her is None or self._her[0] != step:
+            self._her = (step, self.road.utility(self.driver_utility, self._w, step))
+        return self._her[1]
 
     def _inside_vehicles(self) -> set:
         st = self.tables.states

@@ -38,6 +38,7 @@ class Road:
     terms: CostTerms = None
     _stages: dict = field(default_factory=dict)
     _hers: dict = field(default_factory=dict)
+    """Kept per-stage utilities: hers by (type, step), the leader's by ("leader", step)."""
 
     def __post_init__(self):
         if self.terms is None:
@@ -77,8 +78,11 @@ class Road:
         return self._hers[(k, step)]
 
     def leader_utility(self, step: int):
-        """The data-collection leader's per-stage utilities (g^L among the vehicles) at ``step``."""
-        return self.utility(self.tables.leader_reward, leader_coefficients(self.tables), step)
+        """The data-collection leader's per-stage utilities (g^L among the vehicles) at ``step`` (kept: every
+        meta iteration asks for them)."""
+        if ("leader", step) not in self._hers:
+            self._hers[("leader", step)] = self.utility(self.tables.leader_reward, leader_coefficients(self.tables), step)
+        return self._hers[("leader", step)]
 
 
 @dataclass(frozen=True)
