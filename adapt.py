@@ -62,8 +62,6 @@ def main(argv=None):
                          f"(or set driver_types[{k}].start in the config)")
     start = parse_state(args.start or ",".join(map(str, start_of(sc, k))), sc)
     ad = config.adapt
-    if args.online and sc.traffic:
-        raise UsageError("--online does not take traffic yet (issue 26): adapt from her trees (without --online)")
     if not args.online:
         for name in ("drives", "profile", "logdir"):
             if getattr(args, name) is not None:
@@ -184,8 +182,17 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
            else "") + (", lambda estimated" if o.estimate_lam else "")
         + (f"; profile {args.profile}: {assistant.drives} earlier drives, {len(assistant.rows)} rows" if prof else "")
         + f"); goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
-    oracle = run_episode(tables, make_plan(tables, tables.driver_reward[k], k, LeaderSolverOptions.from_config(config.solver), parallel=parallel),
-                         k, start, config.step_limit)
+    solver = LeaderSolverOptions.from_config(config.solver)
+    if sc.traffic:  # her own utility as the planner's model, a new plan at every step (SPEC 14)
+        from torchstack.drive.traffic import driver_coefficients, run_traffic_episode, traffic_planner
+        planner = traffic_planner(assistant.road, tables.driver_reward[k], driver_coefficients(tables, k), k, solver,
+                                  parallel, config.plan.terminal_value, config.plan.terminal_stages)
+        oracle = run_traffic_episode(assistant.road, planner, k, start, config.step_limit)
+    else:
+        oracle = run_episode(tables, make_plan(tables, tables.driver_reward[k], k, solver, parallel=parallel,
+                                               terminal=config.plan.terminal_value,
+                                               terminal_stages=config.plan.terminal_stages),
+                             k, start, config.step_limit)
     writer = None
     if args.logdir and parallel.is_writer:
         from torch.utils.tensorboard import SummaryWriter
@@ -207,7 +214,8 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
                     + (f" {ep.lam_hat[i]:.2f}" if o.estimate_lam else ""))
             say(f"{ep.steps:>4}  {str(list(state_of(sc, ep.states[-1]))):<14}")
             regret = oracle.total_reward - ep.total_reward
-            say(f"reached goal: {'yes' if ep.reached else 'no'}; steps: {ep.steps}; explored steps: {sum(ep.explored)}; "
+            say(f"reached goal: {'yes' if ep.reached else 'no'}; " + ("crashed; " if ep.crashed else "")
+                + f"steps: {ep.steps}; explored steps: {sum(ep.explored)}; "
                 f"driver's accumulated reward: {ep.total_reward:.3f} (oracle {oracle.total_reward:.3f}, regret "
                 f"{regret:.3f})")
             if writer is not None:
@@ -221,7 +229,7 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
                 save_profile(args.profile, assistant, k, source=os.path.abspath(args.ckpt))
             trajectories.append(ep.states)
             titles.append(f"type {k + 1}, online, drive {n}: {'reached' if ep.reached else 'did not reach'} the goal "
-                          f"in {ep.steps} steps ({sum(ep.explored)} explored)")
+                          f"in {ep.steps} steps ({sum(ep.explored)} explored" + ("; crashed)" if ep.crashed else ")"))
     finally:
         if writer is not None:
             writer.close()
@@ -230,7 +238,10 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
         say("coefficients after the drives: " + ", ".join(f"{n} = {v:.3f}" for n, v in zip(COEFFICIENTS, c.tolist()))
             + (f"; lambda-hat {assistant.lam_hat:.2f}" if o.estimate_lam else ""))
     fig = os.path.join(out, f"{stem}.type{k + 1}.online.png")
-    if parallel.is_writer:
+    if parallel.is_writer and sc.traffic:  # the vehicles move: a frame per step of the last drive
+        from torchstack.plots import save_drive_strip
+        save_drive_strip(fig, sc, trajectories[-1], titles[-1])
+    elif parallel.is_writer:
         save_trajectory_figure(fig, sc, trajectories[-4:], titles[-4:])
     if args.profile:
         say(f"profile: {args.profile}")

@@ -106,9 +106,6 @@ def main(argv=None):
                          f"(set driver_types[{missing[0] - 1}].start in the config, or use --starts all or a list)")
     own_start = {k: state_index(sc, start_of(sc, k)) for k in types if start_of(sc, k) is not None}
     forced_cases = {k: v for k, v in forced_deviations(sc).items() if k in types and not sc.traffic}
-    if sc.traffic and "online" in schemes:
-        raise UsageError("the online scheme does not take traffic yet (issue 26): evaluate this scenario with the "
-                         "other schemes (--drives and --sweep take it)")
     if args.starts == "paper":
         starts_of = {k: [own_start[k]] for k in types}
     elif args.starts == "all":
@@ -266,7 +263,7 @@ def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, p
     assistant = None
     if scheme == "online":
         assistant = OnlineAssistant(tables, model, p_meta, config.online, config.adapt, config.plan,
-                                    LeaderSolverOptions.from_config(config.solver), parallel=parallel)
+                                    LeaderSolverOptions.from_config(config.solver), parallel=parallel, road=road)
     out = []
     for d, start in enumerate(starts):
         if assistant is None and road is not None:

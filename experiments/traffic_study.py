@@ -18,6 +18,12 @@ success per type, crashes <= 0.5 %; on layouts never seen: >= 95 %, <= 1 %).
     python experiments/traffic_study.py --seeds 5 --out experiments/out/traffic
     python experiments/traffic_study.py --seeds 5 --unseen 3 --out experiments/out/layouts \\
         --set layouts.count=16 --set layouts.obstacles=[2,4] --set layouts.vehicles=[1,3]
+
+With ``--drives D`` each type drives D times in a row from seeded starts (``evaluate.py --drives D``, into
+``OUT/sS/drivesD``), by default under ``online,adapted,meta,oracle``: the online scheme learns from her
+drives among the vehicles (SPEC 12); the report adds the mean regret over the second half of the drives.
+
+    python experiments/traffic_study.py --seeds 5 --drives 10 --out experiments/out/traffic
 """
 import argparse
 import dataclasses
@@ -43,16 +49,23 @@ def unseen_layouts(args) -> list:
     return [lay for lay in pool if lay not in seen][:args.unseen]
 
 
+def schemes(args) -> str:
+    return args.schemes or ("online,adapted,meta,oracle" if args.drives else SCHEMES)
+
+
 def runs(args) -> list:
     """``(checkpoint, output folder, evaluate's extra arguments)`` of every evaluation."""
     out = []
+    here = [f"drives{args.drives}"] if args.drives else []
     layouts = unseen_layouts(args) if args.unseen else [None]
     for s in range(args.seeds):
         ck = os.path.join(args.out, f"s{s}.pt")
         for i, lay in enumerate(layouts):
             extra = [] if lay is None else ["--set", f"obstacles={json.dumps([list(o) for o in lay.obstacles])}",
                                             "--set", f"traffic={json.dumps([list(c) for c in lay.traffic])}"]
-            out.append((s, ck, os.path.join(args.out, f"s{s}", *([f"L{i}"] if lay is not None else [])), extra))
+            if args.drives:
+                extra = extra + ["--drives", str(args.drives)]
+            out.append((s, ck, os.path.join(args.out, f"s{s}", *([f"L{i}"] if lay is not None else []), *here), extra))
     return out
 
 
@@ -69,23 +82,36 @@ def run(args):
                             *common], check=True)
             os.replace(part, ck)
         subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--ckpt", ck, "--config", args.config,
-                        *extra, "--starts", args.starts, "--schemes", SCHEMES, "--no-figures", "--out", out, *common],
+                        *extra, "--starts", args.starts, "--schemes", schemes(args), "--no-figures", "--out", out, *common],
                        check=True, stdout=subprocess.DEVNULL)
 
 
+def mean_se(xs: list) -> tuple:
+    """The mean of ``xs`` and its standard error (nan where undefined)."""
+    m = sum(xs) / len(xs) if xs else float("nan")
+    se = math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1) / len(xs)) if len(xs) > 1 else float("nan")
+    return m, se
+
+
 def report(args):
-    rows = {}
+    rows, late = {}, {}
     for s, _, out, _ in runs(args):
         path = os.path.join(out, "results.json")
         if not os.path.exists(path):
             continue
-        for r in json.load(open(path))["summary"]:
+        res = json.load(open(path))
+        for r in res["summary"]:
             rows.setdefault((r["type"], r["scheme"]), {}).setdefault(s, []).append(r)
-    print("| type | scheme | seeds | drives | success | crashed | mean steps | mean regret (± s.e. over seeds) |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+        for e in res["episodes"]:  # --drives: the second half of her drives
+            if args.drives and e.get("drive", 0) > args.drives // 2 and e.get("regret") is not None:
+                late.setdefault((e["type"], e["scheme"]), {}).setdefault(s, []).append(e["regret"])
+    order = schemes(args).split(",")
+    extra_col = " late regret |" if args.drives else ""
+    print(f"| type | scheme | seeds | drives | success | crashed | mean steps | mean regret (± s.e. over seeds) |{extra_col}")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |" + (" --- |" if args.drives else ""))
     misses = []
     ok_min, crash_max = (0.95, 0.01) if args.unseen else (0.97, 0.005)
-    for (k, scheme), by_seed in sorted(rows.items(), key=lambda kv: (kv[0][0], SCHEMES.split(",").index(kv[0][1]))):
+    for (k, scheme), by_seed in sorted(rows.items(), key=lambda kv: (kv[0][0], order.index(kv[0][1]))):
         rs = [r for v in by_seed.values() for r in v]
         n = sum(r["episodes"] for r in rs)
         ok, crash = sum(r["reached"] for r in rs) / n, sum(r.get("crashed", 0) for r in rs) / n
@@ -95,10 +121,13 @@ def report(args):
             m_eps = [(r["mean_regret"], r["episodes"]) for r in v if r["mean_regret"] is not None]
             if m_eps:
                 reg.append(sum(m * e for m, e in m_eps) / sum(e for _, e in m_eps))
-        m = sum(reg) / len(reg) if reg else float("nan")
-        se = math.sqrt(sum((x - m) ** 2 for x in reg) / (len(reg) - 1) / len(reg)) if len(reg) > 1 else float("nan")
+        m, se = mean_se(reg)
+        tail = ""
+        if args.drives:
+            lm, lse = mean_se([sum(v) / len(v) for v in late.get((k, scheme), {}).values()])
+            tail = f" {lm:.3f} ± {lse:.3f} |"
         print(f"| {k} | {scheme} | {len(by_seed)} | {n} | {100 * ok:.1f} % | {100 * crash:.2f} % | {steps:.2f} | "
-              f"{m:.3f} ± {se:.3f} |")
+              f"{m:.3f} ± {se:.3f} |{tail}")
         if scheme == "adapted" and (ok < ok_min or crash > crash_max):
             misses.append(f"type {k}: success {100 * ok:.1f} %, crashes {100 * crash:.2f} %")
     print(f"\ntargets (adapted: success >= {100 * ok_min:.0f} %, crashes <= {100 * crash_max:.1f} % per type):",
@@ -113,6 +142,9 @@ def main(argv=None):
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="train.py's --set (repeatable)")
     p.add_argument("--unseen", type=int, default=0, help="evaluate on this many random layouts never seen")
     p.add_argument("--unseen-seed", type=int, default=999, help="seed of the layouts never seen")
+    p.add_argument("--drives", type=int, default=0, help="D drives in a row per type (evaluate.py --drives D)")
+    p.add_argument("--schemes", default=None, help=f"evaluate.py's --schemes (default {SCHEMES}; with --drives "
+                   "online,adapted,meta,oracle)")
     p.add_argument("--out", default=os.path.join(ROOT, "experiments", "out", "traffic"))
     p.add_argument("--report", action="store_true", help="print the tables of the finished runs and stop")
     args = p.parse_args(argv)

@@ -75,7 +75,7 @@ def test_data_is_reloaded_not_regenerated(trained, tmp_path):
     assert "data: reloaded" in r.stdout
 
 
-@pytest.mark.parametrize("n", [1, 2, 3, 4, 5])
+@pytest.mark.parametrize("n", [3, *(pytest.param(n, marks=pytest.mark.slow) for n in (1, 2, 4, 5))])  # 5 s each
 def test_adapt_every_type(trained, tmp_path, n):
     d, _ = trained
     r = run("adapt.py", "--type", n, "--ckpt", d / "meta.pt", "--data-dir", d / "data", "--out", tmp_path,

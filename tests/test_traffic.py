@@ -149,6 +149,7 @@ def test_her_answer_among_traffic_is_her_dp_with_per_stage_utilities():
     assert fse.leader_policy.shape == (sc.horizon, 90, 6)
 
 
+@pytest.mark.slow  # 11 s; the default suite is kept under 5 min on 2 cores
 def test_the_oracle_reaches_the_goal_among_traffic_without_a_crash():
     """Among traffic the oracle (her true utility, a new plan every step) brings every type to the goal
     from the paper's starts without a crash; driver-only brings none."""
@@ -205,7 +206,8 @@ def test_a_plan_on_the_reachable_states_is_the_plan_at_its_state():
 def test_the_commands_drive_among_traffic_and_refuse_what_does_not_take_it(tmp_path):
     """train.py, adapt.py and evaluate.py on a scenario with traffic: adapt.py drives her with a new plan
     every step and saves a strip of frames; evaluate.py counts crashes and leaves out the starts where
-    every move meets a vehicle; --online and the env say in one line that they do not take traffic."""
+    every move meets a vehicle; online learning drives among them (evaluate.py --schemes online, adapt.py
+    --online); the vector env says in one line that it does not take traffic."""
     import json
 
     from test_cli import run  # noqa: E402  (tests/ is on sys.path)
@@ -243,10 +245,18 @@ def test_the_commands_drive_among_traffic_and_refuse_what_does_not_take_it(tmp_p
     sweep = json.loads((tmp_path / "fig" / "results.json").read_text())["sweep"]
     assert sweep and all("crashed" in c for sw in sweep for c in sw["cases"])
     assert sum(len(sw["cases"]) for sw in sweep) == 5 * sum(sw["baseline_steps"] for sw in sweep)
-    r = run("evaluate.py", "--ckpt", tmp_path / "m.pt", "--schemes", "online", "--data-dir", tmp_path / "data")
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "traffic" in r.stderr
-    r = run("adapt.py", "--type", 3, "--ckpt", tmp_path / "m.pt", "--online", "--data-dir", tmp_path / "data")
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "traffic" in r.stderr
+    r = run("evaluate.py", "--ckpt", tmp_path / "m.pt", "--types", 3, "--schemes", "online,oracle", "--drives", 2,
+            "--no-figures", "--data-dir", tmp_path / "data", "--out", tmp_path / "online")
+    assert r.returncode == 0, r.stderr
+    eps = json.loads((tmp_path / "online" / "results.json").read_text())["episodes"]
+    online = [e for e in eps if e["scheme"] == "online"]
+    assert len(online) == 2 and all("crashed" in e and "regret" in e and e["observed_steps"] for e in online)
+    assert online[1]["observed_steps"] == online[0]["steps"] + online[1]["steps"]
+    r = run("adapt.py", "--type", 3, "--ckpt", tmp_path / "m.pt", "--online", "--data-dir", tmp_path / "data",
+            "--out", tmp_path / "ao", "--profile", tmp_path / "her.pt")
+    assert r.returncode == 0, r.stderr
+    assert "drive 1:" in r.stdout and "(oracle" in r.stdout and (tmp_path / "ao" / "m.type3.online.png").is_file()
+    assert (tmp_path / "her.pt").is_file()
     import gymnasium
 
     import torchstack.drive.env  # noqa: F401  (registers the env)

@@ -199,7 +199,8 @@ def save_profile(path: str, assistant, driver_type: int, source: str | None = No
                  "driver_type": driver_type + 1, "drives": assistant.drives, "source": source,
                  "rows": {k: v.detach().cpu() for k, v in assistant.rows.to_dict().items()},
                  "params": [p.detach().cpu() for p in leaves], "log_lam": log_lam.detach().cpu(),
-                 "policies": assistant.policies.detach().cpu(), "row_plan": assistant.row_plan.cpu()}, path)
+                 "policies": assistant.policies.detach().cpu(), "row_plan": assistant.row_plan.cpu(),
+                 "plan_steps": assistant.plan_steps.cpu()}, path)
 
 
 def _scenario_of(scenario) -> dict:
@@ -209,7 +210,7 @@ def _scenario_of(scenario) -> dict:
 def load_profile(path: str, model, tables, driver_type: int | None = None) -> dict:
     """A profile written by :func:`save_profile`, checked against the driver model, the scenario and
     (if given, 0-based) the driver type: ``{"rows": Records, "theta": (params, log_lam), "drives": n,
-    "policies": [P, T, S, mL], "row_plan": [N], "driver_type": k}``."""
+    "policies": [P, T, S, mL], "row_plan": [N], "plan_steps": [P], "driver_type": k}``."""
     d = _load(path, "profile")
     if d.get("format") != PROFILE_FORMAT or d.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"profile {path!r} is not a torchstack driver profile of version {FORMAT_VERSION}")
@@ -224,4 +225,5 @@ def load_profile(path: str, model, tables, driver_type: int | None = None) -> di
     params = leaves if len(leaves) > 1 else leaves[0]
     rows = Records(**{k: v.to(dev) for k, v in d["rows"].items()})
     return {"rows": rows, "theta": (params, d["log_lam"].to(dev)), "drives": int(d["drives"]),
-            "driver_type": int(d["driver_type"]) - 1, "policies": d["policies"].to(dev), "row_plan": d["row_plan"].to(dev)}
+            "driver_type": int(d["driver_type"]) - 1, "policies": d["policies"].to(dev), "row_plan": d["row_plan"].to(dev),
+            "plan_steps": d.get("plan_steps", torch.zeros(d["policies"].shape[0], dtype=torch.long)).to(dev)}

@@ -75,14 +75,19 @@ def safe(B: torch.Tensor, U: torch.Tensor, pi: torch.Tensor, unsafe: torch.Tenso
     return ~bad.reshape(-1, U.shape[0]).any(0)
 
 
-def fisher(model, theta, states: torch.Tensor, cont: torch.Tensor, U: torch.Tensor, with_lam: bool) -> torch.Tensor:
+def fisher(model, theta, states: torch.Tensor, cont: torch.Tensor, U: torch.Tensor, with_lam: bool,
+           extra_jacobian: torch.Tensor | None = None) -> torch.Tensor:
     """Fisher information ``[N, P, P]`` of her answer at each (x_n, u_n) about v = w (P = 6), or
     (w, log lam) (P = 7) ``with_lam``: J^T (diag y - y y^T) J, J = d(lam B_n^T u_n)/dv, from the
     closed-form d g_w / d w (:func:`torchstack.game.scenario.coefficient_jacobian`; d/d log lam of the
-    logits is the logits). ``states [N]``, ``cont [N, mL, mF]``, ``U [N, mL]``."""
+    logits is the logits). ``states [N]``, ``cont [N, mL, mF]`` (what B_n adds to the model's
+    utility at x_n), ``U [N, mL]``; ``extra_jacobian [N, mL, mF, 6]``: the derivative in w of what
+    ``cont`` holds besides her continuation (the vehicles' part of her stage utility, SPEC 14)."""
     params, log_lam = theta
     params, lam = tree_map(torch.Tensor.detach, params), torch.exp(log_lam.detach())
     dg = model.coefficient_jacobian(params, states)  # [N, mL, mF, 6]
+    if extra_jacobian is not None:
+        dg = dg + extra_jacobian
     J = lam * torch.einsum("na,nabp->nbp", U, dg)
     z = lam * torch.einsum("na,nab->nb", U, model.utility_at(params, states) + cont)
     if with_lam:

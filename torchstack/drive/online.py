@@ -9,11 +9,18 @@ The functional core (tensors in, tensors out; ``theta = (params, log_lam)``, a d
 parameters and the log of her rationality):
 
 * :func:`plan_of`, :func:`reaches` -- the FSE under a driver model (Alg. 4): the announcement, her
-  V^F and predicted response; whether the drive it predicts reaches the goal;
+  V^F and predicted response; whether the drive it predicts reaches the goal (among traffic,
+  :func:`progresses`: whether it meets no vehicle and gains ground within its horizon);
 * :func:`row_continuations`, :func:`drive_rows`, :func:`online_loss`, :func:`adapt_online` -- her
   rows with her continuation against the plan announced when she answered (differentiable in the
   model), the negative log-posterior of eq. (9) over them, and its minimum by Fisher scoring;
   :func:`posterior_precision`, the Laplace posterior's precision after her rows.
+
+Among traffic (SPEC 14) a plan is made at every episode step (``road``: the
+:class:`~torchstack.game.layouts.Road` driven, ``step``: the step a plan was made at): each plan's
+stages see the vehicles of its step, a row's stage utility is the model's among the vehicles of its
+plan's step (the vehicles' part with the model's own coefficients w, differentiable), and her
+continuation is 0 after a move that meets a vehicle. Without a road every function is as before.
 
 What each step announces (the information criterion) is :mod:`torchstack.drive.information`'s;
 the shell that keeps one driver's rows, plans and parameters across steps and drives is
@@ -28,7 +35,9 @@ from torch.func import grad_and_value
 
 from ..game.distributed import LOCAL
 from ..game.fse import driver_best_response, fse_dp
+from ..game.layouts import Road, leader_coefficients
 from ..game.scenario import Tables
+from ..game.traffic import StageTables, stack_stages, traffic_jacobian, traffic_utility
 from ..game.solver import LeaderSolverOptions
 from ..learn.data import Records
 from ..learn.meta import inner_step, tree_map, trust_region
@@ -42,16 +51,30 @@ LOG_LAM_RANGE = (math.log(0.1), math.log(1000.0))
 # --------------------------------------------------------------------------- plans and outcomes
 
 
+def among(road: Road | None) -> bool:
+    """Whether ``road`` has traffic (the functions below then take the vehicles into account)."""
+    return road is not None and road.has_traffic
+
+
+def vehicle_coefficients(model, params, tables: Tables) -> torch.Tensor:
+    """``[6]``: what a driver model sees the vehicles with: a structured model's own w (differentiable
+    in ``params``), the leader's coefficients for the tabular model (which has none)."""
+    return model.coefficients(params) if model.kind != "tabular" else leader_coefficients(tables)
+
+
 def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSolverOptions = LeaderSolverOptions(),
-            parallel=LOCAL, terminal: str = "none", terminal_stages: int = 0):
+            parallel=LOCAL, terminal: str = "none", terminal_stages: int = 0, road: Road | None = None,
+            w: torch.Tensor | None = None, step: int = 0):
     """The planner's FSE with driver model ``utility [S, mL, mF]`` as both players' utility (Alg. 4)
     and rationality ``lam``: ``(announced y^L [T, S, mL], her V^F under the model [T+1, S], her
     predicted response y^F [T, S, mF])``; ``terminal``: its value beyond the horizon
-    (:func:`~torchstack.drive.planning.planner_terminal`)."""
+    (:func:`~torchstack.drive.planning.planner_terminal`). Among traffic (``road``): the plan made at
+    episode ``step``, the model seeing the vehicles with coefficients ``w [6]``."""
     cfg = tables.config
     VT = planner_terminal(tables, utility, terminal, terminal_stages)
-    fse = fse_dp(tables.next_state, utility, utility, VT, cfg.sigma, lam, cfg.gamma,
-                 tables.arrival_goal, options, parallel)
+    g, alive = (road.utility(utility, w, step), road.alive(step)) if among(road) else (utility, None)
+    fse = fse_dp(tables.next_state, g, g, VT, cfg.sigma, lam, cfg.gamma, tables.arrival_goal, options, parallel,
+                 alive=alive)
     return fse.leader_policy, fse.driver_value, fse.driver_response
 
 
@@ -67,51 +90,105 @@ def reaches(tables: Tables, policy: torch.Tensor, response: torch.Tensor, x: int
     return x == goal
 
 
-def continuation(tables: Tables, VF1: torch.Tensor) -> torch.Tensor:
-    """gamma V^F_1(f(x, a, b)) ``[S, mL, mF]`` from her values at stage 1 ``[S]``."""
-    return tables.config.gamma * VF1[tables.next_state]
+def progresses(road: Road, step: int, policy: torch.Tensor, response: torch.Tensor, x: int, steps: int) -> bool:
+    """Among traffic, what a plan made at ``step`` predicts over its horizon (stage tau at step + tau,
+    both players' first maxima, at most ``steps`` steps): the drive meets no vehicle, and it reaches
+    the goal or ends nearer to it than ``x`` (a plan is remade at every step, so that is all it says)."""
+    tables = road.tables
+    goal, collide = tables.goal_index, road.stages(step).collide
+    p_goal = int(tables.states[goal, 0])
+    x0 = x
+    for tau in range(min(steps, policy.shape[0])):
+        if x == goal:
+            return True
+        a, b = int(policy[tau, x].argmax()), int(response[tau, x].argmax())
+        if bool(collide[tau, x, a, b]):
+            return False
+        x = int(tables.next_state[x, a, b])
+    return x == goal or abs(int(tables.states[x, 0]) - p_goal) < abs(int(tables.states[x0, 0]) - p_goal)
 
 
-def true_continuation(tables: Tables, k: int, policy: torch.Tensor) -> torch.Tensor:
+def continuation(tables: Tables, VF1: torch.Tensor, alive: torch.Tensor | None = None) -> torch.Tensor:
+    """gamma V^F_1(f(x, a, b)) ``[S, mL, mF]`` from her values at stage 1 ``[S]``; 0 where ``alive [S, mL, mF]``
+    is False (a move that meets a vehicle ends the drive)."""
+    V = tables.config.gamma * VF1[tables.next_state]
+    return V if alive is None else torch.where(alive, V, torch.zeros_like(V))
+
+
+def true_continuation(tables: Tables, k: int, policy: torch.Tensor, road: Road | None = None,
+                      step: int = 0) -> torch.Tensor:
     """Her own gamma V^F_1(f(x, ., .)) ``[S, mL, mF]``: driver ``k`` (0-based) best-responding to the
-    announced ``policy [T, S, mL]`` with her true utility and the scenario's lambda."""
+    announced ``policy [T, S, mL]`` with her true utility and the scenario's lambda (among traffic:
+    her own per-stage utilities for a plan made at ``step``)."""
     cfg = tables.config
-    V, _ = driver_best_response(tables.next_state, tables.driver_reward[k], tables.terminal_reward, policy,
-                                cfg.sigma, cfg.lam, cfg.gamma, tables.arrival_goal)
-    return continuation(tables, V[1])
+    g, alive = (road.her_utility(k, step), road.alive(step)) if among(road) else (tables.driver_reward[k], None)
+    V, _ = driver_best_response(tables.next_state, g, tables.terminal_reward, policy,
+                                cfg.sigma, cfg.lam, cfg.gamma, tables.arrival_goal, alive=alive)
+    return continuation(tables, V[1], None if alive is None else alive[0])
 
 # --------------------------------------------------------------------------- rows and adaptation
 
 
+def vehicle_rows(road: Road, w: torch.Tensor, steps: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+    """``[..., N, mL, mF]`` what the vehicles add to each row's stage utility (stage 0 of a plan made at
+    ``steps [N]``, at ``states [N]``) under coefficients ``w [..., 6]``: differentiable in w, and computed
+    on the rows' states alone, in one pass (:func:`~torchstack.game.traffic.traffic_utility`)."""
+    cfg = road.tables.config
+    known, inv = torch.unique(steps, return_inverse=True)
+    st = stack_stages([road.stages(k) for k in known.tolist()])
+    rows = StageTables(0, st.collide[inv, :1, states][:, :, None], (), st.cells[inv, :1])  # [N, 1, 1, mL, mF]
+    extra = traffic_utility(road.terms.at(states[:, None, None]), rows, w, float(cfg.leader_costs.c3), cfg.gamma)
+    return extra[..., 0, 0, :, :]
+
+
 def row_continuations(tables: Tables, utility: torch.Tensor, lam, plans: torch.Tensor, which: torch.Tensor,
-                      states: torch.Tensor) -> torch.Tensor:
+                      states: torch.Tensor, road: Road | None = None, w: torch.Tensor | None = None,
+                      steps: torch.Tensor | None = None) -> torch.Tensor:
     """gamma V^F_1(f(x_n, ., .)) ``[N, mL, mF]`` of each of her rows under the driver model
     ``utility [S, mL, mF]`` and rationality ``lam``: her DP against the plan the assistant had
     announced when she answered (``plans [P, T, S, mL]``, ``which [N]`` each row's plan), for she
-    weighed the future announced then. A softmax DP per plan, differentiable in the model."""
+    weighed the future announced then. A softmax DP per plan, differentiable in the model.
+    Among traffic (``road``): plan p was made at episode step ``steps[p]``, its stages among the
+    vehicles of that step as the model sees them (coefficients ``w [6]``), 0 after a collision."""
     cfg = tables.config
     ns = tables.next_state
     if not states.numel():
         return torch.zeros(0, *ns.shape[1:], dtype=utility.dtype, device=utility.device)
-    V, _ = driver_best_response(ns, utility, tables.terminal_reward, plans, cfg.sigma, lam, cfg.gamma,
-                                tables.arrival_goal)  # [P, T+1, S]
-    return cfg.gamma * V[:, 1][which[:, None, None], ns[states]]
+    g, alive = utility, None
+    if among(road):
+        known, inv = torch.unique(steps, return_inverse=True)
+        st = stack_stages([road.stages(k) for k in known.tolist()])
+        extra = traffic_utility(road.terms, st, w, float(cfg.leader_costs.c3), cfg.gamma)[inv]  # [P, T, S, mL, mF]
+        g = tuple(utility + extra[:, t] for t in range(extra.shape[1]))
+        alive = (~st.collide)[inv].transpose(0, 1)  # [T, P, S, mL, mF]
+    V, _ = driver_best_response(ns, g, tables.terminal_reward, plans, cfg.sigma, lam, cfg.gamma,
+                                tables.arrival_goal, alive=alive)  # [P, T+1, S]
+    cont = cfg.gamma * V[:, 1][which[:, None, None], ns[states]]
+    if alive is None:
+        return cont
+    return torch.where(alive[0][which, states], cont, torch.zeros_like(cont))
 
 
-def drive_rows(rows: Records, policies: torch.Tensor, row_plan: torch.Tensor, mF: int):
+def drive_rows(rows: Records, policies: torch.Tensor, row_plan: torch.Tensor, mF: int,
+               plan_steps: torch.Tensor | None = None):
     """Her observed steps as the loss's rows: ``(plans [P, T, S, mL] the plans they were answered
-    under, which [N] each row's, leader [N, mL] the announced u, action [N, mF] one-hot, state [N])``
-    from ``policies [*, T, S, mL]`` (every plan announced) and ``row_plan [N]`` (indices into it)."""
+    under, steps [P] the episode step each was made at, which [N] each row's, leader [N, mL] the
+    announced u, action [N, mF] one-hot, state [N])`` from ``policies [*, T, S, mL]`` (every plan
+    announced), ``row_plan [N]`` (indices into it) and ``plan_steps [*]`` (default: all at step 0)."""
     used, which = torch.unique(row_plan, return_inverse=True)
     action = torch.nn.functional.one_hot(rows.action, mF).to(rows.leader.dtype)
-    return policies[used], which, rows.leader, action, rows.state
+    steps = torch.zeros(used.shape[0], dtype=torch.long, device=used.device) if plan_steps is None \
+        else plan_steps[used]
+    return policies[used], steps, which, rows.leader, action, rows.state
 
 
-def online_loss(model, tables: Tables, theta, plans: torch.Tensor, which: torch.Tensor, leader: torch.Tensor,
-                action: torch.Tensor, state: torch.Tensor, anchor=None, prior: float = 1.0) -> torch.Tensor:
+def online_loss(model, tables: Tables, theta, plans: torch.Tensor, steps: torch.Tensor, which: torch.Tensor,
+                leader: torch.Tensor, action: torch.Tensor, state: torch.Tensor, anchor=None, prior: float = 1.0,
+                road: Road | None = None) -> torch.Tensor:
     """The negative log-posterior of her rows: -sum_n log y_n(b_n) + 1/(2 prior^2) ||v - v_meta||^2, with y_n = softmax(lam B_n^T u_n),
     B_n = g_hat(x_n) + gamma V^F_1(f(x_n, ., .)) (:func:`row_continuations`, a function of the model
-    too), lam = exp(log_lam) and v = (the model's :meth:`prior_part`, log lam) (``anchor``: v_meta;
+    too; among traffic g_hat_n is the model's stage utility among the vehicles of its plan's step,
+    :func:`vehicle_rows`), lam = exp(log_lam) and v = (the model's :meth:`prior_part`, log lam) (``anchor``: v_meta;
     None: no prior term).
 
     Eq. (9) summed, not averaged, with a Gaussian prior at the meta parameters: her answers are
@@ -122,7 +199,10 @@ def online_loss(model, tables: Tables, theta, plans: torch.Tensor, which: torch.
     params, log_lam = theta
     lam = torch.exp(log_lam)
     g = model.utility(params)
-    B = g[state] + row_continuations(tables, g, lam, plans, which, state)
+    w = vehicle_coefficients(model, params, tables) if among(road) else None
+    B = g[state] + row_continuations(tables, g, lam, plans, which, state, road, w, steps)
+    if among(road):
+        B = B + vehicle_rows(road, w, steps[which], state)
     logp = torch.log_softmax(lam * torch.einsum("na,nab->nb", leader, B), dim=-1)
     loss = -(action * logp).sum()
     if anchor is not None:
@@ -137,22 +217,47 @@ def project_theta(model, theta):
     return model.project(params), log_lam.clamp(*LOG_LAM_RANGE)
 
 
-def posterior_precision(model, tables: Tables, theta, rows: tuple, prior: float, with_lam: bool) -> torch.Tensor:
+def posterior_precision(model, tables: Tables, theta, rows: tuple, prior: float, with_lam: bool,
+                        road: Road | None = None) -> torch.Tensor:
     """``[P, P]`` the precision of the Laplace posterior of v = w (or (w, log lam)) after her rows:
     1/prior^2 I plus the sum of their Fisher information (:func:`fisher`, with each row's
-    continuation at theta), the Gauss-Newton Hessian of :func:`online_loss` in v (its stage part)."""
-    plans, which, leader, _, state = rows
+    continuation at theta), the Gauss-Newton Hessian of :func:`online_loss` in v (its stage part;
+    among traffic with the vehicles' part of her stage utility and its derivative in w)."""
+    plans, steps, which, leader, _, state = rows
     P = 6 + int(with_lam)
     prec = torch.eye(P, dtype=leader.dtype, device=leader.device) / prior ** 2
     if not state.numel():
         return prec
     params, log_lam = tree_map(torch.Tensor.detach, theta)
-    cont = row_continuations(tables, model.utility(params), torch.exp(log_lam), plans, which, state)
-    return prec + fisher(model, theta, state, cont, leader, with_lam).sum(0)
+    g = model.utility(params)
+    extra, jac = vehicle_part(model, tables, params, road, steps[which], state)
+    w = vehicle_coefficients(model, params, tables) if among(road) else None
+    cont = row_continuations(tables, g, torch.exp(log_lam), plans, which, state, road, w, steps)
+    if extra is not None:
+        cont = cont + extra
+    return prec + fisher(model, theta, state, cont, leader, with_lam, jac).sum(0)
+
+
+def vehicle_part(model, tables: Tables, params, road: Road | None, steps: torch.Tensor, states: torch.Tensor):
+    """``(extra [N, mL, mF], d extra / d w [N, mL, mF, 6])`` of :func:`vehicle_rows` under the model's
+    coefficients (the derivative in closed form, :func:`~torchstack.game.traffic.traffic_jacobian`; the
+    tabular model's coefficients are fixed: no derivative); ``(None, None)`` without traffic."""
+    if not among(road):
+        return None, None
+    w = vehicle_coefficients(model, params, tables).detach()
+    extra = vehicle_rows(road, w, steps, states)
+    if model.kind == "tabular":
+        return extra, None
+    jac = torch.zeros(*extra.shape, 6, dtype=extra.dtype, device=extra.device)
+    for k in torch.unique(steps).tolist():
+        at = (steps == k).nonzero().flatten()
+        x = states[at]
+        jac[at] = traffic_jacobian(road.terms.at(x), road.stages(k).at(x), w, tables.config.gamma)
+    return extra, jac
 
 
 def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, prior: float = 1.0, start=None,
-                 with_lam: bool = False, alpha: float = 0.01, tol: float = 1e-6):
+                 with_lam: bool = False, alpha: float = 0.01, tol: float = 1e-6, road: Road | None = None):
     """The maximum a posteriori parameters on her rows (:func:`online_loss`, prior centred at
     ``theta_meta``), by ``steps`` iterations from ``start`` (default ``theta_meta``; the previous
     step's estimate: the objective is the same, only the path to it is shorter).
@@ -161,11 +266,12 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
     v <- project(v - t P^-1 grad), P from :func:`posterior_precision`, each step within the model's
     trust region and t halved until the projected point lowers the loss (a clipped Newton step need
     not), until a step is below ``tol`` (max norm); the residual model's r stays at the meta model's (a per-(x, a, b) table is not
-    learned from a few drives). The tabular model: plain gradient steps of size ``alpha`` on its table."""
+    learned from a few drives). The tabular model: plain gradient steps of size ``alpha`` on its table.
+    ``road``: the road her rows were driven on, among traffic."""
     anchor = tree_map(torch.Tensor.detach, theta_meta)
     theta = anchor if start is None else tree_map(torch.Tensor.detach, start)
     if model.kind == "tabular":
-        loss = lambda th, *data: online_loss(model, tables, th, *data, anchor=anchor, prior=prior)  # noqa: E731
+        loss = lambda th, *data: online_loss(model, tables, th, *data, anchor=anchor, prior=prior, road=road)  # noqa: E731
         for _ in range(steps):
             theta = tree_map(torch.Tensor.detach, inner_step(loss, theta, rows, (alpha, 0.0)))
         return theta
@@ -177,10 +283,10 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
         def loss_v(v):
             lam_part = v[6] if with_lam else log_lam
             return online_loss(model, tables, (model.with_coefficients(params, v[:6]), lam_part), *rows,
-                               anchor=anchor, prior=prior)
+                               anchor=anchor, prior=prior, road=road)
         v = torch.cat([w, log_lam.reshape(1)]) if with_lam else w
         g, now = grad_and_value(loss_v)(v)
-        step = torch.linalg.solve(posterior_precision(model, tables, theta, rows, prior, with_lam), g)
+        step = torch.linalg.solve(posterior_precision(model, tables, theta, rows, prior, with_lam, road), g)
         step = torch.cat([trust_region(step[:6], radius), step[6:].clamp(-1.0, 1.0)])
         now, t = float(now), 1.0
         for _ in range(8):  # backtracking: a step is taken only where the projected point lowers the loss

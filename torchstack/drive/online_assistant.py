@@ -6,6 +6,12 @@ were answered under, the adapted parameters and the plan across steps and drives
 :func:`torchstack.checkpoint.save_profile` / :func:`~torchstack.checkpoint.load_profile` carry them
 between runs. ``online.guard``: where the adapted model's own plan no longer brings her to the goal
 in the steps left (as it predicts her) and the meta model's does, the step uses the meta model's.
+
+Among traffic (SPEC 14) a plan is made at every step with the vehicles where they will be (the
+model sees them with its own coefficients), each plan's step is kept beside it (her rows' DPs are
+against the plans they were answered under, among the vehicles of their steps), a move that meets
+a vehicle is unsafe to explore toward and ends the drive (``crashed``), and the guard asks of a
+plan that it meets no vehicle and gains ground within its horizon (:func:`~torchstack.drive.online.progresses`).
 """
 from __future__ import annotations
 
@@ -16,6 +22,7 @@ import torch
 
 from ..config import KEEP, AdaptConfig, ConfigError, OnlineConfig, PlanConfig, step_limit
 from ..game.distributed import LOCAL
+from ..game.layouts import Road
 from ..game.scenario import Tables
 from ..game.solver import LeaderSolverOptions
 from ..learn.data import Records
@@ -24,13 +31,18 @@ from .information import candidates, choose, expected_value, fisher, information
 from .online import (
     LOG_LAM_RANGE,
     adapt_online,
+    among,
     continuation,
     drive_rows,
     online_loss,
     plan_of,
     posterior_precision,
+    progresses,
     reaches,
     true_continuation,
+    vehicle_coefficients,
+    vehicle_part,
+    vehicle_rows,
 )
 from .planning import Episode, pick
 
@@ -59,15 +71,17 @@ class OnlineAssistant:
     """One driver's online assistant (SPEC 12): her rows, the parameters adapted on them, the plan.
 
     ``params_meta``: the driver model's meta parameters (``torchstack.learn.models``); ``rows`` and
-    ``theta``: where a profile left off (default: no rows, the meta parameters)."""
+    ``theta``: where a profile left off (default: no rows, the meta parameters); ``road``: the
+    :class:`~torchstack.game.layouts.Road` of ``tables`` (default: made here; share one to share its
+    cached stage tables)."""
 
     def __init__(self, tables: Tables, model, params_meta, online: OnlineConfig, adapt: AdaptConfig,
                  plan: PlanConfig = PlanConfig(), options: LeaderSolverOptions = LeaderSolverOptions(),
                  parallel=LOCAL, rows: Records | None = None, theta=None, drives: int = 0,
-                 policies: torch.Tensor | None = None, row_plan: torch.Tensor | None = None):
-        if tables.config.traffic:
-            raise ConfigError("online adaptation does not take traffic yet (issue 26): use a scenario without vehicles")
+                 policies: torch.Tensor | None = None, row_plan: torch.Tensor | None = None,
+                 plan_steps: torch.Tensor | None = None, road: Road | None = None):
         self.tables, self.model, self.online, self.plan_cfg = tables, model, online, plan
+        self.road = (road or Road(tables)) if tables.config.traffic else None
         self.options, self.parallel = options, parallel
         dtype, dev = tables.terminal_reward.dtype, tables.next_state.device
         self.theta_meta = (tree_map(torch.Tensor.detach, params_meta),
@@ -79,11 +93,14 @@ class OnlineAssistant:
         """``[P, T, S, mL]`` every plan announced so far (her rows' continuations are taken against them)."""
         self.row_plan = torch.zeros(0, dtype=torch.long, device=dev) if row_plan is None else row_plan
         """``[N]`` the plan each of her rows was answered under."""
+        self.plan_steps = torch.zeros(self.policies.shape[0], dtype=torch.long, device=dev) if plan_steps is None \
+            else plan_steps
+        """``[P]`` the episode step each announced plan was made at (0 without traffic)."""
         self._rows_cache = None
         self.theta = self.theta_meta if theta is None else theta
         self.drives = drives
         self.unsafe_table = unsafe_outcomes(tables)
-        self._plan, self._planned, self._true, self._meta = None, None, None, None
+        self._plan, self._planned, self._true, self._meta = None, None, None, {}
         self.plans_made = 0
         structured = model.kind != "tabular"
         if not structured and (online.explore == "info" or online.estimate_lam):
@@ -103,61 +120,89 @@ class OnlineAssistant:
     def coefficients(self):
         return self.model.coefficients(self.params) if self.model.kind != "tabular" else None
 
-    def plan(self):
+    def plan(self, step: int = 0):
         """``(policy [T, S, mL], V^F [T+1, S], her predicted y^F [T, S, mF])`` under the current
         parameters (its index in ``policies``: ``_plan_index``). A plan is kept until
-        the model's utility or lambda-hat moves by more than ``online.replan_tol`` (max norm)."""
+        the model's utility or lambda-hat moves by more than ``online.replan_tol`` (max norm); among
+        traffic, a plan is made at every episode ``step``."""
         g, lam = self.model.utility(self.params).detach(), self.lam_hat
+        step = step if self.road is not None else 0
         if self._planned is not None:
-            g0, lam0 = self._planned
-            if float((g - g0).abs().max()) <= self.online.replan_tol and abs(lam - lam0) <= self.online.replan_tol:
+            g0, lam0, step0 = self._planned
+            if step == step0 and float((g - g0).abs().max()) <= self.online.replan_tol \
+                    and abs(lam - lam0) <= self.online.replan_tol:
                 return self._plan
-        self._plan = plan_of(self.tables, g, lam, self.options, self.parallel, self.plan_cfg.terminal_value,
-                             self.plan_cfg.terminal_stages)
-        self._planned = (g, lam)
+        self._plan = self._plan_with(self.params, g, lam, step)
+        self._planned = (g, lam, step)
         self.plans_made += 1
-        self._plan_index = self._announced_index(self._plan[0])
+        self._plan_index = self._announced_index(self._plan[0], step)
         return self._plan
 
-    def _announced_index(self, policy: torch.Tensor) -> int:
-        """The index of ``policy [T, S, mL]`` among the plans announced so far, added if new (an
-        earlier plan announced again, such as the guard's, shares its DP in the loss)."""
+    def _plan_with(self, params, g: torch.Tensor, lam: float, step: int):
+        w = vehicle_coefficients(self.model, params, self.tables).detach() if self.road is not None else None
+        return plan_of(self.tables, g, lam, self.options, self.parallel, self.plan_cfg.terminal_value,
+                       self.plan_cfg.terminal_stages, self.road, w, step)
+
+    def _announced_index(self, policy: torch.Tensor, step: int = 0) -> int:
+        """The index of ``policy [T, S, mL]`` (made at episode ``step``) among the plans announced so far,
+        added if new (an earlier plan announced again, such as the guard's, shares its DP in the loss)."""
         if self.policies.shape[0]:
-            same = (self.policies - policy).abs().flatten(1).amax(1) <= 1e-12
+            same = ((self.policies - policy).abs().flatten(1).amax(1) <= 1e-12) & (self.plan_steps == step)
             if bool(same.any()):
                 return int(same.nonzero()[0, 0])
         self.policies = torch.cat([self.policies, policy[None]])
+        self.plan_steps = torch.cat([self.plan_steps, torch.tensor([step], device=self.plan_steps.device)])
         return self.policies.shape[0] - 1
 
     def rows_now(self):
         """Her rows for the loss (:func:`drive_rows`), kept while no row is added."""
         if self._rows_cache is None or self._rows_cache[0] != len(self.rows):
             self._rows_cache = (len(self.rows), drive_rows(self.rows, self.policies, self.row_plan,
-                                                           self.tables.next_state.shape[2]))
+                                                           self.tables.next_state.shape[2], self.plan_steps))
         return self._rows_cache[1]
 
     def her_continuation(self, k: int, index: int) -> torch.Tensor:
         """Her own gamma V^F_1 ``[S, mL, mF]`` against announced plan ``index`` (kept while it is the same)."""
         if self._true is None or self._true[0] != (k, index):
-            self._true = ((k, index), true_continuation(self.tables, k, self.policies[index]))
+            self._true = ((k, index), true_continuation(self.tables, k, self.policies[index], self.road,
+                                                        int(self.plan_steps[index])))
         return self._true[1]
 
-    def meta_plan(self):
+    def meta_plan(self, step: int = 0):
         """The meta model's plan (with the scenario's lambda) and its index among the announced plans:
-        the fallback of ``online.guard``."""
-        if self._meta is None:
-            plan = plan_of(self.tables, self.model.utility(self.theta_meta[0]).detach(), float(torch.exp(self.theta_meta[1])),
-                           self.options, self.parallel, self.plan_cfg.terminal_value, self.plan_cfg.terminal_stages)
-            self._meta = (plan, self._announced_index(plan[0]))
-        return self._meta
+        the fallback of ``online.guard`` (among traffic, the one made at ``step``)."""
+        step = step if self.road is not None else 0
+        if step not in self._meta:
+            params = self.theta_meta[0]
+            plan = self._plan_with(params, self.model.utility(params).detach(), float(torch.exp(self.theta_meta[1])), step)
+            self._meta = {step: (plan, self._announced_index(plan[0], step))}  # one step's: among traffic the next is new
+        return self._meta[step]
 
-    def announce(self, x: int, policy: torch.Tensor, cont: torch.Tensor, generator: torch.Generator | None):
-        """The announcement at ``x`` (``online.explore``) and whether it differs from the plan's."""
+    def unsafe_at(self, x: int, step: int) -> torch.Tensor:
+        """``[mL, mF]`` bool: the outcomes at ``x`` that explore must not risk (:func:`unsafe_outcomes`; among
+        traffic also a move that meets a vehicle)."""
+        unsafe = self.unsafe_table[x]
+        return unsafe if self.road is None else unsafe | self.road.stages(step).collide[0, x]
+
+    def stage_utility_at(self, params, x: int, step: int) -> torch.Tensor:
+        """``[..., mL, mF]`` the model's stage utility at ``x`` (among the vehicles of ``step``; ``params``
+        may be a batch of coefficients' draws)."""
+        here = torch.tensor([x], device=self.tables.next_state.device)
+        g = self.model.utility_at(params, here)[..., 0, :, :]
+        if self.road is None:
+            return g
+        w = vehicle_coefficients(self.model, params, self.tables)
+        return g + vehicle_rows(self.road, w, torch.tensor([step], device=here.device), here)[..., 0, :, :]
+
+    def announce(self, x: int, policy: torch.Tensor, cont: torch.Tensor, generator: torch.Generator | None,
+                 step: int = 0):
+        """The announcement at ``x`` (``online.explore``) and whether it differs from the plan's (among
+        traffic: a plan made at episode ``step``, her utility among its vehicles)."""
         o, u_star = self.online, policy[0, x]
         if o.explore == "none":
             return u_star, False
-        B = self.model.utility_at(self.params, torch.tensor([x], device=cont.device))[0].detach() + cont[x]
-        unsafe, lam, how = self.unsafe_table[x], self.lam_hat, self.plan_cfg.planner_action
+        B = self.stage_utility_at(self.params, x, step).detach() + cont[x]
+        unsafe, lam, how = self.unsafe_at(x, step), self.lam_hat, self.plan_cfg.planner_action
         if o.explore == "epsilon":
             d = -torch.log(torch.rand(u_star.shape[-1], generator=generator, dtype=u_star.dtype)).to(u_star.device)
             u = (1 - o.epsilon) * u_star + o.epsilon * d / d.sum()
@@ -166,15 +211,19 @@ class OnlineAssistant:
         U = candidates(u_star, o.mixes)
         pi = leader_play(U, how)
         precision = self.precision()
-        Bs, lams = self.posterior_rows(x, cont, precision)  # [M, mL, mF], [M]
+        Bs, lams = self.posterior_rows(x, cont, precision, step)  # [M, mL, mF], [M]
         Q = expected_value(Bs, U, pi, lams).mean(0)
         admissible = safe(B, U, pi, unsafe, o.margin) & safe(Bs, U, pi, unsafe, o.margin)
         states = torch.full((U.shape[0],), x, dtype=torch.long, device=U.device)
-        F = fisher(self.model, self.theta, states, cont[x].expand(U.shape[0], *cont.shape[1:]), U, o.estimate_lam)
+        extra, jac = vehicle_part(self.model, self.tables, self.params, self.road,
+                                  torch.tensor([step], device=U.device), states[:1])
+        here = cont[x] if extra is None else cont[x] + extra[0]
+        jac = None if jac is None else jac.expand(U.shape[0], *jac.shape[1:])
+        F = fisher(self.model, self.theta, states, here.expand(U.shape[0], *cont.shape[1:]), U, o.estimate_lam, jac)
         c = choose(Q, information_gain(precision, F), admissible, o.weight)
         return U[c], c != 0 and not torch.equal(U[c], u_star)
 
-    def posterior_rows(self, x: int, cont: torch.Tensor, precision: torch.Tensor):
+    def posterior_rows(self, x: int, cont: torch.Tensor, precision: torch.Tensor, step: int = 0):
         """Her composite at ``x`` ``[M, mL, mF]`` and lambda ``[M]`` under ``online.samples`` draws of v
         from the Laplace posterior N(v-hat, P^-1) (projected into the valid range), seeded by the
         number of her rows, so that a drive is reproducible."""
@@ -186,64 +235,77 @@ class OnlineAssistant:
         z = torch.randn(o.samples, v.shape[0], generator=g, dtype=v.dtype).to(v.device)
         draws = v + z @ L.T
         W = self.model.project(self.model.with_coefficients(params, draws[:, :6]))
-        here = torch.tensor([x], device=cont.device)
-        Bs = self.model.utility_at(W, here)[:, 0] + cont[x]
+        Bs = self.stage_utility_at(W, x, step) + cont[x]
         lams = torch.exp(draws[:, 6].clamp(*LOG_LAM_RANGE)) if o.estimate_lam else torch.full((o.samples,), self.lam_hat)
         return Bs.detach(), lams
 
     def precision(self) -> torch.Tensor:
         """The Laplace posterior precision of v after her rows so far (:func:`posterior_precision`)."""
         return posterior_precision(self.model, self.tables, self.theta, self.rows_now(), self.online.prior,
-                                   self.online.estimate_lam)
+                                   self.online.estimate_lam, self.road)
 
-    def observe(self, x: int, u: torch.Tensor, b: int, k: int, index: int, first_of_drive: bool = False) -> None:
-        """Add her answer ``b`` to ``u`` at ``x`` (under announced plan ``index``) and adapt on all her rows from
-        the previous estimate; at a drive's first step also from the meta parameters, keeping the one
-        with the lower loss (the loss is not convex; once a drive bounds the cost of a second fit)."""
+    def observe(self, x: int, u: torch.Tensor, b: int, k: int, index: int, first_of_drive: bool = False,
+                step: int = 0) -> None:
+        """Add her answer ``b`` to ``u`` at ``x`` (under announced plan ``index``, made at episode ``step``) and
+        adapt on all her rows from the previous estimate; at a drive's first step also from the meta
+        parameters, keeping the one with the lower loss (the loss is not convex; once a drive bounds the
+        cost of a second fit)."""
         one = lambda v: torch.tensor([v], device=u.device)  # noqa: E731
-        self.rows = Records.cat([self.rows, Records(one(k), one(self.drives), one(0), one(x), u[None].detach(), one(b))])
+        self.rows = Records.cat([self.rows, Records(one(k), one(self.drives), one(0), one(x), u[None].detach(), one(b),
+                                                    step=one(step))])
         self.row_plan = torch.cat([self.row_plan, one(index)])
         o, rows = self.online, self.rows_now()
         starts = (self.theta, None) if first_of_drive else (self.theta,)
         fits = [adapt_online(self.model, self.tables, self.theta_meta, rows, o.steps, o.prior, start=start,
-                             with_lam=o.estimate_lam, alpha=self.adapt.alpha) for start in starts]
-        losses = [float(online_loss(self.model, self.tables, th, *rows, anchor=self.theta_meta, prior=o.prior))
-                  for th in fits]
+                             with_lam=o.estimate_lam, alpha=self.adapt.alpha, road=self.road) for start in starts]
+        losses = [float(online_loss(self.model, self.tables, th, *rows, anchor=self.theta_meta, prior=o.prior,
+                                    road=self.road)) for th in fits]
         self.theta = fits[int(losses[-1] < losses[0])]  # the better of the warm and the meta start (not convex)
+
+    def _succeeds(self, plan, x: int, step: int, steps_left: int) -> bool:
+        """What ``online.guard`` asks of a plan: it brings her to the goal in the steps left, as it
+        predicts her (among traffic: it meets no vehicle and gains ground within its horizon)."""
+        policy, _, response = plan
+        if self.road is None:
+            return reaches(self.tables, policy, response, x, steps_left)
+        return progresses(self.road, step, policy, response, x, steps_left)
 
     def drive(self, k: int, start: int, generator: torch.Generator | None = None, driver_action: str | None = None,
               max_steps: int | None = None) -> OnlineEpisode:
-        """One drive of driver ``k`` (0-based) from flat state ``start``, learning at every step."""
-        tables, cfg = self.tables, self.tables.config
+        """One drive of driver ``k`` (0-based) from flat state ``start``, learning at every step; among
+        traffic a move that meets a vehicle ends it (``crashed``)."""
+        tables, cfg, road = self.tables, self.tables.config, self.road
         how_b = driver_action or self.plan_cfg.driver_action
         max_steps = max_steps or step_limit(self.plan_cfg, tables.config)
-        g_true = tables.driver_reward[k]
         x = int(start)
         ep = OnlineEpisode([x], [], [], [], reached=(x == tables.goal_index))
-        for _ in range(max_steps):
-            if ep.reached:
+        for step in range(max_steps):
+            if ep.reached or ep.crashed:
                 break
-            (policy, VF, response), index = self.plan(), self._plan_index
+            g_true = tables.driver_reward[k] if road is None else road.her_utility(k, step)[0]
+            (policy, VF, response), index = self.plan(step), self._plan_index
             fallback = False
-            if self.online.guard and not reaches(tables, policy, response, x, max_steps - ep.steps):
-                meta, meta_index = self.meta_plan()
-                if reaches(tables, meta[0], meta[2], x, max_steps - ep.steps):
+            if self.online.guard and not self._succeeds((policy, VF, response), x, step, max_steps - ep.steps):
+                meta, meta_index = self.meta_plan(step)
+                if self._succeeds(meta, x, step, max_steps - ep.steps):
                     (policy, VF, response), index, fallback = meta, meta_index, True
-            cont = continuation(tables, VF[1])
-            u, explored = (policy[0, x], False) if fallback else self.announce(x, policy, cont, generator)
+            cont = continuation(tables, VF[1], None if road is None else road.alive(step)[0])
+            u, explored = (policy[0, x], False) if fallback else self.announce(x, policy, cont, generator, step)
             a = pick(u, self.plan_cfg.planner_action, generator)
             if cfg.sigma[0]:
                 y = torch.softmax(cfg.lam * u @ (g_true[x] + self.her_continuation(k, index)[x]), dim=-1)
                 b = pick(y, how_b, generator)
             else:
                 b = KEEP
+            hit = road is not None and bool(road.stages(step).collide[0, x, a, b])
             x2 = ep.step(tables, g_true, x, a, b)
+            ep.crashed = ep.crashed or hit
             ep.announced.append(u.tolist())
             ep.explored.append(bool(explored))
-            ep.unsafe.append(bool(self.unsafe_table[x, a, b]))
+            ep.unsafe.append(bool(self.unsafe_at(x, step)[a, b]))
             ep.fallback.append(fallback)
             if cfg.sigma[0]:
-                self.observe(x, u, b, k, index, first_of_drive=ep.steps == 1)
+                self.observe(x, u, b, k, index, first_of_drive=ep.steps == 1, step=step)
             c = self.coefficients()
             ep.coefficients.append(None if c is None else c.tolist())
             ep.lam_hat.append(self.lam_hat)

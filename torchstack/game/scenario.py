@@ -248,8 +248,7 @@ def cost_terms(config: ScenarioConfig, states: torch.Tensor | None = None) -> Co
     )
 
 
-FAR = -1.0e4
-"""A padding cell's coordinates: so far off the road that its obstacle term is 0 for every w in range."""
+FAR = -1.0e4  # a padding cell's coordinates: so far off the road that its obstacle term is 0 for every w in range
 
 
 def cells_of(obstacles):
@@ -279,9 +278,7 @@ def utility_from_coefficients(terms: CostTerms, w: torch.Tensor, c3, obstacles) 
     coefficients, the structured driver model (SPEC 10) with a learned, differentiable ``w``.
     ``c3`` (collision cost) is fixed; ``obstacles``: the scenario's (p, y) cells, or a tensor ``[..., M, 2]``
     of cells per row of ``terms`` (rows drawn on different layouts; pad with :data:`FAR` cells). Returns
-    ``[..., S, mL, mF]``.
-
-    The obstacle term c23 (-log d) is differentiated only where 0 < d < 1 (the d >= 1 and d = 0
+    ``[..., S, mL, mF]``. The obstacle term c23 (-log d) is differentiated only where 0 < d < 1 (the d >= 1 and d = 0
     branches are constants); the log is taken of a safe argument there, so no branch that is
     not chosen feeds an infinite derivative into a higher-order gradient.
     """
@@ -295,23 +292,27 @@ def utility_from_coefficients(terms: CostTerms, w: torch.Tensor, c3, obstacles) 
     return -torch.where(terms.at_obstacle, obstacle_cost, cost)
 
 
-def coefficient_jacobian(terms: CostTerms, w: torch.Tensor, obstacles) -> torch.Tensor:
-    """d g_w / d w ``[..., S, mL, mF, 6]`` of :func:`utility_from_coefficients` at one ``w [6]``, in
-    closed form: -(|p' - p_goal|, |y' - y_goal|, ., ., ., turning) for the linear terms and, where
-    0 < d < 1 for an obstacle, c23 dp^2 / d, c23 dy^2 / d and log d for c21, c22 and c23 (the rows
-    of an obstacle cell are constants)."""
-    c21, c22, c23 = w[2], w[3], w[4]
-    zero = torch.zeros_like(terms.penalty)
+def obstacle_jacobian(terms: CostTerms, w: torch.Tensor, obstacles) -> tuple:
+    """d/d(c21, c22, c23) of minus f2 for each of ``obstacles`` at one ``w [6]``, each ``[..., S, mL, mF]``:
+    c23 dp^2 / d, c23 dy^2 / d and log d where 0 < d < 1, else 0 (:func:`obstacle_term`'s constants)."""
+    zero = torch.zeros_like(terms.next_p)
     d21, d22, d23 = zero, zero, zero
-    for op, oy in obstacles:
+    for op, oy in cells_of(obstacles):
         dp2, dy2 = (terms.next_p - op) ** 2, (terms.next_y - oy) ** 2
-        d = c21 * dp2 + c22 * dy2
+        d = w[2] * dp2 + w[3] * dy2
         near = (d > 0) & (d < 1)
         safe_d = torch.where(near, d, torch.ones_like(d))
-        d21 = d21 + torch.where(near, c23 * dp2 / safe_d, zero)
-        d22 = d22 + torch.where(near, c23 * dy2 / safe_d, zero)
+        d21 = d21 + torch.where(near, w[4] * dp2 / safe_d, zero)
+        d22 = d22 + torch.where(near, w[4] * dy2 / safe_d, zero)
         d23 = d23 + torch.where(near, torch.log(safe_d), zero)
-    J = torch.stack([-terms.distance_p, -terms.distance_y, d21, d22, d23, -terms.turning], -1)
+    return d21, d22, d23
+
+
+def coefficient_jacobian(terms: CostTerms, w: torch.Tensor, obstacles) -> torch.Tensor:
+    """d g_w / d w ``[..., S, mL, mF, 6]`` of :func:`utility_from_coefficients` at one ``w [6]``, in closed
+    form: -(|p' - p_goal|, |y' - y_goal|, ., ., ., turning) and :func:`obstacle_jacobian` (constant rows at an obstacle cell)."""
+    zero = torch.zeros_like(terms.penalty)
+    J = torch.stack([-terms.distance_p, -terms.distance_y, *obstacle_jacobian(terms, w, obstacles), -terms.turning], -1)
     here = torch.stack([zero - terms.here_p, zero - terms.here_y, zero, zero, zero, zero], -1)  # an obstacle cell's row
     return torch.where(terms.at_obstacle.unsqueeze(-1), here, J)
 

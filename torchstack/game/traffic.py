@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 
 from ..config import ScenarioConfig
-from .scenario import CostTerms, _move, _obstacle_mask, all_states, obstacle_term
+from .scenario import FAR, CostTerms, _move, _obstacle_mask, all_states, obstacle_jacobian, obstacle_term
 
 
 def vehicles_at(config: ScenarioConfig, k: int) -> torch.Tensor:
@@ -56,21 +56,37 @@ def collisions(config: ScenarioConfig, k: int, states: torch.Tensor | None = Non
 
 @dataclass(frozen=True)
 class StageTables:
-    """What traffic adds to the T stages of a plan made at episode step ``step``."""
+    """What traffic adds to the T stages of a plan made at episode step ``step`` (or, stacked by
+    :func:`stack_stages`, of several plans: a leading dimension on ``collide`` and ``cells``)."""
 
     step: int
     collide: torch.Tensor
     """``[T, S, mL, mF]`` bool: the move collides with a vehicle (the episode ends)."""
     vehicles: tuple
     """Per stage, ``[n, 2]`` float64: the vehicles' next cells (q + v, y), where f2 looks for them."""
+    cells: torch.Tensor = None
+    """``[T, M, 2]`` float64: the same cells, one row per vehicle of the scenario (M of them), a vehicle
+    that has left the road at a :data:`~torchstack.game.scenario.FAR` cell: one tensor for every stage."""
 
     @property
     def alive(self) -> torch.Tensor:
         """``[T, S, mL, mF]`` bool: the episode goes on after the move."""
         return ~self.collide
 
+    def at(self, states: torch.Tensor) -> "StageTables":
+        """The tables of the rows of some ``states [N]`` (``collide [T, N, mL, mF]``), as ``CostTerms.at``."""
+        return StageTables(self.step, self.collide[..., states, :, :], self.vehicles, self.cells)
+
     def to(self, device) -> "StageTables":
-        return StageTables(self.step, self.collide.to(device), tuple(v.to(device) for v in self.vehicles))
+        return StageTables(self.step, self.collide.to(device), tuple(v.to(device) for v in self.vehicles),
+                           self.cells.to(device))
+
+
+def stack_stages(stages: list) -> StageTables:
+    """Several plans' stage tables as one (``collide [K, T, S, mL, mF]``, ``cells [K, T, M, 2]``): what
+    :func:`traffic_utility` takes to give all their utilities in one pass (``step``: the first's)."""
+    return StageTables(stages[0].step, torch.stack([s.collide for s in stages]), (),
+                       torch.stack([s.cells for s in stages]))
 
 
 def stage_tables(config: ScenarioConfig, step: int, states: torch.Tensor | None = None) -> StageTables | None:
@@ -82,10 +98,25 @@ def stage_tables(config: ScenarioConfig, step: int, states: torch.Tensor | None 
     T = config.horizon
     collide = torch.stack([collisions(config, step + tau, states) for tau in range(T)])
     vehicles = []
+    c = torch.tensor(config.traffic, dtype=torch.long).view(-1, 3)
+    cells = torch.full((T, c.shape[0], 2), FAR, dtype=torch.float64)
     for tau in range(T):
-        c = vehicles_at(config, step + tau)
-        vehicles.append(torch.stack([(c[:, 0] + c[:, 2]).double(), c[:, 1].double()], 1))
-    return StageTables(step, collide, tuple(vehicles))
+        now = vehicles_at(config, step + tau)
+        vehicles.append(torch.stack([(now[:, 0] + now[:, 2]).double(), now[:, 1].double()], 1))
+        q = c[:, 0] + (step + tau) * c[:, 2]
+        on = q < config.positions
+        cells[tau, on, 0] = (q + c[:, 2])[on].double()
+        cells[tau, on, 1] = c[on, 1].double()
+    return StageTables(step, collide, tuple(vehicles), cells)
+
+
+def _crash_future(gamma: float) -> float:
+    return gamma / (1 - gamma) if gamma < 1 else 1e3  # the discounted steps after a crash (gamma = 1: many)
+
+
+def _crash(terms: CostTerms, collide: torch.Tensor, c11, c12, c3: float, gamma: float) -> torch.Tensor:
+    crash = c3 + _crash_future(gamma) * (c3 + c11 * terms.distance_p + c12 * terms.distance_y)
+    return -torch.where(collide & ~terms.at_obstacle, crash, torch.zeros_like(crash))
 
 
 def crash_utility(terms: CostTerms, collide: torch.Tensor, w: torch.Tensor, c3: float, gamma: float) -> torch.Tensor:
@@ -93,19 +124,32 @@ def crash_utility(terms: CostTerms, collide: torch.Tensor, w: torch.Tensor, c3: 
     crash's future (module docstring), 0 elsewhere and in an obstacle cell; differentiable in ``w``."""
     c = w.unsqueeze(-1).unsqueeze(-1).unsqueeze(-1)
     c11, c12 = c.unbind(-4)[:2]
-    future = gamma / (1 - gamma) if gamma < 1 else 1e3  # the discounted steps after a crash (gamma = 1: many)
-    crash = c3 + future * (c3 + c11 * terms.distance_p + c12 * terms.distance_y)
-    return -torch.where(collide & ~terms.at_obstacle, crash, torch.zeros_like(crash))
+    return _crash(terms, collide, c11, c12, c3, gamma)
 
 
 def traffic_utility(terms: CostTerms, stages: StageTables, w: torch.Tensor, c3: float, gamma: float) -> torch.Tensor:
-    """``[T, S, mL, mF]`` (``[..., T, S, mL, mF]`` for ``w [..., 6]``): minus what the vehicles cost at
-    each stage (module docstring), differentiable in w = (c11, c12, c21, c22, c23, c4)."""
-    c = w.unsqueeze(-1).unsqueeze(-1).unsqueeze(-1)
-    _, _, c21, c22, c23, _ = c.unbind(-4)
-    out = []
-    for tau, vehicles in enumerate(stages.vehicles):
-        cost = obstacle_term(terms, c21, c22, c23, c3, vehicles.tolist())
-        cost = torch.where(terms.at_obstacle, torch.zeros_like(cost), cost)  # a crashed car meets no one
-        out.append(crash_utility(terms, stages.collide[tau], w, c3, gamma) - cost)
-    return torch.stack(out, -4)
+    """``[T, S, mL, mF]``: minus what the vehicles cost at each stage (module docstring), differentiable
+    in w = (c11, c12, c21, c22, c23, c4); ``[..., K..., T, S, mL, mF]`` for ``w [..., 6]`` and stacked
+    stage tables ``collide [K..., T, S, mL, mF]`` (:func:`stack_stages`). One pass over the scenario's
+    vehicles (:func:`~torchstack.game.scenario.obstacle_term` at their next cells, every stage at once)."""
+    lead = stages.collide.dim() - 4
+    c = w.reshape(*w.shape[:-1], *(1,) * lead, 6, 1, 1, 1, 1)  # [..., K..., 6, T, S, mL, mF] broadcast
+    c11, c12, c21, c22, c23, _ = c.unbind(-5)
+    cost = obstacle_term(terms, c21, c22, c23, c3, stages.cells.unsqueeze(-3))  # cells [K..., T, 1, M, 2]
+    cost = torch.where(terms.at_obstacle, torch.zeros_like(cost), cost)  # a crashed car meets no one
+    return _crash(terms, stages.collide, c11, c12, c3, gamma) - cost
+
+
+def traffic_jacobian(terms: CostTerms, stages: StageTables, w: torch.Tensor, gamma: float, tau: int = 0) -> torch.Tensor:
+    """d/dw ``[S, mL, mF, 6]`` of :func:`traffic_utility` at stage ``tau`` at one ``w [6]``, in closed form:
+    the obstacle term's (:func:`~torchstack.game.scenario.obstacle_jacobian`) at the vehicles' next
+    cells, and -gamma / (1 - gamma) (|p' - p_goal|, |y' - y_goal|) for c11, c12 where the move meets a
+    vehicle; 0 from an obstacle cell."""
+    d21, d22, d23 = obstacle_jacobian(terms, w, stages.cells[tau])
+    zero = torch.zeros_like(d21)
+    hit = stages.collide[tau] & ~terms.at_obstacle
+    future = _crash_future(gamma)
+    d11 = torch.where(hit, -future * terms.distance_p, zero)
+    d12 = torch.where(hit, -future * terms.distance_y, zero)
+    J = torch.stack([d11, d12, d21, d22, d23, zero], -1)
+    return torch.where(terms.at_obstacle.unsqueeze(-1), torch.zeros_like(J), J)

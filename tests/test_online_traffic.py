@@ -1,0 +1,162 @@
+"""Online adaptation among traffic (SPEC 12 + SPEC 14, issue 26): the vehicles' part of her stage
+utility and its closed-form derivative, the posterior loss over drives whose plans were made at
+different steps, and the drive loop against Alg. 4's drives among traffic."""
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from torchstack.checkpoint import load_profile, save_profile
+from torchstack.config import AdaptConfig, OnlineConfig, ScenarioConfig, TrainConfig
+from torchstack.drive.information import fisher
+from torchstack.drive.online import online_loss, vehicle_part, vehicle_rows
+from torchstack.drive.online_assistant import OnlineAssistant
+from torchstack.drive.planning import start_of
+from torchstack.drive.traffic import Road, run_traffic_episode, traffic_planner
+from torchstack.game.scenario import build_tables, obstacle_term, state_index
+from torchstack.game.traffic import crash_utility, stack_stages, stage_tables, traffic_jacobian, traffic_utility
+from torchstack.learn.features import true_coefficients
+from torchstack.learn.models import driver_model
+
+TRAFFIC = ((5, 0, 1), (1, 2, 1), (7, 2, 0), (0, 1, 2))
+
+
+@pytest.fixture(scope="module")
+def road():
+    sc = dataclasses.replace(ScenarioConfig(), traffic=TRAFFIC)
+    return Road(build_tables(sc))
+
+
+def per_vehicle(terms, sc, step, w, c3=10.0):
+    """SPEC 14's vehicles' utility at each stage, vehicle by vehicle (the cells as a list)."""
+    st = stage_tables(sc, step)
+    c21, c22, c23 = w[2], w[3], w[4]
+    out = []
+    for tau, cells in enumerate(st.vehicles):
+        cost = obstacle_term(terms, c21, c22, c23, c3, [tuple(c) for c in cells.tolist()])
+        cost = torch.where(terms.at_obstacle, torch.zeros_like(cost), cost)
+        out.append(crash_utility(terms, st.collide[tau], w, c3, sc.gamma) - cost)
+    return torch.stack(out)
+
+
+def test_the_vehicles_utility_in_one_pass_equals_it_vehicle_by_vehicle(road):
+    """traffic_utility over stacked steps and a batch of w equals the per-stage, per-vehicle sum, bit for
+    bit (vehicles that have left the road add nothing), for steps where vehicles leave the road."""
+    sc, terms = road.tables.config, road.terms
+    W = torch.rand(3, 6, generator=torch.Generator().manual_seed(0), dtype=torch.float64) + 0.2
+    steps = (0, 3, 8)
+    got = traffic_utility(terms, stack_stages([road.stages(k) for k in steps]), W, 10.0, sc.gamma)
+    assert got.shape == (3, 3, sc.horizon, road.tables.num_states, 6, 6)
+    for i in range(3):
+        for j, k in enumerate(steps):
+            assert torch.equal(got[i, j], per_vehicle(terms, sc, k, W[i]))
+
+
+def test_the_vehicles_jacobian_in_closed_form_equals_autograd(road):
+    """d/dw of the vehicles' part at stage 0 (obstacle terms at their next cells, a crash's c11, c12) equals
+    torch.func.jacrev, where the obstacle term is active (c21, c22 < 1) and where it is not."""
+    from torch.func import jacrev
+    sc = road.tables.config
+    states = torch.arange(0, road.tables.num_states, 3)  # a third of the states (jacrev of the whole table is slow)
+    terms = road.terms.at(states)
+    for w, active in ((torch.tensor([0.7, 0.2, 0.4, 0.6, 1.3, 0.8], dtype=torch.float64), True),
+                      (torch.tensor([1.5, 0.1, 1.5, 2.5, 1.5, 0.0], dtype=torch.float64), False)):
+        for k in (0, 4):
+            st = road.stages(k).at(states)
+            auto = jacrev(lambda v: traffic_utility(terms, st, v, 10.0, sc.gamma)[0])(w)
+            assert torch.allclose(traffic_jacobian(terms, st, w, sc.gamma), auto, atol=1e-12)
+            assert (float(auto[..., 2:5].abs().max()) > 0) == active  # the obstacle term near a vehicle, or not
+            assert float(auto[..., :2].abs().max()) > 0  # a crash's distance terms
+
+
+def drive_rows_among_traffic(road, model, params, drives=2):
+    """Her rows from a few online drives among the vehicles (epsilon exploration: informative answers)."""
+    sc = road.tables.config
+    a = OnlineAssistant(road.tables, model, params, OnlineConfig(explore="epsilon", steps=1), AdaptConfig(), road=road)
+    for d in range(drives):
+        a.drive(2, state_index(sc, start_of(sc, 2)), torch.Generator().manual_seed(d), max_steps=6)
+    return a
+
+
+def test_online_loss_among_traffic_has_the_gradient_of_finite_differences(road):
+    """The posterior loss's gradient in w through her stage utility among the vehicles of each row's plan
+    step and her DP against plans made at different steps equals central differences (residual model)."""
+    model = driver_model("residual", road.tables, TrainConfig())
+    w = true_coefficients(road.tables)[3] * 0.8 + 0.05
+    r = torch.zeros(road.tables.num_states, 6, 6, dtype=torch.float64)
+    a = drive_rows_among_traffic(road, model, (w, r))
+    rows = a.rows_now()
+    assert len(torch.unique(rows[1])) > 1  # plans made at several steps
+    anchor = ((w + 0.1, r), torch.tensor(math.log(10.0)))
+    f = lambda v: online_loss(model, road.tables, ((v, r), torch.tensor(math.log(10.0))), *rows, anchor=anchor,  # noqa: E731
+                              road=road)
+    g = torch.func.grad(f)(w)
+    for i in range(6):
+        e = torch.zeros(6, dtype=torch.float64)
+        e[i] = 1e-6
+        assert float(g[i]) == pytest.approx(float((f(w + e) - f(w - e)) / 2e-6), rel=1e-5, abs=1e-6), i
+    # the vehicles matter: the loss without them differs
+    assert float(online_loss(model, road.tables, ((w, r), torch.tensor(math.log(10.0))), *rows)) != \
+        pytest.approx(float(f(w)))
+
+
+def test_fisher_among_traffic_is_the_expected_outer_product_of_the_score(road):
+    """With the vehicles' part of her stage utility and its derivative, J^T (diag y - y y^T) J equals
+    sum_b y_b s_b s_b^T, s_b = d log y_b / dw by autograd (her continuation held)."""
+    model = driver_model("features", road.tables)
+    w = true_coefficients(road.tables)[1] * 0.7 + 0.1
+    theta = (w, torch.tensor(math.log(7.0)))
+    gen = torch.Generator().manual_seed(0)
+    states = torch.tensor([3, 20, 31, 47])
+    steps = torch.tensor([0, 1, 1, 4])
+    cont = torch.randn(4, 6, 6, generator=gen, dtype=torch.float64)
+    U = torch.softmax(torch.randn(4, 6, generator=gen, dtype=torch.float64), -1)
+    extra, jac = vehicle_part(model, road.tables, w, road, steps, states)
+    F = fisher(model, theta, states, cont + extra, U, False, jac)
+    for n in range(4):
+        def logp(v):
+            B = model.utility_at(v, states[n:n + 1])[0] + vehicle_rows(road, v, steps[n:n + 1], states[n:n + 1])[0] + cont[n]
+            return torch.log_softmax(7.0 * U[n] @ B, -1)
+        S = torch.autograd.functional.jacobian(logp, w.clone())
+        brute = torch.einsum("b,bp,bq->pq", logp(w).exp(), S, S)
+        assert torch.allclose(F[n], brute, atol=1e-9), n
+
+
+def test_online_drive_among_traffic_without_learning_is_alg4s_drive_among_traffic(road, tmp_path):
+    """With no exploration and a prior that holds w, each online drive equals run_traffic_episode of the
+    meta model's planner (a new plan every step), step for step, for every type from her start; a
+    profile keeps the step each plan was made at."""
+    sc = road.tables.config
+    model = driver_model("features", road.tables)
+    w_meta = true_coefficients(road.tables)[0]
+    online = OnlineConfig(explore="none", steps=1, prior=1e-9)
+    crashed = 0
+    for k in range(5):
+        a = OnlineAssistant(road.tables, model, w_meta, online, AdaptConfig(), road=road)
+        start = state_index(sc, start_of(sc, k))
+        planner = traffic_planner(road, model.utility(w_meta), w_meta, k)
+        ref = run_traffic_episode(road, planner, k, start, 20)
+        ep = a.drive(k, start, max_steps=20)
+        assert ep.states == ref.states and ep.driver_actions == ref.driver_actions, k
+        assert ep.rewards == pytest.approx(ref.rewards, abs=1e-9) and (ep.reached, ep.crashed) == (ref.reached, ref.crashed)
+        assert len(a.rows) == ref.steps and a.plan_steps.tolist() == list(range(ref.steps))
+        crashed += ep.crashed
+    save_profile(tmp_path / "her.pt", a, driver_type=4)
+    assert torch.equal(load_profile(tmp_path / "her.pt", model, road.tables)["plan_steps"], a.plan_steps)
+
+
+def test_a_move_into_a_vehicle_ends_the_online_drive_crashed():
+    """From a state where every move meets a vehicle the online drive takes one step, crashed, and learns
+    from that one answer; the guard and exploration change nothing about it."""
+    from torchstack.game.traffic import collisions
+    sc = dataclasses.replace(ScenarioConfig(), traffic=((5, 0, 1), (6, 1, 0), (1, 2, 1)))
+    tables = build_tables(sc)
+    x = state_index(sc, (6, 0, 0))
+    assert bool(collisions(sc, 0)[x].all())
+    model = driver_model("features", tables)
+    a = OnlineAssistant(tables, model, true_coefficients(tables)[0], OnlineConfig(), AdaptConfig())
+    ep = a.drive(0, x, torch.Generator().manual_seed(0), max_steps=20)
+    assert ep.crashed and not ep.reached and ep.steps == 1 and len(a.rows) == 1
+    ep2 = a.drive(0, state_index(sc, (0, 0, 0)), torch.Generator().manual_seed(0), max_steps=20)
+    assert ep2.steps > 1 and len(a.rows) == 1 + ep2.steps  # the next drive goes on from where she is learned
