@@ -42,6 +42,10 @@ def parse_args(argv=None):
     p.add_argument("--profile", help="--online: her driver profile; read if it exists, written (atomically) after "
                                      "every drive")
     p.add_argument("--logdir", help="--online: TensorBoard folder for the coefficients and the regret per drive")
+    p.add_argument("--sim", choices=("grid", "highway"), default="grid",
+                   help="where she drives after adaptation: the game's grid (default) or highway-env (SPEC 15; pip "
+                        "install -e '.[highway]')")
+    p.add_argument("--video", metavar="DIR", help="--sim highway: save the drive as a video (mp4) in DIR")
     add_common_args(p, checkpoint_config=True)
     return p.parse_args(argv)
 
@@ -62,6 +66,17 @@ def main(argv=None):
                          f"(or set driver_types[{k}].start in the config)")
     start = parse_state(args.start or ",".join(map(str, start_of(sc, k))), sc)
     ad = config.adapt
+    if args.video and args.sim != "highway":
+        raise UsageError("--video records a drive in highway-env: add --sim highway")
+    if args.sim == "highway":
+        if args.online:
+            raise UsageError("--sim highway: online learning runs on the grid only (drop --online)")
+        try:
+            import torchstack.drive.highway  # noqa: F401
+        except ImportError as e:
+            raise UsageError(str(e)) from None
+        if args.video:
+            writable_dir(args.video, "video folder")
     if not args.online:
         for name in ("drives", "profile", "logdir"):
             if getattr(args, name) is not None:
@@ -115,7 +130,12 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
                                      source=os.path.abspath(args.ckpt), adapt_seed=seed), adapted_path)
 
     solver, pc = LeaderSolverOptions.from_config(config.solver), config.plan
-    if sc.traffic:  # a new plan at every step, with the vehicles where they will be (SPEC 14)
+    if args.sim == "highway":  # Alg. 4 on the abstraction of each highway-env state (SPEC 15)
+        from torchstack.drive.highway_drive import HighwayAssistant
+        sim = HighwayAssistant(config, solver, parallel, device)
+        g, w = sim.model_of("adapted", k, model, params)
+        ep = sim.drive(g, w, k, state_of(sc, start), seed, config.step_limit, render=bool(args.video))
+    elif sc.traffic:  # a new plan at every step, with the vehicles where they will be (SPEC 14)
         from torchstack.drive.traffic import Road, leader_coefficients, run_traffic_episode, traffic_planner
         road = Road(tables_d)
         w = model.coefficients(params) if model.kind != "tabular" else leader_coefficients(tables_d)
@@ -130,11 +150,13 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
         f"alpha={getattr(ad, step)}; goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
     if model.kind != "tabular":
         say(coefficient_report(tables_d, model, params, p_meta, k))
-    say(f"{'step':>4}  {'state [p,y,v]':<14} {'planner':<11} {'driver':<11} reward")
+    sim_note = args.sim == "highway"
+    say(f"{'step':>4}  {'state [p,y,v]':<14} {'planner':<11} {'driver':<11} reward" + ("   mismatch" if sim_note else ""))
     for i, s in enumerate(ep.states):
         if i < ep.steps:
             say(f"{i:>4}  {str(list(state_of(sc, s))):<14} {action_name(ep.leader_actions[i]):<11} "
-                f"{action_name(ep.driver_actions[i]):<11} {ep.rewards[i]:+.3f}")
+                f"{action_name(ep.driver_actions[i]):<11} {ep.rewards[i]:+.3f}"
+                + (f"   {', '.join(ep.mismatch[i]) or '-'}" if sim_note else ""))
         else:
             say(f"{i:>4}  {str(list(state_of(sc, s))):<14}")
     say(f"reached goal: {'yes' if ep.reached else 'no'}; " + ("crashed; " if ep.crashed else "") + f"steps: {ep.steps}; "
@@ -153,7 +175,22 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
         save_trajectory_figure(fig, sc, [ep.states], [caption])
     say(f"adapted utility: {adapted_path}")
     say(f"figure: {fig}")
+    if sim_note:
+        say(f"highway-env: {sum(bool(m) for m in ep.mismatch)} of {ep.steps} steps differ from the game's prediction; "
+            f"{ep.seconds:.2f} s for the drive")
+    if args.video and parallel.is_writer:
+        path = os.path.join(args.video, f"{stem}.type{k + 1}.highway.mp4")
+        save_video(ep.frames, path)
+        say(f"video: {path}")
     return 0
+
+
+def save_video(frames, path: str, fps: int = 2) -> None:
+    """The rgb frames of a drive as an mp4 (moviepy), written atomically."""
+    from moviepy import ImageSequenceClip
+    tmp = os.path.join(os.path.dirname(path), ".tmp-" + os.path.basename(path))
+    ImageSequenceClip(list(frames), fps=fps).write_videofile(tmp, logger=None)
+    os.replace(tmp, path)
 
 
 def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parallel):

@@ -46,6 +46,9 @@ def parse_args(argv=None):
     p.add_argument("--out", default="results", help="output folder (default results/)")
     p.add_argument("--sweep", action="store_true",
                    help="robustness sweep: force every other driver action once at every step of each baseline drive")
+    p.add_argument("--sim", choices=("grid", "highway"), default="grid",
+                   help="where the drives run: the game's grid (default) or highway-env (SPEC 15; pip install -e "
+                        "'.[highway]'; the assistant plans on the abstraction of each simulator state)")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
     p.add_argument("--offsets-from", metavar="CKPT",
                    help="tabular checkpoint only: take the unidentified per-(x, a) row means of the adapted, meta and "
@@ -72,6 +75,14 @@ def main(argv=None):
     for s in schemes:
         if s not in (*SCHEMES, "online"):
             raise UsageError(f"--schemes: unknown scheme {s!r} (choose from {', '.join(SCHEMES)}, online)")
+    if args.sim == "highway":
+        no = [s for s in schemes if s in ("online", "identifiable")]
+        if no or args.drives or args.sweep or args.offsets_from:
+            what = f"the {no[0]} scheme" if no else "--drives" if args.drives else "--sweep" if args.sweep else \
+                "--offsets-from"
+            raise UsageError(f"--sim highway: {what} runs on the grid only (highway-env takes adapted, meta, oracle, "
+                             "driver-only and scratch)")
+        _require_highway()
     if args.drives is None and "online" in schemes:
         args.drives = 20
     if args.drives is not None:
@@ -105,7 +116,8 @@ def main(argv=None):
         raise UsageError(f"--starts paper: type {missing[0]} has no start state in this scenario "
                          f"(set driver_types[{missing[0] - 1}].start in the config, or use --starts all or a list)")
     own_start = {k: state_index(sc, start_of(sc, k)) for k in types if start_of(sc, k) is not None}
-    forced_cases = {k: v for k, v in forced_deviations(sc).items() if k in types and not sc.traffic}
+    forced_cases = {k: v for k, v in forced_deviations(sc).items() if k in types and not sc.traffic
+                    and args.sim == "grid"}
     if args.starts == "paper":
         starts_of = {k: [own_start[k]] for k in types}
     elif args.starts == "all":
@@ -151,6 +163,10 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
     solver = LeaderSolverOptions.from_config(config.solver)
     episodes, forced_runs, sweeps = [], [], []
     road = Road(tables) if sc.traffic else None
+    sim = None
+    if args.sim == "highway":
+        from torchstack.drive.highway_drive import HighwayAssistant
+        sim = HighwayAssistant(config, solver, parallel, device)
     p_adapted = None
     paper_eps, coefficients, cross_entropy = {}, {}, {}
     for k in types:
@@ -185,7 +201,9 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
             cross_entropy[k + 1] = {s: predictive_loss(tables, models[s], rows, solver, parallel=parallel)
                                     for s in ("adapted", "meta", "scratch", "oracle") if s in models}
         needed = sorted((set(schemes) - {"online"}) | ({"adapted"} if k in forced_cases else set()))  # one order
-        if road is not None:  # traffic: a new plan at every step of every drive (SPEC 14)
+        if args.sim == "highway":
+            plans = {}
+        elif road is not None:  # traffic: a new plan at every step of every drive (SPEC 14)
             w_of = _traffic_coefficients(model, k, tables, p_meta, p_adapted if "adapted" in models else None, p_scratch)
             plans = {s: traffic_planner(road, models[s], w_of.get(s), k, solver, parallel, config.plan.terminal_value,
                                         config.plan.terminal_stages) for s in needed}
@@ -199,7 +217,18 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
             for scheme in schemes:
                 episodes += _drives(args, config, tables, model, p_meta, k, scheme, plans.get(scheme), drive_starts,
                                     gen, parallel, road)
-        for scheme in schemes if not args.drives else ():
+        for scheme in schemes if args.sim == "highway" else ():  # the drives in highway-env (SPEC 15)
+            g, w = sim.model_of(scheme, k, model, {"adapted": p_adapted, "meta": p_meta, "scratch": p_scratch}.get(scheme))
+            for start in starts_of[k]:
+                for e in range(n_eps):
+                    ep = sim.drive(g, w, k, state_of(sc, start), seed + e, config.step_limit, config.plan.planner_action,
+                                   args.driver, gen)
+                    rec = _record(sc, k, scheme, start, ep, action_name, state_of, e)
+                    rec.update(mismatch=ep.mismatch, seconds=round(ep.seconds, 3))
+                    episodes.append(rec)
+                    if start == own_start.get(k) and e == 0:
+                        paper_eps[(k, scheme)] = ep
+        for scheme in schemes if not args.drives and args.sim == "grid" else ():
             for start in starts_of[k]:
                 for e in range(n_eps):
                     if road is not None:
@@ -230,7 +259,9 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
     if args.drives:
         _drive_regrets(episodes, tables, args.logdir if parallel.is_writer else None)
     summary = _summary(episodes)
-    result = {"torchstack_version": ck.get("package_version"), "checkpoint": os.path.abspath(args.ckpt),
+    if sim is not None:
+        summary = _with_mismatch(summary, episodes)
+    result = {"torchstack_version": ck.get("package_version"), "checkpoint": os.path.abspath(args.ckpt), "sim": args.sim,
               "model": model.kind, "coefficients": coefficients, "held_out_cross_entropy": cross_entropy,
               "offsets_from": os.path.abspath(args.offsets_from) if args.offsets_from else None, "config": config.to_dict(), "seed": seed, "driver": args.driver, "starts": args.starts, "drives": args.drives,
               "summary": summary, "episodes": episodes, "forced": forced_runs, "sweep": _sweep_summary(sweeps)}
@@ -378,6 +409,29 @@ def _sweep_summary(sweeps):
     return out
 
 
+def _require_highway():
+    try:
+        import torchstack.drive.highway  # noqa: F401
+    except ImportError as e:
+        raise UsageError(str(e)) from None
+
+
+def _with_mismatch(summary, episodes):
+    """The summary's rows with the abstraction's mismatch in highway-env (SPEC 15): the share of steps whose
+    next state or crash differs from the game's prediction, by cause, and the mean seconds of a drive."""
+    for s in summary:
+        eps = [e for e in episodes if e["type"] == s["type"] and e["scheme"] == s["scheme"]]
+        steps = [m for e in eps for m in e["mismatch"]]
+        causes = {}
+        for m in steps:
+            for c in m:
+                causes[c] = causes.get(c, 0) + 1
+        s["steps_total"], s["mismatched_steps"] = len(steps), sum(bool(m) for m in steps)
+        s["mismatch_by_cause"] = causes
+        s["mean_seconds"] = sum(e["seconds"] for e in eps) / max(len(eps), 1)
+    return summary
+
+
 def _summary(episodes):
     """Per (type, scheme): episodes, successes, mean steps and reward, and where the oracle ran from
     the same starts, the mean regret (the oracle's accumulated reward minus this scheme's)."""
@@ -416,6 +470,13 @@ def _markdown(r):
         regret = "-" if s["mean_regret"] is None else f"{s['mean_regret']:.3f}"
         lines.append(f"| {s['type']} | {s['scheme']} | {s['episodes']} | {s['reached']} | {s['crashed']} | "
                      f"{s['success_rate']:.2f} | {s['mean_steps']:.2f} | {s['mean_reward']:.3f} | {regret} |")
+    if r.get("sim") == "highway":
+        lines += ["", "## The abstraction in highway-env (steps whose next state or crash the game did not predict)", "",
+                  "| type | scheme | steps | mismatched | by cause | mean seconds per drive |", "| --- | --- | --- | --- | --- | --- |"]
+        for s in r["summary"]:
+            causes = ", ".join(f"{c} {n}" for c, n in sorted(s["mismatch_by_cause"].items())) or "-"
+            lines.append(f"| {s['type']} | {s['scheme']} | {s['steps_total']} | {s['mismatched_steps']} | {causes} | "
+                         f"{s['mean_seconds']:.2f} |")
     if r["coefficients"]:
         names = ("c11", "c12", "c21", "c22", "c23", "c4")
         lines += ["", "## Coefficients (adapted / meta / true)", "", "| type | " + " | ".join(names) + " |",

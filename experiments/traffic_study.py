@@ -73,7 +73,7 @@ def run(args):
     common = ["--data-dir", os.path.join(args.out, "data")]
     sets = [x for kv in args.set for x in ("--set", kv)]
     for s, ck, out, extra in runs(args):
-        if os.path.exists(os.path.join(out, "results.json")):
+        if os.path.exists(os.path.join(out, "results.json")) or (args.only and str(s) not in args.only.split(",")):
             continue
         if not os.path.exists(ck):  # trained under another name first: a killed run leaves no checkpoint here
             part = ck + ".partial"
@@ -146,6 +146,7 @@ def main(argv=None):
     p.add_argument("--schemes", default=None, help=f"evaluate.py's --schemes (default {SCHEMES}; with --drives "
                    "online,adapted,meta,oracle)")
     p.add_argument("--out", default=os.path.join(ROOT, "experiments", "out", "traffic"))
+    p.add_argument("--only", default=None, help="run only these seeds (a comma list; two such runs share the machine)")
     p.add_argument("--report", action="store_true", help="print the tables of the finished runs and stop")
     args = p.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)

@@ -28,15 +28,20 @@ def scenario(traffic=TRAFFIC, **kw):
 
 
 def brute_collision(sc, x, a, b, k) -> bool:
-    """SPEC 14's rule, written out for one move."""
+    """SPEC 14's rule, written out for one move (under lane_change = "swept" also SPEC 15's: at most one lane
+    per cell moved, and a lane change meets a vehicle of its own lane strictly between p and p')."""
     p, y, v = x
+    swept = sc.lane_change == "swept"
     if (p, y) in set(map(tuple, sc.obstacles)):
         return False
     if a == 5 or b == 5:
         p2, y2 = p, y
     else:
-        y2 = min(max(y + DY[a] + DY[b], 0), sc.lanes - 1)
         v2 = min(max(v + DV[a] + DV[b], 0), sc.velocities - 1)
+        dy = DY[a] + DY[b]
+        if swept:
+            dy = max(-v2, min(v2, dy))
+        y2 = min(max(y + dy, 0), sc.lanes - 1)
         p2 = min(p + v2, sc.positions - 1)
     for q0, yj, vj in sc.traffic:
         q = q0 + k * vj
@@ -44,6 +49,8 @@ def brute_collision(sc, x, a, b, k) -> bool:
             continue  # it has left the road
         meets = min(p, p2) <= q + vj and max(p, p2) >= q
         across = y < yj < y2 or y > yj > y2
+        if swept and y2 != y and yj == y:  # leaving its own lane over the cells strictly between p and p'
+            across = min(p, p2) + 1 <= q + vj and max(p, p2) - 1 >= q and max(p, p2) - min(p, p2) >= 2
         if meets and (y2 == yj or across):
             return True
     return False
@@ -63,9 +70,9 @@ def test_vehicles_drive_at_their_speed_and_leave_the_road():
     assert vehicles_at(sc, 5).tolist() == [[6, 2, 1], [7, 2, 0]]  # two have passed the last position
 
 
-@pytest.mark.parametrize("k", [0, 2, 4])
-def test_collisions_are_spec_14s_rule_by_brute_force(k):
-    sc = scenario(traffic=TRAFFIC + ((3, 1, 0),))
+@pytest.mark.parametrize("k,rule", [(0, "paper"), (2, "paper"), (4, "paper"), (0, "swept"), (3, "swept")])
+def test_collisions_are_spec_14s_rule_by_brute_force(k, rule):
+    sc = scenario(traffic=TRAFFIC + ((3, 1, 0),), lane_change=rule)
     t = build_tables(dataclasses.replace(sc, traffic=()))
     hit = collisions(sc, k)
     for s in range(t.num_states):

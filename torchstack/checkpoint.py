@@ -153,6 +153,8 @@ def data_key(config: Config) -> str:
     key["driver_action"] = config.train.driver_action
     if config.layouts.active:  # where the trees are drawn (the scenario's own still road keeps earlier files' keys)
         key["layouts"] = d["layouts"]
+    if key.get("lane_change") == "paper":  # SPEC 2's rule: the key of the files written before the option existed
+        del key["lane_change"]
     key["format_version"] = FORMAT_VERSION
     for t in key["driver_types"]:  # a utility table counts by its contents, not by where it is kept
         if "utility" in t:

@@ -2,6 +2,7 @@
 
 A leaf of the package: it imports nothing else of torchstack, and every layer reads it.
 """
+from .highway import HighwayConfig
 from .layouts import LayoutsConfig
 from .loading import SECTIONS, Config, config_from_dict, config_from_json_dict, load_config
 from .options import (
@@ -35,7 +36,7 @@ from .scenario import (
 
 __all__ = [
     "ACCEL", "ACTIONS", "DECEL", "KEEP", "LEFT", "RIGHT", "STOP", "CRASH_COSTS", "EXPLORATION", "GRID_PRECISIONS", "MODELS", "TERMINAL_VALUES",
-    "SECTIONS", "AdaptConfig", "Config", "LayoutsConfig", "ConfigError", "Costs", "DriverType", "OnlineConfig", "PlanConfig",
+    "SECTIONS", "AdaptConfig", "Config", "HighwayConfig", "LayoutsConfig", "ConfigError", "Costs", "DriverType", "OnlineConfig", "PlanConfig",
     "ScenarioConfig", "SolverConfig", "TrainConfig", "config_from_dict", "config_from_json_dict", "load_config",
     "load_utility_file", "step_limit", "terminal_stages",
 ]

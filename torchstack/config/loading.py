@@ -1,7 +1,7 @@
 """A run's whole configuration (:class:`Config`), read from a file and ``--set`` overrides.
 
 A config file (JSON or TOML) holds the scenario keys at top level and the run options in the
-tables ``train``, ``adapt``, ``plan``, ``online``, ``solver`` and ``layouts``; unknown keys are refused.
+tables ``train``, ``adapt``, ``plan``, ``online``, ``solver``, ``layouts`` and ``highway``; unknown keys are refused.
 Values are checked against their defaults' types here, and validated once (:meth:`Config.validate`).
 """
 from __future__ import annotations
@@ -12,6 +12,7 @@ import os
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from .highway import HighwayConfig
 from .layouts import LayoutsConfig
 from .options import AdaptConfig, OnlineConfig, PlanConfig, SolverConfig, TrainConfig, step_limit
 from .scenario import ConfigError, Costs, DriverType, ScenarioConfig, _finite
@@ -28,11 +29,13 @@ class Config:
     online: OnlineConfig = field(default_factory=OnlineConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     layouts: LayoutsConfig = field(default_factory=LayoutsConfig)
+    highway: HighwayConfig = field(default_factory=HighwayConfig)
 
     def validate(self) -> "Config":
         """Raise :class:`ConfigError` on the first invalid value (each table's own checks, then the
         checks that join two tables); return self."""
-        for part in (self.scenario, self.train, self.adapt, self.plan, self.online, self.solver, self.layouts):
+        for part in (self.scenario, self.train, self.adapt, self.plan, self.online, self.solver, self.layouts,
+                     self.highway):
             part.validate()
         alpha = self.adapt.residual_alpha
         if _finite(alpha) and alpha * self.train.residual_penalty >= 2:  # r <- (1 - alpha penalty) r - ...
@@ -70,7 +73,7 @@ class Config:
         return d
 
 
-SECTIONS = ("train", "adapt", "plan", "online", "solver", "layouts")
+SECTIONS = ("train", "adapt", "plan", "online", "solver", "layouts", "highway")
 """The option tables of a config file, besides the scenario keys."""
 
 # --------------------------------------------------------------------------- loading
@@ -179,7 +182,7 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
     raw = dict(raw)
     sections = {}
     for name, cls in (("train", TrainConfig), ("adapt", AdaptConfig), ("plan", PlanConfig), ("online", OnlineConfig),
-                      ("solver", SolverConfig), ("layouts", LayoutsConfig)):
+                      ("solver", SolverConfig), ("layouts", LayoutsConfig), ("highway", HighwayConfig)):
         sections[name] = _section_from(name, cls, raw.pop(name), getattr(base, name)) if name in raw \
             else getattr(base, name)
     sc = base.scenario
@@ -187,7 +190,7 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
     unknown = set(raw) - names
     if unknown:
         raise ConfigError(f"unknown key {sorted(unknown)[0]!r} (scenario keys: {', '.join(sorted(names))}; "
-                          "tables: train, adapt, plan, online, solver, layouts)")
+                          f"tables: {', '.join(SECTIONS)})")
     vals = {}
     for k, v in raw.items():
         if k == "leader_costs":

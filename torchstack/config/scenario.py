@@ -15,6 +15,8 @@ ACTIONS = ("keep", "accelerate", "decelerate", "left", "right", "stop")
 KEEP, ACCEL, DECEL, LEFT, RIGHT, STOP = range(6)
 CRASH_COSTS = ("distance", "paper")
 """``crash_cost``: what a state off the road or in a crash pays (SPEC 14, "Long roads")."""
+LANE_CHANGES = ("paper", "swept")
+"""``lane_change``: which cells a lane change must find free (SPEC 2, SPEC 15)."""
 
 
 class ConfigError(ValueError):
@@ -126,6 +128,12 @@ class ScenarioConfig:
     too, at the clipped position, so that no crash and no press against the road's edge is ever
     cheaper than driving on, on a road of any length; ``paper``: SPEC 3 as written (f1 = 0 off the road,
     a crash cell costs c3, or 0 under (stop, stop); ``configs/paper.toml``)."""
+    lane_change: str = "paper"
+    """``paper`` (SPEC 2 as written: a lane change meets an obstacle only at its next cell, or across it
+    when it stands still) or ``swept`` (SPEC 15, the cells a car sweeps in highway-env, measured there:
+    a lane change from p to p' meets the first obstacle, nearest first, in the target lane and the
+    lanes it crosses at p <= q <= p', and in its own lane at p < q < p'; and the car changes at most
+    one lane per cell it moves, none standing still). The default of ``--sim highway``'s planning tables."""
     horizon: int = 5
     """Decision horizon T."""
     sigma: tuple = (1, 0, 0, 1, 0)
@@ -174,6 +182,8 @@ class ScenarioConfig:
             raise ConfigError(f"goal_reward: expected 'terminal' or 'arrival', got {self.goal_reward!r}")
         if self.crash_cost not in CRASH_COSTS:
             raise ConfigError(f"crash_cost: expected {' or '.join(map(repr, CRASH_COSTS))}, got {self.crash_cost!r}")
+        if self.lane_change not in LANE_CHANGES:
+            raise ConfigError(f"lane_change: expected {' or '.join(map(repr, LANE_CHANGES))}, got {self.lane_change!r}")
         for i, o in enumerate(self.obstacles):
             if len(o) != 2 or not (0 <= o[0] < self.positions and 0 <= o[1] < self.lanes):
                 raise ConfigError(

@@ -20,6 +20,7 @@ from typing import NamedTuple
 import torch
 
 from ..config import ACCEL, ACTIONS, DECEL, LEFT, RIGHT, STOP, Costs, ScenarioConfig, load_utility_file
+from .swept import at_most_one_lane_per_cell, swept_lane_change
 
 # Per-action contributions to velocity and lane (SPEC 2, step 3).
 _DV = torch.tensor([0, 1, -1, 0, 0, 0])
@@ -109,21 +110,18 @@ def _move(config: ScenarioConfig, states: torch.Tensor, raw: bool, jumps: bool =
     With ``raw`` the lane is not clipped and p' is not capped (the state that costs see); without
     ``jumps``, steps 2-3 only (the move that traffic collisions look at, SPEC 14).
     """
-    p = states[:, 0].view(-1, 1, 1)
-    y = states[:, 1].view(-1, 1, 1)
-    v = states[:, 2].view(-1, 1, 1)
+    p, y, v = (states[:, i].view(-1, 1, 1) for i in range(3))
     a = torch.arange(NUM_ACTIONS).view(1, -1, 1)
     b = torch.arange(NUM_ACTIONS).view(1, 1, -1)
     stop = (a == STOP) | (b == STOP)
     dy = _DY.view(1, -1, 1) + _DY.view(1, 1, -1)
     dv = _DV.view(1, -1, 1) + _DV.view(1, 1, -1)
-    y2 = y + dy
-    if not raw:
-        y2 = y2.clamp(0, config.lanes - 1)
     v2 = (v + dv).clamp(0, config.velocities - 1)
-    p2 = p + v2
+    if config.lane_change == "swept":
+        dy = at_most_one_lane_per_cell(dy, v2)
+    y2, p2 = y + dy, p + v2
     if not raw:
-        p2 = p2.clamp(max=config.positions - 1)
+        y2, p2 = y2.clamp(0, config.lanes - 1), p2.clamp(max=config.positions - 1)
     shape = stop.shape[1:]
     p2 = torch.where(stop, p.expand(-1, *shape), p2)
     y2 = torch.where(stop, y.expand(-1, *shape), y2)
@@ -145,6 +143,8 @@ def _move(config: ScenarioConfig, states: torch.Tensor, raw: bool, jumps: bool =
         hit |= side
         hp = torch.where(side, torch.full_like(hp, op), hp)
         hy = torch.where(side, torch.full_like(hy, oy), hy)
+    if config.lane_change == "swept":  # SPEC 15: the cells a lane change sweeps (as measured in highway-env)
+        hp, hy, hit = swept_lane_change(config, p, y, p2, y2, hp, hy, hit)
     v2 = torch.where(hit, torch.zeros_like(v2), v2)
     return hp, hy, v2
 

@@ -1,0 +1,110 @@
+#!/usr/bin/env python3
+"""The assistant in highway-env (SPEC 15, issue 27): success, crashes, time, her utility and the
+abstraction's mismatch, under the swept lane-change rule and under SPEC 2's.
+
+For each scenario and seed it trains the default model with the package's own command (or reuses a
+checkpoint), then drives every type from a sample of starts in highway-env::
+
+    python train.py [--config CONFIG] --seed S --ckpt OUT/NAME/sS.pt --no-progress
+    python evaluate.py --ckpt OUT/NAME/sS.pt --sim highway --starts STARTS --schemes adapted,meta,oracle,driver-only \\
+        [--set highway.lane_change=paper] --no-figures --out OUT/NAME/sS/RULE
+
+``STARTS``: ``--starts-per-type`` states drawn (seeded) from the road's free cells at speed 0. A run whose
+results.json exists is not run again. It prints, per scenario, rule, type and scheme: drives, success,
+crashes, mean steps, mean regret against the oracle (± s.e. over seeds), the share of steps whose next
+state or crash differs from the game's prediction and the mean seconds per drive.
+
+    python experiments/highway_study.py --seeds 3 --out experiments/out/highway
+"""
+import argparse
+import json
+import os
+import random
+import subprocess
+import sys
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from traffic_study import mean_se  # noqa: E402  (the same statistics)
+SCHEMES = "adapted,meta,oracle,driver-only"
+SCENARIOS = {"paper": None, "traffic": os.path.join(ROOT, "configs", "traffic.toml")}
+
+
+def starts(config_path, n: int, seed: int) -> str:
+    """``n`` free cells at speed 0 (off the obstacles, the cars and the goal), as evaluate.py's --starts list."""
+    from torchstack.config import load_config
+    sc = load_config(config_path).scenario
+    taken = {tuple(o) for o in sc.obstacles} | {tuple(c[:2]) for c in sc.traffic} | {tuple(sc.goal[:2])}
+    free = [(p, y) for p in range(sc.positions) for y in range(sc.lanes) if (p, y) not in taken]
+    pick = random.Random(seed).sample(free, min(n, len(free)))
+    return ";".join(f"{p},{y},0" for p, y in sorted(pick))
+
+
+def runs(args):
+    for name in args.scenarios.split(","):
+        for s in range(args.seeds):
+            for rule in args.rules.split(","):
+                yield name, s, rule, os.path.join(args.out, name, f"s{s}", rule)
+
+
+def run(args):
+    for name, s, rule, out in runs(args):
+        if os.path.exists(os.path.join(out, "results.json")):
+            continue
+        cfg = SCENARIOS[name]
+        config = ["--config", cfg] if cfg else []
+        data = ["--data-dir", os.path.join(args.out, name, "data")]
+        ck = os.path.join(args.out, name, f"s{s}.pt")
+        if not os.path.exists(ck):
+            part = ck + ".partial"
+            subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *config, "--seed", str(s), "--ckpt", part,
+                            "--no-progress", "--logdir", os.path.join(args.out, name, "runs"), *data], check=True,
+                           stdout=subprocess.DEVNULL)
+            os.replace(part, ck)
+        subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--ckpt", ck, *config, "--sim", "highway",
+                        "--starts", starts(cfg, args.starts_per_type, 1000 + s), "--schemes", SCHEMES,
+                        "--set", f"highway.lane_change={rule}", "--no-figures", "--out", out, *data],
+                       check=True, stdout=subprocess.DEVNULL)
+
+
+def report(args):
+    rows = {}
+    for name, s, rule, out in runs(args):
+        path = os.path.join(out, "results.json")
+        if os.path.exists(path):
+            for r in json.load(open(path))["summary"]:
+                rows.setdefault((name, rule, r["type"], r["scheme"]), []).append(r)
+    print("| scenario | lane change | type | scheme | seeds | drives | success | crashed | mean steps | "
+          "mean regret (± s.e. over seeds) | mismatched steps | seconds per drive |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    order = SCHEMES.split(",")
+    for (name, rule, k, scheme), rs in sorted(rows.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2],
+                                                                          order.index(kv[0][3]))):
+        n = sum(r["episodes"] for r in rs)
+        ok, crash = sum(r["reached"] for r in rs) / n, sum(r["crashed"] for r in rs) / n
+        steps = sum(r["mean_steps"] * r["episodes"] for r in rs) / n
+        m, se = mean_se([r["mean_regret"] for r in rs if r["mean_regret"] is not None])
+        mism = sum(r["mismatched_steps"] for r in rs) / max(sum(r["steps_total"] for r in rs), 1)
+        secs = sum(r["mean_seconds"] * r["episodes"] for r in rs) / n
+        print(f"| {name} | {rule} | {k} | {scheme} | {len(rs)} | {n} | {100 * ok:.1f} % | {100 * crash:.1f} % | "
+              f"{steps:.2f} | {m:.3f} ± {se:.3f} | {100 * mism:.1f} % | {secs:.2f} |")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--scenarios", default="paper,traffic")
+    p.add_argument("--rules", default="swept,paper", help="highway.lane_change values to plan with")
+    p.add_argument("--starts-per-type", type=int, default=20)
+    p.add_argument("--out", default=os.path.join(ROOT, "experiments", "out", "highway"))
+    p.add_argument("--report", action="store_true", help="print the table of the finished runs and stop")
+    args = p.parse_args(argv)
+    os.makedirs(args.out, exist_ok=True)
+    if not args.report:
+        run(args)
+    report(args)
+
+
+if __name__ == "__main__":
+    main()

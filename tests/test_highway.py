@@ -1,0 +1,178 @@
+"""The game in highway-env (SPEC 15, issue 27): the road a scenario makes there, the combined action,
+the abstraction against the game's prediction, highway-env's collisions, and the swept lane-change rule."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from torchstack.config import ScenarioConfig, load_config
+from torchstack.drive.planning import PAPER_STARTS, make_plan, run_episode
+from torchstack.game.scenario import _move, all_states, build_tables, state_index, state_of
+
+hw = pytest.importorskip("torchstack.drive.highway", reason="highway-env is an optional extra: pip install -e '.[highway]'")
+gymnasium = pytest.importorskip("gymnasium")
+
+
+def make(config, start, max_steps=15, **kw):
+    return gymnasium.make(hw.HIGHWAY_ID, config=config, start=start, max_steps=max_steps, **kw)
+
+
+def test_the_road_obstacles_and_cars_are_the_scenarios():
+    """Lanes, cell-centre obstacles, the cars at their cells and speeds, the ego at its start; game lane y is
+    highway-env's lane lanes - 1 - y; the abstraction reads it all back."""
+    cfg = load_config(None, ["positions=20", "obstacles=[[4,1],[9,0]]", "traffic=[[10,0,1],[11,1,0],[0,2,2]]",
+                             "goal=[19,0,0]"])
+    env = make(cfg, (2, 1, 1))
+    env.reset(seed=0)
+    u = env.unwrapped
+    c = cfg.highway.cell_m
+    assert len(u.road.network.graph["0"]["1"]) == cfg.scenario.lanes
+    obstacles = sorted((o.position[0], o.position[1]) for o in u.road.objects if isinstance(o, hw.Obstacle))
+    assert obstacles == sorted(((p + 0.5) * c, (2 - y) * hw.LANE_WIDTH) for p, y in cfg.scenario.obstacles)
+    ego = u.vehicle
+    assert tuple(ego.position) == ((2 + 0.5) * c, 1 * hw.LANE_WIDTH) and ego.speed == c
+    cars = sorted((v.position[0], v.position[1], v.speed) for v in u.road.vehicles if v is not ego)
+    assert cars == sorted(((p + 0.5) * c, (2 - y) * hw.LANE_WIDTH, v * c) for p, y, v in cfg.scenario.traffic)
+    state, traffic = u.abstract()
+    assert state == (2, 1, 1) and sorted(traffic) == sorted(cfg.scenario.traffic)
+    env.step((0, 0))  # a step: every car drove v cells
+    assert sorted(u.abstract()[1]) == sorted((p + v, y, v) for p, y, v in cfg.scenario.traffic)
+
+
+@pytest.mark.parametrize("rule", ["paper", "swept"])
+def test_the_combined_action_targets_the_lane_and_speed_of_spec_2(rule):
+    """combined_targets equals SPEC 2's steps 2-3 (the game's move before obstacles) for every state and action
+    pair: under the swept rule exactly, under the paper rule wherever the car moves at least one cell per
+    lane it changes (a car cannot drive sideways standing still, or cross two lanes at 5 m/s)."""
+    sc = dataclasses.replace(ScenarioConfig(), obstacles=(), lane_change=rule)
+    states = all_states(sc)
+    _, y2, v2 = _move(sc, states, raw=False, jumps=False)
+    for s in range(len(states)):
+        _, y, v = states[s].tolist()
+        for a in range(6):
+            for b in range(6):
+                got = hw.combined_targets(sc, y, v, a, b)
+                want = (int(y2[s, a, b]), int(v2[s, a, b]))
+                if rule == "swept" or abs(want[0] - y) <= want[1]:
+                    assert got == want, (states[s].tolist(), a, b)
+
+
+def test_on_an_empty_road_every_types_drive_is_the_games_cell_for_cell():
+    """No obstacles, no cars: the oracle's drive of each type from her start in highway-env visits the
+    game's states (under the swept rule) step for step, with no mismatch; and seeding gives it twice."""
+    from torchstack.drive.highway_drive import HighwayAssistant
+    cfg = load_config(None, ["obstacles=[]", "positions=14", "goal=[13,0,0]"])
+    ha = HighwayAssistant(cfg)
+    for k in range(5):
+        g, w = ha.model_of("oracle", k, None, None)
+        start = PAPER_STARTS[k]
+        ep = ha.drive(g, w, k, start, seed=k)
+        ref = run_episode(ha.tables, make_plan(ha.tables, g, k, terminal=cfg.plan.terminal_value), k,
+                          state_index(cfg.scenario, start), cfg.step_limit)
+        assert ep.states == ref.states and ep.driver_actions == ref.driver_actions, k
+        assert ep.reached and not ep.crashed and not any(ep.mismatch)
+        again = ha.drive(g, w, k, start, seed=k)
+        assert again.states == ep.states and again.rewards == ep.rewards
+
+
+def test_a_collision_in_highway_env_is_crashed_where_the_game_says():
+    """Straight into an obstacle at speed 2: highway-env's own collision check ends the drive crashed at the
+    step the game enters the obstacle cell; a car parked ahead likewise."""
+    for extra in (["obstacles=[[6,1]]"], ["obstacles=[]", "traffic=[[6,1,0]]"]):
+        cfg = load_config(None, ["positions=12", "goal=[11,0,0]", *extra])
+        tables = build_tables(dataclasses.replace(cfg.scenario, traffic=()))
+        env = make(cfg, (0, 1, 2))
+        env.reset(seed=0)
+        x, crashed_at = state_index(cfg.scenario, (0, 1, 2)), None
+        for step in range(5):
+            _, _, terminated, _, info = env.step((0, 0))
+            if info["crashed"]:
+                crashed_at = step
+                break
+            x = int(tables.next_state[x, 0, 0])
+        assert crashed_at == 2 and terminated, extra  # cells 2, 4, then into 6
+
+
+def test_the_papers_diagonal_pass_crashes_in_highway_env_and_the_swept_rule_says_so():
+    """From [2, 1, 2] between [3, 0] and [4, 1] to [4, 0, 2] (keep, right): SPEC 2 lets it through; highway-env
+    crashes; under lane_change = "swept" the game meets [3, 0] (and plans around it)."""
+    cfg = load_config(None, [])
+    env = make(cfg, (2, 1, 2))
+    env.reset(seed=0)
+    _, _, _, _, info = env.step((0, 4))
+    assert info["crashed"]
+    paper = build_tables(cfg.scenario)
+    swept = build_tables(dataclasses.replace(cfg.scenario, lane_change="swept"))
+    x = state_index(cfg.scenario, (2, 1, 2))
+    assert state_of(cfg.scenario, int(paper.next_state[x, 0, 4])) == (4, 0, 2)
+    assert state_of(cfg.scenario, int(swept.next_state[x, 0, 4])) == (3, 0, 0)
+
+
+def test_the_swept_rule_is_spec_15s_by_brute_force():
+    """Every (x, a, b) of a road with obstacles: under swept a lane change meets the nearest obstacle among
+    the target lane's and crossed lanes' cells p <= q <= p' and its own lane's p < q < p', and changes at
+    most one lane per cell it moves; without a lane change it is SPEC 2's move."""
+    sc = dataclasses.replace(ScenarioConfig(), obstacles=((3, 0), (4, 1), (8, 1), (5, 2)), lane_change="swept")
+    paper = build_tables(dataclasses.replace(sc, lane_change="paper"))
+    swept = build_tables(sc)
+    assert (paper.next_state != swept.next_state).any()
+    obstacles = set(sc.obstacles)
+    DV, DY = (0, 1, -1, 0, 0, 0), (0, 0, 0, 1, -1, 0)
+    for s in range(sc.num_states):
+        p, y, v = state_of(sc, s)
+        if (p, y) in obstacles:
+            continue
+        for a in range(6):
+            for b in range(6):
+                got = state_of(sc, int(swept.next_state[s, a, b]))
+                if a == 5 or b == 5:
+                    assert got == state_of(sc, int(paper.next_state[s, a, b]))
+                    continue
+                v2 = min(max(v + DV[a] + DV[b], 0), 2)
+                dy = max(-v2, min(v2, DY[a] + DY[b]))
+                y2 = min(max(y + dy, 0), 2)
+                p2 = min(p + v2, sc.positions - 1)
+                if y2 == y:  # straight on: SPEC 2, no jumping forward over an obstacle at speed 2
+                    jump = sorted(q for q in range(p + 1, p2) if (q, y) in obstacles and max(v, v2) >= 2)
+                    assert got == ((jump[0], y, 0) if jump else (p2, y, v2)), (p, y, v, a, b)
+                    continue
+                lanes = range(min(y, y2), max(y, y2) + 1)
+                met = sorted((q, abs(l - y), l) for q in range(p, p2 + 1) for l in lanes if (q, l) in obstacles
+                             and (p < q < p2 if l == y else True))
+                want = (met[0][0], met[0][2], 0 if (met[0][0], met[0][2]) != (p2, y2) else v2) if met else (p2, y2, v2)
+                assert got == want, (p, y, v, a, b)
+
+
+@pytest.mark.slow  # trains a small checkpoint, then drives in highway-env (about 40 s)
+def test_evaluate_and_adapt_drive_in_highway_env(tmp_path):
+    """evaluate.py --sim highway records crashed, reached, steps, her utility and the mismatch per step;
+    adapt.py --sim highway --video saves the drive as an mp4; the grid-only options say so in one line."""
+    import json
+
+    from test_cli import run  # noqa: E402  (tests/ is on sys.path)
+    tiny = ["--set", "train.trees_per_type=30", "--set", "adapt.held_out_trees=5", "--data-dir", tmp_path / "data"]
+    r = run("train.py", "--iters", 2, "--ckpt", tmp_path / "m.pt", "--logdir", tmp_path / "runs", "--no-progress", *tiny)
+    assert r.returncode == 0, r.stderr
+    r = run("evaluate.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--types", "1,3", "--schemes",
+            "adapted,oracle,driver-only", "--no-figures", "--data-dir", tmp_path / "data", "--out", tmp_path / "res")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "res" / "results.json").read_text())
+    assert res["sim"] == "highway" and len(res["episodes"]) == 6
+    for e in res["episodes"]:
+        assert len(e["mismatch"]) == e["steps"] and {"crashed", "reached", "reward", "seconds"} <= set(e)
+    oracle = [e for e in res["episodes"] if e["scheme"] == "oracle"]
+    assert all(e["reached"] and not e["crashed"] for e in oracle)  # the swept rule plans what highway-env allows
+    assert all("mismatched_steps" in s for s in res["summary"]) and "highway-env" in r.stdout
+    r = run("evaluate.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--types", 3, "--schemes", "oracle",
+            "--set", "highway.lane_change=paper", "--no-figures", "--data-dir", tmp_path / "data", "--out", tmp_path / "p")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "p" / "results.json").read_text())["config"]["highway"]["lane_change"] == "paper"
+    r = run("adapt.py", "--type", 3, "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--video", tmp_path / "vid",
+            "--set", "adapt.iterations=2", "--data-dir", tmp_path / "data", "--out", tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "reached goal:" in r.stdout and (tmp_path / "vid" / "m.type3.highway.mp4").stat().st_size > 1000
+    for cmd in (["adapt.py", "--type", 3, "--ckpt", tmp_path / "m.pt", "--video", tmp_path / "v"],
+                ["evaluate.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--schemes", "online"]):
+        r = run(*cmd, "--data-dir", tmp_path / "data")
+        assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr

@@ -1,0 +1,241 @@
+"""The game in highway-env (SPEC 15, issue 27): a scenario as a highway-env road, and its abstraction.
+
+Optional: ``pip install -e .[highway]`` (highway-env, pygame-ce); the core package does not import
+this module. ``import torchstack.drive.highway`` registers ``torchstack/Highway-v0``::
+
+    env = gymnasium.make("torchstack/Highway-v0", config=config, start=(0, 0, 0), render_mode="rgb_array")
+    env.reset(seed=0)
+    env.step((leader_action, driver_action))   # both players' actions, combined as SPEC 2 says
+
+The road (``[highway]``, :class:`~torchstack.config.HighwayConfig`): ``lanes`` straight lanes of
+highway-env's 4 m, ``positions`` cells of ``cell_m`` metres, the scenario's obstacles as highway-env
+``Obstacle`` objects at their cell centres, its traffic as highway-env vehicles at their cells and
+speeds (v cells a step: v * cell_m m/s, constant), the goal cell as a ``Landmark``. Game lane y is
+highway-env's lane ``lanes - 1 - y`` (highway-env numbers its lanes from the left, SPEC 1 from the right).
+
+One env step is one policy step of one second, ``simulation_frequency`` simulation steps. Its action
+is the pair (a, b) of the leader's and the driver's actions (:class:`CombinedAction`): as SPEC 2
+combines them (dy and dv added; stop if either stops) into the ego's target lane and target speed
+index, which its controllers track (:class:`GridVehicle`: highway-env's ``ControlledVehicle`` with
+the speed time constant ``highway.tau_acc``). ``terminated`` when the ego crashes (highway-env's own
+collision check) or its abstract state is the goal; ``truncated`` at the step limit; the reward is 0
+(what a drive is worth is her utility on the abstraction, :mod:`torchstack.drive.highway_drive`).
+
+The abstraction (:meth:`TorchstackHighwayEnv.abstract`): p = the cell of the ego's centre (clipped to
+the road), y = its nearest lane, v = the nearest speed index of its speed along the road; every other car a traffic entry
+[p, y, v] from its cell and current speed (SPEC 14). The assistant plans on it at every step.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+try:
+    from highway_env.envs.common.abstract import AbstractEnv
+    from highway_env.envs.common.action import ActionType
+    from highway_env.envs.common.observation import observation_factory
+    from highway_env.road.lane import StraightLane
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.controller import ControlledVehicle
+    from highway_env.vehicle.kinematics import Vehicle
+    from highway_env.vehicle.objects import Landmark, Obstacle
+except ImportError as e:  # the optional extra
+    raise ImportError("the highway-env simulator is an optional extra: pip install -e '.[highway]' "
+                      "(highway-env, pygame-ce)") from e
+
+from ..config import ACTIONS, STOP, Config, ScenarioConfig
+from ..game.scenario import state_index
+
+HIGHWAY_ID = "torchstack/Highway-v0"
+LANE_WIDTH = StraightLane.DEFAULT_WIDTH
+_DV = (0, 1, -1, 0, 0, 0)
+_DY = (0, 0, 0, 1, -1, 0)
+
+
+def combined_targets(scenario: ScenarioConfig, y: int, v: int, a: int, b: int) -> tuple:
+    """``(y', v')``: the lane and speed index that SPEC 2 gives (x, a, b) before the car moves (steps 2-3):
+    dy and dv of both actions added, the lane clipped to the road and the speed to its levels; under a
+    stop (either player's) the same lane and speed 0. A car changes at most one lane per cell it moves
+    (standing still it cannot drive sideways, and at 5 m/s it does not cross two lanes in a second):
+    the rule of ``lane_change = "swept"``."""
+    if a == STOP or b == STOP:
+        return y, 0
+    v2 = min(max(v + _DV[a] + _DV[b], 0), scenario.velocities - 1)
+    dy = max(-v2, min(v2, _DY[a] + _DY[b]))
+    return min(max(y + dy, 0), scenario.lanes - 1), v2
+
+
+class GridVehicle(ControlledVehicle):
+    """The ego car: highway-env's ``ControlledVehicle`` (its lateral controller, its kinematics) whose speed
+    controller tracks the game's cells: within a step the reference ``ref_x`` moves from the centre of its
+    cell at the target speed, and the car's forward speed is pulled to it with time constant ``tau_acc``
+    (highway-env's own speed controller, 0.6 s on the speed alone, lags a car that accelerates half a
+    cell behind the game's p' = p + v' per speed index, and a lane change's diagonal loses ground)."""
+
+    TAU_HEADING = 0.1  # [s] (highway-env's 0.2)
+    TAU_LATERAL = 0.3  # [s] (highway-env's 0.6: a lane change then ends a step with the car 0.8 m off its lane)
+    TAU_PURSUIT = 0.5 * TAU_HEADING
+    KP_HEADING = 1 / TAU_HEADING
+    KP_LATERAL = 1 / TAU_LATERAL
+
+    def __init__(self, road, position, heading=0, speed=0, target_lane_index=None, target_speed=None, route=None,
+                 tau_acc: float = 0.1, length: float = Vehicle.LENGTH):
+        super().__init__(road, position, heading, speed, target_lane_index, target_speed, route)
+        self.tau_acc = tau_acc
+        _resize(self, length)
+        self.speed_index = 0
+        self.ref_x = float(self.position[0])
+        self.ref_speed = float(self.speed)
+
+    @property
+    def color(self):  # highway-env's renderer: green, red once crashed
+        return (200, 0, 0) if self.crashed else (50, 200, 0)
+
+    def speed_control(self, target_speed: float) -> float:
+        forward = max(np.cos(self.heading), 0.5)
+        want = (self.ref_speed + (self.ref_x - self.position[0]) / (3 * self.tau_acc)) / forward
+        return (max(want, 0.0) - self.speed) / self.tau_acc
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        self.ref_x += self.ref_speed * dt
+
+
+def _resize(obj, length: float) -> None:
+    obj.LENGTH = length
+    obj.diagonal = float(np.sqrt(length ** 2 + obj.WIDTH ** 2))
+
+
+class CombinedAction(ActionType):
+    """Both players' actions ``(a, b)`` (``MultiDiscrete([6, 6])``), combined as SPEC 2 into the ego's
+    target lane and speed (:func:`combined_targets`), from its abstract lane and speed index."""
+
+    def space(self) -> spaces.Space:
+        return spaces.MultiDiscrete([len(ACTIONS), len(ACTIONS)])
+
+    @property
+    def vehicle_class(self):
+        return GridVehicle
+
+    def act(self, action) -> None:
+        env, ego = self.env, self.controlled_vehicle
+        a, b = (int(v) for v in np.asarray(action).reshape(2))
+        sc = env.scenario
+        y = env.game_lane(ego.target_lane_index[2])
+        y2, v2 = combined_targets(sc, y, ego.speed_index, a, b)
+        ego.target_lane_index = (ego.target_lane_index[0], ego.target_lane_index[1], env.highway_lane(y2))
+        ego.speed_index = v2
+        ego.target_speed = ego.ref_speed = v2 * env.cell_m
+        ego.ref_x = (env.abstract()[0][0] + 0.5) * env.cell_m  # from the centre of the cell it is in
+
+
+class TorchstackHighwayEnv(AbstractEnv):
+    """A torchstack scenario as a highway-env road (module docstring). ``config``: a
+    :class:`~torchstack.config.Config` (or a ScenarioConfig, a config file path, None); ``start``: the
+    ego's [p, y, v]; ``max_steps``: default the config's step limit."""
+
+    def __init__(self, config=None, start=(0, 0, 0), max_steps: int | None = None, render_mode: str | None = None):
+        from .responses import as_config
+        self.ts_config: Config = as_config(config)
+        self.scenario = self.ts_config.scenario
+        hw = self.ts_config.highway
+        self.cell_m = float(hw.cell_m)
+        self.start = tuple(int(v) for v in start)
+        state_index(self.scenario, self.start)  # on the road, or a one-line error
+        self.max_steps = self.ts_config.step_limit if max_steps is None else int(max_steps)
+        length = self.scenario.positions * self.cell_m
+        super().__init__(config={
+            "simulation_frequency": hw.simulation_frequency, "policy_frequency": 1,
+            # the view follows the ego: twice the road's length and width, so that all of it is in view
+            "screen_width": 1200, "screen_height": int(2 * 4.0 * self.scenario.lanes * 1200 / (2 * length + 20)) + 40,
+            "scaling": 1200 / (2 * length + 20), "centering_position": [0.5, 0.5],
+            "observation": {"type": "Kinematics", "vehicles_count": 1 + len(self.scenario.traffic),
+                            "absolute": True, "normalize": False},
+        }, render_mode=render_mode)
+
+    # lane numbering: game lane y (0 on the right) <-> highway-env lane index (0 on the left)
+    def highway_lane(self, y: int) -> int:
+        return self.scenario.lanes - 1 - int(y)
+
+    def game_lane(self, lane: int) -> int:
+        return self.scenario.lanes - 1 - int(lane)
+
+    def cell_centre(self, p: int, y: int) -> np.ndarray:
+        return np.array([(p + 0.5) * self.cell_m, self.highway_lane(y) * LANE_WIDTH], dtype=np.float64)
+
+    def define_spaces(self) -> None:
+        self.observation_type = observation_factory(self, self.config["observation"])
+        self.action_type = CombinedAction(self)
+        self.observation_space = self.observation_type.space()
+        self.action_space = self.action_type.space()
+
+    def _reset(self) -> None:
+        sc, hw = self.scenario, self.ts_config.highway
+        net = RoadNetwork.straight_road_network(sc.lanes, length=(sc.positions + 20) * self.cell_m,
+                                                speed_limit=sc.velocities * self.cell_m)
+        self.road = Road(network=net, np_random=self.np_random, record_history=False)
+        for p, y in sc.obstacles:
+            block = Obstacle(self.road, self.cell_centre(p, y))
+            block.color = (40, 40, 40)
+            self.road.objects.append(block)
+        gp, gy, _ = sc.goal
+        goal = Landmark(self.road, self.cell_centre(gp, gy))
+        _resize(goal, self.cell_m)
+        self.road.objects.append(goal)
+        p, y, v = self.start
+        ego = GridVehicle(self.road, self.cell_centre(p, y), speed=v * self.cell_m,
+                          target_lane_index=("0", "1", self.highway_lane(y)), target_speed=v * self.cell_m,
+                          tau_acc=hw.tau_acc, length=hw.vehicle_length)
+        ego.speed_index = v
+        self.controlled_vehicles = [ego]
+        self.road.vehicles.append(ego)
+        for q, yj, vj in sc.traffic:
+            car = Vehicle(self.road, self.cell_centre(q, yj), speed=vj * self.cell_m)
+            _resize(car, hw.vehicle_length)
+            self.road.vehicles.append(car)
+
+    def abstract(self) -> tuple:
+        """``(state [p, y, v], traffic ((p, y, v), ...))``: the game state of the ego and every other car
+        still on the road (module docstring)."""
+        sc = self.scenario
+        ego = self.vehicle
+        return self._cell(ego), tuple(c for c in (self._cell(o) for o in self.road.vehicles if o is not ego)
+                                      if 0 <= c[0] < sc.positions)
+
+    def _cell(self, vehicle) -> tuple:
+        sc = self.scenario
+        p = int(np.floor(vehicle.position[0] / self.cell_m))
+        lane = int(np.clip(np.rint(vehicle.position[1] / LANE_WIDTH), 0, sc.lanes - 1))
+        forward = vehicle.speed * np.cos(vehicle.heading)  # along the road
+        v = int(np.clip(np.rint(forward / self.cell_m), 0, sc.velocities - 1))
+        return (min(max(p, 0), sc.positions - 1) if vehicle is self.vehicle else p), self.game_lane(lane), v
+
+    def at_goal(self) -> bool:
+        return self.abstract()[0] == tuple(self.scenario.goal)
+
+    def _reward(self, action) -> float:
+        return 0.0
+
+    def _is_terminated(self) -> bool:
+        return bool(self.vehicle.crashed) or self.at_goal()
+
+    def _is_truncated(self) -> bool:
+        return self.time >= self.max_steps
+
+    def _info(self, obs, action=None) -> dict:
+        state, traffic = self.abstract()
+        return {"crashed": bool(self.vehicle.crashed), "reached": self.at_goal(), "state": state, "traffic": traffic,
+                "speed": float(self.vehicle.speed)}
+
+
+def highway_config(config: Config) -> Config:
+    """The config the assistant plans with in the simulator: the scenario under ``highway.lane_change``."""
+    return dataclasses.replace(config, scenario=dataclasses.replace(config.scenario,
+                                                                    lane_change=config.highway.lane_change))
+
+
+if HIGHWAY_ID not in gymnasium.registry:
+    gymnasium.register(id=HIGHWAY_ID, entry_point=TorchstackHighwayEnv)

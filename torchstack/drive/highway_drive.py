@@ -1,0 +1,140 @@
+"""The assistant in highway-env (SPEC 15, issue 27): Alg. 4 on the abstraction of each simulator state.
+
+At every step the assistant reads the abstraction of the highway-env state (:meth:`~torchstack.drive.
+highway.TorchstackHighwayEnv.abstract`: the ego's [p, y, v] and every other car as a traffic entry
+[p, y, v] with its current speed), makes a plan on the game of that abstraction (its planning tables:
+the scenario under ``highway.lane_change``; among cars, the plan of SPEC 14 made at step 0 of their
+abstraction, on the states reachable within the horizon), announces it, and plays its action; the
+driver answers on the same abstraction (a torchstack type: her quantal response to the announcement,
+her own utility among the cars); highway-env moves every car, checks collisions and the assistant
+reads the next state.
+
+Per step the drive records what the game predicted for (x, a, b) and what highway-env did: the
+abstraction's **mismatch**, by cause (``position``, ``lane``, ``speed`` of the next state, ``crash``:
+highway-env says crashed and the game did not predict it, ``no crash``: the game predicted a crash that
+highway-env did not see). Her reward at a step is her stage utility on the abstraction (plus q at the goal).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import gymnasium
+import torch
+
+from ..config import Config
+from ..game.distributed import LOCAL
+from ..game.layouts import Road, driver_coefficients, leader_coefficients
+from ..game.scenario import build_tables, state_index, state_of
+from ..game.solver import LeaderSolverOptions
+from ..learn.models import driver_model
+from .highway import HIGHWAY_ID, highway_config
+from .planning import Episode, make_plan, pick
+from .traffic import traffic_plan
+
+
+@dataclass
+class HighwayEpisode(Episode):
+    """A drive in highway-env (:class:`~torchstack.drive.planning.Episode`: the abstract states and both
+    players' actions), with each step's mismatch causes and the wall time of the drive."""
+
+    mismatch: list = field(default_factory=list)
+    """Per step, the causes of the difference between the game's predicted next state and highway-env's."""
+    seconds: float = 0.0
+    frames: list = field(default_factory=list)
+
+
+def mismatch_causes(predicted: tuple, seen: tuple, predicted_crash: bool, crashed: bool) -> list:
+    """What differs between the game's prediction (``predicted`` [p, y, v], ``predicted_crash``) and what
+    highway-env did (``seen``, ``crashed``): a list of ``position``, ``lane``, ``speed``, ``crash``, ``no crash``."""
+    out = [name for name, a, b in zip(("position", "lane", "speed"), predicted, seen) if a != b]
+    if crashed and not predicted_crash:
+        out.append("crash")
+    if predicted_crash and not crashed:
+        out.append("no crash")
+    return out
+
+
+class HighwayAssistant:
+    """Alg. 4 in highway-env for one run's config: the planning tables (the scenario under
+    ``highway.lane_change``), and :meth:`drive`."""
+
+    def __init__(self, config: Config, options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL,
+                 device: str = "cpu"):
+        self.config = highway_config(config)
+        self.tables = build_tables(dataclasses.replace(self.config.scenario, traffic=())).to(device)
+        self.road = Road(self.tables)
+        self.options, self.parallel = options, parallel
+        self._plans = {}
+
+    def model_of(self, scheme: str, k: int, model, params):
+        """``(g [S, mL, mF] or None, w [6])``: the planner's driver model under ``scheme`` (the model's
+        utility on the planning tables; her own for ``oracle``; None for ``driver-only``) and the
+        coefficients it sees the cars with."""
+        if scheme == "oracle":
+            return self.tables.driver_reward[k], driver_coefficients(self.tables, k)
+        if scheme == "driver-only":
+            return None, leader_coefficients(self.tables)
+        on_these = driver_model(model.kind, self.tables, self.config.train)
+        w = on_these.coefficients(params) if model.kind != "tabular" else leader_coefficients(self.tables)
+        return on_these.utility(params).detach(), w
+
+    def _plan(self, g, w, k: int, x: int, traffic: tuple):
+        pc = self.config.plan
+        if not traffic:  # no car on the road: Alg. 4's time-invariant plan, made once
+            key = (id(g), k)
+            if key not in self._plans:
+                self._plans[key] = (g, make_plan(self.tables, g, k, self.options, self.parallel, pc.terminal_value,
+                                                 pc.terminal_stages))
+            return self._plans[key][1], self.road
+        sc = dataclasses.replace(self.tables.config, traffic=tuple(traffic))
+        road = Road(dataclasses.replace(self.tables, config=sc), terms=self.road.terms)
+        return traffic_plan(road, g, w, k, 0, self.options, self.parallel, pc.terminal_value, pc.terminal_stages,
+                            at=x), road
+
+    def drive(self, g, w, k: int, start: tuple, seed: int = 0, max_steps: int | None = None,
+              planner_action: str = "argmax", driver_action: str = "argmax", generator=None,
+              render: bool = False) -> HighwayEpisode:
+        """Driver ``k`` (0-based) from ``start`` [p, y, v] in highway-env under the planner model ``(g, w)``
+        (:meth:`model_of`); ``render``: keep an rgb frame per step (``frames``)."""
+        sc, tables = self.config.scenario, self.tables
+        max_steps = max_steps or self.config.step_limit
+        env = gymnasium.make(HIGHWAY_ID, config=self.config, start=start, max_steps=max_steps,
+                             render_mode="rgb_array" if render else None)
+        t0 = time.perf_counter()
+        try:
+            _, info = env.reset(seed=seed)
+            x = state_index(sc, info["state"])
+            ep = HighwayEpisode([x], [], [], [], reached=bool(info["reached"]))
+            if render:
+                ep.frames.append(env.render())
+            for _ in range(max_steps):
+                if ep.reached or ep.crashed:
+                    break
+                plan, road = self._plan(g, w, k, x, info["traffic"])
+                a = pick(plan.leader_policy[0, x], planner_action, generator)
+                b = pick(plan.driver_response[0, x], driver_action, generator)
+                st = road.stages(0)
+                predicted = int(tables.next_state[x, a, b])
+                predicted_crash = predicted in tables.crash_states or (st is not None and bool(st.collide[0, x, a, b]))
+                her = road.her_utility(k, 0)
+                r = float((her[0] if isinstance(her, tuple) else her)[x, a, b])
+                _, _, terminated, truncated, info = env.step((a, b))
+                x2 = state_index(sc, info["state"])
+                ep.reached = bool(info["reached"]) and not info["crashed"]
+                ep.crashed = bool(info["crashed"])
+                ep.leader_actions.append(a)
+                ep.driver_actions.append(b)
+                ep.rewards.append(r + (float(tables.terminal_reward[x2]) if ep.reached else 0.0))
+                ep.states.append(x2)
+                ep.mismatch.append(mismatch_causes(state_of(sc, predicted), info["state"], predicted_crash, ep.crashed))
+                if render:
+                    ep.frames.append(env.render())
+                x = x2
+                if terminated or truncated:
+                    break
+        finally:
+            env.close()
+        ep.seconds = time.perf_counter() - t0
+        return ep

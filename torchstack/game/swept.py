@@ -1,0 +1,41 @@
+"""SPEC 15's lane-change rule for the game (``lane_change = "swept"``): what a car in a simulator sweeps.
+
+SPEC 2 checks a lane change only at its next cell. A car in highway-env sweeps more (measured with one
+obstacle at each cell around a lane change, docs/highway.md): the rule here is the conservative union
+of what crashed there. It is applied inside the game's move (:func:`torchstack.game.scenario._move`),
+on tensors ``[S, mL, mF]`` of every (x, a, b):
+
+* :func:`at_most_one_lane_per_cell` -- a car changes at most one lane per cell it moves (none standing
+  still: it cannot drive sideways; at 5 m/s it does not cross two lanes in a second);
+* :func:`swept_lane_change` -- a lane change from p to p' meets the first obstacle, nearest first (by
+  position, then by lane from its own), among the target lane's and the crossed lanes' cells
+  p <= q <= p' and its own lane's p < q < p', and stops there at speed 0.
+
+The vehicles' part (SPEC 14's collisions) is :func:`torchstack.game.traffic.collisions`'.
+"""
+from __future__ import annotations
+
+import torch
+
+from ..config import ScenarioConfig
+
+
+def at_most_one_lane_per_cell(dy: torch.Tensor, v2: torch.Tensor) -> torch.Tensor:
+    """``dy`` clipped to [-v', v'] (broadcast): the lanes a car that moves v' cells can change."""
+    return torch.minimum(torch.maximum(dy, -v2), v2)
+
+
+def swept_lane_change(config: ScenarioConfig, p, y, p2, y2, hp, hy, hit):
+    """``(hp, hy, hit)``: the cell each move ends in (``hp``, ``hy``: where SPEC 2's step 4 left it) and
+    whether it was stopped short of (p', y'), with the first obstacle a lane change sweeps (module
+    docstring) for the moves that met none before. All ``[S, mL, mF]``."""
+    lo, hi = torch.minimum(y, y2), torch.maximum(y, y2)
+    best = torch.full_like(p2, config.positions * (config.lanes + 1))  # rank of the obstacle met: p first, then lane
+    for op, oy in config.obstacles:
+        rank = op * (config.lanes + 1) + (y - oy).abs()
+        ahead = torch.where(oy == y, (p < op) & (op < p2), (p <= op) & (op <= p2))  # its own lane: strictly between
+        met = ~hit & (y2 != y) & ahead & (lo <= oy) & (oy <= hi) & (rank < best)
+        best = torch.where(met, rank, best)
+        hp = torch.where(met, torch.full_like(hp, op), hp)
+        hy = torch.where(met, torch.full_like(hy, oy), hy)
+    return hp, hy, hit | (hp != p2) | (hy != y2)  # met before the next cell: the car stops there
