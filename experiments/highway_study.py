@@ -28,7 +28,9 @@ sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from traffic_study import mean_se  # noqa: E402  (the same statistics)
 SCHEMES = "adapted,meta,oracle,driver-only"
-SCENARIOS = {"paper": None, "traffic": os.path.join(ROOT, "configs", "traffic.toml")}
+SCENARIOS = {"paper": None, "traffic": os.path.join(ROOT, "configs", "traffic.toml"),
+             "drivers": os.path.join(ROOT, "configs", "highway_drivers.toml")}
+"""The paper's road with its types; configs/traffic.toml; the paper's road with highway-env's drivers."""
 
 
 def starts(config_path, n: int, seed: int) -> str:
@@ -94,7 +96,7 @@ def report(args):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--scenarios", default="paper,traffic")
+    p.add_argument("--scenarios", default="paper,traffic,drivers")
     p.add_argument("--rules", default="swept,paper", help="highway.lane_change values to plan with")
     p.add_argument("--starts-per-type", type=int, default=20)
     p.add_argument("--out", default=os.path.join(ROOT, "experiments", "out", "highway"))

@@ -176,3 +176,37 @@ def test_evaluate_and_adapt_drive_in_highway_env(tmp_path):
                 ["evaluate.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--schemes", "online"]):
         r = run(*cmd, "--data-dir", tmp_path / "data")
         assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+
+
+def test_highway_env_drivers_choose_as_mobil_and_idm_do():
+    """A highway-env driver's utility (IDM's acceleration, MOBIL's incentive): at the leader's keep, among
+    keep, left and right her best answer is MOBIL's own decision (highway-env's IDMVehicle.mobil), and among
+    keep, accelerate and decelerate the speed nearest her model's acceleration, at every state where none of
+    those moves meets an obstacle; and the shipped tables are the ones the script makes."""
+    import numpy as np
+
+    from torchstack.drive.highway_drivers import HIGHWAY_DRIVERS, highway_utility, mobil_decision
+    cfg = load_config(None, ["lane_change=swept"])
+    t = build_tables(cfg.scenario)
+    obstacles = {tuple(o) for o in cfg.scenario.obstacles}
+    for kind, (cls, _) in HIGHWAY_DRIVERS.items():
+        g = highway_utility(cfg, kind)
+        checked = 0
+        for s in range(cfg.scenario.num_states):
+            p, y, v = state_of(cfg.scenario, s)
+            if (p, y) in obstacles or v == 0 or any(int(t.next_state[s, 0, b]) in t.crash_states for b in range(5)):
+                continue
+            lanes, acc = mobil_decision(cfg, kind, (p, y, v))
+            row = g[s, 0]
+            lane_b = max((0, 3, 4), key=lambda b: float(row[b]))
+            assert ({0: y, 3: y + 1, 4: y - 1}[lane_b] in lanes) if lanes else lane_b == 0, (kind, p, y, v)
+            speed_b = max((0, 1, 2), key=lambda b: float(row[b]))
+            want = float(np.clip(acc, -cls.ACC_MAX, cls.ACC_MAX)) / cfg.highway.cell_m  # speed indices per step
+            levels = {0: v, 1: min(v + 1, 2), 2: max(v - 1, 0)}
+            assert abs(levels[speed_b] - v - want) <= min(abs(levels[b] - v - want) for b in (0, 1, 2)) + 1e-9
+            checked += 1
+        assert checked >= 20, kind
+    import os
+    cfg_file = load_config(os.path.join(os.path.dirname(__file__), "..", "configs", "highway_drivers.toml"))
+    shipped = build_tables(cfg_file.scenario).driver_reward[0]
+    assert torch.allclose(shipped, highway_utility(cfg_file, "idm"), atol=1e-12)
