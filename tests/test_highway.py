@@ -210,3 +210,21 @@ def test_highway_env_drivers_choose_as_mobil_and_idm_do():
     cfg_file = load_config(os.path.join(os.path.dirname(__file__), "..", "configs", "highway_drivers.toml"))
     shipped = build_tables(cfg_file.scenario).driver_reward[0]
     assert torch.allclose(shipped, highway_utility(cfg_file, "idm"), atol=1e-12)
+
+
+def test_idm_traffic_is_highway_envs_own_and_the_assistant_sees_it_as_traffic():
+    """highway.traffic = idm: highway-env's IDM/MOBIL cars, none on an obstacle or the goal, read as traffic
+    entries at their cells and current speeds; the scenario's own traffic is not placed; seeded."""
+    from highway_env.vehicle.behavior import IDMVehicle
+    cfg = load_config(None, ["traffic=[[5,2,1]]", "highway.traffic=idm", "highway.idm_count=5"])
+    env = make(cfg, (0, 0, 0))
+    env.reset(seed=3)
+    u = env.unwrapped
+    cars = [v for v in u.road.vehicles if v is not u.vehicle]
+    assert cars and all(isinstance(v, IDMVehicle) for v in cars)
+    _, traffic = u.abstract()
+    assert len(traffic) == len(cars) and not {t[:2] for t in traffic} & ({tuple(o) for o in cfg.scenario.obstacles}
+                                                                          | {tuple(cfg.scenario.goal[:2])})
+    again = make(cfg, (0, 0, 0))
+    again.reset(seed=3)
+    assert again.unwrapped.abstract() == u.abstract()

@@ -14,8 +14,9 @@ from dataclasses import dataclass
 from .options import _check_choice
 from .scenario import LANE_CHANGES, ConfigError, _check_positive_floats, _check_positive_ints
 
-HIGHWAY_TRAFFIC = ("scenario",)
-"""Where highway-env's other cars come from: the scenario's traffic at constant speed."""
+HIGHWAY_TRAFFIC = ("scenario", "idm")
+"""Where highway-env's other cars come from: the scenario's traffic at constant speed, or highway-env's own
+IDM/MOBIL cars (``idm_count`` of them, placed by highway-env at ``idm_density``)."""
 
 
 @dataclass(frozen=True)
@@ -33,11 +34,18 @@ class HighwayConfig:
     lane_change: str = "swept"
     """The game's lane-change rule the assistant plans with in the simulator (``scenario.lane_change``'s values)."""
     traffic: str = "scenario"
-    """The other cars: ``scenario`` (its traffic, at constant speed)."""
+    """The other cars: ``scenario`` (its traffic, at constant speed) or ``idm`` (highway-env's IDM/MOBIL cars
+    instead, which brake, follow and change lanes; the assistant predicts them from their current speeds)."""
+    idm_count: int = 4
+    """``traffic = "idm"``: how many cars highway-env places (one behind the other ahead of the ego, as its
+    ``create_random`` does; a car placed on an obstacle, the goal or beyond the road is left out)."""
+    idm_density: float = 1.0
+    """``traffic = "idm"``: highway-env's vehicles density (the spacing between them is divided by it)."""
 
     def validate(self) -> "HighwayConfig":
         _check_positive_floats("highway", self, ("cell_m", "tau_acc", "vehicle_length"))
-        _check_positive_ints("highway", self, ("simulation_frequency",))
+        _check_positive_ints("highway", self, ("simulation_frequency", "idm_count"))
+        _check_positive_floats("highway", self, ("idm_density",))
         if self.vehicle_length > self.cell_m:
             raise ConfigError(f"highway.vehicle_length {self.vehicle_length:g} m: longer than a cell "
                               f"(highway.cell_m {self.cell_m:g} m)")

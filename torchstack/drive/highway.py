@@ -10,7 +10,8 @@ this module. ``import torchstack.drive.highway`` registers ``torchstack/Highway-
 The road (``[highway]``, :class:`~torchstack.config.HighwayConfig`): ``lanes`` straight lanes of
 highway-env's 4 m, ``positions`` cells of ``cell_m`` metres, the scenario's obstacles as highway-env
 ``Obstacle`` objects at their cell centres, its traffic as highway-env vehicles at their cells and
-speeds (v cells a step: v * cell_m m/s, constant), the goal cell as a ``Landmark``. Game lane y is
+speeds (v cells a step: v * cell_m m/s, constant; or, ``highway.traffic = "idm"``, highway-env's own
+IDM/MOBIL cars), the goal cell as a ``Landmark``. Game lane y is
 highway-env's lane ``lanes - 1 - y`` (highway-env numbers its lanes from the left, SPEC 1 from the right).
 
 One env step is one policy step of one second, ``simulation_frequency`` simulation steps. Its action
@@ -39,6 +40,7 @@ try:
     from highway_env.envs.common.observation import observation_factory
     from highway_env.road.lane import StraightLane
     from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.behavior import IDMVehicle
     from highway_env.vehicle.controller import ControlledVehicle
     from highway_env.vehicle.kinematics import Vehicle
     from highway_env.vehicle.objects import Landmark, Obstacle
@@ -152,7 +154,7 @@ class TorchstackHighwayEnv(AbstractEnv):
             # the view follows the ego: twice the road's length and width, so that all of it is in view
             "screen_width": 1200, "screen_height": int(2 * 4.0 * self.scenario.lanes * 1200 / (2 * length + 20)) + 40,
             "scaling": 1200 / (2 * length + 20), "centering_position": [0.5, 0.5],
-            "observation": {"type": "Kinematics", "vehicles_count": 1 + len(self.scenario.traffic),
+            "observation": {"type": "Kinematics", "vehicles_count": 1 + max(len(self.scenario.traffic), hw.idm_count),
                             "absolute": True, "normalize": False},
         }, render_mode=render_mode)
 
@@ -192,6 +194,16 @@ class TorchstackHighwayEnv(AbstractEnv):
         ego.speed_index = v
         self.controlled_vehicles = [ego]
         self.road.vehicles.append(ego)
+        if hw.traffic == "idm":  # highway-env's own cars, placed as it places them
+            blocked = {tuple(o) for o in sc.obstacles} | {(gp, gy), (p, y)}
+            for _ in range(hw.idm_count):
+                car = IDMVehicle.create_random(self.road, spacing=1 / hw.idm_density)
+                car.randomize_behavior()
+                _resize(car, hw.vehicle_length)
+                q, yj, _ = self._cell(car)
+                if 0 <= q < sc.positions and (q, yj) not in blocked:
+                    self.road.vehicles.append(car)
+            return
         for q, yj, vj in sc.traffic:
             car = Vehicle(self.road, self.cell_centre(q, yj), speed=vj * self.cell_m)
             _resize(car, hw.vehicle_length)
