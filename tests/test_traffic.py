@@ -29,7 +29,7 @@ def scenario(traffic=TRAFFIC, **kw):
 
 def brute_collision(sc, x, a, b, k) -> bool:
     """SPEC 14's rule, written out for one move (under lane_change = "swept" also SPEC 15's: at most one lane
-    per cell moved, and a lane change meets a vehicle of its own lane strictly between p and p')."""
+    per cell moved, and a lane change meets a vehicle of its own lane ahead of p up to p')."""
     p, y, v = x
     swept = sc.lane_change == "swept"
     if (p, y) in set(map(tuple, sc.obstacles)):
@@ -49,8 +49,8 @@ def brute_collision(sc, x, a, b, k) -> bool:
             continue  # it has left the road
         meets = min(p, p2) <= q + vj and max(p, p2) >= q
         across = y < yj < y2 or y > yj > y2
-        if swept and y2 != y and yj == y:  # leaving its own lane over the cells strictly between p and p'
-            across = min(p, p2) + 1 <= q + vj and max(p, p2) - 1 >= q and max(p, p2) - min(p, p2) >= 2
+        if swept and y2 != y and yj == y:  # leaving its own lane over the cells ahead of p up to p'
+            across = min(p, p2) + 1 <= q + vj and max(p, p2) >= q and max(p, p2) > min(p, p2)
         if meets and (y2 == yj or across):
             return True
     return False

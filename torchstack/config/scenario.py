@@ -132,8 +132,8 @@ class ScenarioConfig:
     """``paper`` (SPEC 2 as written: a lane change meets an obstacle only at its next cell, or across it
     when it stands still) or ``swept`` (SPEC 15, the cells a car sweeps in highway-env, measured there:
     a lane change from p to p' meets the first obstacle, nearest first, in the target lane and the
-    lanes it crosses at p <= q <= p', and in its own lane at p < q < p'; and the car changes at most
-    one lane per cell it moves, none standing still). The default of ``--sim highway``'s planning tables."""
+    lanes it crosses at p <= q <= p', and in its own lane at p < q < p' (a vehicle there: up to p');
+    and the car changes at most one lane per cell it moves, none standing still). The default of ``--sim highway``'s planning tables."""
     horizon: int = 5
     """Decision horizon T."""
     sigma: tuple = (1, 0, 0, 1, 0)

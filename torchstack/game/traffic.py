@@ -8,7 +8,9 @@ to the game, for every (x, a, b) of one stage (``[S, mL, mF]``; the stage axis f
   [p', y'] (SPEC 2, steps 2-3), the vehicle from q to q + v in its lane; they collide where y' is its
   lane and [min(p, p'), max(p, p')] meets [q, q + v] (she drives into it, it drives into her, or
   they pass through each other), or where she crosses its lane sideways within [q, q + v] (under
-  ``lane_change = "swept"`` also where she leaves its lane and it is strictly between p and p', SPEC 15). A
+  ``lane_change = "swept"`` also where she leaves its lane and it is ahead of p up to p', SPEC 15: a car
+  4 m long in the cell ahead is clipped by a lane change from standstill in highway-env, an obstacle
+  2 m long is not). A
   collision ends the episode (the DP's continuation there is 0: ``alive`` False).
 * :func:`traffic_utility` -- what the vehicles cost at a stage under coefficients w: the obstacle
   term f2 of SPEC 3 at each vehicle's next position q + v, and at a collision c3 plus the value of
@@ -52,8 +54,8 @@ def collisions(config: ScenarioConfig, k: int, states: torch.Tensor | None = Non
     for q, yj, v in vehicles_at(config, k).tolist():
         meets = (lo <= q + v) & (hi >= q)
         across = ((y < yj) & (yj < y2)) | ((y > yj) & (yj > y2))
-        if swept:  # it leaves its own lane over the cells strictly between p and p'
-            across = across | ((y == yj) & (y2 != y) & (lo + 1 <= q + v) & (hi - 1 >= q) & (hi - lo >= 2))
+        if swept:  # it leaves its own lane over the cells ahead of p up to p' (a car is longer than an obstacle)
+            across = across | ((y == yj) & (y2 != y) & (lo + 1 <= q + v) & (hi >= q) & (hi > lo))
         hit |= meets & ((y2 == yj) | across)
     return hit & ~_obstacle_mask(config, states).view(-1, 1, 1)
 
