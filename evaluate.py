@@ -31,7 +31,7 @@ def parse_args(argv=None):
     p.add_argument("--types", help="driver types, e.g. 3,5 (default: every type of the checkpoint's scenario)")
     p.add_argument("--schemes", default=",".join(SCHEMES),
                    help=f"comma list of {', '.join(SCHEMES)}, or online (learning from her drives, SPEC 12; "
-                        "with --drives)")
+                        "with --drives); with --sim highway also idm (highway-env's own IDM/MOBIL car, no assistant)")
     p.add_argument("--starts",
                    help="'paper' (each type's start: in the paper, or her 'start' in the config; the default), 'all' "
                         "(every state off the obstacles and the goal; the default with --drives) or a list like "
@@ -73,8 +73,9 @@ def main(argv=None):
         types = [parse_type(t, sc.num_types) for t in args.types.split(",") if t.strip()]
     schemes = [s.strip() for s in args.schemes.split(",") if s.strip()]
     for s in schemes:
-        if s not in (*SCHEMES, "online"):
-            raise UsageError(f"--schemes: unknown scheme {s!r} (choose from {', '.join(SCHEMES)}, online)")
+        if s not in (*SCHEMES, "online", *(("idm",) if args.sim == "highway" else ())):
+            raise UsageError(f"--schemes: unknown scheme {s!r} (choose from {', '.join(SCHEMES)}, online; "
+                             "with --sim highway also idm)")
     if args.sim == "highway":
         no = [s for s in schemes if s in ("online", "identifiable")]
         if no or args.drives or args.sweep or args.offsets_from:
@@ -200,7 +201,7 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
         elif len(rows):  # how well each model predicts her held-out trees (the DP with the data-collection leader)
             cross_entropy[k + 1] = {s: predictive_loss(tables, models[s], rows, solver, parallel=parallel)
                                     for s in ("adapted", "meta", "scratch", "oracle") if s in models}
-        needed = sorted((set(schemes) - {"online"}) | ({"adapted"} if k in forced_cases else set()))  # one order
+        needed = sorted((set(schemes) - {"online", "idm"}) | ({"adapted"} if k in forced_cases else set()))  # one order
         if args.sim == "highway":
             plans = {}
         elif road is not None:  # traffic: a new plan at every step of every drive (SPEC 14)
@@ -218,11 +219,16 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
                 episodes += _drives(args, config, tables, model, p_meta, k, scheme, plans.get(scheme), drive_starts,
                                     gen, parallel, road)
         for scheme in schemes if args.sim == "highway" else ():  # the drives in highway-env (SPEC 15)
-            g, w = sim.model_of(scheme, k, model, {"adapted": p_adapted, "meta": p_meta, "scratch": p_scratch}.get(scheme))
+            if scheme != "idm":
+                g, w = sim.model_of(scheme, k, model, {"adapted": p_adapted, "meta": p_meta,
+                                                       "scratch": p_scratch}.get(scheme))
             for start in starts_of[k]:
                 for e in range(n_eps):
-                    ep = sim.drive(g, w, k, state_of(sc, start), seed + e, config.step_limit, config.plan.planner_action,
-                                   args.driver, gen)
+                    if scheme == "idm":  # highway-env's own IDM/MOBIL car, no assistant: the baseline
+                        ep = sim.drive_idm(k, state_of(sc, start), seed + e, config.step_limit)
+                    else:
+                        ep = sim.drive(g, w, k, state_of(sc, start), seed + e, config.step_limit,
+                                       config.plan.planner_action, args.driver, gen)
                     rec = _record(sc, k, scheme, start, ep, action_name, state_of, e)
                     rec.update(mismatch=ep.mismatch, seconds=round(ep.seconds, 3))
                     episodes.append(rec)

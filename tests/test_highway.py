@@ -155,10 +155,12 @@ def test_evaluate_and_adapt_drive_in_highway_env(tmp_path):
     r = run("train.py", "--iters", 2, "--ckpt", tmp_path / "m.pt", "--logdir", tmp_path / "runs", "--no-progress", *tiny)
     assert r.returncode == 0, r.stderr
     r = run("evaluate.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--types", "1,3", "--schemes",
-            "adapted,oracle,driver-only", "--no-figures", "--data-dir", tmp_path / "data", "--out", tmp_path / "res")
+            "adapted,oracle,driver-only,idm", "--no-figures", "--data-dir", tmp_path / "data", "--out", tmp_path / "res")
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "res" / "results.json").read_text())
-    assert res["sim"] == "highway" and len(res["episodes"]) == 6
+    assert res["sim"] == "highway" and len(res["episodes"]) == 8
+    idm = [e for e in res["episodes"] if e["scheme"] == "idm"]
+    assert len(idm) == 2 and not any(e["crashed"] for e in idm)  # highway-env's own car brakes for the obstacles
     for e in res["episodes"]:
         assert len(e["mismatch"]) == e["steps"] and {"crashed", "reached", "reward", "seconds"} <= set(e)
     oracle = [e for e in res["episodes"] if e["scheme"] == "oracle"]

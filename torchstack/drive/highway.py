@@ -139,8 +139,12 @@ class TorchstackHighwayEnv(AbstractEnv):
     :class:`~torchstack.config.Config` (or a ScenarioConfig, a config file path, None); ``start``: the
     ego's [p, y, v]; ``max_steps``: default the config's step limit."""
 
-    def __init__(self, config=None, start=(0, 0, 0), max_steps: int | None = None, render_mode: str | None = None):
+    def __init__(self, config=None, start=(0, 0, 0), max_steps: int | None = None, render_mode: str | None = None,
+                 idm_ego: bool = False):
         from .responses import as_config
+        self.idm_ego = idm_ego
+        """The ego is highway-env's own IDM/MOBIL car (desired speed the top one) and takes no actions
+        (``step(None)``): the baseline a highway-env user would compare with."""
         self.ts_config: Config = as_config(config)
         self.scenario = self.ts_config.scenario
         hw = self.ts_config.highway
@@ -188,10 +192,16 @@ class TorchstackHighwayEnv(AbstractEnv):
         _resize(goal, self.cell_m)
         self.road.objects.append(goal)
         p, y, v = self.start
-        ego = GridVehicle(self.road, self.cell_centre(p, y), speed=v * self.cell_m,
-                          target_lane_index=("0", "1", self.highway_lane(y)), target_speed=v * self.cell_m,
-                          tau_acc=hw.tau_acc, length=hw.vehicle_length)
-        ego.speed_index = v
+        if self.idm_ego:
+            ego = IDMVehicle(self.road, self.cell_centre(p, y), speed=v * self.cell_m,
+                             target_lane_index=("0", "1", self.highway_lane(y)),
+                             target_speed=(sc.velocities - 1) * self.cell_m)
+            _resize(ego, hw.vehicle_length)
+        else:
+            ego = GridVehicle(self.road, self.cell_centre(p, y), speed=v * self.cell_m,
+                              target_lane_index=("0", "1", self.highway_lane(y)), target_speed=v * self.cell_m,
+                              tau_acc=hw.tau_acc, length=hw.vehicle_length)
+            ego.speed_index = v
         self.controlled_vehicles = [ego]
         self.road.vehicles.append(ego)
         if hw.traffic == "idm":  # highway-env's own cars, placed as it places them
@@ -226,7 +236,10 @@ class TorchstackHighwayEnv(AbstractEnv):
         return (min(max(p, 0), sc.positions - 1) if vehicle is self.vehicle else p), self.game_lane(lane), v
 
     def at_goal(self) -> bool:
-        return self.abstract()[0] == tuple(self.scenario.goal)
+        """The abstract state is the goal state (the IDM ego, which never stops: its cell is the goal's)."""
+        state = self.abstract()[0]
+        goal = tuple(self.scenario.goal)
+        return state[:2] == goal[:2] if self.idm_ego else state == goal
 
     def _reward(self, action) -> float:
         return 0.0

@@ -29,7 +29,8 @@ from ..game.layouts import Road, driver_coefficients, leader_coefficients
 from ..game.scenario import build_tables, state_index, state_of
 from ..game.solver import LeaderSolverOptions
 from ..learn.models import driver_model
-from .highway import HIGHWAY_ID, highway_config
+from ..config import KEEP
+from .highway import HIGHWAY_ID, combined_targets, highway_config
 from .planning import Episode, make_plan, pick
 from .traffic import traffic_plan
 
@@ -92,6 +93,43 @@ class HighwayAssistant:
         road = Road(dataclasses.replace(self.tables, config=sc), terms=self.road.terms)
         return traffic_plan(road, g, w, k, 0, self.options, self.parallel, pc.terminal_value, pc.terminal_stages,
                             at=x), road
+
+    def drive_idm(self, k: int, start: tuple, seed: int = 0, max_steps: int | None = None) -> HighwayEpisode:
+        """highway-env's own IDM/MOBIL car from ``start`` (no assistant, no driver: the baseline), with her
+        (driver ``k``'s) utility of each of its moves: of the action pair that SPEC 2 maps to its change of
+        lane and speed (the leader's keep where one does), her crash cost where none does. ``reached``: its
+        cell is the goal's (it never stops)."""
+        sc, tables = self.config.scenario, self.tables
+        max_steps = max_steps or self.config.step_limit
+        env = gymnasium.make(HIGHWAY_ID, config=self.config, start=start, max_steps=max_steps, idm_ego=True)
+        t0 = time.perf_counter()
+        try:
+            _, info = env.reset(seed=seed)
+            x = state_index(sc, info["state"])
+            ep = HighwayEpisode([x], [], [], [], reached=bool(info["reached"]))
+            her = self.road.her_utility(k, 0)
+            for _ in range(max_steps):
+                if ep.reached or ep.crashed:
+                    break
+                _, _, terminated, truncated, info = env.step(None)
+                x2 = state_index(sc, info["state"])
+                (_, y, v), (_, y2, v2) = state_of(sc, x), info["state"]
+                pairs = [(a, b) for a in range(6) for b in range(6) if combined_targets(sc, y, v, a, b) == (y2, v2)]
+                a, b = min(pairs) if pairs else (KEEP, KEEP)
+                ep.reached, ep.crashed = bool(info["reached"]) and not info["crashed"], bool(info["crashed"])
+                r = float(her[x, a, b]) if pairs else float(her[x].min())
+                ep.leader_actions.append(a)
+                ep.driver_actions.append(b)
+                ep.rewards.append(r + (float(tables.terminal_reward[tables.goal_index]) if ep.reached else 0.0))
+                ep.states.append(x2)
+                ep.mismatch.append([] if pairs else ["unmatched"])
+                x = x2
+                if terminated or truncated:
+                    break
+        finally:
+            env.close()
+        ep.seconds = time.perf_counter() - t0
+        return ep
 
     def drive(self, g, w, k: int, start: tuple, seed: int = 0, max_steps: int | None = None,
               planner_action: str = "argmax", driver_action: str = "argmax", generator=None,
