@@ -202,15 +202,16 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
             cross_entropy[k + 1] = {s: predictive_loss(tables, models[s], rows, solver, parallel=parallel)
                                     for s in ("adapted", "meta", "scratch", "oracle") if s in models}
         needed = sorted((set(schemes) - {"online", "idm"}) | ({"adapted"} if k in forced_cases else set()))  # one order
+        knows = lambda s: sc.driver_sigma(k) if s == "oracle" else None  # noqa: E731  (the oracle knows her sigma, SPEC 17)
         if args.sim == "highway":
             plans = {}
         elif road is not None:  # traffic: a new plan at every step of every drive (SPEC 14)
             w_of = _traffic_coefficients(model, k, tables, p_meta, p_adapted if "adapted" in models else None, p_scratch)
             plans = {s: traffic_planner(road, models[s], w_of.get(s), k, solver, parallel, config.plan.terminal_value,
-                                        config.plan.terminal_stages) for s in needed}
+                                        config.plan.terminal_stages, sigma=knows(s)) for s in needed}
         else:
             plans = {s: make_plan(tables, models[s], k, solver, parallel=parallel, terminal=config.plan.terminal_value,
-                                  terminal_stages=config.plan.terminal_stages) for s in needed}
+                                  terminal_stages=config.plan.terminal_stages, sigma=knows(s)) for s in needed}
         n_eps = args.episodes if args.driver == "sample" else 1
         if args.drives:  # one driver, D drives in a row from seeded starts, the same under every scheme
             order = torch.randint(len(starts_of[k]), (args.drives,), generator=torch.Generator().manual_seed(seed + k))

@@ -63,6 +63,8 @@ class Config:
         for t in d["driver_types"]:  # a type without a start state is written as before starts existed
             if t["start"] is None:
                 del t["start"]
+            if t["sigma"] is None:  # likewise a type with the scenario's sigma (SPEC 17)
+                del t["sigma"]
             if t["utility"] is None:
                 del t["utility"]
             else:  # a driver given by her table has no coefficients
@@ -136,7 +138,7 @@ def _costs_from(where: str, raw, named: bool = False) -> dict:
     """Cost coefficients {c1, c2, c3, c4} of a table (c3, c4 default to 10 and 0)."""
     if not isinstance(raw, dict):
         raise ConfigError(f"{where}: expected a table with keys c1, c2, c3, c4, got {raw!r}")
-    allowed = {"c1", "c2", "c3", "c4"} | ({"name", "start", "utility"} if named else set())
+    allowed = {"c1", "c2", "c3", "c4"} | ({"name", "start", "utility", "sigma"} if named else set())
     unknown = set(raw) - allowed
     if unknown:
         raise ConfigError(f"{where}: unknown key {sorted(unknown)[0]!r} (allowed: {', '.join(sorted(allowed))})")
@@ -214,7 +216,12 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
                             any(isinstance(x, bool) or not isinstance(x, int) for x in start):
                         raise ConfigError(f"driver_types[{i}].start: expected [p, y, v] (three integers), got {start!r}")
                     start = tuple(start)
-                types.append(DriverType(name, **c, start=start, utility=utility))
+                sig = d.get("sigma")
+                if sig is not None:
+                    if not isinstance(sig, (list, tuple)) or any(isinstance(x, bool) or not isinstance(x, int) for x in sig):
+                        raise ConfigError(f"driver_types[{i}].sigma: expected a list of 0s and 1s, got {sig!r}")
+                    sig = tuple(sig)
+                types.append(DriverType(name, **c, start=start, utility=utility, sigma=sig))
             vals[k] = tuple(types)
         else:
             vals[k] = _coerce("", k, v, getattr(sc, k))

@@ -48,6 +48,9 @@ class DriverType:
     utility: str | None = None
     """Absolute path of her stage utility table g^F ``[S, mL, mF]`` (``.pt`` or ``.npy``) when she is
     given by it instead of coefficients: an out-of-family driver (SPEC 11). None: c1..c4 hold."""
+    sigma: tuple | None = None
+    """Her own decision indicator sigma_theta(t), t = 0..T-1 (SPEC 17): where it is 0 she plays keep
+    whatever the leader does. None: the scenario's ``sigma``, which the planner assumes for everyone."""
 
     @property
     def has_coefficients(self) -> bool:
@@ -155,6 +158,11 @@ class ScenarioConfig:
     def num_states(self) -> int:
         return self.positions * self.lanes * self.velocities
 
+    def driver_sigma(self, k: int) -> tuple:
+        """Driver ``k``'s (0-based) decision indicator: her own ``sigma`` or the scenario's (SPEC 17)."""
+        own = self.driver_types[k].sigma
+        return self.sigma if own is None else tuple(own)
+
     @property
     def num_types(self) -> int:
         return len(self.driver_types)
@@ -222,6 +230,10 @@ class ScenarioConfig:
                     load_utility_file(d.utility, (self.num_states, len(ACTIONS), len(ACTIONS)))
                 except ConfigError as e:
                     raise ConfigError(f"driver_types[{i}].{e}") from None
+            if d.sigma is not None and (len(d.sigma) != self.horizon or any(x not in (0, 1) for x in d.sigma)
+                                        or any(isinstance(x, bool) for x in d.sigma)):
+                raise ConfigError(f"driver_types[{i}].sigma: expected {self.horizon} values, each 0 or 1 "
+                                  f"(one per stage of the horizon), got {list(d.sigma)}")
             if d.start is not None:
                 st = d.start
                 if len(st) != 3 or not (0 <= st[0] < self.positions and 0 <= st[1] < self.lanes

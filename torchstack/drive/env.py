@@ -148,7 +148,8 @@ class AssistiveDrivingEnv(gymnasium.Env):
             self._answer(policy, self.driver_utility, None)
 
     def _answer(self, policy, utility, alive) -> None:
-        self.responses = response_table(self.tables, utility, policy, self.response, alive)  # [S, mL, mF]
+        sigma = None if self.driver_index is None else self.tables.config.driver_sigma(self.driver_index)
+        self.responses = response_table(self.tables, utility, policy, self.response, alive, sigma)  # [S, mL, mF]
         self._argmax = self.responses.argmax(-1).tolist()  # torch's first maximum, as run_episode's
         self._cum = _cumulative(self.responses.numpy()).tolist()  # per (x, a), for bisect (~0.2 us a draw)
 

@@ -123,7 +123,7 @@ def true_continuation(tables: Tables, k: int, policy: torch.Tensor, road: Road |
     cfg = tables.config
     g, alive = (road.her_utility(k, step), road.alive(step)) if among(road) else (tables.driver_reward[k], None)
     V, _ = driver_best_response(tables.next_state, g, tables.terminal_reward, policy,
-                                cfg.sigma, cfg.lam, cfg.gamma, tables.arrival_goal, alive=alive)
+                                cfg.driver_sigma(k), cfg.lam, cfg.gamma, tables.arrival_goal, alive=alive)
     return continuation(tables, V[1], None if alive is None else alive[0])
 
 # --------------------------------------------------------------------------- rows and adaptation

@@ -292,7 +292,7 @@ class OnlineAssistant:
             cont = continuation(tables, VF[1], None if road is None else road.alive(step)[0])
             u, explored = (policy[0, x], False) if fallback else self.announce(x, policy, cont, generator, step)
             a = pick(u, self.plan_cfg.planner_action, generator)
-            if cfg.sigma[0]:
+            if cfg.driver_sigma(k)[0]:  # her own sigma (SPEC 17): where it is 0 she plays keep
                 y = torch.softmax(cfg.lam * u @ (g_true[x] + self.her_continuation(k, index)[x]), dim=-1)
                 b = pick(y, how_b, generator)
             else:
@@ -304,7 +304,7 @@ class OnlineAssistant:
             ep.explored.append(bool(explored))
             ep.unsafe.append(bool(self.unsafe_at(x, step)[a, b]))
             ep.fallback.append(fallback)
-            if cfg.sigma[0]:
+            if cfg.sigma[0]:  # the planner learns from her rows where it assumes she decides
                 self.observe(x, u, b, k, index, first_of_drive=ep.steps == 1, step=step)
             c = self.coefficients()
             ep.coefficients.append(None if c is None else c.tolist())

@@ -83,11 +83,12 @@ def planner_terminal(tables: Tables, model: torch.Tensor, terminal: str = "none"
 
 def make_plan(tables: Tables, model: torch.Tensor | None, true_type: int,
               options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, terminal: str = "none",
-              terminal_stages: int = 0) -> Plan:
+              terminal_stages: int = 0, sigma=None) -> Plan:
     """The planner's announcement with driver model ``model [S, mL, mF]`` (None: driver-only,
-    the planner announces keep everywhere) and the answer of the driver of 0-based ``true_type``.
-    ``terminal``: the planner's value beyond its horizon (:func:`planner_terminal`); she answers with
-    the scenario's q (SPEC 8)."""
+    the planner announces keep everywhere) and the answer of the driver of 0-based ``true_type``
+    (with her own sigma, SPEC 17). ``terminal``: the planner's value beyond its horizon
+    (:func:`planner_terminal`); she answers with the scenario's q (SPEC 8). ``sigma``: the decision
+    indicator the planner assumes (default the scenario's; the oracle that knows her: hers)."""
     cfg = tables.config
     ns, q = tables.next_state, tables.terminal_reward
     S, mL, _ = ns.shape
@@ -97,8 +98,9 @@ def make_plan(tables: Tables, model: torch.Tensor | None, true_type: int,
         policy[..., KEEP] = 1.0
     else:
         VT = planner_terminal(tables, model, terminal, terminal_stages)
-        policy = fse_dp(ns, model, model, VT, cfg.sigma, cfg.lam, cfg.gamma, arrival, options, parallel).leader_policy
-    _, response = driver_best_response(ns, tables.driver_reward[true_type], q, policy, cfg.sigma, cfg.lam,
+        policy = fse_dp(ns, model, model, VT, cfg.sigma if sigma is None else sigma, cfg.lam, cfg.gamma, arrival,
+                        options, parallel).leader_policy
+    _, response = driver_best_response(ns, tables.driver_reward[true_type], q, policy, cfg.driver_sigma(true_type), cfg.lam,
                                        cfg.gamma, arrival)
     return Plan(policy, response)
 

@@ -50,7 +50,7 @@ def check_policy(tables: Tables, policy) -> torch.Tensor:
 
 
 def response_table(tables: Tables, driver_utility: torch.Tensor, policy: torch.Tensor,
-                   response: str = "strategy", alive: torch.Tensor | None = None) -> torch.Tensor:
+                   response: str = "strategy", alive: torch.Tensor | None = None, sigma=None) -> torch.Tensor:
     """The driver's answer at every (x, a) to an announced leader policy: ``[..., S, mL, mF]``.
 
     ``driver_utility [..., S, mL, mF]`` her true g^F, ``policy [T, S, mL]`` (or ``[..., T, S, mL]``)
@@ -63,20 +63,22 @@ def response_table(tables: Tables, driver_utility: torch.Tensor, policy: torch.T
     * ``response="action"``: softmax(lam B(x, a, .)) for every a (SPEC 13's formula); the same as
       ``"strategy"`` wherever the announcement is pure.
 
-    Where sigma(0) = 0 she does not decide and plays keep. Among traffic (SPEC 14) ``driver_utility`` is
+    Where sigma(0) = 0 she does not decide and plays keep (``sigma``: hers, SPEC 17; default the
+    scenario's). Among traffic (SPEC 14) ``driver_utility`` is
     her T per-stage utilities of the current episode step and ``alive [T, S, mL, mF]`` where a move ends it.
     """
     if response not in RESPONSES:
         raise ValueError(f"response {response!r}: expected one of {', '.join(RESPONSES)}")
     cfg = tables.config
+    sigma = cfg.sigma if sigma is None else sigma
     ns, q = tables.next_state, tables.terminal_reward
-    V, Y = driver_best_response(ns, driver_utility, q, policy, cfg.sigma, cfg.lam, cfg.gamma, tables.arrival_goal,
+    V, Y = driver_best_response(ns, driver_utility, q, policy, sigma, cfg.lam, cfg.gamma, tables.arrival_goal,
                                 alive=alive)
     B0 = composite(at_stage(driver_utility, 0), V[..., 1, :], ns, cfg.gamma,
                    None if alive is None else alive[0])  # [..., S, mL, mF]
     mL = ns.shape[1]
     to_action = quantal_response(B0.unsqueeze(-3), torch.eye(mL, dtype=B0.dtype), cfg.lam)  # [..., S, mL, mF]: u = e_a
-    if not cfg.sigma[0]:
+    if not sigma[0]:
         return Y[..., 0, :, :].unsqueeze(-2).expand_as(to_action).clone()  # keep, whatever a
     if response == "action":
         return to_action

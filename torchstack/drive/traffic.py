@@ -35,7 +35,7 @@ def reachable(next_state: torch.Tensor, x: int, steps: int) -> torch.Tensor:
 
 def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor | None, true_type: int | None, step: int,
                  options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, terminal: str = "none",
-                 terminal_stages: int = 0, at: int | None = None) -> Plan:
+                 terminal_stages: int = 0, at: int | None = None, sigma=None) -> Plan:
     """:func:`~torchstack.drive.planning.make_plan` at episode ``step`` among traffic: the planner's model
     ``model [S, mL, mF]`` with coefficients ``w_model [6]`` for the vehicles (None: driver-only, keep
     everywhere), and the answer of driver ``true_type`` with her own utility among them.
@@ -43,7 +43,8 @@ def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor |
     ``true_type`` None: no answer is computed (the plan's response is keep; an assistant that only announces).
     ``at``: solve only on the states reachable from state ``at`` within the horizon (SPEC 8's X_set;
     the plan and her answer at ``at`` are the same, and its cost no longer grows with the road); the
-    plan's other states then announce keep."""
+    plan's other states then announce keep. ``sigma``: the decision indicator the planner assumes
+    (default the scenario's); she answers with her own (SPEC 17)."""
     tables = road.tables
     cfg, ns, q = tables.config, tables.next_state, tables.terminal_reward
     alive = road.stages(step).alive
@@ -70,12 +71,14 @@ def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor |
         policy = torch.zeros(cfg.horizon, n, mL, dtype=q.dtype, device=q.device)
         policy[..., KEEP] = 1.0
     else:
-        policy = fse_dp(ns, g, g, VT, cfg.sigma, cfg.lam, cfg.gamma, goal, options, parallel, alive=alive).leader_policy
+        policy = fse_dp(ns, g, g, VT, cfg.sigma if sigma is None else sigma, cfg.lam, cfg.gamma, goal, options,
+                        parallel, alive=alive).leader_policy
     if her is None:
         response = torch.zeros(cfg.horizon, n, mF, dtype=q.dtype, device=q.device)
         response[..., KEEP] = 1.0
     else:
-        _, response = driver_best_response(ns, her, q_s, policy, cfg.sigma, cfg.lam, cfg.gamma, goal, alive=alive)
+        _, response = driver_best_response(ns, her, q_s, policy, cfg.driver_sigma(true_type), cfg.lam, cfg.gamma, goal,
+                                           alive=alive)
     if at is None:
         return Plan(policy, response)
     full_policy = torch.zeros(cfg.horizon, S, mL, dtype=q.dtype, device=q.device)
@@ -88,7 +91,7 @@ def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor |
 
 def traffic_planner(road: Road, model: torch.Tensor | None, w_model: torch.Tensor | None, true_type: int,
                     options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, terminal: str = "none",
-                    terminal_stages: int = 0, local: bool = False):
+                    terminal_stages: int = 0, local: bool = False, sigma=None):
     """``(step, x) -> Plan``: :func:`traffic_plan` of one planner model and one driver. By default each
     step's plan is made once, over every state (the vehicles of step k are where they are in every
     drive, so every drive from every start shares it: what an evaluation over many starts wants);
@@ -98,10 +101,11 @@ def traffic_planner(road: Road, model: torch.Tensor | None, w_model: torch.Tenso
 
     def plan(step: int, x: int) -> Plan:
         if local:
-            return traffic_plan(road, model, w_model, true_type, step, options, parallel, terminal, terminal_stages, x)
+            return traffic_plan(road, model, w_model, true_type, step, options, parallel, terminal, terminal_stages, x,
+                                sigma)
         if step not in plans:
             plans[step] = traffic_plan(road, model, w_model, true_type, step, options, parallel, terminal,
-                                       terminal_stages)
+                                       terminal_stages, sigma=sigma)
         return plans[step]
     return plan
 

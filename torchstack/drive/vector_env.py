@@ -50,11 +50,13 @@ class AssistiveDrivingVectorEnv(VectorEnv):
             if tuple(g.shape) != (E, *shape):
                 raise ValueError(f"driver_utility: expected shape {list(shape)} or {[E, *shape]}, got {list(g.shape)}")
             self.driver_utility = torch.stack([_driver_table(self.tables, None, gi)[0] for gi in g])
+            self._sigmas = [self.config.scenario.sigma] * E
         else:
             types = [driver_type] * E if driver_types is None else list(driver_types)
             if len(types) != E:
                 raise ValueError(f"driver_types: expected {E} types (one per env), got {len(types)}")
             self.driver_utility = torch.stack([_driver_table(self.tables, t, None)[0] for t in types])
+            self._sigmas = [self.config.scenario.driver_sigma(int(t) - 1) for t in types]  # hers (SPEC 17)
         self.start = _start_index(self.tables, start)
         self._starts = np.array(start_states(self.tables))
         sc = self.config.scenario
@@ -83,7 +85,11 @@ class AssistiveDrivingVectorEnv(VectorEnv):
             policy = torch.stack([check_policy(self.tables, pi) for pi in p]) if p.dim() == 4 else check_policy(self.tables, p)
             if p.dim() == 4 and p.shape[0] != self.num_envs:
                 raise ValueError(f"leader policy: expected {self.num_envs} policies, got {p.shape[0]}")
-        y = response_table(self.tables, self.driver_utility, policy, self.response)  # [E, S, mL, mF]
+        if len(set(self._sigmas)) == 1:
+            y = response_table(self.tables, self.driver_utility, policy, self.response, sigma=self._sigmas[0])
+        else:  # drivers with their own decision indicators: each env's answers apart
+            y = torch.stack([response_table(self.tables, self.driver_utility[e], policy if policy.dim() == 3 else policy[e],
+                                            self.response, sigma=s) for e, s in enumerate(self._sigmas)])  # [E, S, mL, mF]
         self.responses = y
         self._argmax = y.argmax(-1).numpy()
         self._cum = _cumulative(y.numpy())

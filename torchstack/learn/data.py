@@ -155,8 +155,8 @@ def generate_trees(tables: Tables, type_index: int, n_trees: int, generator: tor
     arrival = tables.arrival_goal
     her = tables.driver_reward[type_index] if road is None else road.her_utility(type_index, step)
     alive = None if road is None else road.alive(step)
-    _, y = driver_best_response(ns, her, tables.terminal_reward, u, cfg.sigma, cfg.lam, cfg.gamma, arrival,
-                                alive=alive)  # y [n, T, S, mF]
+    _, y = driver_best_response(ns, her, tables.terminal_reward, u, cfg.driver_sigma(type_index), cfg.lam, cfg.gamma,
+                                arrival, alive=alive)  # y [n, T, S, mF]; keep where her own sigma is 0 (SPEC 17)
     if driver_action == "argmax":
         b = y.argmax(-1)
     elif driver_action == "sample":
