@@ -122,3 +122,18 @@ def test_bad_files_are_refused(tmp_path):
         load_config(bad)
     with pytest.raises(ConfigError, match="expected KEY=VALUE"):
         load_config(None, ["lam"])
+
+
+def test_every_shipped_config_loads_and_builds_its_tables():
+    """configs/*.toml: each validates, and its tables (every driver's utility) build."""
+    import glob
+    import os
+
+    from torchstack.config import load_config
+    from torchstack.game.scenario import build_tables
+    paths = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "configs", "*.toml")))
+    assert len(paths) >= 8
+    for path in paths:
+        cfg = load_config(path)
+        tables = build_tables(cfg.scenario)
+        assert tables.driver_reward.shape[0] == cfg.scenario.num_types, path
