@@ -2,7 +2,6 @@
 the abstraction against the game's prediction, highway-env's collisions, and the swept lane-change rule."""
 import dataclasses
 
-import numpy as np
 import pytest
 import torch
 

@@ -21,7 +21,6 @@ import time
 from dataclasses import dataclass, field
 
 import gymnasium
-import torch
 
 from ..config import Config
 from ..game.distributed import LOCAL
@@ -94,12 +93,24 @@ class HighwayAssistant:
         return traffic_plan(road, g, w, k, 0, self.options, self.parallel, pc.terminal_value, pc.terminal_stages,
                             at=x), road
 
+    def _advance(self, ep: HighwayEpisode, info: dict, a: int, b: int, r: float, mismatch: list) -> int:
+        """Add a step to ``ep`` from highway-env's ``info`` (its own crash check; q on reaching the goal);
+        returns the next abstract state."""
+        x2 = state_index(self.config.scenario, info["state"])
+        ep.reached, ep.crashed = bool(info["reached"]) and not info["crashed"], bool(info["crashed"])
+        ep.leader_actions.append(a)
+        ep.driver_actions.append(b)
+        ep.rewards.append(r + (float(self.tables.terminal_reward[self.tables.goal_index]) if ep.reached else 0.0))
+        ep.states.append(x2)
+        ep.mismatch.append(mismatch)
+        return x2
+
     def drive_idm(self, k: int, start: tuple, seed: int = 0, max_steps: int | None = None) -> HighwayEpisode:
         """highway-env's own IDM/MOBIL car from ``start`` (no assistant, no driver: the baseline), with her
         (driver ``k``'s) utility of each of its moves: of the action pair that SPEC 2 maps to its change of
         lane and speed (the leader's keep where one does), her crash cost where none does. ``reached``: its
         cell is the goal's (it never stops)."""
-        sc, tables = self.config.scenario, self.tables
+        sc = self.config.scenario
         max_steps = max_steps or self.config.step_limit
         env = gymnasium.make(HIGHWAY_ID, config=self.config, start=start, max_steps=max_steps, idm_ego=True)
         t0 = time.perf_counter()
@@ -112,18 +123,11 @@ class HighwayAssistant:
                 if ep.reached or ep.crashed:
                     break
                 _, _, terminated, truncated, info = env.step(None)
-                x2 = state_index(sc, info["state"])
                 (_, y, v), (_, y2, v2) = state_of(sc, x), info["state"]
                 pairs = [(a, b) for a in range(6) for b in range(6) if combined_targets(sc, y, v, a, b) == (y2, v2)]
                 a, b = min(pairs) if pairs else (KEEP, KEEP)
-                ep.reached, ep.crashed = bool(info["reached"]) and not info["crashed"], bool(info["crashed"])
                 r = float(her[x, a, b]) if pairs else float(her[x].min())
-                ep.leader_actions.append(a)
-                ep.driver_actions.append(b)
-                ep.rewards.append(r + (float(tables.terminal_reward[tables.goal_index]) if ep.reached else 0.0))
-                ep.states.append(x2)
-                ep.mismatch.append([] if pairs else ["unmatched"])
-                x = x2
+                x = self._advance(ep, info, a, b, r, [] if pairs else ["unmatched"])
                 if terminated or truncated:
                     break
         finally:
@@ -159,17 +163,10 @@ class HighwayAssistant:
                 her = road.her_utility(k, 0)
                 r = float((her[0] if isinstance(her, tuple) else her)[x, a, b])
                 _, _, terminated, truncated, info = env.step((a, b))
-                x2 = state_index(sc, info["state"])
-                ep.reached = bool(info["reached"]) and not info["crashed"]
-                ep.crashed = bool(info["crashed"])
-                ep.leader_actions.append(a)
-                ep.driver_actions.append(b)
-                ep.rewards.append(r + (float(tables.terminal_reward[x2]) if ep.reached else 0.0))
-                ep.states.append(x2)
-                ep.mismatch.append(mismatch_causes(state_of(sc, predicted), info["state"], predicted_crash, ep.crashed))
+                x = self._advance(ep, info, a, b, r, mismatch_causes(state_of(sc, predicted), info["state"],
+                                                                     predicted_crash, bool(info["crashed"])))
                 if render:
                     ep.frames.append(env.render())
-                x = x2
                 if terminated or truncated:
                     break
         finally:

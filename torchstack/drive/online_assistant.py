@@ -31,7 +31,6 @@ from .information import candidates, choose, expected_value, fisher, information
 from .online import (
     LOG_LAM_RANGE,
     adapt_online,
-    among,
     continuation,
     drive_rows,
     online_loss,
