@@ -172,6 +172,7 @@ def test_adapt_features_prints_coefficients_and_nearest_type(features_run, tmp_p
     assert not torch.equal(ad["coefficients"], meta["coefficients"])
 
 
+@pytest.mark.slow  # among the slowest of the default suite (kept under 5 min on 2 cores); CI runs the slow suite too
 def test_evaluate_features_checkpoint_with_coefficients_and_regret(features_run, tmp_path):
     d, _ = features_run
     r = run("evaluate.py", "--ckpt", d / "f.pt", "--data-dir", d / "data", "--out", tmp_path, "--types", "2,4",

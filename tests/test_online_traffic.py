@@ -123,6 +123,7 @@ def test_fisher_among_traffic_is_the_expected_outer_product_of_the_score(road):
         assert torch.allclose(F[n], brute, atol=1e-9), n
 
 
+@pytest.mark.slow  # among the slowest of the default suite (kept under 5 min on 2 cores); CI runs the slow suite too
 def test_online_drive_among_traffic_without_learning_is_alg4s_drive_among_traffic(road, tmp_path):
     """With no exploration and a prior that holds w, each online drive equals run_traffic_episode of the
     meta model's planner (a new plan every step), step for step, for every type from her start; a

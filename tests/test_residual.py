@@ -204,6 +204,7 @@ def test_bad_utility_files_are_refused_in_one_line(tmp_path):
         load_config(None, ["type_probs=[1.0]", f'driver_types=[{{"utility": "{tmp_path / "ok.npy"}", "c4": 1}}]'])
 
 
+@pytest.mark.slow  # among the slowest of the default suite (kept under 5 min on 2 cores); CI runs the slow suite too
 def test_adapt_on_a_utility_driver_says_she_has_no_true_coefficients(paper_tables, tmp_path):
     np.save(tmp_path / "her.npy", paper_tables.driver_reward[4].numpy())
     cfg = tmp_path / "c.toml"
@@ -225,6 +226,7 @@ def test_adapt_on_a_utility_driver_says_she_has_no_true_coefficients(paper_table
     assert torch.allclose(ck["utility"], model.utility(ck["coefficients"]) + ck["residual"], atol=0, rtol=0)
 
 
+@pytest.mark.slow  # among the slowest of the default suite (kept under 5 min on 2 cores); CI runs the slow suite too
 def test_evaluate_a_residual_checkpoint_every_scheme(tmp_path):
     """evaluate.py on a residual checkpoint: every scheme runs (scratch adapts from (w_init, 0)), and
     the held-out cross-entropy is reported per scheme, on her held-out trees (checked for the
