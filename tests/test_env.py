@@ -88,7 +88,7 @@ def test_response_is_her_quantal_response_to_the_action_or_strategy(tables):
     assert not torch.allclose(response_table(tables, g, mixed, "action"), y)
 
 
-@pytest.mark.parametrize("goal_reward", ["terminal", "arrival"])
+@pytest.mark.parametrize("goal_reward", [pytest.param("terminal", marks=pytest.mark.slow), "arrival"])  # 15 s each
 def test_assistant_episodes_equal_run_episode_for_every_type(tables, goal_reward):
     """With the argmax driver the assistant's drives in the env are evaluate.py's drives (run_episode
     on make_plan), step for step, for every type, every start, a structured model and the oracle."""
