@@ -18,6 +18,7 @@ from torchstack.cli import (
     load_meta_checkpoint,
     parse_state,
     parse_type,
+    require_highway,
     run_main,
     writable_dir,
 )
@@ -71,10 +72,7 @@ def main(argv=None):
     if args.sim == "highway":
         if args.online:
             raise UsageError("--sim highway: online learning runs on the grid only (drop --online)")
-        try:
-            import torchstack.drive.highway  # noqa: F401
-        except ImportError as e:
-            raise UsageError(str(e)) from None
+        require_highway()
         if args.video:
             writable_dir(args.video, "video folder")
     if not args.online:

@@ -19,6 +19,7 @@ from torchstack.cli import (
     load_meta_checkpoint,
     parse_state,
     parse_type,
+    require_highway,
     run_main,
     writable_dir,
 )
@@ -83,7 +84,7 @@ def main(argv=None):
                 "--offsets-from"
             raise UsageError(f"--sim highway: {what} runs on the grid only (highway-env takes adapted, meta, oracle, "
                              "driver-only and scratch)")
-        _require_highway()
+        require_highway()
     if args.drives is None and "online" in schemes:
         args.drives = 20
     if args.drives is not None:
@@ -414,13 +415,6 @@ def _sweep_summary(sweeps):
                     "recovered_fraction": rec / n if n else None,
                     "mean_delay": sum(delays) / len(delays) if delays else None, "cases": sw["cases"]})
     return out
-
-
-def _require_highway():
-    try:
-        import torchstack.drive.highway  # noqa: F401
-    except ImportError as e:
-        raise UsageError(str(e)) from None
 
 
 def _with_mismatch(summary, episodes):

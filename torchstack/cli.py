@@ -128,6 +128,14 @@ def parse_type(text: str, num_types: int) -> int:
     return n - 1
 
 
+def require_highway() -> None:
+    """``--sim highway`` needs the optional extra: a one-line UsageError naming the install command if absent."""
+    try:
+        import torchstack.drive.highway  # noqa: F401  (registers torchstack/Highway-v0)
+    except ImportError as e:
+        raise UsageError(str(e)) from None
+
+
 def writable_dir(path: str, what: str) -> str:
     """Create ``path`` if needed and check that it can be written; UsageError otherwise."""
     try:
