@@ -138,11 +138,11 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
         road = Road(tables_d)
         w = model.coefficients(params) if model.kind != "tabular" else leader_coefficients(tables_d)
         planner = traffic_planner(road, model.utility(params), w, k, solver, parallel, pc.terminal_value,
-                                  pc.terminal_stages, local=True)  # one drive: each plan on X_set
+                                  pc.terminal_stages, local=True, sigma=model.sigma(params))  # one drive: each plan on X_set
         ep = run_traffic_episode(road, planner, k, start, config.step_limit)
     else:
         plan = make_plan(tables_d, model.utility(params), k, solver, parallel=parallel, terminal=pc.terminal_value,
-                         terminal_stages=pc.terminal_stages)
+                         terminal_stages=pc.terminal_stages, sigma=model.sigma(params))  # with its s_t (SPEC 17)
         ep = run_episode(tables_d, plan, k, start, config.step_limit)
     say(f"{sc.driver_types[k].name}, {model.kind} model adapted with C={ad.iterations}, K={ad.trees}, "
         f"alpha={getattr(ad, step)}; goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
@@ -304,6 +304,12 @@ def coefficient_report(tables, model, params, p_meta, k) -> str:
     if "residual/rms" in now:  # the residual model's r
         lines.append(f"residual r: rms {now['residual/rms']:.3f} (meta {meta['residual/rms']:.3f}), largest |r| "
                      f"{now['residual/max']:.3f}")
+    s_hat = model.engagement(params)
+    if s_hat is not None:  # her engagement s_t beside her sigma (SPEC 17)
+        sigma, s_meta = tables.config.driver_sigma(k), model.engagement(p_meta)
+        lines.append("engagement s_t (adapted; her sigma; meta): "
+                     + ", ".join(f"t{t} {a:.2f} ({int(b)}; {m:.2f})" for t, (a, b, m)
+                                 in enumerate(zip(s_hat.tolist(), sigma, s_meta.tolist()))))
     near = nearest_type(w, tables)
     if near is not None:
         lines.append(f"nearest driver type: {near + 1} ({tables.config.driver_types[near].name})"

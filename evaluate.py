@@ -180,6 +180,10 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
             if model.kind != "tabular":
                 coefficients[k + 1] = {"adapted": model.coefficients(p_adapted).tolist(),
                                        "meta": model.coefficients(p_meta).tolist()}
+                if model.engagement(p_meta) is not None:  # her engagement s_t beside her sigma (SPEC 17)
+                    coefficients[k + 1]["engagement"] = {"adapted": model.engagement(p_adapted).tolist(),
+                                                         "meta": model.engagement(p_meta).tolist(),
+                                                         "sigma": list(sc.driver_sigma(k))}
         p_scratch = None
         if "scratch" in schemes:
             p_scratch = adapt_parameters(model, model.uninformed(config.train, sc.seed), mine, config.adapt, gen, solver,
@@ -194,16 +198,21 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
             for s in ("adapted", "meta", "scratch"):
                 if s in models:
                     models[s] = replace_row_means(models[s], g_w)
+        learned = {"adapted": p_adapted if "adapted" in models else None, "meta": p_meta, "scratch": p_scratch}
         rows = kept.of_type(k)
         if len(rows) and model.roads is not None:  # her trees among traffic: each row on its own road and step
             cross_entropy[k + 1] = _road_cross_entropy(model, tables, k, rows, solver, parallel,
                                                        {"adapted": p_adapted if "adapted" in models else None,
                                                         "meta": p_meta, "scratch": p_scratch})
         elif len(rows):  # how well each model predicts her held-out trees (the DP with the data-collection leader)
-            cross_entropy[k + 1] = {s: predictive_loss(tables, models[s], rows, solver, parallel=parallel)
+            cross_entropy[k + 1] = {s: predictive_loss(tables, models[s], rows, solver, parallel=parallel,
+                                                       sigma=model.sigma(learned[s]) if learned.get(s) is not None
+                                                       else None)
                                     for s in ("adapted", "meta", "scratch", "oracle") if s in models}
         needed = sorted((set(schemes) - {"online", "idm"}) | ({"adapted"} if k in forced_cases else set()))  # one order
-        knows = lambda s: sc.driver_sigma(k) if s == "oracle" else None  # noqa: E731  (the oracle knows her sigma, SPEC 17)
+        # the oracle knows her sigma; a model that learns her engagement plans with its s_t (SPEC 17)
+        knows = lambda s: sc.driver_sigma(k) if s == "oracle" else (  # noqa: E731
+            model.sigma(learned[s]) if learned.get(s) is not None else None)
         if args.sim == "highway":
             plans = {}
         elif road is not None:  # traffic: a new plan at every step of every drive (SPEC 14)

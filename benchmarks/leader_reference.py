@@ -18,6 +18,11 @@ package's solver (grid 1/13, its 32 best points and up to 64 other local maxima 
 300 iterations), which shares no start points with SLSQP. Written to
 ``tests/data/leader_reference.npz``; ``tests/test_game.py`` checks the default solver against it.
 
+``--engagement`` (issue 29) writes ``tests/data/leader_reference_engagement.npz``: 400 instances of the
+mixture subproblem of SPEC 17, max_u u^T A (s y(u) + (1 - s) e_keep), 200 ``random`` and 200 ``paper DP``,
+each with its own s ~ U(0.02, 0.98); reference = the best of 150-start SLSQP on the mixture objective
+itself (``mixture_slsqp_best``) and the heavy run of this package's solver on A' = s A + (1 - s) A[:, keep] 1^T.
+
 ``--lambdas`` (issue 20) writes ``tests/data/leader_reference_lambdas.npz``: at each of lam = 1,
 30, 100 and 1000, 150 instances, 100 ``normal`` (A = N(0, 1), B = 3 N(0, 1)) and 50 ``paper DP``.
 Its reference adds a third method: SLSQP started from each optimum of the Conitzer-Sandholm
@@ -131,6 +136,45 @@ def main_lambdas(out, processes):
     print(f"wrote {out}")
 
 
+def engagement_instances(seed=29):
+    """``(A, B [N, 6, 6] float32, family [N] int, s [N] float64)`` of the reference set of ``--engagement``."""
+    import torchstack
+    gen = torch.Generator().manual_seed(seed)
+    A_r, B_r = -10 * torch.rand(200, 6, 6, generator=gen), -10 * torch.rand(200, 6, 6, generator=gen)
+    A_p, B_p = dp_instances(torchstack.build_tables(), 200, gen)
+    s = 0.02 + 0.96 * torch.rand(400, generator=gen, dtype=torch.float64)
+    return (torch.cat([A_r, A_p]).float(), torch.cat([B_r, B_p]).float(), np.array([0] * 200 + [1] * 200), s.numpy())
+
+
+def _mixture(args):
+    from slsqp_reference import mixture_slsqp_best
+    i, a, b, s = args
+    return mixture_slsqp_best(a, b, LAM, s, starts=150, seed=2900 + i)
+
+
+def main_engagement(out, processes):
+    from tqdm import tqdm
+
+    from torchstack.game.fse import engaged_leader_utility
+    from torchstack.game.solver import LeaderSolverOptions, solve_leader
+    A32, B32, fam, s = engagement_instances()
+    A, B = A32.double(), B32.double()
+    heavy, _ = solve_leader(engaged_leader_utility(A, torch.from_numpy(s)[:, None, None]), B, LAM,
+                            LeaderSolverOptions(**HEAVY))
+    heavy = heavy.numpy()
+    jobs = [(i, A[i].numpy(), B[i].numpy(), float(s[i])) for i in range(A.shape[0])]
+    with Pool(processes) as pool:
+        slsqp = np.array(list(tqdm(pool.imap(_mixture, jobs, chunksize=4), total=len(jobs), desc="150-start SLSQP")))
+    reference = np.maximum(heavy, slsqp)
+    print(f"heavy run above SLSQP by > 1e-6 on {(heavy > slsqp + 1e-6).sum()}, below by > 1e-6 on "
+          f"{(heavy < slsqp - 1e-6).sum()} (of {len(s)}; most {max(0.0, (slsqp - heavy).max()):.1e})")
+    tmp = out + ".part.npz"
+    np.savez_compressed(tmp, A=A32.numpy(), B=B32.numpy(), family=fam, families=np.array(["random", "paper DP"]),
+                        s=s, lam=LAM, slsqp=slsqp, heavy=heavy, reference=reference)
+    os.replace(tmp, out)
+    print(f"wrote {out}")
+
+
 def _slsqp(args):
     from slsqp_reference import slsqp_best
     i, a, b = args
@@ -142,8 +186,11 @@ def main():
     p.add_argument("--out", default=os.path.join(ROOT, "tests", "data", "leader_reference.npz"))
     p.add_argument("--processes", type=int, default=2)
     p.add_argument("--lambdas", action="store_true", help="the set at lam = 1, 30, 100, 1000 (issue 20)")
+    p.add_argument("--engagement", action="store_true", help="the mixture subproblem of SPEC 17 (issue 29)")
     args = p.parse_args()
     torch.set_default_dtype(torch.float64)
+    if args.engagement:
+        return main_engagement(os.path.join(ROOT, "tests", "data", "leader_reference_engagement.npz"), args.processes)
     if args.lambdas:
         return main_lambdas(os.path.join(ROOT, "tests", "data", "leader_reference_lambdas.npz"), args.processes)
     from tqdm import tqdm

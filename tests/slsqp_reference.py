@@ -19,6 +19,32 @@ def gradient(u, A, B, lam):
     return A @ y + lam * (B @ (y * (w - u @ A @ y)))
 
 
+def mixture_objective(u, A, B, lam, s, keep=0):
+    """SPEC 17: u^T A (s y(u) + (1 - s) e_keep), her answer when she decides with probability s."""
+    z = lam * (B.T @ u)
+    y = np.exp(z - z.max())
+    y = s * y / y.sum()
+    y[keep] += 1.0 - s
+    return float(u @ A @ y)
+
+
+def mixture_slsqp_best(A, B, lam, s, starts=150, seed=0, keep=0):
+    """Best value of ``starts`` random-start SLSQP solves of the mixture objective over the simplex
+    (:func:`mixture_objective`, gradient by SLSQP's own differencing: nothing shared with the package)."""
+    rng = np.random.default_rng(seed)
+    m = A.shape[0]
+    cons = ({"type": "eq", "fun": lambda u: u.sum() - 1.0, "jac": lambda u: np.ones_like(u)},)
+    best = -np.inf
+    for _ in range(starts):
+        u0 = rng.uniform(0, 1, m)
+        u0 /= u0.sum()
+        res = minimize(lambda u: -mixture_objective(u, A, B, lam, s, keep), u0, method="SLSQP", bounds=[(0, 1)] * m,
+                       constraints=cons, options={"maxiter": 200, "ftol": 1e-10})
+        u = np.clip(res.x, 0, None)
+        best = max(best, mixture_objective(u / u.sum(), A, B, lam, s, keep))
+    return best
+
+
 def slsqp_best(A, B, lam, starts=150, seed=0, exact_gradient=False):
     """Best value of `starts` random-start SLSQP solves of max u^T A y(u) over the simplex
     (with ``exact_gradient``, SLSQP is given the gradient instead of differencing: same optima, faster)."""

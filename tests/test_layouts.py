@@ -138,7 +138,7 @@ def test_rows_on_many_roads_are_the_tables_of_their_road_and_step(small):
         own = stage_values(road.tables, road.utility(road_utility(road, params, 10.0), w, step),
                            leader=road.leader_utility(step), alive=road.alive(step))
         assert all(torch.allclose(own[t], VF[(lay, step)][t], atol=1e-12) for t in own)
-    (terms, cont, leader, action, weight, state, hazards, collide), count = road_rows(roads, tasks, VF, config.scenario.gamma)
+    (terms, cont, leader, action, weight, state, hazards, collide, _), count = road_rows(roads, tasks, VF, config.scenario.gamma)
     from torchstack.game.scenario import utility_from_coefficients
     from torchstack.game.traffic import crash_utility
     B = utility_from_coefficients(terms, w, 10.0, hazards) + crash_utility(terms, collide, w, 10.0, config.scenario.gamma) \

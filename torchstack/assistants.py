@@ -44,6 +44,8 @@ def load_assistant(path: str, driver_type: int | None = None, adapt: bool = Fals
     kwargs.setdefault("options", options)
     if config.scenario.traffic and model.kind != "tabular":  # it sees the vehicles with the coefficients it learned
         kwargs.setdefault("coefficients", model.coefficients(params))
+    if model.kind != "tabular":  # a model that learns her engagement plans with its s_t (SPEC 17)
+        kwargs.setdefault("sigma", model.sigma(params))
     assistant = cls(tables, model.utility(params), **kwargs)
     assistant.config, assistant.params, assistant.adaptation_rows = config, params, rows
     return assistant

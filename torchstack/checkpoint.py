@@ -70,8 +70,9 @@ def make_checkpoint(kind: str, config: Config, utility: torch.Tensor, **extra) -
 def model_checkpoint(kind: str, config: Config, model, params: torch.Tensor, **extra) -> dict:
     """A checkpoint of a driver model's parameters (``torchstack.learn.models``): the utility table it
     gives (``utility``, what the planner uses), the model's name (``model``) and, for the
-    structured models, their coefficients w (``coefficients [6]``) and the residual model's
-    ``residual [S, mL, mF]`` (what adaptation starts from)."""
+    structured models, their coefficients w (``coefficients [6]``), the residual model's
+    ``residual [S, mL, mF]`` (what adaptation starts from) and, where they learn her engagement
+    (SPEC 17), ``engagement [T]`` (s_t) with its logits ``engagement_logit [T]``."""
     return make_checkpoint(kind, config, model.utility(params), model=model.kind, **model.checkpoint_fields(params),
                            **extra)
 
@@ -131,6 +132,8 @@ def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | 
                 raise CheckpointError(f"checkpoint {path!r} is a residual checkpoint without a valid residual "
                                       f"[{S}, 6, 6]")
             ck["params"] = (w, r)
+        if cfg.train.engagement == "learned":  # her engagement s_t (SPEC 17)
+            ck["params"] = _engaged(path, ck, ck["params"], cfg.scenario.horizon)
     elif ck["model"] == "tabular":
         ck["params"] = u
     else:
@@ -140,6 +143,17 @@ def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | 
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, model=ck["model"]))
     ck["config"] = cfg
     return ck
+
+
+def _engaged(path: str, ck: dict, core, T: int):
+    from .learn.engagement import Engaged
+    s, rho = ck.get("engagement"), ck.get("engagement_logit")
+    if not isinstance(s, torch.Tensor) or tuple(s.shape) != (T,) or not bool(((s > 0) & (s < 1)).all()):
+        raise CheckpointError(f"checkpoint {path!r} learns her engagement but holds no valid engagement [{T}] "
+                              "of probabilities in (0, 1)")
+    if not isinstance(rho, torch.Tensor) or tuple(rho.shape) != (T,) or not bool(torch.isfinite(rho).all()):
+        rho = torch.logit(s.double())  # a file that keeps s_t alone
+    return Engaged(core, rho)
 
 
 # --------------------------------------------------------------------------- the driver data

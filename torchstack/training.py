@@ -117,6 +117,14 @@ def sample_batch(config: Config, pool: TreeIndex, generator: torch.Generator):
     return types, train, test
 
 
+def step_size_names(value, engaged: bool) -> list:
+    """``[(suffix, step size)]`` of a model's step sizes: one (``""``), w's and r's (``_w``, ``_r``), and her
+    engagement's (``_s``, SPEC 17) where the model learns it."""
+    core, s = value if engaged else (value, None)
+    out = list(zip(("_w", "_r"), core)) if isinstance(core, tuple) else [("" if s is None else "_w", core)]
+    return out if s is None else [*out, ("_s", s)]
+
+
 def train(config: Config, tables: Tables, records: Records, state: TrainState, ckpt_path: str,
           writer=None, progress: bool = True, stop_after: int | None = None, parallel=LOCAL,
           stop_requested=None) -> TrainState:
@@ -178,7 +186,7 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
                 for k, v in stats.loss_per_type.items():
                     writer.add_scalar(f"loss/type_{k + 1}", v, it + 1)
                 for name, value in (("alpha", alpha), ("beta", beta)):
-                    for suffix, v in (zip(("_w", "_r"), value) if isinstance(value, tuple) else (("", value),)):
+                    for suffix, v in step_size_names(value, getattr(model, "engaged", False)):
                         writer.add_scalar(f"step_size/{name}{suffix}", v, it + 1)
                 for name, v in extra.items():
                     writer.add_scalar(name, v, it + 1)

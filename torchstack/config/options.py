@@ -11,6 +11,8 @@ from dataclasses import dataclass
 from .scenario import ConfigError, _check_positive_floats, _check_positive_ints, _finite
 
 MODELS = ("residual", "features", "tabular")
+ENGAGEMENTS = ("fixed", "learned")
+"""``train.engagement``: her engagement s_t fixed at the scenario's sigma, or learned (SPEC 17)."""
 TERMINAL_VALUES = ("none", "team", "steps")
 """``plan.terminal_value``: the planner's value beyond its horizon (:mod:`torchstack.game.horizon`)."""
 """The driver models ``train.model`` names (``torchstack.learn.models``)."""
@@ -68,6 +70,16 @@ class TrainConfig:
     """``residual``: outer (meta) step size on r."""
     residual_penalty: float = 0.1
     """``residual``: (penalty / 2) ||r||^2 added to each task's loss, holding r to 0 where data are thin."""
+    engagement: str = "fixed"
+    """Her engagement s_t, the probability that she decides at stage t (SPEC 17): ``fixed`` at the
+    scenario's ``sigma`` (the paper's model, every result as before) or ``learned`` with the structured
+    models (meta values meta-learned, adapted per driver; ``configs/attention.toml``)."""
+    engagement_init: float = 0.5
+    """``learned``: the initial s_t at every stage."""
+    engagement_alpha: float = 10.0
+    """``learned``: inner step size on the logits of s_t."""
+    engagement_beta: float = 10.0
+    """``learned``: outer (meta) step size on the logits of s_t."""
 
     def validate(self) -> "TrainConfig":
         _check_positive_ints("train", self, ("iterations", "tasks_per_batch", "train_trees", "test_trees",
@@ -91,6 +103,14 @@ class TrainConfig:
             raise ConfigError(f"train.trees_per_type: {self.trees_per_type} is fewer than "
                               f"train_trees + test_trees = {self.train_trees + self.test_trees}")
         _check_choice("train.driver_action", self.driver_action, ("argmax", "sample"))
+        _check_choice("train.engagement", self.engagement, ENGAGEMENTS)
+        _check_positive_floats("train", self, ("engagement_alpha", "engagement_beta"))
+        if not (_finite(self.engagement_init) and 0 < self.engagement_init < 1):
+            raise ConfigError(f"train.engagement_init: expected a probability strictly between 0 and 1, "
+                              f"got {self.engagement_init!r}")
+        if self.engagement == "learned" and self.model == "tabular":
+            raise ConfigError('train.engagement = "learned" needs a structured driver model '
+                              '(train.model = "residual" or "features"); the tabular model has none to learn it with')
         return self
 
 
@@ -110,12 +130,14 @@ class AdaptConfig:
     """``features`` and ``residual`` models: step size of the gradient step on w (docs/results.md)."""
     residual_alpha: float = 10.0
     """``residual`` model: step size of the gradient step on r."""
+    engagement_alpha: float = 10.0
+    """``train.engagement = "learned"``: step size of the gradient step on the logits of her engagement s_t."""
 
     def validate(self) -> "AdaptConfig":
         _check_positive_ints("adapt", self, ("trees",))
         if self.iterations < 0:
             raise ConfigError(f"adapt.iterations: expected >= 0, got {self.iterations}")
-        _check_positive_floats("adapt", self, ("alpha", "features_alpha", "residual_alpha"))
+        _check_positive_floats("adapt", self, ("alpha", "features_alpha", "residual_alpha", "engagement_alpha"))
         if self.held_out_trees < 0:
             raise ConfigError(f"adapt.held_out_trees: expected >= 0, got {self.held_out_trees}")
         return self

@@ -26,20 +26,21 @@ class StackelbergAssistant:
     driver-only, keep everywhere), announces ``leader_policy [T, S, mL]`` to the env and plays
     argmax y^L_{0,x} (``action="sample"``: a draw, from its own ``generator``). Among traffic it sees the
     vehicles with ``coefficients [6]`` (a structured model's w; default the leader's) and must announce
-    before every step (:meth:`drive` does).
+    before every step (:meth:`drive` does). ``sigma``: what it assumes of her decisions (a model's
+    learned engagement s_t, SPEC 17; default the scenario's sigma).
     """
 
     def __init__(self, tables: Tables, utility: torch.Tensor | None, action: str = "argmax",
                  options: LeaderSolverOptions = LeaderSolverOptions(), generator: torch.Generator | None = None,
-                 coefficients: torch.Tensor | None = None):
+                 coefficients: torch.Tensor | None = None, sigma=None):
         if action not in DRIVERS:
             raise ValueError(f"action {action!r}: expected one of {', '.join(DRIVERS)}")
         self.tables, self.action, self.generator, self.options = tables, action, generator, options
-        self.utility = utility
+        self.utility, self.sigma = utility, sigma
         self.road = Road(tables) if tables.config.traffic else None
         self.coefficients = leader_coefficients(tables) if coefficients is None else coefficients
         if self.road is None:
-            self._plan(make_plan(tables, utility, 0, options).leader_policy)  # only the announcement is used
+            self._plan(make_plan(tables, utility, 0, options, sigma=sigma).leader_policy)  # only the announcement is used
 
     def _plan(self, leader_policy: torch.Tensor) -> None:
         self.leader_policy = leader_policy
@@ -52,7 +53,7 @@ class StackelbergAssistant:
         u = env.unwrapped
         if self.road is not None:
             self._plan(traffic_plan(self.road, self.utility, self.coefficients, None, u.episode_step, self.options,
-                                    at=u.state).leader_policy)
+                                    at=u.state, sigma=self.sigma).leader_policy)
         u.announce(self.leader_policy)
 
     def act(self, observation) -> int:

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import gymnasium
 
-from ..config import Config
+from ..config import Config, ConfigError
 from ..game.distributed import LOCAL
 from ..game.layouts import Road, driver_coefficients, leader_coefficients
 from ..game.scenario import build_tables, state_index, state_of
@@ -76,6 +76,9 @@ class HighwayAssistant:
             return self.tables.driver_reward[k], driver_coefficients(self.tables, k)
         if scheme == "driver-only":
             return None, leader_coefficients(self.tables)
+        if getattr(model, "engaged", False):
+            raise ConfigError('highway-env drives of a model that learns her engagement (train.engagement = "learned") '
+                              'are not built (SPEC 17); meta-train with train.engagement = "fixed" for --sim highway')
         on_these = driver_model(model.kind, self.tables, self.config.train)
         w = on_these.coefficients(params) if model.kind != "tabular" else leader_coefficients(self.tables)
         return on_these.utility(params).detach(), w

@@ -60,6 +60,20 @@ class OnlineEpisode(Episode):
     lam_hat: list = field(default_factory=list)
 
 
+@dataclass
+class Turn:
+    """One step's announcement at ``x`` (episode ``step``): the announced ``u [mL]``, the assistant's action
+    ``a``, the index of the plan announced, whether it explored and whether it is the guard's meta plan."""
+
+    x: int
+    step: int
+    u: torch.Tensor
+    a: int
+    index: int
+    explored: bool
+    fallback: bool
+
+
 def empty_rows(tables: Tables) -> Records:
     dev, mL = tables.next_state.device, tables.next_state.shape[1]
     z = torch.zeros(0, dtype=torch.long, device=dev)
@@ -79,6 +93,9 @@ class OnlineAssistant:
                  parallel=LOCAL, rows: Records | None = None, theta=None, drives: int = 0,
                  policies: torch.Tensor | None = None, row_plan: torch.Tensor | None = None,
                  plan_steps: torch.Tensor | None = None, road: Road | None = None):
+        if getattr(model, "engaged", False):
+            raise ConfigError('online adaptation of a model that learns her engagement (train.engagement = "learned") '
+                              'is not built (SPEC 17); meta-train with train.engagement = "fixed" for --online')
         self.tables, self.model, self.online, self.plan_cfg = tables, model, online, plan
         self.road = (road or Road(tables)) if tables.config.traffic else None
         self.options, self.parallel = options, parallel
@@ -269,11 +286,54 @@ class OnlineAssistant:
             return reaches(self.tables, policy, response, x, steps_left)
         return progresses(self.road, step, policy, response, x, steps_left)
 
+    def turn(self, x: int, step: int, steps_left: int, generator: torch.Generator | None = None) -> Turn:
+        """What it announces and plays at ``x`` (episode ``step``, ``steps_left``): the plan or the guard's."""
+        (policy, VF, response), index = self.plan(step), self._plan_index
+        fallback = False
+        if self.online.guard and not self._succeeds((policy, VF, response), x, step, steps_left):
+            meta, meta_index = self.meta_plan(step)
+            if self._succeeds(meta, x, step, steps_left):
+                (policy, VF, response), index, fallback = meta, meta_index, True
+        cont = continuation(self.tables, VF[1], None if self.road is None else self.road.alive(step)[0])
+        u, explored = (policy[0, x], False) if fallback else self.announce(x, policy, cont, generator, step)
+        return Turn(x, step, u, pick(u, self.plan_cfg.planner_action, generator), index, bool(explored), fallback)
+
+    def answered(self, ep: OnlineEpisode, turn: Turn, b: int, k: int, reward: torch.Tensor) -> int:
+        """Her answer ``b`` to ``turn``: f(x, a, b) added to ``ep`` (her reward from ``reward [S, mL, mF]``), then
+        adaptation on her rows (filed under type ``k``) where the planner assumes she decides. Returns x'."""
+        x, a, step = turn.x, turn.a, turn.step
+        hit = self.road is not None and bool(self.road.stages(step).collide[0, x, a, b])
+        x2 = ep.step(self.tables, reward, x, a, b)
+        ep.crashed = ep.crashed or hit
+        ep.announced.append(turn.u.tolist())
+        ep.explored.append(turn.explored)
+        ep.unsafe.append(bool(self.unsafe_at(x, step)[a, b]))
+        ep.fallback.append(turn.fallback)
+        if self.tables.config.sigma[0]:  # the planner learns from her rows where it assumes she decides
+            self.observe(x, turn.u, b, k, turn.index, first_of_drive=ep.steps == 1, step=step)
+        c = self.coefficients()
+        ep.coefficients.append(None if c is None else c.tolist())
+        ep.lam_hat.append(self.lam_hat)
+        return x2
+
+    def her_utility(self, k: int, step: int) -> torch.Tensor:
+        """Type ``k``'s own stage utility ``[S, mL, mF]`` at episode ``step`` (among traffic, its vehicles')."""
+        return self.tables.driver_reward[k] if self.road is None else self.road.her_utility(k, step)[0]
+
+    def simulated_answer(self, k: int, turn: Turn, how: str, generator: torch.Generator | None = None) -> int:
+        """Type ``k``'s answer to ``turn`` (``argmax`` or ``sample`` of her quantal response, with her own
+        continuation against the announced plan); keep where her own sigma is 0 (SPEC 17)."""
+        cfg, x = self.tables.config, turn.x
+        if not cfg.driver_sigma(k)[0]:
+            return KEEP
+        B = self.her_utility(k, turn.step)[x] + self.her_continuation(k, turn.index)[x]
+        return pick(torch.softmax(cfg.lam * turn.u @ B, dim=-1), how, generator)
+
     def drive(self, k: int, start: int, generator: torch.Generator | None = None, driver_action: str | None = None,
               max_steps: int | None = None) -> OnlineEpisode:
         """One drive of driver ``k`` (0-based) from flat state ``start``, learning at every step; among
         traffic a move that meets a vehicle ends it (``crashed``)."""
-        tables, cfg, road = self.tables, self.tables.config, self.road
+        tables = self.tables
         how_b = driver_action or self.plan_cfg.driver_action
         max_steps = max_steps or step_limit(self.plan_cfg, tables.config)
         x = int(start)
@@ -281,33 +341,7 @@ class OnlineAssistant:
         for step in range(max_steps):
             if ep.reached or ep.crashed:
                 break
-            g_true = tables.driver_reward[k] if road is None else road.her_utility(k, step)[0]
-            (policy, VF, response), index = self.plan(step), self._plan_index
-            fallback = False
-            if self.online.guard and not self._succeeds((policy, VF, response), x, step, max_steps - ep.steps):
-                meta, meta_index = self.meta_plan(step)
-                if self._succeeds(meta, x, step, max_steps - ep.steps):
-                    (policy, VF, response), index, fallback = meta, meta_index, True
-            cont = continuation(tables, VF[1], None if road is None else road.alive(step)[0])
-            u, explored = (policy[0, x], False) if fallback else self.announce(x, policy, cont, generator, step)
-            a = pick(u, self.plan_cfg.planner_action, generator)
-            if cfg.driver_sigma(k)[0]:  # her own sigma (SPEC 17): where it is 0 she plays keep
-                y = torch.softmax(cfg.lam * u @ (g_true[x] + self.her_continuation(k, index)[x]), dim=-1)
-                b = pick(y, how_b, generator)
-            else:
-                b = KEEP
-            hit = road is not None and bool(road.stages(step).collide[0, x, a, b])
-            x2 = ep.step(tables, g_true, x, a, b)
-            ep.crashed = ep.crashed or hit
-            ep.announced.append(u.tolist())
-            ep.explored.append(bool(explored))
-            ep.unsafe.append(bool(self.unsafe_at(x, step)[a, b]))
-            ep.fallback.append(fallback)
-            if cfg.sigma[0]:  # the planner learns from her rows where it assumes she decides
-                self.observe(x, u, b, k, index, first_of_drive=ep.steps == 1, step=step)
-            c = self.coefficients()
-            ep.coefficients.append(None if c is None else c.tolist())
-            ep.lam_hat.append(self.lam_hat)
-            x = x2
+            turn = self.turn(x, step, max_steps - ep.steps, generator)
+            x = self.answered(ep, turn, self.simulated_answer(k, turn, how_b, generator), k, self.her_utility(k, step))
         self.drives += 1
         return ep

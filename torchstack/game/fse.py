@@ -10,6 +10,10 @@ a leader mixed strategy ``u`` is ``[..., mL]``, a driver response ``y`` is ``[..
   (:mod:`torchstack.game.solver`).
 * :func:`fse_dp` -- the backward DP of eqs. (2)-(8) with the decision indicator sigma.
 * :func:`driver_best_response` -- the driver's DP against an announced leader policy.
+
+A stage's ``sigma[t]`` is 1 (she decides), 0 (she plays keep) or, for a planner that learns her
+engagement (SPEC 17), a probability s_t in (0, 1) that she decides: her answer is then the mixture
+s_t softmax(lam B^T u) + (1 - s_t) e_keep (:func:`engaged_stage`). 0 and 1 take today's branches.
 """
 from __future__ import annotations
 
@@ -79,16 +83,50 @@ def at_stage(g, t: int) -> torch.Tensor:
     return g[t] if isinstance(g, (list, tuple)) else g
 
 
-def follower_stage(A: torch.Tensor, B: torch.Tensor, decide: bool, lam: float,
+def engagement(decide) -> float:
+    """A stage's ``sigma[t]`` as the probability s_t that she decides: 0 or 1 (a decision indicator)
+    or a float / 0-d tensor in [0, 1] (a learned engagement, SPEC 17)."""
+    s = float(decide)
+    if not 0.0 <= s <= 1.0:
+        raise ValueError(f"an engagement is a probability in [0, 1], got {s}")
+    return s
+
+
+def engaged_leader_utility(A: torch.Tensor, s: float) -> torch.Tensor:
+    """A' = s A + (1 - s) A[:, keep] 1^T ``[..., mL, mF]``: the leader's utility against the mixture
+    answer (SPEC 17). Since softmax sums to 1, u^T A' softmax(lam B^T u) = u^T A (s y(u) + (1 - s) e_keep),
+    so the global leader solver solves the mixture's subproblem unchanged."""
+    return s * A + (1.0 - s) * A[..., :, KEEP:KEEP + 1]
+
+
+def engaged_stage(A: torch.Tensor, B: torch.Tensor, s: float, lam: float,
+                  options: LeaderSolverOptions = LeaderSolverOptions()):
+    """One DP stage where she decides with probability ``s`` in (0, 1), else plays keep (SPEC 17).
+
+    The leader subproblem max_u u^T A (s y(u) + (1 - s) e_keep); her value
+    s (u^T B y + H(y)/lam) + (1 - s) u^T B e_keep; her answer s y(u) + (1 - s) e_keep. Shapes as
+    :func:`follower_stage`'s.
+    """
+    vl, u = solve_leader(engaged_leader_utility(A, s), B, lam, options)
+    y = s * quantal_response(B, u, lam)
+    y[..., KEEP] += 1.0 - s
+    vf = s * driver_value(B, u, lam) + (1.0 - s) * torch.einsum("...a,...a->...", u, B[..., :, KEEP])
+    return vl, vf, u, y
+
+
+def follower_stage(A: torch.Tensor, B: torch.Tensor, decide, lam: float,
                    options: LeaderSolverOptions = LeaderSolverOptions()):
     """One DP stage from composites ``A, B [..., S, mL, mF]``.
 
     Returns ``(V^L [..., S], V^F [..., S], y^L [..., S, mL], y^F [..., S, mF])``: the leader
     subproblem where the driver decides (eq. 8), else the leader's best action against keep
-    (eqs. 2-4).
+    (eqs. 2-4); ``decide`` strictly between 0 and 1: the mixture of both (:func:`engaged_stage`).
     """
     mL, mF = A.shape[-2:]
-    if decide:
+    s = engagement(decide)
+    if 0.0 < s < 1.0:
+        return engaged_stage(A, B, s, lam, options)
+    if s == 1.0:
         vl, u = solve_leader(A, B, lam, options)
         y = quantal_response(B, u, lam)
         vf = driver_value(B, u, lam)
@@ -123,7 +161,7 @@ def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward:
             sequence of T of them, one per stage (:func:`at_stage`; traffic, SPEC 14).
         alive: None, or ``[T, S, mL, mF]`` bool: False where a move ends the episode (traffic).
         terminal_reward: ``[S]`` q, paid to both players at T.
-        sigma: decision indicator, length T.
+        sigma: decision indicator, length T (or her engagement s_t per stage, SPEC 17).
         arrival_goal: flat goal index under ``arrival`` semantics (SPEC 4a); None for ``terminal``.
         parallel: where each stage's states are solved (``torchstack.game.distributed``); a batch of
             utilities (leading dimensions) is solved in this process.
@@ -139,9 +177,9 @@ def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward:
         B = composite(at_stage(driver_reward, t), VF[0], next_state, gamma, live)
         A, B = torch.broadcast_tensors(A, B)
         if batch:
-            vl, vf, u, y = follower_stage(A, B, bool(sigma[t]), lam, options)
+            vl, vf, u, y = follower_stage(A, B, sigma[t], lam, options)
         else:
-            vl, vf, u, y = parallel.map(lambda lo, hi: follower_stage(A[lo:hi], B[lo:hi], bool(sigma[t]), lam, options), S)
+            vl, vf, u, y = parallel.map(lambda lo, hi: follower_stage(A[lo:hi], B[lo:hi], sigma[t], lam, options), S)
         VL.insert(0, apply_arrival(vl, arrival_goal, q))
         VF.insert(0, apply_arrival(vf, arrival_goal, q))
         UL.insert(0, u)
@@ -158,6 +196,7 @@ def driver_best_response(next_state: torch.Tensor, driver_reward: torch.Tensor, 
     Args:
         driver_reward: ``[..., S, mL, mF]`` her true stage utility (or T of them, :func:`at_stage`).
         leader_policy: ``[..., T, S, mL]`` the announced y^L.
+        sigma: her decision indicator, length T, or her engagement s_t per stage (SPEC 17).
         alive: as :func:`fse_dp`'s.
     Returns:
         ``(V^F [..., T+1, S], y^F [..., T, S, mF])``.
@@ -170,9 +209,14 @@ def driver_best_response(next_state: torch.Tensor, driver_reward: torch.Tensor, 
     for t in reversed(range(T)):
         B = composite(at_stage(driver_reward, t), V[0], next_state, gamma, None if alive is None else alive[t])
         u = leader_policy[..., t, :, :]
-        if sigma[t]:
+        s = engagement(sigma[t])
+        if s == 1.0:
             y = quantal_response(B, u, lam)
             v = driver_value(B, u, lam)
+        elif s > 0.0:  # she decides with probability s, else plays keep (SPEC 17)
+            y = s * quantal_response(B, u, lam)
+            y[..., KEEP] += 1.0 - s
+            v = s * driver_value(B, u, lam) + (1.0 - s) * torch.einsum("...a,...a->...", u, B[..., :, KEEP])
         else:
             v = torch.einsum("...a,...a->...", u, B[..., :, KEEP])
             y = torch.zeros(*v.shape, mF, dtype=B.dtype, device=B.device)

@@ -14,6 +14,11 @@ Alg. 1-3 with w in place of the per-(t, x) composites:
 * meta-learning: the MAML step of :func:`torchstack.learn.meta.maml_grads` (inner w - alpha grad L_train,
   projected onto the valid range; outer gradient through it, second order unless first_order);
 * adaptation: C plain projected gradient steps, each on K trees with a fresh DP.
+
+Her engagement (SPEC 17, ``train.engagement = "learned"``): the parameters are then
+:class:`Engaged` ``(core, logit [T])``, s_t = sigmoid(logit_t) the probability that she decides at
+stage t; the DP uses the mixture answer s_t y + (1 - s_t) e_keep at every stage, the rows of every
+stage count, and a row's likelihood is the mixture's (:func:`answer_nll`).
 """
 from __future__ import annotations
 
@@ -22,6 +27,7 @@ from dataclasses import dataclass
 import torch
 
 from .data import Records
+from .engagement import LOGIT_BOUND, Engaged, answer_nll, engagement_logit, planner_sigma
 from ..game.distributed import LOCAL
 from ..game.solver import LeaderSolverOptions
 from torch.func import vmap
@@ -109,7 +115,8 @@ def rows_of(model: FeatureModel, tables: Tables, tasks: list[Records], VF_next: 
     ``VF_next``: stage t -> V^F_{t+1} ``[S]`` from the DP under the current model. Returns
     ``(rows, count [J], state [J, N])``; ``rows`` is the tuple (a tree for ``torch.func``)
     ``(terms [J, N, mL, mF] per field, continuation [J, N, mL, mF], leader [J, N, mL],
-    action [J, N, mF] one-hot, weight [J, N], state [J, N])``, weight = 1/N_j on real rows, 0 on padding.
+    action [J, N, mF] one-hot, weight [J, N], state [J, N], stage [J, N])``, weight = 1/N_j on real rows,
+    0 on padding.
     """
     ns, gamma = tables.next_state, tables.config.gamma
     mL, mF = ns.shape[1:]
@@ -124,6 +131,7 @@ def rows_of(model: FeatureModel, tables: Tables, tasks: list[Records], VF_next: 
     N = max(int(count.max()) if count.numel() else 0, 1)
     J = len(tasks)
     state = torch.zeros(J, N, dtype=torch.long, device=dev)
+    stage = torch.zeros(J, N, dtype=torch.long, device=dev)
     cont = torch.zeros(J, N, mL, mF, dtype=dtype, device=dev)
     leader = torch.zeros(J, N, mL, dtype=dtype, device=dev)
     action = torch.zeros(J, N, mF, dtype=dtype, device=dev)
@@ -132,19 +140,21 @@ def rows_of(model: FeatureModel, tables: Tables, tasks: list[Records], VF_next: 
         n = len(rec)
         if not n:
             continue
-        state[j, :n] = rec.state
+        state[j, :n], stage[j, :n] = rec.state, rec.t
         for t, V in VF_next.items():
             at = rec.t == t
             cont[j, :n][at] = gamma * V[ns[rec.state[at]]]
         leader[j, :n] = rec.leader
         action[j, torch.arange(n, device=dev), rec.action] = 1.0
         weight[j, :n] = 1.0 / n
-    return (model.terms.at(state), cont, leader, action, weight, state), count, state
+    return (model.terms.at(state), cont, leader, action, weight, state, stage), count, state
 
 
 def split(params):
     """``(w, r)`` of a structured model's parameters: w alone (``features``, r None) or the residual
-    model's pair (:class:`torchstack.learn.models.ResidualModel`)."""
+    model's pair (:class:`torchstack.learn.models.ResidualModel`); of :class:`Engaged` ones, their core's."""
+    if isinstance(params, Engaged):
+        params = params.core
     return (params, None) if isinstance(params, torch.Tensor) else params
 
 
@@ -155,40 +165,41 @@ def structured_utility(model: FeatureModel, params) -> torch.Tensor:
 
 
 def row_losses(params, terms: CostTerms, cont: torch.Tensor, leader: torch.Tensor, action: torch.Tensor,
-               state: torch.Tensor, model: FeatureModel, lam: float) -> torch.Tensor:
+               state: torch.Tensor, model: FeatureModel, lam: float, stage: torch.Tensor | None = None) -> torch.Tensor:
     """-log y_n(b_n) of each row: B_n = g_w(x_n) [+ r(x_n)] + gamma V^F_{t_n+1}(f(x_n, ., .)) (the
-    continuation ``cont`` held fixed), y_n = softmax(lam B_n^T u_n). ``params``: w ``[6]``, or the
-    residual model's ``(w [6], r [S, mL, mF])``; rows ``[N, ...]`` -> ``[N]``."""
+    continuation ``cont`` held fixed), y_n = softmax(lam B_n^T u_n) (mixed with keep by her engagement at
+    the row's ``stage``, :func:`answer_nll`). ``params``: w ``[6]``, the residual model's
+    ``(w [6], r [S, mL, mF])``, or either :class:`Engaged`; rows ``[N, ...]`` -> ``[N]``."""
     w, r = split(params)
     B = utility_from_coefficients(terms, w, model.c3, model.obstacles) + cont
     if r is not None:
         B = B + r[state]
-    logp = torch.log_softmax(lam * torch.einsum("...na,...nab->...nb", leader, B), dim=-1)
-    return -(action * logp).sum(-1)
+    return answer_nll(lam * torch.einsum("...na,...nab->...nb", leader, B), action, params, stage)
 
 
 def features_loss(params, terms: CostTerms, cont: torch.Tensor, leader: torch.Tensor, action: torch.Tensor,
-                  weight: torch.Tensor, state: torch.Tensor, model: FeatureModel, lam: float,
+                  weight: torch.Tensor, state: torch.Tensor, stage: torch.Tensor, model: FeatureModel, lam: float,
                   penalty: float = 0.0) -> torch.Tensor:
     """Eq. (9) of one task over its rows, sum_n weight_n (-log y_n(b_n)); for the residual model
     plus (penalty / 2) ||r||^2, which holds r to 0 where the data do not pull it away."""
-    ce = (weight * row_losses(params, terms, cont, leader, action, state, model, lam)).sum()
+    ce = (weight * row_losses(params, terms, cont, leader, action, state, model, lam, stage)).sum()
     r = split(params)[1]
     return ce if r is None or not penalty else ce + 0.5 * penalty * (r * r).sum()
 
 
 def stage_values(tables: Tables, g: torch.Tensor, options: LeaderSolverOptions = LeaderSolverOptions(),
-                 parallel=LOCAL, leader=None, alive=None) -> dict:
+                 parallel=LOCAL, leader=None, alive=None, sigma=None) -> dict:
     """V^F_{t+1} ``[S]`` at every sigma = 1 stage t, from the DP with driver model ``g [S, mL, mF]``
     and the data-collection leader utility (the values the successive estimation sees); among traffic
-    per-stage ``g`` and ``leader`` and ``alive`` (:func:`~torchstack.learn.meta.successive_dp`)."""
+    per-stage ``g`` and ``leader`` and ``alive`` (:func:`~torchstack.learn.meta.successive_dp`).
+    ``sigma``: the model's engagement (:func:`planner_sigma`): then every stage's."""
     values = {}
 
     def record(t, B, VF):
         values[t] = VF
         return None
 
-    successive_dp(tables, g, record, options, parallel, leader, alive)
+    successive_dp(tables, g, record, options, parallel, leader, alive, sigma)
     return values
 
 
@@ -206,15 +217,19 @@ class Structure:
     """(penalty / 2) ||r||^2 in the residual model's loss (``train.residual_penalty``)."""
 
     def project(self, params):
+        if isinstance(params, Engaged):
+            return Engaged(self.project(params.core), params.logit.clamp(-LOGIT_BOUND, LOGIT_BOUND))
         w, r = split(params)
         return project(w) if r is None else (project(w), r - r.mean(-1, keepdim=True))
 
     def radii(self, params):
+        if isinstance(params, Engaged):
+            return (self.radii(params.core), None)
         return self.radius if isinstance(params, torch.Tensor) else (self.radius, None)
 
     def loss(self, model: FeatureModel, lam: float):
-        def loss(params, terms, cont, leader, action, weight, state):
-            return features_loss(params, terms, cont, leader, action, weight, state, model, lam, self.penalty)
+        def loss(params, terms, cont, leader, action, weight, state, stage):
+            return features_loss(params, terms, cont, leader, action, weight, state, stage, model, lam, self.penalty)
         return loss
 
 
@@ -239,12 +254,13 @@ def features_meta_iteration(model: FeatureModel, tables: Tables, w_meta, train: 
     step over a handful of tasks is computed alike on every process.
     """
     lam = tables.config.lam
-    VF = stage_values(tables, structured_utility(model, w_meta), options, parallel)
+    VF = stage_values(tables, structured_utility(model, w_meta), options, parallel,
+                      sigma=planner_sigma(w_meta, tables.config.sigma))
     (tr, n_tr, _), (te, n_te, _) = rows_of(model, tables, train, VF), rows_of(model, tables, test, VF)
     loss = structure.loss(model, lam)
 
     def per_row(params, rows):
-        return row_losses(params, *rows[:4], rows[5], model, lam)
+        return row_losses(params, *rows[:4], rows[5], model, lam, rows[6])
     return maml_rows_step(loss, per_row, w_meta, train, (tr, n_tr), (te, n_te), alpha, beta, first_order, watch,
                           structure)
 
@@ -316,7 +332,7 @@ def features_adapt_iteration(model: FeatureModel, tables: Tables, w, data: Recor
     """One iteration of Alg. 3 for a structured model: the DP under ``w`` (w ``[6]`` or ``(w, r)``),
     then one projected gradient step (within the trust region) on the loss of ``data``, one
     driver's rows. Returns the new parameters."""
-    VF = stage_values(tables, structured_utility(model, w), options, parallel)
+    VF = stage_values(tables, structured_utility(model, w), options, parallel, sigma=planner_sigma(w, tables.config.sigma))
     (terms, *rest), _, _ = rows_of(model, tables, [data], VF)
     one = (CostTerms(*(t[0] for t in terms)), *(t[0] for t in rest))  # the one task's rows
     p = tree_map(torch.Tensor.detach, w)

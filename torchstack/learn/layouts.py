@@ -26,6 +26,7 @@ from ..game.scenario import FAR, CostTerms, utility_from_coefficients
 from ..game.solver import LeaderSolverOptions
 from ..game.traffic import crash_utility
 from .data import Records
+from .engagement import answer_nll, planner_sigma
 from .features import Structure, maml_rows_step, split, stage_values
 from .meta import inner_step, tree_map
 
@@ -61,7 +62,7 @@ def road_values(roads: tuple, params, keys, c3: float, options: LeaderSolverOpti
         return tuple(torch.cat([at_stage(p, t) for p in parts], -3) for t in range(T))
     union = road_union([roads[lay].tables for lay, _ in keys])
     V = stage_values(union, side_by_side(g), options, parallel, side_by_side(gl),
-                     torch.cat(alive, 1) if traffic else None)
+                     torch.cat(alive, 1) if traffic else None, planner_sigma(params, roads[0].tables.config.sigma))
     S = roads[0].tables.num_states
     return {key: {t: v[i * S:(i + 1) * S] for t, v in V.items()} for i, key in enumerate(keys)}
 
@@ -79,7 +80,7 @@ def road_rows(roads: tuple, tasks: list[Records], VF: dict, gamma: float):
     """The observations of each task at the sigma = 1 stages, each with its road's terms, hazards,
     collisions and continuation (module docstring). Returns ``(rows, count [J])``, ``rows`` the tuple
     ``(terms, cont [J, N, mL, mF], leader [J, N, mL], action [J, N, mF], weight [J, N], state [J, N],
-    hazards [J, N, M, 2], collide [J, N, mL, mF] bool)``."""
+    hazards [J, N, M, 2], collide [J, N, mL, mF] bool, stage [J, N])``."""
     ns0 = roads[0].tables.next_state
     mL, mF = ns0.shape[1:]
     dev, dtype = ns0.device, roads[0].tables.terminal_reward.dtype
@@ -91,6 +92,7 @@ def road_rows(roads: tuple, tasks: list[Records], VF: dict, gamma: float):
     count = torch.tensor([len(r) for r in picked], device=dev)
     J, N = len(tasks), max(int(count.max()) if count.numel() else 0, 1)
     state = torch.zeros(J, N, dtype=torch.long, device=dev)
+    stage = torch.zeros(J, N, dtype=torch.long, device=dev)
     cont = torch.zeros(J, N, mL, mF, dtype=dtype, device=dev)
     leader = torch.zeros(J, N, mL, dtype=dtype, device=dev)
     action = torch.zeros(J, N, mF, dtype=dtype, device=dev)
@@ -102,7 +104,7 @@ def road_rows(roads: tuple, tasks: list[Records], VF: dict, gamma: float):
         n = len(rec)
         if not n:
             continue
-        state[j, :n], leader[j, :n], weight[j, :n] = rec.state, rec.leader, 1.0 / n
+        state[j, :n], stage[j, :n], leader[j, :n], weight[j, :n] = rec.state, rec.t, rec.leader, 1.0 / n
         action[j, torch.arange(n, device=dev), rec.action] = 1.0
         for lay, step, t in groups:
             at = ((rec.layout == lay) & (rec.step == step) & (rec.t == t)).nonzero().flatten()
@@ -119,24 +121,24 @@ def road_rows(roads: tuple, tasks: list[Records], VF: dict, gamma: float):
             hazards[j, at, :h.shape[0]] = h
             for f, src in zip(terms, road.terms):
                 f[j, at] = src[x]
-    return (terms, cont, leader, action, weight, state, hazards, collide), count
+    return (terms, cont, leader, action, weight, state, hazards, collide, stage), count
 
 
-def road_row_losses(params, terms: CostTerms, cont, leader, action, state, hazards, collide, c3: float,
+def road_row_losses(params, terms: CostTerms, cont, leader, action, state, hazards, collide, stage, c3: float,
                     lam: float, gamma: float) -> torch.Tensor:
-    """-log y_n(b_n) of each row on its own road (module docstring); rows ``[N, ...]`` -> ``[N]``."""
+    """-log y_n(b_n) of each row on its own road (module docstring; her engagement at the row's
+    ``stage``, :func:`~torchstack.learn.features.answer_nll`); rows ``[N, ...]`` -> ``[N]``."""
     w, r = split(params)
     B = utility_from_coefficients(terms, w, c3, hazards) + crash_utility(terms, collide, w, c3, gamma) + cont
     if r is not None:
         B = B + r[state]
-    logp = torch.log_softmax(lam * torch.einsum("...na,...nab->...nb", leader, B), dim=-1)
-    return -(action * logp).sum(-1)
+    return answer_nll(lam * torch.einsum("...na,...nab->...nb", leader, B), action, params, stage)
 
 
 def road_loss(structure: Structure, c3: float, lam: float, gamma: float):
     """Eq. (9) of one task over rows on many roads, with the residual model's penalty (``structure``)."""
-    def loss(params, terms, cont, leader, action, weight, state, hazards, collide):
-        ce = (weight * road_row_losses(params, terms, cont, leader, action, state, hazards, collide, c3, lam,
+    def loss(params, terms, cont, leader, action, weight, state, hazards, collide, stage):
+        ce = (weight * road_row_losses(params, terms, cont, leader, action, state, hazards, collide, stage, c3, lam,
                                        gamma)).sum()
         r = split(params)[1]
         return ce if r is None or not structure.penalty else ce + 0.5 * structure.penalty * (r * r).sum()

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 from torch.func import grad, grad_and_value, vmap
 
+from ..config import KEEP
 from .data import Records, StageBatch, pack_stage, stage_states
 from ..game.distributed import LOCAL
 from ..game.fse import apply_arrival, at_stage, composite, follower_stage
@@ -37,18 +38,22 @@ def stage_loss(B: torch.Tensor, leader: torch.Tensor, action: torch.Tensor, weig
 
 
 def tree_map(fn, *trees):
-    """``fn`` leaf by leaf over parameters that are a tensor or a tuple of tensors (a driver model's
-    parameters: the tabular utility, w, or the residual model's (w, r))."""
+    """``fn`` leaf by leaf over parameters that are a tensor or a (nested) tuple of tensors (a driver
+    model's parameters: the tabular utility, w, the residual model's (w, r), or either with her
+    engagement, :class:`~torchstack.learn.features.Engaged`, whose type is kept)."""
     if isinstance(trees[0], tuple):
-        return tuple(tree_map(fn, *leaves) for leaves in zip(*trees))
+        leaves = [tree_map(fn, *leaf) for leaf in zip(*trees)]
+        return type(trees[0])(*leaves) if hasattr(trees[0], "_fields") else tuple(leaves)
     return fn(*trees)
 
 
 def per_leaf(value, params):
-    """A step size (or any per-leaf setting) given once for all leaves, or per leaf as a tuple."""
-    if isinstance(params, tuple) and not isinstance(value, tuple):
-        return tuple(per_leaf(value, p) for p in params)
-    return value
+    """A step size (or any per-leaf setting) given once for all leaves, or per leaf as a (nested) tuple."""
+    if not isinstance(params, tuple):
+        return value
+    if isinstance(value, tuple):
+        return tuple(per_leaf(v, p) for v, p in zip(value, params))
+    return tuple(per_leaf(value, p) for p in params)
 
 
 def trust_region(step: torch.Tensor, radius: float | None) -> torch.Tensor:
@@ -183,7 +188,7 @@ class MetaStats:
 
 def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
                   options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, leader=None,
-                  alive=None) -> torch.Tensor:
+                  alive=None, sigma=None) -> torch.Tensor:
     """The backward DP of Alg. 1 and Alg. 3 with a driver model that is estimated on the way.
 
     At each sigma = 1 stage t, ``estimate(t, B, VF_next)`` may return ``(X, B_new)``: new composites
@@ -194,8 +199,11 @@ def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
     ``parallel`` (``torchstack.game.distributed``) says where each stage's leader subproblems are solved.
     Among traffic (SPEC 14) ``g`` and ``leader`` (default g^L) may be T per-stage utilities and ``alive``
     ``[T, S, mL, mF]`` says where a move ends the episode; ``estimate`` then sees them and changes nothing.
+    ``sigma``: the decision indicator of the DP (default the scenario's), or a structured model's
+    engagement s_t in (0, 1) per stage (SPEC 17), with which ``estimate`` sees every stage.
     """
     cfg = tables.config
+    sigma = cfg.sigma if sigma is None else sigma
     ns, q = tables.next_state, tables.terminal_reward
     gL = tables.leader_reward if leader is None else leader
     arrival = tables.arrival_goal
@@ -205,7 +213,7 @@ def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
         live = None if alive is None else alive[t]
         A = composite(at_stage(gL, t), VL, ns, cfg.gamma, live)
         B = composite(at_stage(g, t), VF, ns, cfg.gamma, live)
-        if cfg.sigma[t] and estimate is not None:
+        if sigma[t] and estimate is not None:
             update = estimate(t, B, VF)
             if update is not None:
                 X, B_new = update
@@ -214,7 +222,7 @@ def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
                 B[X] = B_new
         if t == 0:
             break  # nothing uses V_0 (the DP returns g), so stage 0's leader subproblem is not solved
-        decide = bool(cfg.sigma[t])
+        decide = sigma[t]
         vl, vf = parallel.map(lambda lo, hi: follower_stage(A[lo:hi], B[lo:hi], decide, cfg.lam, options)[:2],
                               A.shape[0])
         VL, VF = apply_arrival(vl, arrival, q), apply_arrival(vf, arrival, q)
@@ -294,23 +302,28 @@ def adapt_iteration(tables: Tables, g: torch.Tensor, data: Records, alpha: float
 
 @torch.no_grad()
 def predictive_loss(tables: Tables, g: torch.Tensor, data: Records,
-                    options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL) -> float:
+                    options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, sigma=None) -> float:
     """Mean cross-entropy per observed sigma = 1 row of ``data`` under the driver model ``g``.
 
     The composites come from the DP with ``g`` (and the data-collection leader utility), as in
-    the losses of Alg. 1-3; lower is a better prediction of the recorded actions.
+    the losses of Alg. 1-3; lower is a better prediction of the recorded actions. ``sigma``: a
+    model's engagement s_t (SPEC 17): then every stage's rows, under the mixture answer.
     """
     lam = tables.config.lam
     acc = [0.0, 0]
+    sigma = tables.config.sigma if sigma is None else sigma
 
     def estimate(t, B, VF):
         keep = data.t == t
         logp = torch.log_softmax(lam * torch.einsum("na,nab->nb", data.leader[keep], B[data.state[keep]]), -1)
+        s = float(sigma[t])
+        if s < 1.0:  # she decides with probability s, else plays keep
+            logp = torch.log(s * logp.exp() + (1.0 - s) * torch.nn.functional.one_hot(torch.tensor(KEEP), logp.shape[-1]))
         acc[0] += float(-logp.gather(1, data.action[keep, None]).sum())
         acc[1] += int(keep.sum())
         return None
 
-    successive_dp(tables, g, estimate, options, parallel)
+    successive_dp(tables, g, estimate, options, parallel, sigma=sigma)
     return acc[0] / max(acc[1], 1)
 
 

@@ -17,6 +17,7 @@ import torch
 from ..config import MODELS, AdaptConfig, Config, TrainConfig
 from .data import Records
 from ..game.distributed import LOCAL
+from .engagement import Engaged, engagement_logit, planner_sigma
 from .features import (
     FeatureModel,
     Structure,
@@ -40,8 +41,9 @@ def params_to(params, device):
 
 def params_finite(params) -> bool:
     """True when every number of a model's parameters is finite."""
-    leaves = params if isinstance(params, tuple) else (params,)
-    return all(bool(torch.isfinite(p).all()) for p in leaves)
+    found = []
+    tree_map(found.append, params)
+    return all(bool(torch.isfinite(p).all()) for p in found)
 
 
 class _StepSizes:
@@ -100,6 +102,10 @@ class TabularModel(_StepSizes):
         """What online adaptation's prior holds near the meta parameters (SPEC 12): the table."""
         return params
 
+    def sigma(self, params) -> tuple:
+        """What the planner assumes of her decisions: the scenario's sigma (SPEC 17: no engagement to learn)."""
+        return tuple(self.tables.config.sigma)
+
     def describe(self, params) -> dict:
         """Scalars to log besides the losses (none for the tabular model)."""
         return {}
@@ -121,16 +127,51 @@ class StructuredModel(_StepSizes):
         self.features = FeatureModel.of(tables)
         train = train or TrainConfig()
         self.structure = Structure(radius=train.trust_region, penalty=train.residual_penalty)
+        self.engaged = train.engagement == "learned"
+        """Whether the parameters carry her engagement s_t (SPEC 17: :class:`~torchstack.learn.features.Engaged`)."""
+        self.engagement_init = train.engagement_init
         self.roads = roads
         """The roads its trees are drawn on (``torchstack.learn.layouts``), or None: the scenario's own
         road without traffic, every tree at step 0 (SPEC 10's rows)."""
 
-    def initial(self, train: TrainConfig, generator: torch.Generator) -> torch.Tensor:
-        """Every coefficient uniform(0, train.features_init), seeded."""
-        return initial_coefficients(generator, train.features_init).to(self.tables.next_state.device)
+    def initial(self, train: TrainConfig, generator: torch.Generator):
+        """Every coefficient uniform(0, train.features_init), seeded (and s_t = train.engagement_init)."""
+        return self.engage(initial_coefficients(generator, train.features_init).to(self.tables.next_state.device))
+
+    def engage(self, core, engagement: torch.Tensor | None = None):
+        """``core`` (w, or (w, r)) with her engagement where the model learns one: ``engagement [T]`` (s_t;
+        default ``train.engagement_init`` at every stage)."""
+        if not self.engaged:
+            return core
+        T = self.tables.config.horizon
+        s = torch.full((T,), self.engagement_init, dtype=torch.float64) if engagement is None else engagement
+        return Engaged(core, torch.logit(s.to(torch.float64)).to(self.tables.next_state.device))
+
+    core_steps = classmethod(_StepSizes.steps.__func__)
+    core_adapt_alpha = classmethod(_StepSizes.adapt_alpha.__func__)
+
+    def steps(self, train: TrainConfig) -> tuple:
+        """(alpha, beta, iterations) of meta-learning; with her engagement, each step size a pair (core's, s's)."""
+        alpha, beta, total = self.core_steps(train)
+        if self.engaged:
+            return (alpha, train.engagement_alpha), (beta, train.engagement_beta), total
+        return alpha, beta, total
+
+    def adapt_alpha(self, adapt: AdaptConfig):
+        alpha = self.core_adapt_alpha(adapt)
+        return (alpha, adapt.engagement_alpha) if self.engaged else alpha
 
     def utility(self, params) -> torch.Tensor:
         return structured_utility(self.features, params)
+
+    def sigma(self, params) -> tuple:
+        """What the planner assumes of her decisions: the learned engagement s_t, else the scenario's sigma."""
+        return planner_sigma(params, self.tables.config.sigma)
+
+    def engagement(self, params) -> torch.Tensor | None:
+        """``[T]`` the learned s_t, or None where the model keeps s at the scenario's sigma."""
+        rho = engagement_logit(params)
+        return None if rho is None else torch.sigmoid(rho.detach())
 
     @property
     def step_radius(self) -> float:
@@ -159,11 +200,11 @@ class StructuredModel(_StepSizes):
 
     def coefficients(self, params) -> torch.Tensor:
         """w ``[6]``: the cost coefficients the model has learned."""
-        return params
+        return split(params)[0]
 
     def with_coefficients(self, params, w: torch.Tensor):
         """The parameters with w replaced (what the information criterion differentiates)."""
-        return w
+        return params._replace(core=w) if isinstance(params, Engaged) else w
 
     def prior_part(self, params) -> torch.Tensor:
         """What online adaptation's prior holds near the meta parameters: w (r has its penalty)."""
@@ -184,10 +225,16 @@ class StructuredModel(_StepSizes):
         return self.structure.project(params)
 
     def describe(self, params) -> dict:
-        return {f"coefficients/{name}": float(v) for name, v in zip(COEFFICIENTS, self.coefficients(params).tolist())}
+        out = {f"coefficients/{name}": float(v) for name, v in zip(COEFFICIENTS, self.coefficients(params).tolist())}
+        s = self.engagement(params)
+        return out if s is None else {**out, **{f"engagement/s{t}": float(v) for t, v in enumerate(s.tolist())}}
 
     def checkpoint_fields(self, params) -> dict:
-        return {"coefficients": self.coefficients(params).detach().cpu()}
+        rho = engagement_logit(params)
+        out = {"coefficients": self.coefficients(params).detach().cpu()}
+        if rho is None:
+            return out
+        return {**out, "engagement": torch.sigmoid(rho.detach()).cpu(), "engagement_logit": rho.detach().cpu()}
 
 
 class ResidualModel(StructuredModel):
@@ -200,32 +247,32 @@ class ResidualModel(StructuredModel):
     adapt_key = "features_alpha"
 
     @classmethod
-    def steps(cls, train: TrainConfig) -> tuple:
+    def core_steps(cls, train: TrainConfig) -> tuple:
         """((alpha_w, alpha_r), (beta_w, beta_r), iterations)."""
         pick = lambda k: tuple(getattr(train, n) for n in k) if isinstance(k, tuple) else getattr(train, k)  # noqa: E731
         return tuple(pick(k) for k in cls.train_keys)
 
     @classmethod
-    def adapt_alpha(cls, adapt: AdaptConfig) -> tuple:
+    def core_adapt_alpha(cls, adapt: AdaptConfig) -> tuple:
         return (adapt.features_alpha, adapt.residual_alpha)
 
     def initial(self, train: TrainConfig, generator: torch.Generator):
-        """w as the features model's (seeded), r = 0."""
-        return (super().initial(train, generator), torch.zeros_like(self.tables.leader_reward))
-
-    def coefficients(self, params) -> torch.Tensor:
-        return params[0]
+        """w as the features model's (seeded), r = 0 (and s_t = train.engagement_init)."""
+        w = initial_coefficients(generator, train.features_init).to(self.tables.next_state.device)
+        return self.engage((w, torch.zeros_like(self.tables.leader_reward)))
 
     def with_coefficients(self, params, w: torch.Tensor):
+        if isinstance(params, Engaged):
+            return params._replace(core=(w, params.core[1]))
         return (w, params[1])
 
     def describe(self, params) -> dict:
-        r = params[1]
+        r = split(params)[1]
         return {**super().describe(params), "residual/rms": float(r.pow(2).mean().sqrt()),
                 "residual/max": float(r.abs().max())}
 
     def checkpoint_fields(self, params) -> dict:
-        return {**super().checkpoint_fields(params), "residual": params[1].detach().cpu()}
+        return {**super().checkpoint_fields(params), "residual": split(params)[1].detach().cpu()}
 
 
 def model_class(kind: str):

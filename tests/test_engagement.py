@@ -1,0 +1,201 @@
+"""Learning her engagement (SPEC 17, issue 29 item 2): s_t, the probability that she decides at stage t,
+as a parameter of the structured models; the mixture answer s y + (1 - s) e_keep in the DP, the leader
+subproblem, V^F and the losses; the adapted checkpoint keeps it. With s at sigma (0 or 1) everything is
+as before, bit for bit."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torchstack.config import KEEP, ConfigError, load_config
+from torchstack.game.fse import (driver_best_response, driver_value, engaged_leader_utility, follower_stage, fse_dp,
+                                 quantal_response)
+from torchstack.game.solver import leader_objective
+from torchstack.game.scenario import build_tables
+from torchstack.learn.engagement import Engaged, answer_nll
+
+LAM = 10.0
+REFERENCE = Path(__file__).resolve().parent / "data" / "leader_reference_engagement.npz"
+
+
+def _instances(n=40, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    return -10 * torch.rand(n, 6, 6, generator=gen, dtype=torch.float64), \
+        -10 * torch.rand(n, 6, 6, generator=gen, dtype=torch.float64)
+
+
+def test_sigma_given_as_floats_0_and_1_is_todays_dp_bit_for_bit(paper_tables):
+    """s fixed at sigma takes today's branches: the DP with sigma = (1.0, 0.0, ...) is the DP with the
+    integers, every value, policy and answer identical."""
+    t = paper_tables
+    sigma = t.config.sigma
+    a = fse_dp(t.next_state, t.leader_reward, t.driver_reward[2], t.terminal_reward, sigma, LAM, t.config.gamma,
+               t.arrival_goal)
+    b = fse_dp(t.next_state, t.leader_reward, t.driver_reward[2], t.terminal_reward, tuple(float(s) for s in sigma),
+               LAM, t.config.gamma, t.arrival_goal)
+    for f in ("leader_value", "driver_value", "leader_policy", "driver_response"):
+        assert torch.equal(getattr(a, f), getattr(b, f)), f
+    V1, Y1 = driver_best_response(t.next_state, t.driver_reward[2], t.terminal_reward, a.leader_policy, sigma, LAM,
+                                  t.config.gamma, t.arrival_goal)
+    V2, Y2 = driver_best_response(t.next_state, t.driver_reward[2], t.terminal_reward, a.leader_policy,
+                                  tuple(map(float, sigma)), LAM, t.config.gamma, t.arrival_goal)
+    assert torch.equal(V1, V2) and torch.equal(Y1, Y2)
+
+
+def test_the_mixture_stage_is_the_mixture_of_both_branches():
+    """Where she decides with probability s: her answer is s y(u) + (1 - s) e_keep at the leader's u, her
+    value s (her value if she decides) + (1 - s) (her value of keep), the leader's the objective of the
+    mixture at u; and as s -> 1 and s -> 0 the stage tends to the decide and keep branches."""
+    A, B = _instances()
+    s = 0.3
+    vl, vf, u, y = follower_stage(A, B, s, LAM)
+    yq = quantal_response(B, u, LAM)
+    mix = s * yq + (1 - s) * torch.nn.functional.one_hot(torch.tensor(KEEP), 6).double()
+    assert torch.allclose(y, mix, atol=1e-14) and torch.allclose(y.sum(-1), torch.ones(40), atol=1e-14)
+    assert torch.allclose(vl, torch.einsum("na,nab,nb->n", u, A, mix), atol=1e-12)
+    keep_value = torch.einsum("na,na->n", u, B[..., KEEP])
+    assert torch.allclose(vf, s * driver_value(B, u, LAM) + (1 - s) * keep_value, atol=1e-12)
+    for near, branch in ((1 - 1e-9, 1), (1e-9, 0)):
+        got, want = follower_stage(A, B, near, LAM), follower_stage(A, B, branch, LAM)
+        assert torch.allclose(got[0], want[0], atol=1e-6) and torch.allclose(got[1], want[1], atol=1e-6)
+    with pytest.raises(ValueError, match="probability"):
+        follower_stage(A, B, 1.5, LAM)
+
+
+def test_the_mixture_subproblem_reaches_150_start_slsqp_on_400_reference_instances():
+    """SPEC 17's leader subproblem max_u u^T A (s y(u) + (1 - s) e_keep), 200 random and 200 DP instances
+    with s ~ U(0.02, 0.98) (benchmarks/leader_reference.py --engagement): the default solver is never
+    short of 150-start SLSQP on the mixture objective itself (-1e-9) nor of the reference (-1e-4), and
+    its value is the mixture objective at its strategy."""
+    ref = np.load(REFERENCE)
+    A, B = torch.from_numpy(ref["A"]).double(), torch.from_numpy(ref["B"]).double()
+    s = torch.from_numpy(ref["s"])
+    assert A.shape == (400, 6, 6) and float(s.min()) > 0 and float(s.max()) < 1
+    vl = torch.empty(400, dtype=torch.float64)
+    u = torch.empty(400, 6, dtype=torch.float64)
+    for i in range(400):  # each instance with its own s
+        vl[i], _, u[i], _ = follower_stage(A[i], B[i], float(s[i]), float(ref["lam"]))
+    short = ref["slsqp"] - vl.numpy()
+    assert short.max() <= 1e-9, f"instance {int(short.argmax())} short of SLSQP by {short.max():.3g}"
+    assert (vl.numpy() - ref["reference"]).min() >= -1e-4
+    objective = leader_objective(engaged_leader_utility(A, s[:, None, None]), B, u, float(ref["lam"]))
+    assert torch.allclose(vl, objective, atol=1e-12, rtol=0)
+
+
+def test_the_mixture_likelihood_and_its_gradient():
+    """-log of her answer under s softmax(z) + (1 - s) e_keep, and its gradient in the logits of s and in
+    z by central finite differences."""
+    gen = torch.Generator().manual_seed(1)
+    z = torch.randn(30, 6, generator=gen, dtype=torch.float64)
+    b = torch.randint(6, (30,), generator=gen)
+    b[:10] = KEEP
+    action = torch.nn.functional.one_hot(b, 6).double()
+    stage = torch.randint(5, (30,), generator=gen)
+    rho = torch.randn(5, generator=gen, dtype=torch.float64)
+    params = Engaged(torch.zeros(6, dtype=torch.float64), rho)
+    s = torch.sigmoid(rho)[stage]
+    p = s[:, None] * torch.softmax(z, -1) + (1 - s[:, None]) * torch.nn.functional.one_hot(torch.tensor(KEEP), 6)
+    assert torch.allclose(answer_nll(z, action, params, stage), -torch.log((p * action).sum(-1)), atol=1e-12)
+    assert torch.equal(answer_nll(z, action, torch.zeros(6), stage),
+                       -(action * torch.log_softmax(z, -1)).sum(-1))  # no engagement: today's cross-entropy
+
+    def loss(r, zz):
+        return answer_nll(zz, action, Engaged(params.core, r), stage).sum()
+    g_rho, g_z = torch.func.grad(loss, argnums=(0, 1))(rho, z)
+    eps = 1e-6
+    for i in range(5):
+        e = torch.zeros(5, dtype=torch.float64)
+        e[i] = eps
+        assert abs(float(g_rho[i]) - float((loss(rho + e, z) - loss(rho - e, z)) / (2 * eps))) < 1e-6
+    e = torch.zeros_like(z)
+    e[3, 2] = eps
+    assert abs(float(g_z[3, 2]) - float((loss(rho, z + e) - loss(rho, z - e)) / (2 * eps))) < 1e-6
+
+
+def test_learned_engagement_is_refused_for_the_tabular_model_and_validated():
+    with pytest.raises(ConfigError, match="needs a structured driver model"):
+        load_config(None, ["train.model=tabular", "train.engagement=learned"])
+    with pytest.raises(ConfigError, match="train.engagement_init"):
+        load_config(None, ["train.engagement=learned", "train.engagement_init=1.0"])
+    with pytest.raises(ConfigError, match="train.engagement"):
+        load_config(None, ["train.engagement=sometimes"])
+
+
+@pytest.mark.slow  # 10-30 s: two commands end to end
+def test_train_and_adapt_learn_her_engagement_and_the_adapted_checkpoint_keeps_it(tmp_path):
+    """train.py with train.engagement = "learned" on configs/attention.toml, then adapt.py: it prints s_t
+    beside her sigma, and the adapted checkpoint holds ``engagement [T]``, read back as the parameters
+    it was saved from (bit for bit through its logits); a damaged engagement is refused in one line."""
+    from test_cli import TINY, run
+
+    from torchstack.checkpoint import CheckpointError, load_checkpoint, save_atomic
+    root = Path(__file__).resolve().parents[1]
+    conf = ["--config", root / "configs" / "attention.toml", "--set", "train.engagement=learned"]
+    r = run("train.py", "--iters", 4, "--ckpt", tmp_path / "meta.pt", "--logdir", tmp_path / "runs",
+            "--data-dir", tmp_path / "data", "--no-progress", *conf, *TINY)
+    assert r.returncode == 0, r.stderr
+    r = run("adapt.py", "--type", 3, "--ckpt", tmp_path / "meta.pt", "--out", tmp_path / "out", "--data-dir",
+            tmp_path / "data", "--iters", 3)
+    assert r.returncode == 0, r.stderr
+    assert "engagement s_t (adapted; her sigma; meta): t0 " in r.stdout and "t4 " in r.stdout
+    path = next((tmp_path / "out").glob("*.type3.adapted.pt"))
+    raw = torch.load(path, weights_only=True)
+    assert raw["engagement"].shape == (5,) and bool(((raw["engagement"] > 0) & (raw["engagement"] < 1)).all())
+    ck = load_checkpoint(str(path))
+    assert isinstance(ck["params"], Engaged) and torch.equal(ck["params"].logit, raw["engagement_logit"])
+    assert torch.allclose(torch.sigmoid(ck["params"].logit), raw["engagement"], atol=0, rtol=0)
+    raw["engagement"] = torch.tensor([0.5, 1.0, 0.2, 0.1, 0.3])
+    save_atomic(raw, str(tmp_path / "bad.pt"))
+    with pytest.raises(CheckpointError, match="no valid engagement"):
+        load_checkpoint(str(tmp_path / "bad.pt"))
+
+
+def _attention(*extra):
+    root = Path(__file__).resolve().parents[1]
+    return load_config(root / "configs" / "attention.toml",
+                       ["train.engagement=learned", "train.trees_per_type=40", "adapt.held_out_trees=10",
+                        "train.checkpoint_every=0", *extra])
+
+
+@pytest.mark.slow  # 20-50 s: three adaptations of 10 iterations
+def test_adaptation_moves_her_engagement_toward_her_sigma_at_every_stage(tmp_path):
+    """From the initial s_t = 0.5, Alg. 3 on a driver's trees raises s_t where she decides and lowers it
+    where she plays keep whatever the leader does, for the attentive, the paper's and the distracted
+    driver; every stage's rows count (her keep rows at a stage of sigma 0 are data now)."""
+    from torchstack.learn.adaptation import adapt_parameters
+    from torchstack.learn.features import rows_of, stage_values
+    from torchstack.learn.models import model_of
+    from torchstack.training import fresh_state, load_or_generate_data, training_pool
+    cfg = _attention("adapt.iterations=10")
+    tables = build_tables(cfg.scenario)
+    records, _, _ = load_or_generate_data(cfg, tables, str(tmp_path / "data"))
+    model = model_of(cfg, tables)
+    p0 = fresh_state(cfg, tables).params
+    assert torch.allclose(model.engagement(p0), torch.full((5,), 0.5, dtype=torch.float64))
+    pool = training_pool(cfg, records)
+    VF = stage_values(tables, model.utility(p0), sigma=model.sigma(p0))
+    assert sorted(VF) == [0, 1, 2, 3, 4]
+    _, count, _ = rows_of(model.features, tables, [pool.of_type(2)], VF)
+    assert int(count[0]) == len(pool.of_type(2))  # every row, the stages of sigma 0 included
+    for k in range(3):
+        p = adapt_parameters(model, p0, pool.of_type(k), cfg.adapt, torch.Generator().manual_seed(0))
+        s_hat, sigma = model.engagement(p), cfg.scenario.driver_sigma(k)
+        for t, (a, b) in enumerate(zip(s_hat.tolist(), sigma)):
+            assert (a > 0.5) if b else (a < 0.5), (k, t, s_hat.tolist(), sigma)
+
+
+def test_a_run_that_learns_her_engagement_resumes_bit_for_bit(tmp_path):
+    from torchstack.checkpoint import load_checkpoint
+    from torchstack.training import fresh_state, load_or_generate_data, state_from_checkpoint, train
+    cfg = _attention("train.features_iterations=4")
+    tables = build_tables(cfg.scenario)
+    records, _, _ = load_or_generate_data(cfg, tables, str(tmp_path / "data"))
+    straight = train(cfg, tables, records, fresh_state(cfg, tables), str(tmp_path / "a.pt"), progress=False)
+    train(cfg, tables, records, fresh_state(cfg, tables), str(tmp_path / "b.pt"), progress=False, stop_after=2)
+    resumed = train(cfg, tables, records, state_from_checkpoint(load_checkpoint(str(tmp_path / "b.pt")), "cpu"),
+                    str(tmp_path / "b.pt"), progress=False)
+    assert isinstance(straight.params, Engaged) and isinstance(resumed.params, Engaged)
+    assert torch.equal(straight.params.logit, resumed.params.logit)
+    assert all(torch.equal(a, b) for a, b in zip(straight.params.core, resumed.params.core))
+    assert not torch.equal(straight.params.logit, fresh_state(cfg, tables).params.logit)  # it moved
