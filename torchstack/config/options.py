@@ -130,8 +130,9 @@ class AdaptConfig:
     """``features`` and ``residual`` models: step size of the gradient step on w (docs/results.md)."""
     residual_alpha: float = 10.0
     """``residual`` model: step size of the gradient step on r."""
-    engagement_alpha: float = 10.0
-    """``train.engagement = "learned"``: step size of the gradient step on the logits of her engagement s_t."""
+    engagement_alpha: float = 30.0
+    """``train.engagement = "learned"``: step size of the gradient step on the logits of her engagement s_t
+    (the lowest held-out cross-entropy of 3, 10, 30, 100 over 5 seeds: docs/results.md, "Learning her engagement")."""
 
     def validate(self) -> "AdaptConfig":
         _check_positive_ints("adapt", self, ("trees",))
