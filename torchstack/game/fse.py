@@ -108,10 +108,16 @@ def engaged_stage(A: torch.Tensor, B: torch.Tensor, s: float, lam: float,
     :func:`follower_stage`'s.
     """
     vl, u = solve_leader(engaged_leader_utility(A, s), B, lam, options)
+    y, vf = engaged_answer(B, u, lam, s)
+    return vl, vf, u, y
+
+
+def engaged_answer(B: torch.Tensor, u: torch.Tensor, lam: float, s: float):
+    """Her answer s y(u) + (1 - s) e_keep ``[..., mF]`` to ``u [..., mL]`` and her value
+    s (u^T B y + H(y)/lam) + (1 - s) u^T B e_keep ``[...]``, when she decides with probability ``s``."""
     y = s * quantal_response(B, u, lam)
     y[..., KEEP] += 1.0 - s
-    vf = s * driver_value(B, u, lam) + (1.0 - s) * torch.einsum("...a,...a->...", u, B[..., :, KEEP])
-    return vl, vf, u, y
+    return y, s * driver_value(B, u, lam) + (1.0 - s) * torch.einsum("...a,...a->...", u, B[..., :, KEEP])
 
 
 def follower_stage(A: torch.Tensor, B: torch.Tensor, decide, lam: float,
@@ -214,9 +220,7 @@ def driver_best_response(next_state: torch.Tensor, driver_reward: torch.Tensor, 
             y = quantal_response(B, u, lam)
             v = driver_value(B, u, lam)
         elif s > 0.0:  # she decides with probability s, else plays keep (SPEC 17)
-            y = s * quantal_response(B, u, lam)
-            y[..., KEEP] += 1.0 - s
-            v = s * driver_value(B, u, lam) + (1.0 - s) * torch.einsum("...a,...a->...", u, B[..., :, KEEP])
+            y, v = engaged_answer(B, u, lam, s)
         else:
             v = torch.einsum("...a,...a->...", u, B[..., :, KEEP])
             y = torch.zeros(*v.shape, mF, dtype=B.dtype, device=B.device)
