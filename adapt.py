@@ -26,7 +26,8 @@ from torchstack.cli import (
 
 def parse_args(argv=None):
     p = Parser(prog="adapt.py", description=__doc__.splitlines()[0])
-    p.add_argument("--type", required=True, help="driver type, 1..5 as in the paper")
+    p.add_argument("--type", help="driver type, 1..5 as in the paper (with --drives FILE: optional, a simulated twin "
+                                  "for the report)")
     p.add_argument("--ckpt", required=True, help="meta checkpoint written by train.py")
     p.add_argument("--start", help="start state p,y,v (default: the paper's start for this type)")
     p.add_argument("--iters", type=int, help="adaptation iterations C (default adapt.iterations = 20)")
@@ -39,7 +40,8 @@ def parse_args(argv=None):
     p.add_argument("--online", action="store_true",
                    help="learn her from her own drives instead of decision trees (SPEC 12): adapt after every step "
                         "and choose each announcement by online.explore (default: the information criterion)")
-    p.add_argument("--drives", type=int, help="--online: drives in a row (default 1)")
+    p.add_argument("--drives", help="--online: drives in a row (default 1); without --online: FILE, her recorded drives "
+                                    "(drive.py --record) to adapt to, alone (SPEC 16: no trees, no --type)")
     p.add_argument("--profile", help="--online: her driver profile; read if it exists, written (atomically) after "
                                      "every drive")
     p.add_argument("--logdir", help="--online: TensorBoard folder for the coefficients and the regret per drive")
@@ -61,6 +63,15 @@ def main(argv=None):
     device = device_of(args.device)
     ck, config = load_meta_checkpoint(args.ckpt, args.config, args.set)
     sc = config.scenario
+    if args.drives is not None and not args.online:  # a person's recorded drives (SPEC 16)
+        return adapt_to_drives(args, ck, config, device)
+    if args.type is None:
+        raise UsageError("--type is required (a driver type 1..N), unless adapting to recorded drives: --drives FILE")
+    if args.drives is not None:
+        try:
+            args.drives = int(args.drives)
+        except ValueError:
+            raise UsageError(f"--drives {args.drives!r}: with --online, a number of drives") from None
     k = parse_type(args.type, sc.num_types)
     if args.start is None and start_of(sc, k) is None:
         raise UsageError(f"type {k + 1} has no start state in this scenario: give --start p,y,v "
@@ -281,6 +292,78 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
     if args.profile:
         say(f"profile: {args.profile}")
     say(f"figure: {fig}")
+    return 0
+
+
+def adapt_to_drives(args, ck, config, device):
+    """--drives FILE: the meta model adapted to her recorded drives alone (SPEC 12's loss on her rows, each
+    against the plan it was answered under; SPEC 16), saved; her coefficients beside the meta model's (a
+    simulated twin's, --type, too, and a drive of the twin with the adapted model)."""
+    import math
+    from dataclasses import replace
+
+    from torchstack.checkpoint import model_checkpoint, save_atomic
+    from torchstack.config import ConfigError
+    from torchstack.drive.online import adapt_online, online_loss
+    from torchstack.game.layouts import Road
+    from torchstack.game.scenario import build_tables
+    from torchstack.learn.models import driver_model, params_to
+    from torchstack.pilot import coefficient_lines, load_recording, meta_digest
+    sc = config.scenario
+    for name in ("profile", "logdir", "video", "trees", "seed"):
+        if getattr(args, name) is not None:
+            raise UsageError(f"--{name} does not apply to adaptation from recorded drives (--drives FILE)")
+    if args.sim != "grid":
+        raise UsageError("--drives FILE: adaptation from recorded drives runs on the grid (drop --sim highway)")
+    for name, val in (("--iters", args.iters), ("--alpha", args.alpha)):
+        if val is not None and not (val >= 0 if name == "--iters" else val > 0):
+            raise UsageError(f"{name} {val}: out of range")
+    twin = parse_type(args.type, sc.num_types) if args.type is not None else None
+    if args.drives.isdigit() and not os.path.exists(args.drives):
+        raise UsageError(f"--drives {args.drives}: a number of drives needs --online (without it, --drives names a "
+                         "recording: drive.py --record FILE)")
+    tables = build_tables(sc).to(device)
+    rec = load_recording(args.drives, tables)
+    if not len(rec):
+        raise UsageError(f"recording {args.drives!r} holds no rows yet")
+    model, p_meta = driver_model(ck["model"], tables, config.train), params_to(ck["params"], device)
+    if getattr(model, "engaged", False):
+        raise ConfigError('adaptation to recorded drives of a model that learns her engagement is not built (SPEC 17)')
+    o, steps = config.online, args.iters if args.iters is not None else config.adapt.iterations
+    rows, road = rec.loss_rows(device), Road(tables) if sc.traffic else None
+    theta_meta = (p_meta, torch.tensor(math.log(sc.lam), device=device))
+    starts = [None]  # the meta parameters; also where her drives left them, if learned from this meta model
+    if rec.drives[-1]["meta"] == meta_digest(ck):
+        starts.append(rec.assistant_state(device)["theta"])
+    fits = [adapt_online(model, tables, theta_meta, rows, steps, o.prior, start=s, with_lam=o.estimate_lam,
+                         alpha=args.alpha or config.adapt.alpha, road=road) for s in starts]
+    losses = [float(online_loss(model, tables, th, *rows, anchor=theta_meta, prior=o.prior, road=road)) for th in fits]
+    theta = fits[losses.index(min(losses))]  # the loss is not convex: the better of the two
+    out = writable_dir(args.out or os.path.dirname(os.path.abspath(args.ckpt)), "output folder")
+    name = os.path.splitext(os.path.basename(args.drives))[0]
+    path = os.path.join(out, f"{os.path.splitext(os.path.basename(args.ckpt))[0]}.{name}.adapted.pt")
+    extra = {} if twin is None else {"driver_type": twin + 1}
+    save_atomic(model_checkpoint("adapted", config, model, theta[0], source=os.path.abspath(args.ckpt),
+                                 drives=os.path.abspath(args.drives), **extra), path)
+    per_row = [float(online_loss(model, tables, th, *rows, road=road)) / len(rec) for th in (theta_meta, theta)]
+    print(f"{model.kind} model adapted to {len(rec)} rows of {len(rec.drives)} recorded drives ({args.drives}) by "
+          f"SPEC 12's loss, {steps} steps, prior {o.prior:g}; her loss per row: meta {per_row[0]:.3f}, adapted "
+          f"{per_row[1]:.3f}" + (f"; lambda-hat {math.exp(float(theta[1])):.2f}" if o.estimate_lam else ""))
+    for line in coefficient_lines(model, theta[0], p_meta, tables, twin):
+        print(line)
+    if twin is not None:  # her twin driven with the adapted model from her start
+        from torchstack.drive.online_assistant import OnlineAssistant
+        from torchstack.drive.planning import start_of
+        from torchstack.game.scenario import state_of
+        from torchstack.game.solver import LeaderSolverOptions
+        start = parse_state(args.start or ",".join(map(str, start_of(sc, twin) or (0, 0, 0))), sc)
+        plain = replace(o, explore="none", steps=1, prior=1e-9)  # plans with the adapted model, learns nothing more
+        ep = OnlineAssistant(tables, model, theta[0], plain, config.adapt, config.plan,
+                             LeaderSolverOptions.from_config(config.solver), road=road).drive(twin, start)
+        print(f"her twin (type {twin + 1}) from {list(state_of(sc, start))} with the adapted model: reached goal: "
+              f"{'yes' if ep.reached else 'no'}; " + ("crashed; " if ep.crashed else "") + f"steps: {ep.steps}; "
+              f"accumulated reward {ep.total_reward:.3f}")
+    print(f"adapted utility: {path}")
     return 0
 
 

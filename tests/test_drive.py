@@ -1,0 +1,374 @@
+"""A person drives (SPEC 16, issue 28): drive.py with scripted keys, the recording of her rows, going on
+with it, adaptation from recorded drives, one-line errors for bad files, the window under Xvfb."""
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchstack.config import ACTIONS, Config
+from torchstack.game.scenario import build_tables, state_index
+from torchstack.learn.features import true_coefficients
+from torchstack.learn.models import model_of
+
+ROOT = Path(__file__).resolve().parents[1]
+KEYS = "# her drive\naccelerate\naccelerate\n\nleft   # around the obstacle\nkeep\n"
+KEYED = [ACTIONS.index(a) for a in ("accelerate", "accelerate", "left", "keep")]
+NO_PYGAME = "import runpy, sys; sys.modules['pygame'] = None; sys.argv = sys.argv[1:]; runpy.run_path(sys.argv[0], run_name='__main__')"
+
+
+def run(script, *args, env=None, block_pygame=False):
+    env = dict(os.environ if env is None else env, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    pre = ["-c", NO_PYGAME] if block_pygame else []
+    return subprocess.run([sys.executable, *pre, str(ROOT / script), *map(str, args)], env=env, capture_output=True,
+                          text=True, timeout=300)
+
+
+def sha(path):
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _cli(capsys, main, argv, prog="drive.py"):
+    """A command run in this process as run_main runs it (no interpreter to start): (exit status, stdout, stderr)."""
+    from torchstack.cli import run_main
+    capsys.readouterr()
+    threads = torch.get_num_threads()
+    try:
+        with pytest.raises(SystemExit) as e:
+            run_main(prog, lambda: main(list(map(str, argv))))
+    finally:
+        torch.set_num_threads(threads)  # drive.py's --threads: not for the rest of the suite
+    out, err = capsys.readouterr()
+    return e.value.code, out, err
+
+
+def _command(name):
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(f"{name}_command", ROOT / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.main
+
+
+@pytest.fixture(scope="module")
+def drive_main():
+    return _command("drive")
+
+
+@pytest.fixture(scope="module")
+def adapt_main():
+    return _command("adapt")
+
+
+@pytest.fixture(scope="module")
+def setting():
+    """The default config (residual model) and a meta checkpoint of it, made without training: type 1's
+    coefficients and r = 0 (what a drive does is the same for any meta model)."""
+    from torchstack.checkpoint import model_checkpoint, save_atomic
+    config = Config()
+    tables = build_tables(config.scenario)
+    model = model_of(config, tables)
+    params = (true_coefficients(tables)[0], torch.zeros(tables.num_states, 6, 6))
+    return config, tables, model, params, (model_checkpoint, save_atomic)
+
+
+@pytest.fixture(scope="module")
+def meta(setting, tmp_path_factory):
+    config, _, model, params, (model_checkpoint, save_atomic) = setting
+    path = tmp_path_factory.mktemp("meta") / "meta.pt"
+    save_atomic(model_checkpoint("meta", config, model, params, iteration=0), path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def first_drive(meta, tmp_path_factory):
+    """drive.py --keys, headless and without pygame: her first recorded drive."""
+    d = tmp_path_factory.mktemp("drive")
+    (d / "her.keys").write_text(KEYS)
+    r = run("drive.py", "--ckpt", meta, "--keys", d / "her.keys", "--record", d / "her.drives.pt", "--headless",
+            block_pygame=True)
+    assert r.returncode == 0, r.stderr
+    return d, r
+
+
+def test_scripted_drive_records_the_rows_the_keys_dictate(first_drive, setting):
+    """Her actions in the recording are the keys; each row's next state is SPEC 2's step of the assistant's
+    action and hers; the printed drive equals the recording read back; the package runs without pygame."""
+    from torchstack.pilot import load_recording
+    d, r = first_drive
+    _, tables, *_ = setting
+    rec = load_recording(str(d / "her.drives.pt"), tables)
+    rows = rec.rows
+    assert rows["action"].tolist() == KEYED and rows["drive"].tolist() == [1] * 4 and rows["step"].tolist() == [0, 1, 2, 3]
+    assert torch.equal(rows["next_state"], tables.next_state[rows["state"], rows["assistant"], rows["action"]])
+    assert rows["state"][0] == state_index(tables.config, (0, 0, 0)) and torch.equal(rows["state"][1:], rows["next_state"][:-1])
+    assert torch.equal(rows["assistant"], rows["leader"].argmax(1))  # the assistant plays its announcement's argmax
+    assert not bool(rows["timed_out"].any()) and rows["coefficients"].shape == (4, 6)
+    plain = ~rows["explored"]  # an announcement that does not explore is its plan's, at her state
+    assert torch.equal(rec.policies[rows["plan"], 0, rows["state"]][plain], rows["leader"][plain])
+    dr = rec.drives[0]
+    assert dr["outcome"] == "script" and dr["steps"] == 4 and dr["twin"] is None and dr["start"] == [0, 0, 0]
+    assert dr["obstacles"] == [list(o) for o in tables.config.obstacles] and dr["traffic"] == []
+    from torchstack.game.scenario import action_name, state_of
+    printed = [line.split() for line in r.stdout.splitlines() if line[:4].strip().isdigit() and "[" in line][:4]
+    for i, cols in enumerate(printed):  # step, p, y, v, assistant, her action, explored, c11..c4
+        x = int(rows["state"][i])
+        assert cols[0] == str(i) and " ".join(cols[1:4]) == str(list(state_of(tables.config, x)))
+        assert cols[4] == action_name(int(rows["assistant"][i])) and cols[5] == action_name(KEYED[i])
+        assert [float(c) for c in cols[7:13]] == pytest.approx(rows["coefficients"][i].tolist(), abs=0.006)
+    assert "ended: script" in r.stdout and "recording: " in r.stdout and "coefficients (hers, adapted; meta)" in r.stdout
+
+
+def test_a_second_drive_continues_the_recording(capsys, drive_main, first_drive, meta, tmp_path):
+    """Her next drive with the same file: drive 2, the rows of drive 1 kept bit for bit, her learning going on
+    from them (the file's parameters are where drive 2's adaptation left them)."""
+    d, _ = first_drive
+    path = tmp_path / "her.drives.pt"
+    shutil.copy(d / "her.drives.pt", path)
+    first = torch.load(path, weights_only=True)
+    (tmp_path / "more.keys").write_text("keep\nright\n")
+    code, out, err = _cli(capsys, drive_main, ["--ckpt", meta, "--keys", tmp_path / "more.keys", "--record", path,
+                                               "--headless"])
+    assert code == 0, err
+    assert out.startswith("drive 2 of this driver")
+    now = torch.load(path, weights_only=True)
+    assert [dr["drive"] for dr in now["drives"]] == [1, 2] and now["drives"][1]["steps"] == 2
+    for k, v in first["rows"].items():
+        assert torch.equal(now["rows"][k][:4], v), k
+    assert now["rows"]["drive"].tolist() == [1] * 4 + [2, 2] and now["rows"]["action"][4:].tolist() == [0, 4]
+    assert torch.equal(now["policies"][:first["policies"].shape[0]], first["policies"])
+    assert now["rows"]["coefficients"][-1].tolist() == pytest.approx(now["params"][0].tolist(), abs=1e-12)
+
+
+def test_a_recording_read_back_goes_on_as_the_same_session(setting, tmp_path):
+    """Drive 1 recorded and read back equals the drive (every column); drive 2 from the file read back
+    equals drive 2 in the session that recorded drive 1 (same announcements, same coefficients)."""
+    from torchstack.drive.person import PersonDrive, params_digest
+    from torchstack.drive.recording import Recording
+    from torchstack.pilot import load_recording, online_assistant, save_recording
+    config, tables, model, params, _ = setting
+    ck = {"model": model.kind, "params": params}
+    start = state_index(config.scenario, (0, 1, 0))
+
+    def one(assistant, keys, rec=None):
+        drive = PersonDrive(assistant, start, max_steps=len(keys))
+        if rec is not None:
+            rec.begin(start, "meta.pt", params_digest(model.kind, params), model.kind)
+        for b in keys:
+            row = drive.answer(b)
+            if rec is not None:
+                rec.add(row, assistant.theta)
+        drive.finish()
+        if rec is not None:
+            rec.end(drive.outcome, assistant.theta)
+        return drive.episode
+
+    a, rec = online_assistant(config, ck, tables, model=model), Recording(tables)
+    ep1 = one(a, [1, 3, 0], rec)
+    save_recording(tmp_path / "r.pt", rec)
+    back = load_recording(str(tmp_path / "r.pt"), tables)
+    for k, v in rec.rows.items():
+        assert torch.equal(back.rows[k], v), k
+    assert back.drives == rec.drives and torch.equal(back.policies, rec.policies)
+    assert back.rows["state"].tolist() == ep1.states[:-1] and back.rows["next_state"].tolist() == ep1.states[1:]
+    assert back.rows["leader"].tolist() == ep1.announced and back.rows["action"].tolist() == ep1.driver_actions
+    assert back.rows["assistant"].tolist() == ep1.leader_actions
+    assert back.rows["coefficients"].tolist() == ep1.coefficients
+    ep2a = one(a, [0, 4])
+    b = online_assistant(config, ck, tables, back.assistant_state(), model=model)
+    assert b.drives == 1 and len(b.rows) == 3
+    ep2b = one(b, [0, 4])
+    assert ep2a.states == ep2b.states and ep2a.leader_actions == ep2b.leader_actions
+    for u, v in zip(ep2a.announced + ep2a.coefficients, ep2b.announced + ep2b.coefficients):
+        assert u == pytest.approx(v, abs=1e-9)
+
+
+def test_adaptation_from_recorded_drives_of_a_twin_moves_w_toward_hers(capsys, adapt_main, setting, meta, tmp_path):
+    """Two drives of type 3's simulated twin, recorded through the same code, then adapt.py --drives FILE
+    (no trees, no --type needed; --type 3 for the report): c11 and the coefficient error move toward hers."""
+    from torchstack.drive.person import PersonDrive, params_digest
+    from torchstack.drive.planning import start_of
+    from torchstack.drive.recording import Recording
+    from torchstack.learn.features import effective_coefficients
+    from torchstack.pilot import online_assistant, save_recording
+    config, tables, model, params, _ = setting
+    a, rec = online_assistant(config, {"model": model.kind, "params": params}, tables, model=model), Recording(tables)
+    start = state_index(config.scenario, start_of(config.scenario, 2))
+    for _ in range(2):
+        drive = PersonDrive(a, start, twin=2)
+        rec.begin(start, str(meta), params_digest(model.kind, params), model.kind, twin=2)
+        while not drive.over:
+            rec.add(drive.answer(drive.twin_answer()), a.theta)
+        drive.finish()
+        rec.end(drive.outcome, a.theta)
+        assert drive.outcome == "goal"
+    save_recording(tmp_path / "twin.drives.pt", rec)
+    code, out, err = _cli(capsys, adapt_main, ["--ckpt", meta, "--drives", tmp_path / "twin.drives.pt", "--out",
+                                               tmp_path, "--type", 3], "adapt.py")
+    assert code == 0, err
+    assert "her twin (type 3)" in out and "true 1.5" in out
+    ad = torch.load(tmp_path / "meta.twin.drives.adapted.pt", weights_only=True)
+    assert ad["kind"] == "adapted" and ad["driver_type"] == 3 and ad["drives"].endswith("twin.drives.pt")
+    true = true_coefficients(tables)[2]
+    w, w_meta = ad["coefficients"], params[0]
+    err = lambda v: float((effective_coefficients(v) - effective_coefficients(true)).norm())  # noqa: E731
+    assert abs(float(w[0]) - 1.5) < abs(float(w_meta[0]) - 1.5) - 0.1, w
+    assert err(w) < err(w_meta) - 0.05, (err(w), err(w_meta))
+    code, out, err = _cli(capsys, adapt_main, ["--ckpt", meta, "--drives", tmp_path / "twin.drives.pt", "--out",
+                                               tmp_path / "person"], "adapt.py")
+    assert code == 0, err
+    assert "(meta " in out and "true" not in out.split("\n", 1)[1]  # a person: no --type, no true ones
+
+
+@pytest.mark.parametrize("text, says", [("keep\nleft\nfaster\n", "line 3: 'faster' is not an action"),
+                                        ("# nothing\n\n", "holds no action"), (None, "does not exist")])
+def test_bad_key_files_give_one_line(capsys, drive_main, meta, tmp_path, text, says):
+    keys = tmp_path / "bad.keys"
+    if text is not None:
+        keys.write_text(text)
+    code, _, err = _cli(capsys, drive_main, ["--ckpt", str(meta), "--keys", str(keys), "--record", str(tmp_path / "r.pt")])
+    assert code == 2 and err.count("\n") == 1 and err.startswith("drive.py: error: ") and says in err, err
+    assert not (tmp_path / "r.pt").exists()
+
+
+def _foreign(meta, tmp_path, first_drive, setting):
+    """Files that are not a usable recording, each with what the error says."""
+    from torchstack.checkpoint import save_atomic
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"PK\x03\x04 not a torch file at all")
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes((first_drive[0] / "her.drives.pt").read_bytes()[:300])
+    good = torch.load(first_drive[0] / "her.drives.pt", weights_only=True)
+    other = tmp_path / "other.pt"
+    save_atomic({**good, "scenario": {**good["scenario"], "positions": 12}}, other)
+    broken = tmp_path / "broken.pt"
+    save_atomic({**good, "rows": {**good["rows"], "action": good["rows"]["action"][:2]}}, broken)
+    version = tmp_path / "v9.pt"
+    save_atomic({**good, "format_version": 9}, version)
+    return [(junk, "truncated or corrupt"), (cut, "truncated or corrupt"), (Path(meta), "not a torchstack drive recording"),
+            (other, "another scenario"), (broken, "is broken"), (version, "format version 9")]
+
+
+def test_bad_or_foreign_recordings_give_one_line_and_stay_untouched(capsys, drive_main, adapt_main, meta, tmp_path,
+                                                                     first_drive, setting):
+    (tmp_path / "k.keys").write_text("keep\n")
+    for path, says in _foreign(meta, tmp_path, first_drive, setting):
+        before = sha(path)
+        code, _, err = _cli(capsys, drive_main, ["--ckpt", str(meta), "--keys", str(tmp_path / "k.keys"), "--headless",
+                                              "--record", str(path)])
+        assert code == 2 and err.count("\n") == 1 and says in err, (path.name, err)
+        assert sha(path) == before, path.name
+    other_meta = tmp_path / "other_meta.pt"  # her learning goes on only from the meta model it began with
+    config, tables, model, params, (model_checkpoint, save_atomic) = setting
+    save_atomic(model_checkpoint("meta", config, model, (true_coefficients(tables)[1], params[1])), other_meta)
+    good = first_drive[0] / "her.drives.pt"
+    before = sha(good)
+    code, _, err = _cli(capsys, drive_main, ["--ckpt", other_meta, "--keys", tmp_path / "k.keys", "--headless",
+                                             "--record", good])
+    assert code == 2 and err.count("\n") == 1 and "another meta checkpoint" in err and sha(good) == before, err
+    code, _, err = _cli(capsys, adapt_main, ["--ckpt", meta, "--drives", tmp_path / "broken.pt", "--out", tmp_path],
+                        "adapt.py")
+    assert code == 2 and err.count("\n") == 1 and err.startswith("adapt.py: error: ") and "is broken" in err, err
+    assert not list(tmp_path.glob("*.adapted.pt"))
+
+
+def test_without_a_display_or_pygame_it_says_so_in_one_line(capsys, drive_main, meta, monkeypatch):
+    for name in ("DISPLAY", "WAYLAND_DISPLAY", "SDL_VIDEODRIVER"):
+        monkeypatch.delenv(name, raising=False)
+    code, _, err = _cli(capsys, drive_main, ["--ckpt", str(meta)])
+    assert code == 2 and err.count("\n") == 1 and "no display" in err and "--keys" in err, err
+    monkeypatch.setitem(sys.modules, "pygame", None)  # as if pygame were not installed
+    code, _, err = _cli(capsys, drive_main, ["--ckpt", str(meta)])
+    assert code == 2 and err.count("\n") == 1 and "pygame is not installed" in err, err
+    code, _, err = _cli(capsys, drive_main, ["--ckpt", str(meta), "--headless"])
+    assert code == 2 and "--headless needs --keys" in err
+
+
+def test_a_frame_renders_without_a_display(setting, tmp_path):
+    """The window's picture on a Surface, no display: her car, the goal and an obstacle where they belong."""
+    pygame = pytest.importorskip("pygame")
+    from torchstack.drive.window import CAR, GOAL, OBSTACLE, Frame, _cell, render
+    config, tables, *_ = setting
+    sc = config.scenario
+    frame = Frame(sc, 1, 0, 15, [state_index(sc, (0, 1, 0))], [0, 1, 0, 0, 0, 0], 1)
+    surface = render(frame)
+    pygame.image.save(surface, str(tmp_path / "frame.png"))
+    assert (tmp_path / "frame.png").stat().st_size > 1000
+    cell = _cell(sc)
+    x0, y0 = (surface.get_width() - sc.positions * cell) // 2, 56
+
+    def at(p, y, dx=0.5, dy=0.5):
+        return tuple(surface.get_at((int(x0 + (p + dx) * cell), int(y0 + (sc.lanes - 1 - y + dy) * cell))))[:3]
+    assert at(0, 1, 0.3, 0.2) == CAR and at(9, 0, 0.1, 0.1) == GOAL and at(3, 0) == OBSTACLE
+
+
+@pytest.fixture
+def xvfb():
+    """A virtual X display for the window test (started here, stopped after)."""
+    exe = shutil.which("Xvfb")
+    if exe is None:
+        pytest.skip("no Xvfb: the window test needs a virtual X display (Debian/Ubuntu: apt-get install xvfb)")
+    pytest.importorskip("pygame", reason="the window needs pygame-ce (pip install -e '.[highway]')")
+    display = f":{90 + os.getpid() % 800}"
+    proc = subprocess.Popen([exe, display, "-screen", "0", "1280x800x24", "-nolisten", "tcp"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    lock = Path(f"/tmp/.X11-unix/X{display[1:]}")
+    for _ in range(100):
+        if lock.exists() or proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    if proc.poll() is not None:
+        pytest.skip(f"no Xvfb: it did not start on {display}")
+    yield display
+    proc.terminate()
+    proc.wait(timeout=10)
+
+
+def test_a_scripted_drive_in_a_window_under_xvfb(xvfb, meta, tmp_path):
+    """The window opens on the virtual display; the keys are played through it; the rows are the keys."""
+    (tmp_path / "k.keys").write_text("accelerate\nleft\nright\n")
+    env = {k: v for k, v in os.environ.items() if k != "SDL_VIDEODRIVER"}
+    env["DISPLAY"] = xvfb
+    r = run("drive.py", "--ckpt", meta, "--keys", tmp_path / "k.keys", "--record", tmp_path / "w.pt",
+            "--step-time", 0.05, env=env)
+    assert r.returncode == 0, r.stderr
+    assert "window: " in r.stdout
+    rec = torch.load(tmp_path / "w.pt", weights_only=True)
+    assert rec["rows"]["action"].tolist() == [1, 3, 4] and rec["drives"][0]["outcome"] in ("script", "goal")
+
+
+def test_her_keys_in_the_window_under_xvfb(xvfb, setting, monkeypatch):
+    """The window's keys: an arrow is its action, an unbound key is ignored, no key is keep after the step
+    time, Esc ends the drive; a key pressed before the frame was shown does not count."""
+    monkeypatch.setenv("DISPLAY", xvfb)
+    monkeypatch.delenv("SDL_VIDEODRIVER", raising=False)
+    from torchstack.config import ACCEL, KEEP, LEFT, STOP
+    from torchstack.drive.window import Frame, Window
+    config, tables, *_ = setting
+    sc = config.scenario
+    window = Window(sc)
+    pygame = window.pygame
+    try:
+        def press(*keys):
+            for k in keys:
+                pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=k, mod=0, unicode="", scancode=0))
+        frame = Frame(sc, 1, 0, 15, [state_index(sc, (0, 0, 0))], [1, 0, 0, 0, 0, 0], 0)
+        press(pygame.K_LEFT)
+        window.show(frame)  # pressed before she saw it: dropped
+        assert window.wait_key(0.05) == ("timeout", KEEP)
+        press(pygame.K_a, pygame.K_UP)
+        assert window.wait_key(2) == ("key", ACCEL)
+        press(pygame.K_LEFT)
+        assert window.wait_key(2) == ("key", LEFT)
+        press(pygame.K_s)
+        assert window.wait_key(2) == ("key", STOP)
+        press(pygame.K_ESCAPE)
+        assert window.wait_key(2) == ("quit", None)
+        assert window.screen.get_size() == (960, 56 + 3 * 64 + 34 + 310)
+    finally:
+        window.close()
