@@ -127,7 +127,7 @@ def test_adapt_online_drives_and_keeps_her_profile(trained, tmp_path):
     again = torch.load(prof, weights_only=True)
     assert again["drives"] == 3 and len(again["rows"]["state"]) > len(first["rows"]["state"])
     _bad("adapt.py", ["--type", 3, *args[2:]], "is of driver type 2, not 3", d)
-    _bad("adapt.py", ["--type", 2, "--ckpt", d / "meta.pt", "--drives", 2], "--drives needs --online", d)
+    _bad("adapt.py", ["--type", 2, "--ckpt", d / "meta.pt", "--drives", 2], "a number of drives needs --online", d)
     _bad("adapt.py", [*args, "--set", "online.explore=greedy"], "online.explore", d)
 
 
