@@ -127,7 +127,7 @@ def step_size_names(value, engaged: bool) -> list:
 
 def train(config: Config, tables: Tables, records: Records, state: TrainState, ckpt_path: str,
           writer=None, progress: bool = True, stop_after: int | None = None, parallel=LOCAL,
-          stop_requested=None) -> TrainState:
+          stop_requested=None, iterate=None, task: str = "type") -> TrainState:
     """Run meta iterations ``state.iteration .. train.iterations - 1``.
 
     Writes a checkpoint every ``train.checkpoint_every`` iterations and at the end; on Ctrl-C
@@ -138,6 +138,10 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
     on the same batches and only the writing one saves checkpoints, logs and shows the bar;
     ``stop_requested()`` (set by a signal handler) is then polled by all processes together at
     the start of each iteration, so that they all stop after the same iteration.
+
+    ``iterate(params, generator, watch) -> (params, MetaStats)``: one meta iteration with batches of its
+    own (``records`` then unused; default: :func:`sample_batch`'s trees and the model's meta iteration);
+    ``task``: what a task of ``MetaStats.loss_per_type`` is in the logs (``loss/type_k``, ``loss/person_k``).
     """
     from tqdm import tqdm
 
@@ -145,7 +149,12 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
     model = model_of(config, tables)
     alpha, beta, total = model.steps(tc)
     solver = LeaderSolverOptions.from_config(config.solver)
-    pool = TreeIndex.build(training_pool(config, records))
+    if iterate is None:
+        pool = TreeIndex.build(training_pool(config, records))
+
+        def iterate(params, generator, watch):
+            _, tr, te = sample_batch(config, pool, generator)
+            return model.meta_iteration(params, tr, te, alpha, beta, tc.first_order, watch, solver, parallel=parallel)
     watched = [(s, state_index(config.scenario, s)) for s in WATCHED if _on_road(config.scenario, s)]
     watch = [w for _, w in watched]
     in_iteration, rng_before = False, None
@@ -165,9 +174,7 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
                 raise KeyboardInterrupt
             rng_before = state.generator.get_state()  # restored if this iteration is interrupted
             in_iteration = True
-            types, tr, te = sample_batch(config, pool, state.generator)
-            g, stats = model.meta_iteration(state.params, tr, te, alpha, beta, tc.first_order, watch, solver,
-                                            parallel=parallel)
+            g, stats = iterate(state.params, state.generator, watch)
             it = state.iteration
             if not math.isfinite(stats.loss) or not params_finite(g):
                 raise NonFiniteError(f"the {'loss' if not math.isfinite(stats.loss) else 'meta utility'} became "
@@ -176,7 +183,7 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
             extra = model.describe(g)
             record = {"iteration": it + 1, "loss": stats.loss,
                       **{f"loss_{'_'.join(map(str, s))}": stats.loss_at[w] for s, w in watched},
-                      **{f"loss_type_{k + 1}": v for k, v in stats.loss_per_type.items()}, **extra}
+                      **{f"loss_{task}_{k + 1}": v for k, v in stats.loss_per_type.items()}, **extra}
             state.history.append(record)
             if writer is not None and writes:
                 writer.add_scalar("loss/test", stats.loss, it + 1)
@@ -184,7 +191,7 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
                     if math.isfinite(stats.loss_at[w]):
                         writer.add_scalar(f"loss/state_{s[0]}_{s[1]}_{s[2]}", stats.loss_at[w], it + 1)
                 for k, v in stats.loss_per_type.items():
-                    writer.add_scalar(f"loss/type_{k + 1}", v, it + 1)
+                    writer.add_scalar(f"loss/{task}_{k + 1}", v, it + 1)
                 for name, value in (("alpha", alpha), ("beta", beta)):
                     for suffix, v in step_size_names(value, getattr(model, "engaged", False)):
                         writer.add_scalar(f"step_size/{name}{suffix}", v, it + 1)
