@@ -80,6 +80,10 @@ class TrainConfig:
     """``learned``: inner step size on the logits of s_t."""
     engagement_beta: float = 10.0
     """``learned``: outer (meta) step size on the logits of s_t."""
+    drives_residual_scale: float = 0.1
+    """``train.py --drives``: the residual model's steps on r from drive rows are ``residual_alpha`` and
+    ``residual_beta`` times this (a person's few rows at few states make each step on r about ten times a
+    tree task's; docs/results.md, "Meta-learning from drives")."""
 
     def validate(self) -> "TrainConfig":
         _check_positive_ints("train", self, ("iterations", "tasks_per_batch", "train_trees", "test_trees",
@@ -104,7 +108,7 @@ class TrainConfig:
                               f"train_trees + test_trees = {self.train_trees + self.test_trees}")
         _check_choice("train.driver_action", self.driver_action, ("argmax", "sample"))
         _check_choice("train.engagement", self.engagement, ENGAGEMENTS)
-        _check_positive_floats("train", self, ("engagement_alpha", "engagement_beta"))
+        _check_positive_floats("train", self, ("engagement_alpha", "engagement_beta", "drives_residual_scale"))
         if not (_finite(self.engagement_init) and 0 < self.engagement_init < 1):
             raise ConfigError(f"train.engagement_init: expected a probability strictly between 0 and 1, "
                               f"got {self.engagement_init!r}")

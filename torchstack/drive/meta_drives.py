@@ -126,20 +126,19 @@ def train_share(train_cfg) -> float:
     return train_cfg.train_trees / (train_cfg.train_trees + train_cfg.test_trees)
 
 
-RESIDUAL_SCALE = 0.1
-"""On drive rows the residual model's steps on r are ``train.residual_alpha`` and ``residual_beta`` times
-this. A task's loss is the mean over its rows, and a person's few rows (tens, against about 180 decisions in
-SPEC 6's ten training trees) sit at few states, so each entry of r takes a step about ten times as long as on
-trees: at the trees' step sizes (10, 10) the meta-training from drives diverges (post-inner-step test loss
-12.5 -> 546 in 60 iterations, 10 simulated people), at a tenth of them it falls (0.67 -> 0.29; docs/results.md)."""
+# On drive rows the residual model's steps on r are ``train.residual_alpha`` and ``residual_beta`` times
+# ``train.drives_residual_scale`` (default 0.1). A task's loss is the mean over its rows, and a person's few
+# rows (tens, against about 180 decisions in SPEC 6's ten training trees) sit at few states, so each entry of r takes a step about ten times as long as on
+# trees: at the trees' step sizes (10, 10) the meta-training from drives diverges (post-inner-step test loss
+# 12.5 -> 546 in 60 iterations, 10 simulated people), at a tenth of them it falls (0.67 -> 0.29; docs/results.md).
 
 
 def drive_steps(model, train_cfg) -> tuple:
     """(alpha, beta, iterations) of meta-learning from drives: the model's, r's steps scaled by
-    :data:`RESIDUAL_SCALE`."""
+    ``train.drives_residual_scale``."""
     alpha, beta, total = model.steps(train_cfg)
     if model.kind == "residual" and not model.engaged:
-        alpha, beta = ((a[0], a[1] * RESIDUAL_SCALE) for a in (alpha, beta))
+        alpha, beta = ((a[0], a[1] * train_cfg.drives_residual_scale) for a in (alpha, beta))
     return alpha, beta, total
 
 
