@@ -137,7 +137,7 @@ def report(seeds, out) -> str:
                     continue
                 (sm, _), (rm, rse) = mean_se([g[0] for g in got]), mean_se([g[1] for g in got])
                 cells.append(f"{100 * sm:.1f} % / {rm:.3f} ± {rse:.3f}")
-            lines.append(f"| {names.get(k, k)} | {mode} | " + " | ".join(cells) + f" |")
+            lines.append(f"| {names.get(k, k)} | {mode} | " + " | ".join(cells) + " |")
     if engagement:
         lines += ["", "Adapted s_t beside her sigma (mean over seeds; in brackets the largest |s_t - sigma_t| of any seed); "
                   "the meta s_t:", "", "| driver | sigma | adapted s_t | meta s_t |", "| --- | --- | --- | --- |"]

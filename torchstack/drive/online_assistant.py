@@ -218,7 +218,7 @@ class OnlineAssistant:
         if o.explore == "none":
             return u_star, False
         B = self.stage_utility_at(self.params, x, step).detach() + cont[x]
-        unsafe, lam, how = self.unsafe_at(x, step), self.lam_hat, self.plan_cfg.planner_action
+        unsafe, how = self.unsafe_at(x, step), self.plan_cfg.planner_action
         if o.explore == "epsilon":
             d = -torch.log(torch.rand(u_star.shape[-1], generator=generator, dtype=u_star.dtype)).to(u_star.device)
             u = (1 - o.epsilon) * u_star + o.epsilon * d / d.sum()

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import torch
 
 from .data import Records
-from .engagement import LOGIT_BOUND, Engaged, answer_nll, engagement_logit, planner_sigma
+from .engagement import LOGIT_BOUND, Engaged, answer_nll, planner_sigma
 from ..game.distributed import LOCAL
 from ..game.solver import LeaderSolverOptions
 from torch.func import vmap
