@@ -134,11 +134,19 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
     params = adapt_parameters(model, p_meta, pool.to(device), ad, torch.Generator().manual_seed(seed),
                               LeaderSolverOptions.from_config(config.solver), parallel=parallel)
     adapted_path = os.path.join(out, f"{stem}.type{k + 1}.adapted.pt")
-    if parallel.is_writer:
-        save_atomic(model_checkpoint("adapted", config, model, params, driver_type=k + 1,
-                                     source=os.path.abspath(args.ckpt), adapt_seed=seed), adapted_path)
-
     solver, pc = LeaderSolverOptions.from_config(config.solver), config.plan
+    choice, plan_params = None, params
+    if config.adapt.plan_choice == "guarded" and not sc.traffic and args.sim == "grid":  # issue 29
+        from torchstack.drive.choice import guarded_plan
+        choice, plan_params, values = guarded_plan(tables_d, model, p_meta, params, k, config, solver, parallel)
+    if parallel.is_writer:
+        extra = {} if choice is None else {"plan_kappa": choice}
+        if choice is not None and choice < 1:  # what the planner uses for her: the chosen model's utility and decisions
+            extra.update(plan_utility=model.utility(plan_params).detach().cpu(),
+                         plan_sigma=torch.tensor([float(s) for s in model.sigma(plan_params)]))
+        save_atomic(model_checkpoint("adapted", config, model, params, driver_type=k + 1,
+                                     source=os.path.abspath(args.ckpt), adapt_seed=seed, **extra), adapted_path)
+
     if args.sim == "highway":  # Alg. 4 on the abstraction of each highway-env state (SPEC 15)
         from torchstack.drive.highway_drive import HighwayAssistant
         sim = HighwayAssistant(config, solver, parallel, device)
@@ -152,13 +160,17 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
                                   pc.terminal_stages, local=True, sigma=model.sigma(params))  # one drive: each plan on X_set
         ep = run_traffic_episode(road, planner, k, start, config.step_limit)
     else:
-        plan = make_plan(tables_d, model.utility(params), k, solver, parallel=parallel, terminal=pc.terminal_value,
-                         terminal_stages=pc.terminal_stages, sigma=model.sigma(params))  # with its s_t (SPEC 17)
+        plan = make_plan(tables_d, model.utility(plan_params), k, solver, parallel=parallel, terminal=pc.terminal_value,
+                         terminal_stages=pc.terminal_stages, sigma=model.sigma(plan_params))  # with its s_t (SPEC 17)
         ep = run_episode(tables_d, plan, k, start, config.step_limit)
     say(f"{sc.driver_types[k].name}, {model.kind} model adapted with C={ad.iterations}, K={ad.trees}, "
         f"alpha={getattr(ad, step)}; goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
     if model.kind != "tabular":
         say(coefficient_report(tables_d, model, params, p_meta, k))
+    if choice is not None:
+        say(f"plan: the model {choice:g} of the way from the meta model to the adapted one (adapt.plan_choice = guarded; "
+            f"what the adapted model expects of each candidate's plan from kappa = 0 to 1, mean over every start: "
+            f"{' / '.join(f'{float(v):.3f}' for v in values)})")
     sim_note = args.sim == "highway"
     say(f"{'step':>4}  {'state [p,y,v]':<14} {'planner':<11} {'driver':<11} reward" + ("   mismatch" if sim_note else ""))
     for i, s in enumerate(ep.states):
@@ -174,7 +186,8 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
         say("why: the tabular model's per-(x, a) offsets are invisible to the data and steer the planner "
             "(docs/results.md); the default driver model learns what the data identify: python train.py")
     fig = os.path.join(out, f"{stem}.type{k + 1}.trajectory.png")
-    caption = (f"type {k + 1}, adapted utility, start {list(state_of(sc, start))}: "
+    caption = (f"type {k + 1}, {'adapted utility' if choice in (None, 1.0) else f'guarded plan (kappa {choice:g})'}, "
+               f"start {list(state_of(sc, start))}: "
                f"{'reached' if ep.reached else 'crashed before' if ep.crashed else 'did not reach'} the goal "
                f"in {ep.steps} steps")
     if parallel.is_writer and sc.traffic:  # the vehicles move: a frame per step

@@ -4,7 +4,10 @@
 ``python evaluate.py --ckpt checkpoints/meta.pt`` adapts the meta utility to each driver type,
 drives each type by receding horizon under every scheme (adapted, meta, driver-only, oracle,
 scratch), runs the paper's forced-deviation cases, and writes results.json, results.md and
-figures to --out.
+figures to --out. Under ``adapt.plan_choice = "guarded"`` (the default; issue 29) the adapted scheme
+announces, of the plans of the models between the meta and the adapted one, the one the adapted model
+expects most of (results.json: ``plan_choice``); ``--set adapt.plan_choice=adapted`` plans with the
+adapted model always.
 """
 import json
 import os
@@ -170,7 +173,7 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
         from torchstack.drive.highway_drive import HighwayAssistant
         sim = HighwayAssistant(config, solver, parallel, device)
     p_adapted = None
-    paper_eps, coefficients, cross_entropy = {}, {}, {}
+    paper_eps, coefficients, cross_entropy, plan_choices = {}, {}, {}, {}
     for k in types:
         mine = pool.of_type(k).to(device)
         models = {}
@@ -209,6 +212,10 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
                                                        sigma=model.sigma(learned[s]) if learned.get(s) is not None
                                                        else None)
                                     for s in ("adapted", "meta", "scratch", "oracle") if s in models}
+        if "adapted" in models and config.adapt.plan_choice == "guarded" and road is None and args.sim == "grid":
+            plan_choices[k + 1], p_plan = _guard(config, tables, model, k, p_meta, p_adapted, solver, parallel)
+            if plan_choices[k + 1]["kappa"] < 1:  # a plan nearer the meta model serves her better, as the adapted one sees it
+                models["adapted"], learned["adapted"] = model.utility(p_plan), p_plan
         needed = sorted((set(schemes) - {"online", "idm"}) | ({"adapted"} if k in forced_cases else set()))  # one order
         # the oracle knows her sigma; a model that learns her engagement plans with its s_t (SPEC 17)
         knows = lambda s: sc.driver_sigma(k) if s == "oracle" else (  # noqa: E731
@@ -280,6 +287,7 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
         summary = _with_mismatch(summary, episodes)
     result = {"torchstack_version": ck.get("package_version"), "checkpoint": os.path.abspath(args.ckpt), "sim": args.sim,
               "model": model.kind, "coefficients": coefficients, "held_out_cross_entropy": cross_entropy,
+              "plan_choice": plan_choices,
               "offsets_from": os.path.abspath(args.offsets_from) if args.offsets_from else None, "config": config.to_dict(), "seed": seed, "driver": args.driver, "starts": args.starts, "drives": args.drives,
               "summary": summary, "episodes": episodes, "forced": forced_runs, "sweep": _sweep_summary(sweeps)}
     if not parallel.is_writer:
@@ -356,6 +364,15 @@ def _drive_regrets(episodes, tables, logdir):
                         writer.add_scalar(f"type{e['type']}/online/coefficients/{name}", v, e["drive"])
                     if "coefficient_error" in e:
                         writer.add_scalar(f"type{e['type']}/online/coefficient_error", e["coefficient_error"], e["drive"])
+
+
+def _guard(config, tables, model, k, p_meta, p_adapted, solver, parallel) -> tuple:
+    """``adapt.plan_choice = "guarded"`` (issue 29): ``({"kappa", "expected"}, params)``, the plan that serves driver
+    ``k`` as "adapted" (kappa of the way from the meta model to the adapted one), what the adapted model expects of
+    each candidate, and the parameters of the chosen plan (:mod:`torchstack.drive.choice`)."""
+    from torchstack.drive.choice import guarded_plan
+    kappa, params, values = guarded_plan(tables, model, p_meta, p_adapted, k, config, solver, parallel)
+    return {"kappa": kappa, "expected": [round(float(v), 6) for v in values]}, params
 
 
 def _road_cross_entropy(model, tables, k, rows, solver, parallel, params: dict) -> dict:
@@ -496,6 +513,12 @@ def _markdown(r):
             tv = [*true["c1"], *true["c2"], true["c4"]] if "c1" in true else ["none"] * len(names)  # utility drivers
             lines.append(f"| {t} | " + " | ".join(f"{a:.2f} / {m:.2f} / {v if isinstance(v, str) else f'{v:g}'}"
                                                   for a, m, v in zip(c["adapted"], c["meta"], tv)) + " |")
+    if r.get("plan_choice"):
+        lines += ["", "## The plan that serves each driver as adapted (adapt.plan_choice = guarded: kappa of the way from "
+                  "the meta model to the adapted one; what the adapted model expects of each candidate's plan, mean over "
+                  "every start, from kappa = 0 to 1)", "", "| type | kappa | expected |", "| --- | --- | --- |"]
+        for t, c in r["plan_choice"].items():
+            lines.append(f"| {t} | {c['kappa']:g} | {' / '.join(f'{v:.3f}' for v in c['expected'])} |")
     if r.get("held_out_cross_entropy"):
         ce = r["held_out_cross_entropy"]
         names = [s for s in ("adapted", "meta", "scratch", "oracle") if any(s in v for v in ce.values())]

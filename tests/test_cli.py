@@ -86,6 +86,9 @@ def test_adapt_every_type(trained, tmp_path, n):
     assert (tmp_path / f"meta.type{n}.adapted.pt").is_file() and (tmp_path / f"meta.type{n}.trajectory.png").is_file()
     ad = torch.load(tmp_path / f"meta.type{n}.adapted.pt", weights_only=True)
     assert ad["kind"] == "adapted" and ad["driver_type"] == n
+    assert ad["plan_kappa"] in (0.0, 0.25, 0.5, 0.75, 1.0)  # adapt.plan_choice = guarded (issue 29)
+    assert f"plan: the model {ad['plan_kappa']:g} of the way" in r.stdout
+    assert ("plan_utility" in ad) == (ad["plan_kappa"] < 1)
 
 
 def test_evaluate_writes_results(trained, tmp_path):
@@ -102,6 +105,10 @@ def test_evaluate_writes_results(trained, tmp_path):
     assert (tmp_path / "results.md").is_file() and (tmp_path / "fig2b_type5_baselines.png").is_file()
     assert len(res["forced"]) == 2
     assert len(res["sweep"]) == 2 * 6  # types x schemes, one start each
+    assert set(res["plan_choice"]) == {"3", "5"}  # adapt.plan_choice = guarded: the best of 5 as the adapted model sees it
+    for c in res["plan_choice"].values():
+        v = c["expected"]
+        assert len(v) == 5 and c["kappa"] == max(i for i in range(5) if v[i] >= max(v)) / 4
     for w in res["sweep"]:
         assert w["deviations"] == 5 * w["baseline_steps"] and 0 <= w["recovered"] <= w["deviations"]
 

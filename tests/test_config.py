@@ -34,7 +34,9 @@ def test_defaults_assist_and_the_paper_preset_is_the_papers_exact_setting():
     import dataclasses
     assert dataclasses.replace(paper.scenario, goal_reward="arrival", crash_cost="distance") == c.scenario
     assert paper.scenario.crash_cost == "paper"  # SPEC 3's costs as written (the default: SPEC 14's)
-    assert dataclasses.replace(paper.train, model="residual") == c.train and paper.adapt == c.adapt
+    assert dataclasses.replace(paper.train, model="residual") == c.train
+    assert paper.adapt.plan_choice == "adapted"  # Alg. 3 as in the paper (the default: guarded, issue 29)
+    assert dataclasses.replace(paper.adapt, plan_choice="guarded") == c.adapt
 
 
 def test_json_and_toml_files_and_overrides(tmp_path):

@@ -23,7 +23,11 @@ def load_assistant(path: str, driver_type: int | None = None, adapt: bool = Fals
     by Alg. 3 on her decision trees (from ``data_dir``, made there if missing), with
     ``seed`` (default: the scenario's). ``config``: the checkpoint's own if None (its ``solver``
     table gives the leader solver's settings unless ``options`` is passed). The result's
-    ``config`` and ``tables`` are what to build the env with; ``cls``: the assistant's class."""
+    ``config`` and ``tables`` are what to build the env with; ``cls``: the assistant's class.
+    Under ``adapt.plan_choice = "guarded"`` (issue 29, :mod:`torchstack.drive.choice`) the adapted
+    assistant plans with the model on the path from the meta to the adapted one whose plan the adapted
+    model expects most of; the result's ``plan_kappa`` says how far along (1: the adapted model; None: no
+    choice was made), its ``params`` are the adapted ones."""
     ck = load_checkpoint(path)
     config = ck["config"] if config is None else config
     # her trees are drawn on the road she drives, not on the random layouts of meta-training (as the commands do)
@@ -41,11 +45,20 @@ def load_assistant(path: str, driver_type: int | None = None, adapt: bool = Fals
         gen = torch.Generator().manual_seed(config.scenario.seed if seed is None else seed)
         rows = adaptation_rows(pool, config.adapt, gen)
         params = adapt_parameters(model, params, pool, config.adapt, gen, options)
+    plan_params, kappa = params, ck.get("plan_kappa")
+    if adapt and config.adapt.plan_choice == "guarded" and not config.scenario.traffic:  # issue 29
+        from .drive.choice import guarded_plan
+        kappa, plan_params, _ = guarded_plan(tables, model, ck["params"], params, int(driver_type) - 1, config, options)
     kwargs.setdefault("options", options)
     if config.scenario.traffic and model.kind != "tabular":  # it sees the vehicles with the coefficients it learned
         kwargs.setdefault("coefficients", model.coefficients(params))
     if model.kind != "tabular":  # a model that learns her engagement plans with its s_t (SPEC 17)
-        kwargs.setdefault("sigma", model.sigma(params))
-    assistant = cls(tables, model.utility(params), **kwargs)
+        kwargs.setdefault("sigma", model.sigma(plan_params))
+    utility = model.utility(plan_params)
+    if not adapt and kappa is not None and kappa < 1:  # an adapted checkpoint whose guarded plan is another model's
+        utility = ck["plan_utility"]
+        kwargs["sigma"] = tuple(float(s) for s in ck["plan_sigma"])
+    assistant = cls(tables, utility, **kwargs)
     assistant.config, assistant.params, assistant.adaptation_rows = config, params, rows
+    assistant.plan_kappa = kappa
     return assistant

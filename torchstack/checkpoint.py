@@ -138,11 +138,26 @@ def load_checkpoint(path: str, expect_scenario: dict | None = None, kind: str | 
         ck["params"] = u
     else:
         raise CheckpointError(f"checkpoint {path!r} holds an unknown driver model {ck['model']!r}")
+    _plan_choice(path, ck, S, cfg.scenario.horizon)
     if cfg.train.model != ck["model"]:  # a file from before train.model existed: its model is the one it holds
         import dataclasses
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, model=ck["model"]))
     ck["config"] = cfg
     return ck
+
+
+def _plan_choice(path: str, ck: dict, S: int, T: int) -> None:
+    """An adapted checkpoint's guarded choice (issue 29): ``plan_kappa`` in [0, 1] (1: the adapted model plans), and
+    below 1 the chosen plan's ``plan_utility [S, 6, 6]`` and ``plan_sigma [T]``; refused in one line where damaged."""
+    kappa = ck.get("plan_kappa")
+    if kappa is None or (isinstance(kappa, float) and kappa == 1.0):
+        return
+    u, s = ck.get("plan_utility"), ck.get("plan_sigma")
+    if not isinstance(kappa, float) or not 0.0 <= kappa < 1.0 or not isinstance(u, torch.Tensor) \
+            or tuple(u.shape) != (S, 6, 6) or not bool(torch.isfinite(u).all()) or not isinstance(s, torch.Tensor) \
+            or tuple(s.shape) != (T,) or not bool(((s >= 0) & (s <= 1)).all()):
+        raise CheckpointError(f"checkpoint {path!r} has a damaged plan choice (plan_kappa {kappa!r}; expected a number "
+                              f"in [0, 1], below 1 with plan_utility [{S}, 6, 6] and plan_sigma [{T}] in [0, 1])")
 
 
 def _engaged(path: str, ck: dict, core, T: int):

@@ -233,11 +233,13 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
 def config_from_json_dict(d: dict) -> Config:
     """Inverse of :meth:`Config.to_dict` (used by checkpoints and data files). A file written before
     a key existed gets the behaviour it was made with: ``crash_cost = "paper"``, ``plan.terminal_value
-    = "none"`` (issue 26)."""
+    = "none"`` (issue 26), ``adapt.plan_choice = "adapted"`` (issue 29)."""
     d = dict(d)
     d.setdefault("crash_cost", "paper")
     if isinstance(d.get("plan"), dict):
         d["plan"] = {"terminal_value": "none", **d["plan"]}
+    if isinstance(d.get("adapt"), dict):
+        d["adapt"] = {"plan_choice": "adapted", **d["adapt"]}
     return config_from_dict(d, Config())
 
 

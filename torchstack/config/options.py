@@ -14,6 +14,8 @@ MODELS = ("residual", "features", "tabular")
 ENGAGEMENTS = ("fixed", "learned")
 """``train.engagement``: her engagement s_t fixed at the scenario's sigma, or learned (SPEC 17)."""
 TERMINAL_VALUES = ("none", "team", "steps")
+PLAN_CHOICES = ("guarded", "adapted")
+"""``adapt.plan_choice``: which plan serves an adapted driver (:mod:`torchstack.drive.choice`)."""
 """``plan.terminal_value``: the planner's value beyond its horizon (:mod:`torchstack.game.horizon`)."""
 """The driver models ``train.model`` names (``torchstack.learn.models``)."""
 
@@ -138,7 +140,22 @@ class AdaptConfig:
     """``train.engagement = "learned"``: step size of the gradient step on the logits of her engagement s_t
     (the lowest held-out cross-entropy of 3, 10, 30, 100 over 5 seeds: docs/results.md, "Learning her engagement")."""
 
+    plan_choice: str = "guarded"
+    """Which plan serves her after adaptation (issue 29, :mod:`torchstack.drive.choice`): ``guarded`` (the
+    default: among the plans of the models on the path from the meta parameters to the adapted ones, the
+    one the adapted model expects most of in the drives from every start; docs/results.md, "Adaptation
+    that does not hurt") or ``adapted`` (Alg. 3 as in the paper: the adapted model's; ``configs/paper.toml``).
+    Roads with traffic and ``--sim highway`` plan with the adapted model."""
+    plan_candidates: int = 5
+    """``guarded``: the points on that path, both ends included (5: kappa = 0, 1/4, 1/2, 3/4, 1; 2: the meta
+    and the adapted model only)."""
+
     def validate(self) -> "AdaptConfig":
+        _check_choice("adapt.plan_choice", self.plan_choice, PLAN_CHOICES)
+        if not isinstance(self.plan_candidates, int) or isinstance(self.plan_candidates, bool) \
+                or self.plan_candidates < 2:
+            raise ConfigError(f"adapt.plan_candidates: expected an integer >= 2 (the meta and the adapted model at "
+                              f"least), got {self.plan_candidates!r}")
         _check_positive_ints("adapt", self, ("trees",))
         if self.iterations < 0:
             raise ConfigError(f"adapt.iterations: expected >= 0, got {self.iterations}")
