@@ -46,8 +46,8 @@ def parse_args(argv=None):
                                      "every drive")
     p.add_argument("--logdir", help="--online: TensorBoard folder for the coefficients and the regret per drive")
     p.add_argument("--sim", choices=("grid", "highway"), default="grid",
-                   help="where she drives after adaptation: the game's grid (default) or highway-env (SPEC 15; pip "
-                        "install -e '.[highway]')")
+                   help="where she drives after adaptation (or, with --online, while it learns): the game's grid "
+                        "(default) or highway-env (SPEC 15; pip install -e '.[highway]')")
     p.add_argument("--video", metavar="DIR", help="--sim highway: save the drive as a video (mp4) in DIR")
     add_common_args(p, checkpoint_config=True)
     return p.parse_args(argv)
@@ -81,8 +81,6 @@ def main(argv=None):
     if args.video and args.sim != "highway":
         raise UsageError("--video records a drive in highway-env: add --sim highway")
     if args.sim == "highway":
-        if args.online:
-            raise UsageError("--sim highway: online learning runs on the grid only (drop --online)")
         require_highway()
         if args.video:
             writable_dir(args.video, "video folder")
@@ -225,8 +223,15 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
     from torchstack.plots import save_trajectory_figure
     from torchstack.game.scenario import COEFFICIENTS, action_name, build_tables, state_of
     say = print if parallel.is_writer else (lambda *a, **kw: None)
-    tables = build_tables(sc).to(device)
-    model = driver_model(ck["model"], tables, config.train)
+    sim = None
+    if args.sim == "highway":  # her drives in highway-env, learned from on its planning tables (SPEC 12, 15)
+        from torchstack.drive.highway_drive import HighwayAssistant
+        sim = HighwayAssistant(config, LeaderSolverOptions.from_config(config.solver), parallel, device)
+        tables = sim.tables
+        model = sim.online_model(driver_model(ck["model"], tables, config.train))
+    else:
+        tables = build_tables(sc).to(device)
+        model = driver_model(ck["model"], tables, config.train)
     prof = {}
     if args.profile and os.path.exists(args.profile):
         prof = load_profile(args.profile, model, tables, driver_type=k)
@@ -242,7 +247,10 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
         + (f"; profile {args.profile}: {assistant.drives} earlier drives, {len(assistant.rows)} rows" if prof else "")
         + f"); goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
     solver = LeaderSolverOptions.from_config(config.solver)
-    if sc.traffic:  # her own utility as the planner's model, a new plan at every step (SPEC 14)
+    if sim is not None:  # her own utility as the planner's model, in highway-env
+        g_o, w_o = sim.model_of("oracle", k, model, None)
+        oracle = sim.drive(g_o, w_o, k, state_of(sc, start), seed, config.step_limit)
+    elif sc.traffic:  # her own utility as the planner's model, a new plan at every step (SPEC 14)
         from torchstack.drive.traffic import driver_coefficients, run_traffic_episode, traffic_planner
         planner = traffic_planner(assistant.road, tables.driver_reward[k], driver_coefficients(tables, k), k, solver,
                                   parallel, config.plan.terminal_value, config.plan.terminal_stages)
@@ -260,7 +268,10 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
     trajectories, titles = [], []
     try:
         for d in range(args.drives or 1):
-            ep = assistant.drive(k, start, gen)
+            if sim is not None:
+                ep = sim.drive_online(assistant, k, state_of(sc, start), seed + d, config.step_limit, generator=gen)
+            else:
+                ep = assistant.drive(k, start, gen)
             n = assistant.drives
             say(f"drive {n}:")
             say(f"{'step':>4}  {'state [p,y,v]':<14} {'planner':<11} {'driver':<11} {'explored':<8} coefficients"
@@ -276,7 +287,8 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
             say(f"reached goal: {'yes' if ep.reached else 'no'}; " + ("crashed; " if ep.crashed else "")
                 + f"steps: {ep.steps}; explored steps: {sum(ep.explored)}; "
                 f"driver's accumulated reward: {ep.total_reward:.3f} (oracle {oracle.total_reward:.3f}, regret "
-                f"{regret:.3f})")
+                f"{regret:.3f})" + (f"; highway-env: {sum(bool(m) for m in ep.mismatch)} of {ep.steps} steps differ "
+                                    f"from the game's prediction, {ep.seconds:.2f} s" if sim is not None else ""))
             if writer is not None:
                 writer.add_scalar("online/regret", regret, n)
                 writer.add_scalar("online/explored_steps", sum(ep.explored), n)

@@ -81,12 +81,11 @@ def main(argv=None):
             raise UsageError(f"--schemes: unknown scheme {s!r} (choose from {', '.join(SCHEMES)}, online; "
                              "with --sim highway also idm)")
     if args.sim == "highway":
-        no = [s for s in schemes if s in ("online", "identifiable")]
-        if no or args.drives or args.sweep or args.offsets_from:
-            what = f"the {no[0]} scheme" if no else "--drives" if args.drives else "--sweep" if args.sweep else \
-                "--offsets-from"
+        no = [s for s in schemes if s in ("identifiable",)]
+        if no or args.sweep or args.offsets_from:
+            what = f"the {no[0]} scheme" if no else "--sweep" if args.sweep else "--offsets-from"
             raise UsageError(f"--sim highway: {what} runs on the grid only (highway-env takes adapted, meta, oracle, "
-                             "driver-only and scratch)")
+                             "driver-only, scratch, online and idm)")
         require_highway()
     if args.drives is None and "online" in schemes:
         args.drives = 20
@@ -233,10 +232,11 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
         if args.drives:  # one driver, D drives in a row from seeded starts, the same under every scheme
             order = torch.randint(len(starts_of[k]), (args.drives,), generator=torch.Generator().manual_seed(seed + k))
             drive_starts = [starts_of[k][int(i)] for i in order]
+            chosen = {"adapted": p_adapted, "meta": p_meta, "scratch": p_scratch}
             for scheme in schemes:
                 episodes += _drives(args, config, tables, model, p_meta, k, scheme, plans.get(scheme), drive_starts,
-                                    gen, parallel, road)
-        for scheme in schemes if args.sim == "highway" else ():  # the drives in highway-env (SPEC 15)
+                                    gen, parallel, road, sim, chosen.get(scheme))
+        for scheme in schemes if args.sim == "highway" and not args.drives else ():  # the drives in highway-env (SPEC 15)
             if scheme != "idm":
                 g, w = sim.model_of(scheme, k, model, {"adapted": p_adapted, "meta": p_meta,
                                                        "scratch": p_scratch}.get(scheme))
@@ -306,10 +306,13 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
     return 0
 
 
-def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, parallel, road=None):
+def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, parallel, road=None, sim=None,
+            params=None):
     """The records of one driver's drives from ``starts`` in a row under one scheme: a fixed plan (among
     traffic, ``road``: a planner of a new plan every step), or ``online`` (SPEC 12: learning from her rows as
-    she drives, :class:`torchstack.drive.online_assistant.OnlineAssistant`)."""
+    she drives, :class:`torchstack.drive.online_assistant.OnlineAssistant`); with ``sim`` (a
+    :class:`~torchstack.drive.highway_drive.HighwayAssistant`) the drives are highway-env's, the scheme's model
+    ``params``."""
     from torchstack.drive.traffic import run_traffic_episode
     from torchstack.drive.online_assistant import OnlineAssistant
     from torchstack.game.solver import LeaderSolverOptions
@@ -317,12 +320,32 @@ def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, p
     from torchstack.game.scenario import action_name, state_of
     sc = config.scenario
     assistant = None
-    if scheme == "online":
-        assistant = OnlineAssistant(tables, model, p_meta, config.online, config.adapt, config.plan,
-                                    LeaderSolverOptions.from_config(config.solver), parallel=parallel, road=road)
+    solver = LeaderSolverOptions.from_config(config.solver)
+    if scheme == "online" and sim is not None:  # learning from her answers in highway-env (on its planning tables)
+        assistant = OnlineAssistant(sim.tables, sim.online_model(model), p_meta, config.online, config.adapt,
+                                    config.plan, solver, parallel=parallel)
+    elif scheme == "online":
+        assistant = OnlineAssistant(tables, model, p_meta, config.online, config.adapt, config.plan, solver,
+                                    parallel=parallel, road=road)
     out = []
     for d, start in enumerate(starts):
-        if assistant is None and road is not None:
+        if sim is not None:
+            seed = (args.seed if args.seed is not None else sc.seed) + d
+            if assistant is not None:
+                ep = sim.drive_online(assistant, k, state_of(sc, start), seed, config.step_limit, args.driver, gen)
+            elif scheme == "idm":
+                ep = sim.drive_idm(k, state_of(sc, start), seed, config.step_limit)
+            else:
+                g, w = sim.model_of(scheme, k, model, params)
+                ep = sim.drive(g, w, k, state_of(sc, start), seed, config.step_limit, config.plan.planner_action,
+                               args.driver, gen)
+            rec = _record(sc, k, scheme, start, ep, action_name, state_of)
+            rec.update(mismatch=ep.mismatch, seconds=round(ep.seconds, 3))
+            if assistant is not None:
+                c = assistant.coefficients()
+                rec.update(explored=ep.explored, coefficients=None if c is None else c.tolist(),
+                           observed_steps=len(assistant.rows))
+        elif assistant is None and road is not None:
             ep = run_traffic_episode(road, plan, k, start, config.step_limit, config.plan.planner_action, args.driver,
                                      gen)
             rec = _record(sc, k, scheme, start, ep, action_name, state_of)

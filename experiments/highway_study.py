@@ -15,6 +15,7 @@ crashes, mean steps, mean regret against the oracle (± s.e. over seeds), the sh
 state or crash differs from the game's prediction and the mean seconds per drive.
 
     python experiments/highway_study.py --seeds 3 --out experiments/out/highway
+    python experiments/highway_study.py --seeds 3 --online 10 --scenarios paper,drivers   # learning online there
 """
 import argparse
 import json
@@ -64,10 +65,13 @@ def run(args):
                             "--no-progress", "--logdir", os.path.join(args.out, name, "runs"), *data], check=True,
                            stdout=subprocess.DEVNULL)
             os.replace(part, ck)
+        if rule == "online":  # D drives in a row per type from seeded starts, learning online (SPEC 12)
+            how = ["--schemes", "online,adapted,meta,oracle", "--drives", str(args.online), "--seed", str(1000 + s)]
+        else:
+            how = ["--starts", starts(cfg, args.starts_per_type, 1000 + s), "--schemes", SCHEMES,
+                   "--set", f"highway.lane_change={rule}"]
         subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--ckpt", ck, *config, "--sim", "highway",
-                        "--starts", starts(cfg, args.starts_per_type, 1000 + s), "--schemes", SCHEMES,
-                        "--set", f"highway.lane_change={rule}", "--no-figures", "--out", out, *data],
-                       check=True, stdout=subprocess.DEVNULL)
+                        *how, "--no-figures", "--out", out, *data], check=True, stdout=subprocess.DEVNULL)
 
 
 def report(args):
@@ -80,7 +84,7 @@ def report(args):
     print("| scenario | lane change | type | scheme | seeds | drives | success | crashed | mean steps | "
           "mean regret (± s.e. over seeds) | mismatched steps | seconds per drive |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    order = SCHEMES.split(",")
+    order = ["online", *SCHEMES.split(",")]
     for (name, rule, k, scheme), rs in sorted(rows.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2],
                                                                           order.index(kv[0][3]))):
         n = sum(r["episodes"] for r in rs)
@@ -101,7 +105,11 @@ def main(argv=None):
     p.add_argument("--starts-per-type", type=int, default=20)
     p.add_argument("--out", default=os.path.join(ROOT, "experiments", "out", "highway"))
     p.add_argument("--report", action="store_true", help="print the table of the finished runs and stop")
+    p.add_argument("--online", type=int, metavar="D", help="instead: D drives in a row per type from seeded starts "
+                   "with the online scheme beside adapted, meta and the oracle (roads without cars: paper, drivers)")
     args = p.parse_args(argv)
+    if args.online:
+        args.rules = "online"
     os.makedirs(args.out, exist_ok=True)
     if not args.report:
         run(args)

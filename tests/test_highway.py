@@ -75,6 +75,36 @@ def test_on_an_empty_road_every_types_drive_is_the_games_cell_for_cell():
         assert again.states == ep.states and again.rewards == ep.rewards
 
 
+def test_online_learning_in_highway_env_is_the_games_online_drive_where_the_abstraction_holds():
+    """On the paper's road (no cars) under the swept rule, two drives in a row of an online assistant in
+    highway-env (its turn, her answer, highway-env's step, her row and the adaptation) are the game's online
+    drives on the same tables step for step: the same states, announcements, answers and coefficients, no
+    mismatch, her rows kept; among cars it is refused in one line."""
+    from torchstack.config import AdaptConfig, ConfigError, OnlineConfig
+    from torchstack.drive.highway_drive import HighwayAssistant
+    from torchstack.drive.online_assistant import OnlineAssistant
+    from torchstack.learn.features import true_coefficients
+    from torchstack.learn.models import driver_model
+    cfg = load_config(None)
+    ha = HighwayAssistant(cfg)
+    model = ha.online_model(driver_model("residual", ha.tables))
+    meta = (true_coefficients(ha.tables)[0], torch.zeros_like(ha.tables.leader_reward))
+    make_a = lambda: OnlineAssistant(ha.tables, model, meta, OnlineConfig(), AdaptConfig(), cfg.plan)  # noqa: E731
+    a, b = make_a(), make_a()
+    ga, gb = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    k = 2
+    for start in ((0, 1, 0), (2, 0, 1)):
+        ep = ha.drive_online(a, k, start, seed=0, generator=ga)
+        ref = b.drive(k, state_index(cfg.scenario, start), gb)
+        assert ep.states == ref.states and ep.leader_actions == ref.leader_actions, start
+        assert ep.driver_actions == ref.driver_actions and ep.coefficients == ref.coefficients
+        assert ep.rewards == pytest.approx(ref.rewards) and ep.reached == ref.reached
+        assert not any(ep.mismatch) and len(ep.mismatch) == ep.steps and ep.seconds > 0
+    assert a.drives == 2 and len(a.rows) == len(b.rows) > 0
+    with pytest.raises(ConfigError, match="among cars is not built"):
+        HighwayAssistant(load_config(None, ["traffic=[[5,1,1]]"])).online_model(model)
+
+
 def test_a_collision_in_highway_env_is_crashed_where_the_game_says():
     """Straight into an obstacle at speed 2: highway-env's own collision check ends the drive crashed at the
     step the game enters the obstacle cell; a car parked ahead likewise."""
@@ -143,10 +173,11 @@ def test_the_swept_rule_is_spec_15s_by_brute_force():
                 assert got == want, (p, y, v, a, b)
 
 
-@pytest.mark.slow  # trains a small checkpoint, then drives in highway-env (about 40 s)
+@pytest.mark.slow  # trains a small checkpoint, then drives in highway-env (about 60 s)
 def test_evaluate_and_adapt_drive_in_highway_env(tmp_path):
-    """evaluate.py --sim highway records crashed, reached, steps, her utility and the mismatch per step;
-    adapt.py --sim highway --video saves the drive as an mp4; the grid-only options say so in one line."""
+    """evaluate.py --sim highway records crashed, reached, steps, her utility and the mismatch per step, and
+    drives online (--drives); adapt.py --sim highway --video saves the drive as an mp4, --online learns from her
+    drives there; the grid-only options say so in one line."""
     import json
 
     from test_cli import run  # noqa: E402  (tests/ is on sys.path)
@@ -173,8 +204,19 @@ def test_evaluate_and_adapt_drive_in_highway_env(tmp_path):
             "--set", "adapt.iterations=2", "--data-dir", tmp_path / "data", "--out", tmp_path)
     assert r.returncode == 0, r.stderr
     assert "reached goal:" in r.stdout and (tmp_path / "vid" / "m.type3.highway.mp4").stat().st_size > 1000
+    r = run("evaluate.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--types", 2, "--schemes", "online,meta",
+            "--drives", 2, "--no-figures", "--data-dir", tmp_path / "data", "--out", tmp_path / "on")
+    assert r.returncode == 0, r.stderr
+    on = json.loads((tmp_path / "on" / "results.json").read_text())["episodes"]
+    assert sorted((e["scheme"], e["drive"]) for e in on) == [(s, d) for s in ("meta", "online", "oracle") for d in (1, 2)]
+    assert all("regret" in e and len(e["mismatch"]) == e["steps"] for e in on)
+    assert [e["observed_steps"] for e in on if e["scheme"] == "online"][-1] > 0  # she was learned from
+    r = run("adapt.py", "--type", 2, "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--online", "--drives", 1,
+            "--data-dir", tmp_path / "data", "--out", tmp_path / "ao")
+    assert r.returncode == 0, r.stderr
+    assert "highway-env: " in r.stdout and "coefficients after the drives" in r.stdout
     for cmd in (["adapt.py", "--type", 3, "--ckpt", tmp_path / "m.pt", "--video", tmp_path / "v"],
-                ["evaluate.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--schemes", "online"]):
+                ["evaluate.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--schemes", "identifiable"]):
         r = run(*cmd, "--data-dir", tmp_path / "data")
         assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
 

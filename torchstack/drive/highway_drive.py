@@ -30,6 +30,7 @@ from ..game.solver import LeaderSolverOptions
 from ..learn.models import driver_model
 from ..config import KEEP
 from .highway import HIGHWAY_ID, combined_targets, highway_config
+from .online_assistant import OnlineEpisode
 from .planning import Episode, make_plan, pick
 from .traffic import traffic_plan
 
@@ -43,6 +44,15 @@ class HighwayEpisode(Episode):
     """Per step, the causes of the difference between the game's predicted next state and highway-env's."""
     seconds: float = 0.0
     frames: list = field(default_factory=list)
+
+
+@dataclass
+class HighwayOnlineEpisode(OnlineEpisode):
+    """An online drive in highway-env (:class:`~torchstack.drive.online_assistant.OnlineEpisode`: what each
+    step announced and learned), with each step's mismatch causes and the wall time of the drive."""
+
+    mismatch: list = field(default_factory=list)
+    seconds: float = 0.0
 
 
 def mismatch_causes(predicted: tuple, seen: tuple, predicted_crash: bool, crashed: bool) -> list:
@@ -67,6 +77,15 @@ class HighwayAssistant:
         self.road = Road(self.tables)
         self.options, self.parallel = options, parallel
         self._plans = {}
+
+    def online_model(self, model):
+        """The driver model an online assistant learns on in highway-env: ``model``'s kind on the planning
+        tables; refused in one line where the road has cars (online learning among highway-env's cars, whose
+        plans are made on each step's abstraction, is not built)."""
+        if self.config.scenario.traffic or self.config.highway.traffic == "idm":
+            raise ConfigError("online learning in highway-env among cars is not built (issue 27); drive a road "
+                              "without traffic (and highway.traffic = \"scenario\")")
+        return driver_model(model.kind, self.tables, self.config.train)
 
     def model_of(self, scheme: str, k: int, model, params):
         """``(g [S, mL, mF] or None, w [6])``: the planner's driver model under ``scheme`` (the model's
@@ -172,6 +191,43 @@ class HighwayAssistant:
                     ep.frames.append(env.render())
                 if terminated or truncated:
                     break
+        finally:
+            env.close()
+        ep.seconds = time.perf_counter() - t0
+        return ep
+
+    def drive_online(self, assistant, k: int, start: tuple, seed: int = 0, max_steps: int | None = None,
+                     driver_action: str = "argmax", generator=None) -> HighwayOnlineEpisode:
+        """Driver ``k`` (0-based) from ``start`` in highway-env with ``assistant`` (an
+        :class:`~torchstack.drive.online_assistant.OnlineAssistant` on :attr:`tables`, :meth:`online_model`)
+        learning from her answers at every step (SPEC 12): its turn at the abstract state, her answer on the
+        abstraction, both actions in highway-env, her row and the adaptation; the next state and the crash
+        are highway-env's (the game's prediction is recorded as the mismatch)."""
+        sc, tables = self.config.scenario, self.tables
+        max_steps = max_steps or self.config.step_limit
+        env = gymnasium.make(HIGHWAY_ID, config=self.config, start=start, max_steps=max_steps)
+        q = float(tables.terminal_reward[tables.goal_index])
+        t0 = time.perf_counter()
+        try:
+            _, info = env.reset(seed=seed)
+            x = state_index(sc, info["state"])
+            ep = HighwayOnlineEpisode([x], [], [], [], reached=bool(info["reached"]))
+            for step in range(max_steps):
+                if ep.reached or ep.crashed:
+                    break
+                turn = assistant.turn(x, step, max_steps - ep.steps, generator)
+                b = assistant.simulated_answer(k, turn, driver_action, generator)
+                predicted = assistant.answered(ep, turn, b, k, tables.driver_reward[k])
+                _, _, terminated, truncated, info = env.step((turn.a, b))
+                x = state_index(sc, info["state"])
+                reached = bool(info["reached"]) and not info["crashed"]
+                ep.rewards[-1] += q * (int(reached) - int(predicted == tables.goal_index))  # q where highway-env says
+                ep.states[-1], ep.reached, ep.crashed = x, reached, bool(info["crashed"])
+                ep.mismatch.append(mismatch_causes(state_of(sc, predicted), info["state"],
+                                                   predicted in tables.crash_states, ep.crashed))
+                if terminated or truncated:
+                    break
+            assistant.drives += 1
         finally:
             env.close()
         ep.seconds = time.perf_counter() - t0
