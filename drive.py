@@ -7,7 +7,8 @@ hers (arrows: accelerate, decelerate, left, right; space: keep; s: stop; Esc end
 step the car (SPEC 2), the assistant adapts to her rows (SPEC 12) and plans again. ``--keys FILE`` plays a
 file of actions (one a line, as in SPEC 1) through the same code, without a window where there is no
 display (or with ``--headless``). ``--record FILE`` keeps every row (docs/formats.md), continued by her
-next drive; ``adapt.py --drives FILE`` adapts a meta model to her from it. docs/pilot.md: a pilot study.
+next drive; ``adapt.py --drives FILE`` adapts a meta model to her from it. ``--sim highway``: the car drives
+in highway-env (roads without cars), which says where it went. docs/pilot.md: a pilot study.
 """
 import os
 import sys
@@ -44,6 +45,9 @@ def parse_args(argv=None):
                                                                 "keep (default: it waits); with --keys in a window, "
                                                                 "each scripted key is played after S seconds")
     p.add_argument("--headless", action="store_true", help="with --keys: no window, even where there is a display")
+    p.add_argument("--sim", choices=("grid", "highway"), default="grid",
+                   help="where the car drives: the game's grid (default) or highway-env (SPEC 15: the assistant "
+                        "plans on the abstraction of each highway-env state; roads without cars)")
     p.add_argument("--seed", type=int, help="seed of the announcements' random parts (default: the scenario's)")
     p.add_argument("--threads", type=int, default=1, help="torch's CPU threads (default 1: a step's tensors are small, "
                                                           "and more threads wait on each other; benchmarks/drive_latency.py)")
@@ -99,8 +103,18 @@ def main(argv=None):
     if args.start is None and default is None:
         raise UsageError("this scenario gives no start state: give --start p,y,v")
     start = parse_state(args.start or ",".join(map(str, default)), sc)
-    tables = build_tables(sc).to(device_of(args.device))
-    model = driver_model(ck["model"], tables, config.train)
+    sim = None
+    if args.sim == "highway":  # highway-env moves the car; the assistant learns on its planning tables (SPEC 15)
+        from torchstack.cli import require_highway
+        require_highway()
+        from torchstack.drive.highway_drive import HighwayAssistant
+        from torchstack.game.solver import LeaderSolverOptions
+        sim = HighwayAssistant(config, LeaderSolverOptions.from_config(config.solver), device=device_of(args.device))
+        tables = sim.tables
+        model = sim.online_model(driver_model(ck["model"], tables, config.train))
+    else:
+        tables = build_tables(sc).to(device_of(args.device))
+        model = driver_model(ck["model"], tables, config.train)
     rec = open_recording(args.record, tables) if args.record else None
     state = {}
     if args.profile and os.path.exists(args.profile):
@@ -113,7 +127,14 @@ def main(argv=None):
         state = rec.assistant_state(tables.next_state.device)
     assistant = online_assistant(config, ck, tables, state, model=model)
     gen = torch.Generator().manual_seed(sc.seed if args.seed is None else args.seed)
-    drive = PersonDrive(assistant, start, twin, gen)
+    world = None
+    if sim is not None:
+        from torchstack.drive.highway_drive import HighwayWorld
+        from torchstack.game.scenario import state_of
+        world = HighwayWorld(sim, state_of(sc, start), sc.seed if args.seed is None else args.seed)
+        print(f"highway-env: the car drives there from {list(state_of(sc, world.x))}")
+        start = world.x
+    drive = PersonDrive(assistant, start, twin, gen, world=world)
     window = None
     if windowed:
         from torchstack.drive.window import Window
@@ -128,6 +149,10 @@ def main(argv=None):
     finally:
         if window is not None:
             window.close()
+        if world is not None:
+            world.close()
+            print(f"highway-env: {sum(bool(m) for m in world.mismatch)} of {len(world.mismatch)} steps differ from the "
+                  f"game's prediction")
     if args.profile:
         save_profile(args.profile, assistant, -1 if twin is None else twin, source=os.path.abspath(args.ckpt))
         print(f"profile: {args.profile}")

@@ -372,3 +372,24 @@ def test_her_keys_in_the_window_under_xvfb(xvfb, setting, monkeypatch):
         assert window.screen.get_size() == (960, 56 + 3 * 64 + 34 + 310)
     finally:
         window.close()
+
+
+def test_a_scripted_drive_in_highway_env_records_where_highway_env_took_the_car(meta, tmp_path):
+    """drive.py --sim highway: the keys are her actions, each row's next state is highway-env's, which is the
+    game's prediction under the swept rule wherever that predicts no crash, and the drive says how many
+    steps differed."""
+    pytest.importorskip("torchstack.drive.highway", reason="highway-env is an optional extra")
+    from torchstack.drive.highway_drive import HighwayAssistant
+    from torchstack.pilot import load_recording
+    (tmp_path / "k.keys").write_text(KEYS)
+    r = run("drive.py", "--ckpt", meta, "--sim", "highway", "--keys", tmp_path / "k.keys", "--record",
+            tmp_path / "h.pt", "--headless")
+    assert r.returncode == 0, r.stderr
+    tables = HighwayAssistant(Config()).tables
+    rows = load_recording(str(tmp_path / "h.pt"), tables).rows
+    n = len(rows["action"])
+    assert rows["action"].tolist() == KEYED[:n] and n > 0
+    predicted = tables.next_state[rows["state"], rows["assistant"], rows["action"]]
+    safe = torch.tensor([int(x) not in tables.crash_states for x in predicted])
+    assert torch.equal(rows["next_state"][safe], predicted[safe])
+    assert f"highway-env: {int((rows['next_state'] != predicted).sum())} of {n} steps differ" in r.stdout

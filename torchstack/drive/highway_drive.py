@@ -201,34 +201,55 @@ class HighwayAssistant:
         """Driver ``k`` (0-based) from ``start`` in highway-env with ``assistant`` (an
         :class:`~torchstack.drive.online_assistant.OnlineAssistant` on :attr:`tables`, :meth:`online_model`)
         learning from her answers at every step (SPEC 12): its turn at the abstract state, her answer on the
-        abstraction, both actions in highway-env, her row and the adaptation; the next state and the crash
-        are highway-env's (the game's prediction is recorded as the mismatch)."""
-        sc, tables = self.config.scenario, self.tables
+        abstraction, both actions in highway-env (:class:`HighwayWorld`), her row and the adaptation."""
         max_steps = max_steps or self.config.step_limit
-        env = gymnasium.make(HIGHWAY_ID, config=self.config, start=start, max_steps=max_steps)
-        q = float(tables.terminal_reward[tables.goal_index])
-        t0 = time.perf_counter()
+        world = HighwayWorld(self, start, seed, max_steps)
         try:
-            _, info = env.reset(seed=seed)
-            x = state_index(sc, info["state"])
-            ep = HighwayOnlineEpisode([x], [], [], [], reached=bool(info["reached"]))
+            x = world.x
+            ep = HighwayOnlineEpisode([x], [], [], [], reached=world.reached)
             for step in range(max_steps):
-                if ep.reached or ep.crashed:
+                if ep.reached or ep.crashed or world.done:
                     break
                 turn = assistant.turn(x, step, max_steps - ep.steps, generator)
                 b = assistant.simulated_answer(k, turn, driver_action, generator)
-                predicted = assistant.answered(ep, turn, b, k, tables.driver_reward[k])
-                _, _, terminated, truncated, info = env.step((turn.a, b))
-                x = state_index(sc, info["state"])
-                reached = bool(info["reached"]) and not info["crashed"]
-                ep.rewards[-1] += q * (int(reached) - int(predicted == tables.goal_index))  # q where highway-env says
-                ep.states[-1], ep.reached, ep.crashed = x, reached, bool(info["crashed"])
-                ep.mismatch.append(mismatch_causes(state_of(sc, predicted), info["state"],
-                                                   predicted in tables.crash_states, ep.crashed))
-                if terminated or truncated:
-                    break
+                x = world.step(ep, turn.a, b, assistant.answered(ep, turn, b, k, self.tables.driver_reward[k]))
             assistant.drives += 1
         finally:
-            env.close()
-        ep.seconds = time.perf_counter() - t0
+            world.close()
+        ep.mismatch, ep.seconds = world.mismatch, world.seconds
         return ep
+
+
+class HighwayWorld:
+    """highway-env as the world of a drive that the game steps first (an online drive, a person's): made at
+    ``start`` [p, y, v] with ``seed``; :meth:`step` plays both actions there and corrects the episode's last
+    step, the game's prediction, to what highway-env did (its next state, its crash check, q where it says the
+    goal is reached), keeping the difference as the step's mismatch causes (:attr:`mismatch`)."""
+
+    def __init__(self, sim: HighwayAssistant, start: tuple, seed: int = 0, max_steps: int | None = None):
+        self.scenario, self.tables = sim.config.scenario, sim.tables
+        self.env = gymnasium.make(HIGHWAY_ID, config=sim.config, start=start, max_steps=max_steps or sim.config.step_limit)
+        self.t0 = time.perf_counter()
+        _, info = self.env.reset(seed=seed)
+        self.x, self.reached, self.done = state_index(self.scenario, info["state"]), bool(info["reached"]), False
+        self.mismatch: list = []
+        self.seconds = 0.0
+
+    def step(self, ep: Episode, a: int, b: int, predicted: int) -> int:
+        """Both actions in highway-env after the game stepped ``ep`` to ``predicted``; returns the next state."""
+        tables, sc = self.tables, self.scenario
+        q = float(tables.terminal_reward[tables.goal_index])
+        _, _, terminated, truncated, info = self.env.step((a, b))
+        self.x = state_index(sc, info["state"])
+        reached = bool(info["reached"]) and not info["crashed"]
+        ep.rewards[-1] += q * (int(reached) - int(predicted == tables.goal_index))  # q where highway-env says
+        ep.states[-1], ep.reached, ep.crashed = self.x, reached, bool(info["crashed"])
+        self.mismatch.append(mismatch_causes(state_of(sc, predicted), info["state"], predicted in tables.crash_states,
+                                             ep.crashed))
+        self.done = bool(terminated or truncated)
+        self.seconds = time.perf_counter() - self.t0
+        return self.x
+
+    def close(self) -> None:
+        self.seconds = time.perf_counter() - self.t0
+        self.env.close()

@@ -48,9 +48,12 @@ class PersonDrive:
     assistant announces, then :meth:`answer` with her action, until :attr:`over`; :meth:`finish` once."""
 
     def __init__(self, assistant: OnlineAssistant, start: int, twin: int | None = None,
-                 generator: torch.Generator | None = None, max_steps: int | None = None):
+                 generator: torch.Generator | None = None, max_steps: int | None = None, world=None):
         tables = assistant.tables
         self.assistant, self.twin, self.generator = assistant, twin, generator
+        self.world = world
+        """Where the car drives: None for the game's grid, or a simulator that each step also goes through and
+        whose next state and crash stand (:class:`~torchstack.drive.highway_drive.HighwayWorld`, ``--sim highway``)."""
         self.max_steps = max_steps or step_limit(assistant.plan_cfg, tables.config)
         self.x = int(start)
         self.episode = OnlineEpisode([self.x], [], [], [], reached=(self.x == tables.goal_index))
@@ -71,7 +74,8 @@ class PersonDrive:
     @property
     def over(self) -> bool:
         ep = self.episode
-        return ep.reached or ep.crashed or ep.steps >= self.max_steps or self.stopped is not None
+        return ep.reached or ep.crashed or ep.steps >= self.max_steps or self.stopped is not None \
+            or (self.world is not None and self.world.done)
 
     @property
     def outcome(self) -> str:
@@ -106,6 +110,8 @@ class PersonDrive:
         k = 0 if self.twin is None else self.twin
         reward = self._unknown if self.twin is None else a.her_utility(self.twin, turn.step)
         x2 = a.answered(self.episode, turn, int(b), k, reward)
+        if self.world is not None:  # what the simulator did stands (the game's prediction is its mismatch)
+            x2 = self.world.step(self.episode, turn.a, int(b), x2)
         c = self.episode.coefficients[-1]
         row = Row(self.index, turn.step, turn.x, turn.u.detach().clone(), turn.a, int(b), a.policies[turn.index],
                   int(a.plan_steps[turn.index]), turn.explored, turn.fallback, bool(timed_out), x2, c,
