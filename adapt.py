@@ -133,10 +133,14 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
                               LeaderSolverOptions.from_config(config.solver), parallel=parallel)
     adapted_path = os.path.join(out, f"{stem}.type{k + 1}.adapted.pt")
     solver, pc = LeaderSolverOptions.from_config(config.solver), config.plan
-    choice, plan_params = None, params
-    if config.adapt.plan_choice == "guarded" and not sc.traffic and args.sim == "grid":  # issue 29
+    choice, plan_params, sim = None, params, None
+    if args.sim == "highway":
+        from torchstack.drive.highway_drive import HighwayAssistant
+        sim = HighwayAssistant(config, solver, parallel, device)
+    if config.adapt.plan_choice == "guarded" and not sc.traffic and (sim is None or sim.without_cars):  # issue 29
         from torchstack.drive.choice import guarded_plan
-        choice, plan_params, values = guarded_plan(tables_d, model, p_meta, params, k, config, solver, parallel)
+        on = (tables_d, model, config) if sim is None else (sim.tables, sim.planning_model(model), sim.config)
+        choice, plan_params, values = guarded_plan(on[0], on[1], p_meta, params, k, on[2], solver, parallel)
     if parallel.is_writer:
         extra = {} if choice is None else {"plan_kappa": choice}
         if choice is not None and choice < 1:  # what the planner uses for her: the chosen model's utility and decisions
@@ -145,10 +149,8 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
         save_atomic(model_checkpoint("adapted", config, model, params, driver_type=k + 1,
                                      source=os.path.abspath(args.ckpt), adapt_seed=seed, **extra), adapted_path)
 
-    if args.sim == "highway":  # Alg. 4 on the abstraction of each highway-env state (SPEC 15)
-        from torchstack.drive.highway_drive import HighwayAssistant
-        sim = HighwayAssistant(config, solver, parallel, device)
-        g, w = sim.model_of("adapted", k, model, params)
+    if sim is not None:  # Alg. 4 on the abstraction of each highway-env state (SPEC 15)
+        g, w = sim.model_of("adapted", k, model, plan_params)
         ep = sim.drive(g, w, k, state_of(sc, start), seed, config.step_limit, render=bool(args.video))
     elif sc.traffic:  # a new plan at every step, with the vehicles where they will be (SPEC 14)
         from torchstack.drive.traffic import Road, leader_coefficients, run_traffic_episode, traffic_planner

@@ -211,10 +211,13 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
                                                        sigma=model.sigma(learned[s]) if learned.get(s) is not None
                                                        else None)
                                     for s in ("adapted", "meta", "scratch", "oracle") if s in models}
-        if "adapted" in models and config.adapt.plan_choice == "guarded" and road is None and args.sim == "grid":
-            plan_choices[k + 1], p_plan = _guard(config, tables, model, k, p_meta, p_adapted, solver, parallel)
+        p_served = p_adapted  # what plans for her as "adapted"
+        if "adapted" in models and config.adapt.plan_choice == "guarded" and road is None and \
+                (sim is None or sim.without_cars):  # one plan serves every step: the guard (issue 29)
+            on = (config, tables, model) if sim is None else (sim.config, sim.tables, sim.planning_model(model))
+            plan_choices[k + 1], p_served = _guard(*on, k, p_meta, p_adapted, solver, parallel)
             if plan_choices[k + 1]["kappa"] < 1:  # a plan nearer the meta model serves her better, as the adapted one sees it
-                models["adapted"], learned["adapted"] = model.utility(p_plan), p_plan
+                models["adapted"], learned["adapted"] = model.utility(p_served), p_served
         needed = sorted((set(schemes) - {"online", "idm"}) | ({"adapted"} if k in forced_cases else set()))  # one order
         # the oracle knows her sigma; a model that learns her engagement plans with its s_t (SPEC 17)
         knows = lambda s: sc.driver_sigma(k) if s == "oracle" else (  # noqa: E731
@@ -232,13 +235,13 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
         if args.drives:  # one driver, D drives in a row from seeded starts, the same under every scheme
             order = torch.randint(len(starts_of[k]), (args.drives,), generator=torch.Generator().manual_seed(seed + k))
             drive_starts = [starts_of[k][int(i)] for i in order]
-            chosen = {"adapted": p_adapted, "meta": p_meta, "scratch": p_scratch}
+            chosen = {"adapted": p_served, "meta": p_meta, "scratch": p_scratch}
             for scheme in schemes:
                 episodes += _drives(args, config, tables, model, p_meta, k, scheme, plans.get(scheme), drive_starts,
                                     gen, parallel, road, sim, chosen.get(scheme))
         for scheme in schemes if args.sim == "highway" and not args.drives else ():  # the drives in highway-env (SPEC 15)
             if scheme != "idm":
-                g, w = sim.model_of(scheme, k, model, {"adapted": p_adapted, "meta": p_meta,
+                g, w = sim.model_of(scheme, k, model, {"adapted": p_served, "meta": p_meta,
                                                        "scratch": p_scratch}.get(scheme))
             for start in starts_of[k]:
                 for e in range(n_eps):

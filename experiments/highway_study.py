@@ -48,7 +48,7 @@ def runs(args):
     for name in args.scenarios.split(","):
         for s in range(args.seeds):
             for rule in args.rules.split(","):
-                yield name, s, rule, os.path.join(args.out, name, f"s{s}", rule)
+                yield name, s, rule, os.path.join(args.out, name, f"s{s}", rule + (f"-{args.tag}" if args.tag else ""))
 
 
 def run(args):
@@ -70,8 +70,9 @@ def run(args):
         else:
             how = ["--starts", starts(cfg, args.starts_per_type, 1000 + s), "--schemes", SCHEMES,
                    "--set", f"highway.lane_change={rule}"]
+        sets = [x for kv in args.set for x in ("--set", kv)]
         subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--ckpt", ck, *config, "--sim", "highway",
-                        *how, "--no-figures", "--out", out, *data], check=True, stdout=subprocess.DEVNULL)
+                        *how, *sets, "--no-figures", "--out", out, *data], check=True, stdout=subprocess.DEVNULL)
 
 
 def report(args):
@@ -105,6 +106,9 @@ def main(argv=None):
     p.add_argument("--starts-per-type", type=int, default=20)
     p.add_argument("--out", default=os.path.join(ROOT, "experiments", "out", "highway"))
     p.add_argument("--report", action="store_true", help="print the table of the finished runs and stop")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="passed on to evaluate.py (e.g. adapt.plan_choice=guarded for checkpoints made before it)")
+    p.add_argument("--tag", default="", help="a suffix of the runs' folders (OUT/NAME/sS/RULE-TAG), for a variant")
     p.add_argument("--online", type=int, metavar="D", help="instead: D drives in a row per type from seeded starts "
                    "with the online scheme beside adapted, meta and the oracle (roads without cars: paper, drivers)")
     args = p.parse_args(argv)

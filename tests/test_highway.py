@@ -189,6 +189,7 @@ def test_evaluate_and_adapt_drive_in_highway_env(tmp_path):
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "res" / "results.json").read_text())
     assert res["sim"] == "highway" and len(res["episodes"]) == 8
+    assert set(res["plan_choice"]) == {"1", "3"}  # no cars: the guard chooses on the planning tables (issue 29)
     idm = [e for e in res["episodes"] if e["scheme"] == "idm"]
     assert len(idm) == 2 and not any(e["crashed"] for e in idm)  # highway-env's own car brakes for the obstacles
     for e in res["episodes"]:

@@ -78,14 +78,23 @@ class HighwayAssistant:
         self.options, self.parallel = options, parallel
         self._plans = {}
 
+    @property
+    def without_cars(self) -> bool:
+        """No car but hers on the road (no scenario traffic, no IDM traffic): one plan serves every step."""
+        return not self.config.scenario.traffic and self.config.highway.traffic != "idm"
+
+    def planning_model(self, model):
+        """``model``'s kind on the planning tables (the same parameters plan there)."""
+        return driver_model(model.kind, self.tables, self.config.train)
+
     def online_model(self, model):
-        """The driver model an online assistant learns on in highway-env: ``model``'s kind on the planning
-        tables; refused in one line where the road has cars (online learning among highway-env's cars, whose
-        plans are made on each step's abstraction, is not built)."""
-        if self.config.scenario.traffic or self.config.highway.traffic == "idm":
+        """The driver model an online assistant learns on in highway-env (:meth:`planning_model`); refused in one
+        line where the road has cars (online learning among highway-env's cars, whose plans are made on each
+        step's abstraction, is not built)."""
+        if not self.without_cars:
             raise ConfigError("online learning in highway-env among cars is not built (issue 27); drive a road "
                               "without traffic (and highway.traffic = \"scenario\")")
-        return driver_model(model.kind, self.tables, self.config.train)
+        return self.planning_model(model)
 
     def model_of(self, scheme: str, k: int, model, params):
         """``(g [S, mL, mF] or None, w [6])``: the planner's driver model under ``scheme`` (the model's
@@ -98,7 +107,7 @@ class HighwayAssistant:
         if getattr(model, "engaged", False):
             raise ConfigError('highway-env drives of a model that learns her engagement (train.engagement = "learned") '
                               'are not built (SPEC 17); meta-train with train.engagement = "fixed" for --sim highway')
-        on_these = driver_model(model.kind, self.tables, self.config.train)
+        on_these = self.planning_model(model)
         w = on_these.coefficients(params) if model.kind != "tabular" else leader_coefficients(self.tables)
         return on_these.utility(params).detach(), w
 
