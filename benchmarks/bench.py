@@ -179,7 +179,6 @@ def paper(args, device):
     from torchstack.learn.adaptation import adapt_utility
     from torchstack.config import load_config
     from torchstack.learn.data import generate_dataset
-    from torchstack.game.solver import solve_leader
     from torchstack.drive.planning import make_plan, run_episode
     from torchstack.game.scenario import build_tables, state_index
     from torchstack.training import fresh_state, train, training_pool
@@ -209,6 +208,8 @@ def paper(args, device):
         B = 3 * torch.randn(n, 6, 6, generator=g).to(device)
         for name, v in side_by_side(lambda: timed(lambda: use_solver_fn()(A, B, 10.0), device, 3), solvers).items():
             out[f"leader_subproblems_per_s_batch{n}" + ("" if name == "now" else f"_{name}")] = n / v
+            if n == 1000:  # issue 30's name for the batch of 1,000
+                out["leader_solves_per_s" + ("" if name == "now" else f"_{name}")] = n / v
     model = tables.driver_reward[0]
     record("planning_step_ms", lambda: 1000 * timed(lambda: make_plan(tables, model, 0), device, 5))
     record("online_step_ms", lambda: online_step_ms(device)["online_step_ms"])
@@ -230,8 +231,31 @@ def paper(args, device):
                 run_episode(tables, make_plan(tables, model, k), k, state_index(config.scenario, starts[k]))
         out["full_pipeline_s"] = time.perf_counter() - t0
         out["full_pipeline_meta_training_s"] = t_train - t0
+        for name in solvers:  # `python train.py` itself, each leader solver in turn (data made once beforehand)
+            out["train_py_s" + ("" if name == "now" else f"_{name}")] = train_py_s(name, args.tmp, device)
     out["peak_memory_mb"] = peak_mb(device)
     return out
+
+
+def train_py_s(solver_name: str, tmp: str, device) -> float:
+    """Wall seconds of ``python train.py`` (the default: residual model, 300 iterations) in a fresh process with
+    leader solver ``solver_name`` (:func:`use_solver`), its decision trees reloaded from ``tmp`` (made there by
+    a one-iteration run first, not timed): what a user waits for, start-up included."""
+    data = os.path.join(tmp, "bench-train-data")
+    code = ("import runpy, sys; sys.path.insert(0, {b!r}); import bench; bench.use_solver({n!r}); "
+            "sys.argv = ['train.py', *sys.argv[1:]]; runpy.run_path({t!r}, run_name='__main__')").format(
+        b=os.path.join(ROOT, "benchmarks"), n=solver_name, t=os.path.join(ROOT, "train.py"))
+    common = ["--no-progress", "--data-dir", data, "--logdir", os.path.join(tmp, "bench-train-runs"), "--device",
+              str(device)]
+    cks = [os.path.join(tmp, f"bench-train-{w}.pt") for w in ("warm-up", solver_name)]
+    for ck in cks:
+        if os.path.exists(ck):
+            os.remove(ck)
+    subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *common, "--ckpt", cks[0], "--iters", "1"],
+                   check=True, stdout=subprocess.DEVNULL)
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", code, *common, "--ckpt", cks[1]], check=True, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - t0
 
 
 def online_step_ms(device, drives: int = 3) -> dict:
