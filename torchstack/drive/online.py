@@ -196,11 +196,20 @@ def online_loss(model, tables: Tables, theta, plans: torch.Tensor, steps: torch.
     and as her on-policy rows pile up a mean would shrink the pull of the informative ones. Her
     continuation is differentiated, not held fixed: it moves with the coefficients as much as her
     stage utility does, and a loss with it held fixed has its minimum elsewhere after each update."""
+    return _loss_and_continuation(model, tables, theta, plans, steps, which, leader, action, state, anchor, prior,
+                                  road)[0]
+
+
+def _loss_and_continuation(model, tables: Tables, theta, plans, steps, which, leader, action, state, anchor, prior,
+                           road):
+    """:func:`online_loss` and, detached, her rows' continuation ``[N, mL, mF]`` it was computed with (what
+    :func:`posterior_precision` takes at the same theta: one DP serves both)."""
     params, log_lam = theta
     lam = torch.exp(log_lam)
     g = model.utility(params)
     w = vehicle_coefficients(model, params, tables) if among(road) else None
-    B = g[state] + row_continuations(tables, g, lam, plans, which, state, road, w, steps)
+    cont = row_continuations(tables, g, lam, plans, which, state, road, w, steps)
+    B = g[state] + cont
     if among(road):
         B = B + vehicle_rows(road, w, steps[which], state)
     logp = torch.log_softmax(lam * torch.einsum("na,nab->nb", leader, B), dim=-1)
@@ -208,7 +217,7 @@ def online_loss(model, tables: Tables, theta, plans: torch.Tensor, steps: torch.
     if anchor is not None:
         d = model.prior_part(params) - model.prior_part(anchor[0])
         loss = loss + (0.5 / prior ** 2) * ((d * d).sum() + (log_lam - anchor[1]) ** 2)
-    return loss
+    return loss, cont.detach()
 
 
 def project_theta(model, theta):
@@ -218,11 +227,12 @@ def project_theta(model, theta):
 
 
 def posterior_precision(model, tables: Tables, theta, rows: tuple, prior: float, with_lam: bool,
-                        road: Road | None = None) -> torch.Tensor:
+                        road: Road | None = None, continuation: torch.Tensor | None = None) -> torch.Tensor:
     """``[P, P]`` the precision of the Laplace posterior of v = w (or (w, log lam)) after her rows:
     1/prior^2 I plus the sum of their Fisher information (:func:`fisher`, with each row's
     continuation at theta), the Gauss-Newton Hessian of :func:`online_loss` in v (its stage part;
-    among traffic with the vehicles' part of her stage utility and its derivative in w)."""
+    among traffic with the vehicles' part of her stage utility and its derivative in w). ``continuation``: her
+    rows' continuation at theta where the caller has it (:func:`row_continuations`; else computed here)."""
     plans, steps, which, leader, _, state = rows
     P = 6 + int(with_lam)
     prec = torch.eye(P, dtype=leader.dtype, device=leader.device) / prior ** 2
@@ -232,7 +242,8 @@ def posterior_precision(model, tables: Tables, theta, rows: tuple, prior: float,
     g = model.utility(params)
     extra, jac = vehicle_part(model, tables, params, road, steps[which], state)
     w = vehicle_coefficients(model, params, tables) if among(road) else None
-    cont = row_continuations(tables, g, torch.exp(log_lam), plans, which, state, road, w, steps)
+    cont = row_continuations(tables, g, torch.exp(log_lam), plans, which, state, road, w, steps) \
+        if continuation is None else continuation
     if extra is not None:
         cont = cont + extra
     return prec + fisher(model, theta, state, cont, leader, with_lam, jac).sum(0)
@@ -280,13 +291,14 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
         params, log_lam = theta
         w = model.coefficients(params)
 
-        def loss_v(v):
+        def loss_v(v, parts=False):
             lam_part = v[6] if with_lam else log_lam
-            return online_loss(model, tables, (model.with_coefficients(params, v[:6]), lam_part), *rows,
-                               anchor=anchor, prior=prior, road=road)
+            out = _loss_and_continuation(model, tables, (model.with_coefficients(params, v[:6]), lam_part), *rows,
+                                         anchor=anchor, prior=prior, road=road)
+            return out if parts else out[0]
         v = torch.cat([w, log_lam.reshape(1)]) if with_lam else w
-        g, now = grad_and_value(loss_v)(v)
-        step = torch.linalg.solve(posterior_precision(model, tables, theta, rows, prior, with_lam, road), g)
+        g, (now, cont) = grad_and_value(lambda u: loss_v(u, parts=True), has_aux=True)(v)
+        step = torch.linalg.solve(posterior_precision(model, tables, theta, rows, prior, with_lam, road, cont), g)
         step = torch.cat([trust_region(step[:6], radius), step[6:].clamp(-1.0, 1.0)])
         now, t = float(now), 1.0
         for _ in range(8):  # backtracking: a step is taken only where the projected point lowers the loss

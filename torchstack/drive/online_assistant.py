@@ -275,7 +275,7 @@ class OnlineAssistant:
         fits = [adapt_online(self.model, self.tables, self.theta_meta, rows, o.steps, o.prior, start=start,
                              with_lam=o.estimate_lam, alpha=self.adapt.alpha, road=self.road) for start in starts]
         losses = [float(online_loss(self.model, self.tables, th, *rows, anchor=self.theta_meta, prior=o.prior,
-                                    road=self.road)) for th in fits]
+                                    road=self.road)) for th in fits] if len(fits) > 1 else [0.0]
         self.theta = fits[int(losses[-1] < losses[0])]  # the better of the warm and the meta start (not convex)
 
     def _succeeds(self, plan, x: int, step: int, steps_left: int) -> bool:
