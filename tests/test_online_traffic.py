@@ -161,3 +161,48 @@ def test_a_move_into_a_vehicle_ends_the_online_drive_crashed():
     assert ep.crashed and not ep.reached and ep.steps == 1 and len(a.rows) == 1
     ep2 = a.drive(0, state_index(sc, (0, 0, 0)), torch.Generator().manual_seed(0), max_steps=20)
     assert ep2.steps > 1 and len(a.rows) == 1 + ep2.steps  # the next drive goes on from where she is learned
+
+
+def test_each_plans_states_are_those_within_the_horizon_of_its_rows_by_brute_force():
+    """local_states on a 30-position road: slot 0 is the goal, each plan's set is every state within 1..T moves
+    of its rows (breadth-first search), and within the set the successor table is the road's."""
+    from torchstack.drive.reach import local_states
+    sc = dataclasses.replace(ScenarioConfig(), positions=30, obstacles=((4, 1), (9, 0), (21, 0)), goal=(29, 0, 0))
+    tables = build_tables(sc)
+    ns, T = tables.next_state, sc.horizon
+    rows = torch.tensor([state_index(sc, x) for x in ((0, 1, 0), (3, 2, 2), (12, 0, 1), (20, 1, 2))])
+    which = torch.tensor([0, 0, 1, 2])
+    loc = local_states(ns, tables.goal_index, rows, which, 3, T)
+    for p in range(3):
+        layers, frontier = [], set()
+        for x in rows[which == p].tolist():
+            frontier |= set(ns[x].flatten().tolist())
+        for _ in range(T):  # the states 1, 2, ..., T moves from her rows
+            layers.append(frontier)
+            frontier = {int(y) for x in frontier for y in ns[x].flatten().tolist()}
+        want = set().union(*layers)
+        mine = loc.index[p].tolist()
+        assert mine[0] == tables.goal_index
+        assert want | {tables.goal_index} == {x for x in mine if loc.local_of[p, x] == mine.index(x)}
+        for x in set().union(*layers[:-1]):  # where her DP runs (stages 1..T-1): its moves stay in the set
+            assert torch.equal(loc.index[p][loc.next_state[p, int(loc.local_of[p, x])]], ns[x])
+    assert loc.index.shape[1] < tables.num_states / 2  # a fraction of the road
+
+
+def test_her_continuations_on_each_plans_own_states_equal_those_on_every_state(road):
+    """row_continuations among traffic with each plan's DP on its rows' states (the default) equals the DP on
+    every state, values and their gradient in w bit for bit."""
+    from torchstack.drive.online import row_continuations, vehicle_coefficients
+    model = driver_model("residual", road.tables, TrainConfig())
+    w0 = true_coefficients(road.tables)[1]
+    r = torch.zeros(road.tables.num_states, 6, 6, dtype=torch.float64)
+    plans, steps, which, _, _, state = drive_rows_among_traffic(road, model, (w0, r)).rows_now()
+    out = []
+    for local in (True, False):
+        w = w0.clone().requires_grad_(True)
+        p = model.with_coefficients((w0, r), w)
+        c = row_continuations(road.tables, model.utility(p), 10.0, plans, which, state, road,
+                              vehicle_coefficients(model, p, road.tables), steps, local=local)
+        weight = torch.linspace(-1, 1, c.numel(), dtype=c.dtype).view(c.shape)
+        out.append((c.detach(), torch.autograd.grad((weight * c).sum(), w)[0]))
+    assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])

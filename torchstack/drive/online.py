@@ -42,6 +42,7 @@ from ..game.solver import LeaderSolverOptions
 from ..learn.data import Records
 from ..learn.meta import inner_step, tree_map, trust_region
 from .information import fisher
+from .reach import local_states, on_local
 from .planning import planner_terminal
 
 LOG_LAM_RANGE = (math.log(0.1), math.log(1000.0))
@@ -143,17 +144,21 @@ def vehicle_rows(road: Road, w: torch.Tensor, steps: torch.Tensor, states: torch
 
 def row_continuations(tables: Tables, utility: torch.Tensor, lam, plans: torch.Tensor, which: torch.Tensor,
                       states: torch.Tensor, road: Road | None = None, w: torch.Tensor | None = None,
-                      steps: torch.Tensor | None = None) -> torch.Tensor:
+                      steps: torch.Tensor | None = None, local: bool = True) -> torch.Tensor:
     """gamma V^F_1(f(x_n, ., .)) ``[N, mL, mF]`` of each of her rows under the driver model
     ``utility [S, mL, mF]`` and rationality ``lam``: her DP against the plan the assistant had
     announced when she answered (``plans [P, T, S, mL]``, ``which [N]`` each row's plan), for she
     weighed the future announced then. A softmax DP per plan, differentiable in the model.
     Among traffic (``road``): plan p was made at episode step ``steps[p]``, its stages among the
-    vehicles of that step as the model sees them (coefficients ``w [6]``), 0 after a collision."""
+    vehicles of that step as the model sees them (coefficients ``w [6]``), 0 after a collision; each plan's
+    DP runs on the states its rows' continuations reach (``local``, :mod:`torchstack.drive.reach`: the same
+    values as on every state)."""
     cfg = tables.config
     ns = tables.next_state
     if not states.numel():
         return torch.zeros(0, *ns.shape[1:], dtype=utility.dtype, device=utility.device)
+    if among(road) and local:
+        return _local_continuations(tables, utility, lam, plans, which, states, road, w, steps)
     g, alive = utility, None
     if among(road):
         known, inv = torch.unique(steps, return_inverse=True)
@@ -167,6 +172,24 @@ def row_continuations(tables: Tables, utility: torch.Tensor, lam, plans: torch.T
     if alive is None:
         return cont
     return torch.where(alive[0][which, states], cont, torch.zeros_like(cont))
+
+
+def _local_continuations(tables, utility, lam, plans, which, states, road, w, steps):
+    """:func:`row_continuations` among traffic with each plan's DP on its own states (:func:`local_states`)."""
+    cfg, ns = tables.config, tables.next_state
+    T = plans.shape[1]
+    loc = local_states(ns, tables.goal_index, states, which, plans.shape[0], T)
+    known, inv = torch.unique(steps, return_inverse=True)
+    st = stack_stages([road.stages(k) for k in known.tolist()])
+    collide = on_local(st.collide[inv], loc.index, 2)  # [P, T, L, mL, mF]
+    here = StageTables(0, collide, (), st.cells[inv])
+    extra = traffic_utility(road.terms.at(loc.index[:, None]), here, w, float(cfg.leader_costs.c3), cfg.gamma)
+    g = tuple(utility[loc.index] + extra[:, t] for t in range(T))
+    V, _ = driver_best_response(loc.next_state, g, tables.terminal_reward[loc.index], on_local(plans, loc.index, 2),
+                                cfg.sigma, lam, cfg.gamma, None if tables.arrival_goal is None else 0,
+                                alive=(~collide).transpose(0, 1))  # [P, T+1, L]
+    cont = cfg.gamma * V[:, 1][which[:, None, None], loc.local_of[which[:, None, None], ns[states]]]
+    return torch.where(~st.collide[inv][which, 0, states], cont, torch.zeros_like(cont))
 
 
 def drive_rows(rows: Records, policies: torch.Tensor, row_plan: torch.Tensor, mF: int,

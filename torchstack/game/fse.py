@@ -67,13 +67,17 @@ def composite(g: torch.Tensor, V_next: torch.Tensor, next_state: torch.Tensor, g
               alive: torch.Tensor | None = None) -> torch.Tensor:
     """Composite utility g(x, a, b) + gamma V_{t+1}(f(x, a, b)) (eq. 6).
 
-    ``g [..., S, mL, mF]``, ``V_next [..., S]``, ``next_state [S, mL, mF]`` -> ``[..., S, mL, mF]``.
-    ``alive [S, mL, mF]`` (traffic, SPEC 14): where False the move ends the episode (a collision),
-    and nothing follows it.
+    ``g [..., S, mL, mF]``, ``V_next [..., S]``, ``next_state [S, mL, mF]`` -> ``[..., S, mL, mF]``; or
+    ``next_state [P, S, mL, mF]`` with ``V_next [P, S]``: a state space of its own per leading index (the
+    states some rows need, ``torchstack.drive.online``). ``alive [S, mL, mF]`` (traffic, SPEC 14): where
+    False the move ends the episode (a collision), and nothing follows it.
     """
+    if next_state.dim() == 3:
+        V = V_next[..., next_state]
+    else:
+        V = torch.gather(V_next, -1, next_state.flatten(-3)).view(next_state.shape)
     if alive is None:
-        return g + gamma * V_next[..., next_state]
-    V = V_next[..., next_state]
+        return g + gamma * V
     return g + gamma * torch.where(alive, V, torch.zeros_like(V))
 
 
@@ -208,7 +212,7 @@ def driver_best_response(next_state: torch.Tensor, driver_reward: torch.Tensor, 
         ``(V^F [..., T+1, S], y^F [..., T, S, mF])``.
     """
     T = len(sigma)
-    S, mL, mF = next_state.shape
+    S, mL, mF = next_state.shape[-3:]  # [P, S, mL, mF]: one state space per plan (composite)
     batch = torch.broadcast_shapes(at_stage(driver_reward, 0).shape[:-3], leader_policy.shape[:-3])
     q = terminal_reward.expand(*batch, S)
     V, Y = [q], []

@@ -1,0 +1,66 @@
+"""The states her rows' continuations reach (issues 28 and 30): her DP against each plan on those alone.
+
+Among traffic every row of hers was answered under its own plan (a plan per episode step), and her
+continuation gamma V^F_1(f(x_n, a, b)) needs her values at stage 1 only at the states one move from
+x_n, those at stage 2 only one move further, and so on to the horizon: on a road longer than the car
+goes in T steps, a fraction of the road. :func:`local_states` gives each plan its own state space, the
+goal first and then the states within ``T`` moves of its rows (padded to the largest set with states
+whose values nothing needs), with the successor table in that space, so that
+:func:`~torchstack.game.fse.driver_best_response` runs on ``[P, L]`` instead of ``[P, S]`` states with
+the same arithmetic per state (``composite`` takes a per-plan successor table).
+
+Tensors in, tensors out: ``next_state [S, mL, mF]``, ``rows [N]`` (flat states) and ``which [N]`` (each
+row's plan, 0..P-1).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+
+class LocalStates(NamedTuple):
+    """Each plan's own state space."""
+
+    index: torch.Tensor
+    """``[P, L]`` int64: the flat state of each local slot; slot 0 is the goal."""
+    local_of: torch.Tensor
+    """``[P, S]`` int64: the local slot of each flat state (0, the goal's, where the state is not in the set:
+    only states whose values nothing needs have successors there)."""
+    next_state: torch.Tensor
+    """``[P, L, mL, mF]`` int64: the successor table in local slots."""
+
+
+def local_states(next_state: torch.Tensor, goal: int, rows: torch.Tensor, which: torch.Tensor, plans: int,
+                 stages: int) -> LocalStates:
+    """:class:`LocalStates` of ``plans`` plans: for plan p the goal and every state within ``stages`` moves of
+    the successors of its rows (``rows [N]`` with ``which [N] == p``), the states that her values at stages
+    1..``stages`` are needed at."""
+    S = next_state.shape[0]
+    dev = next_state.device
+    step = torch.zeros(S, S, dtype=torch.float64, device=dev)  # step[x, y] = 1: one move goes from x to y
+    step[torch.arange(S, device=dev)[:, None], next_state.flatten(1)] = 1.0
+    seed = torch.zeros(plans, S, dtype=torch.float64, device=dev)
+    seed[which, rows] = 1.0
+    frontier = (seed @ step) > 0  # stage 1: one move from her rows
+    reached = frontier.clone()
+    for _ in range(stages - 1):
+        frontier = (frontier.to(step.dtype) @ step) > 0
+        reached |= frontier
+    reached[:, goal] = True
+    L = int(reached.sum(1).max())
+    rank = torch.where(reached, 1, 2) - (torch.arange(S, device=dev) == goal).long()  # goal 0, reached 1, others 2
+    index = torch.sort(rank, dim=1, stable=True).indices[:, :L]
+    local_of = torch.zeros(plans, S, dtype=torch.long, device=dev)
+    local_of.scatter_(1, index, torch.arange(L, device=dev).expand(plans, L))
+    local_of = torch.where(reached, local_of, torch.zeros_like(local_of))
+    nxt = local_of.gather(1, next_state[index].flatten(1)).view(plans, L, *next_state.shape[1:])
+    return LocalStates(index, local_of, nxt)
+
+
+def on_local(x: torch.Tensor, index: torch.Tensor, dim: int) -> torch.Tensor:
+    """``x [P, ..., S (at dim), ...]`` at each plan's local states ``index [P, L]``: ``[P, ..., L, ...]``."""
+    shape = [1] * x.dim()
+    shape[0], shape[dim] = index.shape
+    idx = index.view(shape).expand(*x.shape[:dim], index.shape[1], *x.shape[dim + 1:])
+    return torch.gather(x, dim, idx)
