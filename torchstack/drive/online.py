@@ -43,6 +43,7 @@ from ..learn.data import Records
 from ..learn.meta import inner_step, tree_map, trust_region
 from .information import fisher
 from .reach import local_states, on_local
+from .traffic import XSet
 from .planning import planner_terminal
 
 LOG_LAM_RANGE = (math.log(0.1), math.log(1000.0))
@@ -65,18 +66,24 @@ def vehicle_coefficients(model, params, tables: Tables) -> torch.Tensor:
 
 def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSolverOptions = LeaderSolverOptions(),
             parallel=LOCAL, terminal: str = "none", terminal_stages: int = 0, road: Road | None = None,
-            w: torch.Tensor | None = None, step: int = 0):
+            w: torch.Tensor | None = None, step: int = 0, at: int | None = None):
     """The planner's FSE with driver model ``utility [S, mL, mF]`` as both players' utility (Alg. 4)
     and rationality ``lam``: ``(announced y^L [T, S, mL], her V^F under the model [T+1, S], her
     predicted response y^F [T, S, mF])``; ``terminal``: its value beyond the horizon
     (:func:`~torchstack.drive.planning.planner_terminal`). Among traffic (``road``): the plan made at
-    episode ``step``, the model seeing the vehicles with coefficients ``w [6]``."""
+    episode ``step``, the model seeing the vehicles with coefficients ``w [6]``; with ``at``, on X_set of that
+    state (:class:`~torchstack.drive.traffic.XSet`: the same where its rows and the drive look; keep, 0 elsewhere)."""
     cfg = tables.config
     VT = planner_terminal(tables, utility, terminal, terminal_stages)
     g, alive = (road.utility(utility, w, step), road.alive(step)) if among(road) else (utility, None)
-    fse = fse_dp(tables.next_state, g, g, VT, cfg.sigma, lam, cfg.gamma, tables.arrival_goal, options, parallel,
-                 alive=alive)
-    return fse.leader_policy, fse.driver_value, fse.driver_response
+    ns, goal, sub = tables.next_state, tables.arrival_goal, None
+    if among(road) and at is not None:
+        sub = XSet(tables, alive, at)
+        ns, alive, goal, VT, g = sub.next_state, sub.alive, sub.goal, sub.cut_values(VT), tuple(sub.cut(h) for h in g)
+    fse = fse_dp(ns, g, g, VT, cfg.sigma, lam, cfg.gamma, goal, options, parallel, alive=alive)
+    if sub is None:
+        return fse.leader_policy, fse.driver_value, fse.driver_response
+    return sub.full(fse.leader_policy), sub.full(fse.driver_value[..., None], False)[..., 0], sub.full(fse.driver_response)
 
 
 def reaches(tables: Tables, policy: torch.Tensor, response: torch.Tensor, x: int, steps: int) -> bool:

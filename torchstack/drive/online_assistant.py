@@ -136,28 +136,28 @@ class OnlineAssistant:
     def coefficients(self):
         return self.model.coefficients(self.params) if self.model.kind != "tabular" else None
 
-    def plan(self, step: int = 0):
+    def plan(self, step: int = 0, x: int | None = None):
         """``(policy [T, S, mL], V^F [T+1, S], her predicted y^F [T, S, mF])`` under the current
         parameters (its index in ``policies``: ``_plan_index``). A plan is kept until
         the model's utility or lambda-hat moves by more than ``online.replan_tol`` (max norm); among
-        traffic, a plan is made at every episode ``step``."""
+        traffic, a plan is made at every episode ``step``, on X_set of her state ``x`` (``plan_of``)."""
         g, lam = self.model.utility(self.params).detach(), self.lam_hat
-        step = step if self.road is not None else 0
+        step, x = (step, x) if self.road is not None else (0, None)
         if self._planned is not None:
             g0, lam0, step0 = self._planned
-            if step == step0 and float((g - g0).abs().max()) <= self.online.replan_tol \
+            if (step, x) == step0 and float((g - g0).abs().max()) <= self.online.replan_tol \
                     and abs(lam - lam0) <= self.online.replan_tol:
                 return self._plan
-        self._plan = self._plan_with(self.params, g, lam, step)
-        self._planned = (g, lam, step)
+        self._plan = self._plan_with(self.params, g, lam, step, x)
+        self._planned = (g, lam, (step, x))
         self.plans_made += 1
         self._plan_index = self._announced_index(self._plan[0], step)
         return self._plan
 
-    def _plan_with(self, params, g: torch.Tensor, lam: float, step: int):
+    def _plan_with(self, params, g: torch.Tensor, lam: float, step: int, x: int | None = None):
         w = vehicle_coefficients(self.model, params, self.tables).detach() if self.road is not None else None
         return plan_of(self.tables, g, lam, self.options, self.parallel, self.plan_cfg.terminal_value,
-                       self.plan_cfg.terminal_stages, self.road, w, step)
+                       self.plan_cfg.terminal_stages, self.road, w, step, x)
 
     def _announced_index(self, policy: torch.Tensor, step: int = 0) -> int:
         """The index of ``policy [T, S, mL]`` (made at episode ``step``) among the plans announced so far,
@@ -184,15 +184,16 @@ class OnlineAssistant:
                                                         int(self.plan_steps[index])))
         return self._true[1]
 
-    def meta_plan(self, step: int = 0):
+    def meta_plan(self, step: int = 0, x: int | None = None):
         """The meta model's plan (with the scenario's lambda) and its index among the announced plans:
-        the fallback of ``online.guard`` (among traffic, the one made at ``step``)."""
-        step = step if self.road is not None else 0
-        if step not in self._meta:
+        the fallback of ``online.guard`` (among traffic, the one made at ``step``, on X_set of ``x``)."""
+        key = (step, x) if self.road is not None else (0, None)
+        if key not in self._meta:
             params = self.theta_meta[0]
-            plan = self._plan_with(params, self.model.utility(params).detach(), float(torch.exp(self.theta_meta[1])), step)
-            self._meta = {step: (plan, self._announced_index(plan[0], step))}  # one step's: among traffic the next is new
-        return self._meta[step]
+            plan = self._plan_with(params, self.model.utility(params).detach(), float(torch.exp(self.theta_meta[1])),
+                                   *key)
+            self._meta = {key: (plan, self._announced_index(plan[0], key[0]))}  # among traffic the next is new
+        return self._meta[key]
 
     def unsafe_at(self, x: int, step: int) -> torch.Tensor:
         """``[mL, mF]`` bool: the outcomes at ``x`` that explore must not risk (:func:`unsafe_outcomes`; among
@@ -288,10 +289,10 @@ class OnlineAssistant:
 
     def turn(self, x: int, step: int, steps_left: int, generator: torch.Generator | None = None) -> Turn:
         """What it announces and plays at ``x`` (episode ``step``, ``steps_left``): the plan or the guard's."""
-        (policy, VF, response), index = self.plan(step), self._plan_index
+        (policy, VF, response), index = self.plan(step, x), self._plan_index
         fallback = False
         if self.online.guard and not self._succeeds((policy, VF, response), x, step, steps_left):
-            meta, meta_index = self.meta_plan(step)
+            meta, meta_index = self.meta_plan(step, x)
             if self._succeeds(meta, x, step, steps_left):
                 (policy, VF, response), index, fallback = meta, meta_index, True
         cont = continuation(self.tables, VF[1], None if self.road is None else self.road.alive(step)[0])

@@ -33,6 +33,41 @@ def reachable(next_state: torch.Tensor, x: int, steps: int) -> torch.Tensor:
     return seen.nonzero().flatten()
 
 
+class XSet:
+    """SPEC 8's X_set of state ``at`` (:func:`reachable` within the horizon) as a game of its own: its states,
+    then one absorbing state of value 0 for what leaves it. A plan on it announces, and her answer answers,
+    at every (stage t, state t moves from ``at``) as the plan on every state does; its other states get
+    keep (:meth:`full`)."""
+
+    def __init__(self, tables, alive: torch.Tensor, at: int):
+        ns = tables.next_state
+        S, mL, mF = ns.shape
+        self.X, self.S = reachable(ns, at, tables.config.horizon), S
+        n = self.X.numel()
+        local = torch.full((S,), n, dtype=torch.long, device=ns.device)
+        local[self.X] = torch.arange(n, device=ns.device)
+        self.next_state = torch.cat([local[ns[self.X]], torch.full((1, mL, mF), n, device=ns.device)])
+        self.alive = torch.cat([alive[:, self.X], torch.ones_like(alive[:, :1])], 1)
+        goal = tables.arrival_goal
+        self.goal = int(local[goal]) if goal is not None and int(local[goal]) < n else None
+
+    def cut(self, t: torch.Tensor) -> torch.Tensor:
+        """``[..., S, mL, mF]`` -> ``[..., n + 1, mL, mF]`` (the absorbing state's row 0)."""
+        return torch.cat([t[..., self.X, :, :], torch.zeros_like(t[..., :1, :, :])], -3)
+
+    def cut_values(self, v: torch.Tensor) -> torch.Tensor:
+        """``[S]`` -> ``[n + 1]``."""
+        return torch.cat([v[self.X], torch.zeros_like(v[:1])])
+
+    def full(self, x: torch.Tensor, keep: bool = True) -> torch.Tensor:
+        """``[T, n + 1, m]`` (a policy or an answer; ``keep``) or ``[T, n + 1]`` (values, 0 elsewhere) on every state."""
+        out = torch.zeros(x.shape[0], self.S, *x.shape[2:], dtype=x.dtype, device=x.device)
+        if keep:
+            out[..., KEEP] = 1.0
+        out[:, self.X] = x[:, :-1]
+        return out
+
+
 def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor | None, true_type: int | None, step: int,
                  options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, terminal: str = "none",
                  terminal_stages: int = 0, at: int | None = None, sigma=None) -> Plan:
@@ -41,31 +76,24 @@ def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor |
     everywhere), and the answer of driver ``true_type`` with her own utility among them.
 
     ``true_type`` None: no answer is computed (the plan's response is keep; an assistant that only announces).
-    ``at``: solve only on the states reachable from state ``at`` within the horizon (SPEC 8's X_set;
-    the plan and her answer at ``at`` are the same, and its cost no longer grows with the road); the
-    plan's other states then announce keep. ``sigma``: the decision indicator the planner assumes
+    ``at``: solve only on the states reachable from state ``at`` within the horizon (SPEC 8's X_set,
+    :class:`XSet`; the plan and her answer at ``at`` are the same, and its cost no longer grows with the road);
+    the plan's other states then announce keep. ``sigma``: the decision indicator the planner assumes
     (default the scenario's); she answers with her own (SPEC 17)."""
     tables = road.tables
     cfg, ns, q = tables.config, tables.next_state, tables.terminal_reward
     alive = road.stages(step).alive
-    S, mL, mF = ns.shape
+    mL, mF = ns.shape[1:]
     her = None if true_type is None else road.her_utility(true_type, step)
     VT = q if model is None else planner_terminal(tables, model, terminal, terminal_stages)
     g = None if model is None else road.utility(model, w_model, step)
-    goal = tables.arrival_goal
-    if at is not None:  # the sub-game on X_set, and one absorbing state of value 0 for what leaves it
-        X = reachable(ns, at, cfg.horizon)
-        local = torch.full((S,), X.numel(), dtype=torch.long, device=ns.device)
-        local[X] = torch.arange(X.numel(), device=ns.device)
-        sub = lambda t: torch.cat([t[..., X, :, :], torch.zeros_like(t[..., :1, :, :])], -3)  # noqa: E731
-        ns = torch.cat([local[ns[X]], torch.full((1, mL, mF), X.numel(), device=ns.device)])
-        alive = torch.cat([alive[:, X], torch.ones_like(alive[:, :1])], 1)
-        q_s, VT = (torch.cat([v[X], torch.zeros_like(v[:1])]) for v in (q, VT))
-        her = None if her is None else tuple(sub(h) for h in her)
-        g = None if g is None else tuple(sub(h) for h in g)
-        goal = int(local[goal]) if goal is not None and int(local[goal]) < X.numel() else None
-    else:
-        q_s = q
+    goal, q_s, sub = tables.arrival_goal, q, None
+    if at is not None:  # the sub-game on X_set
+        sub = XSet(tables, alive, at)
+        ns, alive, goal = sub.next_state, sub.alive, sub.goal
+        q_s, VT = sub.cut_values(q), sub.cut_values(VT)
+        her = None if her is None else tuple(sub.cut(h) for h in her)
+        g = None if g is None else tuple(sub.cut(h) for h in g)
     n = ns.shape[0]
     if g is None:
         policy = torch.zeros(cfg.horizon, n, mL, dtype=q.dtype, device=q.device)
@@ -79,14 +107,9 @@ def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor |
     else:
         _, response = driver_best_response(ns, her, q_s, policy, cfg.driver_sigma(true_type), cfg.lam, cfg.gamma, goal,
                                            alive=alive)
-    if at is None:
+    if sub is None:
         return Plan(policy, response)
-    full_policy = torch.zeros(cfg.horizon, S, mL, dtype=q.dtype, device=q.device)
-    full_policy[..., KEEP] = 1.0
-    full_response = torch.zeros(cfg.horizon, S, mF, dtype=q.dtype, device=q.device)
-    full_response[..., KEEP] = 1.0
-    full_policy[:, X], full_response[:, X] = policy[:, :-1], response[:, :-1]
-    return Plan(full_policy, full_response)
+    return Plan(sub.full(policy), sub.full(response))
 
 
 def traffic_planner(road: Road, model: torch.Tensor | None, w_model: torch.Tensor | None, true_type: int,
