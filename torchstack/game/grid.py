@@ -12,6 +12,7 @@ import torch
 
 
 @lru_cache(maxsize=16)
+@torch.inference_mode(False)  # kept across calls: a normal tensor, whether the first call solved in inference mode or not
 def _grid_points(m: int, resolution: int) -> torch.Tensor:
     """All points of the simplex in R^m with coordinates in {0, 1/r, ..., 1}: ``[C, m]`` float64."""
     pts = []
@@ -28,6 +29,7 @@ def _grid_points(m: int, resolution: int) -> torch.Tensor:
 
 
 @lru_cache(maxsize=16)
+@torch.inference_mode(False)
 def _grid_neighbours(m: int, resolution: int) -> torch.Tensor:
     """Grid neighbours of every point of :func:`_grid_points`: ``[C, m (m - 1)]`` indices.
 

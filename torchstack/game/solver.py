@@ -267,7 +267,17 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
         ``(value [...], strategy [..., mL])``; every strategy lies on the simplex. Deterministic:
         the same inputs give the same strategy (ties go to the earliest of the best grid points,
         then to the earliest of the other local maxima). Equal instances of the batch are solved once.
+        Nothing is differentiated here: the solve runs in ``torch.inference_mode`` (no autograd
+        bookkeeping on its small operations; the same arithmetic) and returns ordinary tensors.
     """
+    if torch.is_inference_mode_enabled():
+        return _solve(A, B, lam, options)
+    with torch.inference_mode():
+        value, strategy = _solve(A, B, lam, options)
+    return value.clone(), strategy.clone()
+
+
+def _solve(A: torch.Tensor, B: torch.Tensor, lam: float, options: LeaderSolverOptions):
     A, B = torch.broadcast_tensors(A, B)
     mL = A.shape[-2]
     batch = A.shape[:-2]
