@@ -136,6 +136,8 @@ def chosen(d, rule):
     """The (regret, success, kappa) of the plan that ``rule`` serves driver record ``d`` with."""
     if rule in ("adapted", "meta"):
         c = candidates(d, [1.0 if rule == "adapted" else 0.0])[0]
+    elif rule.startswith("kappa "):  # fixed shrinkage: the model kappa of the way, for every driver
+        c = candidates(d, [float(rule.split()[1])])[0]
     elif rule == "held-out":
         c = candidates(d, [1.0 if d["cross_entropy"]["adapted"] <= d["cross_entropy"]["meta"] else 0.0])[0]
     else:  # guarded over the path points: the highest value the adapted model expects, the later on a tie
@@ -147,6 +149,8 @@ def chosen(d, rule):
 
 GUARDS = {"guarded": (0.0, 0.25, 0.5, 0.75, 1.0), "guarded-2": (0.0, 1.0)}
 RULES = ("adapted", "meta", "guarded", "guarded-2", "held-out")
+FIXED = ("kappa 0.25", "kappa 0.5", "kappa 0.75")
+"""Fixed shrinkage, in the summary only (its kappa would be picked on the drivers it is measured on)."""
 IN_FAMILY = ("paper", "four_lanes", "attention")
 
 
@@ -154,17 +158,17 @@ def report(args):
     print("| set | driver | seeds | " + " | ".join(RULES) + " | guarded: kappa chosen | guarded - meta (s.e.) | "
           "guarded beyond meta + 1 s.e. |")
     print("| --- | --- | --- |" + " --- |" * (len(RULES) + 3))
-    totals = {r: [0, 0, []] for r in RULES}  # drivers hurt beyond noise, in-family drivers lost, every regret
+    totals = {r: [0, 0, []] for r in RULES + FIXED}  # drivers hurt beyond noise, in-family drivers lost, every regret
     for name in args.sets.split(","):
         runs = [json.load(open(p)) for s in range(args.seeds)
                 if os.path.exists(p := os.path.join(args.out, name, f"s{s}.json"))]
         for k in range(len(runs[0]["drivers"]) if runs else 0):
             ds = [r["drivers"][k] for r in runs]
-            res = {r: [chosen(d, r) for d in ds] for r in RULES}
+            res = {r: [chosen(d, r) for d in ds] for r in RULES + FIXED}
             stat = {r: (mean_se([x[0] for x in v]), sum(x[1] for x in v) / len(v)) for r, v in res.items()}
             (mm, ms), _ = stat["meta"]
             (am, _), asuc = stat["adapted"]
-            for r in RULES:
+            for r in RULES + FIXED:
                 (m, _), suc = stat[r]
                 totals[r][0] += m > mm + ms
                 totals[r][1] += name in IN_FAMILY and (m > am + 0.05 or suc < asuc - 0.01)
@@ -177,7 +181,7 @@ def report(args):
     print("| rule | drivers whose regret is beyond meta + 1 s.e. | in-family drivers lost (regret > adapted + 0.05 or "
           "success < adapted - 1 point) | mean regret, every driver and seed |")
     print("| --- | --- | --- | --- |")
-    for r in RULES:
+    for r in RULES + FIXED:
         h, lost, regs = totals[r]
         print(f"| {r} | {h} | {lost} | {sum(regs) / max(len(regs), 1):.3f} |")
 
