@@ -231,30 +231,38 @@ def paper(args, device):
                 run_episode(tables, make_plan(tables, model, k), k, state_index(config.scenario, starts[k]))
         out["full_pipeline_s"] = time.perf_counter() - t0
         out["full_pipeline_meta_training_s"] = t_train - t0
-        for name in solvers:  # `python train.py` itself, each leader solver in turn (data made once beforehand)
-            out["train_py_s" + ("" if name == "now" else f"_{name}")] = train_py_s(name, args.tmp, device)
+        common = train_py_args(args.tmp, device)  # `python train.py` itself, each leader solver in turn
+        for name in solvers:
+            out["train_py_s" + ("" if name == "now" else f"_{name}")] = train_py_s(name, args.tmp, common)
     out["peak_memory_mb"] = peak_mb(device)
     return out
 
 
-def train_py_s(solver_name: str, tmp: str, device) -> float:
+def train_py_args(tmp: str, device) -> list:
+    """The options every timed ``python train.py`` gets, its decision trees made in ``tmp`` by a one-iteration
+    run first (not timed: the timed runs reload them)."""
+    common = ["--no-progress", "--data-dir", os.path.join(tmp, "bench-train-data"), "--logdir",
+              os.path.join(tmp, "bench-train-runs"), "--device", str(device)]
+    ck = os.path.join(tmp, "bench-train-warm-up.pt")
+    if os.path.exists(ck):
+        os.remove(ck)
+    subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *common, "--ckpt", ck, "--iters", "1"],
+                   check=True, stdout=subprocess.DEVNULL)
+    return common
+
+
+def train_py_s(solver_name: str, tmp: str, common: list) -> float:
     """Wall seconds of ``python train.py`` (the default: residual model, 300 iterations) in a fresh process with
-    leader solver ``solver_name`` (:func:`use_solver`), its decision trees reloaded from ``tmp`` (made there by
-    a one-iteration run first, not timed): what a user waits for, start-up included."""
-    data = os.path.join(tmp, "bench-train-data")
+    leader solver ``solver_name`` (:func:`use_solver`) and the options ``common`` (:func:`train_py_args`): what a
+    user waits for, start-up included."""
     code = ("import runpy, sys; sys.path.insert(0, {b!r}); import bench; bench.use_solver({n!r}); "
             "sys.argv = ['train.py', *sys.argv[1:]]; runpy.run_path({t!r}, run_name='__main__')").format(
         b=os.path.join(ROOT, "benchmarks"), n=solver_name, t=os.path.join(ROOT, "train.py"))
-    common = ["--no-progress", "--data-dir", data, "--logdir", os.path.join(tmp, "bench-train-runs"), "--device",
-              str(device)]
-    cks = [os.path.join(tmp, f"bench-train-{w}.pt") for w in ("warm-up", solver_name)]
-    for ck in cks:
-        if os.path.exists(ck):
-            os.remove(ck)
-    subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *common, "--ckpt", cks[0], "--iters", "1"],
-                   check=True, stdout=subprocess.DEVNULL)
+    ck = os.path.join(tmp, f"bench-train-{solver_name}.pt")
+    if os.path.exists(ck):
+        os.remove(ck)
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", code, *common, "--ckpt", cks[1]], check=True, stdout=subprocess.DEVNULL)
+    subprocess.run([sys.executable, "-c", code, *common, "--ckpt", ck], check=True, stdout=subprocess.DEVNULL)
     return time.perf_counter() - t0
 
 
