@@ -55,13 +55,13 @@ def train(args, name, s):
 def study(args, name, s) -> dict:
     import torch
     from torchstack.cli import load_meta_checkpoint
-    from torchstack.drive.choice import closed_loop, guarded_choice, value_matrix
+    from torchstack.drive.choice import closed_loop, path_point, value_matrix
     from torchstack.drive.planning import make_plan
     from torchstack.drive.responses import start_states
     from torchstack.game.scenario import build_tables
     from torchstack.game.solver import LeaderSolverOptions
     from torchstack.learn.adaptation import adapt_parameters
-    from torchstack.learn.meta import predictive_loss, tree_map
+    from torchstack.learn.meta import predictive_loss
     from torchstack.learn.models import model_of, params_to
     from torchstack.training import held_out, load_or_generate_data, training_pool
     torch.set_default_dtype(torch.float64)
@@ -91,14 +91,12 @@ def study(args, name, s) -> dict:
                          [(g["meta"], sig["meta"]), (g["adapted"], sig["adapted"])], starts, steps)
         rows = kept.of_type(k)
         ce = {m: float(predictive_loss(tables, g[m], rows, solver, sigma=sig[m])) for m in ("meta", "adapted")}
-        pick = {"adapted": "adapted", "meta": "meta", "guarded": ("meta", "adapted")[guarded_choice(V[:, 1])],
-                "held-out": "adapted" if ce["adapted"] <= ce["meta"] else "meta"}
-        d = {"type": k + 1, "values": V.tolist(), "reached": R.tolist(), "cross_entropy": ce, "pick": pick}
+        d = {"type": k + 1, "values": V.tolist(), "reached": R.tolist(), "cross_entropy": ce}
         for m in ("meta", "adapted"):
             regret = truth["oracle"][0][starts] - truth[m][0][starts]
             d[m] = {"regret": float(regret.mean()), "success": float(truth[m][1][starts].double().mean())}
         for kappa in args.kappas:  # plans of the models between meta and adapted, v = v_meta + kappa (v_adapted - v_meta)
-            p_k = tree_map(lambda m, a: m + kappa * (a - m), p_meta, p_adapted)
+            p_k = path_point(p_meta, p_adapted, kappa)
             pk = plan(model.utility(p_k), k, model.sigma(p_k))
             Vk, Rk = value_matrix(tables, [pk.leader_policy], [(g["meta"], sig["meta"]), (g["adapted"], sig["adapted"])],
                                   starts, steps)
@@ -108,8 +106,8 @@ def study(args, name, s) -> dict:
                                     "success": float(r[starts].double().mean())}
         out["drivers"].append(d)
         print(f"{name} s{s} type {k + 1}: regret meta {d['meta']['regret']:.3f} adapted {d['adapted']['regret']:.3f}"
-              f" | guarded -> {pick['guarded']} (G {float(V[1, 1] - V[0, 1]):.3f}, L {float(V[0, 0] - V[1, 0]):.3f})"
-              f" | held-out -> {pick['held-out']} | reached (plan x model) {R.tolist()}", flush=True)
+              f" | the adapted model expects {float(V[1, 1] - V[0, 1]):+.3f} of its plan against the meta plan, the meta"
+              f" model {float(V[1, 0] - V[0, 0]):+.3f}", flush=True)
     return out
 
 
