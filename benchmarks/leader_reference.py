@@ -48,6 +48,21 @@ HEAVY = dict(resolution=13, top_k=32, basins=64, pool=512, iterations=300)
 LAM = 10.0
 
 
+def pool_map(fn, jobs: list, processes: int, chunksize: int, desc: str) -> np.ndarray:
+    """``fn`` over ``jobs`` in ``processes`` worker processes, in order, with a progress bar."""
+    from tqdm import tqdm
+    with Pool(processes) as pool:
+        return np.array(list(tqdm(pool.imap(fn, jobs, chunksize=chunksize), total=len(jobs), desc=desc)))
+
+
+def save_npz(out: str, **arrays) -> None:
+    """The reference set written atomically (a half-written file never stands at ``out``)."""
+    tmp = out + ".part.npz"
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, out)
+    print(f"wrote {out}")
+
+
 def dp_instances(tables, n, gen):
     """``n`` composite utilities (A, B) of random states of ``tables``, random V at the next states."""
     from torchstack.game.fse import composite
@@ -112,16 +127,13 @@ def _slsqp_lp(args):
 
 
 def main_lambdas(out, processes):
-    from tqdm import tqdm
-
     from torchstack.game.solver import LeaderSolverOptions, solve_leader
     A32, B32, fam, lams = lambda_instances()
     A, B = A32.double(), B32.double()
     heavy = np.concatenate([solve_leader(A[lams == lam], B[lams == lam], lam, LeaderSolverOptions(**HEAVY))[0].numpy()
                             for lam in LAMBDAS])
     jobs = [(i, A[i].numpy(), B[i].numpy(), float(lams[i])) for i in range(A.shape[0])]
-    with Pool(processes) as pool:
-        both = np.array(list(tqdm(pool.imap(_slsqp_lp, jobs, chunksize=4), total=len(jobs), desc="SLSQP")))
+    both = pool_map(_slsqp_lp, jobs, processes, 4, "SLSQP")
     slsqp, polish = both[:, 0], both[:, 1]
     reference = np.maximum(np.maximum(heavy, slsqp), polish)
     for lam in LAMBDAS:
@@ -129,11 +141,8 @@ def main_lambdas(out, processes):
         print(f"lam {lam:g}: heavy run short of the reference by > 1e-4 on {(heavy[m] < reference[m] - 1e-4).sum()}, "
               f"150-start SLSQP on {(slsqp[m] < reference[m] - 1e-4).sum()}, the LP polish on "
               f"{(polish[m] < reference[m] - 1e-4).sum()} (of {m.sum()})")
-    tmp = out + ".part.npz"
-    np.savez_compressed(tmp, A=A32.numpy(), B=B32.numpy(), family=fam, families=np.array(["normal", "paper DP"]),
-                        lam=lams, slsqp=slsqp, polish=polish, heavy=heavy, reference=reference)
-    os.replace(tmp, out)
-    print(f"wrote {out}")
+    save_npz(out, A=A32.numpy(), B=B32.numpy(), family=fam, families=np.array(["normal", "paper DP"]),
+             lam=lams, slsqp=slsqp, polish=polish, heavy=heavy, reference=reference)
 
 
 def engagement_instances(seed=29):
@@ -153,8 +162,6 @@ def _mixture(args):
 
 
 def main_engagement(out, processes):
-    from tqdm import tqdm
-
     from torchstack.game.fse import engaged_leader_utility
     from torchstack.game.solver import LeaderSolverOptions, solve_leader
     A32, B32, fam, s = engagement_instances()
@@ -163,16 +170,12 @@ def main_engagement(out, processes):
                             LeaderSolverOptions(**HEAVY))
     heavy = heavy.numpy()
     jobs = [(i, A[i].numpy(), B[i].numpy(), float(s[i])) for i in range(A.shape[0])]
-    with Pool(processes) as pool:
-        slsqp = np.array(list(tqdm(pool.imap(_mixture, jobs, chunksize=4), total=len(jobs), desc="150-start SLSQP")))
+    slsqp = pool_map(_mixture, jobs, processes, 4, "150-start SLSQP")
     reference = np.maximum(heavy, slsqp)
     print(f"heavy run above SLSQP by > 1e-6 on {(heavy > slsqp + 1e-6).sum()}, below by > 1e-6 on "
           f"{(heavy < slsqp - 1e-6).sum()} (of {len(s)}; most {max(0.0, (slsqp - heavy).max()):.1e})")
-    tmp = out + ".part.npz"
-    np.savez_compressed(tmp, A=A32.numpy(), B=B32.numpy(), family=fam, families=np.array(["random", "paper DP"]),
-                        s=s, lam=LAM, slsqp=slsqp, heavy=heavy, reference=reference)
-    os.replace(tmp, out)
-    print(f"wrote {out}")
+    save_npz(out, A=A32.numpy(), B=B32.numpy(), family=fam, families=np.array(["random", "paper DP"]),
+             s=s, lam=LAM, slsqp=slsqp, heavy=heavy, reference=reference)
 
 
 def _slsqp(args):
@@ -193,7 +196,6 @@ def main():
         return main_engagement(os.path.join(ROOT, "tests", "data", "leader_reference_engagement.npz"), args.processes)
     if args.lambdas:
         return main_lambdas(os.path.join(ROOT, "tests", "data", "leader_reference_lambdas.npz"), args.processes)
-    from tqdm import tqdm
 
     from torchstack.game.solver import LeaderSolverOptions, solve_leader
     A32, B32, fam = instances()
@@ -203,8 +205,7 @@ def main():
     print(f"heavy run: {time.time() - t0:.0f} s for {A.shape[0]} instances", flush=True)
     t0 = time.time()
     jobs = [(i, A[i].numpy(), B[i].numpy()) for i in range(A.shape[0])]
-    with Pool(args.processes) as pool:
-        slsqp = np.array(list(tqdm(pool.imap(_slsqp, jobs, chunksize=8), total=len(jobs), desc="150-start SLSQP")))
+    slsqp = pool_map(_slsqp, jobs, args.processes, 8, "150-start SLSQP")
     print(f"SLSQP: {time.time() - t0:.0f} s", flush=True)
     heavy = heavy.numpy()
     reference = np.maximum(heavy, slsqp)
@@ -212,11 +213,8 @@ def main():
         m = fam == i
         print(f"{name:>14}: {m.sum()} instances; heavy run above SLSQP by > 1e-6 on {(heavy[m] > slsqp[m] + 1e-6).sum()}, "
               f"below by > 1e-6 on {(heavy[m] < slsqp[m] - 1e-6).sum()} (most {max(0, (slsqp[m] - heavy[m]).max()):.1e})")
-    tmp = args.out + ".part.npz"
-    np.savez_compressed(tmp, A=A32.numpy(), B=B32.numpy(), family=fam, families=np.array([f for f, _ in FAMILIES]),
-                        slsqp=slsqp, heavy=heavy, reference=reference, lam=LAM)
-    os.replace(tmp, args.out)
-    print(f"wrote {args.out}")
+    save_npz(args.out, A=A32.numpy(), B=B32.numpy(), family=fam, families=np.array([f for f, _ in FAMILIES]),
+             slsqp=slsqp, heavy=heavy, reference=reference, lam=LAM)
 
 
 if __name__ == "__main__":
