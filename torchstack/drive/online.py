@@ -83,7 +83,7 @@ def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSo
     fse = fse_dp(ns, g, g, VT, cfg.sigma, lam, cfg.gamma, goal, options, parallel, alive=alive)
     if sub is None:
         return fse.leader_policy, fse.driver_value, fse.driver_response
-    return sub.full(fse.leader_policy), sub.full(fse.driver_value[..., None], False)[..., 0], sub.full(fse.driver_response)
+    return sub.full(fse.leader_policy), sub.full(fse.driver_value), sub.full(fse.driver_response)
 
 
 def reaches(tables: Tables, policy: torch.Tensor, response: torch.Tensor, x: int, steps: int) -> bool:
@@ -269,11 +269,11 @@ def posterior_precision(model, tables: Tables, theta, rows: tuple, prior: float,
     if not state.numel():
         return prec
     params, log_lam = tree_map(torch.Tensor.detach, theta)
-    g = model.utility(params)
     extra, jac = vehicle_part(model, tables, params, road, steps[which], state)
-    w = vehicle_coefficients(model, params, tables) if among(road) else None
-    cont = row_continuations(tables, g, torch.exp(log_lam), plans, which, state, road, w, steps) \
-        if continuation is None else continuation
+    cont = continuation
+    if cont is None:
+        w = vehicle_coefficients(model, params, tables) if among(road) else None
+        cont = row_continuations(tables, model.utility(params), torch.exp(log_lam), plans, which, state, road, w, steps)
     if extra is not None:
         cont = cont + extra
     return prec + fisher(model, theta, state, cont, leader, with_lam, jac).sum(0)

@@ -275,9 +275,10 @@ class OnlineAssistant:
         starts = (self.theta, None) if first_of_drive else (self.theta,)
         fits = [adapt_online(self.model, self.tables, self.theta_meta, rows, o.steps, o.prior, start=start,
                              with_lam=o.estimate_lam, alpha=self.adapt.alpha, road=self.road) for start in starts]
-        losses = [float(online_loss(self.model, self.tables, th, *rows, anchor=self.theta_meta, prior=o.prior,
-                                    road=self.road)) for th in fits] if len(fits) > 1 else [0.0]
-        self.theta = fits[int(losses[-1] < losses[0])]  # the better of the warm and the meta start (not convex)
+        if len(fits) > 1:  # the better of the warm and the meta start (the loss is not convex; a tie keeps the warm)
+            fits.sort(key=lambda th: float(online_loss(self.model, self.tables, th, *rows, anchor=self.theta_meta,
+                                                       prior=o.prior, road=self.road)))
+        self.theta = fits[0]
 
     def _succeeds(self, plan, x: int, step: int, steps_left: int) -> bool:
         """What ``online.guard`` asks of a plan: it brings her to the goal in the steps left, as it

@@ -59,10 +59,10 @@ class XSet:
         """``[S]`` -> ``[n + 1]``."""
         return torch.cat([v[self.X], torch.zeros_like(v[:1])])
 
-    def full(self, x: torch.Tensor, keep: bool = True) -> torch.Tensor:
-        """``[T, n + 1, m]`` (a policy or an answer; ``keep``) or ``[T, n + 1]`` (values, 0 elsewhere) on every state."""
+    def full(self, x: torch.Tensor) -> torch.Tensor:
+        """On every state: ``[T, n + 1, m]`` (a policy or an answer: keep elsewhere) or ``[T, n + 1]`` (values: 0)."""
         out = torch.zeros(x.shape[0], self.S, *x.shape[2:], dtype=x.dtype, device=x.device)
-        if keep:
+        if x.dim() == 3:
             out[..., KEEP] = 1.0
         out[:, self.X] = x[:, :-1]
         return out
