@@ -218,6 +218,7 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
             plan_choices[k + 1], p_served = _guard(*on, k, p_meta, p_adapted, solver, parallel)
             if plan_choices[k + 1]["kappa"] < 1:  # a plan nearer the meta model serves her better, as the adapted one sees it
                 models["adapted"], learned["adapted"] = model.utility(p_served), p_served
+        served = {"adapted": p_served, "meta": p_meta, "scratch": p_scratch}  # each scheme's parameters
         needed = sorted((set(schemes) - {"online", "idm"}) | ({"adapted"} if k in forced_cases else set()))  # one order
         # the oracle knows her sigma; a model that learns her engagement plans with its s_t (SPEC 17)
         knows = lambda s: sc.driver_sigma(k) if s == "oracle" else (  # noqa: E731
@@ -235,21 +236,14 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
         if args.drives:  # one driver, D drives in a row from seeded starts, the same under every scheme
             order = torch.randint(len(starts_of[k]), (args.drives,), generator=torch.Generator().manual_seed(seed + k))
             drive_starts = [starts_of[k][int(i)] for i in order]
-            chosen = {"adapted": p_served, "meta": p_meta, "scratch": p_scratch}
             for scheme in schemes:
                 episodes += _drives(args, config, tables, model, p_meta, k, scheme, plans.get(scheme), drive_starts,
-                                    gen, parallel, road, sim, chosen.get(scheme))
+                                    gen, parallel, road, sim, served.get(scheme), seed)
         for scheme in schemes if args.sim == "highway" and not args.drives else ():  # the drives in highway-env (SPEC 15)
-            if scheme != "idm":
-                g, w = sim.model_of(scheme, k, model, {"adapted": p_served, "meta": p_meta,
-                                                       "scratch": p_scratch}.get(scheme))
+            gw = None if scheme == "idm" else sim.model_of(scheme, k, model, served.get(scheme))
             for start in starts_of[k]:
                 for e in range(n_eps):
-                    if scheme == "idm":  # highway-env's own IDM/MOBIL car, no assistant: the baseline
-                        ep = sim.drive_idm(k, state_of(sc, start), seed + e, config.step_limit)
-                    else:
-                        ep = sim.drive(g, w, k, state_of(sc, start), seed + e, config.step_limit,
-                                       config.plan.planner_action, args.driver, gen)
+                    ep = _highway_drive(args, config, sim, k, scheme, gw, start, seed + e, gen)
                     rec = _record(sc, k, scheme, start, ep, action_name, state_of, e)
                     rec.update(mismatch=ep.mismatch, seconds=round(ep.seconds, 3))
                     episodes.append(rec)
@@ -310,12 +304,12 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
 
 
 def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, parallel, road=None, sim=None,
-            params=None):
+            params=None, seed: int = 0):
     """The records of one driver's drives from ``starts`` in a row under one scheme: a fixed plan (among
     traffic, ``road``: a planner of a new plan every step), or ``online`` (SPEC 12: learning from her rows as
     she drives, :class:`torchstack.drive.online_assistant.OnlineAssistant`); with ``sim`` (a
     :class:`~torchstack.drive.highway_drive.HighwayAssistant`) the drives are highway-env's, the scheme's model
-    ``params``."""
+    ``params``, drive d seeded ``seed + d``."""
     from torchstack.drive.traffic import run_traffic_episode
     from torchstack.drive.online_assistant import OnlineAssistant
     from torchstack.game.solver import LeaderSolverOptions
@@ -330,18 +324,14 @@ def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, p
     elif scheme == "online":
         assistant = OnlineAssistant(tables, model, p_meta, config.online, config.adapt, config.plan, solver,
                                     parallel=parallel, road=road)
+    gw = sim.model_of(scheme, k, model, params) if sim is not None and assistant is None and scheme != "idm" else None
     out = []
     for d, start in enumerate(starts):
         if sim is not None:
-            seed = (args.seed if args.seed is not None else sc.seed) + d
             if assistant is not None:
-                ep = sim.drive_online(assistant, k, state_of(sc, start), seed, config.step_limit, args.driver, gen)
-            elif scheme == "idm":
-                ep = sim.drive_idm(k, state_of(sc, start), seed, config.step_limit)
+                ep = sim.drive_online(assistant, k, state_of(sc, start), seed + d, config.step_limit, args.driver, gen)
             else:
-                g, w = sim.model_of(scheme, k, model, params)
-                ep = sim.drive(g, w, k, state_of(sc, start), seed, config.step_limit, config.plan.planner_action,
-                               args.driver, gen)
+                ep = _highway_drive(args, config, sim, k, scheme, gw, start, seed + d, gen)
             rec = _record(sc, k, scheme, start, ep, action_name, state_of)
             rec.update(mismatch=ep.mismatch, seconds=round(ep.seconds, 3))
             if assistant is not None:
@@ -365,6 +355,17 @@ def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, p
         rec["drive"] = d + 1
         out.append(rec)
     return out
+
+
+def _highway_drive(args, config, sim, k, scheme, gw, start, seed, gen):
+    """One drive of driver ``k`` in highway-env from flat ``start``: under the planner model ``gw`` (``(g, w)``,
+    :meth:`~torchstack.drive.highway_drive.HighwayAssistant.model_of`), or highway-env's own IDM/MOBIL car
+    (``idm``: no assistant, the baseline)."""
+    from torchstack.game.scenario import state_of
+    sc = config.scenario
+    if scheme == "idm":
+        return sim.drive_idm(k, state_of(sc, start), seed, config.step_limit)
+    return sim.drive(*gw, k, state_of(sc, start), seed, config.step_limit, config.plan.planner_action, args.driver, gen)
 
 
 def _drive_regrets(episodes, tables, logdir):
