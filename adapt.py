@@ -139,8 +139,9 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
         sim = HighwayAssistant(config, solver, parallel, device)
     if config.adapt.plan_choice == "guarded" and not sc.traffic and (sim is None or sim.without_cars):  # issue 29
         from torchstack.drive.choice import guarded_plan
-        on = (tables_d, model, config) if sim is None else (sim.tables, sim.planning_model(model), sim.config)
-        choice, plan_params, values = guarded_plan(on[0], on[1], p_meta, params, k, on[2], solver, parallel)
+        on_tables, on_model, on_config = (tables_d, model, config) if sim is None else \
+            (sim.tables, sim.planning_model(model), sim.config)  # the tables the drive plans on
+        choice, plan_params, values = guarded_plan(on_tables, on_model, p_meta, params, k, on_config, solver, parallel)
     if parallel.is_writer:
         extra = {} if choice is None else {"plan_kappa": choice}
         if choice is not None and choice < 1:  # what the planner uses for her: the chosen model's utility and decisions

@@ -24,6 +24,7 @@ from torchstack.cli import (
     load_meta_checkpoint,
     parse_state,
     parse_type,
+    require_highway,
     run_main,
     writable_file,
 )
@@ -105,7 +106,6 @@ def main(argv=None):
     start = parse_state(args.start or ",".join(map(str, default)), sc)
     sim = None
     if args.sim == "highway":  # highway-env moves the car; the assistant learns on its planning tables (SPEC 15)
-        from torchstack.cli import require_highway
         require_highway()
         from torchstack.drive.highway_drive import HighwayAssistant
         from torchstack.game.solver import LeaderSolverOptions
