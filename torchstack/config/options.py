@@ -145,7 +145,8 @@ class AdaptConfig:
     default: among the plans of the models on the path from the meta parameters to the adapted ones, the
     one the adapted model expects most of in the drives from every start; docs/results.md, "Adaptation
     that does not hurt") or ``adapted`` (Alg. 3 as in the paper: the adapted model's; ``configs/paper.toml``).
-    Roads with traffic and ``--sim highway`` plan with the adapted model."""
+    Among cars (scenario or IDM traffic) the adapted model plans; ``--sim highway`` without cars chooses on
+    highway-env's planning tables."""
     plan_candidates: int = 5
     """``guarded``: the points on that path, both ends included (5: kappa = 0, 1/4, 1/2, 3/4, 1; 2: the meta
     and the adapted model only)."""
