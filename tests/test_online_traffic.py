@@ -53,6 +53,26 @@ def test_the_vehicles_utility_in_one_pass_equals_it_vehicle_by_vehicle(road):
             assert torch.equal(got[i, j], per_vehicle(terms, sc, k, W[i]))
 
 
+def test_the_vehicles_utility_on_the_position_grid_equals_it_on_every_move(road):
+    """With the road's position grid (the obstacle term once per raw next cell, gathered to the moves) the
+    vehicles' utility is the same, bit for bit, on every state and on some rows (a batch of w and of steps
+    whose vehicles leave the road), and its derivative in w agrees with the one on every move."""
+    from torch.func import jacrev
+    from torchstack.game.traffic import StageTables
+    sc, terms, grid = road.tables.config, road.terms, road.grid
+    assert grid.next_p.numel() < terms.next_p.numel() / 10  # a few hundred cells for 90 x 36 moves
+    W = torch.rand(3, 6, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 0.9 + 0.2
+    st = stack_stages([road.stages(k) for k in (0, 3, 8)])
+    assert torch.equal(traffic_utility(terms, st, W, 10.0, sc.gamma, grid), traffic_utility(terms, st, W, 10.0, sc.gamma))
+    rows = torch.tensor([4, 40, 41, 77])[:, None, None]
+    some = StageTables(0, st.collide[:, :, rows[:, 0, 0]], (), st.cells)
+    on = lambda v, g: traffic_utility(terms.at(rows[:, 0, 0]), some, v, 10.0, sc.gamma, g)  # noqa: E731
+    assert torch.equal(on(W, grid.at(rows[:, 0, 0])), on(W, None))
+    auto = jacrev(lambda v: on(v, grid.at(rows[:, 0, 0])))(W[0])
+    assert float(auto[..., 2:5].abs().max()) > 0  # the obstacle term is active near some vehicle
+    assert torch.allclose(auto, jacrev(lambda v: on(v, None))(W[0]), rtol=1e-12, atol=1e-12)
+
+
 def test_the_vehicles_jacobian_in_closed_form_equals_autograd(road):
     """d/dw of the vehicles' part at stage 0 (obstacle terms at their next cells, a crash's c11, c12) equals
     torch.func.jacrev, where the obstacle term is active (c21, c22 < 1) and where it is not."""

@@ -37,12 +37,12 @@ from ..game.distributed import LOCAL
 from ..game.fse import driver_best_response, fse_dp
 from ..game.layouts import Road, leader_coefficients
 from ..game.scenario import Tables
-from ..game.traffic import StageTables, stack_stages, traffic_jacobian, traffic_utility
+from ..game.traffic import StageTables, stack_stages, traffic_jacobian
 from ..game.solver import LeaderSolverOptions
 from ..learn.data import Records
 from ..learn.meta import inner_step, tree_map, trust_region
 from .information import fisher
-from .reach import local_states, on_local
+from .reach import RowPlans, local_continuations, row_plans
 from .traffic import XSet
 from .planning import planner_terminal
 
@@ -141,17 +141,21 @@ def vehicle_rows(road: Road, w: torch.Tensor, steps: torch.Tensor, states: torch
     """``[..., N, mL, mF]`` what the vehicles add to each row's stage utility (stage 0 of a plan made at
     ``steps [N]``, at ``states [N]``) under coefficients ``w [..., 6]``: differentiable in w, and computed
     on the rows' states alone, in one pass (:func:`~torchstack.game.traffic.traffic_utility`)."""
-    cfg = road.tables.config
+    collide, cells = _row_stages(road, steps, states)
+    rows = StageTables(0, collide[:, None, None], (), cells[:, None])  # [N, 1, 1, mL, mF]: N plans of one stage
+    return road.vehicle_utility(rows, w, states[:, None, None])[..., 0, 0, :, :]
+
+
+def _row_stages(road: Road, steps: torch.Tensor, states: torch.Tensor) -> tuple:
+    """``(collide [N, mL, mF], cells [N, M, 2])``: stage 0 of the plan made at ``steps [N]``, at ``states [N]``."""
     known, inv = torch.unique(steps, return_inverse=True)
     st = stack_stages([road.stages(k) for k in known.tolist()])
-    rows = StageTables(0, st.collide[inv, :1, states][:, :, None], (), st.cells[inv, :1])  # [N, 1, 1, mL, mF]
-    extra = traffic_utility(road.terms.at(states[:, None, None]), rows, w, float(cfg.leader_costs.c3), cfg.gamma)
-    return extra[..., 0, 0, :, :]
+    return st.collide[inv, 0, states], st.cells[inv, 0]
 
 
 def row_continuations(tables: Tables, utility: torch.Tensor, lam, plans: torch.Tensor, which: torch.Tensor,
                       states: torch.Tensor, road: Road | None = None, w: torch.Tensor | None = None,
-                      steps: torch.Tensor | None = None, local: bool = True) -> torch.Tensor:
+                      steps: torch.Tensor | None = None, local: bool | RowPlans = True) -> torch.Tensor:
     """gamma V^F_1(f(x_n, ., .)) ``[N, mL, mF]`` of each of her rows under the driver model
     ``utility [S, mL, mF]`` and rationality ``lam``: her DP against the plan the assistant had
     announced when she answered (``plans [P, T, S, mL]``, ``which [N]`` each row's plan), for she
@@ -159,18 +163,19 @@ def row_continuations(tables: Tables, utility: torch.Tensor, lam, plans: torch.T
     Among traffic (``road``): plan p was made at episode step ``steps[p]``, its stages among the
     vehicles of that step as the model sees them (coefficients ``w [6]``), 0 after a collision; each plan's
     DP runs on the states its rows' continuations reach (``local``, :mod:`torchstack.drive.reach`: the same
-    values as on every state)."""
+    values as on every state; their :class:`~torchstack.drive.reach.RowPlans` where the caller has them)."""
     cfg = tables.config
     ns = tables.next_state
     if not states.numel():
         return torch.zeros(0, *ns.shape[1:], dtype=utility.dtype, device=utility.device)
-    if among(road) and local:
-        return _local_continuations(tables, utility, lam, plans, which, states, road, w, steps)
+    if among(road) and local is not False:
+        rp = local if isinstance(local, RowPlans) else row_plans(tables, road, plans, which, states, steps)
+        return local_continuations(tables, utility, w, lam, rp, which, states)
     g, alive = utility, None
     if among(road):
         known, inv = torch.unique(steps, return_inverse=True)
         st = stack_stages([road.stages(k) for k in known.tolist()])
-        extra = traffic_utility(road.terms, st, w, float(cfg.leader_costs.c3), cfg.gamma)[inv]  # [P, T, S, mL, mF]
+        extra = road.vehicle_utility(st, w)[inv]  # [P, T, S, mL, mF]
         g = tuple(utility + extra[:, t] for t in range(extra.shape[1]))
         alive = (~st.collide)[inv].transpose(0, 1)  # [T, P, S, mL, mF]
     V, _ = driver_best_response(ns, g, tables.terminal_reward, plans, cfg.sigma, lam, cfg.gamma,
@@ -179,24 +184,6 @@ def row_continuations(tables: Tables, utility: torch.Tensor, lam, plans: torch.T
     if alive is None:
         return cont
     return torch.where(alive[0][which, states], cont, torch.zeros_like(cont))
-
-
-def _local_continuations(tables, utility, lam, plans, which, states, road, w, steps):
-    """:func:`row_continuations` among traffic with each plan's DP on its own states (:func:`local_states`)."""
-    cfg, ns = tables.config, tables.next_state
-    T = plans.shape[1]
-    loc = local_states(ns, tables.goal_index, states, which, plans.shape[0], T)
-    known, inv = torch.unique(steps, return_inverse=True)
-    st = stack_stages([road.stages(k) for k in known.tolist()])
-    collide = on_local(st.collide[inv], loc.index, 2)  # [P, T, L, mL, mF]
-    here = StageTables(0, collide, (), st.cells[inv])
-    extra = traffic_utility(road.terms.at(loc.index[:, None]), here, w, float(cfg.leader_costs.c3), cfg.gamma)
-    g = tuple(utility[loc.index] + extra[:, t] for t in range(T))
-    V, _ = driver_best_response(loc.next_state, g, tables.terminal_reward[loc.index], on_local(plans, loc.index, 2),
-                                cfg.sigma, lam, cfg.gamma, None if tables.arrival_goal is None else 0,
-                                alive=(~collide).transpose(0, 1))  # [P, T+1, L]
-    cont = cfg.gamma * V[:, 1][which[:, None, None], loc.local_of[which[:, None, None], ns[states]]]
-    return torch.where(~st.collide[inv][which, 0, states], cont, torch.zeros_like(cont))
 
 
 def drive_rows(rows: Records, policies: torch.Tensor, row_plan: torch.Tensor, mF: int,
@@ -231,14 +218,15 @@ def online_loss(model, tables: Tables, theta, plans: torch.Tensor, steps: torch.
 
 
 def _loss_and_continuation(model, tables: Tables, theta, plans, steps, which, leader, action, state, anchor, prior,
-                           road):
+                           road, local=True):
     """:func:`online_loss` and, detached, her rows' continuation ``[N, mL, mF]`` it was computed with (what
-    :func:`posterior_precision` takes at the same theta: one DP serves both)."""
+    :func:`posterior_precision` takes at the same theta: one DP serves both); ``local``: as
+    :func:`row_continuations`' (its RowPlans, made once for an adaptation's many evaluations)."""
     params, log_lam = theta
     lam = torch.exp(log_lam)
     g = model.utility(params)
     w = vehicle_coefficients(model, params, tables) if among(road) else None
-    cont = row_continuations(tables, g, lam, plans, which, state, road, w, steps)
+    cont = row_continuations(tables, g, lam, plans, which, state, road, w, steps, local)
     B = g[state] + cont
     if among(road):
         B = B + vehicle_rows(road, w, steps[which], state)
@@ -289,11 +277,8 @@ def vehicle_part(model, tables: Tables, params, road: Road | None, steps: torch.
     extra = vehicle_rows(road, w, steps, states)
     if model.kind == "tabular":
         return extra, None
-    jac = torch.zeros(*extra.shape, 6, dtype=extra.dtype, device=extra.device)
-    for k in torch.unique(steps).tolist():
-        at = (steps == k).nonzero().flatten()
-        x = states[at]
-        jac[at] = traffic_jacobian(road.terms.at(x), road.stages(k).at(x), w, tables.config.gamma)
+    collide, cells = _row_stages(road, steps, states)  # every row at once: stage 0 of its plan, at its state
+    jac = traffic_jacobian(road.terms.at(states), StageTables(0, collide[None], (), cells[None]), w, tables.config.gamma)
     return extra, jac
 
 
@@ -317,6 +302,8 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
             theta = tree_map(torch.Tensor.detach, inner_step(loss, theta, rows, (alpha, 0.0)))
         return theta
     radius = model.step_radius
+    plans, steps_made, which, _, _, state = rows
+    local = row_plans(tables, road, plans, which, state, steps_made) if among(road) and state.numel() else True
     for _ in range(steps):
         params, log_lam = theta
         w = model.coefficients(params)
@@ -324,7 +311,7 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
         def loss_v(v, parts=False):
             lam_part = v[6] if with_lam else log_lam
             out = _loss_and_continuation(model, tables, (model.with_coefficients(params, v[:6]), lam_part), *rows,
-                                         anchor=anchor, prior=prior, road=road)
+                                         anchor=anchor, prior=prior, road=road, local=local)
             return out if parts else out[0]
         v = torch.cat([w, log_lam.reshape(1)]) if with_lam else w
         g, (now, cont) = grad_and_value(lambda u: loss_v(u, parts=True), has_aux=True)(v)

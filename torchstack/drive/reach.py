@@ -10,13 +10,20 @@ whose values nothing needs), with the successor table in that space, so that
 the same arithmetic per state (``composite`` takes a per-plan successor table).
 
 Tensors in, tensors out: ``next_state [S, mL, mF]``, ``rows [N]`` (flat states) and ``which [N]`` (each
-row's plan, 0..P-1).
+row's plan, 0..P-1). :func:`row_plans` and :func:`local_continuations` are her continuations on them
+among a road's traffic: the first does what does not depend on the model (once per adaptation), the
+second the DP (at every evaluation of her loss).
 """
 from __future__ import annotations
 
 from typing import NamedTuple
 
 import torch
+
+from ..game.fse import driver_best_response
+from ..game.layouts import Road
+from ..game.scenario import CostTerms, Tables
+from ..game.traffic import PositionGrid, StageTables, stack_stages, traffic_utility
 
 
 class LocalStates(NamedTuple):
@@ -64,3 +71,49 @@ def on_local(x: torch.Tensor, index: torch.Tensor, dim: int) -> torch.Tensor:
     shape[0], shape[dim] = index.shape
     idx = index.view(shape).expand(*x.shape[:dim], index.shape[1], *x.shape[dim + 1:])
     return torch.gather(x, dim, idx)
+
+
+class RowPlans(NamedTuple):
+    """What her rows' continuations among traffic need of the plans they were answered under, the same
+    for every value of the model's parameters (:func:`row_plans`)."""
+
+    local: LocalStates
+    stages: StageTables
+    """Each plan's stages on its local states: ``collide [P, T, L, mL, mF]``, ``cells [P, T, M, 2]``."""
+    alive: torch.Tensor
+    """``[T, P, L, mL, mF]`` bool: no vehicle is met (her DP's continuation there)."""
+    policy: torch.Tensor
+    """``[P, T, L, mL]`` the plans on their local states."""
+    terms: CostTerms
+    """The road's cost terms at the local states (``[P, 1, L, mL, mF]`` each)."""
+    grid: PositionGrid
+    """Its position grid at the local states."""
+    met: torch.Tensor
+    """``[N, mL, mF]`` bool: a row's move meets a vehicle (her continuation is 0)."""
+
+
+def row_plans(tables: Tables, road: Road, plans: torch.Tensor, which: torch.Tensor, states: torch.Tensor,
+              steps: torch.Tensor) -> RowPlans:
+    """:class:`RowPlans` of her rows at ``states [N]``, answered under ``plans [P, T, S, mL]`` (``which [N]``)
+    made at episode ``steps [P]`` on ``road``."""
+    loc = local_states(tables.next_state, tables.goal_index, states, which, plans.shape[0], plans.shape[1])
+    known, inv = torch.unique(steps, return_inverse=True)
+    st = stack_stages([road.stages(k) for k in known.tolist()])
+    collide = on_local(st.collide[inv], loc.index, 2)  # [P, T, L, mL, mF]
+    at = loc.index[:, None]
+    return RowPlans(loc, StageTables(0, collide, (), st.cells[inv]), (~collide).transpose(0, 1),
+                    on_local(plans, loc.index, 2), road.terms.at(at), road.grid.at(at), st.collide[inv][which, 0, states])
+
+
+def local_continuations(tables: Tables, utility: torch.Tensor, w: torch.Tensor, lam, rp: RowPlans, which: torch.Tensor,
+                        states: torch.Tensor) -> torch.Tensor:
+    """gamma V^F_1(f(x_n, ., .)) ``[N, mL, mF]`` of her rows (``which [N]``, ``states [N]``) under the driver
+    model ``utility [S, mL, mF]`` with coefficients ``w [6]`` (the vehicles' part) and rationality ``lam``:
+    each plan's softmax DP on its local states (:class:`RowPlans`), differentiable in the model."""
+    cfg, loc = tables.config, rp.local
+    extra = traffic_utility(rp.terms, rp.stages, w, float(cfg.leader_costs.c3), cfg.gamma, rp.grid)  # [P, T, L, mL, mF]
+    g = tuple(utility[loc.index] + extra[:, t] for t in range(extra.shape[1]))
+    V, _ = driver_best_response(loc.next_state, g, tables.terminal_reward[loc.index], rp.policy, cfg.sigma, lam,
+                                cfg.gamma, None if tables.arrival_goal is None else 0, alive=rp.alive)  # [P, T+1, L]
+    cont = cfg.gamma * V[:, 1][which[:, None, None], loc.local_of[which[:, None, None], tables.next_state[states]]]
+    return torch.where(~rp.met, cont, torch.zeros_like(cont))

@@ -14,7 +14,7 @@ import torch
 
 from ..config import Config, ConfigError, LayoutsConfig, ScenarioConfig
 from .scenario import CostTerms, Tables, build_tables, coefficient_vector, cost_terms
-from .traffic import StageTables, stage_tables, traffic_utility
+from .traffic import PositionGrid, StageTables, position_grid, stage_tables, traffic_utility
 
 
 def leader_coefficients(tables: Tables) -> torch.Tensor:
@@ -43,6 +43,14 @@ class Road:
     def __post_init__(self):
         if self.terms is None:
             self.terms = cost_terms(self.tables.config, self.tables.states.cpu()).to(self.tables.next_state.device)
+        self._grid = None
+
+    @property
+    def grid(self) -> PositionGrid:
+        """The raw next positions of its moves, where its vehicles' obstacle term is computed (made once)."""
+        if self._grid is None:
+            self._grid = position_grid(self.terms)
+        return self._grid
 
     @property
     def has_traffic(self) -> bool:
@@ -67,9 +75,15 @@ class Road:
         coefficients ``w [6]`` for a plan made at ``step``; ``g`` itself without traffic."""
         if not self.has_traffic:
             return g
+        extra = self.vehicle_utility(self.stages(step), w)
+        return tuple(g + extra[tau] for tau in range(self.tables.config.horizon))
+
+    def vehicle_utility(self, stages: StageTables, w: torch.Tensor, at: torch.Tensor | None = None) -> torch.Tensor:
+        """What its vehicles add to the stage utilities of ``stages`` under coefficients ``w`` (:func:`traffic_utility`,
+        on its :attr:`grid`), at the rows of the states ``at`` (an index into its states; default all of them)."""
         cfg = self.tables.config
-        extra = traffic_utility(self.terms, self.stages(step), w, float(cfg.leader_costs.c3), cfg.gamma)
-        return tuple(g + extra[tau] for tau in range(cfg.horizon))
+        terms, grid = (self.terms, self.grid) if at is None else (self.terms.at(at), self.grid.at(at))
+        return traffic_utility(terms, stages, w, float(cfg.leader_costs.c3), cfg.gamma, grid)
 
     def her_utility(self, k: int, step: int):
         """Driver ``k``'s (0-based) own per-stage utilities for a plan made at ``step`` (kept)."""

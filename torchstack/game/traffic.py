@@ -24,6 +24,7 @@ tables: its DP is exactly the one of SPEC 4.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -133,15 +134,58 @@ def crash_utility(terms: CostTerms, collide: torch.Tensor, w: torch.Tensor, c3: 
     return _crash(terms, collide, c11, c12, c3, gamma)
 
 
-def traffic_utility(terms: CostTerms, stages: StageTables, w: torch.Tensor, c3: float, gamma: float) -> torch.Tensor:
+class PositionGrid(NamedTuple):
+    """The distinct raw next positions (p', y') of a scenario's moves: the vehicles' obstacle term depends
+    on (x, a, b) only through them, so :func:`traffic_utility` computes it once per cell (a few hundred)
+    and gathers it to every move (S x mL x mF of them). Named as :class:`CostTerms`' fields, so that
+    :func:`~torchstack.game.scenario.obstacle_term` takes it for a scenario's terms."""
+
+    index: torch.Tensor
+    """``[..., S, mL, mF]`` int64: the cell of each move's raw next position."""
+    next_p: torch.Tensor
+    """``[G]`` float64: each cell's p'."""
+    next_y: torch.Tensor
+    """``[G]`` float64: each cell's y'."""
+
+    def at(self, states: torch.Tensor) -> "PositionGrid":
+        """The grid of the rows of some ``states`` (``index`` only), as ``CostTerms.at``."""
+        return PositionGrid(self.index[states], self.next_p, self.next_y)
+
+
+def position_grid(terms: CostTerms) -> PositionGrid:
+    """The :class:`PositionGrid` of a scenario's cost terms (computed once per road)."""
+    cells, index = torch.unique(torch.stack([terms.next_p, terms.next_y], -1).reshape(-1, 2), dim=0,
+                                return_inverse=True)
+    return PositionGrid(index.view(terms.next_p.shape), cells[:, 0].contiguous(), cells[:, 1].contiguous())
+
+
+def _on_moves(on_grid: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``on_grid [..., G]`` at each move's cell, ``index [I..., S, mL, mF]`` (I broadcast to on_grid's leading
+    dimensions): ``[..., S, mL, mF]``."""
+    flat = index.flatten(-3)
+    lead = torch.broadcast_shapes(on_grid.shape[:-1], flat.shape[:-1])
+    out = on_grid.expand(*lead, on_grid.shape[-1]).gather(-1, flat.expand(*lead, flat.shape[-1]))
+    return out.view(*lead, *index.shape[-3:])
+
+
+def traffic_utility(terms: CostTerms, stages: StageTables, w: torch.Tensor, c3: float, gamma: float,
+                    grid: PositionGrid | None = None) -> torch.Tensor:
     """``[T, S, mL, mF]``: minus what the vehicles cost at each stage (module docstring), differentiable
     in w = (c11, c12, c21, c22, c23, c4); ``[..., K..., T, S, mL, mF]`` for ``w [..., 6]`` and stacked
     stage tables ``collide [K..., T, S, mL, mF]`` (:func:`stack_stages`). One pass over the scenario's
-    vehicles (:func:`~torchstack.game.scenario.obstacle_term` at their next cells, every stage at once)."""
+    vehicles (:func:`~torchstack.game.scenario.obstacle_term` at their next cells, every stage at once):
+    on every move, or with ``grid`` (:func:`position_grid` of the same rows as ``terms``) once per cell of
+    the moves' raw next positions and gathered (the same values; issue 28's online step)."""
     lead = stages.collide.dim() - 4
     c = w.reshape(*w.shape[:-1], *(1,) * lead, 6, 1, 1, 1, 1)  # [..., K..., 6, T, S, mL, mF] broadcast
     c11, c12, c21, c22, c23, _ = c.unbind(-5)
-    cost = obstacle_term(terms, c21, c22, c23, c3, stages.cells.unsqueeze(-3))  # cells [K..., T, 1, M, 2]
+    if grid is None:
+        cost = obstacle_term(terms, c21, c22, c23, c3, stages.cells.unsqueeze(-3))  # cells [K..., T, 1, M, 2]
+    else:  # once per distinct set of the vehicles' cells (plans made at one step share theirs), on the grid
+        sets, which = torch.unique(stages.cells.flatten(0, -3), dim=0, return_inverse=True)  # [U, M, 2]
+        g21, g22, g23 = w.reshape(*w.shape[:-1], 6, 1, 1, 1).unbind(-4)[2:5]  # [..., 1, 1, 1]: d is [..., U, 1, G]
+        on_grid = obstacle_term(grid, g21, g22, g23, c3, sets)[..., 0, :][..., which, :]  # [..., K... T, G]
+        cost = _on_moves(on_grid.view(*on_grid.shape[:-2], *stages.cells.shape[:-2], -1), grid.index)
     cost = torch.where(terms.at_obstacle, torch.zeros_like(cost), cost)  # a crashed car meets no one
     return _crash(terms, stages.collide, c11, c12, c3, gamma) - cost
 
