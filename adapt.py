@@ -232,6 +232,9 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
         sim = HighwayAssistant(config, LeaderSolverOptions.from_config(config.solver), parallel, device)
         tables = sim.tables
         model = sim.online_model(driver_model(ck["model"], tables, config.train))
+        if args.profile and not sim.without_cars:
+            raise UsageError("--profile among highway-env's cars is not built: her rows' plans are made on each step's "
+                             "abstraction of the cars, which a profile does not keep; drive without --profile")
     else:
         tables = build_tables(sc).to(device)
         model = driver_model(ck["model"], tables, config.train)
@@ -242,7 +245,8 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
     elif args.profile:
         writable_dir(os.path.dirname(os.path.abspath(args.profile)), "profile folder")
     assistant = OnlineAssistant(tables, model, params_to(ck["params"], device), config.online, config.adapt,
-                                config.plan, LeaderSolverOptions.from_config(config.solver), parallel=parallel, **prof)
+                                config.plan, LeaderSolverOptions.from_config(config.solver), parallel=parallel,
+                                road=None if sim is None else sim.online_road(), **prof)
     o = config.online
     say(f"{sc.driver_types[k].name}, {model.kind} model learning online from her drives (explore = {o.explore}"
         + (f", weight {o.weight:g}" if o.explore == "info" else f", epsilon {o.epsilon:g}" if o.explore == "epsilon"

@@ -8,7 +8,7 @@ step the car (SPEC 2), the assistant adapts to her rows (SPEC 12) and plans agai
 file of actions (one a line, as in SPEC 1) through the same code, without a window where there is no
 display (or with ``--headless``). ``--record FILE`` keeps every row (docs/formats.md), continued by her
 next drive; ``adapt.py --drives FILE`` adapts a meta model to her from it. ``--sim highway``: the car drives
-in highway-env (roads without cars), which says where it went. docs/pilot.md: a pilot study.
+in highway-env (among its cars too, without --record and --profile), which says where it went. docs/pilot.md: a pilot study.
 """
 import os
 import sys
@@ -48,7 +48,7 @@ def parse_args(argv=None):
     p.add_argument("--headless", action="store_true", help="with --keys: no window, even where there is a display")
     p.add_argument("--sim", choices=("grid", "highway"), default="grid",
                    help="where the car drives: the game's grid (default) or highway-env (SPEC 15: the assistant "
-                        "plans on the abstraction of each highway-env state; roads without cars)")
+                        "plans on the abstraction of each highway-env state; among cars without --record and --profile)")
     p.add_argument("--seed", type=int, help="seed of the announcements' random parts (default: the scenario's)")
     p.add_argument("--threads", type=int, default=1, help="torch's CPU threads (default 1: a step's tensors are small, "
                                                           "and more threads wait on each other; benchmarks/drive_latency.py)")
@@ -112,6 +112,9 @@ def main(argv=None):
         sim = HighwayAssistant(config, LeaderSolverOptions.from_config(config.solver), device=device_of(args.device))
         tables = sim.tables
         model = sim.online_model(driver_model(ck["model"], tables, config.train))
+        if (args.record or args.profile) and not sim.without_cars:
+            raise UsageError("--record and --profile among highway-env's cars are not built: her rows' plans are made on "
+                             "each step's abstraction of the cars, which neither file keeps; drive without them")
     else:
         tables = build_tables(sc).to(device_of(args.device))
         model = driver_model(ck["model"], tables, config.train)
@@ -125,13 +128,13 @@ def main(argv=None):
     elif rec is not None and rec.drives:  # her learning goes on from her recorded drives
         check_continues(args.record, rec, ck)
         state = rec.assistant_state(tables.next_state.device)
-    assistant = online_assistant(config, ck, tables, state, model=model)
+    assistant = online_assistant(config, ck, tables, state, model=model, road=None if sim is None else sim.online_road())
     gen = torch.Generator().manual_seed(sc.seed if args.seed is None else args.seed)
     world = None
     if sim is not None:
         from torchstack.drive.highway_drive import HighwayWorld
         from torchstack.game.scenario import state_of
-        world = HighwayWorld(sim, state_of(sc, start), sc.seed if args.seed is None else args.seed)
+        world = HighwayWorld(sim, state_of(sc, start), sc.seed if args.seed is None else args.seed, road=assistant.road)
         print(f"highway-env: the car drives there from {list(state_of(sc, world.x))}")
         start = world.x
     drive = PersonDrive(assistant, start, twin, gen, world=world)

@@ -320,7 +320,7 @@ def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, p
     solver = LeaderSolverOptions.from_config(config.solver)
     if scheme == "online" and sim is not None:  # learning from her answers in highway-env (on its planning tables)
         assistant = OnlineAssistant(sim.tables, sim.online_model(model), p_meta, config.online, config.adapt,
-                                    config.plan, solver, parallel=parallel)
+                                    config.plan, solver, parallel=parallel, road=sim.online_road())
     elif scheme == "online":
         assistant = OnlineAssistant(tables, model, p_meta, config.online, config.adapt, config.plan, solver,
                                     parallel=parallel, road=road)

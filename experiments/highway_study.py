@@ -110,7 +110,7 @@ def main(argv=None):
                    help="passed on to evaluate.py (e.g. adapt.plan_choice=guarded for checkpoints made before it)")
     p.add_argument("--tag", default="", help="a suffix of the runs' folders (OUT/NAME/sS/RULE-TAG), for a variant")
     p.add_argument("--online", type=int, metavar="D", help="instead: D drives in a row per type from seeded starts "
-                   "with the online scheme beside adapted, meta and the oracle (roads without cars: paper, drivers)")
+                   "with the online scheme beside adapted, meta and the oracle")
     args = p.parse_args(argv)
     if args.online:
         args.rules = "online"

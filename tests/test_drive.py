@@ -393,3 +393,10 @@ def test_a_scripted_drive_in_highway_env_records_where_highway_env_took_the_car(
     safe = torch.tensor([int(x) not in tables.crash_states for x in predicted])
     assert torch.equal(rows["next_state"][safe], predicted[safe])
     assert f"highway-env: {int((rows['next_state'] != predicted).sum())} of {n} steps differ" in r.stdout
+    among = ("drive.py", "--ckpt", meta, "--sim", "highway", "--set", "highway.traffic=idm", "--keys", tmp_path / "k.keys",
+             "--headless")  # among highway-env's own cars: learned on each step's abstraction of them, not recorded
+    r = run(*among, "--record", tmp_path / "cars.pt")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "among highway-env's cars" in r.stderr, r.stderr
+    assert not (tmp_path / "cars.pt").exists()
+    r = run(*among)
+    assert r.returncode == 0 and "steps differ from the game's prediction" in r.stdout, r.stderr

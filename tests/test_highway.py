@@ -101,8 +101,37 @@ def test_online_learning_in_highway_env_is_the_games_online_drive_where_the_abst
         assert ep.rewards == pytest.approx(ref.rewards) and ep.reached == ref.reached
         assert not any(ep.mismatch) and len(ep.mismatch) == ep.steps and ep.seconds > 0
     assert a.drives == 2 and len(a.rows) == len(b.rows) > 0
-    with pytest.raises(ConfigError, match="among cars is not built"):
-        HighwayAssistant(load_config(None, ["traffic=[[5,1,1]]"])).online_model(model)
+
+
+def test_online_learning_among_highway_envs_cars_is_the_games_online_drive_among_traffic():
+    """Among cars at constant speed (where the abstraction holds), two online drives in highway-env, each step
+    planned and learned on that step's abstraction of the cars (an ObservedRoad), are the game's online drives
+    among the scenario's traffic step for step: the same states and actions, no mismatch, and the coefficients
+    within the adaptation's stopping tolerance (the cars' order differs, so sums differ in the last bits)."""
+    from torchstack.config import AdaptConfig, OnlineConfig
+    from torchstack.drive.highway import highway_config
+    from torchstack.drive.highway_drive import HighwayAssistant
+    from torchstack.drive.online_assistant import OnlineAssistant
+    from torchstack.game.layouts import ObservedRoad
+    from torchstack.learn.features import true_coefficients
+    from torchstack.learn.models import driver_model
+    cfg = load_config(None, ["traffic=[[5,1,1],[0,2,1],[8,0,0]]"])
+    ha = HighwayAssistant(cfg)
+    assert not ha.without_cars and isinstance(ha.online_road(), ObservedRoad)
+    grid = build_tables(highway_config(cfg).scenario)  # the same road under the same rule, its traffic in the game
+    meta = (true_coefficients(ha.tables)[0], torch.zeros_like(ha.tables.leader_reward))
+    a = OnlineAssistant(ha.tables, ha.online_model(driver_model("residual", ha.tables)), meta, OnlineConfig(),
+                        AdaptConfig(), cfg.plan, road=ha.online_road())
+    b = OnlineAssistant(grid, driver_model("residual", grid), meta, OnlineConfig(), AdaptConfig(), cfg.plan)
+    ga, gb = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    for start in ((0, 1, 0), (2, 0, 1)):
+        ep = ha.drive_online(a, 2, start, seed=0, generator=ga)
+        ref = b.drive(2, state_index(cfg.scenario, start), gb)
+        assert ep.states == ref.states and ep.leader_actions == ref.leader_actions, start
+        assert ep.driver_actions == ref.driver_actions and ep.crashed == ref.crashed and not any(ep.mismatch)
+        assert torch.tensor(ep.coefficients) == pytest.approx(torch.tensor(ref.coefficients), abs=1e-5)
+        assert ep.states[-1] != ep.states[0]  # she moved among the cars
+    assert len(a.rows) == len(b.rows) > 0 and len(a.road._observed) >= len(a.rows)  # a plan per step, on its own cars
 
 
 def test_a_collision_in_highway_env_is_crashed_where_the_game_says():

@@ -73,6 +73,32 @@ def test_the_vehicles_utility_on_the_position_grid_equals_it_on_every_move(road)
     assert torch.allclose(auto, jacrev(lambda v: on(v, None))(W[0]), rtol=1e-12, atol=1e-12)
 
 
+def test_an_observed_roads_stage_tables_are_the_scenarios_from_the_cars_where_they_are(road):
+    """An ObservedRoad (a simulator's cars read at every step, SPEC 15) gives a plan made among the cars of
+    episode step k, observed where they are then, the stage tables the scenario's traffic gives at step k (cars
+    that left the road padded as FAR cells); an observation without cars meets no one; plans that saw different
+    numbers of cars stack (padded) and cost as the cars they saw."""
+    from torchstack.game.layouts import ObservedRoad
+    from torchstack.game.scenario import FAR
+    from torchstack.game.traffic import vehicles_at
+    sc = road.tables.config
+    seen = ObservedRoad(build_tables(dataclasses.replace(sc, traffic=())), terms=road.terms)
+    assert seen.has_traffic
+    for k in (0, 2, 6):
+        key = seen.observe(vehicles_at(sc, k).tolist())
+        st, ref = seen.stages(key), road.stages(k)
+        assert torch.equal(st.collide, ref.collide)
+        on = ref.cells[..., 0] > FAR
+        assert sorted(map(tuple, st.cells[0].tolist())) == sorted(map(tuple, ref.cells[0][on[0]].tolist()))
+    empty = seen.observe([])
+    assert not seen.stages(empty).collide.any()
+    W = torch.tensor([0.6, 0.2, 0.5, 0.7, 1.3, 0.1], dtype=torch.float64)
+    both = stack_stages([seen.stages(0), seen.stages(empty)])  # 4 cars and none: padded to 4
+    extra = seen.vehicle_utility(both, W)
+    assert torch.equal(extra[0], road.vehicle_utility(road.stages(0), W))
+    assert float(extra[1].abs().max()) == 0.0
+
+
 def test_the_vehicles_jacobian_in_closed_form_equals_autograd(road):
     """d/dw of the vehicles' part at stage 0 (obstacle terms at their next cells, a crash's c11, c12) equals
     torch.func.jacrev, where the obstacle term is active (c21, c22 < 1) and where it is not."""

@@ -58,14 +58,16 @@ def save_recording(path: str, recording: Recording) -> None:
     save_atomic(recording.payload(__version__), path)
 
 
-def online_assistant(config, ck: dict, tables, state: dict | None = None, parallel=None, model=None) -> OnlineAssistant:
+def online_assistant(config, ck: dict, tables, state: dict | None = None, parallel=None, model=None,
+                     road=None) -> OnlineAssistant:
     """The online assistant (SPEC 12) of a meta checkpoint ``ck`` on ``tables`` (of ``config``'s scenario), going
-    on from ``state`` (a profile's or a recording's: her rows, their plans, her parameters; default: none yet)."""
+    on from ``state`` (a profile's or a recording's: her rows, their plans, her parameters; default: none yet);
+    ``road``: the road it drives among traffic on (default: the scenario's)."""
     from .game.distributed import LOCAL
     model = model or driver_model(ck["model"], tables, config.train)
     return OnlineAssistant(tables, model, params_to(ck["params"], tables.next_state.device), config.online,
                            config.adapt, config.plan, LeaderSolverOptions.from_config(config.solver),
-                           parallel=parallel or LOCAL, **(state or {}))
+                           parallel=parallel or LOCAL, road=road, **(state or {}))
 
 
 def meta_digest(ck: dict) -> str:

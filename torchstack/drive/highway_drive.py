@@ -24,7 +24,7 @@ import gymnasium
 
 from ..config import Config, ConfigError
 from ..game.distributed import LOCAL
-from ..game.layouts import Road, driver_coefficients, leader_coefficients
+from ..game.layouts import ObservedRoad, Road, driver_coefficients, leader_coefficients
 from ..game.scenario import build_tables, state_index, state_of
 from ..game.solver import LeaderSolverOptions
 from ..learn.models import driver_model
@@ -88,13 +88,14 @@ class HighwayAssistant:
         return driver_model(model.kind, self.tables, self.config.train)
 
     def online_model(self, model):
-        """The driver model an online assistant learns on in highway-env (:meth:`planning_model`); refused in one
-        line where the road has cars (online learning among highway-env's cars, whose plans are made on each
-        step's abstraction, is not built)."""
-        if not self.without_cars:
-            raise ConfigError("online learning in highway-env among cars is not built (issue 27); drive a road "
-                              "without traffic (and highway.traffic = \"scenario\")")
+        """The driver model an online assistant learns on in highway-env (:meth:`planning_model`)."""
         return self.planning_model(model)
+
+    def online_road(self) -> ObservedRoad | None:
+        """The road an online assistant plans and learns on among highway-env's cars: an
+        :class:`~torchstack.game.layouts.ObservedRoad` whose traffic is each step's abstraction of the cars
+        (:class:`HighwayWorld` observes it); None without cars."""
+        return None if self.without_cars else ObservedRoad(self.tables, terms=self.road.terms)
 
     def model_of(self, scheme: str, k: int, model, params):
         """``(g [S, mL, mF] or None, w [6])``: the planner's driver model under ``scheme`` (the model's
@@ -212,14 +213,14 @@ class HighwayAssistant:
         learning from her answers at every step (SPEC 12): its turn at the abstract state, her answer on the
         abstraction, both actions in highway-env (:class:`HighwayWorld`), her row and the adaptation."""
         max_steps = max_steps or self.config.step_limit
-        world = HighwayWorld(self, start, seed, max_steps)
+        world = HighwayWorld(self, start, seed, max_steps, assistant.road)
         try:
             x = world.x
             ep = HighwayOnlineEpisode([x], [], [], [], reached=world.reached)
             for step in range(max_steps):
                 if ep.reached or ep.crashed or world.done:
                     break
-                turn = assistant.turn(x, step, max_steps - ep.steps, generator)
+                turn = assistant.turn(x, world.plan_step(step), max_steps - ep.steps, generator)
                 b = assistant.simulated_answer(k, turn, driver_action, generator)
                 x = world.step(ep, turn.a, b, assistant.answered(ep, turn, b, k, self.tables.driver_reward[k]))
             assistant.drives += 1
@@ -235,14 +236,23 @@ class HighwayWorld:
     step, the game's prediction, to what highway-env did (its next state, its crash check, q where it says the
     goal is reached), keeping the difference as the step's mismatch causes (:attr:`mismatch`)."""
 
-    def __init__(self, sim: HighwayAssistant, start: tuple, seed: int = 0, max_steps: int | None = None):
+    def __init__(self, sim: HighwayAssistant, start: tuple, seed: int = 0, max_steps: int | None = None,
+                 road: ObservedRoad | None = None):
         self.scenario, self.tables = sim.config.scenario, sim.tables
+        self.road = road if isinstance(road, ObservedRoad) else None
+        """Among cars (:meth:`HighwayAssistant.online_road`): the road whose traffic each step's abstraction is."""
         self.env = gymnasium.make(HIGHWAY_ID, config=sim.config, start=start, max_steps=max_steps or sim.config.step_limit)
         self.t0 = time.perf_counter()
         _, info = self.env.reset(seed=seed)
         self.x, self.reached, self.done = state_index(self.scenario, info["state"]), bool(info["reached"]), False
+        self.key = None if self.road is None else self.road.observe(info["traffic"])
         self.mismatch: list = []
         self.seconds = 0.0
+
+    def plan_step(self, step: int) -> int:
+        """What the assistant plans at now, as the step it takes: among cars the key of their current abstraction
+        (:class:`~torchstack.game.layouts.ObservedRoad`), else the episode ``step``."""
+        return step if self.key is None else self.key
 
     def step(self, ep: Episode, a: int, b: int, predicted: int) -> int:
         """Both actions in highway-env after the game stepped ``ep`` to ``predicted``; returns the next state."""
@@ -252,9 +262,11 @@ class HighwayWorld:
         self.x = state_index(sc, info["state"])
         reached = bool(info["reached"]) and not info["crashed"]
         ep.rewards[-1] += q * (int(reached) - int(predicted == tables.goal_index))  # q where highway-env says
+        predicted_crash = predicted in tables.crash_states or ep.crashed  # an obstacle, or a car (the game's step)
         ep.states[-1], ep.reached, ep.crashed = self.x, reached, bool(info["crashed"])
-        self.mismatch.append(mismatch_causes(state_of(sc, predicted), info["state"], predicted in tables.crash_states,
-                                             ep.crashed))
+        self.mismatch.append(mismatch_causes(state_of(sc, predicted), info["state"], predicted_crash, ep.crashed))
+        if self.road is not None:
+            self.key = self.road.observe(info["traffic"])
         self.done = bool(terminated or truncated)
         self.seconds = time.perf_counter() - self.t0
         return self.x

@@ -97,7 +97,7 @@ class OnlineAssistant:
             raise ConfigError('online adaptation of a model that learns her engagement (train.engagement = "learned") '
                               'is not built (SPEC 17); meta-train with train.engagement = "fixed" for --online')
         self.tables, self.model, self.online, self.plan_cfg = tables, model, online, plan
-        self.road = (road or Road(tables)) if tables.config.traffic else None
+        self.road = road if road is not None and road.has_traffic else Road(tables) if tables.config.traffic else None
         self.options, self.parallel = options, parallel
         dtype, dev = tables.terminal_reward.dtype, tables.next_state.device
         self.theta_meta = (tree_map(torch.Tensor.detach, params_meta),

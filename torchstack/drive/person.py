@@ -94,7 +94,8 @@ class PersonDrive:
         if self._turn is None:
             if self.over:
                 raise RuntimeError("the drive is over")
-            self._turn = self.assistant.turn(self.x, self.step, self.max_steps - self.step, self.generator)
+            step = self.step if self.world is None else self.world.plan_step(self.step)  # among highway-env's cars: theirs
+            self._turn = self.assistant.turn(self.x, step, self.max_steps - self.step, self.generator)
         return self._turn
 
     def twin_answer(self, how: str = "argmax") -> int:

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..config import Config, ConfigError, LayoutsConfig, ScenarioConfig
-from .scenario import CostTerms, Tables, build_tables, coefficient_vector, cost_terms
+from .scenario import FAR, CostTerms, Tables, build_tables, coefficient_vector, cost_terms
 from .traffic import PositionGrid, StageTables, position_grid, stage_tables, traffic_utility
 
 
@@ -97,6 +97,39 @@ class Road:
         if ("leader", step) not in self._hers:
             self._hers[("leader", step)] = self.utility(self.tables.leader_reward, leader_coefficients(self.tables), step)
         return self._hers[("leader", step)]
+
+
+@dataclass
+class ObservedRoad(Road):
+    """A road whose vehicles are read from a simulator at every step (SPEC 15), not the scenario's: each
+    observation's vehicles ``[(p, y, v), ...]`` are predicted from there at their current speeds (SPEC 14:
+    a plan made then sees them at step tau of its stages), and their stage tables are kept under a key of
+    their own (:meth:`observe`), which every function that takes a road and an episode step takes as the
+    step (a plan made at that observation, her rows answered under it)."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        self._observed: list = []
+
+    @property
+    def has_traffic(self) -> bool:
+        return True
+
+    def observe(self, traffic) -> int:
+        """The key of the stage tables of a plan made among ``traffic`` (at step 0 of their prediction)."""
+        sc = dataclasses.replace(self.tables.config, traffic=tuple(tuple(int(c) for c in t) for t in traffic))
+        states = self.tables.states.cpu()
+        if sc.traffic:
+            st = stage_tables(sc, 0, states)
+        else:  # no car in sight: no collision, one vehicle far off the road (its obstacle term is 0)
+            S, mL, mF = self.tables.next_state.shape
+            st = StageTables(0, torch.zeros(sc.horizon, S, mL, mF, dtype=torch.bool), (),
+                             torch.full((sc.horizon, 1, 2), FAR, dtype=torch.float64))
+        self._observed.append(st.to(self.tables.next_state.device))
+        return len(self._observed) - 1
+
+    def stages(self, step: int) -> StageTables:
+        return self._observed[step]
 
 
 @dataclass(frozen=True)

@@ -91,9 +91,12 @@ class StageTables:
 
 def stack_stages(stages: list) -> StageTables:
     """Several plans' stage tables as one (``collide [K, T, S, mL, mF]``, ``cells [K, T, M, 2]``): what
-    :func:`traffic_utility` takes to give all their utilities in one pass (``step``: the first's)."""
+    :func:`traffic_utility` takes to give all their utilities in one pass (``step``: the first's). Plans
+    that see different numbers of vehicles (a simulator's, SPEC 15) are padded with :data:`FAR` cells."""
+    M = max(s.cells.shape[-2] for s in stages)
+    pad = lambda c: torch.cat([c, c.new_full((*c.shape[:-2], M - c.shape[-2], 2), FAR)], -2)  # noqa: E731
     return StageTables(stages[0].step, torch.stack([s.collide for s in stages]), (),
-                       torch.stack([s.cells for s in stages]))
+                       torch.stack([pad(s.cells) for s in stages]))
 
 
 def stage_tables(config: ScenarioConfig, step: int, states: torch.Tensor | None = None) -> StageTables | None:
