@@ -254,19 +254,19 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
         + (f"; profile {args.profile}: {assistant.drives} earlier drives, {len(assistant.rows)} rows" if prof else "")
         + f"); goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
     solver = LeaderSolverOptions.from_config(config.solver)
-    if sim is not None:  # her own utility as the planner's model, in highway-env
+    if sim is not None:  # her own utility as the planner's model, in highway-env (per drive: its seed places the cars)
         g_o, w_o = sim.model_of("oracle", k, model, None)
-        oracle = sim.drive(g_o, w_o, k, state_of(sc, start), seed, config.step_limit)
+        oracles = [sim.drive(g_o, w_o, k, state_of(sc, start), seed + d, config.step_limit) for d in range(args.drives or 1)]
     elif sc.traffic:  # her own utility as the planner's model, a new plan at every step (SPEC 14)
         from torchstack.drive.traffic import driver_coefficients, run_traffic_episode, traffic_planner
         planner = traffic_planner(assistant.road, tables.driver_reward[k], driver_coefficients(tables, k), k, solver,
                                   parallel, config.plan.terminal_value, config.plan.terminal_stages)
-        oracle = run_traffic_episode(assistant.road, planner, k, start, config.step_limit)
+        oracles = [run_traffic_episode(assistant.road, planner, k, start, config.step_limit)]
     else:
-        oracle = run_episode(tables, make_plan(tables, tables.driver_reward[k], k, solver, parallel=parallel,
-                                               terminal=config.plan.terminal_value,
-                                               terminal_stages=config.plan.terminal_stages),
-                             k, start, config.step_limit)
+        oracles = [run_episode(tables, make_plan(tables, tables.driver_reward[k], k, solver, parallel=parallel,
+                                                 terminal=config.plan.terminal_value,
+                                                 terminal_stages=config.plan.terminal_stages),
+                               k, start, config.step_limit)]
     writer = None
     if args.logdir and parallel.is_writer:
         from torch.utils.tensorboard import SummaryWriter
@@ -290,6 +290,7 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
                     + ("-" if c is None else " ".join(f"{v:.2f}" for v in c))
                     + (f" {ep.lam_hat[i]:.2f}" if o.estimate_lam else ""))
             say(f"{ep.steps:>4}  {str(list(state_of(sc, ep.states[-1]))):<14}")
+            oracle = oracles[min(d, len(oracles) - 1)]  # the grid's drives are the same whatever the seed
             regret = oracle.total_reward - ep.total_reward
             say(f"reached goal: {'yes' if ep.reached else 'no'}; " + ("crashed; " if ep.crashed else "")
                 + f"steps: {ep.steps}; explored steps: {sum(ep.explored)}; "

@@ -222,7 +222,7 @@ class HighwayAssistant:
                     break
                 turn = assistant.turn(x, world.plan_step(step), max_steps - ep.steps, generator)
                 b = assistant.simulated_answer(k, turn, driver_action, generator)
-                x = world.step(ep, turn.a, b, assistant.answered(ep, turn, b, k, self.tables.driver_reward[k]))
+                x = world.step(ep, turn.a, b, assistant.answered(ep, turn, b, k, assistant.her_utility(k, turn.step)))
             assistant.drives += 1
         finally:
             world.close()
@@ -245,7 +245,9 @@ class HighwayWorld:
         self.t0 = time.perf_counter()
         _, info = self.env.reset(seed=seed)
         self.x, self.reached, self.done = state_index(self.scenario, info["state"]), bool(info["reached"]), False
-        self.key = None if self.road is None else self.road.observe(info["traffic"])
+        self.traffic = tuple(info["traffic"])
+        """The other cars' abstraction now, ``((p, y, v), ...)`` (what the window draws)."""
+        self.key = None if self.road is None else self.road.observe(self.traffic)
         self.mismatch: list = []
         self.seconds = 0.0
 
@@ -265,8 +267,9 @@ class HighwayWorld:
         predicted_crash = predicted in tables.crash_states or ep.crashed  # an obstacle, or a car (the game's step)
         ep.states[-1], ep.reached, ep.crashed = self.x, reached, bool(info["crashed"])
         self.mismatch.append(mismatch_causes(state_of(sc, predicted), info["state"], predicted_crash, ep.crashed))
+        self.traffic = tuple(info["traffic"])
         if self.road is not None:
-            self.key = self.road.observe(info["traffic"])
+            self.key = self.road.observe(self.traffic)
         self.done = bool(terminated or truncated)
         self.seconds = time.perf_counter() - self.t0
         return self.x

@@ -56,6 +56,9 @@ class Frame:
     true: list | None = None
     step_time: float | None = None
     notes: list = field(default_factory=list)
+    vehicles: tuple | None = None
+    """The other cars ``((p, y, v), ...)`` where they are now, where a simulator says (None: the scenario's
+    traffic at ``step``, SPEC 14)."""
 
 
 def frame_of(drive, meta=None, true=None, step_time=None) -> Frame:
@@ -68,7 +71,8 @@ def frame_of(drive, meta=None, true=None, step_time=None) -> Frame:
     return Frame(tables.config, drive.index, ep.steps, drive.max_steps, list(ep.states),
                  None if turn is None else turn.u.tolist(), None if turn is None else turn.a,
                  bool(turn and turn.explored), bool(turn and turn.fallback), last, drive.outcome,
-                 None if c is None else c.tolist(), meta, true, step_time)
+                 None if c is None else c.tolist(), meta, true, step_time,
+                 vehicles=None if drive.world is None else drive.world.traffic)
 
 
 def frame_size(scenario: ScenarioConfig) -> tuple:
@@ -133,9 +137,9 @@ def draw(surface, frame: Frame) -> None:
     for s in frame.trail[:-1]:
         p, y, _ = state_of(sc, s)
         pygame.draw.circle(surface, TRAIL, cell_rect(p, y).center, max(3, cell // 9))
-    for p, y, v in sc.traffic:  # the other vehicles (SPEC 14) where they are at this step
-        q = p + frame.step * v
-        if q < sc.positions:
+    cars = [(p + frame.step * v, y, v) for p, y, v in sc.traffic] if frame.vehicles is None else frame.vehicles
+    for q, y, v in cars:  # the other vehicles where they are at this step (SPEC 14; a simulator's, SPEC 15)
+        if 0 <= q < sc.positions:
             _car(pygame, surface, cell_rect(q, y), VEHICLE, v)
     _car(pygame, surface, cell_rect(here[0], here[1]), CAR, here[2], "you")
     _panel(pygame, surface, frame, 24, y0 + sc.lanes * cell + 34)
