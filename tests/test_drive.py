@@ -374,6 +374,21 @@ def test_her_keys_in_the_window_under_xvfb(xvfb, setting, monkeypatch):
         window.close()
 
 
+@pytest.mark.slow  # two drive.py runs in highway-env among its IDM cars (about 12 s)
+def test_drive_py_among_highway_envs_cars_drives_and_refuses_to_record(meta, tmp_path):
+    """drive.py --sim highway among highway-env's own cars: her keys drive, learned on each step's abstraction of
+    the cars; --record there is refused in one line and writes nothing (a recording does not keep the cars)."""
+    pytest.importorskip("torchstack.drive.highway", reason="highway-env is an optional extra")
+    (tmp_path / "k.keys").write_text(KEYS)
+    among = ("drive.py", "--ckpt", meta, "--sim", "highway", "--set", "highway.traffic=idm", "--keys", tmp_path / "k.keys",
+             "--headless")
+    r = run(*among, "--record", tmp_path / "cars.pt")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "among highway-env's cars" in r.stderr, r.stderr
+    assert not (tmp_path / "cars.pt").exists()
+    r = run(*among)
+    assert r.returncode == 0 and "steps differ from the game's prediction" in r.stdout, r.stderr
+
+
 def test_a_scripted_drive_in_highway_env_records_where_highway_env_took_the_car(meta, tmp_path):
     """drive.py --sim highway: the keys are her actions, each row's next state is highway-env's, which is the
     game's prediction under the swept rule wherever that predicts no crash, and the drive says how many
@@ -393,10 +408,3 @@ def test_a_scripted_drive_in_highway_env_records_where_highway_env_took_the_car(
     safe = torch.tensor([int(x) not in tables.crash_states for x in predicted])
     assert torch.equal(rows["next_state"][safe], predicted[safe])
     assert f"highway-env: {int((rows['next_state'] != predicted).sum())} of {n} steps differ" in r.stdout
-    among = ("drive.py", "--ckpt", meta, "--sim", "highway", "--set", "highway.traffic=idm", "--keys", tmp_path / "k.keys",
-             "--headless")  # among highway-env's own cars: learned on each step's abstraction of them, not recorded
-    r = run(*among, "--record", tmp_path / "cars.pt")
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "among highway-env's cars" in r.stderr, r.stderr
-    assert not (tmp_path / "cars.pt").exists()
-    r = run(*among)
-    assert r.returncode == 0 and "steps differ from the game's prediction" in r.stdout, r.stderr

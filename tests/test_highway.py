@@ -103,6 +103,7 @@ def test_online_learning_in_highway_env_is_the_games_online_drive_where_the_abst
     assert a.drives == 2 and len(a.rows) == len(b.rows) > 0
 
 
+@pytest.mark.slow  # five online drives in highway-env among cars (about 25 s)
 def test_online_learning_among_highway_envs_cars_is_the_games_online_drive_among_traffic():
     """Among cars at constant speed (where the abstraction holds), two online drives in highway-env, each step
     planned and learned on that step's abstraction of the cars (an ObservedRoad), are the game's online drives
