@@ -43,14 +43,18 @@ def record(out: Path, people: int, drives: int, max_steps: int | None, first: in
     params = model.initial(config.train, torch.Generator().manual_seed(seed))
     starts = [s for s in start_states(tables) if state_of(config.scenario, s)[0] < first]
     gen = torch.Generator().manual_seed(seed + 1)
+    from tqdm import tqdm
     rows = {}
     out.mkdir(parents=True, exist_ok=True)
+    bar = tqdm(total=config.scenario.num_types * people, desc="recording people", unit="person")
     for k in range(config.scenario.num_types):
         for i in range(people):
             a = online_assistant(config, {"model": model.kind, "params": params}, tables, model=model)
             rec = twin_recording(a, k, starts, drives, gen, max_steps, "initial", params_digest(model.kind, params))
             save_recording(out / f"type{k + 1}_person{i + 1}.drives.pt", rec)
             rows[k] = rows.get(k, 0) + len(rec)
+            bar.update()
+    bar.close()
     return rows
 
 
