@@ -261,12 +261,12 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
         from torchstack.drive.traffic import driver_coefficients, run_traffic_episode, traffic_planner
         planner = traffic_planner(assistant.road, tables.driver_reward[k], driver_coefficients(tables, k), k, solver,
                                   parallel, config.plan.terminal_value, config.plan.terminal_stages)
-        oracles = [run_traffic_episode(assistant.road, planner, k, start, config.step_limit)]
+        oracles = [run_traffic_episode(assistant.road, planner, k, start, config.step_limit)] * (args.drives or 1)
     else:
         oracles = [run_episode(tables, make_plan(tables, tables.driver_reward[k], k, solver, parallel=parallel,
                                                  terminal=config.plan.terminal_value,
                                                  terminal_stages=config.plan.terminal_stages),
-                               k, start, config.step_limit)]
+                               k, start, config.step_limit)] * (args.drives or 1)
     writer = None
     if args.logdir and parallel.is_writer:
         from torch.utils.tensorboard import SummaryWriter
@@ -290,7 +290,7 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
                     + ("-" if c is None else " ".join(f"{v:.2f}" for v in c))
                     + (f" {ep.lam_hat[i]:.2f}" if o.estimate_lam else ""))
             say(f"{ep.steps:>4}  {str(list(state_of(sc, ep.states[-1]))):<14}")
-            oracle = oracles[min(d, len(oracles) - 1)]  # the grid's drives are the same whatever the seed
+            oracle = oracles[d]  # on the grid the same drive for every d (no seed moves it)
             regret = oracle.total_reward - ep.total_reward
             say(f"reached goal: {'yes' if ep.reached else 'no'}; " + ("crashed; " if ep.crashed else "")
                 + f"steps: {ep.steps}; explored steps: {sum(ep.explored)}; "

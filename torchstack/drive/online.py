@@ -37,7 +37,7 @@ from ..game.distributed import LOCAL
 from ..game.fse import driver_best_response, fse_dp
 from ..game.layouts import Road, leader_coefficients
 from ..game.scenario import Tables
-from ..game.traffic import StageTables, stack_stages, traffic_jacobian
+from ..game.traffic import StageTables, traffic_jacobian
 from ..game.solver import LeaderSolverOptions
 from ..learn.data import Records
 from ..learn.meta import inner_step, tree_map, trust_region
@@ -148,8 +148,7 @@ def vehicle_rows(road: Road, w: torch.Tensor, steps: torch.Tensor, states: torch
 
 def _row_stages(road: Road, steps: torch.Tensor, states: torch.Tensor) -> tuple:
     """``(collide [N, mL, mF], cells [N, M, 2])``: stage 0 of the plan made at ``steps [N]``, at ``states [N]``."""
-    known, inv = torch.unique(steps, return_inverse=True)
-    st = stack_stages([road.stages(k) for k in known.tolist()])
+    st, inv = road.stacked_stages(steps)
     return st.collide[inv, 0, states], st.cells[inv, 0]
 
 
@@ -173,8 +172,7 @@ def row_continuations(tables: Tables, utility: torch.Tensor, lam, plans: torch.T
         return local_continuations(tables, utility, w, lam, rp, which, states)
     g, alive = utility, None
     if among(road):
-        known, inv = torch.unique(steps, return_inverse=True)
-        st = stack_stages([road.stages(k) for k in known.tolist()])
+        st, inv = road.stacked_stages(steps)
         extra = road.vehicle_utility(st, w)[inv]  # [P, T, S, mL, mF]
         g = tuple(utility + extra[:, t] for t in range(extra.shape[1]))
         alive = (~st.collide)[inv].transpose(0, 1)  # [T, P, S, mL, mF]

@@ -23,7 +23,7 @@ import torch
 from ..game.fse import driver_best_response
 from ..game.layouts import Road
 from ..game.scenario import CostTerms, Tables
-from ..game.traffic import PositionGrid, StageTables, stack_stages, traffic_utility
+from ..game.traffic import PositionGrid, StageTables, traffic_utility
 
 
 class LocalStates(NamedTuple):
@@ -97,8 +97,7 @@ def row_plans(tables: Tables, road: Road, plans: torch.Tensor, which: torch.Tens
     """:class:`RowPlans` of her rows at ``states [N]``, answered under ``plans [P, T, S, mL]`` (``which [N]``)
     made at episode ``steps [P]`` on ``road``."""
     loc = local_states(tables.next_state, tables.goal_index, states, which, plans.shape[0], plans.shape[1])
-    known, inv = torch.unique(steps, return_inverse=True)
-    st = stack_stages([road.stages(k) for k in known.tolist()])
+    st, inv = road.stacked_stages(steps)
     collide = on_local(st.collide[inv], loc.index, 2)  # [P, T, L, mL, mF]
     at = loc.index[:, None]
     return RowPlans(loc, StageTables(0, collide, (), st.cells[inv]), (~collide).transpose(0, 1),

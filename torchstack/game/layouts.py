@@ -14,7 +14,7 @@ import torch
 
 from ..config import Config, ConfigError, LayoutsConfig, ScenarioConfig
 from .scenario import FAR, CostTerms, Tables, build_tables, coefficient_vector, cost_terms
-from .traffic import PositionGrid, StageTables, position_grid, stage_tables, traffic_utility
+from .traffic import PositionGrid, StageTables, position_grid, stack_stages, stage_tables, traffic_utility
 
 
 def leader_coefficients(tables: Tables) -> torch.Tensor:
@@ -64,6 +64,12 @@ class Road:
             st = stage_tables(self.tables.config, step, self.tables.states.cpu())
             self._stages[step] = st.to(self.tables.next_state.device)
         return self._stages[step]
+
+    def stacked_stages(self, steps: torch.Tensor) -> tuple:
+        """``(stages, inverse [P])``: the stage tables of plans made at ``steps [P]``, each distinct step's once
+        (:func:`stack_stages`), and which of them each plan's is."""
+        known, inverse = torch.unique(steps, return_inverse=True)
+        return stack_stages([self.stages(k) for k in known.tolist()]), inverse
 
     def alive(self, step: int) -> torch.Tensor | None:
         """``[T, S, mL, mF]`` bool, False where a move of a plan made at ``step`` meets a vehicle (None: no traffic)."""
