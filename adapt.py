@@ -151,8 +151,8 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
                                      source=os.path.abspath(args.ckpt), adapt_seed=seed, **extra), adapted_path)
 
     if sim is not None:  # Alg. 4 on the abstraction of each highway-env state (SPEC 15)
-        g, w = sim.model_of("adapted", k, model, plan_params)
-        ep = sim.drive(g, w, k, state_of(sc, start), seed, config.step_limit, render=bool(args.video))
+        ep = sim.drive(sim.model_of("adapted", k, model, plan_params), k, state_of(sc, start), seed, config.step_limit,
+                       render=bool(args.video))
     elif sc.traffic:  # a new plan at every step, with the vehicles where they will be (SPEC 14)
         from torchstack.drive.traffic import Road, leader_coefficients, run_traffic_episode, traffic_planner
         road = Road(tables_d)
@@ -255,8 +255,8 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
         + f"); goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
     solver = LeaderSolverOptions.from_config(config.solver)
     if sim is not None:  # her own utility as the planner's model, in highway-env (per drive: its seed places the cars)
-        g_o, w_o = sim.model_of("oracle", k, model, None)
-        oracles = [sim.drive(g_o, w_o, k, state_of(sc, start), seed + d, config.step_limit) for d in range(args.drives or 1)]
+        oracle = sim.model_of("oracle", k, model, None)
+        oracles = [sim.drive(oracle, k, state_of(sc, start), seed + d, config.step_limit) for d in range(args.drives or 1)]
     elif sc.traffic:  # her own utility as the planner's model, a new plan at every step (SPEC 14)
         from torchstack.drive.traffic import driver_coefficients, run_traffic_episode, traffic_planner
         planner = traffic_planner(assistant.road, tables.driver_reward[k], driver_coefficients(tables, k), k, solver,
@@ -336,7 +336,6 @@ def adapt_to_drives(args, ck, config, device):
     from dataclasses import replace
 
     from torchstack.checkpoint import model_checkpoint, save_atomic
-    from torchstack.config import ConfigError
     from torchstack.drive.online import adapt_online, online_loss
     from torchstack.game.layouts import Road
     from torchstack.game.scenario import build_tables
@@ -360,8 +359,6 @@ def adapt_to_drives(args, ck, config, device):
     if not len(rec):
         raise UsageError(f"recording {args.drives!r} holds no rows yet")
     model, p_meta = driver_model(ck["model"], tables, config.train), params_to(ck["params"], device)
-    if getattr(model, "engaged", False):
-        raise ConfigError('adaptation to recorded drives of a model that learns her engagement is not built (SPEC 17)')
     o, steps = config.online, args.iters if args.iters is not None else config.adapt.iterations
     rows, road = rec.loss_rows(device), Road(tables) if sc.traffic else None
     theta_meta = (p_meta, torch.tensor(math.log(sc.lam), device=device))
@@ -405,6 +402,7 @@ def coefficient_report(tables, model, params, p_meta, k) -> str:
     the nearest type, and the size of the residual model's r."""
     from torchstack.learn.features import nearest_type, true_coefficients
     from torchstack.game.scenario import COEFFICIENTS
+    from torchstack.pilot import engagement_line
     w, w_meta = model.coefficients(params), model.coefficients(p_meta)
     driver = tables.config.driver_types[k]
     if driver.has_coefficients:
@@ -420,12 +418,9 @@ def coefficient_report(tables, model, params, p_meta, k) -> str:
     if "residual/rms" in now:  # the residual model's r
         lines.append(f"residual r: rms {now['residual/rms']:.3f} (meta {meta['residual/rms']:.3f}), largest |r| "
                      f"{now['residual/max']:.3f}")
-    s_hat = model.engagement(params)
-    if s_hat is not None:  # her engagement s_t beside her sigma (SPEC 17)
-        sigma, s_meta = tables.config.driver_sigma(k), model.engagement(p_meta)
-        lines.append("engagement s_t (adapted; her sigma; meta): "
-                     + ", ".join(f"t{t} {a:.2f} ({int(b)}; {m:.2f})" for t, (a, b, m)
-                                 in enumerate(zip(s_hat.tolist(), sigma, s_meta.tolist()))))
+    s_line = engagement_line(model, params, p_meta, tables.config.driver_sigma(k))
+    if s_line is not None:  # her engagement s_t beside her sigma (SPEC 17)
+        lines.append(s_line)
     near = nearest_type(w, tables)
     if near is not None:
         lines.append(f"nearest driver type: {near + 1} ({tables.config.driver_types[near].name})"

@@ -353,19 +353,22 @@ def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, p
                        observed_steps=len(assistant.rows),
                        unsafe_explored=sum(e and u for e, u in zip(ep.explored, ep.unsafe)))
         rec["drive"] = d + 1
+        s_hat = None if assistant is None else assistant.model.engagement(assistant.params)
+        if s_hat is not None:  # her engagement after the drive, s_0 adapted on her rows (SPEC 17)
+            rec["engagement"] = s_hat.tolist()
         out.append(rec)
     return out
 
 
 def _highway_drive(args, config, sim, k, scheme, gw, start, seed, gen):
-    """One drive of driver ``k`` in highway-env from flat ``start``: under the planner model ``gw`` (``(g, w)``,
-    :meth:`~torchstack.drive.highway_drive.HighwayAssistant.model_of`), or highway-env's own IDM/MOBIL car
+    """One drive of driver ``k`` in highway-env from flat ``start``: under the planner ``gw``
+    (:meth:`~torchstack.drive.highway_drive.HighwayAssistant.model_of`), or highway-env's own IDM/MOBIL car
     (``idm``: no assistant, the baseline)."""
     from torchstack.game.scenario import state_of
     sc = config.scenario
     if scheme == "idm":
         return sim.drive_idm(k, state_of(sc, start), seed, config.step_limit)
-    return sim.drive(*gw, k, state_of(sc, start), seed, config.step_limit, config.plan.planner_action, args.driver, gen)
+    return sim.drive(gw, k, state_of(sc, start), seed, config.step_limit, config.plan.planner_action, args.driver, gen)
 
 
 def _drive_regrets(episodes, tables, logdir):

@@ -206,8 +206,6 @@ def run_drives(args, config, device):
     if config.train.model == "tabular":
         raise UsageError("--drives: the tabular model has no structured rows to learn from drives (SPEC 10); "
                          "use train.model = residual or features")
-    if config.train.engagement == "learned":
-        raise UsageError('--drives: meta-learning her engagement from drives is not built (train.engagement = "fixed")')
     if config.scenario.traffic or draws_on_roads(config):
         raise UsageError("--drives: meta-learning from drives among traffic or on random layouts is not built "
                          "(one road without traffic)")

@@ -12,6 +12,11 @@ prints, per type, success and regret (mean per drive against that oracle, +- s.e
 adapted s_t beside her sigma (mean over seeds, and the largest distance |s_t - sigma_t| of any seed).
 Each run is a pair of subprocesses; finished runs are skipped, so the study resumes.
 
+``--online D``: for each seed's checkpoints, D online drives in a row per type (``evaluate.py --schemes
+online,meta --drives D``, SPEC 12: the assistant learns from her answers at every step; with the learned
+engagement it adapts s_0 with w, the stage her rows answer); the report prints success and regret per drive
+(against the oracle that knows her sigma) of the online and the meta drives, and s_0 after the last drive.
+
 ``--sweep A1,A2,...``: for each seed's ``learned`` checkpoint and each type, Alg. 3 with
 ``adapt.engagement_alpha`` = A (everything else the defaults): the largest |s_t - sigma_t| over the stages,
 and the held-out cross-entropy of her trees (``sweep.json``); what the default is chosen from.
@@ -51,6 +56,56 @@ def one(seed: int, mode: str, out: str, train_only: bool = False) -> None:
     run(["evaluate.py", "--ckpt", ckpt, "--data-dir", data, "--out", folder, "--starts", "all",
          "--schemes", ",".join(SCHEMES), "--set", f"adapt.engagement_alpha={AdaptConfig().engagement_alpha:g}"])
     print(f"{mode} seed {seed}: done", flush=True)
+
+
+def online(seed: int, mode: str, out: str, drives: int) -> None:
+    """``drives`` online drives in a row per type from the seed's checkpoint (``{mode}-s{seed}-online``)."""
+    folder = os.path.join(out, f"{mode}-s{seed}-online{drives}")
+    if os.path.isfile(os.path.join(folder, "results.json")):
+        return
+    one(seed, mode, out, train_only=True)
+    run(["evaluate.py", "--ckpt", os.path.join(out, f"{mode}-s{seed}.pt"), "--data-dir", os.path.join(out, "data"),
+         "--out", folder, "--schemes", "online,meta", "--drives", str(drives), "--seed", str(seed)])
+    print(f"{mode} seed {seed}: {drives} online drives per type done", flush=True)
+
+
+def report_online(seeds, out, drives) -> str:
+    """Per driver and engagement mode: online and meta drives' success / mean regret (+- s.e. over seeds), and
+    the online model's s_0 after the last drive (mean over seeds, range)."""
+    rows, s0 = {}, {}
+    for mode in MODES:
+        for s in seeds:
+            path = os.path.join(out, f"{mode}-s{s}-online{drives}", "results.json")
+            if not os.path.isfile(path):
+                continue
+            d = json.load(open(path))
+            for r in d["summary"]:
+                rows.setdefault((mode, r["type"], r["scheme"]), []).append((r["success_rate"], r["mean_regret"]))
+            last = {}
+            for e in d["episodes"]:
+                if e["scheme"] == "online" and "engagement" in e and e["drive"] >= last.get(e["type"], (0,))[0]:
+                    last[e["type"]] = (e["drive"], e["engagement"][0])
+            for k, (_, v) in last.items():
+                s0.setdefault(k, []).append(v)
+    names = {1: "attentive (every stage)", 2: "the paper's sigma", 3: "distracted (once)"}
+    lines = [f"seeds: {', '.join(map(str, seeds))}; {drives} online drives in a row per type; success / mean regret "
+             "per drive against the oracle that knows her sigma (+- s.e. over seeds)", "",
+             "| driver | engagement | online | meta | online s_0 after the last drive (range) |",
+             "| --- | --- | --- | --- | --- |"]
+    for k in sorted({k for _, k, _ in rows}):
+        for mode in MODES:
+            cells = []
+            for scheme in ("online", "meta"):
+                got = rows.get((mode, k, scheme), [])
+                if not got:
+                    cells.append("-")
+                    continue
+                (sm, _), (rm, rse) = mean_se([g[0] for g in got]), mean_se([g[1] for g in got])
+                cells.append(f"{100 * sm:.1f} % / {rm:.3f} ± {rse:.3f}")
+            v = s0.get(k, []) if mode == "learned" else []
+            cells.append(f"{sum(v) / len(v):.2f} ({min(v):.2f}..{max(v):.2f})" if v else "-")
+            lines.append(f"| {names.get(k, k)} | {mode} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def sweep(seeds, alphas, out) -> str:
@@ -197,9 +252,16 @@ def main():
     p.add_argument("--sweep", help="adapt.engagement_alpha values to compare on the learned checkpoints")
     p.add_argument("--train-only", action="store_true", help="only train the checkpoints (no evaluate.py)")
     p.add_argument("--figure", help="with --report: also draw the adapted s_t against sigma to this PNG")
+    p.add_argument("--online", type=int, help="D online drives in a row per type from each checkpoint")
     args = p.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     os.makedirs(args.out, exist_ok=True)
+    if args.online:
+        for s in seeds if not args.report else ():
+            for mode in args.modes.split(","):
+                online(s, mode, args.out, args.online)
+        print(report_online(seeds, args.out, args.online))
+        return
     if args.sweep:
         for s in seeds:
             one(s, "learned", args.out, train_only=True)

@@ -199,3 +199,102 @@ def test_a_run_that_learns_her_engagement_resumes_bit_for_bit(tmp_path):
     assert torch.equal(straight.params.logit, resumed.params.logit)
     assert all(torch.equal(a, b) for a, b in zip(straight.params.core, resumed.params.core))
     assert not torch.equal(straight.params.logit, fresh_state(cfg, tables).params.logit)  # it moved
+
+
+# --------------------------------------------------------------------------- learning her engagement from her drives
+
+
+def _engaged_model(*sets):
+    """The residual model that learns her engagement on the paper's road, and a parameter set of it."""
+    from torchstack.learn.models import model_of
+    cfg = load_config(None, ["train.engagement=learned", *sets])
+    tables = build_tables(cfg.scenario)
+    model = model_of(cfg, tables)
+    gen = torch.Generator().manual_seed(3)
+    r = 0.3 * torch.randn(tables.leader_reward.shape, generator=gen, dtype=torch.float64)
+    w = torch.tensor([1.4, 0.6, 0.8, 1.1, 0.5, 0.7], dtype=torch.float64)
+    return cfg, tables, model, model.project(Engaged((w, r), torch.tensor([0.8, -0.4, 1.2, 0.3, -1.0])))
+
+
+def test_the_fisher_information_of_the_mixture_is_the_expected_outer_product_of_its_score():
+    """F(v) of her answer at stage 0 where she decides with probability s_0 (v = w, log lambda, rho_0) equals
+    sum_b p_b (d log p_b / dv)(d log p_b / dv)^T with the score by autograd of the mixture likelihood; its (w,
+    log lambda) block is what the information criterion takes; at s_0 = 1 it is the softmax's J^T (diag y - y y^T) J."""
+    from torchstack.drive.information import fisher
+    _, tables, model, params = _engaged_model()
+    gen = torch.Generator().manual_seed(5)
+    N, (mL, mF) = 7, tables.next_state.shape[1:]
+    states = torch.randint(tables.num_states, (N,), generator=gen)
+    cont = torch.randn(N, mL, mF, generator=gen, dtype=torch.float64)
+    U = torch.softmax(3 * torch.randn(N, mL, generator=gen, dtype=torch.float64), -1)
+    log_lam = torch.tensor(0.7, dtype=torch.float64)
+
+    def logp(v, n, b):  # log p(b) of row n as a function of v = (w, log lambda, rho_0)
+        p = Engaged((v[:6], params.core[1]), torch.cat([v[7:], params.logit[1:]]))
+        z = torch.exp(v[6]) * U[n] @ (model.utility_at(p, states[n:n + 1])[0] + cont[n])
+        return -answer_nll(z, torch.nn.functional.one_hot(torch.tensor(b), mF).double(), p, torch.tensor(0))
+    v = torch.cat([params.core[0], log_lam[None], params.logit[:1]])
+    F = fisher(model, (params, log_lam), states, cont, U, True, with_engagement=True)
+    assert F.shape == (N, 8, 8)
+    for n in range(N):
+        want = torch.zeros(8, 8, dtype=torch.float64)
+        for b in range(mF):
+            score = torch.func.grad(logp)(v, n, b)
+            want += torch.exp(logp(v, n, b)) * torch.outer(score, score)
+        assert torch.allclose(F[n], want, rtol=1e-9, atol=1e-12), n
+    block = fisher(model, (params, log_lam), states, cont, U, True)
+    assert torch.allclose(block, F[:, :7, :7], rtol=1e-12, atol=1e-14)
+    sure = params._replace(logit=torch.full_like(params.logit, 40.0))  # s = 1 - 4e-18
+    assert torch.allclose(fisher(model, (sure, log_lam), states, cont, U, True),
+                          fisher(model, (params.core, log_lam), states, cont, U, True), rtol=1e-9, atol=1e-12)
+
+
+def test_online_adaptation_learns_her_engagement_at_the_stage_her_rows_answer():
+    """An online assistant of a model that learns her engagement (SPEC 17, SPEC 12): over two drives from the same
+    meta parameters the driver who always decides raises s_0 and the driver who never does (all keep) lowers it,
+    each to the maximum of her posterior in (w, rho_0); s_1..s_4 stay the meta model's (her rows answer stage 0
+    alone); the assistant plans with the adapted s_t."""
+    import dataclasses
+    from torchstack.drive.online import (adapt_online, online_loss, online_vector, plan_of, project_theta,
+                                         with_online_vector)
+    from torchstack.drive.online_assistant import OnlineAssistant
+    cfg, _, model, p = _engaged_model()
+    sc = cfg.scenario
+    asleep = dataclasses.replace(sc.driver_types[2], name="asleep", sigma=(0, 0, 0, 0, 0))
+    sc = dataclasses.replace(sc, driver_types=(*sc.driver_types, asleep), type_probs=(1 / 6,) * 6)
+    tables = build_tables(sc)
+    model = type(model)(tables, cfg.train)
+    s_meta = model.engagement(p)
+    s0 = {}
+    for k in (2, 5):  # type 3 (sigma 1 0 0 1 0) and the asleep driver
+        a = OnlineAssistant(tables, model, p, cfg.online, cfg.adapt, cfg.plan)
+        for _ in range(2):
+            a.drive(k, 0)
+        s_hat = model.engagement(a.params)
+        assert torch.equal(s_hat[1:], s_meta[1:]), k
+        s0[k] = float(s_hat[0])
+        rows = a.rows_now()
+        if k == 5:
+            assert bool((rows[4].argmax(-1) == KEEP).all()) and len(a.rows) >= 6
+
+        fit = adapt_online(model, tables, a.theta_meta, rows, 60, cfg.online.prior, start=a.theta, tol=1e-9)
+        assert abs(float(model.engagement(fit[0])[0]) - float(s_hat[0])) < 0.05  # the drive's 3 steps a row: near it
+
+        def loss(v):
+            return float(online_loss(model, tables, with_online_vector(model, fit, v, False), *rows,
+                                     anchor=a.theta_meta, prior=cfg.online.prior))
+        v = online_vector(model, fit, False)
+        assert v.shape == (7,)
+        here = loss(v)
+        for i in range(7):  # a minimum in every direction of v that stays in its range
+            for h in (1e-3, -1e-3):
+                e = torch.zeros(7, dtype=torch.float64)
+                e[i] = h
+                inside = torch.equal(online_vector(model, project_theta(model, with_online_vector(model, fit, v + e,
+                                                                                              False)), False), v + e)
+                assert not inside or loss(v + e) >= here - 1e-9, (k, i, h)
+        policy = a.plan(0)[0]
+        want = plan_of(tables, model.utility(a.params).detach(), a.lam_hat, a.options, a.parallel,
+                       cfg.plan.terminal_value, cfg.plan.terminal_stages, sigma=model.sigma(a.params))[0]
+        assert torch.equal(policy, want)
+    assert s0[2] > float(s_meta[0]) + 0.05 and s0[5] < float(s_meta[0]) - 0.3, (s0, s_meta)

@@ -64,15 +64,41 @@ def test_on_an_empty_road_every_types_drive_is_the_games_cell_for_cell():
     cfg = load_config(None, ["obstacles=[]", "positions=14", "goal=[13,0,0]"])
     ha = HighwayAssistant(cfg)
     for k in range(5):
-        g, w = ha.model_of("oracle", k, None, None)
+        planner = ha.model_of("oracle", k, None, None)
+        g = planner.utility
         start = PAPER_STARTS[k]
-        ep = ha.drive(g, w, k, start, seed=k)
+        ep = ha.drive(planner, k, start, seed=k)
         ref = run_episode(ha.tables, make_plan(ha.tables, g, k, terminal=cfg.plan.terminal_value), k,
                           state_index(cfg.scenario, start), cfg.step_limit)
         assert ep.states == ref.states and ep.driver_actions == ref.driver_actions, k
         assert ep.reached and not ep.crashed and not any(ep.mismatch)
-        again = ha.drive(g, w, k, start, seed=k)
+        again = ha.drive(planner, k, start, seed=k)
         assert again.states == ep.states and again.rewards == ep.rewards
+
+
+def test_a_model_that_learns_her_engagement_plans_with_its_s_t_in_highway_env():
+    """A residual model with learned engagement (SPEC 17) drives in highway-env (no cars, the swept rule's own
+    road) as the game drives with the plan made under its s_t, step for step; that plan is not the one the
+    scenario's sigma gives, so a planner that dropped s_t would drive otherwise or plan otherwise."""
+    from torchstack.drive.highway_drive import HighwayAssistant
+    from torchstack.learn.engagement import Engaged
+    from torchstack.learn.features import true_coefficients
+    from torchstack.learn.models import driver_model
+    cfg = load_config(None, ["obstacles=[]", "positions=14", "goal=[13,0,0]", "train.engagement=learned"])
+    ha = HighwayAssistant(cfg)
+    model = ha.planning_model(driver_model("residual", ha.tables, cfg.train))
+    k = 2
+    params = Engaged((true_coefficients(ha.tables)[k], torch.zeros_like(ha.tables.leader_reward)),
+                     torch.tensor([0.4, -2.0, 1.0, -1.5, 0.2], dtype=torch.float64))
+    planner = ha.model_of("adapted", k, model, params)
+    assert planner.sigma == model.sigma(params) and all(0 < s < 1 for s in planner.sigma)
+    plan = make_plan(ha.tables, planner.utility, k, terminal=cfg.plan.terminal_value, sigma=planner.sigma)
+    plain = make_plan(ha.tables, planner.utility, k, terminal=cfg.plan.terminal_value)
+    assert not torch.equal(plan.leader_policy, plain.leader_policy)
+    start = PAPER_STARTS[k]
+    ep = ha.drive(planner, k, start, seed=0)
+    ref = run_episode(ha.tables, plan, k, state_index(cfg.scenario, start), cfg.step_limit)
+    assert ep.states == ref.states and ep.leader_actions == ref.leader_actions and not any(ep.mismatch)
 
 
 def test_online_learning_in_highway_env_is_the_games_online_drive_where_the_abstraction_holds():
@@ -80,7 +106,7 @@ def test_online_learning_in_highway_env_is_the_games_online_drive_where_the_abst
     highway-env (its turn, her answer, highway-env's step, her row and the adaptation) are the game's online
     drives on the same tables step for step: the same states, announcements, answers and coefficients, no
     mismatch, her rows kept; among cars it is refused in one line."""
-    from torchstack.config import AdaptConfig, ConfigError, OnlineConfig
+    from torchstack.config import AdaptConfig, OnlineConfig
     from torchstack.drive.highway_drive import HighwayAssistant
     from torchstack.drive.online_assistant import OnlineAssistant
     from torchstack.learn.features import true_coefficients

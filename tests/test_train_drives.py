@@ -112,6 +112,45 @@ def test_maml_gradient_on_drive_rows_is_the_derivative_of_the_post_inner_step_te
     assert torch.allclose(grad, fd, rtol=1e-4, atol=1e-6), (grad, fd)
 
 
+def test_meta_learning_from_drives_learns_her_engagement_at_stage_0_alone(people):
+    """train.engagement = "learned" (SPEC 17) on drive rows: every row answers stage 0 of its plan, so 20 meta
+    iterations move s_0 from its initial 0.5 and lower the drive test loss, while s_1..s_4 get no gradient and stay at 0.5 bit for bit; the outer step in rho_0 is the central
+    finite difference of the post-inner-step test loss (the rows' continuations held fixed)."""
+    from torchstack.drive.meta_drives import drive_batch, drive_data, drives_iterate, drives_meta_iteration, \
+        drives_test_loss, split_rows
+    from torchstack.learn.engagement import Engaged
+    config, tables, model = _setting("residual", "train.engagement=learned")
+    data = drive_data(people[1])
+    gen = torch.Generator().manual_seed(config.scenario.seed)
+    p0 = model.initial(config.train, gen)
+    iterate = drives_iterate(model, tables, data, config.train)
+    p = p0
+    for _ in range(20):
+        p, _ = iterate(p, gen, ())
+    assert isinstance(p, Engaged) and torch.equal(p.logit[1:], p0.logit[1:])
+    assert abs(float(model.engagement(p)[0]) - 0.5) > 0.05, model.engagement(p)
+
+    def loss(params):
+        return sum(drives_test_loss(model, tables, params, data, config.train, torch.Generator().manual_seed(s))
+                   for s in range(4)) / 4
+    assert loss(p) < 0.8 * loss(p0)
+    config, tables, model = _setting("features", "train.engagement=learned")
+    tr, te = split_rows(data, [0, 1, 2], 0.5, torch.Generator().manual_seed(0))
+    q0 = Engaged(torch.tensor([1.6, 0.3, 0.5, 1.2, 0.4, 0.3]), torch.tensor([0.4, -0.2, 0.1, 0.3, -0.5]))
+    batch = drive_batch(model, tables, q0, data, tr, te)
+    alpha, beta = (0.1, 3.0), (1e-7, 1e-7)
+
+    def post(r0):
+        q = q0._replace(logit=torch.cat([r0.reshape(1), q0.logit[1:]]))
+        return drives_meta_iteration(model, tables, q, data, tr, te, alpha, (0.0, 0.0), batch=batch)[1].loss
+    q1, _ = drives_meta_iteration(model, tables, q0, data, tr, te, alpha, beta, batch=batch)
+    grad = (q0.logit - q1.logit) / beta[1]
+    h = 1e-5
+    fd = (post(q0.logit[0] + h) - post(q0.logit[0] - h)) / (2 * h)
+    assert abs(float(grad[0])) > 1e-3 and float(grad[0]) == pytest.approx(fd, rel=1e-4, abs=1e-6)
+    assert torch.equal(grad[1:], torch.zeros(4, dtype=grad.dtype))
+
+
 def test_train_drives_end_to_end_and_adapt_accepts_it(capsys, train_main, people, tmp_path):
     """train.py --drives DIR writes a meta checkpoint (seeded: the same seed, the same parameters) with its logs;
     adapt.py --type 3 --ckpt accepts it."""
@@ -134,6 +173,28 @@ def test_train_drives_end_to_end_and_adapt_accepts_it(capsys, train_main, people
                           "adapt.py")
     assert code == 0, err
     assert "reached goal" in out
+
+
+def test_train_and_adapt_from_drives_learn_her_engagement(capsys, train_main, people, tmp_path):
+    """train.py --drives DIR with train.engagement = "learned" keeps s_t in its checkpoint (s_1..s_4 at their
+    initial 0.5: drive rows answer stage 0 alone); adapt.py --drives FILE --type 1 on it adapts s_0 with w (online
+    adaptation's posterior mode), prints s_t beside her twin's sigma, drives her twin, and keeps ``engagement``."""
+    folder, _ = people
+    code, out, err = _cli(capsys, train_main, ["--drives", folder, "--iters", 4, "--no-progress", "--logdir",
+                                               tmp_path / "runs", "--ckpt", tmp_path / "m.pt", "--set",
+                                               "train.engagement=learned"], "train.py")
+    assert code == 0, err
+    meta = torch.load(tmp_path / "m.pt", weights_only=True)
+    assert meta["engagement"].shape == (5,) and torch.equal(meta["engagement"][1:], torch.full((4,), 0.5,
+                                                                                               dtype=torch.float64))
+    code, out, err = _cli(capsys, _command("adapt"), ["--ckpt", tmp_path / "m.pt", "--drives",
+                                                      folder / "person0.drives.pt", "--type", 1, "--out", tmp_path],
+                          "adapt.py")
+    assert code == 0, err
+    assert "engagement s_t (adapted; her sigma; meta): t0 " in out and "her twin (type 1)" in out
+    ad = torch.load(tmp_path / "m.person0.drives.adapted.pt", weights_only=True)
+    assert torch.equal(ad["engagement"][1:], meta["engagement"][1:])
+    assert abs(float(ad["engagement"][0]) - float(meta["engagement"][0])) > 1e-3
 
 
 def _bad_folders(people, tmp_path):

@@ -94,4 +94,17 @@ def coefficient_lines(model, params, params_meta, tables, twin: int | None = Non
     lines = ["coefficients (hers, adapted; meta" + ("; her twin's true):" if true else "):")]
     for i, name in enumerate(COEFFICIENTS):
         lines.append(f"  {name} = {w[i]:.3f} (meta {w_meta[i]:.3f}" + (f"; true {true[i]:g})" if true else ")"))
-    return lines
+    s_line = engagement_line(model, params, params_meta, None if twin is None else tables.config.driver_sigma(twin))
+    return lines if s_line is None else lines + [s_line]
+
+
+def engagement_line(model, params, params_meta, sigma=None) -> str | None:
+    """Her engagement s_t, adapted, beside her decision indicator ``sigma`` (where known) and the meta model's
+    (SPEC 17); None where the model keeps s at the scenario's sigma."""
+    s_hat, s_meta = model.engagement(params), model.engagement(params_meta)
+    if s_hat is None:
+        return None
+    head = "engagement s_t (adapted; her sigma; meta): " if sigma is not None else "engagement s_t (adapted; meta): "
+    marks = [f"{int(b)}; " for b in sigma] if sigma is not None else [""] * len(s_hat)
+    return head + ", ".join(f"t{t} {a:.2f} ({b}{m:.2f})" for t, (a, b, m)
+                            in enumerate(zip(s_hat.tolist(), marks, s_meta.tolist())))

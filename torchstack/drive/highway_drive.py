@@ -19,10 +19,12 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import gymnasium
+import torch
 
-from ..config import Config, ConfigError
+from ..config import Config
 from ..game.distributed import LOCAL
 from ..game.layouts import ObservedRoad, Road, driver_coefficients, leader_coefficients
 from ..game.scenario import build_tables, state_index, state_of
@@ -66,6 +68,18 @@ def mismatch_causes(predicted: tuple, seen: tuple, predicted_crash: bool, crashe
     return out
 
 
+class Planner(NamedTuple):
+    """What a drive in highway-env plans with (:meth:`HighwayAssistant.model_of`)."""
+
+    utility: torch.Tensor | None
+    """``[S, mL, mF]`` the planner's driver model on the planning tables (None: driver-only)."""
+    w: torch.Tensor
+    """``[6]`` the coefficients it sees the cars with."""
+    sigma: tuple | None = None
+    """What it assumes of her decisions: a model's learned engagement s_t or her sigma (SPEC 17); None: the
+    scenario's."""
+
+
 class HighwayAssistant:
     """Alg. 4 in highway-env for one run's config: the planning tables (the scenario under
     ``highway.lane_change``), and :meth:`drive`."""
@@ -97,33 +111,31 @@ class HighwayAssistant:
         (:class:`HighwayWorld` observes it); None without cars."""
         return None if self.without_cars else ObservedRoad(self.tables, terms=self.road.terms)
 
-    def model_of(self, scheme: str, k: int, model, params):
-        """``(g [S, mL, mF] or None, w [6])``: the planner's driver model under ``scheme`` (the model's
-        utility on the planning tables; her own for ``oracle``; None for ``driver-only``) and the
-        coefficients it sees the cars with."""
+    def model_of(self, scheme: str, k: int, model, params) -> Planner:
+        """The :class:`Planner` under ``scheme``: the model's utility on the planning tables, the coefficients it
+        sees the cars with and its engagement s_t (SPEC 17); her own utility, coefficients and sigma for
+        ``oracle``; no utility for ``driver-only``."""
         if scheme == "oracle":
-            return self.tables.driver_reward[k], driver_coefficients(self.tables, k)
+            return Planner(self.tables.driver_reward[k], driver_coefficients(self.tables, k),
+                           self.config.scenario.driver_sigma(k))
         if scheme == "driver-only":
-            return None, leader_coefficients(self.tables)
-        if getattr(model, "engaged", False):
-            raise ConfigError('highway-env drives of a model that learns her engagement (train.engagement = "learned") '
-                              'are not built (SPEC 17); meta-train with train.engagement = "fixed" for --sim highway')
+            return Planner(None, leader_coefficients(self.tables))
         on_these = self.planning_model(model)
         w = on_these.coefficients(params) if model.kind != "tabular" else leader_coefficients(self.tables)
-        return on_these.utility(params).detach(), w
+        return Planner(on_these.utility(params).detach(), w, on_these.sigma(params))
 
-    def _plan(self, g, w, k: int, x: int, traffic: tuple):
-        pc = self.config.plan
+    def _plan(self, planner: Planner, k: int, x: int, traffic: tuple):
+        pc, (g, w, sigma) = self.config.plan, planner
         if not traffic:  # no car on the road: Alg. 4's time-invariant plan, made once
-            key = (id(g), k)
+            key = (id(g), k, sigma)
             if key not in self._plans:
                 self._plans[key] = (g, make_plan(self.tables, g, k, self.options, self.parallel, pc.terminal_value,
-                                                 pc.terminal_stages))
+                                                 pc.terminal_stages, sigma))
             return self._plans[key][1], self.road
         sc = dataclasses.replace(self.tables.config, traffic=tuple(traffic))
         road = Road(dataclasses.replace(self.tables, config=sc), terms=self.road.terms)
         return traffic_plan(road, g, w, k, 0, self.options, self.parallel, pc.terminal_value, pc.terminal_stages,
-                            at=x), road
+                            at=x, sigma=sigma), road
 
     def _advance(self, ep: HighwayEpisode, info: dict, a: int, b: int, r: float, mismatch: list) -> int:
         """Add a step to ``ep`` from highway-env's ``info`` (its own crash check; q on reaching the goal);
@@ -167,10 +179,10 @@ class HighwayAssistant:
         ep.seconds = time.perf_counter() - t0
         return ep
 
-    def drive(self, g, w, k: int, start: tuple, seed: int = 0, max_steps: int | None = None,
+    def drive(self, planner: Planner, k: int, start: tuple, seed: int = 0, max_steps: int | None = None,
               planner_action: str = "argmax", driver_action: str = "argmax", generator=None,
               render: bool = False) -> HighwayEpisode:
-        """Driver ``k`` (0-based) from ``start`` [p, y, v] in highway-env under the planner model ``(g, w)``
+        """Driver ``k`` (0-based) from ``start`` [p, y, v] in highway-env under the ``planner``
         (:meth:`model_of`); ``render``: keep an rgb frame per step (``frames``)."""
         sc, tables = self.config.scenario, self.tables
         max_steps = max_steps or self.config.step_limit
@@ -186,7 +198,7 @@ class HighwayAssistant:
             for _ in range(max_steps):
                 if ep.reached or ep.crashed:
                     break
-                plan, road = self._plan(g, w, k, x, info["traffic"])
+                plan, road = self._plan(planner, k, x, info["traffic"])
                 a = pick(plan.leader_policy[0, x], planner_action, generator)
                 b = pick(plan.driver_response[0, x], driver_action, generator)
                 st = road.stages(0)

@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import torch
 
+from ..config import KEEP
 from ..game.scenario import Tables, cost_terms
+from ..learn.engagement import engagement_logit
 from ..learn.meta import tree_map
 
 
@@ -56,11 +58,15 @@ def leader_play(U: torch.Tensor, how: str) -> torch.Tensor:
     return U
 
 
-def expected_value(B: torch.Tensor, U: torch.Tensor, pi: torch.Tensor, lam) -> torch.Tensor:
+def expected_value(B: torch.Tensor, U: torch.Tensor, pi: torch.Tensor, lam, engagement: float = 1.0) -> torch.Tensor:
     """Q ``[..., C]``: her expected composite value pi^T B y(u) at x, for composites ``B [..., mL, mF]``
-    (one per posterior draw, say) with rationality ``lam`` (a number or ``[...]``)."""
+    (one per posterior draw, say) with rationality ``lam`` (a number or ``[...]``); where she decides with
+    probability ``engagement`` s (SPEC 17), y = s softmax + (1 - s) e_keep."""
     lam = torch.as_tensor(lam, dtype=B.dtype, device=B.device)[..., None, None]
     y = torch.softmax(lam * torch.einsum("ca,...ab->...cb", U, B), dim=-1)
+    if engagement != 1.0:
+        y = engagement * y
+        y[..., KEEP] += 1.0 - engagement
     return torch.einsum("ca,...ab,...cb->...c", pi, B, y)
 
 
@@ -76,13 +82,17 @@ def safe(B: torch.Tensor, U: torch.Tensor, pi: torch.Tensor, unsafe: torch.Tenso
 
 
 def fisher(model, theta, states: torch.Tensor, cont: torch.Tensor, U: torch.Tensor, with_lam: bool,
-           extra_jacobian: torch.Tensor | None = None) -> torch.Tensor:
+           extra_jacobian: torch.Tensor | None = None, with_engagement: bool = False) -> torch.Tensor:
     """Fisher information ``[N, P, P]`` of her answer at each (x_n, u_n) about v = w (P = 6), or
     (w, log lam) (P = 7) ``with_lam``: J^T (diag y - y y^T) J, J = d(lam B_n^T u_n)/dv, from the
     closed-form d g_w / d w (:func:`torchstack.game.scenario.coefficient_jacobian`; d/d log lam of the
     logits is the logits). ``states [N]``, ``cont [N, mL, mF]`` (what B_n adds to the model's
     utility at x_n), ``U [N, mL]``; ``extra_jacobian [N, mL, mF, 6]``: the derivative in w of what
-    ``cont`` holds besides her continuation (the vehicles' part of her stage utility, SPEC 14)."""
+    ``cont`` holds besides her continuation (the vehicles' part of her stage utility, SPEC 14).
+
+    Where the model learns her engagement (SPEC 17) her answer at stage 0 is the mixture
+    p = s y + (1 - s) e_keep (s = s_0): F = sum_b (dp_b/dv)(dp_b/dv)^T / p_b, which is the above at s = 1;
+    ``with_engagement`` adds v's last entry rho_0 = logit s_0, dp/drho = s (1 - s)(y - e_keep)."""
     params, log_lam = theta
     params, lam = tree_map(torch.Tensor.detach, params), torch.exp(log_lam.detach())
     dg = model.coefficient_jacobian(params, states)  # [N, mL, mF, 6]
@@ -93,8 +103,18 @@ def fisher(model, theta, states: torch.Tensor, cont: torch.Tensor, U: torch.Tens
     if with_lam:
         J = torch.cat([J, z.unsqueeze(-1)], -1)
     y = torch.softmax(z, dim=-1)
-    D = torch.diag_embed(y) - y.unsqueeze(-1) * y.unsqueeze(-2)
-    return torch.einsum("nbp,nbc,ncq->npq", J, D, J)
+    rho = engagement_logit(params)
+    if rho is None:
+        D = torch.diag_embed(y) - y.unsqueeze(-1) * y.unsqueeze(-2)
+        return torch.einsum("nbp,nbc,ncq->npq", J, D, J)
+    s = torch.sigmoid(rho[0])
+    keep = torch.zeros_like(y)
+    keep[..., KEEP] = 1.0
+    dp = s * y.unsqueeze(-1) * (J - torch.einsum("nb,nbp->np", y, J).unsqueeze(-2))  # [N, mF, P]
+    if with_engagement:
+        dp = torch.cat([dp, (s * (1 - s) * (y - keep)).unsqueeze(-1)], -1)
+    p = s * y + (1 - s) * keep
+    return torch.einsum("nbp,nbq->npq", dp / p.clamp_min(1e-300).unsqueeze(-1), dp)
 
 
 def information_gain(precision: torch.Tensor, F: torch.Tensor) -> torch.Tensor:

@@ -79,10 +79,12 @@ def split_rows(data: DriveData, people: list, fraction: float, generator: torch.
     return train, test
 
 
-def continuations(tables, utility: torch.Tensor, data: DriveData, index: torch.Tensor) -> torch.Tensor:
-    """``[n, mL, mF]`` gamma V^F_1(f(x, ., .)) of the rows ``index`` under ``utility``, each against its plan."""
+def continuations(tables, utility: torch.Tensor, data: DriveData, index: torch.Tensor, sigma=None) -> torch.Tensor:
+    """``[n, mL, mF]`` gamma V^F_1(f(x, ., .)) of the rows ``index`` under ``utility``, each against its plan
+    (``sigma``: her engagement as the model has it, SPEC 17; default the scenario's sigma)."""
     used, which = torch.unique(data.which[index], return_inverse=True)
-    return row_continuations(tables, utility, tables.config.lam, data.plans[used], which, data.rows.state[index])
+    return row_continuations(tables, utility, tables.config.lam, data.plans[used], which, data.rows.state[index],
+                             sigma=sigma)
 
 
 def _packed(features, tables, data: DriveData, tasks: list, cont: tuple):
@@ -100,7 +102,8 @@ def drive_batch(model, tables, params, data: DriveData, train: list, test: list)
     continuations under the model ``params`` (detached). Returns ``(records per task, train rows, test rows)``,
     each rows ``(rows, count [J])``."""
     g = model.utility(params).detach()
-    cont = continuations(tables, g, data, torch.cat([*train, *test])).split([len(i) for i in (*train, *test)])
+    index = torch.cat([*train, *test])
+    cont = continuations(tables, g, data, index, model.sigma(params)).split([len(i) for i in (*train, *test)])
     recs, tr = _packed(model.features, tables, data, train, cont[:len(train)])
     _, te = _packed(model.features, tables, data, test, cont[len(train):])
     return recs, tr, te
@@ -137,9 +140,12 @@ def drive_steps(model, train_cfg) -> tuple:
     """(alpha, beta, iterations) of meta-learning from drives: the model's, r's steps scaled by
     ``train.drives_residual_scale``."""
     alpha, beta, total = model.steps(train_cfg)
-    if model.kind == "residual" and not model.engaged:
-        alpha, beta = ((a[0], a[1] * train_cfg.drives_residual_scale) for a in (alpha, beta))
-    return alpha, beta, total
+    if model.kind != "residual":
+        return alpha, beta, total
+    scaled = lambda a: (a[0], a[1] * train_cfg.drives_residual_scale)  # noqa: E731  (the core's (w, r) steps)
+    if model.engaged:  # ((core's), s's) (SPEC 17)
+        return (scaled(alpha[0]), alpha[1]), (scaled(beta[0]), beta[1]), total
+    return scaled(alpha), scaled(beta), total
 
 
 def drives_iterate(model, tables, data: DriveData, train_cfg):

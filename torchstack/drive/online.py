@@ -35,14 +35,14 @@ from torch.func import grad_and_value
 
 from ..game.distributed import LOCAL
 from ..game.fse import driver_best_response, fse_dp
-from ..game.layouts import Road, leader_coefficients
+from ..game.layouts import Road
 from ..game.scenario import Tables
-from ..game.traffic import StageTables, traffic_jacobian
 from ..game.solver import LeaderSolverOptions
 from ..learn.data import Records
+from ..learn.engagement import answer_nll, engagement_logit
 from ..learn.meta import inner_step, tree_map, trust_region
 from .information import fisher
-from .reach import RowPlans, local_continuations, row_plans
+from .reach import RowPlans, among, local_continuations, row_plans, vehicle_coefficients, vehicle_part, vehicle_rows
 from .traffic import XSet
 from .planning import planner_terminal
 
@@ -53,26 +53,16 @@ LOG_LAM_RANGE = (math.log(0.1), math.log(1000.0))
 # --------------------------------------------------------------------------- plans and outcomes
 
 
-def among(road: Road | None) -> bool:
-    """Whether ``road`` has traffic (the functions below then take the vehicles into account)."""
-    return road is not None and road.has_traffic
-
-
-def vehicle_coefficients(model, params, tables: Tables) -> torch.Tensor:
-    """``[6]``: what a driver model sees the vehicles with: a structured model's own w (differentiable
-    in ``params``), the leader's coefficients for the tabular model (which has none)."""
-    return model.coefficients(params) if model.kind != "tabular" else leader_coefficients(tables)
-
-
 def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSolverOptions = LeaderSolverOptions(),
             parallel=LOCAL, terminal: str = "none", terminal_stages: int = 0, road: Road | None = None,
-            w: torch.Tensor | None = None, step: int = 0, at: int | None = None):
+            w: torch.Tensor | None = None, step: int = 0, at: int | None = None, sigma=None):
     """The planner's FSE with driver model ``utility [S, mL, mF]`` as both players' utility (Alg. 4)
     and rationality ``lam``: ``(announced y^L [T, S, mL], her V^F under the model [T+1, S], her
     predicted response y^F [T, S, mF])``; ``terminal``: its value beyond the horizon
     (:func:`~torchstack.drive.planning.planner_terminal`). Among traffic (``road``): the plan made at
     episode ``step``, the model seeing the vehicles with coefficients ``w [6]``; with ``at``, on X_set of that
-    state (:class:`~torchstack.drive.traffic.XSet`: the same where its rows and the drive look; keep, 0 elsewhere)."""
+    state (:class:`~torchstack.drive.traffic.XSet`: the same where its rows and the drive look; keep, 0 elsewhere).
+    ``sigma``: what the model assumes of her decisions (its learned engagement s_t, SPEC 17; default the scenario's)."""
     cfg = tables.config
     VT = planner_terminal(tables, utility, terminal, terminal_stages)
     g, alive = (road.utility(utility, w, step), road.alive(step)) if among(road) else (utility, None)
@@ -80,7 +70,8 @@ def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSo
     if among(road) and at is not None:
         sub = XSet(tables, alive, at)
         ns, alive, goal, VT, g = sub.next_state, sub.alive, sub.goal, sub.cut_values(VT), tuple(sub.cut(h) for h in g)
-    fse = fse_dp(ns, g, g, VT, cfg.sigma, lam, cfg.gamma, goal, options, parallel, alive=alive)
+    fse = fse_dp(ns, g, g, VT, cfg.sigma if sigma is None else sigma, lam, cfg.gamma, goal, options, parallel,
+                 alive=alive)
     if sub is None:
         return fse.leader_policy, fse.driver_value, fse.driver_response
     return sub.full(fse.leader_policy), sub.full(fse.driver_value), sub.full(fse.driver_response)
@@ -137,24 +128,9 @@ def true_continuation(tables: Tables, k: int, policy: torch.Tensor, road: Road |
 # --------------------------------------------------------------------------- rows and adaptation
 
 
-def vehicle_rows(road: Road, w: torch.Tensor, steps: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
-    """``[..., N, mL, mF]`` what the vehicles add to each row's stage utility (stage 0 of a plan made at
-    ``steps [N]``, at ``states [N]``) under coefficients ``w [..., 6]``: differentiable in w, and computed
-    on the rows' states alone, in one pass (:func:`~torchstack.game.traffic.traffic_utility`)."""
-    collide, cells = _row_stages(road, steps, states)
-    rows = StageTables(0, collide[:, None, None], (), cells[:, None])  # [N, 1, 1, mL, mF]: N plans of one stage
-    return road.vehicle_utility(rows, w, states[:, None, None])[..., 0, 0, :, :]
-
-
-def _row_stages(road: Road, steps: torch.Tensor, states: torch.Tensor) -> tuple:
-    """``(collide [N, mL, mF], cells [N, M, 2])``: stage 0 of the plan made at ``steps [N]``, at ``states [N]``."""
-    st, inv = road.stacked_stages(steps)
-    return st.collide[inv, 0, states], st.cells[inv, 0]
-
-
 def row_continuations(tables: Tables, utility: torch.Tensor, lam, plans: torch.Tensor, which: torch.Tensor,
                       states: torch.Tensor, road: Road | None = None, w: torch.Tensor | None = None,
-                      steps: torch.Tensor | None = None, local: bool | RowPlans = True) -> torch.Tensor:
+                      steps: torch.Tensor | None = None, local: bool | RowPlans = True, sigma=None) -> torch.Tensor:
     """gamma V^F_1(f(x_n, ., .)) ``[N, mL, mF]`` of each of her rows under the driver model
     ``utility [S, mL, mF]`` and rationality ``lam``: her DP against the plan the assistant had
     announced when she answered (``plans [P, T, S, mL]``, ``which [N]`` each row's plan), for she
@@ -162,21 +138,24 @@ def row_continuations(tables: Tables, utility: torch.Tensor, lam, plans: torch.T
     Among traffic (``road``): plan p was made at episode step ``steps[p]``, its stages among the
     vehicles of that step as the model sees them (coefficients ``w [6]``), 0 after a collision; each plan's
     DP runs on the states its rows' continuations reach (``local``, :mod:`torchstack.drive.reach`: the same
-    values as on every state; their :class:`~torchstack.drive.reach.RowPlans` where the caller has them)."""
+    values as on every state; their :class:`~torchstack.drive.reach.RowPlans` where the caller has them).
+    ``sigma``: her engagement s_t as the model has it (SPEC 17; default the scenario's sigma); V^F_1 takes
+    its stages 1..T-1 (a row answers stage 0)."""
     cfg = tables.config
+    sigma = cfg.sigma if sigma is None else sigma
     ns = tables.next_state
     if not states.numel():
         return torch.zeros(0, *ns.shape[1:], dtype=utility.dtype, device=utility.device)
     if among(road) and local is not False:
         rp = local if isinstance(local, RowPlans) else row_plans(tables, road, plans, which, states, steps)
-        return local_continuations(tables, utility, w, lam, rp, which, states)
+        return local_continuations(tables, utility, w, lam, rp, which, states, sigma)
     g, alive = utility, None
     if among(road):
         st, inv = road.stacked_stages(steps)
         extra = road.vehicle_utility(st, w)[inv]  # [P, T, S, mL, mF]
         g = tuple(utility + extra[:, t] for t in range(extra.shape[1]))
         alive = (~st.collide)[inv].transpose(0, 1)  # [T, P, S, mL, mF]
-    V, _ = driver_best_response(ns, g, tables.terminal_reward, plans, cfg.sigma, lam, cfg.gamma,
+    V, _ = driver_best_response(ns, g, tables.terminal_reward, plans, sigma, lam, cfg.gamma,
                                 tables.arrival_goal, alive=alive)  # [P, T+1, S]
     cont = cfg.gamma * V[:, 1][which[:, None, None], ns[states]]
     if alive is None:
@@ -224,16 +203,46 @@ def _loss_and_continuation(model, tables: Tables, theta, plans, steps, which, le
     lam = torch.exp(log_lam)
     g = model.utility(params)
     w = vehicle_coefficients(model, params, tables) if among(road) else None
-    cont = row_continuations(tables, g, lam, plans, which, state, road, w, steps, local)
+    cont = row_continuations(tables, g, lam, plans, which, state, road, w, steps, local, model.sigma(params))
     B = g[state] + cont
     if among(road):
         B = B + vehicle_rows(road, w, steps[which], state)
-    logp = torch.log_softmax(lam * torch.einsum("na,nab->nb", leader, B), dim=-1)
-    loss = -(action * logp).sum()
+    logits = lam * torch.einsum("na,nab->nb", leader, B)
+    if engagement_logit(params) is None:
+        loss = -(action * torch.log_softmax(logits, dim=-1)).sum()
+    else:  # her answer is the mixture at stage 0 of its plan (SPEC 17)
+        loss = answer_nll(logits, action, params, torch.zeros_like(state)).sum()
     if anchor is not None:
-        d = model.prior_part(params) - model.prior_part(anchor[0])
+        d = _prior_vector(model, params) - _prior_vector(model, anchor[0])
         loss = loss + (0.5 / prior ** 2) * ((d * d).sum() + (log_lam - anchor[1]) ** 2)
     return loss, cont.detach()
+
+
+def _prior_vector(model, params) -> torch.Tensor:
+    """What the prior holds near the meta parameters: the model's :meth:`prior_part` and, where it learns her
+    engagement, the logit of s_0 (the stage her rows answer; SPEC 17)."""
+    rho = engagement_logit(params)
+    part = model.prior_part(params)
+    return part if rho is None else torch.cat([part.reshape(-1), rho[:1]])
+
+
+def online_vector(model, theta, with_lam: bool) -> torch.Tensor:
+    """v, what online adaptation moves: w ``[6]``, then log lambda ``with_lam``, then, where the model learns
+    her engagement, rho_0 = logit s_0 (her rows answer stage 0 alone, so they say nothing of s_1..s_{T-1})."""
+    params, log_lam = theta
+    parts = [model.coefficients(params)] + ([log_lam.reshape(1)] if with_lam else [])
+    rho = engagement_logit(params)
+    return torch.cat(parts if rho is None else parts + [rho[:1]])
+
+
+def with_online_vector(model, theta, v: torch.Tensor, with_lam: bool):
+    """theta with :func:`online_vector`'s entries replaced by ``v``."""
+    params, log_lam = theta
+    out = model.with_coefficients(params, v[:6])
+    rho = engagement_logit(params)
+    if rho is not None:
+        out = out._replace(logit=torch.cat([v[-1:], rho[1:]]))
+    return out, (v[6] if with_lam else log_lam)
 
 
 def project_theta(model, theta):
@@ -243,14 +252,18 @@ def project_theta(model, theta):
 
 
 def posterior_precision(model, tables: Tables, theta, rows: tuple, prior: float, with_lam: bool,
-                        road: Road | None = None, continuation: torch.Tensor | None = None) -> torch.Tensor:
+                        road: Road | None = None, continuation: torch.Tensor | None = None,
+                        with_engagement: bool = False) -> torch.Tensor:
     """``[P, P]`` the precision of the Laplace posterior of v = w (or (w, log lam)) after her rows:
     1/prior^2 I plus the sum of their Fisher information (:func:`fisher`, with each row's
     continuation at theta), the Gauss-Newton Hessian of :func:`online_loss` in v (its stage part;
     among traffic with the vehicles' part of her stage utility and its derivative in w). ``continuation``: her
-    rows' continuation at theta where the caller has it (:func:`row_continuations`; else computed here)."""
+    rows' continuation at theta where the caller has it (:func:`row_continuations`; else computed here).
+    ``with_engagement``: of :func:`online_vector` with rho_0 where the model learns her engagement (else of w
+    and log lam, given s_0: what the information criterion asks about)."""
     plans, steps, which, leader, _, state = rows
-    P = 6 + int(with_lam)
+    engaged = with_engagement and engagement_logit(theta[0]) is not None
+    P = 6 + int(with_lam) + int(engaged)
     prec = torch.eye(P, dtype=leader.dtype, device=leader.device) / prior ** 2
     if not state.numel():
         return prec
@@ -259,25 +272,11 @@ def posterior_precision(model, tables: Tables, theta, rows: tuple, prior: float,
     cont = continuation
     if cont is None:
         w = vehicle_coefficients(model, params, tables) if among(road) else None
-        cont = row_continuations(tables, model.utility(params), torch.exp(log_lam), plans, which, state, road, w, steps)
+        cont = row_continuations(tables, model.utility(params), torch.exp(log_lam), plans, which, state, road, w, steps,
+                                 sigma=model.sigma(params))
     if extra is not None:
         cont = cont + extra
-    return prec + fisher(model, theta, state, cont, leader, with_lam, jac).sum(0)
-
-
-def vehicle_part(model, tables: Tables, params, road: Road | None, steps: torch.Tensor, states: torch.Tensor):
-    """``(extra [N, mL, mF], d extra / d w [N, mL, mF, 6])`` of :func:`vehicle_rows` under the model's
-    coefficients (the derivative in closed form, :func:`~torchstack.game.traffic.traffic_jacobian`; the
-    tabular model's coefficients are fixed: no derivative); ``(None, None)`` without traffic."""
-    if not among(road):
-        return None, None
-    w = vehicle_coefficients(model, params, tables).detach()
-    extra = vehicle_rows(road, w, steps, states)
-    if model.kind == "tabular":
-        return extra, None
-    collide, cells = _row_stages(road, steps, states)  # every row at once: stage 0 of its plan, at its state
-    jac = traffic_jacobian(road.terms.at(states), StageTables(0, collide[None], (), cells[None]), w, tables.config.gamma)
-    return extra, jac
+    return prec + fisher(model, theta, state, cont, leader, with_lam, jac, engaged).sum(0)
 
 
 def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, prior: float = 1.0, start=None,
@@ -303,25 +302,18 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
     plans, steps_made, which, _, _, state = rows
     local = row_plans(tables, road, plans, which, state, steps_made) if among(road) and state.numel() else True
     for _ in range(steps):
-        params, log_lam = theta
-        w = model.coefficients(params)
-
         def loss_v(v, parts=False):
-            lam_part = v[6] if with_lam else log_lam
-            out = _loss_and_continuation(model, tables, (model.with_coefficients(params, v[:6]), lam_part), *rows,
+            out = _loss_and_continuation(model, tables, with_online_vector(model, theta, v, with_lam), *rows,
                                          anchor=anchor, prior=prior, road=road, local=local)
             return out if parts else out[0]
-        v = torch.cat([w, log_lam.reshape(1)]) if with_lam else w
+        v = online_vector(model, theta, with_lam)
         g, (now, cont) = grad_and_value(lambda u: loss_v(u, parts=True), has_aux=True)(v)
-        step = torch.linalg.solve(posterior_precision(model, tables, theta, rows, prior, with_lam, road, cont), g)
+        step = torch.linalg.solve(posterior_precision(model, tables, theta, rows, prior, with_lam, road, cont, True), g)
         step = torch.cat([trust_region(step[:6], radius), step[6:].clamp(-1.0, 1.0)])
         now, t = float(now), 1.0
         for _ in range(8):  # backtracking: a step is taken only where the projected point lowers the loss
-            w_new = w - t * step[:6]
-            lam_new = (log_lam - t * step[6]) if with_lam else log_lam
-            trial = project_theta(model, (model.with_coefficients(params, w_new), lam_new))
-            trial_v = torch.cat([model.coefficients(trial[0]), trial[1].reshape(1)]) if with_lam \
-                else model.coefficients(trial[0])
+            trial = project_theta(model, with_online_vector(model, theta, v - t * step, with_lam))
+            trial_v = online_vector(model, trial, with_lam)
             if float(loss_v(trial_v)) <= now:
                 break
             t *= 0.5

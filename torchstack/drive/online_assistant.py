@@ -93,12 +93,11 @@ class OnlineAssistant:
                  parallel=LOCAL, rows: Records | None = None, theta=None, drives: int = 0,
                  policies: torch.Tensor | None = None, row_plan: torch.Tensor | None = None,
                  plan_steps: torch.Tensor | None = None, road: Road | None = None):
-        if getattr(model, "engaged", False):
-            raise ConfigError('online adaptation of a model that learns her engagement (train.engagement = "learned") '
-                              'is not built (SPEC 17); meta-train with train.engagement = "fixed" for --online')
         self.tables, self.model, self.online, self.plan_cfg = tables, model, online, plan
         self.road = road if road is not None and road.has_traffic else Road(tables) if tables.config.traffic else None
         self.options, self.parallel = options, parallel
+        self.engaged = getattr(model, "engaged", False)
+        """Whether the model learns her engagement (SPEC 17): then s_0 is adapted with w, the plans take its s_t."""
         dtype, dev = tables.terminal_reward.dtype, tables.next_state.device
         self.theta_meta = (tree_map(torch.Tensor.detach, params_meta),
                            torch.tensor(math.log(tables.config.lam), dtype=dtype, device=dev))
@@ -141,15 +140,15 @@ class OnlineAssistant:
         parameters (its index in ``policies``: ``_plan_index``). A plan is kept until
         the model's utility or lambda-hat moves by more than ``online.replan_tol`` (max norm); among
         traffic, a plan is made at every episode ``step``, on X_set of her state ``x`` (``plan_of``)."""
-        g, lam = self.model.utility(self.params).detach(), self.lam_hat
+        g, lam, s = self.model.utility(self.params).detach(), self.lam_hat, self.model.sigma(self.params)
         step, x = (step, x) if self.road is not None else (0, None)
         if self._planned is not None:
-            g0, lam0, step0 = self._planned
+            g0, lam0, s0, step0 = self._planned
             if (step, x) == step0 and float((g - g0).abs().max()) <= self.online.replan_tol \
-                    and abs(lam - lam0) <= self.online.replan_tol:
+                    and max(abs(lam - lam0), *(abs(a - b) for a, b in zip(s, s0))) <= self.online.replan_tol:
                 return self._plan
         self._plan = self._plan_with(self.params, g, lam, step, x)
-        self._planned = (g, lam, (step, x))
+        self._planned = (g, lam, s, (step, x))
         self.plans_made += 1
         self._plan_index = self._announced_index(self._plan[0], step)
         return self._plan
@@ -157,7 +156,7 @@ class OnlineAssistant:
     def _plan_with(self, params, g: torch.Tensor, lam: float, step: int, x: int | None = None):
         w = vehicle_coefficients(self.model, params, self.tables).detach() if self.road is not None else None
         return plan_of(self.tables, g, lam, self.options, self.parallel, self.plan_cfg.terminal_value,
-                       self.plan_cfg.terminal_stages, self.road, w, step, x)
+                       self.plan_cfg.terminal_stages, self.road, w, step, x, self.model.sigma(params))
 
     def _announced_index(self, policy: torch.Tensor, step: int = 0) -> int:
         """The index of ``policy [T, S, mL]`` (made at episode ``step``) among the plans announced so far,
@@ -229,7 +228,7 @@ class OnlineAssistant:
         pi = leader_play(U, how)
         precision = self.precision()
         Bs, lams = self.posterior_rows(x, cont, precision, step)  # [M, mL, mF], [M]
-        Q = expected_value(Bs, U, pi, lams).mean(0)
+        Q = expected_value(Bs, U, pi, lams, self.model.sigma(self.params)[0] if self.engaged else 1.0).mean(0)
         admissible = safe(B, U, pi, unsafe, o.margin) & safe(Bs, U, pi, unsafe, o.margin)
         states = torch.full((U.shape[0],), x, dtype=torch.long, device=U.device)
         extra, jac = vehicle_part(self.model, self.tables, self.params, self.road,
@@ -311,7 +310,7 @@ class OnlineAssistant:
         ep.explored.append(turn.explored)
         ep.unsafe.append(bool(self.unsafe_at(x, step)[a, b]))
         ep.fallback.append(turn.fallback)
-        if self.tables.config.sigma[0]:  # the planner learns from her rows where it assumes she decides
+        if self.engaged or self.tables.config.sigma[0]:  # where it assumes she decides, or learns whether she does
             self.observe(x, turn.u, b, k, turn.index, first_of_drive=ep.steps == 1, step=step)
         c = self.coefficients()
         ep.coefficients.append(None if c is None else c.tolist())

@@ -136,6 +136,11 @@ class PersonDrive:
 def params_digest(kind: str, params) -> str:
     """16 hex digits of SHA-256 over a driver model's name and parameters: which meta model a drive began from."""
     h = hashlib.sha256(kind.encode())
-    for p in params if isinstance(params, (tuple, list)) else (params,):
+    for p in _leaves(params):  # w, (w, r), or either with her engagement's logits last (SPEC 17)
         h.update(p.detach().cpu().to(torch.float64).contiguous().numpy().tobytes())
     return h.hexdigest()[:16]
+
+
+def _leaves(params) -> list:
+    """The tensors of a driver model's parameters (nested tuples), in order."""
+    return [params] if isinstance(params, torch.Tensor) else [t for p in params for t in _leaves(p)]

@@ -21,9 +21,9 @@ from typing import NamedTuple
 import torch
 
 from ..game.fse import driver_best_response
-from ..game.layouts import Road
+from ..game.layouts import Road, leader_coefficients
 from ..game.scenario import CostTerms, Tables
-from ..game.traffic import PositionGrid, StageTables, traffic_utility
+from ..game.traffic import PositionGrid, StageTables, traffic_jacobian, traffic_utility
 
 
 class LocalStates(NamedTuple):
@@ -105,14 +105,60 @@ def row_plans(tables: Tables, road: Road, plans: torch.Tensor, which: torch.Tens
 
 
 def local_continuations(tables: Tables, utility: torch.Tensor, w: torch.Tensor, lam, rp: RowPlans, which: torch.Tensor,
-                        states: torch.Tensor) -> torch.Tensor:
+                        states: torch.Tensor, sigma=None) -> torch.Tensor:
     """gamma V^F_1(f(x_n, ., .)) ``[N, mL, mF]`` of her rows (``which [N]``, ``states [N]``) under the driver
     model ``utility [S, mL, mF]`` with coefficients ``w [6]`` (the vehicles' part) and rationality ``lam``:
-    each plan's softmax DP on its local states (:class:`RowPlans`), differentiable in the model."""
+    each plan's softmax DP on its local states (:class:`RowPlans`), differentiable in the model; ``sigma``: her
+    engagement as the model has it (default the scenario's sigma)."""
     cfg, loc = tables.config, rp.local
     extra = traffic_utility(rp.terms, rp.stages, w, float(cfg.leader_costs.c3), cfg.gamma, rp.grid)  # [P, T, L, mL, mF]
     g = tuple(utility[loc.index] + extra[:, t] for t in range(extra.shape[1]))
-    V, _ = driver_best_response(loc.next_state, g, tables.terminal_reward[loc.index], rp.policy, cfg.sigma, lam,
+    V, _ = driver_best_response(loc.next_state, g, tables.terminal_reward[loc.index], rp.policy,
+                                cfg.sigma if sigma is None else sigma, lam,
                                 cfg.gamma, None if tables.arrival_goal is None else 0, alive=rp.alive)  # [P, T+1, L]
     cont = cfg.gamma * V[:, 1][which[:, None, None], loc.local_of[which[:, None, None], tables.next_state[states]]]
     return torch.where(~rp.met, cont, torch.zeros_like(cont))
+
+
+# --------------------------------------------------------------------------- her rows' stage 0 among the vehicles
+
+
+def among(road: Road | None) -> bool:
+    """Whether ``road`` has traffic (the functions below then take the vehicles into account)."""
+    return road is not None and road.has_traffic
+
+
+def vehicle_coefficients(model, params, tables: Tables) -> torch.Tensor:
+    """``[6]``: what a driver model sees the vehicles with: a structured model's own w (differentiable
+    in ``params``), the leader's coefficients for the tabular model (which has none)."""
+    return model.coefficients(params) if model.kind != "tabular" else leader_coefficients(tables)
+
+
+def vehicle_rows(road: Road, w: torch.Tensor, steps: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+    """``[..., N, mL, mF]`` what the vehicles add to each row's stage utility (stage 0 of a plan made at
+    ``steps [N]``, at ``states [N]``) under coefficients ``w [..., 6]``: differentiable in w, and computed
+    on the rows' states alone, in one pass (:func:`~torchstack.game.traffic.traffic_utility`)."""
+    collide, cells = _row_stages(road, steps, states)
+    rows = StageTables(0, collide[:, None, None], (), cells[:, None])  # [N, 1, 1, mL, mF]: N plans of one stage
+    return road.vehicle_utility(rows, w, states[:, None, None])[..., 0, 0, :, :]
+
+
+def _row_stages(road: Road, steps: torch.Tensor, states: torch.Tensor) -> tuple:
+    """``(collide [N, mL, mF], cells [N, M, 2])``: stage 0 of the plan made at ``steps [N]``, at ``states [N]``."""
+    st, inv = road.stacked_stages(steps)
+    return st.collide[inv, 0, states], st.cells[inv, 0]
+
+
+def vehicle_part(model, tables: Tables, params, road: Road | None, steps: torch.Tensor, states: torch.Tensor):
+    """``(extra [N, mL, mF], d extra / d w [N, mL, mF, 6])`` of :func:`vehicle_rows` under the model's
+    coefficients (the derivative in closed form, :func:`~torchstack.game.traffic.traffic_jacobian`; the
+    tabular model's coefficients are fixed: no derivative); ``(None, None)`` without traffic."""
+    if not among(road):
+        return None, None
+    w = vehicle_coefficients(model, params, tables).detach()
+    extra = vehicle_rows(road, w, steps, states)
+    if model.kind == "tabular":
+        return extra, None
+    collide, cells = _row_stages(road, steps, states)  # every row at once: stage 0 of its plan, at its state
+    jac = traffic_jacobian(road.terms.at(states), StageTables(0, collide[None], (), cells[None]), w, tables.config.gamma)
+    return extra, jac
