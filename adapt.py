@@ -304,6 +304,9 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
                     for name, v in zip(COEFFICIENTS, ep.coefficients[-1]):
                         writer.add_scalar(f"online/coefficients/{name}", v, n)
                 writer.add_scalar("online/lambda_hat", assistant.lam_hat, n)
+                s_hat = assistant.model.engagement(assistant.params)
+                if s_hat is not None:
+                    writer.add_scalar("online/engagement/s0", float(s_hat[0]), n)
             if args.profile and parallel.is_writer:
                 save_profile(args.profile, assistant, k, source=os.path.abspath(args.ckpt))
             trajectories.append(ep.states)
@@ -316,6 +319,10 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
     if c is not None:
         say("coefficients after the drives: " + ", ".join(f"{n} = {v:.3f}" for n, v in zip(COEFFICIENTS, c.tolist()))
             + (f"; lambda-hat {assistant.lam_hat:.2f}" if o.estimate_lam else ""))
+    from torchstack.pilot import engagement_line
+    s_line = engagement_line(assistant.model, assistant.params, assistant.theta_meta[0], sc.driver_sigma(k))
+    if s_line is not None:  # s_0 adapted on her rows, s_1.. the meta model's (SPEC 17)
+        say(s_line)
     fig = os.path.join(out, f"{stem}.type{k + 1}.online.png")
     if parallel.is_writer and sc.traffic:  # the vehicles move: a frame per step of the last drive
         from torchstack.plots import save_drive_strip

@@ -31,6 +31,7 @@ import sys
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODES = ("fixed", "learned")
 SCHEMES = ("adapted", "meta", "oracle", "driver-only")
+NAMES = {1: "attentive (every stage)", 2: "the paper's sigma", 3: "distracted (once)"}
 
 
 def run(cmd):
@@ -73,39 +74,51 @@ def report_online(seeds, out, drives) -> str:
     """Per driver and engagement mode: online and meta drives' success / mean regret (+- s.e. over seeds), and
     the online model's s_0 after the last drive (mean over seeds, range)."""
     rows, s0 = {}, {}
-    for mode in MODES:
-        for s in seeds:
-            path = os.path.join(out, f"{mode}-s{s}-online{drives}", "results.json")
-            if not os.path.isfile(path):
-                continue
-            d = json.load(open(path))
-            for r in d["summary"]:
-                rows.setdefault((mode, r["type"], r["scheme"]), []).append((r["success_rate"], r["mean_regret"]))
-            last = {}
-            for e in d["episodes"]:
-                if e["scheme"] == "online" and "engagement" in e and e["drive"] >= last.get(e["type"], (0,))[0]:
-                    last[e["type"]] = (e["drive"], e["engagement"][0])
-            for k, (_, v) in last.items():
-                s0.setdefault(k, []).append(v)
-    names = {1: "attentive (every stage)", 2: "the paper's sigma", 3: "distracted (once)"}
+    for mode, d in _results(seeds, out, f"-online{drives}", rows):
+        last = {}
+        for e in d["episodes"]:
+            if mode == "learned" and e["scheme"] == "online" and e["drive"] >= last.get(e["type"], (0,))[0]:
+                last[e["type"]] = (e["drive"], e["engagement"][0])
+        for k, (_, v) in last.items():
+            s0.setdefault(k, []).append(v)
     lines = [f"seeds: {', '.join(map(str, seeds))}; {drives} online drives in a row per type; success / mean regret "
              "per drive against the oracle that knows her sigma (+- s.e. over seeds)", "",
              "| driver | engagement | online | meta | online s_0 after the last drive (range) |",
              "| --- | --- | --- | --- | --- |"]
     for k in sorted({k for _, k, _ in rows}):
         for mode in MODES:
-            cells = []
-            for scheme in ("online", "meta"):
-                got = rows.get((mode, k, scheme), [])
-                if not got:
-                    cells.append("-")
-                    continue
-                (sm, _), (rm, rse) = mean_se([g[0] for g in got]), mean_se([g[1] for g in got])
-                cells.append(f"{100 * sm:.1f} % / {rm:.3f} ± {rse:.3f}")
             v = s0.get(k, []) if mode == "learned" else []
+            cells = _cells(rows, mode, k, ("online", "meta"))
             cells.append(f"{sum(v) / len(v):.2f} ({min(v):.2f}..{max(v):.2f})" if v else "-")
-            lines.append(f"| {names.get(k, k)} | {mode} | " + " | ".join(cells) + " |")
+            lines.append(f"| {NAMES.get(k, k)} | {mode} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _results(seeds, out, suffix, rows):
+    """``(mode, results.json)`` of every finished run ``{mode}-s{seed}{suffix}``; each summary row's success and
+    mean regret added to ``rows[(mode, type, scheme)]``."""
+    for mode in MODES:
+        for s in seeds:
+            path = os.path.join(out, f"{mode}-s{s}{suffix}", "results.json")
+            if not os.path.isfile(path):
+                continue
+            d = json.load(open(path))
+            for r in d["summary"]:
+                rows.setdefault((mode, r["type"], r["scheme"]), []).append((r["success_rate"], r["mean_regret"]))
+            yield mode, d
+
+
+def _cells(rows, mode, k, schemes) -> list:
+    """``success % / regret ± s.e.`` over seeds of each scheme (``-`` where none ran)."""
+    cells = []
+    for scheme in schemes:
+        got = rows.get((mode, k, scheme), [])
+        if not got:
+            cells.append("-")
+            continue
+        (sm, _), (rm, rse) = mean_se([g[0] for g in got]), mean_se([g[1] for g in got])
+        cells.append(f"{100 * sm:.1f} % / {rm:.3f} ± {rse:.3f}")
+    return cells
 
 
 def sweep(seeds, alphas, out) -> str:
@@ -167,31 +180,17 @@ def mean_se(xs):
 def report(seeds, out) -> str:
     rows = {}
     engagement = {}
-    for mode in MODES:
-        for s in seeds:
-            path = os.path.join(out, f"{mode}-s{s}", "results.json")
-            if not os.path.isfile(path):
-                continue
-            d = json.load(open(path))
-            for r in d["summary"]:
-                rows.setdefault((mode, r["type"], r["scheme"]), []).append((r["success_rate"], r["mean_regret"]))
-            for k, c in d.get("coefficients", {}).items():
-                if "engagement" in c:
-                    engagement.setdefault(int(k), []).append(c["engagement"])
-    names = {1: "attentive (every stage)", 2: "the paper's sigma", 3: "distracted (once)"}
+    for _, d in _results(seeds, out, "", rows):
+        for k, c in d.get("coefficients", {}).items():
+            if "engagement" in c:
+                engagement.setdefault(int(k), []).append(c["engagement"])
+    names = NAMES
     lines = [f"seeds: {', '.join(map(str, seeds))}; success / mean regret per drive against the oracle that knows "
              "her sigma (+- s.e. over seeds)", "",
              "| driver | engagement | adapted | meta | driver-only |", "| --- | --- | --- | --- | --- |"]
     for k in sorted({k for _, k, _ in rows}):
         for mode in MODES:
-            cells = []
-            for scheme in ("adapted", "meta", "driver-only"):
-                got = rows.get((mode, k, scheme), [])
-                if not got:
-                    cells.append("-")
-                    continue
-                (sm, _), (rm, rse) = mean_se([g[0] for g in got]), mean_se([g[1] for g in got])
-                cells.append(f"{100 * sm:.1f} % / {rm:.3f} ± {rse:.3f}")
+            cells = _cells(rows, mode, k, ("adapted", "meta", "driver-only"))
             lines.append(f"| {names.get(k, k)} | {mode} | " + " | ".join(cells) + " |")
     if engagement:
         lines += ["", "Adapted s_t beside her sigma (mean over seeds; in brackets the largest |s_t - sigma_t| of any seed); "

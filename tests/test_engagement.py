@@ -298,3 +298,31 @@ def test_online_adaptation_learns_her_engagement_at_the_stage_her_rows_answer():
                        cfg.plan.terminal_value, cfg.plan.terminal_stages, sigma=model.sigma(a.params))[0]
         assert torch.equal(policy, want)
     assert s0[2] > float(s_meta[0]) + 0.05 and s0[5] < float(s_meta[0]) - 0.3, (s0, s_meta)
+
+
+def test_profiles_and_recordings_keep_her_learned_engagement(tmp_path):
+    """An online assistant whose model learns her engagement: its profile and its drive recording read back the
+    parameters with the logits of s_t, bit for bit (a fixed model refuses the profile in one line), and the
+    digest of a meta model tells its engagement apart."""
+    from torchstack.checkpoint import CheckpointError, load_profile, save_profile
+    from torchstack.drive.meta_drives import twin_recording
+    from torchstack.drive.online_assistant import OnlineAssistant
+    from torchstack.drive.person import params_digest
+    from torchstack.drive.recording import Recording
+    from torchstack.learn.models import model_of
+    cfg, tables, model, p = _engaged_model()
+    a = OnlineAssistant(tables, model, p, cfg.online, cfg.adapt, cfg.plan)
+    rec = twin_recording(a, 2, [0], 1, torch.Generator().manual_seed(0), max_steps=4)
+    save_profile(str(tmp_path / "her.pt"), a, driver_type=2)
+
+    def same(x, y):
+        return isinstance(x, Engaged) and torch.equal(x.logit, y.logit) and \
+            all(torch.equal(u, v) for u, v in zip(x.core, y.core))
+    assert same(load_profile(str(tmp_path / "her.pt"), model, tables)["theta"][0], a.params)
+    back = Recording.from_payload(rec.payload("test"), tables)
+    assert back.engaged and same(back.assistant_state()["theta"][0], a.params)
+    assert not torch.equal(a.params.logit, p.logit)  # her rows moved s_0
+    fixed = model_of(load_config(None), tables)
+    with pytest.raises(CheckpointError, match="engagement learned"):
+        load_profile(str(tmp_path / "her.pt"), fixed, tables)
+    assert params_digest("residual", p) != params_digest("residual", p.core)

@@ -17,6 +17,7 @@ import torch
 from . import __version__
 from .config import SECTIONS, Config, ConfigError, config_from_json_dict
 from .learn.data import Records
+from .learn.engagement import Engaged, leaves_of, params_of_leaves
 
 CHECKPOINT_FORMAT = "torchstack-checkpoint"
 PROFILE_FORMAT = "torchstack-profile"
@@ -161,7 +162,6 @@ def _plan_choice(path: str, ck: dict, S: int, T: int) -> None:
 
 
 def _engaged(path: str, ck: dict, core, T: int):
-    from .learn.engagement import Engaged
     s, rho = ck.get("engagement"), ck.get("engagement_logit")
     if not isinstance(s, torch.Tensor) or tuple(s.shape) != (T,) or not bool(((s > 0) & (s < 1)).all()):
         raise CheckpointError(f"checkpoint {path!r} learns her engagement but holds no valid engagement [{T}] "
@@ -224,14 +224,14 @@ def save_profile(path: str, assistant, driver_type: int, source: str | None = No
     many drives they come from; the next
     drive starts from it (``--profile``). ``driver_type`` is 0-based; the file says it 1-based."""
     params, log_lam = assistant.theta
-    leaves = params if isinstance(params, tuple) else (params,)
+    leaves = leaves_of(params)
     save_atomic({"format": PROFILE_FORMAT, "format_version": FORMAT_VERSION, "package_version": __version__,
                  "model": assistant.model.kind, "scenario": _scenario_of(assistant.tables.config),
                  "driver_type": driver_type + 1, "drives": assistant.drives, "source": source,
                  "rows": {k: v.detach().cpu() for k, v in assistant.rows.to_dict().items()},
                  "params": [p.detach().cpu() for p in leaves], "log_lam": log_lam.detach().cpu(),
                  "policies": assistant.policies.detach().cpu(), "row_plan": assistant.row_plan.cpu(),
-                 "plan_steps": assistant.plan_steps.cpu()}, path)
+                 "plan_steps": assistant.plan_steps.cpu(), "engaged": isinstance(params, Engaged)}, path)
 
 
 def _scenario_of(scenario) -> dict:
@@ -251,9 +251,12 @@ def load_profile(path: str, model, tables, driver_type: int | None = None) -> di
         raise CheckpointError(f"profile {path!r} was made for another scenario")
     if driver_type is not None and d.get("driver_type") != driver_type + 1:
         raise CheckpointError(f"profile {path!r} is of driver type {d.get('driver_type')}, not {driver_type + 1}")
+    engaged = bool(d.get("engaged", False))  # a profile written before the key: s fixed at sigma
+    if engaged != bool(getattr(model, "engaged", False)):
+        raise CheckpointError(f"profile {path!r} was learned with her engagement " + ("learned" if engaged else "fixed")
+                              + ", the checkpoint's model has it " + ("fixed" if engaged else "learned"))
     dev = tables.next_state.device
-    leaves = tuple(p.to(dev) for p in d["params"])
-    params = leaves if len(leaves) > 1 else leaves[0]
+    params = params_of_leaves([p.to(dev) for p in d["params"]], engaged)
     rows = Records(**{k: v.to(dev) for k, v in d["rows"].items()})
     return {"rows": rows, "theta": (params, d["log_lam"].to(dev)), "drives": int(d["drives"]),
             "driver_type": int(d["driver_type"]) - 1, "policies": d["policies"].to(dev), "row_plan": d["row_plan"].to(dev),

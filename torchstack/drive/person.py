@@ -17,6 +17,7 @@ import torch
 import torch._dynamo  # noqa: F401  (torch.func's first call imports it, 2 s: here, not after her first key)
 
 from ..config import step_limit
+from ..learn.engagement import leaves_of
 from .online_assistant import OnlineAssistant, OnlineEpisode, Turn
 
 
@@ -136,11 +137,6 @@ class PersonDrive:
 def params_digest(kind: str, params) -> str:
     """16 hex digits of SHA-256 over a driver model's name and parameters: which meta model a drive began from."""
     h = hashlib.sha256(kind.encode())
-    for p in _leaves(params):  # w, (w, r), or either with her engagement's logits last (SPEC 17)
+    for p in leaves_of(params):  # w, (w, r), or either with her engagement's logits last (SPEC 17)
         h.update(p.detach().cpu().to(torch.float64).contiguous().numpy().tobytes())
     return h.hexdigest()[:16]
-
-
-def _leaves(params) -> list:
-    """The tensors of a driver model's parameters (nested tuples), in order."""
-    return [params] if isinstance(params, torch.Tensor) else [t for p in params for t in _leaves(p)]

@@ -15,6 +15,7 @@ import torch
 
 from ..config import SECTIONS, Config
 from ..learn.data import Records
+from ..learn.engagement import Engaged, leaves_of, params_of_leaves
 from ..game.scenario import Tables, state_of
 from .online import drive_rows
 
@@ -49,6 +50,8 @@ class Recording:
         self.policies = torch.zeros(0, len(cfg.sigma), S, mL, dtype=torch.float64)
         self.plan_steps = torch.zeros(0, dtype=torch.long)
         self.model, self.params, self.log_lam = None, [], torch.tensor(math.log(cfg.lam))
+        self.engaged = False
+        """Whether ``params`` end with the logits of her engagement s_t (a model that learns it, SPEC 17)."""
 
     def __len__(self) -> int:
         return self.rows["drive"].shape[0]
@@ -84,8 +87,8 @@ class Recording:
 
     def keep(self, theta) -> None:
         params, log_lam = theta
-        leaves = params if isinstance(params, tuple) else (params,)
-        self.params, self.log_lam = [p.detach().cpu() for p in leaves], log_lam.detach().cpu()
+        self.engaged = isinstance(params, Engaged)
+        self.params, self.log_lam = [p.detach().cpu() for p in leaves_of(params)], log_lam.detach().cpu()
 
     def end(self, outcome: str, theta) -> None:
         """Close the current drive: how it ended (``goal``, ``crash``, ``limit``, ``quit``, ``script``)."""
@@ -105,7 +108,7 @@ class Recording:
         return {"format": FORMAT, "format_version": VERSION, "package_version": package_version,
                 "scenario": self.scenario, "model": self.model, "drives": self.drives, "rows": dict(self.rows),
                 "policies": self.policies, "plan_steps": self.plan_steps, "params": self.params,
-                "log_lam": self.log_lam}
+                "log_lam": self.log_lam, "engaged": self.engaged}
 
     @classmethod
     def from_payload(cls, d, tables: Tables) -> "Recording":
@@ -155,6 +158,9 @@ class Recording:
         self.drives, self.rows = drives, {k: rows[k] for k in COLUMNS}
         self.policies, self.plan_steps = d["policies"].to(torch.float64), d["plan_steps"].to(torch.long)
         self.model, self.params, self.log_lam = d["model"], list(d["params"]), d["log_lam"].reshape(())
+        self.engaged = bool(d.get("engaged", False))  # a file written before the key: s fixed at sigma
+        if self.engaged and len(self.params) < 2:
+            raise ValueError("it says her engagement is learned but holds no logits of it")
         if drives and not all(isinstance(p, torch.Tensor) and bool(torch.isfinite(p).all()) for p in self.params):
             raise ValueError("its parameters are not finite tensors")
 
@@ -178,7 +184,7 @@ class Recording:
         plans, the number of drives and the parameters after the last row (empty before any drive)."""
         if not self.drives:
             return {}
-        leaves = tuple(p.to(device) for p in self.params)
-        return {"rows": self.records(device), "theta": (leaves if len(leaves) > 1 else leaves[0], self.log_lam.to(device)),
+        params = params_of_leaves([p.to(device) for p in self.params], self.engaged)
+        return {"rows": self.records(device), "theta": (params, self.log_lam.to(device)),
                 "drives": len(self.drives), "policies": self.policies.to(device),
                 "row_plan": self.rows["plan"].to(device), "plan_steps": self.plan_steps.to(device)}

@@ -51,3 +51,16 @@ def answer_nll(logits: torch.Tensor, action: torch.Tensor, params, stage: torch.
     mix = logp + torch.nn.functional.logsigmoid(r)[..., None]
     keep = torch.logaddexp(mix[..., KEEP], torch.nn.functional.logsigmoid(-r))
     return -(action * mix).sum(-1) - action[..., KEEP] * (keep - mix[..., KEEP])
+
+
+def leaves_of(params) -> list:
+    """The tensors of a driver model's parameters, in order: the table, w, (w, r), or either of the last two
+    :class:`Engaged` (the logits of s_t last)."""
+    return [params] if isinstance(params, torch.Tensor) else [t for p in params for t in leaves_of(p)]
+
+
+def params_of_leaves(leaves: list, engaged: bool):
+    """:func:`leaves_of` undone (``engaged``: the last tensor is the logits of s_t)."""
+    if engaged:
+        return Engaged(params_of_leaves(leaves[:-1], False), leaves[-1])
+    return tuple(leaves) if len(leaves) > 1 else leaves[0]
