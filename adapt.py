@@ -260,12 +260,13 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
     elif sc.traffic:  # her own utility as the planner's model, a new plan at every step (SPEC 14)
         from torchstack.drive.traffic import driver_coefficients, run_traffic_episode, traffic_planner
         planner = traffic_planner(assistant.road, tables.driver_reward[k], driver_coefficients(tables, k), k, solver,
-                                  parallel, config.plan.terminal_value, config.plan.terminal_stages)
+                                  parallel, config.plan.terminal_value, config.plan.terminal_stages,
+                                  sigma=sc.driver_sigma(k))
         oracles = [run_traffic_episode(assistant.road, planner, k, start, config.step_limit)] * (args.drives or 1)
     else:
         oracles = [run_episode(tables, make_plan(tables, tables.driver_reward[k], k, solver, parallel=parallel,
                                                  terminal=config.plan.terminal_value,
-                                                 terminal_stages=config.plan.terminal_stages),
+                                                 terminal_stages=config.plan.terminal_stages, sigma=sc.driver_sigma(k)),
                                k, start, config.step_limit)] * (args.drives or 1)
     writer = None
     if args.logdir and parallel.is_writer:

@@ -60,7 +60,7 @@ def one(seed: int, mode: str, out: str, train_only: bool = False) -> None:
 
 
 def online(seed: int, mode: str, out: str, drives: int) -> None:
-    """``drives`` online drives in a row per type from the seed's checkpoint (``{mode}-s{seed}-online``)."""
+    """``drives`` online drives in a row per type from the seed's checkpoint (``{mode}-s{seed}-online{drives}``)."""
     folder = os.path.join(out, f"{mode}-s{seed}-online{drives}")
     if os.path.isfile(os.path.join(folder, "results.json")):
         return

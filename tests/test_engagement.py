@@ -326,3 +326,18 @@ def test_profiles_and_recordings_keep_her_learned_engagement(tmp_path):
     with pytest.raises(CheckpointError, match="engagement learned"):
         load_profile(str(tmp_path / "her.pt"), fixed, tables)
     assert params_digest("residual", p) != params_digest("residual", p.core)
+
+
+def test_an_unsafe_keep_rules_out_a_mix_where_she_may_not_decide():
+    """safe(): keep is unsafe under the action the mix may play and 10 below her best answer; at margin 5 the mix
+    is safe where she always decides, and not where she decides with probability 0.6 (she keeps otherwise)."""
+    from torchstack.drive.information import leader_play, safe
+    B = torch.zeros(6, 6, dtype=torch.float64)
+    B[:, KEEP] = -10.0
+    unsafe = torch.zeros(6, 6, dtype=torch.bool)
+    unsafe[1, KEEP] = True
+    U = torch.tensor([[1.0, 0, 0, 0, 0, 0], [0.75, 0.25, 0, 0, 0, 0]], dtype=torch.float64)
+    pi = leader_play(U, "sample")  # the mix may play action 1
+    assert safe(B, U, pi, unsafe, 5.0).tolist() == [True, True]
+    assert safe(B, U, pi, unsafe, 5.0, engagement=0.6).tolist() == [True, False]
+    assert safe(B, U, leader_play(U, "argmax"), unsafe, 5.0, engagement=0.6).tolist() == [True, True]

@@ -204,6 +204,33 @@ def test_tabular_model_refuses_the_information_criterion(paper_tables):
     assert ep.steps == 2 and len(a.rows) == 2
 
 
+def test_adapt_and_evaluate_learn_online_with_the_tabular_model(capsys, tmp_path):
+    """adapt.py --online and evaluate.py --schemes online take a tabular checkpoint (no coefficients, no learned
+    engagement) with online.explore = none: one drive each, printed and recorded without an engagement."""
+    import json
+
+    from test_drive import _cli, _command
+    from torchstack.checkpoint import model_checkpoint, save_atomic
+    from torchstack.config import load_config
+    from torchstack.game.scenario import build_tables
+    from torchstack.learn.models import model_of
+    config = load_config(None, ["train.model=tabular"])
+    tables = build_tables(config.scenario)
+    ck = tmp_path / "tab.pt"
+    save_atomic(model_checkpoint("meta", config, model_of(config, tables), tables.driver_reward[0].clone(), iteration=0), ck)
+    sets = ["--set", "online.explore=none"]
+    code, out, err = _cli(capsys, _command("adapt"), ["--type", 2, "--ckpt", ck, "--online", "--drives", 1, "--out",
+                                                      tmp_path / "a", "--logdir", tmp_path / "runs", *sets], "adapt.py")
+    assert code == 0, err
+    assert "reached goal" in out and "engagement" not in out
+    code, _, err = _cli(capsys, _command("evaluate"), ["--ckpt", ck, "--types", 2, "--schemes", "online", "--drives", 1,
+                                                       "--out", tmp_path / "e", *sets], "evaluate.py")
+    assert code == 0, err
+    episodes = json.load(open(tmp_path / "e" / "results.json"))["episodes"]
+    online = [e for e in episodes if e["scheme"] == "online"]
+    assert len(online) == 1 and "engagement" not in online[0] and online[0]["coefficients"] is None
+
+
 @pytest.mark.slow  # among the slowest of the default suite (which ran 11.7 min on a fresh clone today; target 5 min)
 def test_profile_round_trip_continues_the_same_learning(paper_tables, tmp_path):
     """Two drives in one session equal one drive, a profile written and read, then the second."""

@@ -19,6 +19,10 @@ leave the road, given the leader's action, is predicted worse than her best answ
 ``online.margin`` in her utility, under the estimate and under every posterior draw (the model
 would have to be wrong by that much for her to take it).
 
+Where the model learns her engagement (SPEC 17) she decides at stage 0 with probability s_0 and plays keep
+otherwise: her predicted answer is the mixture s_0 y + (1 - s_0) e_keep (in Q and in F, which is then the
+mixture's, given s_0), and an unsafe keep rules a mix out whatever its value.
+
 * :func:`candidates`, :func:`leader_play`, :func:`expected_value`, :func:`safe` (with
   :func:`unsafe_outcomes`), :func:`fisher`, :func:`information_gain`, :func:`choose`: pure tensor
   functions; :func:`torchstack.drive.online.posterior_precision` gives P.
@@ -70,12 +74,17 @@ def expected_value(B: torch.Tensor, U: torch.Tensor, pi: torch.Tensor, lam, enga
     return torch.einsum("ca,...ab,...cb->...c", pi, B, y)
 
 
-def safe(B: torch.Tensor, U: torch.Tensor, pi: torch.Tensor, unsafe: torch.Tensor, margin: float) -> torch.Tensor:
+def safe(B: torch.Tensor, U: torch.Tensor, pi: torch.Tensor, unsafe: torch.Tensor, margin: float,
+         engagement: float = 1.0) -> torch.Tensor:
     """``[C]`` bool: every answer b unsafe given an action the leader may play (``unsafe [mL, mF]``)
     has B^T u at least ``margin`` below her best answer's, under the model ``B [mL, mF]`` at x, or
-    under each of several models ``B [M, mL, mF]``."""
+    under each of several models ``B [M, mL, mF]``. Where she decides with probability ``engagement`` < 1
+    (SPEC 17) she plays keep otherwise, whatever its gap: an unsafe keep makes the candidate unsafe."""
     z = torch.einsum("ca,...ab->...cb", U, B)  # [..., C, mF]
     gap = z.amax(-1, keepdim=True) - z
+    if engagement < 1.0:
+        gap = gap.clone()
+        gap[..., KEEP] = 0.0
     risky = ((pi > 0).to(B.dtype) @ unsafe.to(B.dtype)) > 0  # [C, mF]: unsafe under some played action
     bad = (risky & (gap < margin)).any(-1)
     return ~bad.reshape(-1, U.shape[0]).any(0)

@@ -182,7 +182,8 @@ def online_loss(model, tables: Tables, theta, plans: torch.Tensor, steps: torch.
     """The negative log-posterior of her rows: -sum_n log y_n(b_n) + 1/(2 prior^2) ||v - v_meta||^2, with y_n = softmax(lam B_n^T u_n),
     B_n = g_hat(x_n) + gamma V^F_1(f(x_n, ., .)) (:func:`row_continuations`, a function of the model
     too; among traffic g_hat_n is the model's stage utility among the vehicles of its plan's step,
-    :func:`vehicle_rows`), lam = exp(log_lam) and v = (the model's :meth:`prior_part`, log lam) (``anchor``: v_meta;
+    :func:`vehicle_rows`), lam = exp(log_lam) and v = (the model's :meth:`prior_part`, log lam, and rho_0 where it
+    learns her engagement: then y_n is the mixture with keep at stage 0, SPEC 17) (``anchor``: v_meta;
     None: no prior term).
 
     Eq. (9) summed, not averaged, with a Gaussian prior at the meta parameters: her answers are
@@ -285,7 +286,8 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
     ``theta_meta``), by ``steps`` iterations from ``start`` (default ``theta_meta``; the previous
     step's estimate: the objective is the same, only the path to it is shorter).
 
-    Structured models: Gauss-Newton (Fisher scoring) steps on v = w (and log lambda ``with_lam``),
+    Structured models: Gauss-Newton (Fisher scoring) steps on v = :func:`online_vector` (w, log lambda ``with_lam``,
+    rho_0 where the model learns her engagement),
     v <- project(v - t P^-1 grad), P from :func:`posterior_precision`, each step within the model's
     trust region and t halved until the projected point lowers the loss (a clipped Newton step need
     not), until a step is below ``tol`` (max norm); the residual model's r stays at the meta model's (a per-(x, a, b) table is not

@@ -219,17 +219,18 @@ class OnlineAssistant:
             return u_star, False
         B = self.stage_utility_at(self.params, x, step).detach() + cont[x]
         unsafe, how = self.unsafe_at(x, step), self.plan_cfg.planner_action
+        s0 = self.model.sigma(self.params)[0] if self.engaged else 1.0  # she decides at stage 0 (SPEC 17)
         if o.explore == "epsilon":
             d = -torch.log(torch.rand(u_star.shape[-1], generator=generator, dtype=u_star.dtype)).to(u_star.device)
             u = (1 - o.epsilon) * u_star + o.epsilon * d / d.sum()
-            ok = bool(safe(B, u[None], leader_play(u[None], how), unsafe, o.margin)[0])
+            ok = bool(safe(B, u[None], leader_play(u[None], how), unsafe, o.margin, s0)[0])
             return (u, True) if ok else (u_star, False)
         U = candidates(u_star, o.mixes)
         pi = leader_play(U, how)
         precision = self.precision()
         Bs, lams = self.posterior_rows(x, cont, precision, step)  # [M, mL, mF], [M]
-        Q = expected_value(Bs, U, pi, lams, self.model.sigma(self.params)[0] if self.engaged else 1.0).mean(0)
-        admissible = safe(B, U, pi, unsafe, o.margin) & safe(Bs, U, pi, unsafe, o.margin)
+        Q = expected_value(Bs, U, pi, lams, s0).mean(0)
+        admissible = safe(B, U, pi, unsafe, o.margin, s0) & safe(Bs, U, pi, unsafe, o.margin, s0)
         states = torch.full((U.shape[0],), x, dtype=torch.long, device=U.device)
         extra, jac = vehicle_part(self.model, self.tables, self.params, self.road,
                                   torch.tensor([step], device=U.device), states[:1])

@@ -106,6 +106,10 @@ class TabularModel(_StepSizes):
         """What the planner assumes of her decisions: the scenario's sigma (SPEC 17: no engagement to learn)."""
         return tuple(self.tables.config.sigma)
 
+    def engagement(self, params) -> None:
+        """No learned engagement (SPEC 17): s stays at the scenario's sigma."""
+        return None
+
     def describe(self, params) -> dict:
         """Scalars to log besides the losses (none for the tabular model)."""
         return {}
