@@ -72,8 +72,16 @@ def test_drive_data_and_splits(people):
 def test_meta_iterations_on_drives_lower_the_drive_test_loss(people, kind):
     """From the seeded initial parameters, 20 meta iterations on the three people's drives lower the post-inner-step
     test loss on a fixed split of every person's drives (continuations under each model)."""
+    p0, p, loss = _meta_trained(people, kind)
+    before, after = loss(p0), loss(p)
+    assert after < 0.8 * before, (before, after)
+
+
+def _meta_trained(people, kind, *sets):
+    """(initial parameters, after 20 meta iterations on the three people's drives, the post-inner-step test loss
+    over four seeded splits of every person's drives)."""
     from torchstack.drive.meta_drives import drive_data, drives_iterate, drives_test_loss
-    config, tables, model = _setting(kind)
+    config, tables, model = _setting(kind, *sets)
     data = drive_data(people[1])
     gen = torch.Generator().manual_seed(config.scenario.seed)
     p0 = model.initial(config.train, gen)
@@ -82,11 +90,11 @@ def test_meta_iterations_on_drives_lower_the_drive_test_loss(people, kind):
     for _ in range(20):
         p, stats = iterate(p, gen, ())
         assert set(stats.loss_per_type) <= {0, 1, 2}
-    def loss(params):  # over four seeded splits
+
+    def loss(params):
         return sum(drives_test_loss(model, tables, params, data, config.train, torch.Generator().manual_seed(s))
                    for s in range(4)) / 4
-    before, after = loss(p0), loss(p)
-    assert after < 0.8 * before, (before, after)
+    return p0, p, loss
 
 
 def test_maml_gradient_on_drive_rows_is_the_derivative_of_the_post_inner_step_test_loss(people):
@@ -114,26 +122,15 @@ def test_maml_gradient_on_drive_rows_is_the_derivative_of_the_post_inner_step_te
 
 def test_meta_learning_from_drives_learns_her_engagement_at_stage_0_alone(people):
     """train.engagement = "learned" (SPEC 17) on drive rows: every row answers stage 0 of its plan, so 20 meta
-    iterations move s_0 from its initial 0.5 and lower the drive test loss, while s_1..s_4 get no gradient and stay at 0.5 bit for bit; the outer step in rho_0 is the central
-    finite difference of the post-inner-step test loss (the rows' continuations held fixed)."""
-    from torchstack.drive.meta_drives import drive_batch, drive_data, drives_iterate, drives_meta_iteration, \
-        drives_test_loss, split_rows
+    iterations move s_0 from its initial 0.5 and lower the drive test loss, while s_1..s_4 get no gradient and
+    stay at 0.5 bit for bit; the outer step in rho_0 is the central finite difference of the post-inner-step test loss (the rows' continuations held fixed)."""
+    from torchstack.drive.meta_drives import drive_batch, drive_data, drives_meta_iteration, split_rows
     from torchstack.learn.engagement import Engaged
-    config, tables, model = _setting("residual", "train.engagement=learned")
-    data = drive_data(people[1])
-    gen = torch.Generator().manual_seed(config.scenario.seed)
-    p0 = model.initial(config.train, gen)
-    iterate = drives_iterate(model, tables, data, config.train)
-    p = p0
-    for _ in range(20):
-        p, _ = iterate(p, gen, ())
+    p0, p, loss = _meta_trained(people, "residual", "train.engagement=learned")
     assert isinstance(p, Engaged) and torch.equal(p.logit[1:], p0.logit[1:])
-    assert abs(float(model.engagement(p)[0]) - 0.5) > 0.05, model.engagement(p)
-
-    def loss(params):
-        return sum(drives_test_loss(model, tables, params, data, config.train, torch.Generator().manual_seed(s))
-                   for s in range(4)) / 4
+    assert abs(float(torch.sigmoid(p.logit[0])) - 0.5) > 0.05, torch.sigmoid(p.logit)
     assert loss(p) < 0.8 * loss(p0)
+    data = drive_data(people[1])
     config, tables, model = _setting("features", "train.engagement=learned")
     tr, te = split_rows(data, [0, 1, 2], 0.5, torch.Generator().manual_seed(0))
     q0 = Engaged(torch.tensor([1.6, 0.3, 0.5, 1.2, 0.4, 0.3]), torch.tensor([0.4, -0.2, 0.1, 0.3, -0.5]))
