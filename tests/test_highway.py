@@ -159,8 +159,8 @@ def test_online_learning_among_highway_envs_cars_is_the_games_online_drive_among
         assert torch.tensor(ep.coefficients) == pytest.approx(torch.tensor(ref.coefficients), abs=1e-5)
         assert ep.rewards == pytest.approx(ref.rewards)  # her utility among the cars, as the game's drive has it
         assert ep.states[-1] != ep.states[0]  # she moved among the cars
-    assert len(a.rows) == len(b.rows) > 0 and len(a.road._observed) >= len(a.rows)  # a plan per step, on its own cars
-    k, first = 3, len(a.road._observed)  # type 4 passes near the cars: her reward is her utility among those observed
+    assert len(a.rows) == len(b.rows) > 0 and a.road.observations >= len(a.rows)  # a plan per step, on its own cars
+    k, first = 3, a.road.observations  # type 4 passes near the cars: her reward is her utility among those observed
     ep = ha.drive_online(a, k, (0, 1, 0), seed=0, generator=ga)
     q = float(ha.tables.terminal_reward[ha.tables.goal_index])
     hers = [float(a.road.her_utility(k, first + i)[0][x, u, v]) + q * (i == ep.steps - 1 and ep.reached)

@@ -207,7 +207,7 @@ def _loss_and_continuation(model, tables: Tables, theta, plans, steps, which, le
     cont = row_continuations(tables, g, lam, plans, which, state, road, w, steps, local, model.sigma(params))
     B = g[state] + cont
     if among(road):
-        B = B + vehicle_rows(road, w, steps[which], state)
+        B = B + vehicle_rows(road, w, steps[which], state, (local, which) if isinstance(local, RowPlans) else None)
     logits = lam * torch.einsum("na,nab->nb", leader, B)
     if engagement_logit(params) is None:
         loss = -(action * torch.log_softmax(logits, dim=-1)).sum()

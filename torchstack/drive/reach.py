@@ -134,11 +134,14 @@ def vehicle_coefficients(model, params, tables: Tables) -> torch.Tensor:
     return model.coefficients(params) if model.kind != "tabular" else leader_coefficients(tables)
 
 
-def vehicle_rows(road: Road, w: torch.Tensor, steps: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+def vehicle_rows(road: Road, w: torch.Tensor, steps: torch.Tensor, states: torch.Tensor,
+                 rows_of: tuple | None = None) -> torch.Tensor:
     """``[..., N, mL, mF]`` what the vehicles add to each row's stage utility (stage 0 of a plan made at
     ``steps [N]``, at ``states [N]``) under coefficients ``w [..., 6]``: differentiable in w, and computed
-    on the rows' states alone, in one pass (:func:`~torchstack.game.traffic.traffic_utility`)."""
-    collide, cells = _row_stages(road, steps, states)
+    on the rows' states alone, in one pass (:func:`~torchstack.game.traffic.traffic_utility`). ``rows_of``:
+    ``(rp, which)``, the rows' :class:`RowPlans` and plans, whose stage tables are the same (stacked once)."""
+    collide, cells = _row_stages(road, steps, states) if rows_of is None else \
+        (rows_of[0].met, rows_of[0].stages.cells[rows_of[1], 0])
     rows = StageTables(0, collide[:, None, None], (), cells[:, None])  # [N, 1, 1, mL, mF]: N plans of one stage
     return road.vehicle_utility(rows, w, states[:, None, None])[..., 0, 0, :, :]
 

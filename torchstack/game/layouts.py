@@ -121,6 +121,11 @@ class ObservedRoad(Road):
     def has_traffic(self) -> bool:
         return True
 
+    @property
+    def observations(self) -> int:
+        """How many observations it keeps (the keys 0..n-1 of :meth:`observe`)."""
+        return len(self._observed)
+
     def observe(self, traffic) -> int:
         """The key of the stage tables of a plan made among ``traffic`` (at step 0 of their prediction)."""
         sc = dataclasses.replace(self.tables.config, traffic=tuple(tuple(int(c) for c in t) for t in traffic))
