@@ -42,7 +42,8 @@ from ..learn.data import Records
 from ..learn.engagement import answer_nll, engagement_logit
 from ..learn.meta import inner_step, tree_map, trust_region
 from .information import fisher
-from .reach import RowPlans, among, local_continuations, row_plans, vehicle_coefficients, vehicle_part, vehicle_rows
+from .reach import (RowPlans, among, local_continuations, row_plans, row_stages, vehicle_coefficients, vehicle_part,
+                    vehicle_rows)
 from .traffic import XSet
 from .planning import planner_terminal
 
@@ -207,7 +208,8 @@ def _loss_and_continuation(model, tables: Tables, theta, plans, steps, which, le
     cont = row_continuations(tables, g, lam, plans, which, state, road, w, steps, local, model.sigma(params))
     B = g[state] + cont
     if among(road):
-        B = B + vehicle_rows(road, w, steps[which], state, (local, which) if isinstance(local, RowPlans) else None)
+        stages = row_stages(local, which) if isinstance(local, RowPlans) else None  # stacked once per adaptation
+        B = B + vehicle_rows(road, w, steps[which], state, stages)
     logits = lam * torch.einsum("na,nab->nb", leader, B)
     if engagement_logit(params) is None:
         loss = -(action * torch.log_softmax(logits, dim=-1)).sum()

@@ -135,21 +135,25 @@ def vehicle_coefficients(model, params, tables: Tables) -> torch.Tensor:
 
 
 def vehicle_rows(road: Road, w: torch.Tensor, steps: torch.Tensor, states: torch.Tensor,
-                 rows_of: tuple | None = None) -> torch.Tensor:
+                 row_stages: tuple | None = None) -> torch.Tensor:
     """``[..., N, mL, mF]`` what the vehicles add to each row's stage utility (stage 0 of a plan made at
     ``steps [N]``, at ``states [N]``) under coefficients ``w [..., 6]``: differentiable in w, and computed
-    on the rows' states alone, in one pass (:func:`~torchstack.game.traffic.traffic_utility`). ``rows_of``:
-    ``(rp, which)``, the rows' :class:`RowPlans` and plans, whose stage tables are the same (stacked once)."""
-    collide, cells = _row_stages(road, steps, states) if rows_of is None else \
-        (rows_of[0].met, rows_of[0].stages.cells[rows_of[1], 0])
+    on the rows' states alone, in one pass (:func:`~torchstack.game.traffic.traffic_utility`).
+    ``row_stages``: :func:`row_stages` of the same rows where the caller has them (they do not depend on w)."""
+    collide, cells = row_stages_of(road, steps, states) if row_stages is None else row_stages
     rows = StageTables(0, collide[:, None, None], (), cells[:, None])  # [N, 1, 1, mL, mF]: N plans of one stage
     return road.vehicle_utility(rows, w, states[:, None, None])[..., 0, 0, :, :]
 
 
-def _row_stages(road: Road, steps: torch.Tensor, states: torch.Tensor) -> tuple:
+def row_stages_of(road: Road, steps: torch.Tensor, states: torch.Tensor) -> tuple:
     """``(collide [N, mL, mF], cells [N, M, 2])``: stage 0 of the plan made at ``steps [N]``, at ``states [N]``."""
     st, inv = road.stacked_stages(steps)
     return st.collide[inv, 0, states], st.cells[inv, 0]
+
+
+def row_stages(rp: RowPlans, which: torch.Tensor) -> tuple:
+    """:func:`row_stages_of` of her rows from their :class:`RowPlans` (``which [N]`` each row's plan), stacked once."""
+    return rp.met, rp.stages.cells[which, 0]
 
 
 def vehicle_part(model, tables: Tables, params, road: Road | None, steps: torch.Tensor, states: torch.Tensor):
@@ -159,9 +163,9 @@ def vehicle_part(model, tables: Tables, params, road: Road | None, steps: torch.
     if not among(road):
         return None, None
     w = vehicle_coefficients(model, params, tables).detach()
-    extra = vehicle_rows(road, w, steps, states)
+    collide, cells = row_stages_of(road, steps, states)  # every row at once: stage 0 of its plan, at its state
+    extra = vehicle_rows(road, w, steps, states, (collide, cells))
     if model.kind == "tabular":
         return extra, None
-    collide, cells = _row_stages(road, steps, states)  # every row at once: stage 0 of its plan, at its state
     jac = traffic_jacobian(road.terms.at(states), StageTables(0, collide[None], (), cells[None]), w, tables.config.gamma)
     return extra, jac
