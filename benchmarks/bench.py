@@ -132,12 +132,20 @@ def profile(config, tables, records, device, iterations):
     return rows
 
 
-SOLVERS = ("before", "now", "fast")
+SOLVERS = ("before", "now", "fast", "compiled")
 """``--solver``: ``before`` is benchmarks/solver_before.py (the leader solver before issue 20), ``now``
 the package's with its defaults, ``fast`` the package's with the settings measured in issue 20 and
 not made the default because results move (float32 grid values, stopping tolerance 1e-9;
 docs/solver.md)."""
 FAST = dict(tolerance=1e-9, grid_dtype=torch.float32)
+COMPILED = dict(kernel="numba")
+"""``compiled``: the package's defaults with the refinement compiled by Numba (issue 30)."""
+
+
+def available_solvers():
+    """:data:`SOLVERS` that this installation runs (``compiled`` needs the optional extra ``.[fast]``)."""
+    from torchstack.game.refine_kernel import available
+    return tuple(name for name in SOLVERS if name != "compiled" or available())
 
 
 def use_solver(name):
@@ -148,9 +156,10 @@ def use_solver(name):
         sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
         import solver_before
         game.solve_leader = solver_before.solve_leader
-    elif name == "fast":
+    elif name in ("fast", "compiled"):
+        changes = FAST if name == "fast" else COMPILED
         game.solve_leader = lambda A, B, lam, options=solver.LeaderSolverOptions(): solver.solve_leader(
-            A, B, lam, dataclasses.replace(options, **FAST))
+            A, B, lam, dataclasses.replace(options, **changes))
     else:
         game.solve_leader = solver.solve_leader
     return game.solve_leader
@@ -190,7 +199,7 @@ def paper(args, device):
     records = generate_dataset(build_tables(config.scenario), config.train.trees_per_type, config.scenario.seed)
     out["data_s"] = time.perf_counter() - t0
     records = records.to(device)
-    solvers = SOLVERS if args.solver == "all" else (args.solver,)
+    solvers = available_solvers() if args.solver == "all" else (args.solver,)
 
     def record(key, fn):
         for name, v in side_by_side(fn, solvers).items():
@@ -531,7 +540,8 @@ def main():
                         "CPU time (a shared machine; set OMP_NUM_THREADS=1)")
     p.add_argument("--solver", choices=("all",) + SOLVERS, default="all",
                    help="leader solver: before (issue 20's baseline, benchmarks/solver_before.py), now (the "
-                        "package's defaults), fast (float32 grid, tolerance 1e-9), or all side by side (default; "
+                        "package's defaults), fast (float32 grid, tolerance 1e-9), compiled (the defaults with the "
+                        "refinement compiled by Numba, [solver] kernel = 'numba'), or all side by side (default; "
                         "the full pipeline uses now unless told)")
     p.add_argument("--repeat", type=int, default=20, help="meta iterations timed (default 20)")
     p.add_argument("--scale", action="store_true", help="scaling mode")
@@ -611,15 +621,16 @@ def main():
         return
     out = paper(args, device)
     if args.solver == "all":
+        others = [name for name in SOLVERS if name != "now"]
         for k, v in out.items():
-            if k.endswith(("_before", "_fast")):
+            if k.endswith(tuple(f"_{o}" for o in others)):
                 continue
             side = ""
             before = out.get(f"{k}_before")
-            for other, w in (("now", v), ("fast", out.get(f"{k}_fast"))):
+            for other, w in [("now", v)] + [(o, out.get(f"{k}_{o}")) for o in others if o != "before"]:
                 if before and w:  # speed-up over the solver before issue 20
                     side += f"   {other}: {before / w if 'per_s' not in k else w / before:.2f}x"
-            extra = "".join(f"   {o}: {out[f'{k}_{o}']:,.2f}" for o in ("before", "fast") if f"{k}_{o}" in out)
+            extra = "".join(f"   {o}: {out[f'{k}_{o}']:,.2f}" for o in others if f"{k}_{o}" in out)
             print(f"{k:>42}: {v:,.2f}{extra}{'   (speed-up over before:' + side + ')' if side else ''}")
     else:
         for k, v in out.items():

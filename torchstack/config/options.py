@@ -263,6 +263,7 @@ class OnlineConfig:
 
 
 GRID_PRECISIONS = ("float64", "float32")
+SOLVER_KERNELS = ("torch", "numba")
 """``solver.grid``: the precision of the leader solver's grid values."""
 
 
@@ -291,11 +292,22 @@ class SolverConfig:
     """Grid spacing 1/resolution; 0: the finest grid of at most ~3500 points (10 for 6 leader actions)."""
     lp_from: float = 20.0
     """From this lambda on, the strong Stackelberg strategies are candidates too (inf: never)."""
+    kernel: str = "torch"
+    """The refinement's implementation: ``torch`` (batched tensor operations) or ``numba`` (one
+    compiled loop per candidate, the optional extra ``.[fast]``; the same search, answers that differ
+    in the last digits, so results move: docs/performance.md, issue 30)."""
 
     def validate(self) -> "SolverConfig":
         if self.grid not in GRID_PRECISIONS:
             raise ConfigError(f"solver.grid: expected one of {', '.join(map(repr, GRID_PRECISIONS))}, "
                               f"got {self.grid!r}")
+        if self.kernel not in SOLVER_KERNELS:
+            raise ConfigError(f"solver.kernel: expected one of {', '.join(map(repr, SOLVER_KERNELS))}, "
+                              f"got {self.kernel!r}")
+        if self.kernel == "numba":
+            from ..game.refine_kernel import available
+            if not available():
+                raise ConfigError("solver.kernel = 'numba' needs Numba, which is not installed: pip install -e .[fast]")
         _check_positive_ints("solver", self, ("iterations", "top_k", "pool"))
         for k in ("basins", "resolution"):
             v = getattr(self, k)

@@ -22,6 +22,7 @@ from .grid import (  # noqa: F401  (default_resolution: imported from here by ca
     _tie_key,
     default_resolution,
 )
+from .refine_kernel import refine_compiled
 from .stackelberg_lp import stackelberg_lp_optima
 
 
@@ -122,6 +123,10 @@ class LeaderSolverOptions:
     """The best this many of the mF programs (by their LP value) are refined."""
     lp_iterations: int = 20
     """Simplex pivots of :func:`stackelberg_lp_optima`."""
+    kernel: str = "torch"
+    """The refinement's implementation: ``torch`` (batched tensor operations, any device) or
+    ``numba`` (one compiled loop per candidate on the CPU, :mod:`torchstack.game.refine_kernel`;
+    the optional extra ``.[fast]``). The same search; answers differ in the last digits (issue 30)."""
     lp_nudge: float = 1e-5
     """The LP optima are moved this far toward the simplex's centre (they sit where driver actions
     tie, on a face). Not more: at 1e-3 the start of reference instance 123 at lam = 100 lies
@@ -132,7 +137,8 @@ class LeaderSolverOptions:
         """The options of a ``[solver]`` table (:class:`torchstack.config.SolverConfig`)."""
         return cls(resolution=solver.resolution or None, top_k=solver.top_k, basins=solver.basins, pool=solver.pool,
                    iterations=solver.iterations, tolerance=solver.tolerance,
-                   grid_dtype=None if solver.grid == "float64" else torch.float32, lp_from=solver.lp_from)
+                   grid_dtype=None if solver.grid == "float64" else torch.float32, lp_from=solver.lp_from,
+                   kernel=solver.kernel)
 
 
 _ZERO = 1e-15  # coordinates at or below this are on the face's boundary (projection rounding)
@@ -199,6 +205,8 @@ def refine_candidates(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: tor
     there and takes that row's result at the end (the same result, computed once).
     Returns the refined ``(u [N, mL], fu [N])`` (new tensors).
     """
+    if options.kernel == "numba":  # the same search, one compiled loop per row
+        return refine_compiled(A, B, u, fu, lam, options, groups)
     u, fu = u.clone(), fu.clone()
     N, mL = u.shape
     consts = [torch.tensor(c, dtype=A.dtype, device=A.device)
