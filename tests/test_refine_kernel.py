@@ -107,8 +107,9 @@ def test_the_kernel_is_chosen_in_the_solver_table_and_checked_there(monkeypatch)
     assert LeaderSolverOptions.from_config(config_from_dict({}).solver).kernel == "torch"
     with pytest.raises(ConfigError, match=r"^solver\.kernel: expected one of 'torch', 'numba', got 'cuda'$"):
         config_from_dict({"solver": {"kernel": "cuda"}})
-    import torchstack.game.refine_kernel as kernel
-    monkeypatch.setattr(kernel, "numba", None)
+    import importlib.util
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "numba" else find_spec(name, *a))
     with pytest.raises(ConfigError, match=r"^solver\.kernel = 'numba' needs Numba.*pip install -e \.\[fast\]$") as e:
         config_from_dict({"solver": {"kernel": "numba"}})
     assert "\n" not in str(e.value)

@@ -5,6 +5,7 @@ join two tables are :meth:`torchstack.config.Config.validate`'s.
 """
 from __future__ import annotations
 
+import importlib.util
 import math
 from dataclasses import dataclass
 
@@ -304,10 +305,8 @@ class SolverConfig:
         if self.kernel not in SOLVER_KERNELS:
             raise ConfigError(f"solver.kernel: expected one of {', '.join(map(repr, SOLVER_KERNELS))}, "
                               f"got {self.kernel!r}")
-        if self.kernel == "numba":
-            from ..game.refine_kernel import available
-            if not available():
-                raise ConfigError("solver.kernel = 'numba' needs Numba, which is not installed: pip install -e .[fast]")
+        if self.kernel == "numba" and importlib.util.find_spec("numba") is None:
+            raise ConfigError("solver.kernel = 'numba' needs Numba, which is not installed: pip install -e .[fast]")
         _check_positive_ints("solver", self, ("iterations", "top_k", "pool"))
         for k in ("basins", "resolution"):
             v = getattr(self, k)
