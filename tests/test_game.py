@@ -181,6 +181,19 @@ def test_float32_grid_values_change_no_value_and_no_meta_iteration(paper_tables)
     assert not torch.equal(out[0], g0) and torch.allclose(out[0], out[1], atol=1e-9, rtol=0)  # here: equal
 
 
+def test_chunks_of_instances_change_no_bit_of_the_answer(monkeypatch):
+    """Issue 30: the solver works on chunks of instances (small temporaries); each instance's
+    arithmetic is its own, so chunks of 37 give the answers of one chunk of all 300, bit for bit."""
+    import torchstack.game.solver as solver
+    g = torch.Generator().manual_seed(12)
+    A, B = 3 * torch.randn(300, 6, 6, generator=g, dtype=torch.float64), 3 * torch.randn(300, 6, 6, generator=g, dtype=torch.float64)
+    monkeypatch.setattr(solver, "_CHUNK", 1000)
+    whole = solve_leader(A, B, 10.0)
+    monkeypatch.setattr(solver, "_CHUNK", 37)
+    chunked = solve_leader(A, B, 10.0)
+    assert torch.equal(whole[0], chunked[0]) and torch.equal(whole[1], chunked[1])
+
+
 def test_candidates_that_meet_take_the_same_result():
     """Refinement with ``groups``: a candidate whose first step lands where an earlier one of its
     instance landed stops and takes that one's result, which is the result it would have reached."""

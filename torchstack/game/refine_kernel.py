@@ -17,6 +17,8 @@ import math
 import numpy as np
 import torch
 
+from .repeats import _drop_repeats
+
 try:  # an optional extra: the tensor path needs nothing of it
     import numba
 except ImportError:  # pragma: no cover - exercised where numba is not installed
@@ -281,7 +283,6 @@ def refine_compiled(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: torch
         if groups is None or options.iterations < 2:
             run(np.arange(N), int(options.iterations))
         else:  # one step for all, then the rows that gained and are not repeats
-            from .solver import _drop_repeats
             before = F.copy()
             run(np.arange(N), 1)
             alias = torch.arange(N)

@@ -23,6 +23,7 @@ from .grid import (  # noqa: F401  (default_resolution: imported from here by ca
     default_resolution,
 )
 from .refine_kernel import refine_compiled
+from .repeats import _distinct_instances, _drop_repeats
 from .stackelberg_lp import stackelberg_lp_optima
 
 
@@ -231,38 +232,6 @@ def refine_candidates(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: tor
     return u, fu
 
 
-def _drop_repeats(active: torch.Tensor, groups: torch.Tensor, u: torch.Tensor, alias: torch.Tensor) -> torch.Tensor:
-    """``active`` without the rows that sit exactly where an earlier active row of their group
-    sits; ``alias`` (in place) points each dropped row at that earlier row."""
-    key = torch.cat([groups[active, None].to(u.dtype), u[active]], 1)
-    _, inverse = torch.unique(key, dim=0, return_inverse=True)
-    pos = torch.arange(active.numel(), device=u.device)
-    first = torch.full((int(inverse.max()) + 1,), active.numel(), dtype=torch.long, device=u.device)
-    rep = first.scatter_reduce(0, inverse, pos, "amin")[inverse]  # position of the first row with the same key
-    repeat = rep != pos
-    alias[active[repeat]] = active[rep[repeat]]
-    return active[~repeat]
-
-def _distinct_instances(A: torch.Tensor, B: torch.Tensor):
-    """``(first [d], inverse [n])`` where ``A, B [n, mL, mF]`` repeat instances (A and B both equal):
-    the first row of each distinct instance, in row order, and which of them each row is;
-    ``(None, None)`` where all rows are distinct. (In the planner's DP stages about 1 state in 11
-    has the composites of another: the same road ahead and the same values.)"""
-    n = A.shape[0]
-    if n < 2:
-        return None, None
-    _, inverse = torch.unique(torch.cat([A.detach().flatten(1), B.detach().flatten(1)], 1), dim=0,
-                              return_inverse=True)
-    d = int(inverse.max()) + 1
-    if d == n:
-        return None, None
-    rows = torch.arange(n, device=A.device)
-    first = torch.full((d,), n, dtype=torch.long, device=A.device).scatter_reduce(0, inverse, rows, "amin")
-    order = torch.argsort(first)  # the distinct instances in the order of their first rows
-    rank = torch.empty_like(order).scatter_(0, order, torch.arange(d, device=A.device))
-    return first[order], rank[inverse]
-
-
 def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
                  options: LeaderSolverOptions = LeaderSolverOptions()):
     """Solve max_{u in simplex} u^T A y(u), y(u) = softmax(lam B^T u), for a whole batch (eq. 8).
@@ -293,11 +262,27 @@ def _solve(A: torch.Tensor, B: torch.Tensor, lam: float, options: LeaderSolverOp
     B2 = B.reshape(-1, *B.shape[-2:])
     first, inverse = _distinct_instances(A2, B2)
     if first is None:
-        value, strategy = _solve_rows(A2, B2, lam, options)
+        value, strategy = _solve_chunks(A2, B2, lam, options)
     else:  # equal instances are solved once: each row's arithmetic is its own
-        value, strategy = _solve_rows(A2[first], B2[first], lam, options)
+        value, strategy = _solve_chunks(A2[first], B2[first], lam, options)
         value, strategy = value[inverse], strategy[inverse]
     return value.reshape(batch), strategy.reshape(*batch, mL)
+
+
+_CHUNK = 256
+"""Instances solved together (issue 30): each instance's arithmetic is its own, so chunks change no
+bit of the answer, and their temporaries (``[n, 3003]`` grid keys, ``[rows, mL, 28]`` trial points)
+stay small: large ones are handed back to the OS when freed and faulted in again at the next call
+(1.4x on a batch of 1,000, docs/performance.md)."""
+
+
+def _solve_chunks(A2: torch.Tensor, B2: torch.Tensor, lam: float, options: LeaderSolverOptions):
+    """:func:`_solve_rows` over chunks of :data:`_CHUNK` instances."""
+    n = A2.shape[0]
+    if n <= _CHUNK:
+        return _solve_rows(A2, B2, lam, options)
+    parts = [_solve_rows(A2[i:i + _CHUNK], B2[i:i + _CHUNK], lam, options) for i in range(0, n, _CHUNK)]
+    return torch.cat([v for v, _ in parts]), torch.cat([u for _, u in parts])
 
 
 def _solve_rows(A2: torch.Tensor, B2: torch.Tensor, lam: float, options: LeaderSolverOptions):
