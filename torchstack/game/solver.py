@@ -273,7 +273,7 @@ _CHUNK = 256
 """Instances solved together (issue 30): each instance's arithmetic is its own, so chunks change no
 bit of the answer, and their temporaries (``[n, 3003]`` grid keys, ``[rows, mL, 28]`` trial points)
 stay small: large ones are handed back to the OS when freed and faulted in again at the next call
-(1.4x on a batch of 1,000, docs/performance.md)."""
+(1.3x on a batch of 1,000, docs/performance.md)."""
 
 
 def _solve_chunks(A2: torch.Tensor, B2: torch.Tensor, lam: float, options: LeaderSolverOptions):
