@@ -9,7 +9,7 @@ import torch
 import torchstack
 from torchstack.game.solver import LeaderSolverOptions, leader_derivatives, leader_objective, project_simplex, solve_leader
 from torchstack.game.fse import composite, driver_best_response, driver_value, fse_dp, quantal_response
-from torchstack.game.grid import _best_grid_points, _grid_points
+from torchstack.game.grid import _best_grid_points
 
 
 def _dp_instances(tables, n_per_stage, seed):
