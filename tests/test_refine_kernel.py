@@ -51,10 +51,29 @@ def test_the_compiled_refinement_takes_the_steps_of_the_tensor_path(iterations):
     assert (f1 >= args[3]).all()  # monotone: never below the start
 
 
+@pytest.mark.parametrize("shape", [(4, 6), (2, 5), (3, 5)])
+def test_the_compiled_refinement_takes_the_same_first_step_when_the_players_have_other_action_counts(shape):
+    """``A, B [N, mL, mF]`` with mL != mF (every loop bound of the kernel): one iteration from random
+    starts reaches the tensor path's points. (Where mL > 2 (mF - 1) the face Hessian is rank-deficient
+    and the shift-0 Newton direction is rounding noise in both paths, which then differ: not compared.)"""
+    mL, mF = shape
+    g = torch.Generator().manual_seed(mL * 10 + mF)
+    A, B = 3 * torch.randn(60, mL, mF, generator=g, dtype=torch.float64), 3 * torch.randn(60, mL, mF, generator=g, dtype=torch.float64)
+    u = torch.distributions.Dirichlet(torch.ones(mL, dtype=torch.float64)).sample((60,))
+    args = (A, B, u, leader_objective(A, B, u, 1.0), 1.0)
+    u0, f0 = refine_candidates(*args, LeaderSolverOptions(iterations=1))
+    u1, f1 = refine_candidates(*args, LeaderSolverOptions(iterations=1, kernel="numba"))
+    assert torch.allclose(u0, u1, rtol=0, atol=1e-9) and torch.allclose(f0, f1, rtol=0, atol=1e-12)
+    assert bool((f1 > args[3]).any())  # the step moved something
+
+
 def test_the_compiled_refinement_is_the_same_for_any_thread_count_and_with_repeats_dropped():
     """Each row's arithmetic is its own: 1 and 2 threads give the same bits, and rows that meet an
     earlier row of their instance after the first step take its result, which is the result they
     would have reached themselves."""
+    import numba
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("one CPU: nothing to compare")
     args, inst = _grid_starts(40, seed=3)
     threads = torch.get_num_threads()
     try:
@@ -85,13 +104,19 @@ def test_the_compiled_solver_reaches_slsqp_on_the_3200_reference_instances():
 
 def test_the_compiled_solver_reaches_slsqp_at_other_lambdas_and_on_the_mixture():
     """The same bar on the 600 instances at lam = 1, 30, 100, 1000 (the strong Stackelberg strategies
-    as candidates from lam = 20) and on the 400 instances of SPEC 17's mixture subproblem."""
+    as candidates from lam = 20), never above the strong Stackelberg LP value (+1e-6) from lam = 30,
+    and on the 400 instances of SPEC 17's mixture subproblem."""
+    from torchstack.game.stackelberg_lp import stackelberg_lp_optima
     ref = np.load(DATA / "leader_reference_lambdas.npz")
     for lam in (1.0, 30.0, 100.0, 1000.0):
         m = ref["lam"] == lam
         A, B = torch.from_numpy(ref["A"][m]).double(), torch.from_numpy(ref["B"][m]).double()
         v, _ = solve_leader(A, B, lam, COMPILED)
         assert (ref["slsqp"][m] - v.numpy()).max() <= 1e-9, lam
+        if lam >= 30:  # SPEC 18's LP bound: where the response is sharp, never above the strong Stackelberg
+            _, v_lp, ok = stackelberg_lp_optima(A, B, 50)  # value (at lam = 1 and 10 the quantal one exceeds it)
+            bound = torch.where(ok, v_lp, torch.full_like(v_lp, -torch.inf)).amax(-1)
+            assert float((v - bound).max()) <= 1e-6, lam
     ref = np.load(DATA / "leader_reference_engagement.npz")
     A, B, s = torch.from_numpy(ref["A"]).double(), torch.from_numpy(ref["B"]).double(), ref["s"]
     v = np.array([float(follower_stage(A[i], B[i], float(s[i]), float(ref["lam"]), COMPILED)[0])
@@ -100,8 +125,9 @@ def test_the_compiled_solver_reaches_slsqp_at_other_lambdas_and_on_the_mixture()
 
 
 def test_the_kernel_is_chosen_in_the_solver_table_and_checked_there(monkeypatch):
-    """``[solver] kernel`` reaches the solver's options; a kernel it does not know, or Numba missing,
-    is one line naming the key."""
+    """``[solver] kernel`` reaches the solver's options; a kernel it does not know is one line naming
+    the key, and so is Numba missing, where a solver is made (a checkpoint trained with it still loads,
+    and ``--set solver.kernel=torch`` runs it)."""
     config = config_from_dict({"solver": {"kernel": "numba"}})
     assert LeaderSolverOptions.from_config(config.solver).kernel == "numba"
     assert LeaderSolverOptions.from_config(config_from_dict({}).solver).kernel == "torch"
@@ -110,6 +136,9 @@ def test_the_kernel_is_chosen_in_the_solver_table_and_checked_there(monkeypatch)
     import importlib.util
     find_spec = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "numba" else find_spec(name, *a))
-    with pytest.raises(ConfigError, match=r"^solver\.kernel = 'numba' needs Numba.*pip install -e \.\[fast\]$") as e:
-        config_from_dict({"solver": {"kernel": "numba"}})
+    config = config_from_dict({"solver": {"kernel": "numba"}})  # loads
+    with pytest.raises(ConfigError, match=r"^solver\.kernel = 'numba' needs Numba.*pip install -e \.\[fast\]") as e:
+        LeaderSolverOptions.from_config(config.solver)
     assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match="kernel"):
+        LeaderSolverOptions(kernel="Numba")

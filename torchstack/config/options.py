@@ -264,8 +264,9 @@ class OnlineConfig:
 
 
 GRID_PRECISIONS = ("float64", "float32")
-SOLVER_KERNELS = ("torch", "numba")
 """``solver.grid``: the precision of the leader solver's grid values."""
+SOLVER_KERNELS = ("torch", "numba")
+"""``solver.kernel``: the implementation of the leader solver's refinement."""
 
 
 @dataclass(frozen=True)
@@ -296,7 +297,16 @@ class SolverConfig:
     kernel: str = "torch"
     """The refinement's implementation: ``torch`` (batched tensor operations) or ``numba`` (one
     compiled loop per candidate, the optional extra ``.[fast]``; the same search, answers that differ
-    in the last digits, so results move: docs/performance.md, issue 30)."""
+    by rounding, so results move: docs/performance.md, issue 30)."""
+
+    def require_kernel(self) -> "SolverConfig":
+        """Self, or a one-line :class:`ConfigError` where ``kernel = "numba"`` and Numba is not installed
+        (checked where a solver is made, after ``--set`` overrides: a checkpoint trained with Numba still
+        loads without it, and ``--set solver.kernel=torch`` runs it)."""
+        if self.kernel == "numba" and importlib.util.find_spec("numba") is None:
+            raise ConfigError("solver.kernel = 'numba' needs Numba, which is not installed: pip install -e .[fast] "
+                              "(or --set solver.kernel=torch)")
+        return self
 
     def validate(self) -> "SolverConfig":
         if self.grid not in GRID_PRECISIONS:
@@ -305,8 +315,6 @@ class SolverConfig:
         if self.kernel not in SOLVER_KERNELS:
             raise ConfigError(f"solver.kernel: expected one of {', '.join(map(repr, SOLVER_KERNELS))}, "
                               f"got {self.kernel!r}")
-        if self.kernel == "numba" and importlib.util.find_spec("numba") is None:
-            raise ConfigError("solver.kernel = 'numba' needs Numba, which is not installed: pip install -e .[fast]")
         _check_positive_ints("solver", self, ("iterations", "top_k", "pool"))
         for k in ("basins", "resolution"):
             v = getattr(self, k)

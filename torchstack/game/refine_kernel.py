@@ -4,10 +4,11 @@
 iteration, and on a DP stage's few hundred 6x6 candidates eager dispatch, not arithmetic, sets its
 time (docs/performance.md). Here each candidate runs the same monotone search -- the same trial
 points (projected gradient steps, steps within the face, shifted Newton steps within the face),
-the same acceptance rule -- as scalar loops compiled by Numba, candidates in parallel. The
-arithmetic is in another order (and Gaussian elimination stands for LAPACK's solve), so answers
-differ from the tensor path's in the last digits; the solver's bars (SPEC 18) are what it is held
-to (docs/solver.md). Optional: ``pip install -e .[fast]`` and ``[solver] kernel = "numba"``.
+the same acceptance rule -- as scalar loops compiled by Numba, candidates in parallel, in float64
+(float32 inputs too). Sums run in another order (and Gaussian elimination stands for LAPACK's
+solve), so answers differ from the tensor path's by rounding, and where a shifted Newton system is
+near-singular a candidate can climb elsewhere; the solver's bars (SPEC 18) are what it is held to
+(docs/solver.md, "The compiled refinement"). Optional: ``pip install -e .[fast]`` and ``[solver] kernel = "numba"``.
 The compiled code is cached on disk beside this file (or in Numba's user-wide cache directory).
 """
 from __future__ import annotations
@@ -87,6 +88,17 @@ def _project(v, out, s):
 
 
 @_jit()
+def _product(X, Y, out, transposed):
+    """``out = X @ Y`` (``transposed``: ``X @ Y^T``), sums in the order of the shared index."""
+    for a in range(out.shape[0]):
+        for c in range(out.shape[1]):
+            acc = 0.0
+            for b in range(X.shape[1]):
+                acc += X[a, b] * (Y[c, b] if transposed else Y[b, c])
+            out[a, c] = acc
+
+
+@_jit()
 def _solve_linear(K, rhs, x):
     """Solve ``K x = rhs`` (``K [n, n]`` overwritten) by Gaussian elimination with partial pivoting;
     False where a pivot is exactly 0 (singular, as LAPACK's info != 0)."""
@@ -140,12 +152,14 @@ def _try(A, B, v, lam, t, p, s, z, y, best, best_f):
 
 
 @_jit()
-def _refine_one(A, B, u, fu, lam, steps, fractions, shifts, factors, tol, iterations, work, H, K):
+def _refine_one(A, B, u, fu, lam, steps, fractions, shifts, factors, tol, iterations, work, H, K, mats):
     """The monotone search of one candidate ``u [mL]`` (value ``fu``) in place; returns its value.
-    ``work [18, max(mL, mF) + 1]``, ``H [mL, mL]`` and ``K [mL + 1, mL + 1]`` are scratch space."""
+    ``work [18, max(mL, mF) + 1]``, ``H [mL, mL]``, ``K [mL + 1, mL + 1]`` and ``mats [5, m, m]``
+    (m = max(mL, mF)) are scratch space."""
     mL, mF = A.shape
+    D, M, AD, BM, ADB = mats[0, :mF, :mF], mats[1, :mF, :mF], mats[2, :mL, :mF], mats[3, :mL, :mF], mats[4, :mL, :mL]
     z, y, r, w = work[0, :mF], work[1, :mF], work[2, :mF], work[3, :mF]
-    Ay, By, Br, grad, gface, free = work[4, :mL], work[5, :mL], work[6, :mL], work[7, :mL], work[8, :mL], work[9, :mL]
+    Ay, By, grad, gface, free = work[4, :mL], work[5, :mL], work[7, :mL], work[8, :mL], work[9, :mL]
     rhs, sol = work[10, :mL + 1], work[11, :mL + 1]
     d, v, t, s, best, p = work[12, :mL], work[13, :mL], work[14, :mL], work[15, :mL], work[16, :mL], work[17, :mL]
     for _ in range(iterations):
@@ -163,17 +177,24 @@ def _refine_one(A, B, u, fu, lam, steps, fractions, shifts, factors, tol, iterat
                 ay += A[a, b] * y[b]
                 by += B[a, b] * y[b]
                 br += B[a, b] * r[b]
-            Ay[a], By[a], Br[a] = ay, by, br
+            Ay[a], By[a] = ay, by
             grad[a] = ay + lam * br
+        # Hess = lam (A D B^T + B D A^T) + lam^2 B M B^T, in the tensor path's order: D = diag(y) - y y^T
+        # and M = diag(r) - r y^T - y r^T first (exactly 0 where y is one-hot), then (A D) B^T and (B M) B^T
+        for b in range(mF):
+            for e in range(mF):
+                D[b, e] = (y[b] if b == e else 0.0) - y[b] * y[e]
+                M[b, e] = (r[b] if b == e else 0.0) - r[b] * y[e] - y[b] * r[e]
+        _product(A, D, AD, False)
+        _product(B, M, BM, False)
+        _product(AD, B, H, True)  # A D B^T
+        _product(BM, B, ADB, True)  # B M B^T
+        lam2 = lam * lam
         for a in range(mL):
             for c in range(a, mL):
-                ady, bry = 0.0, 0.0
-                for b in range(mF):
-                    ady += (A[a, b] * B[c, b] + B[a, b] * A[c, b]) * y[b]
-                    bry += B[a, b] * r[b] * B[c, b]
-                h = lam * (ady - Ay[a] * By[c] - By[a] * Ay[c]) + lam * lam * (bry - Br[a] * By[c] - By[a] * Br[c])
-                H[a, c] = h
-                H[c, a] = h
+                h_ac = lam * H[a, c] + lam * H[c, a] + lam2 * ADB[a, c]
+                h_ca = lam * H[c, a] + lam * H[a, c] + lam2 * ADB[c, a]
+                H[a, c], H[c, a] = h_ac, h_ca
         nfree, gsum = 0.0, 0.0
         for a in range(mL):
             free[a] = 1.0 if u[a] > _ZERO else 0.0
@@ -245,9 +266,10 @@ def _refine_rows(A, B, U, F, lam, steps, fractions, shifts, factors, tol, iterat
         work = np.empty((18, max(mL, mF) + 1))
         H = np.empty((mL, mL))
         K = np.empty((mL + 1, mL + 1))
+        mats = np.empty((5, max(mL, mF), max(mL, mF)))
         for i in range(c * size, min(N, (c + 1) * size)):
             F[i] = _refine_one(A[i], B[i], U[i], F[i], lam, steps, fractions, shifts, factors, tol, iterations,
-                               work, H, K)
+                               work, H, K, mats)
 
 
 def refine_compiled(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: torch.Tensor, lam: float, options,

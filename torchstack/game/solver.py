@@ -22,7 +22,6 @@ from .grid import (  # noqa: F401  (default_resolution: imported from here by ca
     _tie_key,
     default_resolution,
 )
-from .refine_kernel import refine_compiled
 from .repeats import _distinct_instances, _drop_repeats
 from .stackelberg_lp import stackelberg_lp_optima
 
@@ -127,15 +126,21 @@ class LeaderSolverOptions:
     kernel: str = "torch"
     """The refinement's implementation: ``torch`` (batched tensor operations, any device) or
     ``numba`` (one compiled loop per candidate on the CPU, :mod:`torchstack.game.refine_kernel`;
-    the optional extra ``.[fast]``). The same search; answers differ in the last digits (issue 30)."""
+    the optional extra ``.[fast]``). The same search; answers differ by rounding (issue 30, docs/solver.md)."""
     lp_nudge: float = 1e-5
     """The LP optima are moved this far toward the simplex's centre (they sit where driver actions
     tie, on a face). Not more: at 1e-3 the start of reference instance 123 at lam = 100 lies
     outside its basin (docs/solver.md)."""
 
+    def __post_init__(self):
+        if self.kernel not in ("torch", "numba"):
+            raise ValueError(f"LeaderSolverOptions.kernel: expected 'torch' or 'numba', got {self.kernel!r}")
+
     @classmethod
     def from_config(cls, solver) -> "LeaderSolverOptions":
-        """The options of a ``[solver]`` table (:class:`torchstack.config.SolverConfig`)."""
+        """The options of a ``[solver]`` table (:class:`torchstack.config.SolverConfig`); a
+        ``ConfigError`` where its kernel is not installed."""
+        solver = solver.require_kernel()
         return cls(resolution=solver.resolution or None, top_k=solver.top_k, basins=solver.basins, pool=solver.pool,
                    iterations=solver.iterations, tolerance=solver.tolerance,
                    grid_dtype=None if solver.grid == "float64" else torch.float32, lp_from=solver.lp_from,
@@ -206,7 +211,8 @@ def refine_candidates(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: tor
     there and takes that row's result at the end (the same result, computed once).
     Returns the refined ``(u [N, mL], fu [N])`` (new tensors).
     """
-    if options.kernel == "numba":  # the same search, one compiled loop per row
+    if options.kernel == "numba":  # the same search, one compiled loop per row (Numba imported only here)
+        from .refine_kernel import refine_compiled
         return refine_compiled(A, B, u, fu, lam, options, groups)
     u, fu = u.clone(), fu.clone()
     N, mL = u.shape
