@@ -411,25 +411,27 @@ def test_value_tends_to_the_strong_stackelberg_value_from_below():
     assert gaps[0] < gaps[1] < gaps[2] and -0.15 < gaps[0] < -0.04 and -0.003 < gaps[2] < 0
 
 
-def test_batched_lp_optima_match_scipy_linprog():
+@pytest.mark.parametrize("mL, mF", [(6, 6), (4, 6), (6, 3)])
+def test_batched_lp_optima_match_scipy_linprog(mL, mF):
     """The solver's strong Stackelberg candidates (a batched simplex method in torch) have the
-    optimal values of scipy's linprog, program by program, and are feasible where it is."""
+    optimal values of scipy's linprog, program by program, and are feasible where it is; also where
+    the players have other numbers of actions (mL < mF - 1 failed before issue 30's review)."""
     from scipy.optimize import linprog
 
     from torchstack.game.stackelberg_lp import stackelberg_lp_optima
     g = torch.Generator().manual_seed(61)
-    A = torch.randn(40, 6, 6, generator=g, dtype=torch.float64)
-    B = 3 * torch.randn(40, 6, 6, generator=g, dtype=torch.float64)
-    A[:20] = -10 * torch.rand(20, 6, 6, generator=g, dtype=torch.float64)  # and the reference set's families
-    B[:20] = -30 * torch.rand(20, 6, 6, generator=g, dtype=torch.float64)
+    A = torch.randn(40, mL, mF, generator=g, dtype=torch.float64)
+    B = 3 * torch.randn(40, mL, mF, generator=g, dtype=torch.float64)
+    A[:20] = -10 * torch.rand(20, mL, mF, generator=g, dtype=torch.float64)  # and the reference set's families
+    B[:20] = -30 * torch.rand(20, mL, mF, generator=g, dtype=torch.float64)
     u, v, ok = stackelberg_lp_optima(A, B)
-    assert torch.allclose(u.sum(-1)[ok], torch.ones(int(ok.sum()))) and bool((u >= 0).all())
+    assert torch.allclose(u.sum(-1)[ok], torch.ones(int(ok.sum()), dtype=torch.float64)) and bool((u >= 0).all())
     for i in range(40):
         a, b = A[i].numpy(), B[i].numpy()
-        for j in range(6):
-            o = [k for k in range(6) if k != j]
-            r = linprog(-a[:, j], A_ub=(b[:, o] - b[:, [j]]).T, b_ub=np.zeros(5), A_eq=np.ones((1, 6)), b_eq=[1.0],
-                        bounds=[(0, None)] * 6, method="highs")
+        for j in range(mF):
+            o = [k for k in range(mF) if k != j]
+            r = linprog(-a[:, j], A_ub=(b[:, o] - b[:, [j]]).T, b_ub=np.zeros(mF - 1), A_eq=np.ones((1, mL)), b_eq=[1.0],
+                        bounds=[(0, None)] * mL, method="highs")
             assert bool(ok[i, j]) == (r.status == 0), (i, j)
             if r.status == 0:
                 assert abs(float(v[i, j]) + r.fun) < 1e-7, (i, j)

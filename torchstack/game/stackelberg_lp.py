@@ -36,7 +36,7 @@ def stackelberg_lp_optima(A: torch.Tensor, B: torch.Tensor, iterations: int = 20
     T[:, k - 1, :m] = 1.0
     T[:, k - 1, m + k - 1:] = 1.0  # the artificial variable and the right-hand side 1
     big = 1e3 * (1.0 + c.abs().amax(-1, keepdim=True))  # [N, 1]
-    cost = torch.cat([c, torch.zeros_like(c[:, :k - 1]), -big, torch.zeros_like(big)], 1)  # [N, C]
+    cost = torch.cat([c, c.new_zeros(N, k - 1), -big, torch.zeros_like(big)], 1)  # [N, C] (k - 1 slacks, any m)
     z = -big * T[:, k - 1] - cost  # reduced costs (last entry: the objective)
     z[:, m + k - 1] = 0.0
     basis = torch.arange(m, m + k, device=dev).repeat(N, 1)
