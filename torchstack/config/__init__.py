@@ -9,6 +9,7 @@ from .options import (
     EXPLORATION,
     GRID_PRECISIONS,
     MODELS,
+    SOLVER_KERNELS,
     TERMINAL_VALUES,
     AdaptConfig,
     OnlineConfig,
@@ -35,7 +36,7 @@ from .scenario import (
 )
 
 __all__ = [
-    "ACCEL", "ACTIONS", "DECEL", "KEEP", "LEFT", "RIGHT", "STOP", "CRASH_COSTS", "EXPLORATION", "GRID_PRECISIONS", "MODELS", "TERMINAL_VALUES",
+    "ACCEL", "ACTIONS", "DECEL", "KEEP", "LEFT", "RIGHT", "STOP", "CRASH_COSTS", "EXPLORATION", "GRID_PRECISIONS", "SOLVER_KERNELS", "MODELS", "TERMINAL_VALUES",
     "SECTIONS", "AdaptConfig", "Config", "HighwayConfig", "LayoutsConfig", "ConfigError", "Costs", "DriverType", "OnlineConfig", "PlanConfig",
     "ScenarioConfig", "SolverConfig", "TrainConfig", "config_from_dict", "config_from_json_dict", "load_config",
     "load_utility_file", "step_limit", "terminal_stages",

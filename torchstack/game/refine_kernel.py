@@ -19,13 +19,12 @@ import numpy as np
 import torch
 
 from .repeats import _drop_repeats
+from .solver import _ZERO  # coordinates at or below it are on the face's boundary, as in the tensor path
 
 try:  # an optional extra: the tensor path needs nothing of it
     import numba
 except ImportError:  # pragma: no cover - exercised where numba is not installed
     numba = None
-
-_ZERO = 1e-15  # as the tensor path: coordinates at or below this are on the face's boundary
 
 
 def available() -> bool:

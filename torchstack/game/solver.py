@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..config import SOLVER_KERNELS
 from .grid import (  # noqa: F401  (default_resolution: imported from here by callers)
     _basin_candidates,
     _grid_neighbours,
@@ -133,8 +134,9 @@ class LeaderSolverOptions:
     outside its basin (docs/solver.md)."""
 
     def __post_init__(self):
-        if self.kernel not in ("torch", "numba"):
-            raise ValueError(f"LeaderSolverOptions.kernel: expected 'torch' or 'numba', got {self.kernel!r}")
+        if self.kernel not in SOLVER_KERNELS:
+            raise ValueError(f"LeaderSolverOptions.kernel: expected one of {', '.join(map(repr, SOLVER_KERNELS))}, "
+                             f"got {self.kernel!r}")
 
     @classmethod
     def from_config(cls, solver) -> "LeaderSolverOptions":
