@@ -251,3 +251,68 @@ def test_profile_round_trip_continues_the_same_learning(paper_tables, tmp_path):
     assert second_a.states == second_b.states and second_a.explored == second_b.explored
     assert second_a.coefficients[-1] == pytest.approx(second_b.coefficients[-1], abs=1e-12)
     assert len(two.rows) == len(one.rows) and two.drives == 2
+
+
+def _fisher_scoring_reference(model, tables, theta_meta, rows, steps, prior, with_lam, tol=1e-6):
+    """adapt_online's iteration written plainly (as before issue 30): the loss with its gradient at
+    every iterate, then each backtracking trial's loss on its own."""
+    from torch.func import grad_and_value
+
+    from torchstack.drive.online import (_loss_and_continuation, online_vector, posterior_precision, project_theta,
+                                         with_online_vector)
+    from torchstack.learn.meta import tree_map, trust_region
+    anchor = tree_map(torch.Tensor.detach, theta_meta)
+    theta = anchor
+    for _ in range(steps):
+        def loss_v(v, parts=False):
+            out = _loss_and_continuation(model, tables, with_online_vector(model, theta, v, with_lam), *rows,
+                                         anchor=anchor, prior=prior, road=None)
+            return out if parts else out[0]
+        v = online_vector(model, theta, with_lam)
+        g, (now, cont) = grad_and_value(lambda u: loss_v(u, parts=True), has_aux=True)(v)
+        step = torch.linalg.solve(posterior_precision(model, tables, theta, rows, prior, with_lam, None, cont, True), g)
+        step = torch.cat([trust_region(step[:6], model.step_radius), step[6:].clamp(-1.0, 1.0)])
+        now, t = float(now), 1.0
+        for _ in range(8):
+            trial = project_theta(model, with_online_vector(model, theta, v - t * step, with_lam))
+            trial_v = online_vector(model, trial, with_lam)
+            if float(loss_v(trial_v)) <= now:
+                break
+            t *= 0.5
+        else:
+            break
+        moved = float((trial_v - v).abs().max())
+        theta = tree_map(torch.Tensor.detach, trial)
+        if moved < tol:
+            break
+    return theta
+
+
+@pytest.mark.parametrize("kind, with_lam, centred", [("features", True, True), ("residual", False, True),
+                                                     ("residual", True, False)])
+def test_adaptation_reuses_the_accepted_trials_dp(paper_tables, kind, with_lam, centred, monkeypatch):
+    """adapt_online takes the gradient at an accepted trial from that trial's own evaluation (issue 30):
+    fewer of her DPs, and here the same estimate to the bit as the plain iteration. (A trial is now
+    evaluated at its projected point, which differs from the plain iteration's only where the projection
+    re-centres a residual r, by rounding; the uncentred r below is such a case.)"""
+    import torchstack.drive.online as online
+    model = driver_model(kind, paper_tables, TrainConfig())
+    w = true_coefficients(paper_tables)[1]
+    r = 0.1 * torch.randn(paper_tables.num_states, 6, 6, generator=torch.Generator().manual_seed(3))
+    r = r - r.mean(-1, keepdim=True) if centred else r + 0.05
+    params = w * 0.8 + 0.1 if kind == "features" else (w * 0.8 + 0.1, r)
+    rows = synthetic_rows(paper_tables, model, w if kind == "features" else (w, r), 10.0, 40, seed=5)
+    theta_meta = (params, torch.tensor(math.log(6.0)))
+    calls = []
+    plain = online._loss_and_continuation
+    monkeypatch.setattr(online, "_loss_and_continuation", lambda *a, **k: calls.append(1) or plain(*a, **k))
+    want = _fisher_scoring_reference(model, paper_tables, theta_meta, rows, 6, 1.0, with_lam)
+    n_plain = len(calls)
+    got = adapt_online(model, paper_tables, theta_meta, rows, 6, 1.0, with_lam=with_lam)
+    n_now = len(calls) - n_plain
+    same = []
+    online.tree_map(lambda a, b: same.append(torch.equal(a, b)), got, want)
+    assert all(same) and len(same) == (3 if kind == "residual" else 2)
+    assert not torch.equal(got[0][0] if kind == "residual" else got[0], theta_meta[0][0] if kind == "residual"
+                           else theta_meta[0])  # it moved
+    assert n_now < n_plain, (n_now, n_plain)

@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 
 import torch
-from torch.func import grad_and_value
+from torch.func import vjp
 
 from ..game.distributed import LOCAL
 from ..game.fse import driver_best_response, fse_dp
@@ -305,26 +305,35 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
     radius = model.step_radius
     plans, steps_made, which, _, _, state = rows
     local = row_plans(tables, road, plans, which, state, steps_made) if among(road) and state.numel() else True
+
+    def loss_v(base, v, parts=False):
+        out = _loss_and_continuation(model, tables, with_online_vector(model, base, v, with_lam), *rows,
+                                     anchor=anchor, prior=prior, road=road, local=local)
+        return out if parts else out[0]
+
+    def evaluated(base, v):  # her loss at v, its gradient on demand and her rows' continuation: one DP
+        now, pull, cont = vjp(lambda u: loss_v(base, u, parts=True), v, has_aux=True)
+        return now.detach(), lambda: pull(torch.ones_like(now))[0], cont
+
+    v = online_vector(model, theta, with_lam)
+    at = None  # the accepted trial's evaluation
     for _ in range(steps):
-        def loss_v(v, parts=False):
-            out = _loss_and_continuation(model, tables, with_online_vector(model, theta, v, with_lam), *rows,
-                                         anchor=anchor, prior=prior, road=road, local=local)
-            return out if parts else out[0]
-        v = online_vector(model, theta, with_lam)
-        g, (now, cont) = grad_and_value(lambda u: loss_v(u, parts=True), has_aux=True)(v)
+        now, grad_of, cont = at or evaluated(theta, v)
+        g = grad_of()
         step = torch.linalg.solve(posterior_precision(model, tables, theta, rows, prior, with_lam, road, cont, True), g)
         step = torch.cat([trust_region(step[:6], radius), step[6:].clamp(-1.0, 1.0)])
         now, t = float(now), 1.0
         for _ in range(8):  # backtracking: a step is taken only where the projected point lowers the loss
             trial = project_theta(model, with_online_vector(model, theta, v - t * step, with_lam))
             trial_v = online_vector(model, trial, with_lam)
-            if float(loss_v(trial_v)) <= now:
+            at = evaluated(trial, trial_v)  # at the point it would take (its DP then serves the next step)
+            if float(at[0]) <= now:
                 break
             t *= 0.5
         else:
             break  # no step lowers the loss: theta is (within 2^-8 of the step) a minimum on its range
         moved = float((trial_v - v).abs().max())
-        theta = tree_map(torch.Tensor.detach, trial)
+        theta, v = tree_map(torch.Tensor.detach, trial), trial_v
         if moved < tol:
             break
     return theta
