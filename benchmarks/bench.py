@@ -77,6 +77,8 @@ def meta_stepper(config, tables, records, device, first_order=False, parallel=No
     """A function that runs one meta iteration (batch sampling included) from a fresh start,
     with the driver model of ``config.train.model`` (states sharded by ``parallel`` if given)."""
     from torchstack.game.distributed import LOCAL
+    from torchstack.game.solver import LeaderSolverOptions
+    from torchstack.game.warm import COLD, WarmStarts
     from torchstack.learn.data import TreeIndex
     from torchstack.learn.models import model_of, params_to
     from torchstack.training import fresh_state, sample_batch, training_pool
@@ -85,11 +87,14 @@ def meta_stepper(config, tables, records, device, first_order=False, parallel=No
     alpha, beta, _ = model.steps(config.train)
     g = params_to(state.params, device)
     pool = TreeIndex.build(training_pool(config, records))
+    options = LeaderSolverOptions(kernel=OPTIONS.get("kernel", "torch"))
+    warm = WarmStarts(OPTIONS["warm_every"]) if OPTIONS.get("warm_every") else COLD  # the first call is cold
 
     def one():
         nonlocal g
         _, tr, te = sample_batch(config, pool, state.generator)
-        g, _ = model.meta_iteration(g, tr, te, alpha, beta, first_order, parallel=parallel or LOCAL)
+        g, _ = model.meta_iteration(g, tr, te, alpha, beta, first_order, options=options, parallel=parallel or LOCAL,
+                                    warm=warm)
 
     return one
 
@@ -132,7 +137,7 @@ def profile(config, tables, records, device, iterations):
     return rows
 
 
-SOLVERS = ("before", "now", "fast", "compiled")
+SOLVERS = ("before", "now", "fast", "compiled", "warm", "compiled_warm")
 """``--solver``: ``before`` is benchmarks/solver_before.py (the leader solver before issue 20), ``now``
 the package's with its defaults, ``fast`` the package's with the settings measured in issue 20 and
 not made the default because results move (float32 grid values, stopping tolerance 1e-9;
@@ -140,22 +145,35 @@ docs/solver.md)."""
 FAST = dict(tolerance=1e-9, grid_dtype=torch.float32)
 COMPILED = dict(kernel="numba")
 """``compiled``: the package's defaults with the refinement compiled by Numba (issue 30)."""
+WARM_EVERY = 50
+"""``warm``, ``compiled_warm``: ``now`` or ``compiled`` with meta-training's guarded warm starts, a cold DP every
+this many iterations (``[solver] warm_every``, issue 30). They change only what runs a sequence of DPs (the meta
+iterations and ``train.py``); the planning, online and batch figures are ``now``'s and ``compiled``'s."""
+SEQUENCES = ("warm", "compiled_warm")
+OPTIONS = {}
+"""The solver options the meta iterations run with (set by :func:`use_solver`)."""
 
 
 def available_solvers():
     """:data:`SOLVERS` that this installation runs (``compiled`` needs the optional extra ``.[fast]``)."""
     from torchstack.game.refine_kernel import available
-    return tuple(name for name in SOLVERS if name != "compiled" or available())
+    return tuple(name for name in SOLVERS if not name.startswith("compiled") or available())
 
 
 def use_solver(name):
-    """Make the DP (``game.follower_stage``) call the named leader solver; returns that solver."""
+    """Make the DP (``game.follower_stage``) call the named leader solver (and the meta iterations run with its
+    options, :data:`OPTIONS`); returns that solver."""
     import torchstack.game.fse as game
     import torchstack.game.solver as solver
+    OPTIONS.clear()
     if name == "before":
         sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
         import solver_before
         game.solve_leader = solver_before.solve_leader
+    elif name in SEQUENCES:  # the DP's cold solves are the package's; the options carry the kernel
+        game.solve_leader = solver.solve_leader
+        OPTIONS.update(kernel="numba" if name == "compiled_warm" else "torch", warm_every=WARM_EVERY)
+        return game.solve_leader
     elif name in ("fast", "compiled"):
         changes = FAST if name == "fast" else COMPILED
         game.solve_leader = lambda A, B, lam, options=solver.LeaderSolverOptions(): solver.solve_leader(
@@ -201,21 +219,26 @@ def paper(args, device):
     records = records.to(device)
     solvers = available_solvers() if args.solver == "all" else (args.solver,)
 
-    def record(key, fn):
-        for name, v in side_by_side(fn, solvers).items():
+    def record(key, fn, sequence=False):
+        for name, v in side_by_side(fn, [n for n in solvers if sequence or n not in SEQUENCES] or ["now"]).items():
             out[key if name == "now" else f"{key}_{name}"] = v
 
-    record("meta_iteration_ms_second_order", lambda: meta_iteration_ms(config, tables, records, device, False, args.repeat))
-    record("meta_iteration_ms_first_order", lambda: meta_iteration_ms(config, tables, records, device, True, args.repeat))
+    record("meta_iteration_ms_second_order", lambda: meta_iteration_ms(config, tables, records, device, False, args.repeat),
+           True)
+    record("meta_iteration_ms_first_order", lambda: meta_iteration_ms(config, tables, records, device, True, args.repeat),
+           True)
     features = dataclasses.replace(config, train=dataclasses.replace(config.train, model="features"))
-    record("meta_iteration_ms_features", lambda: meta_iteration_ms(features, tables, records, device, False, args.repeat))
+    record("meta_iteration_ms_features", lambda: meta_iteration_ms(features, tables, records, device, False, args.repeat),
+           True)
     residual = dataclasses.replace(config, train=dataclasses.replace(config.train, model="residual"))
-    record("meta_iteration_ms_residual", lambda: meta_iteration_ms(residual, tables, records, device, False, args.repeat))
+    record("meta_iteration_ms_residual", lambda: meta_iteration_ms(residual, tables, records, device, False, args.repeat),
+           True)
     g = torch.Generator().manual_seed(0)
     for n in (90, 1000):
         A = 3 * torch.randn(n, 6, 6, generator=g).to(device)
         B = 3 * torch.randn(n, 6, 6, generator=g).to(device)
-        for name, v in side_by_side(lambda: timed(lambda: use_solver_fn()(A, B, 10.0), device, 3), solvers).items():
+        for name, v in side_by_side(lambda: timed(lambda: use_solver_fn()(A, B, 10.0), device, 3),
+                                    [n for n in solvers if n not in SEQUENCES] or ["now"]).items():
             out[f"leader_subproblems_per_s_batch{n}" + ("" if name == "now" else f"_{name}")] = n / v
             if n == 1000:  # issue 30's name for the batch of 1,000
                 out["leader_solves_per_s" + ("" if name == "now" else f"_{name}")] = n / v
@@ -270,8 +293,10 @@ def train_py_s(solver_name: str, tmp: str, common: list) -> float:
     ck = os.path.join(tmp, f"bench-train-{solver_name}.pt")
     if os.path.exists(ck):
         os.remove(ck)
+    sets = [] if solver_name not in SEQUENCES else ["--set", f"solver.warm_every={WARM_EVERY}"] + (
+        ["--set", "solver.kernel=numba"] if solver_name == "compiled_warm" else [])
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", code, *common, "--ckpt", ck], check=True, stdout=subprocess.DEVNULL)
+    subprocess.run([sys.executable, "-c", code, *common, "--ckpt", ck, *sets], check=True, stdout=subprocess.DEVNULL)
     return time.perf_counter() - t0
 
 
@@ -541,8 +566,9 @@ def main():
     p.add_argument("--solver", choices=("all",) + SOLVERS, default="all",
                    help="leader solver: before (issue 20's baseline, benchmarks/solver_before.py), now (the "
                         "package's defaults), fast (float32 grid, tolerance 1e-9), compiled (the defaults with the "
-                        "refinement compiled by Numba, [solver] kernel = 'numba'), or all side by side (default; "
-                        "the full pipeline uses now unless told)")
+                        "refinement compiled by Numba, [solver] kernel = 'numba'), warm / compiled_warm (now / "
+                        "compiled with meta-training's warm starts, [solver] warm_every = 50), or all side by side "
+                        "(default; the full pipeline uses now unless told)")
     p.add_argument("--repeat", type=int, default=20, help="meta iterations timed (default 20)")
     p.add_argument("--scale", action="store_true", help="scaling mode")
     p.add_argument("--profile", action="store_true", help="where the time of a meta iteration goes (cProfile)")

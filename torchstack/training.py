@@ -20,6 +20,7 @@ from .game.layouts import draws_on_roads, training_roads
 from .learn.models import model_of, params_finite, params_to
 from .game.scenario import Tables, state_index
 from .game.solver import LeaderSolverOptions
+from .game.warm import COLD, WarmStarts
 
 WATCHED = ((0, 0, 0), (0, 2, 0))
 """States whose loss is logged on its own (paper Fig. 2a)."""
@@ -74,11 +75,14 @@ class TrainState:
     generator: torch.Generator
     iteration: int = 0
     history: list = field(default_factory=list)
+    warm: dict | None = None
+    """The leader solver's warm starts after the last iteration (``[solver] warm_every``; a
+    :class:`~torchstack.game.warm.WarmStarts` state), so that a resumed run solves as the uninterrupted one."""
 
     def checkpoint(self, config: Config, model, world_size: int = 1) -> dict:
         return model_checkpoint("meta", config, model, self.params, iteration=self.iteration,
                                 rng_state=self.generator.get_state(), history=list(self.history),
-                                world_size=world_size)
+                                world_size=world_size, warm_starts=self.warm)
 
 
 def fresh_state(config: Config, tables: Tables) -> TrainState:
@@ -89,7 +93,8 @@ def fresh_state(config: Config, tables: Tables) -> TrainState:
 def state_from_checkpoint(ck: dict, device) -> TrainState:
     gen = torch.Generator()
     gen.set_state(ck["rng_state"])
-    return TrainState(params_to(ck["params"], device), gen, int(ck["iteration"]), list(ck.get("history", [])))
+    return TrainState(params_to(ck["params"], device), gen, int(ck["iteration"]), list(ck.get("history", [])),
+                      ck.get("warm_starts"))
 
 
 def _on_road(scenario, s) -> bool:
@@ -149,12 +154,15 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
     model = model_of(config, tables)
     alpha, beta, total = model.steps(tc)
     solver = LeaderSolverOptions.from_config(config.solver)
+    every = config.solver.warm_every
+    warm = WarmStarts.from_state(state.warm, every, tables.next_state.device) if every else COLD
     if iterate is None:
         pool = TreeIndex.build(training_pool(config, records))
 
         def iterate(params, generator, watch):
             _, tr, te = sample_batch(config, pool, generator)
-            return model.meta_iteration(params, tr, te, alpha, beta, tc.first_order, watch, solver, parallel=parallel)
+            return model.meta_iteration(params, tr, te, alpha, beta, tc.first_order, watch, solver, parallel=parallel,
+                                        warm=warm)
     watched = [(s, state_index(config.scenario, s)) for s in WATCHED if _on_road(config.scenario, s)]
     watch = [w for _, w in watched]
     in_iteration, rng_before = False, None
@@ -180,6 +188,7 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
                 raise NonFiniteError(f"the {'loss' if not math.isfinite(stats.loss) else 'meta utility'} became "
                                      f"non-finite at iteration {it + 1}")
             state.params, state.iteration, in_iteration = g, it + 1, False
+            state.warm = warm.state_dict() if every else None
             extra = model.describe(g)
             record = {"iteration": it + 1, "loss": stats.loss,
                       **{f"loss_{'_'.join(map(str, s))}": stats.loss_at[w] for s, w in watched},

@@ -298,6 +298,9 @@ class SolverConfig:
     """The refinement's implementation: ``torch`` (batched tensor operations) or ``numba`` (one
     compiled loop per candidate, the optional extra ``.[fast]``; the same search, answers that differ
     by rounding, so results move: docs/performance.md, issue 30)."""
+    warm_every: int = 0
+    """Meta-training's guarded warm starts (issue 30, docs/solver.md): each meta iteration's leader subproblems
+    solved from the previous iteration's answers, a cold DP every this many iterations; 0: every DP cold."""
 
     def require_kernel(self) -> "SolverConfig":
         """Self, or a one-line :class:`ConfigError` where ``kernel = "numba"`` and Numba is not installed
@@ -316,7 +319,7 @@ class SolverConfig:
             raise ConfigError(f"solver.kernel: expected one of {', '.join(map(repr, SOLVER_KERNELS))}, "
                               f"got {self.kernel!r}")
         _check_positive_ints("solver", self, ("iterations", "top_k", "pool"))
-        for k in ("basins", "resolution"):
+        for k in ("basins", "resolution", "warm_every"):
             v = getattr(self, k)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ConfigError(f"solver.{k}: expected an integer >= 0, got {v!r}")

@@ -24,6 +24,7 @@ import torch
 from ..config import KEEP
 from .distributed import LOCAL
 from .solver import LeaderSolverOptions, solve_leader
+from .warm import COLD, solve_leader_warm
 
 # --------------------------------------------------------------------------- quantal response
 
@@ -104,14 +105,14 @@ def engaged_leader_utility(A: torch.Tensor, s: float) -> torch.Tensor:
 
 
 def engaged_stage(A: torch.Tensor, B: torch.Tensor, s: float, lam: float,
-                  options: LeaderSolverOptions = LeaderSolverOptions()):
+                  options: LeaderSolverOptions = LeaderSolverOptions(), warm: torch.Tensor | None = None):
     """One DP stage where she decides with probability ``s`` in (0, 1), else plays keep (SPEC 17).
 
     The leader subproblem max_u u^T A (s y(u) + (1 - s) e_keep); her value
     s (u^T B y + H(y)/lam) + (1 - s) u^T B e_keep; her answer s y(u) + (1 - s) e_keep. Shapes as
     :func:`follower_stage`'s.
     """
-    vl, u = solve_leader(engaged_leader_utility(A, s), B, lam, options)
+    vl, u = _leader(engaged_leader_utility(A, s), B, lam, options, warm)
     y, vf = engaged_answer(B, u, lam, s)
     return vl, vf, u, y
 
@@ -124,20 +125,29 @@ def engaged_answer(B: torch.Tensor, u: torch.Tensor, lam: float, s: float):
     return y, s * driver_value(B, u, lam) + (1.0 - s) * torch.einsum("...a,...a->...", u, B[..., :, KEEP])
 
 
+def _leader(A, B, lam, options, warm):
+    """The leader subproblem's ``(value, strategy)``: cold, or from the previous answers ``warm [S, mL]``."""
+    if warm is None:
+        return solve_leader(A, B, lam, options)
+    return solve_leader_warm(A, B, lam, warm, options)[:2]
+
+
 def follower_stage(A: torch.Tensor, B: torch.Tensor, decide, lam: float,
-                   options: LeaderSolverOptions = LeaderSolverOptions()):
+                   options: LeaderSolverOptions = LeaderSolverOptions(), warm: torch.Tensor | None = None):
     """One DP stage from composites ``A, B [..., S, mL, mF]``.
 
     Returns ``(V^L [..., S], V^F [..., S], y^L [..., S, mL], y^F [..., S, mF])``: the leader
     subproblem where the driver decides (eq. 8), else the leader's best action against keep
     (eqs. 2-4); ``decide`` strictly between 0 and 1: the mixture of both (:func:`engaged_stage`).
+    ``warm [S, mL]`` (``A, B [S, mL, mF]``): the previous DP's answers at this stage, from which the leader
+    subproblem is solved (:func:`~torchstack.game.warm.solve_leader_warm`); None: cold.
     """
     mL, mF = A.shape[-2:]
     s = engagement(decide)
     if 0.0 < s < 1.0:
-        return engaged_stage(A, B, s, lam, options)
+        return engaged_stage(A, B, s, lam, options, warm)
     if s == 1.0:
-        vl, u = solve_leader(A, B, lam, options)
+        vl, u = _leader(A, B, lam, options, warm)
         y = quantal_response(B, u, lam)
         vf = driver_value(B, u, lam)
         return vl, vf, u, y
@@ -148,6 +158,18 @@ def follower_stage(A: torch.Tensor, B: torch.Tensor, decide, lam: float,
     y = torch.zeros(*A.shape[:-2], mF, dtype=A.dtype, device=A.device)
     y[..., KEEP] = 1.0
     return vl, vf, u, y
+
+
+def sharded_stage(A: torch.Tensor, B: torch.Tensor, decide, lam: float,
+                  options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, warm=COLD, t: int = 0):
+    """:func:`follower_stage` at the S states of ``A, B [S, mL, mF]``, in shards (``parallel``), the leader
+    subproblems from ``warm``'s starts for stage ``t`` (:class:`~torchstack.game.warm.WarmStarts`), which keeps
+    this stage's answers. Returns ``(V^L [S], V^F [S], y^L [S, mL], y^F [S, mF])``."""
+    u0 = warm.starts(t, A.shape[0])
+    out = parallel.map(lambda lo, hi: follower_stage(A[lo:hi], B[lo:hi], decide, lam, options,
+                                                     None if u0 is None else u0[lo:hi]), A.shape[0])
+    warm.keep(t, out[2])
+    return out
 
 
 def apply_arrival(V: torch.Tensor, goal: int | None, q: torch.Tensor) -> torch.Tensor:
@@ -189,7 +211,7 @@ def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward:
         if batch:
             vl, vf, u, y = follower_stage(A, B, sigma[t], lam, options)
         else:
-            vl, vf, u, y = parallel.map(lambda lo, hi: follower_stage(A[lo:hi], B[lo:hi], sigma[t], lam, options), S)
+            vl, vf, u, y = sharded_stage(A, B, sigma[t], lam, options, parallel)
         VL.insert(0, apply_arrival(vl, arrival_goal, q))
         VF.insert(0, apply_arrival(vf, arrival_goal, q))
         UL.insert(0, u)

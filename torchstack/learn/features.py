@@ -30,6 +30,7 @@ from .data import Records
 from .engagement import LOGIT_BOUND, Engaged, answer_nll, planner_sigma
 from ..game.distributed import LOCAL
 from ..game.solver import LeaderSolverOptions
+from ..game.warm import COLD
 from torch.func import vmap
 
 from .meta import MetaStats, per_leaf, inner_step, maml_grads, successive_dp, tree_map, trust_region
@@ -188,18 +189,18 @@ def features_loss(params, terms: CostTerms, cont: torch.Tensor, leader: torch.Te
 
 
 def stage_values(tables: Tables, g: torch.Tensor, options: LeaderSolverOptions = LeaderSolverOptions(),
-                 parallel=LOCAL, leader=None, alive=None, sigma=None) -> dict:
+                 parallel=LOCAL, leader=None, alive=None, sigma=None, warm=COLD) -> dict:
     """V^F_{t+1} ``[S]`` at every sigma = 1 stage t, from the DP with driver model ``g [S, mL, mF]``
     and the data-collection leader utility (the values the successive estimation sees); among traffic
     per-stage ``g`` and ``leader`` and ``alive`` (:func:`~torchstack.learn.meta.successive_dp`).
-    ``sigma``: the model's engagement (:func:`planner_sigma`): then every stage's."""
+    ``sigma``: the model's engagement (:func:`planner_sigma`): then every stage's; ``warm``: as successive_dp's."""
     values = {}
 
     def record(t, B, VF):
         values[t] = VF
         return None
 
-    successive_dp(tables, g, record, options, parallel, leader, alive, sigma)
+    successive_dp(tables, g, record, options, parallel, leader, alive, sigma, warm)
     return values
 
 
@@ -240,7 +241,7 @@ def _expand(params, J: int):
 def features_meta_iteration(model: FeatureModel, tables: Tables, w_meta, train: list[Records],
                             test: list[Records], alpha, beta, first_order: bool = False,
                             watch=(), options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL,
-                            structure: Structure = Structure()):
+                            structure: Structure = Structure(), warm=COLD):
     """One iteration of Alg. 1-2 for a structured model (SPEC 10, and SPEC 11's residual model).
 
     One DP under ``w_meta`` gives the continuation values; each task's inner step
@@ -255,7 +256,7 @@ def features_meta_iteration(model: FeatureModel, tables: Tables, w_meta, train: 
     """
     lam = tables.config.lam
     VF = stage_values(tables, structured_utility(model, w_meta), options, parallel,
-                      sigma=planner_sigma(w_meta, tables.config.sigma))
+                      sigma=planner_sigma(w_meta, tables.config.sigma), warm=warm)
     (tr, n_tr, _), (te, n_te, _) = rows_of(model, tables, train, VF), rows_of(model, tables, test, VF)
     loss = structure.loss(model, lam)
 

@@ -19,8 +19,9 @@ from torch.func import grad, grad_and_value, vmap
 from ..config import KEEP
 from .data import Records, StageBatch, pack_stage, stage_states
 from ..game.distributed import LOCAL
-from ..game.fse import apply_arrival, at_stage, composite, follower_stage
+from ..game.fse import apply_arrival, at_stage, composite, sharded_stage
 from ..game.solver import LeaderSolverOptions
+from ..game.warm import COLD
 from ..game.scenario import Tables
 
 # --------------------------------------------------------------------------- losses and the MAML step
@@ -188,7 +189,7 @@ class MetaStats:
 
 def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
                   options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, leader=None,
-                  alive=None, sigma=None) -> torch.Tensor:
+                  alive=None, sigma=None, warm=COLD) -> torch.Tensor:
     """The backward DP of Alg. 1 and Alg. 3 with a driver model that is estimated on the way.
 
     At each sigma = 1 stage t, ``estimate(t, B, VF_next)`` may return ``(X, B_new)``: new composites
@@ -201,6 +202,7 @@ def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
     ``[T, S, mL, mF]`` says where a move ends the episode; ``estimate`` then sees them and changes nothing.
     ``sigma``: the decision indicator of the DP (default the scenario's), or a structured model's
     engagement s_t in (0, 1) per stage (SPEC 17), with which ``estimate`` sees every stage.
+    ``warm`` (:class:`~torchstack.game.warm.WarmStarts`): leader subproblems solved from the previous DP's answers.
     """
     cfg = tables.config
     sigma = cfg.sigma if sigma is None else sigma
@@ -222,16 +224,15 @@ def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
                 B[X] = B_new
         if t == 0:
             break  # nothing uses V_0 (the DP returns g), so stage 0's leader subproblem is not solved
-        decide = sigma[t]
-        vl, vf = parallel.map(lambda lo, hi: follower_stage(A[lo:hi], B[lo:hi], decide, cfg.lam, options)[:2],
-                              A.shape[0])
+        vl, vf = sharded_stage(A, B, sigma[t], cfg.lam, options, parallel, warm, t)[:2]
         VL, VF = apply_arrival(vl, arrival, q), apply_arrival(vf, arrival, q)
+    warm.done()
     return g
 
 
 def meta_iteration(tables: Tables, g_meta: torch.Tensor, train: list[Records], test: list[Records],
                    alpha: float, beta: float, first_order: bool = False, watch=(),
-                   options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
+                   options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, warm=COLD):
     """One iteration of Alg. 1 with the MAML step of Alg. 2 at every sigma = 1 stage.
 
     Args:
@@ -274,7 +275,7 @@ def meta_iteration(tables: Tables, g_meta: torch.Tensor, train: list[Records], t
             add(("type", k), losses[j], has[j])
         return X, B_new
 
-    g = successive_dp(tables, g_meta, estimate, options, parallel)
+    g = successive_dp(tables, g_meta, estimate, options, parallel, warm=warm)
     mean = lambda a: a[0] / a[1] if a[1] else float("nan")  # noqa: E731
     stats = MetaStats(mean(sums["all"]), {int(s): mean(sums[("at", int(s))]) for s in watch},
                       {key[1]: mean(v) for key, v in sums.items() if isinstance(key, tuple) and key[0] == "type"

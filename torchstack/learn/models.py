@@ -29,6 +29,7 @@ from .features import (
 )
 from ..game.layouts import draws_on_roads, training_roads
 from ..game.solver import LeaderSolverOptions
+from ..game.warm import COLD
 from .layouts import roads_adapt_iteration, roads_meta_iteration
 from .meta import adapt_iteration, initial_meta_utility, meta_iteration, tree_map
 from ..game.scenario import COEFFICIENTS, Tables, coefficient_jacobian, utility_from_coefficients
@@ -87,8 +88,11 @@ class TabularModel(_StepSizes):
         return torch.zeros_like(self.tables.leader_reward)
 
     def meta_iteration(self, params, train: list[Records], test: list[Records], alpha, beta, first_order=False,
-                       watch=(), options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
-        return meta_iteration(self.tables, params, train, test, alpha, beta, first_order, watch, options, parallel)
+                       watch=(), options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, warm=COLD):
+        """One meta iteration (Alg. 1-2); ``warm``: the training loop's warm starts
+        (:class:`~torchstack.game.warm.WarmStarts`; a model on several roads solves cold)."""
+        return meta_iteration(self.tables, params, train, test, alpha, beta, first_order, watch, options, parallel,
+                              warm)
 
     def adapt_iteration(self, params, data: Records, alpha: float,
                         options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
@@ -187,12 +191,12 @@ class StructuredModel(_StepSizes):
         return self.initial(train, torch.Generator().manual_seed(seed))
 
     def meta_iteration(self, params, train, test, alpha, beta, first_order=False, watch=(),
-                       options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
-        if self.roads is not None:
+                       options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, warm=COLD):
+        if self.roads is not None:  # one DP per road: cold
             return roads_meta_iteration(self.roads, self.features.c3, params, train, test, alpha, beta, first_order,
                                         watch, options, parallel, self.structure)
         return features_meta_iteration(self.features, self.tables, params, train, test, alpha, beta, first_order,
-                                       watch, options, parallel, self.structure)
+                                       watch, options, parallel, self.structure, warm)
 
     def adapt_iteration(self, params, data: Records, alpha: float,
                         options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL):
