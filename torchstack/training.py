@@ -154,7 +154,7 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
     model = model_of(config, tables)
     alpha, beta, total = model.steps(tc)
     solver = LeaderSolverOptions.from_config(config.solver)
-    every = config.solver.warm_every
+    every = config.solver.warm_every if iterate is None else 0  # an iterate of its own solves cold
     warm = WarmStarts.from_state(state.warm, every, tables.next_state.device) if every else COLD
     if iterate is None:
         pool = TreeIndex.build(training_pool(config, records))
@@ -187,8 +187,8 @@ def train(config: Config, tables: Tables, records: Records, state: TrainState, c
             if not math.isfinite(stats.loss) or not params_finite(g):
                 raise NonFiniteError(f"the {'loss' if not math.isfinite(stats.loss) else 'meta utility'} became "
                                      f"non-finite at iteration {it + 1}")
-            state.params, state.iteration, in_iteration = g, it + 1, False
-            state.warm = warm.state_dict() if every else None
+            warm_state = warm.state_dict() if every else None
+            state.params, state.iteration, state.warm, in_iteration = g, it + 1, warm_state, False
             extra = model.describe(g)
             record = {"iteration": it + 1, "loss": stats.loss,
                       **{f"loss_{'_'.join(map(str, s))}": stats.loss_at[w] for s, w in watched},

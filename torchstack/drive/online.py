@@ -319,7 +319,7 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
     at = None  # the accepted trial's evaluation
     for _ in range(steps):
         now, grad_of, cont = at or evaluated(theta, v)
-        g = grad_of()
+        g, at, grad_of = grad_of(), None, None  # its graph is freed before the trials record theirs
         step = torch.linalg.solve(posterior_precision(model, tables, theta, rows, prior, with_lam, road, cont, True), g)
         step = torch.cat([trust_region(step[:6], radius), step[6:].clamp(-1.0, 1.0)])
         now, t = float(now), 1.0

@@ -161,15 +161,18 @@ def follower_stage(A: torch.Tensor, B: torch.Tensor, decide, lam: float,
 
 
 def sharded_stage(A: torch.Tensor, B: torch.Tensor, decide, lam: float,
-                  options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, warm=COLD, t: int = 0):
+                  options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, warm=COLD, t: int = 0,
+                  outputs: int = 4):
     """:func:`follower_stage` at the S states of ``A, B [S, mL, mF]``, in shards (``parallel``), the leader
     subproblems from ``warm``'s starts for stage ``t`` (:class:`~torchstack.game.warm.WarmStarts`), which keeps
-    this stage's answers. Returns ``(V^L [S], V^F [S], y^L [S, mL], y^F [S, mF])``."""
-    u0 = warm.starts(t, A.shape[0])
+    this stage's answers. Returns the first ``outputs`` of ``(V^L [S], V^F [S], y^L [S, mL], y^F [S, mF])``
+    (only those are gathered from the shards; y^L as well where ``warm`` keeps it)."""
+    u0, n = warm.starts(t, A.shape[0]), max(outputs, 2 if warm is COLD else 3)
     out = parallel.map(lambda lo, hi: follower_stage(A[lo:hi], B[lo:hi], decide, lam, options,
-                                                     None if u0 is None else u0[lo:hi]), A.shape[0])
-    warm.keep(t, out[2])
-    return out
+                                                     None if u0 is None else u0[lo:hi])[:n], A.shape[0])
+    if warm is not COLD:
+        warm.keep(t, out[2])
+    return out[:outputs]
 
 
 def apply_arrival(V: torch.Tensor, goal: int | None, q: torch.Tensor) -> torch.Tensor:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .grid import _grid_points, _grid_values, default_resolution
-from .solver import LeaderSolverOptions, _objective_columns, project_simplex, refine_candidates, solve_leader
+from .solver import _CHUNK, LeaderSolverOptions, _objective_columns, project_simplex, refine_candidates, solve_leader
 
 
 def solve_leader_warm(A: torch.Tensor, B: torch.Tensor, lam: float, warm: torch.Tensor,
@@ -41,6 +41,10 @@ def solve_leader_warm(A: torch.Tensor, B: torch.Tensor, lam: float, warm: torch.
 
 def _solve_warm(A, B, lam, warm, options):
     n, mL = A.shape[:2]
+    if n > _CHUNK:  # in chunks of instances, as the cold solve (small temporaries)
+        parts = [_solve_warm(A[i:i + _CHUNK], B[i:i + _CHUNK], lam, warm[i:i + _CHUNK], options)
+                 for i in range(0, n, _CHUNK)]
+        return tuple(torch.cat(p) for p in zip(*parts))
     if lam >= options.lp_from or not n:
         value, strategy = solve_leader(A, B, lam, options)
         return value, strategy, torch.ones(n, dtype=torch.bool, device=A.device)

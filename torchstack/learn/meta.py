@@ -224,7 +224,7 @@ def successive_dp(tables: Tables, g: torch.Tensor, estimate=None,
                 B[X] = B_new
         if t == 0:
             break  # nothing uses V_0 (the DP returns g), so stage 0's leader subproblem is not solved
-        vl, vf = sharded_stage(A, B, sigma[t], cfg.lam, options, parallel, warm, t)[:2]
+        vl, vf = sharded_stage(A, B, sigma[t], cfg.lam, options, parallel, warm, t, outputs=2)
         VL, VF = apply_arrival(vl, arrival, q), apply_arrival(vf, arrival, q)
     warm.done()
     return g
