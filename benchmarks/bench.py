@@ -218,9 +218,10 @@ def paper(args, device):
     out["data_s"] = time.perf_counter() - t0
     records = records.to(device)
     solvers = available_solvers() if args.solver == "all" else (args.solver,)
+    cold_solvers = [n for n in solvers if n not in SEQUENCES] or ["now"]  # for what runs no sequence of DPs
 
     def record(key, fn, sequence=False):
-        for name, v in side_by_side(fn, [n for n in solvers if sequence or n not in SEQUENCES] or ["now"]).items():
+        for name, v in side_by_side(fn, solvers if sequence else cold_solvers).items():
             out[key if name == "now" else f"{key}_{name}"] = v
 
     record("meta_iteration_ms_second_order", lambda: meta_iteration_ms(config, tables, records, device, False, args.repeat),
@@ -237,8 +238,7 @@ def paper(args, device):
     for n in (90, 1000):
         A = 3 * torch.randn(n, 6, 6, generator=g).to(device)
         B = 3 * torch.randn(n, 6, 6, generator=g).to(device)
-        for name, v in side_by_side(lambda: timed(lambda: use_solver_fn()(A, B, 10.0), device, 3),
-                                    [n for n in solvers if n not in SEQUENCES] or ["now"]).items():
+        for name, v in side_by_side(lambda: timed(lambda: use_solver_fn()(A, B, 10.0), device, 3), cold_solvers).items():
             out[f"leader_subproblems_per_s_batch{n}" + ("" if name == "now" else f"_{name}")] = n / v
             if n == 1000:  # issue 30's name for the batch of 1,000
                 out["leader_solves_per_s" + ("" if name == "now" else f"_{name}")] = n / v

@@ -292,14 +292,14 @@ def test_solver_is_deterministic_and_batch_independent():
 def test_equal_instances_are_solved_once_with_the_same_answer(monkeypatch):
     """Issue 20: a batch that repeats instances (as the planner's DP stages do) solves each once;
     every row gets its instance's answer, the one the batch without repeats gives, bit for bit."""
-    import torchstack.game.solver as solver
     inst = _random_instances(6, seed=21) + _dp_instances(torchstack.build_tables(), 2, seed=22)
     A0, B0 = torch.stack([a for a, _ in inst]), torch.stack([b for _, b in inst])
     v0, u0 = solve_leader(A0, B0, 10.0)
     pick = torch.tensor([3, 0, 3, 7, 1, 0, 0, 5, 2, 4, 6, 7, 3])  # every instance, some several times
+    import torchstack.game.grid as grid
     sizes = []
-    grid_values = solver._grid_values
-    monkeypatch.setattr(solver, "_grid_values", lambda A, *a, **k: sizes.append(A.shape[0]) or grid_values(A, *a, **k))
+    grid_values = grid._grid_values
+    monkeypatch.setattr(grid, "_grid_values", lambda A, *a, **k: sizes.append(A.shape[0]) or grid_values(A, *a, **k))
     v, u = solve_leader(A0[pick], B0[pick], 10.0)
     assert sizes == [8]
     assert torch.equal(v, v0[pick]) and torch.equal(u, u0[pick])

@@ -306,13 +306,11 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
     plans, steps_made, which, _, _, state = rows
     local = row_plans(tables, road, plans, which, state, steps_made) if among(road) and state.numel() else True
 
-    def loss_v(base, v, parts=False):
-        out = _loss_and_continuation(model, tables, with_online_vector(model, base, v, with_lam), *rows,
-                                     anchor=anchor, prior=prior, road=road, local=local)
-        return out if parts else out[0]
-
     def evaluated(base, v):  # her loss at v, its gradient on demand and her rows' continuation: one DP
-        now, pull, cont = vjp(lambda u: loss_v(base, u, parts=True), v, has_aux=True)
+        def loss(u):
+            return _loss_and_continuation(model, tables, with_online_vector(model, base, u, with_lam), *rows,
+                                          anchor=anchor, prior=prior, road=road, local=local)
+        now, pull, cont = vjp(loss, v, has_aux=True)
         return now.detach(), lambda: pull(torch.ones_like(now))[0], cont
 
     v = online_vector(model, theta, with_lam)

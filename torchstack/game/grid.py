@@ -129,3 +129,15 @@ def _grid_values(A, B, grid, lam, chunk_elements: int = 1 << 18):
         w = torch.mm(a.transpose(1, 2).reshape(-1, mL), gT).view(a.shape[0], mF, -1)
         out.append(w.mul_(y).sum(1))
     return torch.cat(out) if len(out) > 1 else out[0]
+
+
+def grid_screen(A2: torch.Tensor, B2: torch.Tensor, lam: float, options):
+    """Step 1 of :func:`~torchstack.game.solver.solve_leader` for ``A2, B2 [n, mL, mF]`` with its
+    ``options``: ``(grid [C, mL], its values f [n, C], the resolution r, low)``, f in ``options.grid_dtype``
+    where given (``low``: a precision lower than the inputs')."""
+    mL = A2.shape[1]
+    r = options.resolution or default_resolution(mL)
+    grid = _grid_points(mL, r).to(dtype=A2.dtype, device=A2.device)
+    low = options.grid_dtype is not None and options.grid_dtype != A2.dtype
+    gdt = options.grid_dtype if low else A2.dtype
+    return grid, _grid_values(A2.to(gdt), B2.to(gdt), grid.to(gdt), lam), r, low

@@ -18,10 +18,9 @@ from ..config import SOLVER_KERNELS
 from .grid import (  # noqa: F401  (default_resolution: imported from here by callers)
     _basin_candidates,
     _grid_neighbours,
-    _grid_points,
-    _grid_values,
     _tie_key,
     default_resolution,
+    grid_screen,
 )
 from .repeats import _distinct_instances, _drop_repeats
 from .stackelberg_lp import stackelberg_lp_optima
@@ -255,11 +254,17 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
         Nothing is differentiated here: the solve runs in ``torch.inference_mode`` (no autograd
         bookkeeping on its small operations; the same arithmetic) and returns ordinary tensors.
     """
+    return _without_autograd(_solve, A, B, lam, options)
+
+
+def _without_autograd(solve, *args):
+    """``solve(*args)`` (a tuple of tensors) in ``torch.inference_mode``, returned as ordinary tensors
+    (clones) unless the caller is in inference mode itself."""
     if torch.is_inference_mode_enabled():
-        return _solve(A, B, lam, options)
+        return solve(*args)
     with torch.inference_mode():
-        value, strategy = _solve(A, B, lam, options)
-    return value.clone(), strategy.clone()
+        out = solve(*args)
+    return tuple(x.clone() for x in out)
 
 
 def _solve(A: torch.Tensor, B: torch.Tensor, lam: float, options: LeaderSolverOptions):
@@ -270,9 +275,9 @@ def _solve(A: torch.Tensor, B: torch.Tensor, lam: float, options: LeaderSolverOp
     B2 = B.reshape(-1, *B.shape[-2:])
     first, inverse = _distinct_instances(A2, B2)
     if first is None:
-        value, strategy = _solve_chunks(A2, B2, lam, options)
+        value, strategy = in_chunks(_solve_rows, (A2, B2), lam, options)
     else:  # equal instances are solved once: each row's arithmetic is its own
-        value, strategy = _solve_chunks(A2[first], B2[first], lam, options)
+        value, strategy = in_chunks(_solve_rows, (A2[first], B2[first]), lam, options)
         value, strategy = value[inverse], strategy[inverse]
     return value.reshape(batch), strategy.reshape(*batch, mL)
 
@@ -284,23 +289,20 @@ stay small: large ones are handed back to the OS when freed and faulted in again
 (1.3x on a batch of 1,000, docs/performance.md)."""
 
 
-def _solve_chunks(A2: torch.Tensor, B2: torch.Tensor, lam: float, options: LeaderSolverOptions):
-    """:func:`_solve_rows` over chunks of :data:`_CHUNK` instances."""
-    n = A2.shape[0]
+def in_chunks(solve, rows: tuple, *args):
+    """``solve(*rows, *args)`` (a tuple of tensors with the rows' leading dimension) over chunks of
+    :data:`_CHUNK` of the ``rows`` tensors' leading dimension, the results concatenated."""
+    n = rows[0].shape[0]
     if n <= _CHUNK:
-        return _solve_rows(A2, B2, lam, options)
-    parts = [_solve_rows(A2[i:i + _CHUNK], B2[i:i + _CHUNK], lam, options) for i in range(0, n, _CHUNK)]
-    return torch.cat([v for v, _ in parts]), torch.cat([u for _, u in parts])
+        return solve(*rows, *args)
+    parts = [solve(*(x[i:i + _CHUNK] for x in rows), *args) for i in range(0, n, _CHUNK)]
+    return tuple(torch.cat(p) for p in zip(*parts))
 
 
 def _solve_rows(A2: torch.Tensor, B2: torch.Tensor, lam: float, options: LeaderSolverOptions):
     """:func:`solve_leader` for ``A2, B2 [n, mL, mF]``: ``(value [n], strategy [n, mL])``."""
     n, mL = A2.shape[:2]
-    r = options.resolution or default_resolution(mL)
-    grid = _grid_points(mL, r).to(dtype=A2.dtype, device=A2.device)  # [C, mL]
-    low = options.grid_dtype is not None and options.grid_dtype != A2.dtype
-    gdt = options.grid_dtype if low else A2.dtype
-    f = _grid_values(A2.to(gdt), B2.to(gdt), grid.to(gdt), lam)  # [n, C]
+    grid, f, r, low = grid_screen(A2, B2, lam, options)  # [C, mL], [n, C]
     idx, keep = _basin_candidates(f, _grid_neighbours(mL, r).to(A2.device), options.top_k, options.basins,
                                   options.pool)
     k = idx.shape[1]  # [n, k] candidates (deterministic order, see _basin_candidates); keep: which are used

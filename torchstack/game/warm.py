@@ -17,8 +17,9 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .grid import _grid_points, _grid_values, default_resolution
-from .solver import _CHUNK, LeaderSolverOptions, _objective_columns, project_simplex, refine_candidates, solve_leader
+from .grid import grid_screen
+from .solver import (LeaderSolverOptions, _objective_columns, _without_autograd, in_chunks, project_simplex,
+                     refine_candidates, solve_leader)
 
 
 def solve_leader_warm(A: torch.Tensor, B: torch.Tensor, lam: float, warm: torch.Tensor,
@@ -32,25 +33,16 @@ def solve_leader_warm(A: torch.Tensor, B: torch.Tensor, lam: float, warm: torch.
     at every instance from ``options.lp_from`` on (whose thin basins the grid does not see), the cold
     :func:`~torchstack.game.solver.solve_leader`. Returns ``(value [n], strategy [n, mL], cold [n] bool)``.
     """
-    if torch.is_inference_mode_enabled():
-        return _solve_warm(A, B, lam, warm, options)
-    with torch.inference_mode():
-        value, strategy, cold = _solve_warm(A, B, lam, warm, options)
-    return value.clone(), strategy.clone(), cold.clone()
+    return _without_autograd(in_chunks, _solve_warm, (A, B, warm), lam, options)  # chunks: small temporaries
 
 
-def _solve_warm(A, B, lam, warm, options):
+def _solve_warm(A, B, warm, lam, options):
     n, mL = A.shape[:2]
-    if n > _CHUNK:  # in chunks of instances, as the cold solve (small temporaries)
-        parts = [_solve_warm(A[i:i + _CHUNK], B[i:i + _CHUNK], lam, warm[i:i + _CHUNK], options)
-                 for i in range(0, n, _CHUNK)]
-        return tuple(torch.cat(p) for p in zip(*parts))
     if lam >= options.lp_from or not n:
         value, strategy = solve_leader(A, B, lam, options)
         return value, strategy, torch.ones(n, dtype=torch.bool, device=A.device)
-    grid = _grid_points(mL, options.resolution or default_resolution(mL)).to(dtype=A.dtype, device=A.device)
-    gdt = options.grid_dtype or A.dtype
-    g_idx = _grid_values(A.to(gdt), B.to(gdt), grid.to(gdt), lam).argmax(-1)  # the first best grid point
+    grid, f, _, _ = grid_screen(A, B, lam, options)
+    g_idx = f.argmax(-1)  # the first best grid point
     starts = torch.cat([project_simplex(warm.to(A.dtype)), grid[g_idx]])  # [2n, mL]: previous answers, grid points
     AA, BB = A.repeat(2, 1, 1), B.repeat(2, 1, 1)
     f0 = _objective_columns(AA, BB, starts.unsqueeze(-1), lam).squeeze(-1)

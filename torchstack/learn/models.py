@@ -90,7 +90,7 @@ class TabularModel(_StepSizes):
     def meta_iteration(self, params, train: list[Records], test: list[Records], alpha, beta, first_order=False,
                        watch=(), options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, warm=COLD):
         """One meta iteration (Alg. 1-2); ``warm``: the training loop's warm starts
-        (:class:`~torchstack.game.warm.WarmStarts`; a model on several roads solves cold)."""
+        (:class:`~torchstack.game.warm.WarmStarts`)."""
         return meta_iteration(self.tables, params, train, test, alpha, beta, first_order, watch, options, parallel,
                               warm)
 
