@@ -58,7 +58,7 @@ def main(argv=None):
     torch.set_default_dtype(torch.float64)
     from dataclasses import replace
 
-    from torchstack.drive.planning import start_of
+    from torchstack.drive.planning.starts import start_of
 
     device = device_of(args.device)
     ck, config = load_meta_checkpoint(args.ckpt, args.config, args.set)
@@ -114,13 +114,14 @@ def main(argv=None):
 
 def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, parallel):
     """Adaptation, the adapted checkpoint, the drive and its figure; only rank 0 prints and writes."""
-    from torchstack.learn.adaptation import adapt_parameters
     from torchstack.checkpoint import model_checkpoint, save_atomic
-    from torchstack.learn.models import model_of, params_to
-    from torchstack.drive.planning import make_plan, run_episode
-    from torchstack.plots import save_trajectory_figure
+    from torchstack.drive.planning.drives import run_episode
+    from torchstack.drive.planning.plans import make_plan
     from torchstack.game.scenario import action_name, build_tables, state_of
     from torchstack.game.solver import LeaderSolverOptions
+    from torchstack.learn.adaptation import adapt_parameters
+    from torchstack.learn.models import model_of, params_to
+    from torchstack.plots import save_trajectory_figure
     from torchstack.training import load_or_generate_data, training_pool
     say = print if parallel.is_writer else (lambda *a, **kw: None)
     tables = build_tables(sc)
@@ -135,10 +136,10 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
     solver, pc = LeaderSolverOptions.from_config(config.solver), config.plan
     choice, plan_params, sim = None, params, None
     if args.sim == "highway":
-        from torchstack.drive.highway_drive import HighwayAssistant
+        from torchstack.worlds.highway import HighwayAssistant
         sim = HighwayAssistant(config, solver, parallel, device)
     if config.adapt.plan_choice == "guarded" and not sc.traffic and (sim is None or sim.without_cars):  # issue 29
-        from torchstack.drive.choice import guarded_plan
+        from torchstack.drive.planning.choice import guarded_plan
         on_tables, on_model, on_config = (tables_d, model, config) if sim is None else \
             (sim.tables, sim.planning_model(model), sim.config)  # the tables the drive plans on
         choice, plan_params, values = guarded_plan(on_tables, on_model, p_meta, params, k, on_config, solver, parallel)
@@ -154,7 +155,9 @@ def drive(args, config, ck, sc, k, start, ad, step, seed, out, stem, device, par
         ep = sim.drive(sim.model_of("adapted", k, model, plan_params), k, state_of(sc, start), seed, config.step_limit,
                        render=bool(args.video))
     elif sc.traffic:  # a new plan at every step, with the vehicles where they will be (SPEC 14)
-        from torchstack.drive.traffic import Road, leader_coefficients, run_traffic_episode, traffic_planner
+        from torchstack.drive.planning.drives import run_traffic_episode
+        from torchstack.drive.planning.plans import traffic_planner
+        from torchstack.game.layouts import Road, leader_coefficients
         road = Road(tables_d)
         w = model.coefficients(params) if model.kind != "tabular" else leader_coefficients(tables_d)
         planner = traffic_planner(road, model.utility(params), w, k, solver, parallel, pc.terminal_value,
@@ -219,16 +222,17 @@ def save_video(frames, path: str, fps: int = 2) -> None:
 def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parallel):
     """--online: drive her ``--drives`` times from ``start``, learning from her rows as it goes (SPEC 12)."""
     from torchstack.checkpoint import load_profile, save_profile
-    from torchstack.learn.models import driver_model, params_to
-    from torchstack.drive.online_assistant import OnlineAssistant
-    from torchstack.game.solver import LeaderSolverOptions
-    from torchstack.drive.planning import make_plan, run_episode
-    from torchstack.plots import save_trajectory_figure
+    from torchstack.drive.online.assistant import OnlineAssistant
+    from torchstack.drive.planning.drives import run_episode
+    from torchstack.drive.planning.plans import make_plan
     from torchstack.game.scenario import COEFFICIENTS, action_name, build_tables, state_of
+    from torchstack.game.solver import LeaderSolverOptions
+    from torchstack.learn.models import driver_model, params_to
+    from torchstack.plots import save_trajectory_figure
     say = print if parallel.is_writer else (lambda *a, **kw: None)
     sim = None
     if args.sim == "highway":  # her drives in highway-env, learned from on its planning tables (SPEC 12, 15)
-        from torchstack.drive.highway_drive import HighwayAssistant
+        from torchstack.worlds.highway import HighwayAssistant
         sim = HighwayAssistant(config, LeaderSolverOptions.from_config(config.solver), parallel, device)
         tables = sim.tables
         model = sim.online_model(driver_model(ck["model"], tables, config.train))
@@ -258,7 +262,9 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
         oracle = sim.model_of("oracle", k, model, None)
         oracles = [sim.drive(oracle, k, state_of(sc, start), seed + d, config.step_limit) for d in range(args.drives or 1)]
     elif sc.traffic:  # her own utility as the planner's model, a new plan at every step (SPEC 14)
-        from torchstack.drive.traffic import driver_coefficients, run_traffic_episode, traffic_planner
+        from torchstack.drive.planning.drives import run_traffic_episode
+        from torchstack.drive.planning.plans import traffic_planner
+        from torchstack.game.layouts import driver_coefficients
         planner = traffic_planner(assistant.road, tables.driver_reward[k], driver_coefficients(tables, k), k, solver,
                                   parallel, config.plan.terminal_value, config.plan.terminal_stages,
                                   sigma=sc.driver_sigma(k))
@@ -320,7 +326,7 @@ def drive_online(args, config, ck, sc, k, start, seed, out, stem, device, parall
     if c is not None:
         say("coefficients after the drives: " + ", ".join(f"{n} = {v:.3f}" for n, v in zip(COEFFICIENTS, c.tolist()))
             + (f"; lambda-hat {assistant.lam_hat:.2f}" if o.estimate_lam else ""))
-    from torchstack.pilot import engagement_line
+    from torchstack.drive.pilot.session import engagement_line
     s_line = engagement_line(assistant.model, assistant.params, assistant.theta_meta[0], sc.driver_sigma(k))
     if s_line is not None:  # s_0 adapted on her rows, s_1.. the meta model's (SPEC 17)
         say(s_line)
@@ -343,12 +349,12 @@ def adapt_to_drives(args, ck, config, device):
     import math
     from dataclasses import replace
 
-    from torchstack.checkpoint import model_checkpoint, save_atomic
-    from torchstack.drive.online import adapt_online, online_loss
+    from torchstack.checkpoint import load_recording, model_checkpoint, save_atomic
+    from torchstack.drive.pilot.session import coefficient_lines, meta_digest
     from torchstack.game.layouts import Road
     from torchstack.game.scenario import build_tables
     from torchstack.learn.models import driver_model, params_to
-    from torchstack.pilot import coefficient_lines, load_recording, meta_digest
+    from torchstack.learn.rows import adapt_online, online_loss
     sc = config.scenario
     for name in ("profile", "logdir", "video", "trees", "seed"):
         if getattr(args, name) is not None:
@@ -390,8 +396,8 @@ def adapt_to_drives(args, ck, config, device):
     for line in coefficient_lines(model, theta[0], p_meta, tables, twin):
         print(line)
     if twin is not None:  # her twin driven with the adapted model from her start
-        from torchstack.drive.online_assistant import OnlineAssistant
-        from torchstack.drive.planning import start_of
+        from torchstack.drive.online.assistant import OnlineAssistant
+        from torchstack.drive.planning.starts import start_of
         from torchstack.game.scenario import state_of
         from torchstack.game.solver import LeaderSolverOptions
         start = parse_state(args.start or ",".join(map(str, start_of(sc, twin) or (0, 0, 0))), sc)
@@ -408,9 +414,9 @@ def adapt_to_drives(args, ck, config, device):
 def coefficient_report(tables, model, params, p_meta, k) -> str:
     """The adapted coefficients beside the type's true ones (where she has any) and the meta ones,
     the nearest type, and the size of the residual model's r."""
-    from torchstack.learn.features import nearest_type, true_coefficients
+    from torchstack.drive.pilot.session import engagement_line
     from torchstack.game.scenario import COEFFICIENTS
-    from torchstack.pilot import engagement_line
+    from torchstack.learn.features import nearest_type, true_coefficients
     w, w_meta = model.coefficients(params), model.coefficients(p_meta)
     driver = tables.config.driver_types[k]
     if driver.has_coefficients:

@@ -10,6 +10,7 @@ display (or with ``--headless``). ``--record FILE`` keeps every row (docs/format
 next drive; ``adapt.py --drives FILE`` adapts a meta model to her from it. ``--sim highway``: the car drives
 in highway-env (among its cars too, without --record and --profile), which says where it went. docs/pilot.md: a pilot study.
 """
+import importlib
 import os
 import sys
 import time
@@ -70,12 +71,14 @@ def has_display() -> bool:
 def main(argv=None):
     args = parse_args(argv)
     torch.set_default_dtype(torch.float64)
-    from torchstack.checkpoint import load_profile, save_profile
-    from torchstack.drive.person import PersonDrive
-    from torchstack.drive.planning import start_of
+    importlib.import_module("torch._dynamo")  # torch.func's first call imports it, 2 s: here, not after her first key
+    from torchstack.checkpoint import check_continues, load_profile, open_recording, save_profile
+    from torchstack.cli import read_keys
+    from torchstack.drive.pilot.person import PersonDrive
+    from torchstack.drive.pilot.session import online_assistant
+    from torchstack.drive.planning.starts import start_of
     from torchstack.game.scenario import build_tables
     from torchstack.learn.models import driver_model
-    from torchstack.pilot import check_continues, online_assistant, open_recording, read_keys
 
     if args.step_time is not None and not args.step_time > 0:
         raise UsageError(f"--step-time {args.step_time}: expected a number of seconds > 0")
@@ -89,7 +92,7 @@ def main(argv=None):
         raise UsageError("--headless needs --keys FILE: a person drives in a window")
     windowed = not args.headless and (keys is None or has_display())
     if windowed:
-        from torchstack.drive.window import require_pygame
+        from torchstack.drive.pilot.window import require_pygame
         try:
             require_pygame()
         except ImportError as e:
@@ -107,8 +110,8 @@ def main(argv=None):
     sim = None
     if args.sim == "highway":  # highway-env moves the car; the assistant learns on its planning tables (SPEC 15)
         require_highway()
-        from torchstack.drive.highway_drive import HighwayAssistant
         from torchstack.game.solver import LeaderSolverOptions
+        from torchstack.worlds.highway import HighwayAssistant
         sim = HighwayAssistant(config, LeaderSolverOptions.from_config(config.solver), device=device_of(args.device))
         tables = sim.tables
         model = sim.online_model(driver_model(ck["model"], tables, config.train))
@@ -132,15 +135,15 @@ def main(argv=None):
     gen = torch.Generator().manual_seed(sc.seed if args.seed is None else args.seed)
     world = None
     if sim is not None:
-        from torchstack.drive.highway_drive import HighwayWorld
         from torchstack.game.scenario import state_of
+        from torchstack.worlds.highway import HighwayWorld
         world = HighwayWorld(sim, state_of(sc, start), sc.seed if args.seed is None else args.seed, road=assistant.road)
         print(f"highway-env: the car drives there from {list(state_of(sc, world.x))}")
         start = world.x
     drive = PersonDrive(assistant, start, twin, gen, world=world)
     window = None
     if windowed:
-        from torchstack.drive.window import Window
+        from torchstack.drive.pilot.window import Window
         try:
             window = Window(sc)
         except Exception as e:  # pygame.error: SDL found no usable display
@@ -165,10 +168,11 @@ def main(argv=None):
 def run_drive(args, drive, rec, keys, window, ck, twin):
     """The drive, a step at a time: announce, her key (or the file's), the step, adaptation, the next frame;
     each row recorded as it is made. Returns the exit status (130 after Ctrl-C, her rows kept)."""
-    from torchstack.drive.window import frame_of
+    from torchstack.checkpoint import save_recording
+    from torchstack.drive.pilot.session import coefficient_lines, meta_digest
+    from torchstack.drive.pilot.window import frame_of
     from torchstack.game.scenario import action_name, state_of
     from torchstack.learn.features import true_coefficients
-    from torchstack.pilot import coefficient_lines, meta_digest, save_recording
     a, sc = drive.assistant, drive.assistant.tables.config
     meta_w = None if a.model.kind == "tabular" else a.model.coefficients(a.theta_meta[0]).tolist()
     true_w = None if twin is None or not sc.driver_types[twin].has_coefficients \

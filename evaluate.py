@@ -26,7 +26,7 @@ from torchstack.cli import (
     run_main,
     writable_dir,
 )
-from torchstack.drive.planning import SCHEMES  # noqa: E402
+from torchstack.drive.planning.starts import SCHEMES  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -64,7 +64,7 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     torch.set_default_dtype(torch.float64)
-    from torchstack.drive.planning import forced_deviations, start_of
+    from torchstack.drive.planning.starts import forced_deviations, start_of
     from torchstack.game.scenario import build_tables, state_index, state_of
     from torchstack.game.traffic import collisions
 
@@ -147,14 +147,14 @@ def main(argv=None):
 def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of, own_start, forced_cases, out,
              device, parallel):
     """Adaptation, plans and drives of every (type, scheme, start); only rank 0 writes and prints."""
-    from torchstack.learn.adaptation import adapt_parameters
-    from torchstack.learn.meta import replace_row_means
-    from torchstack.learn.models import driver_model, model_of, params_to
-    from torchstack.drive.planning import make_plan, run_episode
+    from torchstack.drive.planning.drives import run_episode, run_traffic_episode
+    from torchstack.drive.planning.plans import make_plan, traffic_planner
+    from torchstack.game.layouts import Road
     from torchstack.game.scenario import action_name, state_index, state_of
     from torchstack.game.solver import LeaderSolverOptions
-    from torchstack.learn.meta import predictive_loss
-    from torchstack.drive.traffic import Road, run_traffic_episode, traffic_planner
+    from torchstack.learn.adaptation import adapt_parameters
+    from torchstack.learn.meta import predictive_loss, replace_row_means
+    from torchstack.learn.models import driver_model, model_of, params_to
     from torchstack.training import held_out, load_or_generate_data, training_pool
     records, _, _ = load_or_generate_data(config, tables, writable_dir(args.data_dir, "data folder"), parallel)
     pool, kept = training_pool(config, records), held_out(config, records).to(device)
@@ -169,7 +169,7 @@ def evaluate(args, config, ck, ck_f, sc, types, schemes, seed, tables, starts_of
     road = Road(tables) if sc.traffic else None
     sim = None
     if args.sim == "highway":
-        from torchstack.drive.highway_drive import HighwayAssistant
+        from torchstack.worlds.highway import HighwayAssistant
         sim = HighwayAssistant(config, solver, parallel, device)
     p_adapted = None
     paper_eps, coefficients, cross_entropy, plan_choices = {}, {}, {}, {}
@@ -310,11 +310,10 @@ def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, p
     she drives, :class:`torchstack.drive.online_assistant.OnlineAssistant`); with ``sim`` (a
     :class:`~torchstack.drive.highway_drive.HighwayAssistant`) the drives are highway-env's, the scheme's model
     ``params``, drive d seeded ``seed + d``."""
-    from torchstack.drive.traffic import run_traffic_episode
-    from torchstack.drive.online_assistant import OnlineAssistant
-    from torchstack.game.solver import LeaderSolverOptions
-    from torchstack.drive.planning import run_episode
+    from torchstack.drive.online.assistant import OnlineAssistant
+    from torchstack.drive.planning.drives import run_episode, run_traffic_episode
     from torchstack.game.scenario import action_name, state_of
+    from torchstack.game.solver import LeaderSolverOptions
     sc = config.scenario
     assistant = None
     solver = LeaderSolverOptions.from_config(config.solver)
@@ -400,7 +399,7 @@ def _guard(config, tables, model, k, p_meta, p_adapted, solver, parallel) -> tup
     """``adapt.plan_choice = "guarded"`` (issue 29): ``({"kappa", "expected"}, params)``, the plan that serves driver
     ``k`` as "adapted" (kappa of the way from the meta model to the adapted one), what the adapted model expects of
     each candidate, and the parameters of the chosen plan (:mod:`torchstack.drive.choice`)."""
-    from torchstack.drive.choice import guarded_plan
+    from torchstack.drive.planning.choice import guarded_plan
     kappa, params, values = guarded_plan(tables, model, p_meta, p_adapted, k, config, solver, parallel)
     return {"kappa": kappa, "expected": [round(float(v), 6) for v in values]}, params
 
@@ -421,7 +420,7 @@ def _road_cross_entropy(model, tables, k, rows, solver, parallel, params: dict) 
 def _traffic_coefficients(model, k, tables, p_meta, p_adapted, p_scratch) -> dict:
     """Per scheme, the coefficients the planner sees the vehicles with (drive/traffic.py): the model's
     own (a structured model's w), her true ones for the oracle, the leader's for the tabular model."""
-    from torchstack.drive.traffic import driver_coefficients, leader_coefficients
+    from torchstack.game.layouts import driver_coefficients, leader_coefficients
     out = {"oracle": driver_coefficients(tables, k), "identifiable": driver_coefficients(tables, k)}
     for scheme, params in (("meta", p_meta), ("adapted", p_adapted), ("scratch", p_scratch)):
         out[scheme] = model.coefficients(params) if model.kind != "tabular" and params is not None \
@@ -441,8 +440,7 @@ def _record(sc, k, scheme, start, ep, action_name, state_of, episode=0):
 def _sweep(tables, plan, k, scheme, start, max_steps, sc, state_of, road=None):
     """Every single deviation of one baseline drive: at each step, each other driver action, once (among
     traffic, ``road``: a new plan every step; a case records whether the drive crashed)."""
-    from torchstack.drive.planning import run_episode
-    from torchstack.drive.traffic import run_traffic_episode
+    from torchstack.drive.planning.drives import run_episode, run_traffic_episode
 
     def drive(force=None):
         if road is not None:

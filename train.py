@@ -71,6 +71,7 @@ def main(argv=None):
         config = load_config(args.config, overrides)
     if args.iters is not None:  # the iteration count of the model being trained
         from dataclasses import replace
+
         from torchstack.learn.models import model_class
         key = model_class(config.train.model).train_keys[2]
         config = replace(config, train=replace(config.train, **{key: args.iters}))
@@ -109,8 +110,8 @@ def open_writer(args, config, tag: str = ""):
 def run(args, config, resume, device, parallel):
     """Data, state, logging and the training loop, on every process of a torchrun launch alike;
     only the writing process (rank 0) prints, logs and saves."""
-    from torchstack.learn.models import model_of, params_to
     from torchstack.game.scenario import build_tables
+    from torchstack.learn.models import model_of, params_to
     from torchstack.training import fresh_state, load_or_generate_data, state_from_checkpoint
     say = print if parallel.is_writer else (lambda *a, **k: None)
     tables = build_tables(config.scenario)
@@ -195,13 +196,13 @@ def run_drives(args, config, device):
     """--drives DIR: meta-training from the recorded drives of several people (SPEC 16), one task per
     person (``torchstack.drive.meta_drives``), in the training loop of the trees."""
     import glob
-    from torchstack.checkpoint import CheckpointError
-    from torchstack.drive.meta_drives import drive_data, drives_iterate
+
+    from torchstack.checkpoint import CheckpointError, load_recording
     from torchstack.game.distributed import LOCAL
     from torchstack.game.layouts import draws_on_roads
     from torchstack.game.scenario import build_tables
+    from torchstack.learn.drives import drive_data, drives_iterate
     from torchstack.learn.models import model_of, params_to
-    from torchstack.pilot import load_recording
     from torchstack.training import fresh_state
     if config.train.model == "tabular":
         raise UsageError("--drives: the tabular model has no structured rows to learn from drives (SPEC 10); "

@@ -108,9 +108,9 @@ PROFILED = (  # (label, module file suffix, function name), for --profile
     ("  batch sampling (sample_batch)", "training.py", "sample_batch"),
     ("  leader subproblem, stage t = 3 (solve_leader)", "solver.py", "solve_leader"),
     ("    grid values, 3003 points x 90 states", "grid.py", "_grid_values"),
-    ("    candidates: the 8 best grid points and other local maxima", "grid.py", "_basin_candidates"),
+    ("    candidates: the 8 best grid points and other local maxima", "grid.py", "basin_candidates"),
     ("    refinement: trial points (gradient, Hessian, Newton solves, projection)", "solver.py", "_trial_points"),
-    ("    refinement: objective at the trial points", "solver.py", "_objective_columns"),
+    ("    refinement: objective at the trial points", "solver.py", "objective_columns"),
     ("  MAML step at t = 3 and t = 0 (maml_update, torch.func)", "meta.py", "maml_update"),
     ("  packing the stage batches (pack_stage)", "data.py", "pack_stage"),
 )
@@ -203,11 +203,12 @@ def side_by_side(fn, solvers, rounds=2):
 
 
 def paper(args, device):
-    from torchstack.learn.adaptation import adapt_utility
     from torchstack.config import load_config
-    from torchstack.learn.data import generate_dataset
-    from torchstack.drive.planning import make_plan, run_episode
+    from torchstack.drive.planning.drives import run_episode
+    from torchstack.drive.planning.plans import make_plan
     from torchstack.game.scenario import build_tables, state_index
+    from torchstack.learn.adaptation import adapt_utility
+    from torchstack.learn.data import generate_dataset
     from torchstack.training import fresh_state, train, training_pool
 
     config = load_config(PAPER)
@@ -306,10 +307,10 @@ def online_step_ms(device, drives: int = 3) -> dict:
     three drives of warm-up (her rows then number about 20-40): the residual model from type 1's
     coefficients, the package's default online options."""
     from torchstack.config import AdaptConfig, OnlineConfig, PlanConfig
+    from torchstack.drive.online.assistant import OnlineAssistant
+    from torchstack.game.scenario import build_tables, state_index
     from torchstack.learn.features import true_coefficients
     from torchstack.learn.models import driver_model
-    from torchstack.drive.online_assistant import OnlineAssistant
-    from torchstack.game.scenario import build_tables, state_index
 
     tables = build_tables().to(device)
     model = driver_model("residual", tables)
@@ -335,8 +336,8 @@ def scale_point(states, types, iters, device):
     import dataclasses
 
     from torchstack.config import Config
-    from torchstack.learn.data import generate_dataset
     from torchstack.game.scenario import build_tables
+    from torchstack.learn.data import generate_dataset
     sc = generated_scenario(states, types)
     config = dataclasses.replace(Config(scenario=sc), train=dataclasses.replace(Config().train, trees_per_type=60,
                                                                                 model="tabular"),
@@ -361,13 +362,13 @@ def dist_point(states, types, iters, device):
     time, and whether the sharded planner DP and adaptation equal those of one process."""
     import dataclasses
 
-    from torchstack.learn.adaptation import adapt_parameters
     from torchstack.config import Config
-    from torchstack.learn.data import Records, generate_trees
+    from torchstack.drive.planning.plans import make_plan
     from torchstack.game.distributed import LOCAL, from_environment, shutdown
-    from torchstack.learn.models import TabularModel
-    from torchstack.drive.planning import make_plan
     from torchstack.game.scenario import build_tables
+    from torchstack.learn.adaptation import adapt_parameters
+    from torchstack.learn.data import Records, generate_trees
+    from torchstack.learn.models import TabularModel
     from torchstack.training import training_pool
     parallel = from_environment(device)
     sc = generated_scenario(states, types)
@@ -447,7 +448,7 @@ def env_throughput(steps: int = 200_000, figure: str | None = None) -> dict:
     import gymnasium
     import numpy as np
 
-    import torchstack.drive.env as tenv
+    import torchstack.drive.envs.assistive as tenv
     torch.set_num_threads(1)
     tables = tenv.build_tables()
 
@@ -516,8 +517,8 @@ def traffic_planning(repeat: int = 5) -> dict:
     import dataclasses
 
     from torchstack.config import ScenarioConfig
-    from torchstack.drive.planning import make_plan
-    from torchstack.drive.traffic import Road, driver_coefficients, traffic_plan
+    from torchstack.drive.planning.plans import make_plan, traffic_plan
+    from torchstack.game.layouts import Road, driver_coefficients
     from torchstack.game.scenario import build_tables, state_index
 
     def road(P):
@@ -636,8 +637,8 @@ def main():
         return
     if args.profile:
         from torchstack.config import load_config
-        from torchstack.learn.data import generate_dataset
         from torchstack.game.scenario import build_tables
+        from torchstack.learn.data import generate_dataset
         config = load_config(PAPER)
         records = generate_dataset(build_tables(config.scenario), config.train.trees_per_type, config.scenario.seed)
         rows = profile(config, build_tables(config.scenario).to(device), records.to(device), device, args.repeat)

@@ -38,11 +38,11 @@ def percentile(values, q):
 
 def measure(name, overrides, w_meta, drives, twin, window, seed=0, screenshot=None):
     from torchstack.config import load_config
-    from torchstack.drive.person import PersonDrive
-    from torchstack.drive.window import Window, draw, frame_of, frame_size, require_pygame
+    from torchstack.drive.pilot.person import PersonDrive
+    from torchstack.drive.pilot.session import online_assistant
+    from torchstack.drive.pilot.window import Window, draw, frame_of, frame_size, require_pygame
     from torchstack.game.scenario import build_tables, state_index
     from torchstack.learn.models import model_of
-    from torchstack.pilot import online_assistant
     config = load_config(None, overrides)
     tables = build_tables(config.scenario)
     model = model_of(config, tables)
@@ -103,8 +103,8 @@ def main(argv=None):
     args = p.parse_args(argv)
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(args.threads)
-    from torchstack.game.scenario import build_tables
     from torchstack.config import ScenarioConfig
+    from torchstack.game.scenario import build_tables
     from torchstack.learn.features import true_coefficients
     if args.ckpt:
         from torchstack.checkpoint import load_checkpoint

@@ -18,6 +18,7 @@ from functools import lru_cache
 
 import torch
 
+
 def leader_objective(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, lam: float) -> torch.Tensor:
     """u^T A y(u), the leader subproblem's objective (eq. 8). ``u [..., mL]`` -> ``[...]``."""
     y = torch.softmax(lam * torch.einsum("...ab,...a->...b", B, u), dim=-1)

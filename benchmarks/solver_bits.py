@@ -43,9 +43,9 @@ def dp_stages():
     """``[(name, A, B, lam)]``: the leader subproblems of meta iterations and of the planner's DP."""
     import torchstack.game.fse as game
     from torchstack.config import load_config
-    from torchstack.learn.data import generate_dataset
-    from torchstack.drive.planning import make_plan
+    from torchstack.drive.planning.plans import make_plan
     from torchstack.game.scenario import build_tables
+    from torchstack.learn.data import generate_dataset
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     from bench import meta_stepper
     seen, solve = [], game.solve_leader

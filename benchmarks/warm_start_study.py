@@ -26,7 +26,7 @@ def warm_solve(A, B, lam, start, options, cold, check_resolution=4):
     of the coarse grid is better than the refined start. Returns (value [n], strategy [n, mL])."""
     import torchstack.game.solver as game
     mL = A.shape[1]
-    fu = game._objective_columns(A, B, start.unsqueeze(-1), lam).squeeze(-1)
+    fu = game.objective_columns(A, B, start.unsqueeze(-1), lam).squeeze(-1)
     u, fu = game.refine_candidates(A, B, start, fu, lam, options)
     grid = game._grid_points(mL, check_resolution).to(A.dtype)
     beaten = game._grid_values(A, B, grid, lam).amax(-1) > fu + options.tolerance * fu.abs().clamp(min=1.0)
@@ -43,8 +43,8 @@ def main():
     import torchstack.game.fse as game
     import torchstack.learn.meta as meta
     from torchstack.config import Config
-    from torchstack.learn.data import TreeIndex
     from torchstack.game.scenario import build_tables
+    from torchstack.learn.data import TreeIndex
     from torchstack.training import fresh_state, load_or_generate_data, sample_batch, training_pool
 
     config = Config()

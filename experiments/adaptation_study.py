@@ -44,7 +44,8 @@ def adapt_curve(tables, g0, pool, held, alpha, K, C, seed, eval_at):
 
 
 def planning_outcome(tables, model, k, starts, max_steps):
-    from torchstack.drive.planning import make_plan, run_episode
+    from torchstack.drive.planning.drives import run_episode
+    from torchstack.drive.planning.plans import make_plan
     plan = make_plan(tables, model, k)
     eps = [run_episode(tables, plan, k, s, max_steps) for s in starts]
     return {"success_rate": float(np.mean([e.reached for e in eps])), "mean_steps": float(np.mean([e.steps for e in eps])),
@@ -64,9 +65,9 @@ def main():
     args = p.parse_args()
     torch.set_default_dtype(torch.float64)
     from torchstack.checkpoint import load_checkpoint
+    from torchstack.game.scenario import build_tables, state_of
     from torchstack.learn.meta import offset_free_distance, predictive_loss
     from torchstack.plots import plt
-    from torchstack.game.scenario import build_tables, state_of
     from torchstack.training import held_out, load_or_generate_data, training_pool
 
     files = sorted(glob.glob(args.ckpts))

@@ -53,7 +53,9 @@ def one(seed: int, mode: str, out: str, train_only: bool = False) -> None:
              "--data-dir", data, "--no-progress"])
     if train_only:
         return
-    from torchstack.config import AdaptConfig  # today's default step on s_t (a checkpoint keeps the one it was made with)
+    from torchstack.config import (
+        AdaptConfig,  # today's default step on s_t (a checkpoint keeps the one it was made with)
+    )
     run(["evaluate.py", "--ckpt", ckpt, "--data-dir", data, "--out", folder, "--starts", "all",
          "--schemes", ",".join(SCHEMES), "--set", f"adapt.engagement_alpha={AdaptConfig().engagement_alpha:g}"])
     print(f"{mode} seed {seed}: done", flush=True)

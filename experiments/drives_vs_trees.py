@@ -30,13 +30,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def record(out: Path, people: int, drives: int, max_steps: int | None, first: int, seed: int) -> dict:
     """The simulated people's recordings in ``out``; returns the rows (her decisions) per type (0-based)."""
+    from torchstack.checkpoint import save_recording
     from torchstack.config import Config
-    from torchstack.drive.meta_drives import twin_recording
-    from torchstack.drive.person import params_digest
-    from torchstack.drive.responses import start_states
+    from torchstack.drive.pilot.person import params_digest, twin_recording
+    from torchstack.drive.pilot.session import online_assistant
+    from torchstack.drive.planning.starts import start_states
     from torchstack.game.scenario import build_tables, state_of
     from torchstack.learn.models import model_of
-    from torchstack.pilot import online_assistant, save_recording
     config = Config()
     tables = build_tables(config.scenario)
     model = model_of(config, tables)

@@ -29,14 +29,15 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from torchstack.learn.adaptation import adapt_parameters  # noqa: E402
 from torchstack.config import load_config  # noqa: E402
+from torchstack.drive.planning.drives import run_episode  # noqa: E402
+from torchstack.drive.planning.plans import make_plan
+from torchstack.game.scenario import build_tables, state_of  # noqa: E402
+from torchstack.learn.adaptation import adapt_parameters  # noqa: E402
 from torchstack.learn.data import TreeIndex  # noqa: E402
 from torchstack.learn.features import effective_coefficients, nearest_type, true_coefficients  # noqa: E402
 from torchstack.learn.meta import predictive_loss  # noqa: E402
 from torchstack.learn.models import StructuredModel  # noqa: E402
-from torchstack.drive.planning import make_plan, run_episode  # noqa: E402
-from torchstack.game.scenario import build_tables, state_of  # noqa: E402
 from torchstack.training import fresh_state, held_out, load_or_generate_data, sample_batch, training_pool  # noqa: E402
 
 
@@ -180,8 +181,8 @@ def main(argv=None):
 def figure(r, path):
     """True, meta and adapted coefficients per type at the chosen adaptation step size."""
     from torchstack.config import config_from_json_dict
-    from torchstack.plots import save_coefficient_figure
     from torchstack.game.scenario import COEFFICIENTS, coefficient_vector
+    from torchstack.plots import save_coefficient_figure
     cfg = config_from_json_dict(r["config"])
     true = [coefficient_vector(d.costs).tolist() for d in cfg.scenario.driver_types]
     d = r["draws"]

@@ -28,6 +28,7 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from traffic_study import mean_se  # noqa: E402  (the same statistics)
+
 SCHEMES = "adapted,meta,oracle,driver-only"
 SCENARIOS = {"paper": None, "traffic": os.path.join(ROOT, "configs", "traffic.toml"),
              "drivers": os.path.join(ROOT, "configs", "highway_drivers.toml")}

@@ -68,7 +68,8 @@ def drives(scenario, rule: str, terminal: str, starts: int, seed: int, max_steps
     import torch
 
     from torchstack.config import PlanConfig, step_limit
-    from torchstack.drive.planning import make_plan, run_episode
+    from torchstack.drive.planning.drives import run_episode
+    from torchstack.drive.planning.plans import make_plan
     from torchstack.game.scenario import build_tables
     sc = dataclasses.replace(scenario, crash_cost=rule)
     tables = build_tables(sc)

@@ -21,7 +21,7 @@ ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), 
 sys.path.insert(0, ROOT)
 
 from torchstack.config import load_config  # noqa: E402
-from torchstack.drive.highway_drivers import highway_utility  # noqa: E402
+from torchstack.drive.envs.highway_drivers import highway_utility  # noqa: E402
 
 DRIVERS = (
     ("idm", "highway-env IDM/MOBIL, defaults (desired 10 m/s)", (0, 0, 0)),

@@ -47,7 +47,14 @@ sys.path.insert(0, ROOT)
 
 from torchstack.config import DECEL, KEEP, STOP, ScenarioConfig, load_config  # noqa: E402
 from torchstack.game.fse import driver_best_response  # noqa: E402
-from torchstack.game.scenario import all_states, cost_terms, next_state_table, state_index, utility_from_coefficients, utility_table  # noqa: E402
+from torchstack.game.scenario import (  # noqa: E402
+    all_states,
+    cost_terms,
+    next_state_table,
+    state_index,
+    utility_from_coefficients,
+    utility_table,
+)
 
 CONFIGS = os.path.join(ROOT, "configs")
 OUT_DIR = "out_of_family"

@@ -54,10 +54,11 @@ def train(args, name, s):
 
 def study(args, name, s) -> dict:
     import torch
+
     from torchstack.cli import load_meta_checkpoint
-    from torchstack.drive.choice import closed_loop, path_point, value_matrix
-    from torchstack.drive.planning import make_plan
-    from torchstack.drive.responses import start_states
+    from torchstack.drive.planning.choice import closed_loop, path_point, value_matrix
+    from torchstack.drive.planning.plans import make_plan
+    from torchstack.drive.planning.starts import start_states
     from torchstack.game.scenario import build_tables
     from torchstack.game.solver import LeaderSolverOptions
     from torchstack.learn.adaptation import adapt_parameters

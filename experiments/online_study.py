@@ -37,14 +37,15 @@ SCHEMES = ("info", "none", "epsilon", "meta", "offline")
 def run(args):
     from dataclasses import replace
 
-    from torchstack.learn.adaptation import adapt_parameters
     from torchstack.checkpoint import load_checkpoint
     from torchstack.config import load_config
+    from torchstack.drive.online.assistant import OnlineAssistant
+    from torchstack.drive.planning.drives import run_episode
+    from torchstack.drive.planning.plans import make_plan
+    from torchstack.game.scenario import build_tables, state_of
+    from torchstack.learn.adaptation import adapt_parameters
     from torchstack.learn.features import effective_coefficients, true_coefficients
     from torchstack.learn.models import driver_model
-    from torchstack.drive.online_assistant import OnlineAssistant
-    from torchstack.drive.planning import make_plan, run_episode
-    from torchstack.game.scenario import build_tables, state_of
     from torchstack.training import load_or_generate_data, training_pool
 
     torch.set_default_dtype(torch.float64)
@@ -120,7 +121,8 @@ def run(args):
 def oracle_rewards(tables, k, starts, mode, cfg, samples, seed):
     """Her reward under the oracle plan from each start: the drive itself (argmax), or the mean of
     ``samples`` sampled drives (sampled answers: the regret is then against her expected reward)."""
-    from torchstack.drive.planning import make_plan, run_episode
+    from torchstack.drive.planning.drives import run_episode
+    from torchstack.drive.planning.plans import make_plan
     plan = make_plan(tables, tables.driver_reward[k], k)
     gen = torch.Generator().manual_seed(seed)
     n = 1 if mode == "argmax" else samples

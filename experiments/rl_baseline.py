@@ -80,7 +80,7 @@ def summary(drives, oracle_rewards):
 def assistants_of(args, config, k):
     """The meta, adapted and oracle assistants for 0-based type k, and the rows adaptation looked at."""
     from torchstack.assistants import load_assistant
-    from torchstack.drive.assistant import StackelbergAssistant
+    from torchstack.drive.envs.assistant import StackelbergAssistant
     meta = load_assistant(args.ckpt)
     adapted = load_assistant(args.ckpt, driver_type=k + 1, adapt=True, data_dir=args.data_dir)
     oracle = StackelbergAssistant(meta.tables, meta.tables.driver_reward[k])
@@ -122,7 +122,7 @@ def train_agent(args, config, tables, k, seed, starts, oracle_rewards, eval_env)
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
 
-    from torchstack.drive.env import AssistiveDrivingEnv
+    from torchstack.drive.envs.assistive import AssistiveDrivingEnv
     torch.set_num_threads(1)
     eval_env.unwrapped.announce(None)  # a new agent has announced nothing yet
 
@@ -274,7 +274,8 @@ def main(argv=None):
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
     from torchstack.checkpoint import load_checkpoint
-    from torchstack.drive.env import AssistiveDrivingEnv, start_states
+    from torchstack.drive.envs.assistive import AssistiveDrivingEnv
+    from torchstack.drive.planning.starts import start_states
     config = load_checkpoint(args.ckpt)["config"]
     n_types = config.scenario.num_types
     types = list(range(n_types)) if not args.types else [int(t) - 1 for t in args.types.split(",")]

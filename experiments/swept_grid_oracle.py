@@ -21,8 +21,8 @@ def main(argv=None):
     p.add_argument("--steps", type=int, help="step limit (default: the plan's)")
     args = p.parse_args(argv)
     from torchstack.config import load_config, step_limit
-    from torchstack.drive.choice import closed_loop
-    from torchstack.drive.planning import make_plan
+    from torchstack.drive.planning.choice import closed_loop
+    from torchstack.drive.planning.plans import make_plan
     from torchstack.game.horizon import steps_to_goal
     from torchstack.game.scenario import build_tables, state_index, state_of
     cfg = load_config(args.config)

@@ -28,7 +28,7 @@ def main(argv=None):
     p.add_argument("--drives", type=int, default=6, help="online drives of type 2 (default 6)")
     args = p.parse_args(argv)
     from torchstack.config import AdaptConfig, OnlineConfig, PlanConfig
-    from torchstack.drive.online_assistant import OnlineAssistant
+    from torchstack.drive.online.assistant import OnlineAssistant
     from torchstack.game import solver as S
     from torchstack.game.scenario import build_tables, state_index
     from torchstack.learn.features import true_coefficients
@@ -63,7 +63,7 @@ def main(argv=None):
             value, prev = value.reshape(-1), prev.reshape(-1, prev.shape[-1])
             n += value.shape[0]
             t0 = time.perf_counter()
-            f0 = S._objective_columns(A2, B2, prev.unsqueeze(-1), lam).squeeze(-1)
+            f0 = S.objective_columns(A2, B2, prev.unsqueeze(-1), lam).squeeze(-1)
             _, fw = S.refine_candidates(A2, B2, prev, f0, lam, options)
             t_warm += time.perf_counter() - t0
             t_cold += seconds

@@ -6,9 +6,17 @@ import torchstack
 from torchstack.checkpoint import CheckpointError, load_checkpoint, model_checkpoint, save_atomic
 from torchstack.config import ConfigError, load_config
 from torchstack.config.loading import config_from_json_dict
-from torchstack.drive.choice import closed_loop, guard_adaptation, guarded_choice, model_response, path_point, plan_values
-from torchstack.drive.responses import start_states
-from torchstack.drive.planning import make_plan, run_episode
+from torchstack.drive.planning.choice import (
+    closed_loop,
+    guard_adaptation,
+    guarded_choice,
+    model_response,
+    path_point,
+    plan_values,
+)
+from torchstack.drive.planning.drives import run_episode
+from torchstack.drive.planning.plans import make_plan
+from torchstack.drive.planning.starts import start_states
 from torchstack.learn.features import true_coefficients
 from torchstack.learn.models import driver_model
 
@@ -130,6 +138,7 @@ def test_load_assistant_adapted_under_the_guard_plans_with_the_chosen_model(tabl
     """load_assistant(adapt=True) adapts (Alg. 3), then announces the plan of the model plan_kappa of the way
     from the meta parameters to the adapted ones; with plan_choice = adapted, the adapted model's."""
     import dataclasses
+
     from torchstack.assistants import load_assistant
     config = load_config(None, ["train.trees_per_type=60", "adapt.held_out_trees=10", "adapt.iterations=3"])
     model, meta = _residual(tables, 0)

@@ -1,8 +1,8 @@
 """SPEC 5: decision trees of driver responses."""
 import torch
 
-from torchstack.learn.data import TreeIndex, generate_dataset, generate_trees, pack_stage, stage_states
 from torchstack.game.fse import driver_best_response
+from torchstack.learn.data import TreeIndex, generate_dataset, generate_trees, pack_stage, stage_states
 
 
 def test_tree_invariants(paper_tables):

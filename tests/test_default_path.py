@@ -3,7 +3,6 @@ option), then `adapt.py --type N` for every type of the paper: each reaches the 
 paper start (slow; run in CI)."""
 import pytest
 import torch
-
 from test_cli import run  # noqa: E402  (tests/ is on sys.path)
 
 pytestmark = pytest.mark.slow

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 import torch
-
 from launch import run_launch  # noqa: E402  (tests/ is on sys.path)
 from test_cli import _wait_for_checkpoint, default_sigint, run  # noqa: E402
 

@@ -99,7 +99,7 @@ def first_drive(meta, tmp_path_factory):
 def test_scripted_drive_records_the_rows_the_keys_dictate(first_drive, setting):
     """Her actions in the recording are the keys; each row's next state is SPEC 2's step of the assistant's
     action and hers; the printed drive equals the recording read back; the package runs without pygame."""
-    from torchstack.pilot import load_recording
+    from torchstack.checkpoint import load_recording
     d, r = first_drive
     _, tables, *_ = setting
     rec = load_recording(str(d / "her.drives.pt"), tables)
@@ -148,9 +148,10 @@ def test_a_second_drive_continues_the_recording(capsys, drive_main, first_drive,
 def test_a_recording_read_back_goes_on_as_the_same_session(setting, tmp_path):
     """Drive 1 recorded and read back equals the drive (every column); drive 2 from the file read back
     equals drive 2 in the session that recorded drive 1 (same announcements, same coefficients)."""
-    from torchstack.drive.person import PersonDrive, params_digest
-    from torchstack.drive.recording import Recording
-    from torchstack.pilot import load_recording, online_assistant, save_recording
+    from torchstack.checkpoint import load_recording, save_recording
+    from torchstack.drive.pilot.person import PersonDrive, params_digest
+    from torchstack.drive.pilot.recording import Recording
+    from torchstack.drive.pilot.session import online_assistant
     config, tables, model, params, _ = setting
     ck = {"model": model.kind, "params": params}
     start = state_index(config.scenario, (0, 1, 0))
@@ -191,11 +192,12 @@ def test_a_recording_read_back_goes_on_as_the_same_session(setting, tmp_path):
 def test_adaptation_from_recorded_drives_of_a_twin_moves_w_toward_hers(capsys, adapt_main, setting, meta, tmp_path):
     """Two drives of type 3's simulated twin, recorded through the same code, then adapt.py --drives FILE
     (no trees, no --type needed; --type 3 for the report): c11 and the coefficient error move toward hers."""
-    from torchstack.drive.person import PersonDrive, params_digest
-    from torchstack.drive.planning import start_of
-    from torchstack.drive.recording import Recording
+    from torchstack.checkpoint import save_recording
+    from torchstack.drive.pilot.person import PersonDrive, params_digest
+    from torchstack.drive.pilot.recording import Recording
+    from torchstack.drive.pilot.session import online_assistant
+    from torchstack.drive.planning.starts import start_of
     from torchstack.learn.features import effective_coefficients
-    from torchstack.pilot import online_assistant, save_recording
     config, tables, model, params, _ = setting
     a, rec = online_assistant(config, {"model": model.kind, "params": params}, tables, model=model), Recording(tables)
     start = state_index(config.scenario, start_of(config.scenario, 2))
@@ -292,7 +294,7 @@ def test_without_a_display_or_pygame_it_says_so_in_one_line(capsys, drive_main, 
 def test_a_frame_renders_without_a_display(setting, tmp_path):
     """The window's picture on a Surface, no display: her car, the goal and an obstacle where they belong."""
     pygame = pytest.importorskip("pygame")
-    from torchstack.drive.window import CAR, GOAL, OBSTACLE, Frame, _cell, render
+    from torchstack.drive.pilot.window import CAR, GOAL, OBSTACLE, Frame, _cell, render
     config, tables, *_ = setting
     sc = config.scenario
     frame = Frame(sc, 1, 0, 15, [state_index(sc, (0, 1, 0))], [0, 1, 0, 0, 0, 0], 1)
@@ -348,7 +350,7 @@ def test_her_keys_in_the_window_under_xvfb(xvfb, setting, monkeypatch):
     monkeypatch.setenv("DISPLAY", xvfb)
     monkeypatch.delenv("SDL_VIDEODRIVER", raising=False)
     from torchstack.config import ACCEL, KEEP, LEFT, STOP
-    from torchstack.drive.window import Frame, Window
+    from torchstack.drive.pilot.window import Frame, Window
     config, tables, *_ = setting
     sc = config.scenario
     window = Window(sc)
@@ -394,8 +396,8 @@ def test_a_scripted_drive_in_highway_env_records_where_highway_env_took_the_car(
     game's prediction under the swept rule wherever that predicts no crash, and the drive says how many
     steps differed."""
     pytest.importorskip("torchstack.drive.highway", reason="highway-env is an optional extra")
-    from torchstack.drive.highway_drive import HighwayAssistant
-    from torchstack.pilot import load_recording
+    from torchstack.checkpoint import load_recording
+    from torchstack.worlds.highway import HighwayAssistant
     (tmp_path / "k.keys").write_text(KEYS)
     r = run("drive.py", "--ckpt", meta, "--sim", "highway", "--keys", tmp_path / "k.keys", "--record",
             tmp_path / "h.pt", "--headless")

@@ -9,10 +9,16 @@ import pytest
 import torch
 
 from torchstack.config import KEEP, ConfigError, load_config
-from torchstack.game.fse import (driver_best_response, driver_value, engaged_leader_utility, follower_stage, fse_dp,
-                                 quantal_response)
-from torchstack.game.solver import leader_objective
+from torchstack.game.fse import (
+    driver_best_response,
+    driver_value,
+    engaged_leader_utility,
+    follower_stage,
+    fse_dp,
+    quantal_response,
+)
 from torchstack.game.scenario import build_tables
+from torchstack.game.solver import leader_objective
 from torchstack.learn.engagement import Engaged, answer_nll
 
 LAM = 10.0
@@ -220,7 +226,7 @@ def test_the_fisher_information_of_the_mixture_is_the_expected_outer_product_of_
     """F(v) of her answer at stage 0 where she decides with probability s_0 (v = w, log lambda, rho_0) equals
     sum_b p_b (d log p_b / dv)(d log p_b / dv)^T with the score by autograd of the mixture likelihood; its (w,
     log lambda) block is what the information criterion takes; at s_0 = 1 it is the softmax's J^T (diag y - y y^T) J."""
-    from torchstack.drive.information import fisher
+    from torchstack.learn.rows import fisher
     _, tables, model, params = _engaged_model()
     gen = torch.Generator().manual_seed(5)
     N, (mL, mF) = 7, tables.next_state.shape[1:]
@@ -255,9 +261,10 @@ def test_online_adaptation_learns_her_engagement_at_the_stage_her_rows_answer():
     each to the maximum of her posterior in (w, rho_0); s_1..s_4 stay the meta model's (her rows answer stage 0
     alone); the assistant plans with the adapted s_t."""
     import dataclasses
-    from torchstack.drive.online import (adapt_online, online_loss, online_vector, plan_of, project_theta,
-                                         with_online_vector)
-    from torchstack.drive.online_assistant import OnlineAssistant
+
+    from torchstack.drive.online.assistant import OnlineAssistant
+    from torchstack.drive.planning.plans import plan_of
+    from torchstack.learn.rows import adapt_online, online_loss, online_vector, project_theta, with_online_vector
     cfg, _, model, p = _engaged_model()
     sc = cfg.scenario
     asleep = dataclasses.replace(sc.driver_types[2], name="asleep", sigma=(0, 0, 0, 0, 0))
@@ -305,10 +312,9 @@ def test_profiles_and_recordings_keep_her_learned_engagement(tmp_path):
     parameters with the logits of s_t, bit for bit (a fixed model refuses the profile in one line), and the
     digest of a meta model tells its engagement apart."""
     from torchstack.checkpoint import CheckpointError, load_profile, save_profile
-    from torchstack.drive.meta_drives import twin_recording
-    from torchstack.drive.online_assistant import OnlineAssistant
-    from torchstack.drive.person import params_digest
-    from torchstack.drive.recording import Recording
+    from torchstack.drive.online.assistant import OnlineAssistant
+    from torchstack.drive.pilot.person import params_digest, twin_recording
+    from torchstack.drive.pilot.recording import Recording
     from torchstack.learn.models import model_of
     cfg, tables, model, p = _engaged_model()
     a = OnlineAssistant(tables, model, p, cfg.online, cfg.adapt, cfg.plan)
@@ -331,7 +337,7 @@ def test_profiles_and_recordings_keep_her_learned_engagement(tmp_path):
 def test_an_unsafe_keep_rules_out_a_mix_where_she_may_not_decide():
     """safe(): keep is unsafe under the action the mix may play and 10 below her best answer; at margin 5 the mix
     is safe where she always decides, and not where she decides with probability 0.6 (she keeps otherwise)."""
-    from torchstack.drive.information import leader_play, safe
+    from torchstack.drive.online.information import leader_play, safe
     B = torch.zeros(6, 6, dtype=torch.float64)
     B[:, KEEP] = -10.0
     unsafe = torch.zeros(6, 6, dtype=torch.bool)

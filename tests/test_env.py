@@ -1,19 +1,21 @@
 """The gymnasium environment (SPEC 13, torchstack/drive/env.py): API, semantics, the assistant's drives."""
 import dataclasses
 
+import gymnasium  # noqa: E402  (a pinned requirement)
 import numpy as np
 import pytest
 import torch
 
-import gymnasium  # noqa: E402  (a pinned requirement)
-
 from torchstack import Config, ScenarioConfig, build_tables, state_index  # noqa: E402
-from torchstack.drive.env import ENV_ID, AssistiveDrivingEnv, keep_policy, response_table, start_states  # noqa: E402
-from torchstack.drive.vector_env import AssistiveDrivingVectorEnv  # noqa: E402
-from torchstack.drive.assistant import StackelbergAssistant  # noqa: E402
 from torchstack.assistants import load_assistant  # noqa: E402
+from torchstack.drive.envs.assistant import StackelbergAssistant  # noqa: E402
+from torchstack.drive.envs.assistive import ENV_ID, AssistiveDrivingEnv
+from torchstack.drive.envs.responses import keep_policy, response_table
+from torchstack.drive.envs.vector import AssistiveDrivingVectorEnv  # noqa: E402
+from torchstack.drive.planning.drives import run_episode  # noqa: E402
+from torchstack.drive.planning.plans import make_plan
+from torchstack.drive.planning.starts import start_states  # noqa: E402
 from torchstack.learn.features import FeatureModel  # noqa: E402
-from torchstack.drive.planning import make_plan, run_episode  # noqa: E402
 
 W_MODEL = torch.tensor([0.41, 0.07, 0.43, 0.68, 1.82, 0.5])
 """A structured model's w (about what features meta-training gives), a planner model unlike every type."""
@@ -280,9 +282,9 @@ def test_where_she_does_not_decide_she_keeps(tables):
 
 def test_assistant_adapts_to_her_trees(tmp_path):
     """load_assistant(adapt=True) is Alg. 3 on her training trees, and counts the rows it looked at."""
-    from torchstack.learn.adaptation import adapt_parameters
     from torchstack.checkpoint import model_checkpoint, save_atomic
     from torchstack.config import AdaptConfig, TrainConfig
+    from torchstack.learn.adaptation import adapt_parameters
     from torchstack.learn.data import generate_dataset
     from torchstack.learn.models import driver_model
     from torchstack.training import training_pool

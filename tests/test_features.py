@@ -3,15 +3,25 @@ import json
 
 import pytest
 import torch
+from test_cli import run  # noqa: E402  (the commands as subprocesses, tests/ is on sys.path)
 from torch.autograd.functional import hessian, jacobian
 
 from torchstack.config import Config
-from torchstack.learn.data import generate_dataset
-from torchstack.learn.features import FeatureModel, effective_coefficients, features_adapt_iteration, features_loss, features_meta_iteration, nearest_type, project, rows_of, stage_values, true_coefficients
-from torchstack.learn.meta import maml_grads, predictive_loss
 from torchstack.game.scenario import coefficient_vector
-
-from test_cli import run  # noqa: E402  (the commands as subprocesses, tests/ is on sys.path)
+from torchstack.learn.data import generate_dataset
+from torchstack.learn.features import (
+    FeatureModel,
+    effective_coefficients,
+    features_adapt_iteration,
+    features_loss,
+    features_meta_iteration,
+    nearest_type,
+    project,
+    rows_of,
+    stage_values,
+    true_coefficients,
+)
+from torchstack.learn.meta import maml_grads, predictive_loss
 
 LAM = 10.0
 

@@ -7,9 +7,15 @@ import pytest
 import torch
 
 import torchstack
-from torchstack.game.solver import LeaderSolverOptions, leader_derivatives, leader_objective, project_simplex, solve_leader
 from torchstack.game.fse import composite, driver_best_response, driver_value, fse_dp, quantal_response
 from torchstack.game.grid import _best_grid_points
+from torchstack.game.solver import (
+    LeaderSolverOptions,
+    leader_derivatives,
+    leader_objective,
+    project_simplex,
+    solve_leader,
+)
 
 
 def _dp_instances(tables, n_per_stage, seed):
@@ -214,12 +220,12 @@ def test_candidates_that_meet_take_the_same_result():
 def test_candidates_are_the_best_points_and_other_grid_local_maxima():
     """Candidates: the 8 best grid points (as before issue 13), then the 4 best other grid points
     among the 64 best that are at least as good as their 30 grid neighbours (brute force)."""
-    from torchstack.game.grid import _basin_candidates, _best_grid_points, _grid_neighbours, _grid_points, _grid_values
+    from torchstack.game.grid import _best_grid_points, _grid_points, _grid_values, basin_candidates, grid_neighbours
     g = torch.Generator().manual_seed(4)
     A, B = -10 * torch.rand(40, 6, 6, generator=g), -30 * torch.rand(40, 6, 6, generator=g)
     grid = _grid_points(6, 10)
     f = _grid_values(A, B, grid, 10.0)
-    idx, keep = _basin_candidates(f, _grid_neighbours(6, 10), 8, 4, 64)
+    idx, keep = basin_candidates(f, grid_neighbours(6, 10), 8, 4, 64)
     assert torch.equal(idx[:, :8], _best_grid_points(f, 8)) and bool(keep[:, :8].all())
     near = (torch.cdist(grid, grid, p=1) - 0.2).abs() < 1e-9  # one step of 1/10 from one coordinate to another
     found = 0

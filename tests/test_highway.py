@@ -6,8 +6,10 @@ import pytest
 import torch
 
 from torchstack.config import ScenarioConfig, load_config
-from torchstack.drive.planning import PAPER_STARTS, make_plan, run_episode
-from torchstack.game.scenario import _move, all_states, build_tables, state_index, state_of
+from torchstack.drive.planning.drives import run_episode
+from torchstack.drive.planning.plans import make_plan
+from torchstack.drive.planning.starts import PAPER_STARTS
+from torchstack.game.scenario import all_states, build_tables, move, state_index, state_of
 
 hw = pytest.importorskip("torchstack.drive.highway", reason="highway-env is an optional extra: pip install -e '.[highway]'")
 gymnasium = pytest.importorskip("gymnasium")
@@ -46,7 +48,7 @@ def test_the_combined_action_targets_the_lane_and_speed_of_spec_2(rule):
     lane it changes (a car cannot drive sideways standing still, or cross two lanes at 5 m/s)."""
     sc = dataclasses.replace(ScenarioConfig(), obstacles=(), lane_change=rule)
     states = all_states(sc)
-    _, y2, v2 = _move(sc, states, raw=False, jumps=False)
+    _, y2, v2 = move(sc, states, raw=False, jumps=False)
     for s in range(len(states)):
         _, y, v = states[s].tolist()
         for a in range(6):
@@ -60,7 +62,7 @@ def test_the_combined_action_targets_the_lane_and_speed_of_spec_2(rule):
 def test_on_an_empty_road_every_types_drive_is_the_games_cell_for_cell():
     """No obstacles, no cars: the oracle's drive of each type from her start in highway-env visits the
     game's states (under the swept rule) step for step, with no mismatch; and seeding gives it twice."""
-    from torchstack.drive.highway_drive import HighwayAssistant
+    from torchstack.worlds.highway import HighwayAssistant
     cfg = load_config(None, ["obstacles=[]", "positions=14", "goal=[13,0,0]"])
     ha = HighwayAssistant(cfg)
     for k in range(5):
@@ -80,10 +82,10 @@ def test_a_model_that_learns_her_engagement_plans_with_its_s_t_in_highway_env():
     """A residual model with learned engagement (SPEC 17) drives in highway-env (no cars, the swept rule's own
     road) as the game drives with the plan made under its s_t, step for step; that plan is not the one the
     scenario's sigma gives, so a planner that dropped s_t would drive otherwise or plan otherwise."""
-    from torchstack.drive.highway_drive import HighwayAssistant
     from torchstack.learn.engagement import Engaged
     from torchstack.learn.features import true_coefficients
     from torchstack.learn.models import driver_model
+    from torchstack.worlds.highway import HighwayAssistant
     cfg = load_config(None, ["obstacles=[]", "positions=14", "goal=[13,0,0]", "train.engagement=learned"])
     ha = HighwayAssistant(cfg)
     model = ha.planning_model(driver_model("residual", ha.tables, cfg.train))
@@ -107,10 +109,10 @@ def test_online_learning_in_highway_env_is_the_games_online_drive_where_the_abst
     drives on the same tables step for step: the same states, announcements, answers and coefficients, no
     mismatch, her rows kept; among cars it is refused in one line."""
     from torchstack.config import AdaptConfig, OnlineConfig
-    from torchstack.drive.highway_drive import HighwayAssistant
-    from torchstack.drive.online_assistant import OnlineAssistant
+    from torchstack.drive.online.assistant import OnlineAssistant
     from torchstack.learn.features import true_coefficients
     from torchstack.learn.models import driver_model
+    from torchstack.worlds.highway import HighwayAssistant
     cfg = load_config(None)
     ha = HighwayAssistant(cfg)
     model = ha.online_model(driver_model("residual", ha.tables))
@@ -136,12 +138,12 @@ def test_online_learning_among_highway_envs_cars_is_the_games_online_drive_among
     among the scenario's traffic step for step: the same states and actions, no mismatch, and the coefficients
     within the adaptation's stopping tolerance (the cars' order differs, so sums differ in the last bits)."""
     from torchstack.config import AdaptConfig, OnlineConfig
-    from torchstack.drive.highway import highway_config
-    from torchstack.drive.highway_drive import HighwayAssistant
-    from torchstack.drive.online_assistant import OnlineAssistant
+    from torchstack.drive.envs.highway import highway_config
+    from torchstack.drive.online.assistant import OnlineAssistant
     from torchstack.game.layouts import ObservedRoad
     from torchstack.learn.features import true_coefficients
     from torchstack.learn.models import driver_model
+    from torchstack.worlds.highway import HighwayAssistant
     cfg = load_config(None, ["traffic=[[5,1,1],[0,2,1],[8,0,0]]"])
     ha = HighwayAssistant(cfg)
     assert not ha.without_cars and isinstance(ha.online_road(), ObservedRoad)
@@ -293,7 +295,7 @@ def test_highway_env_drivers_choose_as_mobil_and_idm_do():
     those moves meets an obstacle; and the shipped tables are the ones the script makes."""
     import numpy as np
 
-    from torchstack.drive.highway_drivers import HIGHWAY_DRIVERS, highway_utility, mobil_decision
+    from torchstack.drive.envs.highway_drivers import HIGHWAY_DRIVERS, highway_utility, mobil_decision
     cfg = load_config(None, ["lane_change=swept"])
     t = build_tables(cfg.scenario)
     obstacles = {tuple(o) for o in cfg.scenario.obstacles}

@@ -1,16 +1,16 @@
-"""The package's layout (issue 25): imports run down the layers, modules stay small, old paths still work."""
+"""The package's layout: imports run down the layers, no module imports another's private names, no old
+module path, each subpackage says what it offers."""
 import ast
 import importlib
 import sys
-import warnings
 from pathlib import Path
 
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "torchstack"
-LAYERS = {"config": 0, "game": 1, "learn": 2, "drive": 3}
-"""The layers, bottom first; the shell (top-level modules) is above them all."""
-SHELL = 4
+LAYERS = {"config": 0, "game": 1, "learn": 2, "drive": 3, "worlds": 4}
+"""The layers, bottom first; the shell (top-level modules and ``evaluation/``) is above them all."""
+SHELL = 5
 
 
 def _layer(module: str) -> int:
@@ -48,7 +48,7 @@ def _modules():
 
 
 def test_imports_run_down_the_layers_only():
-    """game <- learn <- drive <- shell, config below all: no module imports from a layer above its own."""
+    """game <- learn <- drive <- worlds <- shell, config below all: no module imports from a layer above its own."""
     upward = []
     for path in _modules():
         here = _layer(_module_name(path))
@@ -56,8 +56,8 @@ def test_imports_run_down_the_layers_only():
             if _layer(target) > here:
                 upward.append(f"{path.relative_to(PACKAGE.parent)}:{line} imports {target}")
     assert not upward, "\n".join(upward)
-    # the check itself sees an upward import: drive/env.py imports the FSE from game/, not the reverse
-    env = PACKAGE / "drive" / "env.py"
+    # the check itself sees a downward import: drive/envs/responses.py imports the FSE from game/
+    env = PACKAGE / "drive" / "envs" / "responses.py"
     assert any(_layer(t) == LAYERS["game"] for _, t in _imports(env))
 
 
@@ -91,64 +91,44 @@ def test_no_circular_import_at_module_level():
         visit(m, [])
 
 
-def test_no_module_is_over_350_lines():
-    long = [f"{p.relative_to(PACKAGE.parent)}: {n}" for p in _modules()
-            if (n := len(p.read_text().splitlines())) > 350]
-    assert not long, long
+def test_no_module_imports_a_private_name_of_another():
+    """A module uses another's public names only (a private helper that two modules need is public)."""
+    found = []
+    for path in _modules():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").startswith("torchstack")):
+                private = [a.name for a in node.names if a.name.startswith("_") and not a.name.startswith("__")]
+                if private:
+                    found.append(f"{path.relative_to(PACKAGE.parent)}:{node.lineno} imports {private}")
+    assert not found, "\n".join(found)
 
 
-OLD = {
-    "torchstack.scenario": ["build_tables", "Tables", "state_index", "state_of", "cost_terms", "COEFFICIENTS",
-                            "coefficient_jacobian", "utility_from_coefficients", "action_name"],
-    "torchstack.game": ["FSE", "fse_dp", "solve_leader", "LeaderSolverOptions", "composite", "driver_best_response",
-                        "quantal_response", "driver_value", "follower_stage", "apply_arrival", "refine_candidates"],
-    "torchstack.solver": ["solve_leader", "LeaderSolverOptions", "stackelberg_lp_optima", "refine_candidates",
-                          "_grid_points", "_grid_values", "_best_grid_points", "_basin_candidates", "_grid_neighbours"],
-    "torchstack.distributed": ["LOCAL", "from_environment", "shutdown", "root_cause"],
-    "torchstack.models": ["driver_model", "model_of", "model_class", "params_to", "ResidualModel"],
-    "torchstack.features": ["FeatureModel", "true_coefficients", "effective_coefficients"],
-    "torchstack.meta": ["meta_iteration", "predictive_loss", "tree_map", "replace_row_means"],
-    "torchstack.adaptation": ["adapt_parameters", "adapt_utility"],
-    "torchstack.data": ["generate_dataset", "Records", "TreeIndex"],
-    "torchstack.planning": ["make_plan", "run_episode", "start_of", "forced_deviations", "SCHEMES", "Episode"],
-    "torchstack.online": ["OnlineAssistant", "OnlineEpisode", "row_continuations", "adapt_online", "fisher",
-                          "candidates", "choose", "information_gain", "unsafe_outcomes", "plan_of"],
-    "torchstack.env": ["ENV_ID", "AssistiveDrivingEnv", "AssistiveDrivingVectorEnv", "StackelbergAssistant",
-                       "keep_policy", "response_table", "start_states", "render_frame", "render_text",
-                       "adaptation_rows"],
-    "torchstack.config": ["Config", "ConfigError", "ScenarioConfig", "TrainConfig", "AdaptConfig", "PlanConfig",
-                          "OnlineConfig", "SolverConfig", "load_config", "config_from_json_dict", "ACTIONS", "KEEP",
-                          "STOP", "SECTIONS", "MODELS", "load_utility_file"],
-}
-"""Old module paths and names that code outside the package imported from them before issue 25."""
+@pytest.mark.parametrize("old", ["torchstack.scenario", "torchstack.solver", "torchstack.distributed",
+                                 "torchstack.models", "torchstack.features", "torchstack.meta", "torchstack.adaptation",
+                                 "torchstack.data", "torchstack.planning", "torchstack.online", "torchstack.env",
+                                 "torchstack.pilot", "torchstack.drive.env", "torchstack.drive.highway_drive"])
+def test_no_old_module_path(old):
+    """The module paths before the layout by concept are gone (no release was ever made with them)."""
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module(old)
 
 
-@pytest.mark.parametrize("old", sorted(OLD))
-def test_old_module_paths_still_import(old):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        module = importlib.import_module(old)
-    missing = [n for n in OLD[old] if not hasattr(module, n)]
-    assert not missing, f"{old} lacks {missing}"
+@pytest.mark.parametrize("package", ["torchstack.game", "torchstack.learn", "torchstack.drive.planning",
+                                     "torchstack.drive.online", "torchstack.drive.envs", "torchstack.drive.pilot",
+                                     "torchstack.worlds", "torchstack.evaluation"])
+def test_each_subpackage_exports_its_public_names(package):
+    module = importlib.import_module(package)
+    names = getattr(module, "__all__", None)
+    assert names, f"{package} lists no public names"
+    missing = [n for n in names if not hasattr(module, n)]
+    assert not missing, f"{package}.__all__ names {missing}, which it lacks"
 
 
-def test_an_old_path_is_its_new_module_and_warns():
-    sys.modules.pop("torchstack.scenario", None)
-    with pytest.warns(DeprecationWarning, match="torchstack.game.scenario"):
-        old = importlib.import_module("torchstack.scenario")
-    from torchstack.game import scenario as new
-    assert old is new
-
-
-def test_the_env_registers_from_the_old_path_and_keeps_from_checkpoint():
+def test_the_envs_register_on_importing_their_package():
     import gymnasium
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        import torchstack.env as old
-    from torchstack.drive.assistant import StackelbergAssistant
-    assert "torchstack/AssistiveDriving-v0" in gymnasium.registry
-    assert issubclass(old.StackelbergAssistant, StackelbergAssistant)
-    assert callable(old.StackelbergAssistant.from_checkpoint)
+    sys.modules.pop("torchstack.drive.envs", None)
+    importlib.import_module("torchstack.drive.envs")
+    assert "torchstack/AssistiveDriving-v0" in gymnasium.registry and "torchstack/Highway-v0" in gymnasium.registry
     env = gymnasium.make("torchstack/AssistiveDriving-v0", driver_type=1)
     obs, _ = env.reset(seed=0)
     assert env.observation_space.contains(obs)

@@ -8,7 +8,7 @@ import torch
 from torchstack.config import Config, ConfigError, LayoutsConfig, ScenarioConfig, load_config
 from torchstack.game.fse import at_stage, composite, driver_best_response
 from torchstack.game.layouts import Road, draw_layouts, draws_on_roads, road_union, training_roads
-from torchstack.game.scenario import build_tables, coefficient_vector, state_of
+from torchstack.game.scenario import build_tables, coefficient_vector
 from torchstack.learn.data import TreeIndex, generate_dataset, generate_trees, random_leader_policies
 from torchstack.learn.features import stage_values
 from torchstack.learn.layouts import road_rows, road_utility, road_values, roads_predictive_loss
@@ -74,8 +74,9 @@ def test_by_default_the_trees_are_drawn_on_the_road_without_its_vehicles():
     config = load_config(None, SMALL)
     tables = build_tables(config.scenario)
     assert not draws_on_roads(config) and model_of(config, tables).roads is None
-    from torchstack.training import load_or_generate_data
     import tempfile
+
+    from torchstack.training import load_or_generate_data
     with tempfile.TemporaryDirectory() as folder:
         got, _, _ = load_or_generate_data(dataclasses.replace(config, train=dataclasses.replace(
             config.train, trees_per_type=15)), tables, folder)

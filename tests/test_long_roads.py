@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from torchstack.config import Config, ConfigError, PlanConfig, ScenarioConfig, load_config, step_limit
-from torchstack.drive.information import unsafe_outcomes
-from torchstack.drive.planning import make_plan, run_episode
+from torchstack.drive.online.information import unsafe_outcomes
+from torchstack.drive.planning.drives import run_episode
+from torchstack.drive.planning.plans import make_plan
 from torchstack.game.horizon import steps_to_goal, steps_value, team_value
 from torchstack.game.scenario import build_tables, state_index
 

@@ -1,20 +1,21 @@
 """Online adaptation from her own drives (SPEC 12, issue 18): the rows, the information criterion,
 safety, lambda-hat, the drive loop against Alg. 4's drives, and profiles."""
 import math
-from dataclasses import replace
 
 import pytest
 import torch
 
 from torchstack.checkpoint import load_profile, save_profile
 from torchstack.config import AdaptConfig, ConfigError, OnlineConfig, TrainConfig
+from torchstack.drive.online.assistant import OnlineAssistant
+from torchstack.drive.online.information import candidates, choose, information_gain, safe, unsafe_outcomes
+from torchstack.drive.planning.drives import run_episode
+from torchstack.drive.planning.plans import make_plan
+from torchstack.drive.planning.starts import start_of
+from torchstack.game.scenario import state_index
 from torchstack.learn.features import true_coefficients
 from torchstack.learn.models import driver_model
-from torchstack.drive.online_assistant import OnlineAssistant
-from torchstack.drive.online import adapt_online, drive_rows, online_loss
-from torchstack.drive.information import candidates, choose, fisher, information_gain, safe, unsafe_outcomes
-from torchstack.drive.planning import make_plan, run_episode, start_of
-from torchstack.game.scenario import state_index
+from torchstack.learn.rows import adapt_online, drive_rows, fisher, online_loss
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +108,7 @@ def synthetic_rows(tables, model, w, lam, n, seed):
     """Answers of a driver with utility g_w at random states to random announcements, under a
     random announced plan (her continuation is her DP against it), as the loss takes them."""
     from torchstack.learn.data import Records, random_leader_policies
-    from torchstack.drive.online import row_continuations
+    from torchstack.learn.rows import row_continuations
     g = torch.Generator().manual_seed(seed)
     S = tables.num_states
     plans = random_leader_policies(1, len(tables.config.sigma), S, 6, g)
@@ -210,6 +211,7 @@ def test_adapt_and_evaluate_learn_online_with_the_tabular_model(capsys, tmp_path
     import json
 
     from test_drive import _cli, _command
+
     from torchstack.checkpoint import model_checkpoint, save_atomic
     from torchstack.config import load_config
     from torchstack.game.scenario import build_tables
@@ -258,9 +260,14 @@ def _fisher_scoring_reference(model, tables, theta_meta, rows, steps, prior, wit
     every iterate, then each backtracking trial's loss on its own."""
     from torch.func import grad_and_value
 
-    from torchstack.drive.online import (_loss_and_continuation, online_vector, posterior_precision, project_theta,
-                                         with_online_vector)
     from torchstack.learn.meta import tree_map, trust_region
+    from torchstack.learn.rows import (
+        _loss_and_continuation,
+        online_vector,
+        posterior_precision,
+        project_theta,
+        with_online_vector,
+    )
     anchor = tree_map(torch.Tensor.detach, theta_meta)
     theta = anchor
     for _ in range(steps):
@@ -295,7 +302,7 @@ def test_adaptation_reuses_the_accepted_trials_dp(paper_tables, kind, with_lam, 
     fewer of her DPs, and here the same estimate to the bit as the plain iteration. (A trial is now
     evaluated at its projected point, which differs from the plain iteration's only where the projection
     re-centres a residual r, by rounding; the uncentred r below is such a case.)"""
-    import torchstack.drive.online as online
+    import torchstack.learn.rows as online
     model = driver_model(kind, paper_tables, TrainConfig())
     w = true_coefficients(paper_tables)[1]
     r = 0.1 * torch.randn(paper_tables.num_states, 6, 6, generator=torch.Generator().manual_seed(3))

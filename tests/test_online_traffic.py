@@ -9,15 +9,17 @@ import torch
 
 from torchstack.checkpoint import load_profile, save_profile
 from torchstack.config import AdaptConfig, OnlineConfig, ScenarioConfig, TrainConfig
-from torchstack.drive.information import fisher
-from torchstack.drive.online import online_loss, vehicle_part, vehicle_rows
-from torchstack.drive.online_assistant import OnlineAssistant
-from torchstack.drive.planning import start_of
-from torchstack.drive.traffic import Road, run_traffic_episode, traffic_planner
+from torchstack.drive.online.assistant import OnlineAssistant
+from torchstack.drive.planning.drives import run_traffic_episode
+from torchstack.drive.planning.plans import traffic_planner
+from torchstack.drive.planning.starts import start_of
+from torchstack.game.layouts import Road
 from torchstack.game.scenario import build_tables, obstacle_term, state_index
 from torchstack.game.traffic import crash_utility, stack_stages, stage_tables, traffic_jacobian, traffic_utility
 from torchstack.learn.features import true_coefficients
 from torchstack.learn.models import driver_model
+from torchstack.learn.reach import vehicle_part, vehicle_rows
+from torchstack.learn.rows import fisher, online_loss
 
 TRAFFIC = ((5, 0, 1), (1, 2, 1), (7, 2, 0), (0, 1, 2))
 
@@ -58,6 +60,7 @@ def test_the_vehicles_utility_on_the_position_grid_equals_it_on_every_move(road)
     vehicles' utility is the same, bit for bit, on every state and on some rows (a batch of w and of steps
     whose vehicles leave the road), and its derivative in w agrees with the one on every move."""
     from torch.func import jacrev
+
     from torchstack.game.traffic import StageTables
     sc, terms, grid = road.tables.config, road.terms, road.grid
     assert grid.next_p.numel() < terms.next_p.numel() / 10  # a few hundred cells for 90 x 36 moves
@@ -212,7 +215,7 @@ def test_a_move_into_a_vehicle_ends_the_online_drive_crashed():
 def test_each_plans_states_are_those_within_the_horizon_of_its_rows_by_brute_force():
     """local_states on a 30-position road: slot 0 is the goal, each plan's set is every state within 1..T moves
     of its rows (breadth-first search), and within the set the successor table is the road's."""
-    from torchstack.drive.reach import local_states
+    from torchstack.learn.reach import local_states
     sc = dataclasses.replace(ScenarioConfig(), positions=30, obstacles=((4, 1), (9, 0), (21, 0)), goal=(29, 0, 0))
     tables = build_tables(sc)
     ns, T = tables.next_state, sc.horizon
@@ -238,7 +241,8 @@ def test_each_plans_states_are_those_within_the_horizon_of_its_rows_by_brute_for
 def test_her_continuations_on_each_plans_own_states_equal_those_on_every_state(road):
     """row_continuations among traffic with each plan's DP on its rows' states (the default) equals the DP on
     every state, values and their gradient in w bit for bit."""
-    from torchstack.drive.online import row_continuations, vehicle_coefficients
+    from torchstack.learn.reach import vehicle_coefficients
+    from torchstack.learn.rows import row_continuations
     model = driver_model("residual", road.tables, TrainConfig())
     w0 = true_coefficients(road.tables)[1]
     r = torch.zeros(road.tables.num_states, 6, 6, dtype=torch.float64)

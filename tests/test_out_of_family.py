@@ -8,11 +8,11 @@ that each driver's term changes how she drives. The configs are read with tomlli
 """
 import math
 import sys
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
+import tomllib
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -5,7 +5,8 @@ import pytest
 
 import torchstack
 from torchstack.config import KEEP, STOP
-from torchstack.drive.planning import make_plan, run_episode
+from torchstack.drive.planning.drives import run_episode
+from torchstack.drive.planning.plans import make_plan
 
 
 def _min_steps(tables, start):

@@ -3,14 +3,20 @@ trust region of the structured models' steps."""
 import numpy as np
 import pytest
 import torch
+from test_cli import run  # noqa: E402  (the commands as subprocesses, tests/ is on sys.path)
 
 from torchstack.config import ConfigError, load_config
 from torchstack.learn.data import generate_dataset
-from torchstack.learn.features import FeatureModel, Structure, features_loss, features_meta_iteration, rows_of, stage_values
+from torchstack.learn.features import (
+    FeatureModel,
+    Structure,
+    features_loss,
+    features_meta_iteration,
+    rows_of,
+    stage_values,
+)
 from torchstack.learn.meta import maml_grads, trust_region
 from torchstack.learn.models import ResidualModel, StructuredModel
-
-from test_cli import run  # noqa: E402  (the commands as subprocesses, tests/ is on sys.path)
 
 LAM = 10.0
 
@@ -244,8 +250,8 @@ def test_evaluate_a_residual_checkpoint_every_scheme(tmp_path):
     assert {s["scheme"] for s in res["summary"]} == {"adapted", "meta", "driver-only", "oracle", "scratch",
                                                      "identifiable"}
     from torchstack.checkpoint import load_checkpoint
-    from torchstack.learn.meta import predictive_loss
     from torchstack.game.scenario import build_tables
+    from torchstack.learn.meta import predictive_loss
     from torchstack.training import held_out, load_or_generate_data
     cfg = load_checkpoint(str(tmp_path / "m.pt"))["config"]
     tables = build_tables(cfg.scenario)

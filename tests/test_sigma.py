@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from torchstack.config import KEEP, AdaptConfig, ConfigError, OnlineConfig, load_config
-from torchstack.drive.planning import make_plan
+from torchstack.drive.planning.plans import make_plan
 from torchstack.game.scenario import build_tables, state_index
 from torchstack.learn.data import generate_trees
 
@@ -44,7 +44,7 @@ def test_the_env_the_plan_and_the_oracle_honour_her_sigma():
     plans differently from one that assumes the scenario's for a driver who decides at every stage."""
     import gymnasium
 
-    import torchstack.drive.env  # noqa: F401
+    import torchstack.drive.envs.assistive  # noqa: F401
     cfg = scenario_with((0, 0, 0, 0, 0), (1, 1, 1, 1, 1))
     tables = build_tables(cfg.scenario)
     plan = make_plan(tables, tables.driver_reward[0], 0)
@@ -58,7 +58,7 @@ def test_the_env_the_plan_and_the_oracle_honour_her_sigma():
 
 
 def test_a_driver_who_never_decides_plays_keep_in_the_online_drive():
-    from torchstack.drive.online_assistant import OnlineAssistant
+    from torchstack.drive.online.assistant import OnlineAssistant
     from torchstack.learn.features import true_coefficients
     from torchstack.learn.models import driver_model
     cfg = scenario_with((0, 0, 0, 0, 0), None)

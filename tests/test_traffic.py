@@ -5,9 +5,10 @@ import pytest
 import torch
 
 from torchstack.config import ConfigError, ScenarioConfig, load_config
-from torchstack.drive.planning import make_plan, run_episode
-from torchstack.drive.traffic import Road, driver_coefficients, run_traffic_episode, traffic_plan, traffic_planner
+from torchstack.drive.planning.drives import run_episode, run_traffic_episode
+from torchstack.drive.planning.plans import make_plan, traffic_plan, traffic_planner
 from torchstack.game.fse import driver_best_response, fse_dp
+from torchstack.game.layouts import Road, driver_coefficients
 from torchstack.game.scenario import (
     build_tables,
     coefficient_vector,
@@ -180,7 +181,7 @@ def test_a_vehicle_that_drives_into_her_ends_the_drive_crashed():
     road = Road(t)
     keep = torch.zeros(sc.horizon, 90, 6)
     keep[..., 0] = 1.0
-    from torchstack.drive.planning import Plan
+    from torchstack.drive.planning.plans import Plan
     ep = run_traffic_episode(road, lambda step, x: Plan(keep, keep), 0, state_index(sc, (2, 1, 0)), 15)
     assert ep.crashed and ep.steps == 1 and not ep.reached
     her = road.utility(t.driver_reward[0], driver_coefficients(t, 0), 0)[0]
@@ -266,7 +267,7 @@ def test_the_commands_drive_among_traffic_and_refuse_what_does_not_take_it(tmp_p
     assert (tmp_path / "her.pt").is_file()
     import gymnasium
 
-    import torchstack.drive.env  # noqa: F401  (registers the env)
+    import torchstack.drive.envs.assistive  # noqa: F401  (registers the env)
     with pytest.raises(ValueError, match="traffic"):
         gymnasium.make_vec("torchstack/AssistiveDriving-v0", 2, vectorization_mode="vector_entry_point", config=sc,
                            driver_type=1)
@@ -279,8 +280,8 @@ def test_the_env_among_traffic_observes_the_vehicles_and_the_assistant_drives_as
     import gymnasium
     import numpy as np
 
-    import torchstack.drive.env  # noqa: F401  (registers the env)
-    from torchstack.drive.assistant import StackelbergAssistant
+    import torchstack.drive.envs.assistive  # noqa: F401  (registers the env)
+    from torchstack.drive.envs.assistant import StackelbergAssistant
     sc = scenario()
     t = build_tables(sc)
     env = gymnasium.make("torchstack/AssistiveDriving-v0", config=sc, driver_type=3, driver="argmax",

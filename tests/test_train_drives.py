@@ -3,11 +3,11 @@ the MAML step on drive rows (torchstack.drive.meta_drives), its gradient, its on
 
 import pytest
 import torch
+from test_drive import _cli, _command  # the commands run in this process, as run_main runs them
 
 from torchstack.config import Config, load_config
 from torchstack.game.scenario import build_tables
 from torchstack.learn.models import model_of
-from test_drive import _cli, _command  # the commands run in this process, as run_main runs them
 
 PEOPLE = (0, 2, 4)
 """The simulated people: twins of types 1, 3 and 5 (0-based), one recording each."""
@@ -23,10 +23,11 @@ def people(tmp_path_factory):
     """Three simulated people's drives (2 drives each, at most 6 steps, from seeded random starts on the road's
     first four positions, off the obstacles), driven through the recording code with an online assistant of an
     uninformed meta model: the folder and the recordings."""
-    from torchstack.drive.meta_drives import twin_recording
-    from torchstack.drive.responses import start_states
+    from torchstack.checkpoint import save_recording
+    from torchstack.drive.pilot.person import twin_recording
+    from torchstack.drive.pilot.session import online_assistant
+    from torchstack.drive.planning.starts import start_states
     from torchstack.game.scenario import state_of
-    from torchstack.pilot import online_assistant, save_recording
     torch.set_default_dtype(torch.float64)
     config = Config()
     tables = build_tables(config.scenario)
@@ -51,7 +52,7 @@ def _setting(kind="features", *sets):
 
 def test_drive_data_and_splits(people):
     """Every row of every person, against its own plan; a person's split is by drives, disjoint, seeded."""
-    from torchstack.drive.meta_drives import drive_data, split_rows
+    from torchstack.learn.drives import drive_data, split_rows
     _, recordings = people
     data = drive_data(recordings)
     assert len(data.rows) == sum(len(r) for r in recordings) and data.people == 3
@@ -80,7 +81,7 @@ def test_meta_iterations_on_drives_lower_the_drive_test_loss(people, kind):
 def _meta_trained(people, kind, *sets):
     """(initial parameters, after 20 meta iterations on the three people's drives, the post-inner-step test loss
     over four seeded splits of every person's drives)."""
-    from torchstack.drive.meta_drives import drive_data, drives_iterate, drives_test_loss
+    from torchstack.learn.drives import drive_data, drives_iterate, drives_test_loss
     config, tables, model = _setting(kind, *sets)
     data = drive_data(people[1])
     gen = torch.Generator().manual_seed(config.scenario.seed)
@@ -101,7 +102,7 @@ def test_maml_gradient_on_drive_rows_is_the_derivative_of_the_post_inner_step_te
     """Three tasks (one per person): the outer step's direction (p0 - p') / beta equals the central finite
     difference of their mean test loss after the inner step, in each coefficient, with the rows' continuations
     held fixed (SPEC 6)."""
-    from torchstack.drive.meta_drives import drive_batch, drive_data, drives_meta_iteration, split_rows
+    from torchstack.learn.drives import drive_batch, drive_data, drives_meta_iteration, split_rows
     config, tables, model = _setting("features")
     data = drive_data(people[1])
     tr, te = split_rows(data, [0, 1, 2], 0.5, torch.Generator().manual_seed(0))
@@ -124,7 +125,7 @@ def test_meta_learning_from_drives_learns_her_engagement_at_stage_0_alone(people
     """train.engagement = "learned" (SPEC 17) on drive rows: every row answers stage 0 of its plan, so 20 meta
     iterations move s_0 from its initial 0.5 and lower the drive test loss, while s_1..s_4 get no gradient and
     stay at 0.5 bit for bit; the outer step in rho_0 is the central finite difference of the post-inner-step test loss (the rows' continuations held fixed)."""
-    from torchstack.drive.meta_drives import drive_batch, drive_data, drives_meta_iteration, split_rows
+    from torchstack.learn.drives import drive_batch, drive_data, drives_meta_iteration, split_rows
     from torchstack.learn.engagement import Engaged
     p0, p, loss = _meta_trained(people, "residual", "train.engagement=learned")
     assert isinstance(p, Engaged) and torch.equal(p.logit[1:], p0.logit[1:])

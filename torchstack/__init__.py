@@ -2,16 +2,16 @@
 __version__ = "0.1.0"
 
 from .config import (
-                     ACTIONS,
-                     AdaptConfig,
-                     Config,
-                     ConfigError,
-                     Costs,
-                     DriverType,
-                     PlanConfig,
-                     ScenarioConfig,
-                     TrainConfig,
-                     load_config,
+    ACTIONS,
+    AdaptConfig,
+    Config,
+    ConfigError,
+    Costs,
+    DriverType,
+    PlanConfig,
+    ScenarioConfig,
+    TrainConfig,
+    load_config,
 )
 from .game.fse import FSE, driver_best_response, driver_value, fse_dp, quantal_response
 from .game.scenario import Tables, action_name, build_tables, state_index, state_of

@@ -7,7 +7,7 @@ import torch
 
 from .checkpoint import load_checkpoint
 from .config import Config
-from .drive.assistant import StackelbergAssistant, adaptation_rows
+from .drive.envs.assistant import StackelbergAssistant, adaptation_rows
 from .game.scenario import build_tables
 from .game.solver import LeaderSolverOptions
 from .learn.adaptation import adapt_parameters
@@ -47,7 +47,7 @@ def load_assistant(path: str, driver_type: int | None = None, adapt: bool = Fals
         params = adapt_parameters(model, params, pool, config.adapt, gen, options)
     plan_params, kappa = params, ck.get("plan_kappa")
     if adapt and config.adapt.plan_choice == "guarded" and not config.scenario.traffic:  # issue 29
-        from .drive.choice import guarded_plan
+        from .drive.planning.choice import guarded_plan
         kappa, plan_params, _ = guarded_plan(tables, model, ck["params"], params, int(driver_type) - 1, config, options)
     kwargs.setdefault("options", options)
     if config.scenario.traffic and model.kind != "tabular":  # it sees the vehicles with the coefficients it learned

@@ -11,6 +11,7 @@ import hashlib
 import json
 import os
 import tempfile
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -18,6 +19,9 @@ from . import __version__
 from .config import SECTIONS, Config, ConfigError, config_from_json_dict
 from .learn.data import Records
 from .learn.engagement import Engaged, leaves_of, params_of_leaves
+
+if TYPE_CHECKING:
+    from .drive.pilot.recording import Recording
 
 CHECKPOINT_FORMAT = "torchstack-checkpoint"
 PROFILE_FORMAT = "torchstack-profile"
@@ -261,3 +265,42 @@ def load_profile(path: str, model, tables, driver_type: int | None = None) -> di
     return {"rows": rows, "theta": (params, d["log_lam"].to(dev)), "drives": int(d["drives"]),
             "driver_type": int(d["driver_type"]) - 1, "policies": d["policies"].to(dev), "row_plan": d["row_plan"].to(dev),
             "plan_steps": d.get("plan_steps", torch.zeros(d["policies"].shape[0], dtype=torch.long)).to(dev)}
+
+
+# --------------------------------------------------------------------------- her drive recordings (SPEC 16)
+
+
+def load_recording(path: str, tables) -> Recording:
+    """A recording written by :func:`save_recording`, checked against the scenario of ``tables``;
+    CheckpointError in one line for a file that is missing, truncated, foreign, or of another scenario."""
+    from .drive.pilot.recording import Recording, RecordingError
+    d = _load(path, "recording")
+    try:
+        return Recording.from_payload(d, tables)
+    except RecordingError as e:
+        raise CheckpointError(f"recording {path!r} {e}") from None
+
+
+def open_recording(path: str, tables) -> Recording:
+    """``--record FILE``: the recording to go on with (checked before any drive; never overwritten when
+    it cannot be read), or a new one where the file does not exist yet (its folder must be writable)."""
+    from .drive.pilot.recording import Recording
+    if os.path.exists(path):
+        return load_recording(path, tables)
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+        raise CheckpointError(f"recording {path!r}: its folder does not exist or is not writable")
+    return Recording(tables)
+
+
+def save_recording(path: str, recording: Recording) -> None:
+    save_atomic(recording.payload(__version__), path)
+
+
+def check_continues(path: str, recording: Recording, ck: dict) -> None:
+    """Going on from a recording's parameters needs the meta model its last drive began from."""
+    from .drive.pilot.session import meta_digest
+    last = recording.drives[-1] if recording.drives else None
+    if last is not None and last["meta"] != meta_digest(ck):
+        raise CheckpointError(f"recording {path!r} was learned from another meta checkpoint ({last['source']}); "
+                              "drive with that one, or adapt this one to her drives: adapt.py --drives FILE")

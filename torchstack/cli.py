@@ -131,7 +131,7 @@ def parse_type(text: str, num_types: int) -> int:
 def require_highway() -> None:
     """``--sim highway`` needs the optional extra: a one-line UsageError naming the install command if absent."""
     try:
-        import torchstack.drive.highway  # noqa: F401  (registers torchstack/Highway-v0)
+        import torchstack.drive.envs.highway  # noqa: F401  (registers torchstack/Highway-v0)
     except ImportError as e:
         raise UsageError(str(e)) from None
 
@@ -197,3 +197,19 @@ def _merge(base, changed, overrides, prefix):
     import dataclasses
     keys = {o.split("=", 1)[0][len(prefix):] for o in overrides if o.startswith(prefix)}
     return dataclasses.replace(base, **{k: getattr(changed, k) for k in keys})
+
+
+def read_keys(path: str) -> list[int]:
+    """The actions of a key file (:func:`~torchstack.drive.pilot.keys.parse_keys`); UsageError in one line."""
+    from .drive.pilot.keys import KeyFileError, parse_keys
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+    except FileNotFoundError:
+        raise UsageError(f"key file {path!r} does not exist") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise UsageError(f"key file {path!r} cannot be read ({getattr(e, 'strerror', None) or e})") from None
+    try:
+        return parse_keys(text, f"key file {path!r}")
+    except KeyFileError as e:
+        raise UsageError(str(e)) from None

@@ -14,13 +14,13 @@ import torch
 
 from .checkpoint import data_path, load_records, model_checkpoint, save_atomic, save_records
 from .config import Config
-from .learn.data import Records, TreeIndex, generate_dataset
 from .game.distributed import LOCAL
 from .game.layouts import draws_on_roads, training_roads
-from .learn.models import model_of, params_finite, params_to
 from .game.scenario import Tables, state_index
 from .game.solver import LeaderSolverOptions
 from .game.warm import COLD, WarmStarts
+from .learn.data import Records, TreeIndex, generate_dataset
+from .learn.models import model_of, params_finite, params_to
 
 WATCHED = ((0, 0, 0), (0, 2, 0))
 """States whose loss is logged on its own (paper Fig. 2a)."""

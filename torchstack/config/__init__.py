@@ -22,12 +22,12 @@ from .options import (
 from .scenario import (
     ACCEL,
     ACTIONS,
+    CRASH_COSTS,
     DECEL,
     KEEP,
     LEFT,
     RIGHT,
     STOP,
-    CRASH_COSTS,
     ConfigError,
     Costs,
     DriverType,

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .options import _check_choice
-from .scenario import LANE_CHANGES, ConfigError, _check_positive_floats, _check_positive_ints
+from .options import check_choice
+from .scenario import LANE_CHANGES, ConfigError, check_positive_floats, check_positive_ints
 
 HIGHWAY_TRAFFIC = ("scenario", "idm")
 """Where highway-env's other cars come from: the scenario's traffic at constant speed, or highway-env's own
@@ -43,12 +43,12 @@ class HighwayConfig:
     """``traffic = "idm"``: highway-env's vehicles density (the spacing between them is divided by it)."""
 
     def validate(self) -> "HighwayConfig":
-        _check_positive_floats("highway", self, ("cell_m", "tau_acc", "vehicle_length"))
-        _check_positive_ints("highway", self, ("simulation_frequency", "idm_count"))
-        _check_positive_floats("highway", self, ("idm_density",))
+        check_positive_floats("highway", self, ("cell_m", "tau_acc", "vehicle_length"))
+        check_positive_ints("highway", self, ("simulation_frequency", "idm_count"))
+        check_positive_floats("highway", self, ("idm_density",))
         if self.vehicle_length > self.cell_m:
             raise ConfigError(f"highway.vehicle_length {self.vehicle_length:g} m: longer than a cell "
                               f"(highway.cell_m {self.cell_m:g} m)")
-        _check_choice("highway.lane_change", self.lane_change, LANE_CHANGES)
-        _check_choice("highway.traffic", self.traffic, HIGHWAY_TRAFFIC)
+        check_choice("highway.lane_change", self.lane_change, LANE_CHANGES)
+        check_choice("highway.traffic", self.traffic, HIGHWAY_TRAFFIC)
         return self

@@ -15,7 +15,7 @@ from typing import Any
 from .highway import HighwayConfig
 from .layouts import LayoutsConfig
 from .options import AdaptConfig, OnlineConfig, PlanConfig, SolverConfig, TrainConfig, step_limit
-from .scenario import ConfigError, Costs, DriverType, ScenarioConfig, _finite
+from .scenario import ConfigError, Costs, DriverType, ScenarioConfig, finite
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,7 @@ class Config:
                      self.highway):
             part.validate()
         alpha = self.adapt.residual_alpha
-        if _finite(alpha) and alpha * self.train.residual_penalty >= 2:  # r <- (1 - alpha penalty) r - ...
+        if finite(alpha) and alpha * self.train.residual_penalty >= 2:  # r <- (1 - alpha penalty) r - ...
             raise ConfigError(f"adapt.residual_alpha {alpha:g} x train.residual_penalty {self.train.residual_penalty:g} "
                               "must be below 2, or each step on r overshoots 0 by more than it started and diverges")
         if self.adapt.held_out_trees + self.adapt.trees > self.train.trees_per_type:

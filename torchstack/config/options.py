@@ -9,7 +9,7 @@ import importlib.util
 import math
 from dataclasses import dataclass
 
-from .scenario import ConfigError, _check_positive_floats, _check_positive_ints, _finite
+from .scenario import ConfigError, check_positive_floats, check_positive_ints, finite
 
 MODELS = ("residual", "features", "tabular")
 ENGAGEMENTS = ("fixed", "learned")
@@ -21,7 +21,7 @@ PLAN_CHOICES = ("guarded", "adapted")
 """The driver models ``train.model`` names (``torchstack.learn.models``)."""
 
 
-def _check_choice(where: str, value, choices: tuple) -> None:
+def check_choice(where: str, value, choices: tuple) -> None:
     if value not in choices:
         raise ConfigError(f"{where}: expected {' or '.join(map(repr, choices))}, got {value!r}")
 
@@ -89,30 +89,30 @@ class TrainConfig:
     tree task's; docs/results.md, "Meta-learning from drives")."""
 
     def validate(self) -> "TrainConfig":
-        _check_positive_ints("train", self, ("iterations", "tasks_per_batch", "train_trees", "test_trees",
+        check_positive_ints("train", self, ("iterations", "tasks_per_batch", "train_trees", "test_trees",
                                              "trees_per_type", "features_iterations"))
-        _check_positive_floats("train", self, ("alpha", "beta", "features_alpha", "features_beta", "features_init",
+        check_positive_floats("train", self, ("alpha", "beta", "features_alpha", "features_beta", "features_init",
                                                "residual_alpha", "residual_beta"))
         if self.model not in MODELS:
             raise ConfigError(f"train.model: expected one of {', '.join(map(repr, MODELS))}, got {self.model!r}")
         for k in ("trust_region", "residual_penalty"):
-            if not _finite(getattr(self, k)) or getattr(self, k) < 0:
+            if not finite(getattr(self, k)) or getattr(self, k) < 0:
                 raise ConfigError(f"train.{k}: expected a number >= 0, got {getattr(self, k)!r}")
-        if _finite(self.residual_alpha) and self.residual_alpha * self.residual_penalty >= 2:
+        if finite(self.residual_alpha) and self.residual_alpha * self.residual_penalty >= 2:
             raise ConfigError(f"train.residual_alpha {self.residual_alpha:g} x train.residual_penalty "
                               f"{self.residual_penalty:g} must be below 2, or each step on r overshoots 0 by more "
                               "than it started and diverges")
         if self.checkpoint_every < 0:
             raise ConfigError(f"train.checkpoint_every: expected >= 0, got {self.checkpoint_every}")
-        if not _finite(self.init_noise) or self.init_noise < 0:
+        if not finite(self.init_noise) or self.init_noise < 0:
             raise ConfigError(f"train.init_noise: expected >= 0, got {self.init_noise!r}")
         if self.train_trees + self.test_trees > self.trees_per_type:
             raise ConfigError(f"train.trees_per_type: {self.trees_per_type} is fewer than "
                               f"train_trees + test_trees = {self.train_trees + self.test_trees}")
-        _check_choice("train.driver_action", self.driver_action, ("argmax", "sample"))
-        _check_choice("train.engagement", self.engagement, ENGAGEMENTS)
-        _check_positive_floats("train", self, ("engagement_alpha", "engagement_beta", "drives_residual_scale"))
-        if not (_finite(self.engagement_init) and 0 < self.engagement_init < 1):
+        check_choice("train.driver_action", self.driver_action, ("argmax", "sample"))
+        check_choice("train.engagement", self.engagement, ENGAGEMENTS)
+        check_positive_floats("train", self, ("engagement_alpha", "engagement_beta", "drives_residual_scale"))
+        if not (finite(self.engagement_init) and 0 < self.engagement_init < 1):
             raise ConfigError(f"train.engagement_init: expected a probability strictly between 0 and 1, "
                               f"got {self.engagement_init!r}")
         if self.engagement == "learned" and self.model == "tabular":
@@ -153,15 +153,15 @@ class AdaptConfig:
     and the adapted model only)."""
 
     def validate(self) -> "AdaptConfig":
-        _check_choice("adapt.plan_choice", self.plan_choice, PLAN_CHOICES)
+        check_choice("adapt.plan_choice", self.plan_choice, PLAN_CHOICES)
         if not isinstance(self.plan_candidates, int) or isinstance(self.plan_candidates, bool) \
                 or self.plan_candidates < 2:
             raise ConfigError(f"adapt.plan_candidates: expected an integer >= 2 (the meta and the adapted model at "
                               f"least), got {self.plan_candidates!r}")
-        _check_positive_ints("adapt", self, ("trees",))
+        check_positive_ints("adapt", self, ("trees",))
         if self.iterations < 0:
             raise ConfigError(f"adapt.iterations: expected >= 0, got {self.iterations}")
-        _check_positive_floats("adapt", self, ("alpha", "features_alpha", "residual_alpha", "engagement_alpha"))
+        check_positive_floats("adapt", self, ("alpha", "features_alpha", "residual_alpha", "engagement_alpha"))
         if self.held_out_trees < 0:
             raise ConfigError(f"adapt.held_out_trees: expected >= 0, got {self.held_out_trees}")
         return self
@@ -187,9 +187,9 @@ class PlanConfig:
     """Stages of the ``team`` value; 0: twice the road's positions."""
 
     def validate(self) -> "PlanConfig":
-        _check_choice("plan.driver_action", self.driver_action, ("argmax", "sample"))
-        _check_choice("plan.planner_action", self.planner_action, ("argmax", "sample"))
-        _check_choice("plan.terminal_value", self.terminal_value, TERMINAL_VALUES)
+        check_choice("plan.driver_action", self.driver_action, ("argmax", "sample"))
+        check_choice("plan.planner_action", self.planner_action, ("argmax", "sample"))
+        check_choice("plan.terminal_value", self.terminal_value, TERMINAL_VALUES)
         for k in ("max_steps", "terminal_stages"):
             v = getattr(self, k)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
@@ -250,14 +250,14 @@ class OnlineConfig:
         if self.explore not in EXPLORATION:
             raise ConfigError(f"online.explore: expected one of {', '.join(map(repr, EXPLORATION))}, "
                               f"got {self.explore!r}")
-        _check_positive_ints("online", self, ("steps", "samples"))
-        _check_positive_floats("online", self, ("prior",))
+        check_positive_ints("online", self, ("steps", "samples"))
+        check_positive_floats("online", self, ("prior",))
         for k in ("weight", "margin", "replan_tol"):
-            if not _finite(getattr(self, k)) or getattr(self, k) < 0:
+            if not finite(getattr(self, k)) or getattr(self, k) < 0:
                 raise ConfigError(f"online.{k}: expected a number >= 0, got {getattr(self, k)!r}")
-        if not _finite(self.epsilon) or not 0 <= self.epsilon <= 1:
+        if not finite(self.epsilon) or not 0 <= self.epsilon <= 1:
             raise ConfigError(f"online.epsilon: expected a number in [0, 1], got {self.epsilon!r}")
-        if not self.mixes or any(not _finite(m) or not 0 < m < 0.5 for m in self.mixes):
+        if not self.mixes or any(not finite(m) or not 0 < m < 0.5 for m in self.mixes):
             raise ConfigError(f"online.mixes: expected numbers in (0, 0.5) (the plan's action keeps the larger "
                               f"weight), got {list(self.mixes)!r}")
         return self
@@ -318,14 +318,14 @@ class SolverConfig:
         if self.kernel not in SOLVER_KERNELS:
             raise ConfigError(f"solver.kernel: expected one of {', '.join(map(repr, SOLVER_KERNELS))}, "
                               f"got {self.kernel!r}")
-        _check_positive_ints("solver", self, ("iterations", "top_k", "pool"))
+        check_positive_ints("solver", self, ("iterations", "top_k", "pool"))
         for k in ("basins", "resolution", "warm_every"):
             v = getattr(self, k)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ConfigError(f"solver.{k}: expected an integer >= 0, got {v!r}")
         if self.resolution > 20:  # 1/20 is 53,130 grid points for 6 leader actions, about 15 times the default
             raise ConfigError(f"solver.resolution: expected 0 (automatic) to 20, got {self.resolution}")
-        if not _finite(self.tolerance) or not 0 < self.tolerance < 1:
+        if not finite(self.tolerance) or not 0 < self.tolerance < 1:
             raise ConfigError(f"solver.tolerance: expected a number in (0, 1), got {self.tolerance!r}")
         if isinstance(self.lp_from, bool) or not isinstance(self.lp_from, (int, float)) or math.isnan(self.lp_from) \
                 or self.lp_from <= 0:

@@ -180,11 +180,11 @@ class ScenarioConfig:
                 f"sigma: expected {self.horizon} values (one per step of the horizon), got {len(self.sigma)}")
         if any(s not in (0, 1) or isinstance(s, float) and s != int(s) for s in self.sigma):
             raise ConfigError(f"sigma: values must be 0 or 1, got {list(self.sigma)}")
-        if not _finite(self.lam) or self.lam <= 0:
+        if not finite(self.lam) or self.lam <= 0:
             raise ConfigError(f"lam: expected lambda > 0, got {self.lam!r}")
-        if not _finite(self.gamma) or not 0 < self.gamma <= 1:
+        if not finite(self.gamma) or not 0 < self.gamma <= 1:
             raise ConfigError(f"gamma: expected 0 < gamma <= 1, got {self.gamma!r}")
-        if not _finite(self.terminal_reward):
+        if not finite(self.terminal_reward):
             raise ConfigError(f"terminal_reward: expected a finite number, got {self.terminal_reward!r}")
         if self.goal_reward not in ("terminal", "arrival"):
             raise ConfigError(f"goal_reward: expected 'terminal' or 'arrival', got {self.goal_reward!r}")
@@ -244,7 +244,7 @@ class ScenarioConfig:
         if len(self.type_probs) != len(self.driver_types):
             raise ConfigError(f"type_probs: expected {len(self.driver_types)} values (one per driver type), "
                               f"got {len(self.type_probs)}")
-        if any(not _finite(p) or p < 0 for p in self.type_probs):
+        if any(not finite(p) or p < 0 for p in self.type_probs):
             raise ConfigError(f"type_probs: values must be >= 0, got {list(self.type_probs)}")
         if abs(sum(self.type_probs) - 1.0) > 1e-6:
             raise ConfigError(f"type_probs: must sum to 1, got sum {sum(self.type_probs):.6g}")
@@ -253,7 +253,7 @@ class ScenarioConfig:
         return self
 
 
-def _finite(x) -> bool:
+def finite(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
@@ -263,19 +263,19 @@ def _check_costs(where: str, c: Costs) -> None:
     if len(c.c2) != 3:
         raise ConfigError(f"{where}.c2: expected 3 values [c21, c22, c23], got {list(c.c2)}")
     for name, vals in (("c1", c.c1), ("c2", c.c2), ("c3", (c.c3,)), ("c4", (c.c4,))):
-        if any(not _finite(v) for v in vals):
+        if any(not finite(v) for v in vals):
             raise ConfigError(f"{where}.{name}: expected finite numbers, got {vals}")
 
 
-def _check_positive_ints(section, cfg, names):
+def check_positive_ints(section, cfg, names):
     for n in names:
         v = getattr(cfg, n)
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
             raise ConfigError(f"{section}.{n}: expected a positive integer, got {v!r}")
 
 
-def _check_positive_floats(section, cfg, names):
+def check_positive_floats(section, cfg, names):
     for n in names:
         v = getattr(cfg, n)
-        if not _finite(v) or v <= 0:
+        if not finite(v) or v <= 0:
             raise ConfigError(f"{section}.{n}: expected a number > 0, got {v!r}")

@@ -1,5 +1,5 @@
 """The game itself: the scenario's tables, the feedback Stackelberg equilibrium DP, the leader subproblem's solver, and the DP's sharding over processes."""
-# The FSE's names, also the old module path ``torchstack.game`` (now ``torchstack.game.fse``), kept for one release.
+# what the game offers: the FSE DP and the leader subproblem (the tables: torchstack.game.scenario)
 from .fse import (
     FSE,
     apply_arrival,
@@ -11,9 +11,9 @@ from .fse import (
     quantal_response,
     response_logits,
 )
+from .grid import default_resolution
 from .solver import (
     LeaderSolverOptions,
-    default_resolution,
     leader_derivatives,
     leader_objective,
     project_simplex,

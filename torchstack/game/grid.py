@@ -30,7 +30,7 @@ def _grid_points(m: int, resolution: int) -> torch.Tensor:
 
 @lru_cache(maxsize=16)
 @torch.inference_mode(False)
-def _grid_neighbours(m: int, resolution: int) -> torch.Tensor:
+def grid_neighbours(m: int, resolution: int) -> torch.Tensor:
     """Grid neighbours of every point of :func:`_grid_points`: ``[C, m (m - 1)]`` indices.
 
     The neighbours of a point move 1/r from one coordinate to another; a move that would leave
@@ -59,7 +59,7 @@ def default_resolution(m: int, budget: int = 3500) -> int:
     return r
 
 
-def _tie_key(f: torch.Tensor, tol: float = 1e-12) -> torch.Tensor:
+def tie_key(f: torch.Tensor, tol: float = 1e-12) -> torch.Tensor:
     """``f`` rounded to a grid of ``tol`` (relative to its scale), so near-ties compare equal."""
     scale = tol * f.abs().amax(-1, keepdim=True).clamp(min=1.0)
     return torch.round(f / scale)
@@ -68,9 +68,9 @@ def _tie_key(f: torch.Tensor, tol: float = 1e-12) -> torch.Tensor:
 def _grid_order_key(f: torch.Tensor) -> torch.Tensor:
     """An int64 key ``[n, C]`` that orders grid points by value ``f [n, C]``, best last: values equal
     to 1e-12 (relative) are ties and go to the earlier grid point. key = tie * C + (C - 1 - index)
-    with tie = :func:`_tie_key` (an integer of magnitude <= 1e12, so exact for C < 9e6)."""
+    with tie = :func:`tie_key` (an integer of magnitude <= 1e12, so exact for C < 9e6)."""
     C = f.shape[-1]
-    return _tie_key(f).long() * C + torch.arange(C - 1, -1, -1, device=f.device)
+    return tie_key(f).long() * C + torch.arange(C - 1, -1, -1, device=f.device)
 
 
 def _best_grid_points(f: torch.Tensor, k: int) -> torch.Tensor:
@@ -79,11 +79,11 @@ def _best_grid_points(f: torch.Tensor, k: int) -> torch.Tensor:
     return torch.sort(torch.topk(_grid_order_key(f), k, dim=-1).indices, dim=-1).values
 
 
-def _basin_candidates(f: torch.Tensor, neighbours: torch.Tensor, k: int, extra: int, pool: int):
+def basin_candidates(f: torch.Tensor, neighbours: torch.Tensor, k: int, extra: int, pool: int):
     """Candidates of :func:`solve_leader`: the ``k`` best grid points, then the best ``extra``
     other grid local maxima among the ``pool`` best points.
 
-    ``f [n, C]`` grid values, ``neighbours [C, M]`` (:func:`_grid_neighbours`). A local maximum is
+    ``f [n, C]`` grid values, ``neighbours [C, M]`` (:func:`grid_neighbours`). A local maximum is
     at least as good as each of its grid neighbours (and better than those earlier in grid
     order, so that a flat top counts once: in :func:`_grid_order_key`, at least each neighbour's
     key): one per basin the grid resolves (the best grid point is one; the k best points can all

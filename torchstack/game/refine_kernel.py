@@ -18,8 +18,8 @@ import math
 import numpy as np
 import torch
 
-from .repeats import _drop_repeats
-from .solver import _ZERO  # coordinates at or below it are on the face's boundary, as in the tensor path
+from .repeats import drop_repeats
+from .solver import FACE_ZERO  # coordinates at or below it are on the face's boundary, as in the tensor path
 
 try:  # an optional extra: the tensor path needs nothing of it
     import numba
@@ -64,7 +64,7 @@ def _objective(A, B, u, lam, z, y):
 
 @_jit()
 def _project(v, out, s):
-    """Euclidean projection of ``v [n]`` onto the simplex into ``out``, coordinates <= _ZERO set to 0
+    """Euclidean projection of ``v [n]`` onto the simplex into ``out``, coordinates <= FACE_ZERO set to 0
     (as :func:`torchstack.game.solver.project_simplex` then the refinement's clean-up)."""
     n = v.shape[0]
     for i in range(n):  # insertion sort, descending
@@ -83,7 +83,7 @@ def _project(v, out, s):
             theta = r
     for i in range(n):
         x = v[i] - theta
-        out[i] = x if x > _ZERO else 0.0
+        out[i] = x if x > FACE_ZERO else 0.0
 
 
 @_jit()
@@ -196,7 +196,7 @@ def _refine_one(A, B, u, fu, lam, steps, fractions, shifts, factors, tol, iterat
                 H[a, c], H[c, a] = h_ac, h_ca
         nfree, gsum = 0.0, 0.0
         for a in range(mL):
-            free[a] = 1.0 if u[a] > _ZERO else 0.0
+            free[a] = 1.0 if u[a] > FACE_ZERO else 0.0
             nfree += free[a]
             gsum += grad[a] * free[a]
         t_max = np.inf
@@ -309,7 +309,7 @@ def refine_compiled(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: torch
             alias = torch.arange(N)
             active = torch.from_numpy(F > before).nonzero().squeeze(-1)
             if active.numel():
-                active = _drop_repeats(active, groups.cpu(), torch.from_numpy(U), alias)
+                active = drop_repeats(active, groups.cpu(), torch.from_numpy(U), alias)
                 run(active.numpy(), int(options.iterations) - 1)
             U, F = U[alias.numpy()], F[alias.numpy()]
     return torch.from_numpy(U).to(u.device, u.dtype), torch.from_numpy(F).to(fu.device, fu.dtype)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 
-def _drop_repeats(active: torch.Tensor, groups: torch.Tensor, u: torch.Tensor, alias: torch.Tensor) -> torch.Tensor:
+def drop_repeats(active: torch.Tensor, groups: torch.Tensor, u: torch.Tensor, alias: torch.Tensor) -> torch.Tensor:
     """``active`` without the rows that sit exactly where an earlier active row of their group
     sits; ``alias`` (in place) points each dropped row at that earlier row."""
     key = torch.cat([groups[active, None].to(u.dtype), u[active]], 1)
@@ -18,7 +18,7 @@ def _drop_repeats(active: torch.Tensor, groups: torch.Tensor, u: torch.Tensor, a
     return active[~repeat]
 
 
-def _distinct_instances(A: torch.Tensor, B: torch.Tensor):
+def distinct_instances(A: torch.Tensor, B: torch.Tensor):
     """``(first [d], inverse [n])`` where ``A, B [n, mL, mF]`` repeat instances (A and B both equal):
     the first row of each distinct instance, in row order, and which of them each row is;
     ``(None, None)`` where all rows are distinct. (In the planner's DP stages about 1 state in 11

@@ -55,7 +55,7 @@ class Tables:
 
     def obstacle_mask(self) -> torch.Tensor:
         """``[S]`` bool: True at states whose (p, y) is an obstacle cell."""
-        return _obstacle_mask(self.config, self.states)
+        return obstacle_cells(self.config, self.states)
 
     @cached_property
     def crash_states(self) -> frozenset:
@@ -97,14 +97,14 @@ def all_states(config: ScenarioConfig) -> torch.Tensor:
     return torch.stack([p.reshape(-1), y.reshape(-1), v.reshape(-1)], dim=1)
 
 
-def _obstacle_mask(config: ScenarioConfig, states: torch.Tensor) -> torch.Tensor:
+def obstacle_cells(config: ScenarioConfig, states: torch.Tensor) -> torch.Tensor:
     mask = torch.zeros(states.shape[0], dtype=torch.bool)
     for op, oy in config.obstacles:
         mask |= (states[:, 0] == op) & (states[:, 1] == oy)
     return mask
 
 
-def _move(config: ScenarioConfig, states: torch.Tensor, raw: bool, jumps: bool = True):
+def move(config: ScenarioConfig, states: torch.Tensor, raw: bool, jumps: bool = True):
     """Steps 2-4 of SPEC 2 for every (s, a, b): returns p', y', v' each ``[S, mL, mF]``.
 
     With ``raw`` the lane is not clipped and p' is not capped (the state that costs see); without
@@ -152,10 +152,10 @@ def _move(config: ScenarioConfig, states: torch.Tensor, raw: bool, jumps: bool =
 def next_state_table(config: ScenarioConfig, states: torch.Tensor | None = None) -> torch.Tensor:
     """``[S, mL, mF]`` int64 flat next states f(x, a, b) (SPEC 2); obstacle cells are absorbing."""
     states = all_states(config) if states is None else states
-    p2, y2, v2 = _move(config, states, raw=False)
+    p2, y2, v2 = move(config, states, raw=False)
     nxt = (p2 * config.lanes + y2) * config.velocities + v2
     own = torch.arange(states.shape[0]).view(-1, 1, 1)
-    at_obstacle = _obstacle_mask(config, states).view(-1, 1, 1)
+    at_obstacle = obstacle_cells(config, states).view(-1, 1, 1)
     absorbed = (own - states[:, 2].view(-1, 1, 1)).expand_as(nxt)  # [p, y, 0]
     return torch.where(at_obstacle, absorbed, nxt)
 
@@ -213,12 +213,12 @@ class CostTerms(NamedTuple):
 def cost_terms(config: ScenarioConfig, states: torch.Tensor | None = None) -> CostTerms:
     """The coefficient-free parts of SPEC 3's cost for every (s, a, b) of the scenario."""
     states = all_states(config) if states is None else states
-    p2, y2, _ = _move(config, states, raw=True)
+    p2, y2, _ = move(config, states, raw=True)
     p2, y2 = p2.double(), y2.double()
     pg, yg, _ = config.goal
     on_road = (y2 >= 0) & (y2 < config.lanes) & (p2 >= 0) & (p2 < config.positions)
     zero = torch.zeros_like(p2)
-    at_obstacle = _obstacle_mask(config, states).view(-1, 1, 1).expand_as(p2)
+    at_obstacle = obstacle_cells(config, states).view(-1, 1, 1).expand_as(p2)
     if config.crash_cost == "distance":  # SPEC 14: off the road at the clipped position; a crash at its cell
         dist_p = (p2.clamp(0, config.positions - 1) - pg).abs()
         dist_y = (y2.clamp(0, config.lanes - 1) - yg).abs()

@@ -15,14 +15,8 @@ from dataclasses import dataclass
 import torch
 
 from ..config import SOLVER_KERNELS
-from .grid import (  # noqa: F401  (default_resolution: imported from here by callers)
-    _basin_candidates,
-    _grid_neighbours,
-    _tie_key,
-    default_resolution,
-    grid_screen,
-)
-from .repeats import _distinct_instances, _drop_repeats
+from .grid import basin_candidates, default_resolution, grid_neighbours, grid_screen, tie_key  # noqa: F401  (default_resolution: imported from here by callers)
+from .repeats import distinct_instances, drop_repeats
 from .stackelberg_lp import stackelberg_lp_optima
 
 
@@ -148,7 +142,7 @@ class LeaderSolverOptions:
                    kernel=solver.kernel)
 
 
-_ZERO = 1e-15  # coordinates at or below this are on the face's boundary (projection rounding)
+FACE_ZERO = 1e-15  # coordinates at or below this are on the face's boundary (projection rounding)
 
 def _face_newton_directions(grad, hess, free, shifts):
     """Newton directions within the face of the simplex, for several Hessian shifts.
@@ -178,7 +172,7 @@ def _face_newton_directions(grad, hess, free, shifts):
 def _trial_points(A, B, u, lam, steps, fractions, shifts, factors):
     """The refinement's trial points for candidates ``u [N, m]``: ``[N, m, E]`` on the simplex."""
     _, grad, hess = leader_derivatives(A, B, u, lam)
-    free = (u > _ZERO).to(u.dtype)
+    free = (u > FACE_ZERO).to(u.dtype)
     g_face = (grad - (grad * free).sum(-1, keepdim=True) / free.sum(-1, keepdim=True)) * free
     # the longest step along g_face that stays in the face: the first free coordinate to reach 0
     reach = torch.where(g_face < 0, u / (-g_face).clamp(min=1e-300), torch.full_like(u, float("inf")))
@@ -190,10 +184,10 @@ def _trial_points(A, B, u, lam, steps, fractions, shifts, factors):
         d = _face_newton_directions(grad, hess, free, shifts)  # [N, m, R]
         parts.append((ue.unsqueeze(-1) + d.unsqueeze(-1) * factors).flatten(2))
     trial = project_simplex(torch.cat(parts, -1).transpose(1, 2)).transpose(1, 2)
-    return torch.where(trial > _ZERO, trial, torch.zeros_like(trial))
+    return torch.where(trial > FACE_ZERO, trial, torch.zeros_like(trial))
 
 
-def _objective_columns(A, B, u, lam):
+def objective_columns(A, B, u, lam):
     """u^T A y(u) for the columns of ``u [N, m, E]`` with ``A, B [N, m, m]``: ``[N, E]``."""
     y = torch.softmax(lam * torch.bmm(B.transpose(1, 2), u), dim=1)
     return (torch.bmm(A.transpose(1, 2), u) * y).sum(1)
@@ -225,10 +219,10 @@ def refine_candidates(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: tor
         if not active.numel():
             break
         if groups is not None and it == 1:  # the first step sends neighbouring starts to the same point
-            active = _drop_repeats(active, groups, u, alias)
+            active = drop_repeats(active, groups, u, alias)
         Aa, Ba = A[active], B[active]
         cand = _trial_points(Aa, Ba, u[active], lam, *consts)  # [Na, mL, E]
-        best_f, best_e = _objective_columns(Aa, Ba, cand, lam).max(-1)
+        best_f, best_e = objective_columns(Aa, Ba, cand, lam).max(-1)
         fa = fu[active]
         better = best_f > fa + options.tolerance * fa.abs().clamp(min=1.0)
         active = active[better]
@@ -254,10 +248,10 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
         Nothing is differentiated here: the solve runs in ``torch.inference_mode`` (no autograd
         bookkeeping on its small operations; the same arithmetic) and returns ordinary tensors.
     """
-    return _without_autograd(_solve, A, B, lam, options)
+    return without_autograd(_solve, A, B, lam, options)
 
 
-def _without_autograd(solve, *args):
+def without_autograd(solve, *args):
     """``solve(*args)`` (a tuple of tensors) in ``torch.inference_mode``, returned as ordinary tensors
     (clones) unless the caller is in inference mode itself."""
     if torch.is_inference_mode_enabled():
@@ -273,7 +267,7 @@ def _solve(A: torch.Tensor, B: torch.Tensor, lam: float, options: LeaderSolverOp
     batch = A.shape[:-2]
     A2 = A.reshape(-1, *A.shape[-2:])
     B2 = B.reshape(-1, *B.shape[-2:])
-    first, inverse = _distinct_instances(A2, B2)
+    first, inverse = distinct_instances(A2, B2)
     if first is None:
         value, strategy = in_chunks(_solve_rows, (A2, B2), lam, options)
     else:  # equal instances are solved once: each row's arithmetic is its own
@@ -303,18 +297,18 @@ def _solve_rows(A2: torch.Tensor, B2: torch.Tensor, lam: float, options: LeaderS
     """:func:`solve_leader` for ``A2, B2 [n, mL, mF]``: ``(value [n], strategy [n, mL])``."""
     n, mL = A2.shape[:2]
     grid, f, r, low = grid_screen(A2, B2, lam, options)  # [C, mL], [n, C]
-    idx, keep = _basin_candidates(f, _grid_neighbours(mL, r).to(A2.device), options.top_k, options.basins,
+    idx, keep = basin_candidates(f, grid_neighbours(mL, r).to(A2.device), options.top_k, options.basins,
                                   options.pool)
-    k = idx.shape[1]  # [n, k] candidates (deterministic order, see _basin_candidates); keep: which are used
+    k = idx.shape[1]  # [n, k] candidates (deterministic order, see basin_candidates); keep: which are used
     u_all = grid[idx]  # [n, k, mL]
-    f_all = _objective_columns(A2, B2, u_all.transpose(1, 2), lam) if low else f.gather(1, idx)  # [n, k]
+    f_all = objective_columns(A2, B2, u_all.transpose(1, 2), lam) if low else f.gather(1, idx)  # [n, k]
     if lam >= options.lp_from and options.lp_candidates > 0:  # the strong Stackelberg strategies, nudged inside
         u_lp, v_lp, ok = stackelberg_lp_optima(A2, B2, options.lp_iterations)
         top = torch.topk(torch.where(ok, v_lp, torch.full_like(v_lp, -math.inf)), min(options.lp_candidates, v_lp.shape[1]),
                          dim=-1).indices.sort(-1).values  # the best programs, in driver-action order
         u_lp = (1 - options.lp_nudge) * u_lp.gather(1, top.unsqueeze(-1).expand(-1, -1, mL)) + options.lp_nudge / mL
         u_all = torch.cat([u_all, u_lp], 1)
-        f_all = torch.cat([f_all, _objective_columns(A2, B2, u_lp.transpose(1, 2), lam)], 1)
+        f_all = torch.cat([f_all, objective_columns(A2, B2, u_lp.transpose(1, 2), lam)], 1)
         keep = torch.cat([keep, ok.gather(1, top)], 1)
         k = u_all.shape[1]
     rows = keep.flatten().nonzero().squeeze(-1)
@@ -324,7 +318,7 @@ def _solve_rows(A2: torch.Tensor, B2: torch.Tensor, lam: float, options: LeaderS
     fu = f_idx.index_copy(0, rows, f_c).view(n, k)
     u = grid.new_zeros(n * k, mL).index_copy(0, rows, u_c).view(n, k, mL)
     k0 = min(options.top_k, k)
-    best = _tie_key(fu[:, :k0]).argmax(-1)  # the first of the (near-)maxima, in grid order
+    best = tie_key(fu[:, :k0]).argmax(-1)  # the first of the (near-)maxima, in grid order
     if k > k0:  # another basin's maximum, if it is higher by more than basin_margin (relative)
         others = torch.where(keep[:, k0:], fu[:, k0:], torch.full_like(fu[:, k0:], -math.inf))
         alt_f, alt = others.max(-1)  # the first of equal ones

@@ -2,7 +2,7 @@
 
 SPEC 2 checks a lane change only at its next cell. A car in highway-env sweeps more (measured with one
 obstacle at each cell around a lane change, docs/highway.md): the rule here is the conservative union
-of what crashed there. It is applied inside the game's move (:func:`torchstack.game.scenario._move`),
+of what crashed there. It is applied inside the game's move (:func:`torchstack.game.scenario.move`),
 on tensors ``[S, mL, mF]`` of every (x, a, b):
 
 * :func:`at_most_one_lane_per_cell` -- a car changes at most one lane per cell it moves (none standing

@@ -29,7 +29,7 @@ from typing import NamedTuple
 import torch
 
 from ..config import ScenarioConfig
-from .scenario import FAR, CostTerms, _move, _obstacle_mask, all_states, obstacle_jacobian, obstacle_term
+from .scenario import FAR, CostTerms, all_states, move, obstacle_cells, obstacle_jacobian, obstacle_term
 
 
 def vehicles_at(config: ScenarioConfig, k: int) -> torch.Tensor:
@@ -46,7 +46,7 @@ def collisions(config: ScenarioConfig, k: int, states: torch.Tensor | None = Non
     """``[S, mL, mF]`` bool: the move of (x, a, b) from episode step ``k`` to k + 1 meets a vehicle
     (module docstring); False from an obstacle cell (the car does not move there)."""
     states = all_states(config) if states is None else states
-    p2, y2, _ = _move(config, states, raw=False, jumps=False)
+    p2, y2, _ = move(config, states, raw=False, jumps=False)
     p = states[:, 0].view(-1, 1, 1).expand_as(p2)
     y = states[:, 1].view(-1, 1, 1).expand_as(y2)
     lo, hi = torch.minimum(p, p2), torch.maximum(p, p2)
@@ -58,7 +58,7 @@ def collisions(config: ScenarioConfig, k: int, states: torch.Tensor | None = Non
         if swept:  # it leaves its own lane over the cells ahead of p up to p' (a car is longer than an obstacle)
             across = across | ((y == yj) & (y2 != y) & (lo + 1 <= q + v) & (hi >= q) & (hi > lo))
         hit |= meets & ((y2 == yj) | across)
-    return hit & ~_obstacle_mask(config, states).view(-1, 1, 1)
+    return hit & ~obstacle_cells(config, states).view(-1, 1, 1)
 
 
 @dataclass(frozen=True)

@@ -18,8 +18,15 @@ from dataclasses import dataclass, field
 import torch
 
 from .grid import grid_screen
-from .solver import (LeaderSolverOptions, _objective_columns, _without_autograd, in_chunks, project_simplex,
-                     refine_candidates, solve_leader)
+from .solver import (
+    LeaderSolverOptions,
+    in_chunks,
+    objective_columns,
+    project_simplex,
+    refine_candidates,
+    solve_leader,
+    without_autograd,
+)
 
 
 def solve_leader_warm(A: torch.Tensor, B: torch.Tensor, lam: float, warm: torch.Tensor,
@@ -33,7 +40,7 @@ def solve_leader_warm(A: torch.Tensor, B: torch.Tensor, lam: float, warm: torch.
     at every instance from ``options.lp_from`` on (whose thin basins the grid does not see), the cold
     :func:`~torchstack.game.solver.solve_leader`. Returns ``(value [n], strategy [n, mL], cold [n] bool)``.
     """
-    return _without_autograd(in_chunks, _solve_warm, (A, B, warm), lam, options)  # chunks: small temporaries
+    return without_autograd(in_chunks, _solve_warm, (A, B, warm), lam, options)  # chunks: small temporaries
 
 
 def _solve_warm(A, B, warm, lam, options):
@@ -45,7 +52,7 @@ def _solve_warm(A, B, warm, lam, options):
     g_idx = f.argmax(-1)  # the first best grid point
     starts = torch.cat([project_simplex(warm.to(A.dtype)), grid[g_idx]])  # [2n, mL]: previous answers, grid points
     AA, BB = A.repeat(2, 1, 1), B.repeat(2, 1, 1)
-    f0 = _objective_columns(AA, BB, starts.unsqueeze(-1), lam).squeeze(-1)
+    f0 = objective_columns(AA, BB, starts.unsqueeze(-1), lam).squeeze(-1)
     u, fu = refine_candidates(AA, BB, starts, f0, lam, options, groups=torch.arange(n, device=A.device).repeat(2))
     u, fu = u.view(2, n, mL), fu.view(2, n)
     take = (fu[1] > fu[0] + options.basin_margin * fu[0].abs().clamp(min=1.0)).long()

@@ -4,12 +4,12 @@ from __future__ import annotations
 import torch
 
 from ..config import AdaptConfig
-from .data import Records
 from ..game.distributed import LOCAL
+from ..game.scenario import Tables
 from ..game.solver import LeaderSolverOptions
+from .data import Records
 from .meta import tree_map
 from .models import TabularModel
-from ..game.scenario import Tables
 
 
 def adapt_parameters(model, params_meta: torch.Tensor, pool: Records, options: AdaptConfig,

@@ -25,16 +25,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-
-from .data import Records
-from .engagement import LOGIT_BOUND, Engaged, answer_nll, planner_sigma
-from ..game.distributed import LOCAL
-from ..game.solver import LeaderSolverOptions
-from ..game.warm import COLD
 from torch.func import vmap
 
-from .meta import MetaStats, per_leaf, inner_step, maml_grads, successive_dp, tree_map, trust_region
+from ..game.distributed import LOCAL
 from ..game.scenario import COEFFICIENTS, CostTerms, Tables, coefficient_vector, cost_terms, utility_from_coefficients
+from ..game.solver import LeaderSolverOptions
+from ..game.warm import COLD
+from .data import Records
+from .engagement import LOGIT_BOUND, Engaged, answer_nll, planner_sigma
+from .meta import MetaStats, inner_step, maml_grads, per_leaf, successive_dp, tree_map, trust_region
 
 LOWER = torch.tensor([0.0, 0.0, 1e-3, 1e-3, 0.0, 0.0])
 """The valid range of w = (c11, c12, c21, c22, c23, c4): every coefficient >= 0, and c21, c22 > 0

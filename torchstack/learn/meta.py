@@ -17,12 +17,12 @@ from torch import nn
 from torch.func import grad, grad_and_value, vmap
 
 from ..config import KEEP
-from .data import Records, StageBatch, pack_stage, stage_states
 from ..game.distributed import LOCAL
 from ..game.fse import apply_arrival, at_stage, composite, sharded_stage
+from ..game.scenario import Tables
 from ..game.solver import LeaderSolverOptions
 from ..game.warm import COLD
-from ..game.scenario import Tables
+from .data import Records, StageBatch, pack_stage, stage_states
 
 # --------------------------------------------------------------------------- losses and the MAML step
 

@@ -15,8 +15,12 @@ from __future__ import annotations
 import torch
 
 from ..config import MODELS, AdaptConfig, Config, TrainConfig
-from .data import Records
 from ..game.distributed import LOCAL
+from ..game.layouts import draws_on_roads, training_roads
+from ..game.scenario import COEFFICIENTS, Tables, coefficient_jacobian, utility_from_coefficients
+from ..game.solver import LeaderSolverOptions
+from ..game.warm import COLD
+from .data import Records
 from .engagement import Engaged, engagement_logit, planner_sigma
 from .features import (
     FeatureModel,
@@ -27,12 +31,8 @@ from .features import (
     split,
     structured_utility,
 )
-from ..game.layouts import draws_on_roads, training_roads
-from ..game.solver import LeaderSolverOptions
-from ..game.warm import COLD
 from .layouts import roads_adapt_iteration, roads_meta_iteration
 from .meta import adapt_iteration, initial_meta_utility, meta_iteration, tree_map
-from ..game.scenario import COEFFICIENTS, Tables, coefficient_jacobian, utility_from_coefficients
 
 
 def params_to(params, device):

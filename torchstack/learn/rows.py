@@ -1,30 +1,25 @@
-"""Learning the driver from her own drives: online adaptation (SPEC.md section 12, issue 18).
+"""Learning the driver from her drive rows (SPEC 12): her continuations, the loss, its minimum.
 
 What an assistant sees of her is her drives: at every step the state x, the strategy u it
 announced there and her action b, a row at stage 0. After every step the driver model is
 adapted on all her rows so far (the posterior mode under a Gaussian prior at the meta
-parameters), and the next step is planned with it.
+parameters), and the next step is planned with it (the online assistant,
+:mod:`torchstack.drive.online`); recorded drives are the same rows (SPEC 16).
 
 The functional core (tensors in, tensors out; ``theta = (params, log_lam)``, a driver model's
 parameters and the log of her rationality):
 
-* :func:`plan_of`, :func:`reaches` -- the FSE under a driver model (Alg. 4): the announcement, her
-  V^F and predicted response; whether the drive it predicts reaches the goal (among traffic,
-  :func:`progresses`: whether it meets no vehicle and gains ground within its horizon);
 * :func:`row_continuations`, :func:`drive_rows`, :func:`online_loss`, :func:`adapt_online` -- her
   rows with her continuation against the plan announced when she answered (differentiable in the
   model), the negative log-posterior of eq. (9) over them, and its minimum by Fisher scoring;
-  :func:`posterior_precision`, the Laplace posterior's precision after her rows.
+  :func:`posterior_precision`, the Laplace posterior's precision after her rows, from :func:`fisher`
+  (the Fisher information of her softmax answer).
 
 Among traffic (SPEC 14) a plan is made at every episode step (``road``: the
 :class:`~torchstack.game.layouts.Road` driven, ``step``: the step a plan was made at): each plan's
 stages see the vehicles of its step, a row's stage utility is the model's among the vehicles of its
 plan's step (the vehicles' part with the model's own coefficients w, differentiable), and her
 continuation is 0 after a move that meets a vehicle. Without a road every function is as before.
-
-What each step announces (the information criterion) is :mod:`torchstack.drive.information`'s;
-the shell that keeps one driver's rows, plans and parameters across steps and drives is
-:class:`torchstack.drive.online_assistant.OnlineAssistant`.
 """
 from __future__ import annotations
 
@@ -33,100 +28,26 @@ import math
 import torch
 from torch.func import vjp
 
-from ..game.distributed import LOCAL
-from ..game.fse import driver_best_response, fse_dp
+from ..config import KEEP
+from ..game.fse import driver_best_response
 from ..game.layouts import Road
 from ..game.scenario import Tables
-from ..game.solver import LeaderSolverOptions
-from ..learn.data import Records
-from ..learn.engagement import answer_nll, engagement_logit
-from ..learn.meta import inner_step, tree_map, trust_region
-from .information import fisher
-from .reach import (RowPlans, among, local_continuations, row_plans, row_stages, vehicle_coefficients, vehicle_part,
-                    vehicle_rows)
-from .traffic import XSet
-from .planning import planner_terminal
+from .data import Records
+from .engagement import answer_nll, engagement_logit
+from .meta import inner_step, tree_map, trust_region
+from .reach import (
+    RowPlans,
+    among,
+    local_continuations,
+    row_plans,
+    row_stages,
+    vehicle_coefficients,
+    vehicle_part,
+    vehicle_rows,
+)
 
 LOG_LAM_RANGE = (math.log(0.1), math.log(1000.0))
 """The range an estimated log lambda is kept in."""
-
-
-# --------------------------------------------------------------------------- plans and outcomes
-
-
-def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSolverOptions = LeaderSolverOptions(),
-            parallel=LOCAL, terminal: str = "none", terminal_stages: int = 0, road: Road | None = None,
-            w: torch.Tensor | None = None, step: int = 0, at: int | None = None, sigma=None):
-    """The planner's FSE with driver model ``utility [S, mL, mF]`` as both players' utility (Alg. 4)
-    and rationality ``lam``: ``(announced y^L [T, S, mL], her V^F under the model [T+1, S], her
-    predicted response y^F [T, S, mF])``; ``terminal``: its value beyond the horizon
-    (:func:`~torchstack.drive.planning.planner_terminal`). Among traffic (``road``): the plan made at
-    episode ``step``, the model seeing the vehicles with coefficients ``w [6]``; with ``at``, on X_set of that
-    state (:class:`~torchstack.drive.traffic.XSet`: the same where its rows and the drive look; keep, 0 elsewhere).
-    ``sigma``: what the model assumes of her decisions (its learned engagement s_t, SPEC 17; default the scenario's)."""
-    cfg = tables.config
-    VT = planner_terminal(tables, utility, terminal, terminal_stages)
-    g, alive = (road.utility(utility, w, step), road.alive(step)) if among(road) else (utility, None)
-    ns, goal, sub = tables.next_state, tables.arrival_goal, None
-    if among(road) and at is not None:
-        sub = XSet(tables, alive, at)
-        ns, alive, goal, VT, g = sub.next_state, sub.alive, sub.goal, sub.cut_values(VT), tuple(sub.cut(h) for h in g)
-    fse = fse_dp(ns, g, g, VT, cfg.sigma if sigma is None else sigma, lam, cfg.gamma, goal, options, parallel,
-                 alive=alive)
-    if sub is None:
-        return fse.leader_policy, fse.driver_value, fse.driver_response
-    return sub.full(fse.leader_policy), sub.full(fse.driver_value), sub.full(fse.driver_response)
-
-
-def reaches(tables: Tables, policy: torch.Tensor, response: torch.Tensor, x: int, steps: int) -> bool:
-    """Whether the drive from ``x`` that a plan predicts (both players' first maxima at stage 0 of
-    ``policy [T, S, mL]`` and ``response [T, S, mF]``) reaches the goal within ``steps`` steps."""
-    goal = tables.goal_index
-    lead, her = policy[0].argmax(-1), response[0].argmax(-1)
-    for _ in range(steps):
-        if x == goal:
-            return True
-        x = int(tables.next_state[x, lead[x], her[x]])
-    return x == goal
-
-
-def progresses(road: Road, step: int, policy: torch.Tensor, response: torch.Tensor, x: int, steps: int) -> bool:
-    """Among traffic, what a plan made at ``step`` predicts over its horizon (stage tau at step + tau,
-    both players' first maxima, at most ``steps`` steps): the drive meets no vehicle, and it reaches
-    the goal or ends nearer to it than ``x`` (a plan is remade at every step, so that is all it says)."""
-    tables = road.tables
-    goal, collide = tables.goal_index, road.stages(step).collide
-    p_goal = int(tables.states[goal, 0])
-    x0 = x
-    for tau in range(min(steps, policy.shape[0])):
-        if x == goal:
-            return True
-        a, b = int(policy[tau, x].argmax()), int(response[tau, x].argmax())
-        if bool(collide[tau, x, a, b]):
-            return False
-        x = int(tables.next_state[x, a, b])
-    return x == goal or abs(int(tables.states[x, 0]) - p_goal) < abs(int(tables.states[x0, 0]) - p_goal)
-
-
-def continuation(tables: Tables, VF1: torch.Tensor, alive: torch.Tensor | None = None) -> torch.Tensor:
-    """gamma V^F_1(f(x, a, b)) ``[S, mL, mF]`` from her values at stage 1 ``[S]``; 0 where ``alive [S, mL, mF]``
-    is False (a move that meets a vehicle ends the drive)."""
-    V = tables.config.gamma * VF1[tables.next_state]
-    return V if alive is None else torch.where(alive, V, torch.zeros_like(V))
-
-
-def true_continuation(tables: Tables, k: int, policy: torch.Tensor, road: Road | None = None,
-                      step: int = 0) -> torch.Tensor:
-    """Her own gamma V^F_1(f(x, ., .)) ``[S, mL, mF]``: driver ``k`` (0-based) best-responding to the
-    announced ``policy [T, S, mL]`` with her true utility and the scenario's lambda (among traffic:
-    her own per-stage utilities for a plan made at ``step``)."""
-    cfg = tables.config
-    g, alive = (road.her_utility(k, step), road.alive(step)) if among(road) else (tables.driver_reward[k], None)
-    V, _ = driver_best_response(tables.next_state, g, tables.terminal_reward, policy,
-                                cfg.driver_sigma(k), cfg.lam, cfg.gamma, tables.arrival_goal, alive=alive)
-    return continuation(tables, V[1], None if alive is None else alive[0])
-
-# --------------------------------------------------------------------------- rows and adaptation
 
 
 def row_continuations(tables: Tables, utility: torch.Tensor, lam, plans: torch.Tensor, which: torch.Tensor,
@@ -335,3 +256,39 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
         if moved < tol:
             break
     return theta
+
+
+def fisher(model, theta, states: torch.Tensor, cont: torch.Tensor, U: torch.Tensor, with_lam: bool,
+           extra_jacobian: torch.Tensor | None = None, with_engagement: bool = False) -> torch.Tensor:
+    """Fisher information ``[N, P, P]`` of her answer at each (x_n, u_n) about v = w (P = 6), or
+    (w, log lam) (P = 7) ``with_lam``: J^T (diag y - y y^T) J, J = d(lam B_n^T u_n)/dv, from the
+    closed-form d g_w / d w (:func:`torchstack.game.scenario.coefficient_jacobian`; d/d log lam of the
+    logits is the logits). ``states [N]``, ``cont [N, mL, mF]`` (what B_n adds to the model's
+    utility at x_n), ``U [N, mL]``; ``extra_jacobian [N, mL, mF, 6]``: the derivative in w of what
+    ``cont`` holds besides her continuation (the vehicles' part of her stage utility, SPEC 14).
+
+    Where the model learns her engagement (SPEC 17) her answer at stage 0 is the mixture
+    p = s y + (1 - s) e_keep (s = s_0): F = sum_b (dp_b/dv)(dp_b/dv)^T / p_b, which is the above at s = 1;
+    ``with_engagement`` adds v's last entry rho_0 = logit s_0, dp/drho = s (1 - s)(y - e_keep)."""
+    params, log_lam = theta
+    params, lam = tree_map(torch.Tensor.detach, params), torch.exp(log_lam.detach())
+    dg = model.coefficient_jacobian(params, states)  # [N, mL, mF, 6]
+    if extra_jacobian is not None:
+        dg = dg + extra_jacobian
+    J = lam * torch.einsum("na,nabp->nbp", U, dg)
+    z = lam * torch.einsum("na,nab->nb", U, model.utility_at(params, states) + cont)
+    if with_lam:
+        J = torch.cat([J, z.unsqueeze(-1)], -1)
+    y = torch.softmax(z, dim=-1)
+    rho = engagement_logit(params)
+    if rho is None:
+        D = torch.diag_embed(y) - y.unsqueeze(-1) * y.unsqueeze(-2)
+        return torch.einsum("nbp,nbc,ncq->npq", J, D, J)
+    s = torch.sigmoid(rho[0])
+    keep = torch.zeros_like(y)
+    keep[..., KEEP] = 1.0
+    dp = s * y.unsqueeze(-1) * (J - torch.einsum("nb,nbp->np", y, J).unsqueeze(-2))  # [N, mF, P]
+    if with_engagement:
+        dp = torch.cat([dp, (s * (1 - s) * (y - keep)).unsqueeze(-1)], -1)
+    p = s * y + (1 - s) * keep
+    return torch.einsum("nbp,nbq->npq", dp / p.clamp_min(1e-300).unsqueeze(-1), dp)

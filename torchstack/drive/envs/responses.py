@@ -1,6 +1,6 @@
 """The gymnasium environment's pure parts (SPEC 13): the config it takes, announcements, her responses
-to them, the states a drive starts from and the driver's table; :mod:`torchstack.drive.env` and
-:mod:`torchstack.drive.vector_env` are built on them."""
+to them, the states a drive starts from and the driver's table; :mod:`torchstack.drive.envs.assistive` and
+:mod:`torchstack.drive.envs.vector` are built on them."""
 from __future__ import annotations
 
 import os
@@ -8,9 +8,10 @@ import os
 import numpy as np
 import torch
 
-from ..config import ACTIONS, KEEP, Config, ScenarioConfig, load_config
-from ..game.fse import at_stage, composite, driver_best_response, quantal_response
-from ..game.scenario import Tables, state_index
+from ...config import KEEP, Config, ScenarioConfig, load_config
+from ...game.fse import at_stage, composite, driver_best_response, quantal_response
+from ...game.scenario import Tables, state_index
+from ..planning.starts import start_states
 
 DRIVERS = ("argmax", "sample")
 RESPONSES = ("strategy", "action")
@@ -86,14 +87,7 @@ def response_table(tables: Tables, driver_utility: torch.Tensor, policy: torch.T
     return torch.where(in_support, Y[..., 0, :, :].unsqueeze(-2), to_action)
 
 
-def start_states(tables: Tables) -> list[int]:
-    """Every flat state a drive may start from: off the obstacles and not the goal (``evaluate.py
-    --starts all``)."""
-    obstacles = tables.obstacle_mask()
-    return [s for s in range(tables.num_states) if not bool(obstacles[s]) and s != tables.goal_index]
-
-
-def _start_index(tables: Tables, start) -> int | str:
+def start_index(tables: Tables, start) -> int | str:
     """A start spec as a flat index, or ``"random"``; ValueError for a state no drive starts from."""
     if isinstance(start, str):
         if start != "random":
@@ -111,7 +105,7 @@ def _start_index(tables: Tables, start) -> int | str:
     return s
 
 
-def _driver_table(tables: Tables, driver_type, driver_utility) -> tuple[torch.Tensor, int | None]:
+def driver_table(tables: Tables, driver_type, driver_utility) -> tuple[torch.Tensor, int | None]:
     """Her ``[S, mL, mF]`` utility and her 0-based type (None for a given table)."""
     N = tables.driver_reward.shape[0]
     k = None
@@ -132,7 +126,7 @@ def _driver_table(tables: Tables, driver_type, driver_utility) -> tuple[torch.Te
     return g, k
 
 
-def _cumulative(y: np.ndarray) -> np.ndarray:
+def cumulative(y: np.ndarray) -> np.ndarray:
     """``[..., mF]`` cumulative probabilities for inverse-CDF sampling (b = the number of entries
     <= u): +inf from the last action with mass on, so that a draw past the rounding of the sum falls on
     that action, never on one without mass."""

@@ -2,7 +2,7 @@
 files (one action a line, named as in SPEC 1) for scripted drives. Pure: no pygame, no file reading."""
 from __future__ import annotations
 
-from ..config import ACCEL, ACTIONS, DECEL, KEEP, LEFT, RIGHT, STOP
+from ...config import ACCEL, ACTIONS, DECEL, KEEP, LEFT, RIGHT, STOP
 
 BINDINGS = (("up", ACCEL), ("down", DECEL), ("left", LEFT), ("right", RIGHT), ("space", KEEP), ("s", STOP))
 """``(pygame key name, action)``: the arrows steer as on a road drawn from left to right (left is +y, up

@@ -24,17 +24,15 @@ otherwise: her predicted answer is the mixture s_0 y + (1 - s_0) e_keep (in Q an
 mixture's, given s_0), and an unsafe keep rules a mix out whatever its value.
 
 * :func:`candidates`, :func:`leader_play`, :func:`expected_value`, :func:`safe` (with
-  :func:`unsafe_outcomes`), :func:`fisher`, :func:`information_gain`, :func:`choose`: pure tensor
-  functions; :func:`torchstack.drive.online.posterior_precision` gives P.
+  :func:`unsafe_outcomes`), :func:`information_gain`, :func:`choose`: pure tensor functions;
+  :func:`torchstack.learn.rows.posterior_precision` gives P and :func:`torchstack.learn.rows.fisher` F.
 """
 from __future__ import annotations
 
 import torch
 
-from ..config import KEEP
-from ..game.scenario import Tables, cost_terms
-from ..learn.engagement import engagement_logit
-from ..learn.meta import tree_map
+from ...config import KEEP
+from ...game.scenario import Tables, cost_terms
 
 
 def unsafe_outcomes(tables: Tables) -> torch.Tensor:
@@ -44,6 +42,7 @@ def unsafe_outcomes(tables: Tables) -> torch.Tensor:
     off = cost_terms(cfg, tables.states.cpu()).off_road.to(tables.next_state.device) > 0
     at = tables.obstacle_mask()
     return (off | at[tables.next_state]) & ~at[:, None, None]  # at an obstacle the car does not move
+
 
 def candidates(u_star: torch.Tensor, mixes) -> torch.Tensor:
     """``[1 + mL * len(mixes), mL]``: u* first, then (1 - eps) u* + eps e_a for every action a and eps."""
@@ -88,42 +87,6 @@ def safe(B: torch.Tensor, U: torch.Tensor, pi: torch.Tensor, unsafe: torch.Tenso
     risky = ((pi > 0).to(B.dtype) @ unsafe.to(B.dtype)) > 0  # [C, mF]: unsafe under some played action
     bad = (risky & (gap < margin)).any(-1)
     return ~bad.reshape(-1, U.shape[0]).any(0)
-
-
-def fisher(model, theta, states: torch.Tensor, cont: torch.Tensor, U: torch.Tensor, with_lam: bool,
-           extra_jacobian: torch.Tensor | None = None, with_engagement: bool = False) -> torch.Tensor:
-    """Fisher information ``[N, P, P]`` of her answer at each (x_n, u_n) about v = w (P = 6), or
-    (w, log lam) (P = 7) ``with_lam``: J^T (diag y - y y^T) J, J = d(lam B_n^T u_n)/dv, from the
-    closed-form d g_w / d w (:func:`torchstack.game.scenario.coefficient_jacobian`; d/d log lam of the
-    logits is the logits). ``states [N]``, ``cont [N, mL, mF]`` (what B_n adds to the model's
-    utility at x_n), ``U [N, mL]``; ``extra_jacobian [N, mL, mF, 6]``: the derivative in w of what
-    ``cont`` holds besides her continuation (the vehicles' part of her stage utility, SPEC 14).
-
-    Where the model learns her engagement (SPEC 17) her answer at stage 0 is the mixture
-    p = s y + (1 - s) e_keep (s = s_0): F = sum_b (dp_b/dv)(dp_b/dv)^T / p_b, which is the above at s = 1;
-    ``with_engagement`` adds v's last entry rho_0 = logit s_0, dp/drho = s (1 - s)(y - e_keep)."""
-    params, log_lam = theta
-    params, lam = tree_map(torch.Tensor.detach, params), torch.exp(log_lam.detach())
-    dg = model.coefficient_jacobian(params, states)  # [N, mL, mF, 6]
-    if extra_jacobian is not None:
-        dg = dg + extra_jacobian
-    J = lam * torch.einsum("na,nabp->nbp", U, dg)
-    z = lam * torch.einsum("na,nab->nb", U, model.utility_at(params, states) + cont)
-    if with_lam:
-        J = torch.cat([J, z.unsqueeze(-1)], -1)
-    y = torch.softmax(z, dim=-1)
-    rho = engagement_logit(params)
-    if rho is None:
-        D = torch.diag_embed(y) - y.unsqueeze(-1) * y.unsqueeze(-2)
-        return torch.einsum("nbp,nbc,ncq->npq", J, D, J)
-    s = torch.sigmoid(rho[0])
-    keep = torch.zeros_like(y)
-    keep[..., KEEP] = 1.0
-    dp = s * y.unsqueeze(-1) * (J - torch.einsum("nb,nbp->np", y, J).unsqueeze(-2))  # [N, mF, P]
-    if with_engagement:
-        dp = torch.cat([dp, (s * (1 - s) * (y - keep)).unsqueeze(-1)], -1)
-    p = s * y + (1 - s) * keep
-    return torch.einsum("nbp,nbq->npq", dp / p.clamp_min(1e-300).unsqueeze(-1), dp)
 
 
 def information_gain(precision: torch.Tensor, F: torch.Tensor) -> torch.Tensor:

@@ -20,30 +20,18 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ..config import KEEP, AdaptConfig, ConfigError, OnlineConfig, PlanConfig, step_limit
-from ..game.distributed import LOCAL
-from ..game.layouts import Road
-from ..game.scenario import Tables
-from ..game.solver import LeaderSolverOptions
-from ..learn.data import Records
-from ..learn.meta import tree_map
-from .information import candidates, choose, expected_value, fisher, information_gain, leader_play, safe, unsafe_outcomes
-from .online import (
-    LOG_LAM_RANGE,
-    adapt_online,
-    continuation,
-    drive_rows,
-    online_loss,
-    plan_of,
-    posterior_precision,
-    progresses,
-    reaches,
-    true_continuation,
-    vehicle_coefficients,
-    vehicle_part,
-    vehicle_rows,
-)
-from .planning import Episode, pick
+from ...config import KEEP, AdaptConfig, ConfigError, OnlineConfig, PlanConfig, step_limit
+from ...game.distributed import LOCAL
+from ...game.layouts import Road
+from ...game.scenario import Tables
+from ...game.solver import LeaderSolverOptions
+from ...learn.data import Records
+from ...learn.meta import tree_map
+from ...learn.reach import vehicle_coefficients, vehicle_part, vehicle_rows
+from ...learn.rows import LOG_LAM_RANGE, adapt_online, drive_rows, fisher, online_loss, posterior_precision
+from ..planning.drives import Episode, pick
+from ..planning.plans import continuation, plan_of, progresses, reaches, true_continuation
+from .information import candidates, choose, expected_value, information_gain, leader_play, safe, unsafe_outcomes
 
 
 @dataclass

@@ -26,9 +26,9 @@ from __future__ import annotations
 
 import torch
 
-from ..game.fse import driver_best_response
-from ..game.scenario import Tables
-from .responses import start_states
+from ...game.fse import driver_best_response
+from ...game.scenario import Tables
+from .starts import start_states
 
 
 def closed_loop(tables: Tables, policy: torch.Tensor, response: torch.Tensor, utility: torch.Tensor,
@@ -98,7 +98,7 @@ def path_point(p_meta, p_adapted, kappa: float):
     """The parameters ``kappa`` of the way from the meta parameters to the adapted ones, leaf by leaf:
     v_meta + kappa (v_adapted - v_meta) (0: meta, 1: adapted; a residual model's w and r alike, an engagement
     by its logits)."""
-    from ..learn.meta import tree_map
+    from ...learn.meta import tree_map
     if kappa == 1.0:
         return p_adapted
     return tree_map(lambda m, a: m + kappa * (a - m), p_meta, p_adapted)
@@ -124,8 +124,8 @@ def guarded_plan(tables: Tables, model, p_meta, p_adapted, k: int, config, optio
     :func:`~torchstack.drive.planning.make_plan` under ``config``'s ``plan`` table (its value beyond the
     horizon), the leader solver ``options``, each candidate with its own s_t; ``adapt.plan_candidates``
     points and the step limit of ``config``. Returns ``(kappa, params, values)``."""
-    from ..game.distributed import LOCAL
-    from .planning import make_plan
+    from ...game.distributed import LOCAL
+    from .plans import make_plan
     pc = config.plan
     policy_of = lambda p: make_plan(tables, model.utility(p), k, options, parallel=parallel or LOCAL,  # noqa: E731
                                     terminal=pc.terminal_value, terminal_stages=pc.terminal_stages,

@@ -24,17 +24,16 @@ from typing import NamedTuple
 import gymnasium
 import torch
 
-from ..config import Config
+from ..config import KEEP, Config
+from ..drive.envs.highway import HIGHWAY_ID, combined_targets, highway_config
+from ..drive.online.assistant import OnlineEpisode
+from ..drive.planning.drives import Episode, pick
+from ..drive.planning.plans import make_plan, traffic_plan
 from ..game.distributed import LOCAL
 from ..game.layouts import ObservedRoad, Road, driver_coefficients, leader_coefficients
 from ..game.scenario import build_tables, state_index, state_of
 from ..game.solver import LeaderSolverOptions
 from ..learn.models import driver_model
-from ..config import KEEP
-from .highway import HIGHWAY_ID, combined_targets, highway_config
-from .online_assistant import OnlineEpisode
-from .planning import Episode, make_plan, pick
-from .traffic import traffic_plan
 
 
 @dataclass

@@ -14,11 +14,11 @@ import hashlib
 from dataclasses import dataclass
 
 import torch
-import torch._dynamo  # noqa: F401  (torch.func's first call imports it, 2 s: here, not after her first key)
 
-from ..config import step_limit
-from ..learn.engagement import leaves_of
-from .online_assistant import OnlineAssistant, OnlineEpisode, Turn
+from ...config import step_limit
+from ...learn.engagement import leaves_of
+from ..online.assistant import OnlineAssistant, OnlineEpisode, Turn
+from .recording import Recording
 
 
 @dataclass
@@ -140,3 +140,20 @@ def params_digest(kind: str, params) -> str:
     for p in leaves_of(params):  # w, (w, r), or either with her engagement's logits last (SPEC 17)
         h.update(p.detach().cpu().to(torch.float64).contiguous().numpy().tobytes())
     return h.hexdigest()[:16]
+
+
+def twin_recording(assistant, twin: int, starts: list, drives: int, generator: torch.Generator,
+                   max_steps: int | None = None, source: str | None = None, meta: str = ""):
+    """A simulated person's recording (tests, experiments): the twin of type ``twin`` (0-based, argmax answers)
+    drives ``drives`` drives with ``assistant`` (an :class:`~torchstack.drive.online_assistant.OnlineAssistant`),
+    each from a start drawn (``generator``) from the flat states ``starts``, every row recorded as drive.py does."""
+    rec = Recording(assistant.tables)
+    for _ in range(drives):
+        start = starts[int(torch.randint(len(starts), (), generator=generator))]
+        drive = PersonDrive(assistant, start, twin=twin, generator=generator, max_steps=max_steps)
+        rec.begin(start, source, meta, assistant.model.kind, twin=twin)
+        while not drive.over:
+            rec.add(drive.answer(drive.twin_answer()), assistant.theta)
+        drive.finish()
+        rec.end(drive.outcome, assistant.theta)
+    return rec

@@ -6,10 +6,19 @@ import torch
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from ..config import ACTIONS
-from ..game.scenario import Tables, build_tables
-from .responses import (DRIVERS, _cumulative, _driver_table, _start_index, as_config, check_policy, keep_policy,
-                        response_table, start_states)
+from ...config import ACTIONS
+from ...game.scenario import Tables, build_tables
+from ..planning.starts import start_states
+from .responses import (
+    DRIVERS,
+    as_config,
+    check_policy,
+    cumulative,
+    driver_table,
+    keep_policy,
+    response_table,
+    start_index,
+)
 
 
 class AssistiveDrivingVectorEnv(VectorEnv):
@@ -49,15 +58,15 @@ class AssistiveDrivingVectorEnv(VectorEnv):
                 g = g.expand(E, *shape)
             if tuple(g.shape) != (E, *shape):
                 raise ValueError(f"driver_utility: expected shape {list(shape)} or {[E, *shape]}, got {list(g.shape)}")
-            self.driver_utility = torch.stack([_driver_table(self.tables, None, gi)[0] for gi in g])
+            self.driver_utility = torch.stack([driver_table(self.tables, None, gi)[0] for gi in g])
             self._sigmas = [self.config.scenario.sigma] * E
         else:
             types = [driver_type] * E if driver_types is None else list(driver_types)
             if len(types) != E:
                 raise ValueError(f"driver_types: expected {E} types (one per env), got {len(types)}")
-            self.driver_utility = torch.stack([_driver_table(self.tables, t, None)[0] for t in types])
+            self.driver_utility = torch.stack([driver_table(self.tables, t, None)[0] for t in types])
             self._sigmas = [self.config.scenario.driver_sigma(int(t) - 1) for t in types]  # hers (SPEC 17)
-        self.start = _start_index(self.tables, start)
+        self.start = start_index(self.tables, start)
         self._starts = np.array(start_states(self.tables))
         sc = self.config.scenario
         self.single_observation_space = spaces.MultiDiscrete([sc.positions, sc.lanes, sc.velocities], dtype=np.int64)
@@ -92,7 +101,7 @@ class AssistiveDrivingVectorEnv(VectorEnv):
                                             self.response, sigma=s) for e, s in enumerate(self._sigmas)])  # [E, S, mL, mF]
         self.responses = y
         self._argmax = y.argmax(-1).numpy()
-        self._cum = _cumulative(y.numpy())
+        self._cum = cumulative(y.numpy())
 
     def _draw_starts(self, n: int) -> np.ndarray:
         if self.start == "random":

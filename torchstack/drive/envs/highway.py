@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import gymnasium
 import numpy as np
 from gymnasium import spaces
 
@@ -48,10 +47,10 @@ except ImportError as e:  # the optional extra
     raise ImportError("the highway-env simulator is an optional extra: pip install -e '.[highway]' "
                       "(highway-env, pygame-ce)") from e
 
-from ..config import ACTIONS, STOP, Config, ScenarioConfig
-from ..game.scenario import state_index
+from ...config import ACTIONS, STOP, Config, ScenarioConfig
+from ...game.scenario import state_index
+from . import HIGHWAY_ID  # noqa: F401  (the id it is registered under, by the package)
 
-HIGHWAY_ID = "torchstack/Highway-v0"
 LANE_WIDTH = StraightLane.DEFAULT_WIDTH
 _DV = (0, 1, -1, 0, 0, 0)
 _DY = (0, 0, 0, 1, -1, 0)
@@ -260,7 +259,3 @@ def highway_config(config: Config) -> Config:
     """The config the assistant plans with in the simulator: the scenario under ``highway.lane_change``."""
     return dataclasses.replace(config, scenario=dataclasses.replace(config.scenario,
                                                                     lane_change=config.highway.lane_change))
-
-
-if HIGHWAY_ID not in gymnasium.registry:
-    gymnasium.register(id=HIGHWAY_ID, entry_point=TorchstackHighwayEnv)

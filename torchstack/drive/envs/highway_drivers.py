@@ -26,8 +26,8 @@ import dataclasses
 import torch
 from highway_env.vehicle.behavior import AggressiveVehicle, DefensiveVehicle, IDMVehicle
 
-from ..config import Config
-from ..game.scenario import all_states, build_tables
+from ...config import Config
+from ...game.scenario import all_states, build_tables
 from .highway import TorchstackHighwayEnv, combined_targets
 
 HIGHWAY_DRIVERS = {

@@ -48,22 +48,24 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from ..config import ACTIONS
-from ..game.layouts import Road, driver_coefficients, leader_coefficients
-from ..game.scenario import Tables, build_tables
-from .planning import start_of
-from .render import new_figure, render_frame, render_text
-from .responses import (  # noqa: F401  (the env's names since issue 13)
+from ...config import ACTIONS
+from ...game.layouts import Road, driver_coefficients, leader_coefficients
+from ...game.scenario import Tables, build_tables
+from ..planning.starts import (
+    start_of,
+    start_states,  # noqa: F401  (the env's names since issue 13)
+)
+from ..render import new_figure, render_frame, render_text
+from .responses import (
     DRIVERS,
     RESPONSES,
-    _cumulative,
-    _driver_table,
-    _start_index,
     as_config,
     check_policy,
+    cumulative,
+    driver_table,
     keep_policy,
     response_table,
-    start_states,
+    start_index,
 )
 
 ENV_ID = "torchstack/AssistiveDriving-v0"
@@ -107,7 +109,7 @@ class AssistiveDrivingEnv(gymnasium.Env):
         self.max_steps = self.config.step_limit if max_steps is None else int(max_steps)
         if self.max_steps < 1:
             raise ValueError(f"max_steps {max_steps}: expected a positive number")
-        self.driver_utility, self.driver_index = _driver_table(self.tables, driver_type, driver_utility)
+        self.driver_utility, self.driver_index = driver_table(self.tables, driver_type, driver_utility)
         self.driver, self.response, self.render_mode = driver, response, render_mode
         sc = self.config.scenario
         if start is None:
@@ -118,7 +120,7 @@ class AssistiveDrivingEnv(gymnasium.Env):
         if self.road is not None:  # the vehicles' part of her utility: her coefficients (a table: the leader's)
             self._w = driver_coefficients(self.tables, self.driver_index) if driver_utility is None \
                 and self.driver_index is not None else leader_coefficients(self.tables)
-        self.start = _start_index(self.tables, start)
+        self.start = start_index(self.tables, start)
         inside = self._inside_vehicles() if self.road is not None else set()
         self._starts = [s for s in start_states(self.tables) if s not in inside]
         cars = [n for c in sc.traffic for n in (sc.positions + 1, sc.lanes, max(v for _, _, v in sc.traffic) + 1)]
@@ -151,7 +153,7 @@ class AssistiveDrivingEnv(gymnasium.Env):
         sigma = None if self.driver_index is None else self.tables.config.driver_sigma(self.driver_index)
         self.responses = response_table(self.tables, utility, policy, self.response, alive, sigma)  # [S, mL, mF]
         self._argmax = self.responses.argmax(-1).tolist()  # torch's first maximum, as run_episode's
-        self._cum = _cumulative(self.responses.numpy()).tolist()  # per (x, a), for bisect (~0.2 us a draw)
+        self._cum = cumulative(self.responses.numpy()).tolist()  # per (x, a), for bisect (~0.2 us a draw)
 
     def her_utility(self, step: int):
         """Her per-stage utilities for a plan made at episode ``step`` among the vehicles (traffic; the last
@@ -184,7 +186,7 @@ class AssistiveDrivingEnv(gymnasium.Env):
         unknown = set(options) - {"start"}
         if unknown:
             raise ValueError(f"reset options: unknown {sorted(unknown)} (known: start)")
-        start = _start_index(self.tables, options["start"]) if "start" in options else self.start
+        start = start_index(self.tables, options["start"]) if "start" in options else self.start
         if start == "random":
             start = self._starts[int(self.np_random.integers(len(self._starts)))]
         self._x, self._t, self._done = start, 0, False
@@ -248,9 +250,3 @@ class AssistiveDrivingEnv(gymnasium.Env):
             import matplotlib.pyplot as plt
             plt.close(self._figure)
             self._figure = None
-
-# --------------------------------------------------------------------------- registration
-
-if ENV_ID not in gymnasium.registry:
-    gymnasium.register(id=ENV_ID, entry_point="torchstack.drive.env:AssistiveDrivingEnv",
-                       vector_entry_point="torchstack.drive.vector_env:AssistiveDrivingVectorEnv", disable_env_checker=False)

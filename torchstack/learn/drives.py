@@ -2,9 +2,9 @@
 drive rows, one task per person.
 
 A drive row is one decision of hers: at state x the assistant announced u (stage 0 of the plan it had
-made, :mod:`torchstack.drive.recording`) and she answered b. Its composite is
+made, :mod:`torchstack.drive.pilot.recording`) and she answered b. Its composite is
 B_n = g_hat(x_n) + gamma V^F_1(f(x_n, ., .)), her continuation from her softmax DP against the plan she
-answered (:func:`~torchstack.drive.online.row_continuations`, SPEC 12), computed under the current meta
+answered (:func:`~torchstack.learn.rows.row_continuations`, SPEC 12), computed under the current meta
 model and held fixed while the parameters move, as SPEC 6 holds V^F fixed. No leader subproblem is
 solved: the plans are hers to answer, recorded.
 
@@ -21,11 +21,9 @@ from dataclasses import dataclass
 
 import torch
 
-from ..learn.data import Records
-from ..learn.features import maml_rows_step, row_losses, rows_of
-from .online import row_continuations
-from .person import PersonDrive
-from .recording import Recording
+from .data import Records
+from .features import maml_rows_step, row_losses, rows_of
+from .rows import row_continuations
 
 
 @dataclass(frozen=True)
@@ -166,20 +164,3 @@ def drives_test_loss(model, tables, params, data: DriveData, train_cfg, generato
     alpha = drive_steps(model, train_cfg)[0]
     tr, te = split_rows(data, range(data.people), train_share(train_cfg), generator)
     return drives_meta_iteration(model, tables, params, data, tr, te, alpha, 0.0)[1].loss
-
-
-def twin_recording(assistant, twin: int, starts: list, drives: int, generator: torch.Generator,
-                   max_steps: int | None = None, source: str | None = None, meta: str = ""):
-    """A simulated person's recording (tests, experiments): the twin of type ``twin`` (0-based, argmax answers)
-    drives ``drives`` drives with ``assistant`` (an :class:`~torchstack.drive.online_assistant.OnlineAssistant`),
-    each from a start drawn (``generator``) from the flat states ``starts``, every row recorded as drive.py does."""
-    rec = Recording(assistant.tables)
-    for _ in range(drives):
-        start = starts[int(torch.randint(len(starts), (), generator=generator))]
-        drive = PersonDrive(assistant, start, twin=twin, generator=generator, max_steps=max_steps)
-        rec.begin(start, source, meta, assistant.model.kind, twin=twin)
-        while not drive.over:
-            rec.add(drive.answer(drive.twin_answer()), assistant.theta)
-        drive.finish()
-        rec.end(drive.outcome, assistant.theta)
-    return rec

@@ -11,8 +11,8 @@ import os
 import time
 from dataclasses import dataclass, field
 
-from ..config import ACTIONS, KEEP, ScenarioConfig
-from ..game.scenario import COEFFICIENTS, state_of
+from ...config import ACTIONS, KEEP, ScenarioConfig
+from ...game.scenario import COEFFICIENTS, state_of
 from .keys import QUIT_KEYS, action_of_key, legend
 
 INK, PAPER, ROAD, LINE = (30, 30, 36), (246, 246, 242), (214, 216, 220), (150, 150, 156)

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import torch
 
-from ..game.layouts import Road, leader_coefficients
-from ..game.scenario import Tables, state_index
-from ..game.solver import LeaderSolverOptions
-from .env import DRIVERS
-from .planning import Episode, make_plan
-from .traffic import traffic_plan
+from ...game.layouts import Road, leader_coefficients
+from ...game.scenario import Tables, state_index
+from ...game.solver import LeaderSolverOptions
+from ..planning.drives import Episode
+from ..planning.plans import make_plan, traffic_plan
+from .responses import DRIVERS
 
 
 class StackelbergAssistant:

@@ -13,11 +13,11 @@ import math
 
 import torch
 
-from ..config import SECTIONS, Config
-from ..learn.data import Records
-from ..learn.engagement import Engaged, leaves_of, params_of_leaves
-from ..game.scenario import Tables, state_of
-from .online import drive_rows
+from ...config import SECTIONS, Config
+from ...game.scenario import Tables, state_of
+from ...learn.data import Records
+from ...learn.engagement import Engaged, leaves_of, params_of_leaves
+from ...learn.rows import drive_rows
 
 FORMAT, VERSION = "torchstack-drives", 1
 COLUMNS = {"drive": torch.long, "step": torch.long, "state": torch.long, "leader": None, "assistant": torch.long,

@@ -1,0 +1,268 @@
+"""The planner's announcement (SPEC 8, paper Alg. 4): the FSE with its driver model, and her answer to it.
+
+At every step the planner solves the FSE over the next T steps with its driver model g_hat
+as both its own utility and the driver's (Alg. 4 sets g^L = g^F_theta), announces y^L and
+plays from y^L_{0, x_t}; the driver best-responds to the announced y^L with her true utility
+and plays from her y^F_{0, x_t}.
+
+The DP runs over all states at once, which gives the same y^L_{0, x_t} as a DP restricted to
+the states reachable from x_t (X_set of Alg. 4 is only a saving: :class:`XSet`). On a still road
+the announced policy does not depend on the step, so one plan serves every step of every episode
+with the same driver model (:func:`make_plan`). Among traffic (SPEC 14) a plan is made at every
+episode step with the vehicles where they will be (:func:`traffic_plan`): at episode step k the
+planner builds the per-stage utilities of its model for stages tau = 0..T-1 (the vehicles of step
+k + tau, :func:`torchstack.game.traffic.stage_tables`), solves the FSE with them and announces its
+plan; she answers with her own per-stage utility. The vehicles' part of a utility comes from cost
+coefficients w: the model's own (a structured model's w), her true ones for the oracle and for her
+own answer, and the leader's (``leader_costs``) for a model or a driver without coefficients.
+The planner's value beyond its horizon (``plan.terminal_value``, SPEC 14) is :func:`planner_terminal`'s.
+
+:class:`Planner` is what a scheme plans with (a utility, the coefficients it sees vehicles with, what it
+assumes of her decisions); :class:`Plans` makes a planner's plans for one driver on one road as a drive
+asks for them. :func:`plan_of` is the FSE of an online assistant's model (with its lambda-hat, SPEC 12),
+:func:`reaches` and :func:`progresses` what its guard asks of a plan, :func:`continuation` and
+:func:`true_continuation` her continuation under a plan.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ...config import KEEP
+from ...game.distributed import LOCAL
+from ...game.fse import driver_best_response, fse_dp
+from ...game.horizon import terminal_value
+from ...game.layouts import Road
+from ...game.scenario import Tables
+from ...game.solver import LeaderSolverOptions
+from ...learn.reach import among
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What the planner announces and what the driver answers, for every state."""
+
+    leader_policy: torch.Tensor
+    """``[T, S, mL]`` the announced y^L."""
+    driver_response: torch.Tensor
+    """``[T, S, mF]`` the true driver's best response y^F to it."""
+
+
+def planner_terminal(tables: Tables, model: torch.Tensor, terminal: str = "none", stages: int = 0) -> torch.Tensor:
+    """V_T ``[S]`` of the planner whose driver model (and own utility, Alg. 4) is ``model [S, mL, mF]``:
+    q (``none``) or an estimate of the value beyond the horizon (``plan.terminal_value``, SPEC 14;
+    ``stages`` 0: twice the road's positions)."""
+    cfg = tables.config
+    return terminal_value(terminal, tables.next_state, model, tables.terminal_reward, cfg.gamma, tables.goal_index,
+                          stages or 2 * cfg.positions, tables.arrival_goal)
+
+
+def make_plan(tables: Tables, model: torch.Tensor | None, true_type: int,
+              options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, terminal: str = "none",
+              terminal_stages: int = 0, sigma=None) -> Plan:
+    """The planner's announcement with driver model ``model [S, mL, mF]`` (None: driver-only,
+    the planner announces keep everywhere) and the answer of the driver of 0-based ``true_type``
+    (with her own sigma, SPEC 17). ``terminal``: the planner's value beyond its horizon
+    (:func:`planner_terminal`); she answers with the scenario's q (SPEC 8). ``sigma``: the decision
+    indicator the planner assumes (default the scenario's; the oracle that knows her: hers)."""
+    cfg = tables.config
+    ns, q = tables.next_state, tables.terminal_reward
+    S, mL, _ = ns.shape
+    arrival = tables.arrival_goal
+    if model is None:
+        policy = torch.zeros(cfg.horizon, S, mL, dtype=q.dtype, device=q.device)
+        policy[..., KEEP] = 1.0
+    else:
+        VT = planner_terminal(tables, model, terminal, terminal_stages)
+        policy = fse_dp(ns, model, model, VT, cfg.sigma if sigma is None else sigma, cfg.lam, cfg.gamma, arrival,
+                        options, parallel).leader_policy
+    _, response = driver_best_response(ns, tables.driver_reward[true_type], q, policy, cfg.driver_sigma(true_type), cfg.lam,
+                                       cfg.gamma, arrival)
+    return Plan(policy, response)
+
+
+def reachable(next_state: torch.Tensor, x: int, steps: int) -> torch.Tensor:
+    """``[n]`` int64, sorted: the states reachable from ``x`` in at most ``steps`` steps (SPEC 8's X_set)."""
+    seen = torch.zeros(next_state.shape[0], dtype=torch.bool, device=next_state.device)
+    seen[x] = True
+    frontier = seen.clone()
+    for _ in range(steps):
+        nxt = torch.zeros_like(seen)
+        nxt[next_state[frontier].flatten()] = True
+        frontier = nxt & ~seen
+        seen |= nxt
+    return seen.nonzero().flatten()
+
+
+class XSet:
+    """SPEC 8's X_set of state ``at`` (:func:`reachable` within the horizon) as a game of its own: its states,
+    then one absorbing state of value 0 for what leaves it. A plan on it announces, and her answer answers,
+    at every (stage t, state t moves from ``at``) as the plan on every state does; its other states get
+    keep (:meth:`full`)."""
+
+    def __init__(self, tables, alive: torch.Tensor, at: int):
+        ns = tables.next_state
+        S, mL, mF = ns.shape
+        self.X, self.S = reachable(ns, at, tables.config.horizon), S
+        n = self.X.numel()
+        local = torch.full((S,), n, dtype=torch.long, device=ns.device)
+        local[self.X] = torch.arange(n, device=ns.device)
+        self.next_state = torch.cat([local[ns[self.X]], torch.full((1, mL, mF), n, device=ns.device)])
+        self.alive = torch.cat([alive[:, self.X], torch.ones_like(alive[:, :1])], 1)
+        goal = tables.arrival_goal
+        self.goal = int(local[goal]) if goal is not None and int(local[goal]) < n else None
+
+    def cut(self, t: torch.Tensor) -> torch.Tensor:
+        """``[..., S, mL, mF]`` -> ``[..., n + 1, mL, mF]`` (the absorbing state's row 0)."""
+        return torch.cat([t[..., self.X, :, :], torch.zeros_like(t[..., :1, :, :])], -3)
+
+    def cut_values(self, v: torch.Tensor) -> torch.Tensor:
+        """``[S]`` -> ``[n + 1]``."""
+        return torch.cat([v[self.X], torch.zeros_like(v[:1])])
+
+    def full(self, x: torch.Tensor) -> torch.Tensor:
+        """On every state: ``[T, n + 1, m]`` (a policy or an answer: keep elsewhere) or ``[T, n + 1]`` (values: 0)."""
+        out = torch.zeros(x.shape[0], self.S, *x.shape[2:], dtype=x.dtype, device=x.device)
+        if x.dim() == 3:
+            out[..., KEEP] = 1.0
+        out[:, self.X] = x[:, :-1]
+        return out
+
+
+def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor | None, true_type: int | None, step: int,
+                 options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, terminal: str = "none",
+                 terminal_stages: int = 0, at: int | None = None, sigma=None) -> Plan:
+    """:func:`~torchstack.drive.planning.make_plan` at episode ``step`` among traffic: the planner's model
+    ``model [S, mL, mF]`` with coefficients ``w_model [6]`` for the vehicles (None: driver-only, keep
+    everywhere), and the answer of driver ``true_type`` with her own utility among them.
+
+    ``true_type`` None: no answer is computed (the plan's response is keep; an assistant that only announces).
+    ``at``: solve only on the states reachable from state ``at`` within the horizon (SPEC 8's X_set,
+    :class:`XSet`; the plan and her answer at ``at`` are the same, and its cost no longer grows with the road);
+    the plan's other states then announce keep. ``sigma``: the decision indicator the planner assumes
+    (default the scenario's); she answers with her own (SPEC 17)."""
+    tables = road.tables
+    cfg, ns, q = tables.config, tables.next_state, tables.terminal_reward
+    alive = road.stages(step).alive
+    mL, mF = ns.shape[1:]
+    her = None if true_type is None else road.her_utility(true_type, step)
+    VT = q if model is None else planner_terminal(tables, model, terminal, terminal_stages)
+    g = None if model is None else road.utility(model, w_model, step)
+    goal, q_s, sub = tables.arrival_goal, q, None
+    if at is not None:  # the sub-game on X_set
+        sub = XSet(tables, alive, at)
+        ns, alive, goal = sub.next_state, sub.alive, sub.goal
+        q_s, VT = sub.cut_values(q), sub.cut_values(VT)
+        her = None if her is None else tuple(sub.cut(h) for h in her)
+        g = None if g is None else tuple(sub.cut(h) for h in g)
+    n = ns.shape[0]
+    if g is None:
+        policy = torch.zeros(cfg.horizon, n, mL, dtype=q.dtype, device=q.device)
+        policy[..., KEEP] = 1.0
+    else:
+        policy = fse_dp(ns, g, g, VT, cfg.sigma if sigma is None else sigma, cfg.lam, cfg.gamma, goal, options,
+                        parallel, alive=alive).leader_policy
+    if her is None:
+        response = torch.zeros(cfg.horizon, n, mF, dtype=q.dtype, device=q.device)
+        response[..., KEEP] = 1.0
+    else:
+        _, response = driver_best_response(ns, her, q_s, policy, cfg.driver_sigma(true_type), cfg.lam, cfg.gamma, goal,
+                                           alive=alive)
+    if sub is None:
+        return Plan(policy, response)
+    return Plan(sub.full(policy), sub.full(response))
+
+
+def traffic_planner(road: Road, model: torch.Tensor | None, w_model: torch.Tensor | None, true_type: int,
+                    options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, terminal: str = "none",
+                    terminal_stages: int = 0, local: bool = False, sigma=None):
+    """``(step, x) -> Plan``: :func:`traffic_plan` of one planner model and one driver. By default each
+    step's plan is made once, over every state (the vehicles of step k are where they are in every
+    drive, so every drive from every start shares it: what an evaluation over many starts wants);
+    ``local``: a plan on the states reachable from x at every step (one drive: its cost does not grow
+    with the road)."""
+    plans = {}
+
+    def plan(step: int, x: int) -> Plan:
+        if local:
+            return traffic_plan(road, model, w_model, true_type, step, options, parallel, terminal, terminal_stages, x,
+                                sigma)
+        if step not in plans:
+            plans[step] = traffic_plan(road, model, w_model, true_type, step, options, parallel, terminal,
+                                       terminal_stages, sigma=sigma)
+        return plans[step]
+    return plan
+
+
+def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSolverOptions = LeaderSolverOptions(),
+            parallel=LOCAL, terminal: str = "none", terminal_stages: int = 0, road: Road | None = None,
+            w: torch.Tensor | None = None, step: int = 0, at: int | None = None, sigma=None):
+    """The planner's FSE with driver model ``utility [S, mL, mF]`` as both players' utility (Alg. 4)
+    and rationality ``lam``: ``(announced y^L [T, S, mL], her V^F under the model [T+1, S], her
+    predicted response y^F [T, S, mF])``; ``terminal``: its value beyond the horizon
+    (:func:`~torchstack.drive.planning.planner_terminal`). Among traffic (``road``): the plan made at
+    episode ``step``, the model seeing the vehicles with coefficients ``w [6]``; with ``at``, on X_set of that
+    state (:class:`~torchstack.drive.traffic.XSet`: the same where its rows and the drive look; keep, 0 elsewhere).
+    ``sigma``: what the model assumes of her decisions (its learned engagement s_t, SPEC 17; default the scenario's)."""
+    cfg = tables.config
+    VT = planner_terminal(tables, utility, terminal, terminal_stages)
+    g, alive = (road.utility(utility, w, step), road.alive(step)) if among(road) else (utility, None)
+    ns, goal, sub = tables.next_state, tables.arrival_goal, None
+    if among(road) and at is not None:
+        sub = XSet(tables, alive, at)
+        ns, alive, goal, VT, g = sub.next_state, sub.alive, sub.goal, sub.cut_values(VT), tuple(sub.cut(h) for h in g)
+    fse = fse_dp(ns, g, g, VT, cfg.sigma if sigma is None else sigma, lam, cfg.gamma, goal, options, parallel,
+                 alive=alive)
+    if sub is None:
+        return fse.leader_policy, fse.driver_value, fse.driver_response
+    return sub.full(fse.leader_policy), sub.full(fse.driver_value), sub.full(fse.driver_response)
+
+
+def reaches(tables: Tables, policy: torch.Tensor, response: torch.Tensor, x: int, steps: int) -> bool:
+    """Whether the drive from ``x`` that a plan predicts (both players' first maxima at stage 0 of
+    ``policy [T, S, mL]`` and ``response [T, S, mF]``) reaches the goal within ``steps`` steps."""
+    goal = tables.goal_index
+    lead, her = policy[0].argmax(-1), response[0].argmax(-1)
+    for _ in range(steps):
+        if x == goal:
+            return True
+        x = int(tables.next_state[x, lead[x], her[x]])
+    return x == goal
+
+
+def progresses(road: Road, step: int, policy: torch.Tensor, response: torch.Tensor, x: int, steps: int) -> bool:
+    """Among traffic, what a plan made at ``step`` predicts over its horizon (stage tau at step + tau,
+    both players' first maxima, at most ``steps`` steps): the drive meets no vehicle, and it reaches
+    the goal or ends nearer to it than ``x`` (a plan is remade at every step, so that is all it says)."""
+    tables = road.tables
+    goal, collide = tables.goal_index, road.stages(step).collide
+    p_goal = int(tables.states[goal, 0])
+    x0 = x
+    for tau in range(min(steps, policy.shape[0])):
+        if x == goal:
+            return True
+        a, b = int(policy[tau, x].argmax()), int(response[tau, x].argmax())
+        if bool(collide[tau, x, a, b]):
+            return False
+        x = int(tables.next_state[x, a, b])
+    return x == goal or abs(int(tables.states[x, 0]) - p_goal) < abs(int(tables.states[x0, 0]) - p_goal)
+
+
+def continuation(tables: Tables, VF1: torch.Tensor, alive: torch.Tensor | None = None) -> torch.Tensor:
+    """gamma V^F_1(f(x, a, b)) ``[S, mL, mF]`` from her values at stage 1 ``[S]``; 0 where ``alive [S, mL, mF]``
+    is False (a move that meets a vehicle ends the drive)."""
+    V = tables.config.gamma * VF1[tables.next_state]
+    return V if alive is None else torch.where(alive, V, torch.zeros_like(V))
+
+
+def true_continuation(tables: Tables, k: int, policy: torch.Tensor, road: Road | None = None,
+                      step: int = 0) -> torch.Tensor:
+    """Her own gamma V^F_1(f(x, ., .)) ``[S, mL, mF]``: driver ``k`` (0-based) best-responding to the
+    announced ``policy [T, S, mL]`` with her true utility and the scenario's lambda (among traffic:
+    her own per-stage utilities for a plan made at ``step``)."""
+    cfg = tables.config
+    g, alive = (road.her_utility(k, step), road.alive(step)) if among(road) else (tables.driver_reward[k], None)
+    V, _ = driver_best_response(tables.next_state, g, tables.terminal_reward, policy,
+                                cfg.driver_sigma(k), cfg.lam, cfg.gamma, tables.arrival_goal, alive=alive)
+    return continuation(tables, V[1], None if alive is None else alive[0])
