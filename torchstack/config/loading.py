@@ -233,7 +233,8 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
 def config_from_json_dict(d: dict) -> Config:
     """Inverse of :meth:`Config.to_dict` (used by checkpoints and data files). A file written before
     a key existed gets the behaviour it was made with: ``crash_cost = "paper"``, ``plan.terminal_value
-    = "none"`` (issue 26), ``adapt.plan_choice = "adapted"`` (issue 29)."""
+    = "none"`` (before the defaults for roads longer than the horizon), ``adapt.plan_choice = "adapted"``
+    (before adaptation that does not hurt)."""
     d = dict(d)
     d.setdefault("crash_cost", "paper")
     if isinstance(d.get("plan"), dict):

@@ -142,10 +142,10 @@ class AdaptConfig:
     (the lowest held-out cross-entropy of 3, 10, 30, 100 over 5 seeds: docs/results.md, "Learning her engagement")."""
 
     plan_choice: str = "guarded"
-    """Which plan serves her after adaptation (issue 29, :mod:`torchstack.drive.choice`): ``guarded`` (the
-    default: among the plans of the models on the path from the meta parameters to the adapted ones, the
-    one the adapted model expects most of in the drives from every start; docs/results.md, "Adaptation
-    that does not hurt") or ``adapted`` (Alg. 3 as in the paper: the adapted model's; ``configs/paper.toml``).
+    """Which plan serves her after adaptation (adaptation that does not hurt,
+    :mod:`torchstack.drive.choice`): ``guarded`` (the default: among the plans of the models on the path
+    from the meta parameters to the adapted ones, the one the adapted model expects most of in the drives
+    from every start; docs/results.md, "Adaptation that does not hurt") or ``adapted`` (Alg. 3 as in the paper: the adapted model's; ``configs/paper.toml``).
     Among cars (scenario or IDM traffic) the adapted model plans; ``--sim highway`` without cars chooses on
     highway-env's planning tables."""
     plan_candidates: int = 5
@@ -213,7 +213,7 @@ EXPLORATION = ("info", "none", "epsilon")
 
 @dataclass(frozen=True)
 class OnlineConfig:
-    """Online adaptation from her own drives, with safe information gathering (SPEC 12, issue 18).
+    """Online adaptation from her own drives, with safe information gathering (SPEC 12).
 
     The defaults of ``explore`` and ``weight`` come from the study of docs/results.md ("Learning
     from her own drives")."""
@@ -274,8 +274,8 @@ class SolverConfig:
     """The global solve of the leader subproblem (SPEC 4, paper eq. 8; docs/solver.md), used by the
     DP of training, adaptation, planning and evaluation. The defaults are the solver's (and
     docs/results.md's); ``grid = "float32"`` with ``tolerance = 1e-9`` is the faster setting that
-    issue 20 measured (1.05-1.18x on a meta iteration or a planning step, docs/performance.md), with
-    which results move."""
+    the leader-solve speed round measured (1.05-1.18x on a meta iteration or a planning step,
+    docs/performance.md), with which results move."""
 
     grid: str = "float64"
     """Precision of the grid values, which only pick the candidates (their values are computed again
@@ -297,10 +297,11 @@ class SolverConfig:
     kernel: str = "torch"
     """The refinement's implementation: ``torch`` (batched tensor operations) or ``numba`` (one
     compiled loop per candidate, the optional extra ``.[fast]``; the same search, answers that differ
-    by rounding, so results move: docs/performance.md, issue 30)."""
+    by rounding, so results move: docs/performance.md, "The refinement compiled")."""
     warm_every: int = 0
-    """Meta-training's guarded warm starts (issue 30, docs/solver.md): each meta iteration's leader subproblems
-    solved from the previous iteration's answers, a cold DP every this many iterations; 0: every DP cold."""
+    """Meta-training's guarded warm starts (docs/solver.md, "Guarded warm starts"): each meta iteration's
+    leader subproblems solved from the previous iteration's answers, a cold DP every this many iterations;
+    0: every DP cold."""
 
     def require_kernel(self) -> "SolverConfig":
         """Self, or a one-line :class:`ConfigError` where ``kernel = "numba"`` and Numba is not installed
