@@ -63,6 +63,18 @@ def test_traffic_is_validated_in_one_line():
             load_config(None, [f"traffic={bad}"])
 
 
+def test_a_vehicle_faster_than_the_scenarios_speeds_is_refused_in_one_line():
+    # the paper's scenario has speeds 0..2; a vehicle at 9 cells a step was accepted
+    with pytest.raises(ConfigError) as e:
+        load_config(None, ["traffic=[[1,0,9]]"])
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith("traffic[0]:") and "0..2" in msg, msg
+    assert load_config(None, ["traffic=[[1,0,2]]"]).scenario.traffic == ((1, 0, 2),)  # the fastest allowed
+    # the random layouts' vehicles too, refused under their own key (not as a drawn layout's traffic[i])
+    with pytest.raises(ConfigError, match=r"^layouts\.speeds: .*0\.\.2"):
+        load_config(None, ["layouts.count=2", "layouts.speeds=[0,3]"])
+
+
 def test_vehicles_drive_at_their_speed_and_leave_the_road():
     sc = scenario()
     assert vehicles_at(sc, 0).tolist() == [list(c) for c in TRAFFIC]
@@ -122,7 +134,7 @@ def test_no_traffic_no_stage_tables_and_alg4_unchanged():
         start = state_index(t.config, (0, 1, 0))
         static = run_episode(t, make_plan(t, t.driver_reward[k], k), k, start, 15)
         # a traffic scenario whose only vehicle left the road before the drive: the same drive
-        gone = build_tables(scenario(traffic=((9, 2, 3),)))
+        gone = build_tables(scenario(traffic=((9, 2, 2),)))
         moving = Road(gone)
         ep = run_traffic_episode(moving, lambda step, x: traffic_plan(moving, gone.driver_reward[k],
                                  driver_coefficients(gone, k), k, step + 1), k, start, 15)
@@ -305,3 +317,46 @@ def test_the_env_among_traffic_observes_the_vehicles_and_the_assistant_drives_as
     env.unwrapped.announce(None)
     _, _, terminated, truncated, info = env.step(5)  # stop: she stays, and it meets her
     assert info["crashed"] and terminated and not truncated
+
+
+def _labels_inside_their_boxes(fig, ax):
+    """Each white speed label of the axes (a vehicle's, or the car's) lies within the box drawn under it,
+    measured in the rendered figure (pixels)."""
+    from matplotlib.patches import Rectangle
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    boxes = [r.get_window_extent(renderer) for r in ax.patches if isinstance(r, Rectangle) and r.get_zorder() == 6]
+    labels = [t for t in ax.texts if t.get_zorder() == 7]
+    assert labels, "no speed labels drawn"
+    for t in labels:
+        e = t.get_window_extent(renderer)
+        box = min(boxes, key=lambda b: abs((b.x0 + b.x1) / 2 - (e.x0 + e.x1) / 2)
+                  + abs((b.y0 + b.y1) / 2 - (e.y0 + e.y1) / 2))
+        assert box.x0 <= e.x0 and e.x1 <= box.x1 and box.y0 <= e.y0 and e.y1 <= box.y1, \
+            (t.get_text(), tuple(e.extents), tuple(box.extents))
+
+
+@pytest.mark.parametrize("velocities", [3, 4, 6, 10])
+def test_the_fastest_vehicles_speed_label_fits_its_box(velocities, monkeypatch):
+    """The figures (the env's frames, the drive strips of evaluate.py and adapt.py) label each vehicle, and
+    the car, with its speed inside its box; at the fastest speed a scenario allows the label overflowed."""
+    import matplotlib.pyplot as plt
+
+    from torchstack import plots
+    from torchstack.drive.render import new_figure, render_frame
+    v = velocities - 1
+    sc = scenario(traffic=((2, 0, v),), velocities=velocities).validate()
+    fast = state_index(sc, (1, 2, v))
+    fig = new_figure(sc)
+    render_frame(fig, sc, [fast], 0, None)
+    _labels_inside_their_boxes(fig, fig.axes[0])
+    plt.close(fig)
+    seen = []
+
+    def check(fig, path):
+        _labels_inside_their_boxes(fig, fig.axes[0])
+        seen.append(path)
+        plt.close(fig)
+    monkeypatch.setattr(plots, "_save", check)
+    plots.save_drive_strip("strip.png", sc, [fast])
+    assert seen == ["strip.png"]

@@ -50,6 +50,9 @@ class Config:
         if self.layouts.count and not all(d.has_coefficients for d in self.scenario.driver_types):
             raise ConfigError("layouts.count: a driver given by her utility table has it for one layout only; "
                               "random layouts need drivers given by coefficients")
+        if self.layouts.count and max(self.layouts.speeds) >= self.scenario.velocities:
+            raise ConfigError(f"layouts.speeds: {list(self.layouts.speeds)} has a vehicle faster than the scenario's "
+                              f"speeds (v in 0..{self.scenario.velocities - 1})")
         return self
 
     @property

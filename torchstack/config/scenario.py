@@ -208,6 +208,9 @@ class ScenarioConfig:
                                   f"y in 0..{self.lanes - 1})")
             if c[2] < 0:
                 raise ConfigError(f"traffic[{i}]: speed v = {c[2]} must be >= 0 (vehicles drive forward or stand)")
+            if c[2] >= self.velocities:
+                raise ConfigError(f"traffic[{i}]: speed v = {c[2]} is faster than the scenario's speeds "
+                                  f"(v in 0..{self.velocities - 1})")
             if tuple(c[:2]) in blocked:
                 raise ConfigError(f"traffic[{i}]: {list(c)} is on an obstacle cell")
             if tuple(c[:2]) == tuple(self.goal[:2]):

@@ -27,6 +27,13 @@ def draw_road(ax, scenario):
     ax.set_aspect("equal")
 
 
+def speed_label(v: int) -> str:
+    """The label of a car or vehicle box: ``o`` standing, one ``>`` per cell a step up to 3, beyond that the
+    number (``5>``), which still fits the box."""
+    v = int(v)
+    return "o" if v == 0 else ">" * v if v <= 3 else f"{v}>"
+
+
 def draw_vehicles(ax, scenario, step: int):
     """The other vehicles (SPEC 14) where they are at episode ``step``: red boxes with their speed."""
     import matplotlib.pyplot as plt
@@ -34,7 +41,7 @@ def draw_vehicles(ax, scenario, step: int):
         q = p + step * v
         if q < scenario.positions:
             ax.add_patch(plt.Rectangle((q - 0.35, y - 0.22), 0.7, 0.44, color="tab:red", zorder=6))
-            ax.annotate(">" * v if v else "o", (q, y), ha="center", va="center", color="white", fontsize=8, zorder=7)
+            ax.annotate(speed_label(v), (q, y), ha="center", va="center", color="white", fontsize=8, zorder=7)
 
 
 def render_text(scenario: ScenarioConfig, trail: list, step: int, last) -> str:
@@ -90,7 +97,7 @@ def render_frame(fig, scenario: ScenarioConfig, trail: list, step: int, last) ->
         ax.plot(pts[:, 0], pts[:, 1], "-", color="tab:blue", lw=2, alpha=0.5)
         p, y, v = pts[-1]
         ax.add_patch(plt.Rectangle((p - 0.35, y - 0.22), 0.7, 0.44, color="tab:blue", zorder=6))
-        ax.annotate(">" * int(v) if v else "o", (p, y), ha="center", va="center", color="white", fontsize=9,
+        ax.annotate(speed_label(v), (p, y), ha="center", va="center", color="white", fontsize=9,
                     fontweight="bold", zorder=7)
     title = f"step {step}"
     if last is not None:
