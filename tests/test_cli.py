@@ -205,7 +205,7 @@ def test_bad_inputs_get_one_line_and_exit_2(trained, tmp_path):
         ("adapt.py", ["--type", "x", "--ckpt", ck, *data], "--type 'x'"),
         ("adapt.py", ["--type", 3, "--ckpt", d / "missing.pt", *data], "does not exist"),
         ("adapt.py", ["--type", 3, "--ckpt", trunc, *data], "truncated or corrupt"),
-        ("evaluate.py", ["--ckpt", junk, *data, "--out", tmp_path / "o"], "truncated or corrupt"),
+        ("evaluate.py", ["--ckpt", junk, *data, "--out", tmp_path / "o"], "not a torchstack checkpoint"),
         ("adapt.py", ["--type", 3, "--ckpt", tmp_path / "v99.pt", *data], "format version 99"),
         ("adapt.py", ["--type", 3, "--ckpt", ck, "--set", "lam=5", *data], "made for another scenario"),
         ("adapt.py", ["--type", 3, "--ckpt", ck, "--start", "12,0,0", *data], "off the road"),

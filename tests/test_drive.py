@@ -277,6 +277,43 @@ def test_bad_or_foreign_recordings_give_one_line_and_stay_untouched(capsys, driv
     assert not list(tmp_path.glob("*.adapted.pt"))
 
 
+def test_a_file_that_is_no_torchstack_file_is_named_so_without_the_internal_exception(capsys, drive_main, adapt_main,
+                                                                                      meta, tmp_path, first_drive):
+    """A text file (or any file torch.save did not write) given as a recording, a checkpoint or a profile: the one
+    line says what it is not, and a cut file that it is truncated or corrupt, with no exception text of torch's
+    or pickle's in parentheses (it said "truncated or corrupt (pop from empty list)")."""
+    notes = tmp_path / "notes.txt"
+    notes.write_text("0 1 2\nher drives, typed by hand\n")
+    words = tmp_path / "words.txt"
+    words.write_text("hello\n")
+    empty = tmp_path / "empty.pt"
+    empty.write_bytes(b"")
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes((first_drive[0] / "her.drives.pt").read_bytes()[:300])
+    keys = tmp_path / "k.keys"
+    keys.write_text("keep\n")
+    for path, says in ((notes, "is not a torchstack drive recording"), (words, "is not a torchstack drive recording"),
+                       (empty, "is empty"), (cut, "is truncated or corrupt")):
+        code, _, err = _cli(capsys, adapt_main, ["--ckpt", meta, "--drives", path, "--out", tmp_path], "adapt.py")
+        assert code == 2 and err == f"adapt.py: error: recording {str(path)!r} {says}\n", err
+    code, _, err = _cli(capsys, adapt_main, ["--ckpt", notes, "--drives", first_drive[0] / "her.drives.pt", "--out",
+                                             tmp_path], "adapt.py")
+    assert code == 2 and err == f"adapt.py: error: checkpoint {str(notes)!r} is not a torchstack checkpoint\n", err
+    code, _, err = _cli(capsys, drive_main, ["--ckpt", meta, "--keys", keys, "--headless", "--profile", words])
+    assert code == 2 and err == f"drive.py: error: profile {str(words)!r} is not a torchstack profile\n", err
+    # a recording of the right format whose insides are broken: what is wrong, not Python's exception
+    from torchstack.checkpoint import save_atomic
+    good = torch.load(first_drive[0] / "her.drives.pt", weights_only=True)
+    no_plans, drives_a_number = tmp_path / "no_plans.pt", tmp_path / "drives_a_number.pt"
+    save_atomic({k: v for k, v in good.items() if k != "policies"}, no_plans)
+    save_atomic({**good, "drives": 3}, drives_a_number)
+    for path, says in ((no_plans, "is broken: it has no 'policies' field"),
+                       (drives_a_number, "is broken: a field does not hold what a drive recording holds")):
+        code, _, err = _cli(capsys, adapt_main, ["--ckpt", meta, "--drives", path, "--out", tmp_path], "adapt.py")
+        assert code == 2 and err == f"adapt.py: error: recording {str(path)!r} {says}\n", err
+    assert not list(tmp_path.glob("*.adapted.pt"))
+
+
 def test_without_a_display_or_pygame_it_says_so_in_one_line(capsys, drive_main, meta, monkeypatch):
     for name in ("DISPLAY", "WAYLAND_DISPLAY", "SDL_VIDEODRIVER"):
         monkeypatch.delenv(name, raising=False)

@@ -46,18 +46,30 @@ def save_atomic(obj, path: str) -> None:
         raise
 
 
+TORCH_ZIP = b"PK\x03\x04"
+"""How every file :func:`save_atomic` writes begins (``torch.save``'s zip archive)."""
+
+
 def _load(path: str, what: str) -> dict:
+    """The dict in the torchstack file ``path``; CheckpointError in one line, in the user's terms (never the
+    text of torch's or pickle's exception), where it is missing, empty, not such a file, or cut or damaged."""
+    noun = "drive recording" if what == "recording" else what
     if not os.path.exists(path):
         raise CheckpointError(f"{what} {path!r} does not exist")
     if not os.path.isfile(path):
         raise CheckpointError(f"{what} {path!r} is not a file")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated, corrupt, or not a torch file at all
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(f"{what} {path!r} is truncated or corrupt ({first[:120]})") from None
+    except Exception:  # truncated, corrupt, or not a torch file at all
+        with open(path, "rb") as f:
+            head = f.read(len(TORCH_ZIP))
+        if not head:
+            raise CheckpointError(f"{what} {path!r} is empty") from None
+        if head != TORCH_ZIP:  # a text file, or anything else torch.save did not write
+            raise CheckpointError(f"{what} {path!r} is not a torchstack {noun}") from None
+        raise CheckpointError(f"{what} {path!r} is truncated or corrupt") from None
     if not isinstance(obj, dict):
-        raise CheckpointError(f"{what} {path!r} is not a torchstack file")
+        raise CheckpointError(f"{what} {path!r} is not a torchstack {noun}")
     return obj
 
 

@@ -30,6 +30,10 @@ class RecordingError(ValueError):
     """A recording that cannot be used; the message says why (without the file's name)."""
 
 
+def _broken(why: str) -> RecordingError:
+    return RecordingError(f"is broken: {why}")
+
+
 def scenario_of(config) -> dict:
     """The scenario a recording was driven on: the config without its option tables and seed."""
     return {k: v for k, v in Config(scenario=config).to_dict().items() if k not in (*SECTIONS, "seed")}
@@ -122,47 +126,51 @@ class Recording:
             raise RecordingError("was driven on another scenario (a recording holds one road and its layout)")
         try:
             rec._fill(d)
-        except (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError) as e:
-            raise RecordingError(f"is broken ({type(e).__name__}: {str(e)[:100]})") from None
+        except RecordingError:
+            raise
+        except KeyError as e:  # a field the format has is missing
+            raise RecordingError(f"is broken: it has no {e.args[0]!r} field") from None
+        except (TypeError, ValueError, AttributeError, IndexError, RuntimeError):  # a field of another kind
+            raise RecordingError("is broken: a field does not hold what a drive recording holds") from None
         return rec
 
     def _fill(self, d: dict) -> None:
         S, mL = self.tables.next_state.shape[:2]
         rows = d["rows"]
         if set(rows) != set(COLUMNS):
-            raise ValueError(f"its rows have the columns {sorted(rows)}")
+            raise _broken(f"its rows have the columns {sorted(rows)}")
         N = rows["drive"].shape[0]
         for k, dt in COLUMNS.items():
             v = rows[k]
             want = (N, mL) if k == "leader" else (N, 6) if k == "coefficients" else (N,)
             if not isinstance(v, torch.Tensor) or tuple(v.shape) != want or v.dtype != (dt or torch.float64):
-                raise ValueError(f"column {k} is not a {want} tensor of {dt or torch.float64}")
+                raise _broken(f"column {k} is not a {want} tensor of {dt or torch.float64}")
         P = d["policies"].shape[0]
         if tuple(d["policies"].shape) != (P, *self.policies.shape[1:]) or tuple(d["plan_steps"].shape) != (P,):
-            raise ValueError(f"its plans are not [P, {', '.join(map(str, self.policies.shape[1:]))}]")
+            raise _broken(f"its plans are not [P, {', '.join(map(str, self.policies.shape[1:]))}]")
         drives = list(d["drives"])
         checks = {"drive": (1, len(drives)), "state": (0, S - 1), "next_state": (0, S - 1), "plan": (0, P - 1),
                   "action": (0, 5), "assistant": (0, mL - 1), "step": (0, 10 ** 9)}
         for k, (lo, hi) in checks.items():
             if N and not (int(rows[k].min()) >= lo and int(rows[k].max()) <= hi):
-                raise ValueError(f"column {k} is outside {lo}..{hi}")
+                raise _broken(f"column {k} is outside {lo}..{hi}")
         u = rows["leader"]
         if N and not (bool((u >= -1e-9).all()) and bool(((u.sum(1) - 1).abs() <= 1e-6).all())):
-            raise ValueError("an announced strategy is not a distribution")
+            raise _broken("an announced strategy is not a distribution")
         if [int(dr["drive"]) for dr in drives] != list(range(1, len(drives) + 1)):
-            raise ValueError("its drives are not numbered 1..D")
+            raise _broken("its drives are not numbered 1..D")
         if any(int((rows["drive"] == dr["drive"]).sum()) != int(dr["steps"]) for dr in drives):
-            raise ValueError("its drives' step counts differ from their rows")
+            raise _broken("its drives' step counts differ from their rows")
         if N and bool((rows["drive"][1:] < rows["drive"][:-1]).any()):
-            raise ValueError("its rows are not in the order of the drives")
+            raise _broken("its rows are not in the order of the drives")
         self.drives, self.rows = drives, {k: rows[k] for k in COLUMNS}
         self.policies, self.plan_steps = d["policies"].to(torch.float64), d["plan_steps"].to(torch.long)
         self.model, self.params, self.log_lam = d["model"], list(d["params"]), d["log_lam"].reshape(())
         self.engaged = bool(d.get("engaged", False))  # a file written before the key: s fixed at sigma
         if self.engaged and len(self.params) < 2:
-            raise ValueError("it says her engagement is learned but holds no logits of it")
+            raise _broken("it says her engagement is learned but holds no logits of it")
         if drives and not all(isinstance(p, torch.Tensor) and bool(torch.isfinite(p).all()) for p in self.params):
-            raise ValueError("its parameters are not finite tensors")
+            raise _broken("its parameters are not finite tensors")
 
     # ------------------------------------------------------------------ the rows as data
 
