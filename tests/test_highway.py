@@ -336,3 +336,29 @@ def test_idm_traffic_is_highway_envs_own_and_the_assistant_sees_it_as_traffic():
     again = make(cfg, (0, 0, 0))
     again.reset(seed=3)
     assert again.unwrapped.abstract() == u.abstract()
+
+
+
+def test_a_rendered_drive_without_a_display_prints_nothing_on_stderr(capfd, monkeypatch):
+    """adapt.py --sim highway --video on a machine without a display: highway-env's offscreen frames come from
+    SDL's offscreen driver, and nothing is printed on the way (SDL, looking for a Wayland display first, printed
+    "error: XDG_RUNTIME_DIR is invalid or not set in the environment." on a run that succeeded). The frames are
+    not black (as with SDL_VIDEODRIVER=dummy), and the variable is not left set for the rest of the process."""
+    import os
+
+    import pygame
+
+    from torchstack.drive.highway_drive import HighwayAssistant
+    for name in ("DISPLAY", "WAYLAND_DISPLAY", "SDL_VIDEODRIVER", "XDG_RUNTIME_DIR"):
+        monkeypatch.delenv(name, raising=False)
+    pygame.display.quit()  # SDL's video starts afresh in this drive, as in a new process
+    ha = HighwayAssistant(load_config(None, ["obstacles=[]", "positions=6", "goal=[5,0,0]"]))
+    capfd.readouterr()
+    try:
+        ep = ha.drive(ha.model_of("oracle", 0, None, None), 0, (0, 0, 0), max_steps=2, render=True)
+        out, err = capfd.readouterr()
+        assert err == "", err
+    finally:
+        pygame.display.quit()
+    assert len(ep.frames) >= 2 and float(ep.frames[0].mean()) > 20  # highway-env's road drawn, not black frames
+    assert "SDL_VIDEODRIVER" not in os.environ  # the variable is gone again

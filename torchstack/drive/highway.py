@@ -28,7 +28,9 @@ the road), y = its nearest lane, v = the nearest speed index of its speed along 
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
 
 import gymnasium
 import numpy as np
@@ -254,6 +256,30 @@ class TorchstackHighwayEnv(AbstractEnv):
         state, traffic = self.abstract()
         return {"crashed": bool(self.vehicle.crashed), "reached": self.at_goal(), "state": state, "traffic": traffic,
                 "speed": float(self.vehicle.speed)}
+
+    def render(self):
+        """highway-env's frame. Its first offscreen frame starts SDL's video; without a display SDL tries Wayland
+        first, prints "error: XDG_RUNTIME_DIR is invalid or not set in the environment." (on a run that succeeds)
+        and ends on its offscreen driver: that driver is named for that start (not ``dummy``, with which
+        highway-env draws black frames), and only where no display and no driver are set."""
+        if self.viewer is not None or self.render_mode == "human":
+            return super().render()
+        with _offscreen_video():
+            return super().render()
+
+
+@contextlib.contextmanager
+def _offscreen_video():
+    """``SDL_VIDEODRIVER=offscreen`` while SDL's video starts, where no display (X11 or Wayland) and no driver is
+    set; the environment as it was afterwards (SDL reads the variable only when its video starts)."""
+    here = not any(os.environ.get(k) for k in ("SDL_VIDEODRIVER", "DISPLAY", "WAYLAND_DISPLAY"))
+    if here:
+        os.environ["SDL_VIDEODRIVER"] = "offscreen"
+    try:
+        yield
+    finally:
+        if here:
+            os.environ.pop("SDL_VIDEODRIVER", None)
 
 
 def highway_config(config: Config) -> Config:
