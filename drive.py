@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""A person drives with the assistant (SPEC 16): a window, her keys, online adaptation to her after every step.
+"""A person drives with the assistant: a window, her keys, online adaptation to her after every step.
 
 ``python drive.py --ckpt checkpoints/meta.pt --record her.drives.pt`` opens a window on the road (pygame-ce:
 ``pip install -e '.[highway]'``). At every step the assistant announces its action, she presses a key for
@@ -38,7 +38,7 @@ def parse_args(argv=None):
     p.add_argument("--start", help="start state p,y,v (default: the --type's start, else type 1's)")
     p.add_argument("--record", metavar="FILE", help="record every row of her drives in FILE (atomically after every "
                                                     "step; an existing recording is continued, her next drive)")
-    p.add_argument("--profile", metavar="FILE", help="her driver profile (SPEC 12): read if it exists (her learning "
+    p.add_argument("--profile", metavar="FILE", help="her driver profile (what was learned of her so far): read if it exists (her learning "
                                                      "goes on from it), written after the drive")
     p.add_argument("--keys", metavar="FILE", help="play the actions of FILE (one a line: keep, accelerate, decelerate, "
                                                   "left, right, stop; # comments) instead of her keys")
@@ -47,7 +47,7 @@ def parse_args(argv=None):
                                                                 "each scripted key is played after S seconds")
     p.add_argument("--headless", action="store_true", help="with --keys: no window, even where there is a display")
     p.add_argument("--sim", choices=("grid", "highway"), default="grid",
-                   help="where the car drives: the game's grid (default) or highway-env (SPEC 15: the assistant "
+                   help="where the car drives: the game's grid (default) or highway-env (the assistant "
                         "plans on the abstraction of each highway-env state; among cars without --record and --profile)")
     p.add_argument("--seed", type=int, help="seed of the announcements' random parts (default: the scenario's)")
     p.add_argument("--threads", type=int, default=1, help="torch's CPU threads (default 1: a step's tensors are small, "

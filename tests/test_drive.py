@@ -344,6 +344,41 @@ def test_a_frame_renders_without_a_display(setting, tmp_path):
     assert at(0, 1, 0.3, 0.2) == CAR and at(9, 0, 0.1, 0.1) == GOAL and at(3, 0) == OBSTACLE
 
 
+def test_what_she_reads_cites_no_spec(setting, monkeypatch, capsys, first_drive):
+    """A participant has no SPEC: the window's texts (driving, exploring, under the guard, after a step, at the end
+    of each outcome), the key legend, drive.py's prints of a drive and its --help say it in plain words."""
+    pytest.importorskip("pygame")
+    from torchstack.drive import window
+    from torchstack.drive.keys import legend
+    config, *_ = setting
+    sc = config.scenario
+    trail = [state_index(sc, (0, 1, 0)), state_index(sc, (1, 1, 1))]
+    shown = []
+    draw_text = window._text
+    monkeypatch.setattr(window, "_text", lambda pygame, surface, text, *a, **k: shown.append(text)
+                        or draw_text(pygame, surface, text, *a, **k))
+    w = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]
+    frames = [window.Frame(sc, 1, 1, 15, trail, [0.6, 0.4, 0, 0, 0, 0], 0, explored=True, last=(0, 1, False),
+                           coefficients=w, meta=w, true=w, step_time=2.0),
+              window.Frame(sc, 1, 1, 15, trail, [0, 1, 0, 0, 0, 0], 1, fallback=True, last=(1, 0, True))]
+    frames += [window.Frame(sc, 2, 1, 15, trail, last=(0, 0, False), outcome=o, coefficients=w, meta=w)
+               for o in window.OUTCOMES]
+    for f in frames:
+        window.render(f)
+    assert len(shown) > 40 and "Your move" in " ".join(shown)
+    said = shown + legend() + list(window.OUTCOMES.values())
+    assert not [t for t in said if "SPEC" in t], [t for t in said if "SPEC" in t]
+    _, r = first_drive
+    assert "SPEC" not in r.stdout + r.stderr, r.stdout
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("drive_help", ROOT / "drive.py")
+    drive = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(drive)
+    with pytest.raises(SystemExit):
+        drive.parse_args(["--help"])
+    assert "SPEC" not in capsys.readouterr().out
+
+
 @pytest.fixture
 def xvfb():
     """A virtual X display for the window test (started here, stopped after)."""

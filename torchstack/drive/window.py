@@ -164,7 +164,7 @@ def _panel(pygame, surface, f: Frame, x, y):
               + ("   (a mix, to learn about you)" if f.explored else "")
               + ("   (the meta model's plan: the guard)" if f.fallback else ""), (x, y + 34))
         wait = "press a key" + (f" (after {f.step_time:g} s: keep)" if f.step_time else "")
-        _text(pygame, surface, f"Your move: {wait}. Your action and the assistant's add up (SPEC 2).", (x, y + 58))
+        _text(pygame, surface, f"Your move: {wait}. Your action and the assistant's add up: both move the car.", (x, y + 58))
     else:
         good = f.outcome == "goal"
         _text(pygame, surface, f"Drive {f.drive} {OUTCOMES.get(f.outcome, f.outcome)} after {f.step} steps",
