@@ -279,6 +279,43 @@ def test_bad_or_foreign_recordings_give_one_line_and_stay_untouched(capsys, driv
     assert not list(tmp_path.glob("*.adapted.pt"))
 
 
+def test_a_file_that_is_no_torchstack_file_is_named_so_without_the_internal_exception(capsys, drive_main, adapt_main,
+                                                                                      meta, tmp_path, first_drive):
+    """A text file (or any file torch.save did not write) given as a recording, a checkpoint or a profile: the one
+    line says what it is not, and a cut file that it is truncated or corrupt, with no exception text of torch's
+    or pickle's in parentheses (it said "truncated or corrupt (pop from empty list)")."""
+    notes = tmp_path / "notes.txt"
+    notes.write_text("0 1 2\nher drives, typed by hand\n")
+    words = tmp_path / "words.txt"
+    words.write_text("hello\n")
+    empty = tmp_path / "empty.pt"
+    empty.write_bytes(b"")
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes((first_drive[0] / "her.drives.pt").read_bytes()[:300])
+    keys = tmp_path / "k.keys"
+    keys.write_text("keep\n")
+    for path, says in ((notes, "is not a torchstack drive recording"), (words, "is not a torchstack drive recording"),
+                       (empty, "is empty"), (cut, "is truncated or corrupt")):
+        code, _, err = _cli(capsys, adapt_main, ["--ckpt", meta, "--drives", path, "--out", tmp_path], "adapt.py")
+        assert code == 2 and err == f"adapt.py: error: recording {str(path)!r} {says}\n", err
+    code, _, err = _cli(capsys, adapt_main, ["--ckpt", notes, "--drives", first_drive[0] / "her.drives.pt", "--out",
+                                             tmp_path], "adapt.py")
+    assert code == 2 and err == f"adapt.py: error: checkpoint {str(notes)!r} is not a torchstack checkpoint\n", err
+    code, _, err = _cli(capsys, drive_main, ["--ckpt", meta, "--keys", keys, "--headless", "--profile", words])
+    assert code == 2 and err == f"drive.py: error: profile {str(words)!r} is not a torchstack profile\n", err
+    # a recording of the right format whose insides are broken: what is wrong, not Python's exception
+    from torchstack.checkpoint import save_atomic
+    good = torch.load(first_drive[0] / "her.drives.pt", weights_only=True)
+    no_plans, drives_a_number = tmp_path / "no_plans.pt", tmp_path / "drives_a_number.pt"
+    save_atomic({k: v for k, v in good.items() if k != "policies"}, no_plans)
+    save_atomic({**good, "drives": 3}, drives_a_number)
+    for path, says in ((no_plans, "is broken: it has no 'policies' field"),
+                       (drives_a_number, "is broken: a field does not hold what a drive recording holds")):
+        code, _, err = _cli(capsys, adapt_main, ["--ckpt", meta, "--drives", path, "--out", tmp_path], "adapt.py")
+        assert code == 2 and err == f"adapt.py: error: recording {str(path)!r} {says}\n", err
+    assert not list(tmp_path.glob("*.adapted.pt"))
+
+
 def test_without_a_display_or_pygame_it_says_so_in_one_line(capsys, drive_main, meta, monkeypatch):
     for name in ("DISPLAY", "WAYLAND_DISPLAY", "SDL_VIDEODRIVER"):
         monkeypatch.delenv(name, raising=False)
@@ -307,6 +344,41 @@ def test_a_frame_renders_without_a_display(setting, tmp_path):
     def at(p, y, dx=0.5, dy=0.5):
         return tuple(surface.get_at((int(x0 + (p + dx) * cell), int(y0 + (sc.lanes - 1 - y + dy) * cell))))[:3]
     assert at(0, 1, 0.3, 0.2) == CAR and at(9, 0, 0.1, 0.1) == GOAL and at(3, 0) == OBSTACLE
+
+
+def test_what_she_reads_cites_no_spec(setting, monkeypatch, capsys, first_drive):
+    """A participant has no SPEC: the window's texts (driving, exploring, under the guard, after a step, at the end
+    of each outcome), the key legend, drive.py's prints of a drive and its --help say it in plain words."""
+    pytest.importorskip("pygame")
+    from torchstack.drive import window
+    from torchstack.drive.keys import legend
+    config, *_ = setting
+    sc = config.scenario
+    trail = [state_index(sc, (0, 1, 0)), state_index(sc, (1, 1, 1))]
+    shown = []
+    draw_text = window._text
+    monkeypatch.setattr(window, "_text", lambda pygame, surface, text, *a, **k: shown.append(text)
+                        or draw_text(pygame, surface, text, *a, **k))
+    w = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]
+    frames = [window.Frame(sc, 1, 1, 15, trail, [0.6, 0.4, 0, 0, 0, 0], 0, explored=True, last=(0, 1, False),
+                           coefficients=w, meta=w, true=w, step_time=2.0),
+              window.Frame(sc, 1, 1, 15, trail, [0, 1, 0, 0, 0, 0], 1, fallback=True, last=(1, 0, True))]
+    frames += [window.Frame(sc, 2, 1, 15, trail, last=(0, 0, False), outcome=o, coefficients=w, meta=w)
+               for o in window.OUTCOMES]
+    for f in frames:
+        window.render(f)
+    assert len(shown) > 40 and "Your move" in " ".join(shown)
+    said = shown + legend() + list(window.OUTCOMES.values())
+    assert not [t for t in said if "SPEC" in t], [t for t in said if "SPEC" in t]
+    _, r = first_drive
+    assert "SPEC" not in r.stdout + r.stderr, r.stdout
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("drive_help", ROOT / "drive.py")
+    drive = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(drive)
+    with pytest.raises(SystemExit):
+        drive.parse_args(["--help"])
+    assert "SPEC" not in capsys.readouterr().out
 
 
 @pytest.fixture

@@ -50,6 +50,9 @@ class Config:
         if self.layouts.count and not all(d.has_coefficients for d in self.scenario.driver_types):
             raise ConfigError("layouts.count: a driver given by her utility table has it for one layout only; "
                               "random layouts need drivers given by coefficients")
+        if self.layouts.count and max(self.layouts.speeds) >= self.scenario.velocities:
+            raise ConfigError(f"layouts.speeds: {list(self.layouts.speeds)} has a vehicle faster than the scenario's "
+                              f"speeds (v in 0..{self.scenario.velocities - 1})")
         return self
 
     @property
@@ -233,7 +236,8 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
 def config_from_json_dict(d: dict) -> Config:
     """Inverse of :meth:`Config.to_dict` (used by checkpoints and data files). A file written before
     a key existed gets the behaviour it was made with: ``crash_cost = "paper"``, ``plan.terminal_value
-    = "none"`` (issue 26), ``adapt.plan_choice = "adapted"`` (issue 29)."""
+    = "none"`` (before the defaults for roads longer than the horizon), ``adapt.plan_choice = "adapted"``
+    (before adaptation that does not hurt)."""
     d = dict(d)
     d.setdefault("crash_cost", "paper")
     if isinstance(d.get("plan"), dict):
