@@ -307,8 +307,8 @@ def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, p
             params=None, seed: int = 0):
     """The records of one driver's drives from ``starts`` in a row under one scheme: a fixed plan (among
     traffic, ``road``: a planner of a new plan every step), or ``online`` (SPEC 12: learning from her rows as
-    she drives, :class:`torchstack.drive.online_assistant.OnlineAssistant`); with ``sim`` (a
-    :class:`~torchstack.drive.highway_drive.HighwayAssistant`) the drives are highway-env's, the scheme's model
+    she drives, :class:`torchstack.drive.online.assistant.OnlineAssistant`); with ``sim`` (a
+    :class:`~torchstack.worlds.highway.HighwayAssistant`) the drives are highway-env's, the scheme's model
     ``params``, drive d seeded ``seed + d``."""
     from torchstack.drive.online.assistant import OnlineAssistant
     from torchstack.drive.planning.drives import run_episode, run_traffic_episode
@@ -361,7 +361,7 @@ def _drives(args, config, tables, model, p_meta, k, scheme, plan, starts, gen, p
 
 def _highway_drive(args, config, sim, k, scheme, gw, start, seed, gen):
     """One drive of driver ``k`` in highway-env from flat ``start``: under the planner ``gw``
-    (:meth:`~torchstack.drive.highway_drive.HighwayAssistant.model_of`), or highway-env's own IDM/MOBIL car
+    (:meth:`~torchstack.worlds.highway.HighwayAssistant.model_of`), or highway-env's own IDM/MOBIL car
     (``idm``: no assistant, the baseline)."""
     from torchstack.game.scenario import state_of
     sc = config.scenario
@@ -398,7 +398,7 @@ def _drive_regrets(episodes, tables, logdir):
 def _guard(config, tables, model, k, p_meta, p_adapted, solver, parallel) -> tuple:
     """``adapt.plan_choice = "guarded"`` (issue 29): ``({"kappa", "expected"}, params)``, the plan that serves driver
     ``k`` as "adapted" (kappa of the way from the meta model to the adapted one), what the adapted model expects of
-    each candidate, and the parameters of the chosen plan (:mod:`torchstack.drive.choice`)."""
+    each candidate, and the parameters of the chosen plan (:mod:`torchstack.drive.planning.choice`)."""
     from torchstack.drive.planning.choice import guarded_plan
     kappa, params, values = guarded_plan(tables, model, p_meta, p_adapted, k, config, solver, parallel)
     return {"kappa": kappa, "expected": [round(float(v), 6) for v in values]}, params

@@ -194,7 +194,7 @@ def report(say, args, config, tables, state, seconds: float, run_dir) -> None:
 
 def run_drives(args, config, device):
     """--drives DIR: meta-training from the recorded drives of several people (SPEC 16), one task per
-    person (``torchstack.drive.meta_drives``), in the training loop of the trees."""
+    person (``torchstack.learn.drives``), in the training loop of the trees."""
     import glob
 
     from torchstack.checkpoint import CheckpointError, load_recording

@@ -4,7 +4,7 @@
 ``python experiments/make_highway_drivers.py`` writes
 
 * ``configs/highway_drivers/*.npy``: the stage utility g^F(x, a, b) ``[S, 6, 6]`` of each highway-env
-  driver on the paper's road (:func:`torchstack.drive.highway_drivers.highway_utility`: IDM's
+  driver on the paper's road (:func:`torchstack.drive.envs.highway_drivers.highway_utility`: IDM's
   acceleration and MOBIL's lane-change incentive of highway-env's own vehicle models);
 * ``configs/highway_drivers.toml``: the paper's road under the swept lane-change rule (the rule the
   assistant plans with in highway-env) with five of them as its driver types.

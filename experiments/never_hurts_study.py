@@ -13,7 +13,7 @@ The choices, each made per driver from what the planner has (her trees, the two 
 utility:
 
 * ``adapted``: always the adapted model (today's ``evaluate.py``); ``meta``: never adapt;
-* ``guarded`` (``adapt.plan_choice = "guarded"``, :mod:`torchstack.drive.choice`): of the plans of the models
+* ``guarded`` (``adapt.plan_choice = "guarded"``, :mod:`torchstack.drive.planning.choice`): of the plans of the models
   kappa = 0, 1/4, 1/2, 3/4, 1 of the way from meta to adapted, the one the adapted model expects most of in the
   drives from every start (her answers as it says, its utility);
 * ``guarded-2``: the same between the meta and the adapted plan only (``adapt.plan_candidates = 2``);

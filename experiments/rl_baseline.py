@@ -4,7 +4,7 @@
 ``python experiments/rl_baseline.py --ckpt /tmp/env_ckpt/features.pt --data-dir /tmp/env_ckpt/data``
 (needs the ``rl`` extra: ``pip install -e .[rl]``, Stable-Baselines3). For each driver type:
 
-* the assistant (``torchstack.drive.assistant.StackelbergAssistant``) with the checkpoint's meta model and with
+* the assistant (``torchstack.drive.envs.assistant.StackelbergAssistant``) with the checkpoint's meta model and with
   the model adapted to her (Alg. 3), and the oracle (her true utility), drive her from every start
   state in the env (argmax driver by default): success rate, her mean accumulated reward, her mean
   regret (the oracle's reward from the same start minus the scheme's); the interactions with her

@@ -1,4 +1,4 @@
-"""Issue 29, item 4: the guarded choice between the meta and the adapted plan (torchstack.drive.choice)."""
+"""Issue 29, item 4: the guarded choice between the meta and the adapted plan (torchstack.drive.planning.choice)."""
 import pytest
 import torch
 

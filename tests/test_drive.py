@@ -350,8 +350,8 @@ def test_what_she_reads_cites_no_spec(setting, monkeypatch, capsys, first_drive)
     """A participant has no SPEC: the window's texts (driving, exploring, under the guard, after a step, at the end
     of each outcome), the key legend, drive.py's prints of a drive and its --help say it in plain words."""
     pytest.importorskip("pygame")
-    from torchstack.drive import window
-    from torchstack.drive.keys import legend
+    from torchstack.drive.pilot import window
+    from torchstack.drive.pilot.keys import legend
     config, *_ = setting
     sc = config.scenario
     trail = [state_index(sc, (0, 1, 0)), state_index(sc, (1, 1, 1))]
@@ -452,7 +452,7 @@ def test_her_keys_in_the_window_under_xvfb(xvfb, setting, monkeypatch):
 def test_drive_py_among_highway_envs_cars_drives_and_refuses_to_record(meta, tmp_path):
     """drive.py --sim highway among highway-env's own cars: her keys drive, learned on each step's abstraction of
     the cars; --record there is refused in one line and writes nothing (a recording does not keep the cars)."""
-    pytest.importorskip("torchstack.drive.highway", reason="highway-env is an optional extra")
+    pytest.importorskip("torchstack.drive.envs.highway", reason="highway-env is an optional extra")
     (tmp_path / "k.keys").write_text(KEYS)
     among = ("drive.py", "--ckpt", meta, "--sim", "highway", "--set", "highway.traffic=idm", "--keys", tmp_path / "k.keys",
              "--headless")
@@ -467,7 +467,7 @@ def test_a_scripted_drive_in_highway_env_records_where_highway_env_took_the_car(
     """drive.py --sim highway: the keys are her actions, each row's next state is highway-env's, which is the
     game's prediction under the swept rule wherever that predicts no crash, and the drive says how many
     steps differed."""
-    pytest.importorskip("torchstack.drive.highway", reason="highway-env is an optional extra")
+    pytest.importorskip("torchstack.drive.envs.highway", reason="highway-env is an optional extra")
     from torchstack.checkpoint import load_recording
     from torchstack.worlds.highway import HighwayAssistant
     (tmp_path / "k.keys").write_text(KEYS)

@@ -11,7 +11,7 @@ from torchstack.drive.planning.plans import make_plan
 from torchstack.drive.planning.starts import PAPER_STARTS
 from torchstack.game.scenario import all_states, build_tables, move, state_index, state_of
 
-hw = pytest.importorskip("torchstack.drive.highway", reason="highway-env is an optional extra: pip install -e '.[highway]'")
+hw = pytest.importorskip("torchstack.drive.envs.highway", reason="highway-env is an optional extra: pip install -e '.[highway]'")
 gymnasium = pytest.importorskip("gymnasium")
 
 
@@ -350,7 +350,7 @@ def test_a_rendered_drive_without_a_display_prints_nothing_on_stderr(capfd, monk
 
     import pygame
 
-    from torchstack.drive.highway_drive import HighwayAssistant
+    from torchstack.worlds.highway import HighwayAssistant
     for name in ("DISPLAY", "WAYLAND_DISPLAY", "SDL_VIDEODRIVER", "XDG_RUNTIME_DIR"):
         monkeypatch.delenv(name, raising=False)
     pygame.display.quit()  # SDL's video starts afresh in this drive, as in a new process

@@ -106,7 +106,8 @@ def test_no_module_imports_a_private_name_of_another():
 @pytest.mark.parametrize("old", ["torchstack.scenario", "torchstack.solver", "torchstack.distributed",
                                  "torchstack.models", "torchstack.features", "torchstack.meta", "torchstack.adaptation",
                                  "torchstack.data", "torchstack.planning", "torchstack.online", "torchstack.env",
-                                 "torchstack.pilot", "torchstack.drive.env", "torchstack.drive.highway_drive"])
+                                 "torchstack.pilot", "torchstack.drive.env", "torchstack.drive.highway_drive",
+                                 "torchstack.drive.traffic", "torchstack.drive.meta_drives"])
 def test_no_old_module_path(old):
     """The module paths before the layout by concept are gone (no release was ever made with them)."""
     with pytest.raises(ModuleNotFoundError):

@@ -1,5 +1,5 @@
 """Meta-learning from the recorded drives of several people (SPEC 16, issue 28 item 3b): train.py --drives DIR,
-the MAML step on drive rows (torchstack.drive.meta_drives), its gradient, its one-line errors."""
+the MAML step on drive rows (torchstack.learn.drives), its gradient, its one-line errors."""
 
 import pytest
 import torch

@@ -24,7 +24,7 @@ def load_assistant(path: str, driver_type: int | None = None, adapt: bool = Fals
     ``seed`` (default: the scenario's). ``config``: the checkpoint's own if None (its ``solver``
     table gives the leader solver's settings unless ``options`` is passed). The result's
     ``config`` and ``tables`` are what to build the env with; ``cls``: the assistant's class.
-    Under ``adapt.plan_choice = "guarded"`` (issue 29, :mod:`torchstack.drive.choice`) the adapted
+    Under ``adapt.plan_choice = "guarded"`` (issue 29, :mod:`torchstack.drive.planning.choice`) the adapted
     assistant plans with the model on the path from the meta to the adapted one whose plan the adapted
     model expects most of; the result's ``plan_kappa`` says how far along (1: the adapted model; None: no
     choice was made), its ``params`` are the adapted ones."""

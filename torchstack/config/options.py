@@ -16,7 +16,7 @@ ENGAGEMENTS = ("fixed", "learned")
 """``train.engagement``: her engagement s_t fixed at the scenario's sigma, or learned (SPEC 17)."""
 TERMINAL_VALUES = ("none", "team", "steps")
 PLAN_CHOICES = ("guarded", "adapted")
-"""``adapt.plan_choice``: which plan serves an adapted driver (:mod:`torchstack.drive.choice`)."""
+"""``adapt.plan_choice``: which plan serves an adapted driver (:mod:`torchstack.drive.planning.choice`)."""
 """``plan.terminal_value``: the planner's value beyond its horizon (:mod:`torchstack.game.horizon`)."""
 """The driver models ``train.model`` names (``torchstack.learn.models``)."""
 
@@ -143,7 +143,7 @@ class AdaptConfig:
 
     plan_choice: str = "guarded"
     """Which plan serves her after adaptation (adaptation that does not hurt,
-    :mod:`torchstack.drive.choice`): ``guarded`` (the default: among the plans of the models on the path
+    :mod:`torchstack.drive.planning.choice`): ``guarded`` (the default: among the plans of the models on the path
     from the meta parameters to the adapted ones, the one the adapted model expects most of in the drives
     from every start; docs/results.md, "Adaptation that does not hurt") or ``adapted`` (Alg. 3 as in the paper: the adapted model's; ``configs/paper.toml``).
     Among cars (scenario or IDM traffic) the adapted model plans; ``--sim highway`` without cars chooses on

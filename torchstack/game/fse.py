@@ -70,7 +70,7 @@ def composite(g: torch.Tensor, V_next: torch.Tensor, next_state: torch.Tensor, g
 
     ``g [..., S, mL, mF]``, ``V_next [..., S]``, ``next_state [S, mL, mF]`` -> ``[..., S, mL, mF]``; or
     ``next_state [P, S, mL, mF]`` with ``V_next [P, S]``: a state space of its own per leading index (the
-    states some rows need, ``torchstack.drive.online``). ``alive [S, mL, mF]`` (traffic, SPEC 14): where
+    states some rows need, ``torchstack.learn.rows``). ``alive [S, mL, mF]`` (traffic, SPEC 14): where
     False the move ends the episode (a collision), and nothing follows it.
     """
     if next_state.dim() == 3:

@@ -43,7 +43,7 @@ class DriveData:
 
 
 def drive_data(recordings: list, device=None) -> DriveData:
-    """:class:`DriveData` of several people's recordings (:class:`~torchstack.drive.recording.Recording`,
+    """:class:`DriveData` of several people's recordings (:class:`~torchstack.drive.pilot.recording.Recording`,
     one per person, in this order), through :meth:`~Recording.loss_rows`."""
     cols, plans, offset = [], [], 0
     for j, rec in enumerate(recordings):

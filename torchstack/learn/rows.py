@@ -59,8 +59,8 @@ def row_continuations(tables: Tables, utility: torch.Tensor, lam, plans: torch.T
     weighed the future announced then. A softmax DP per plan, differentiable in the model.
     Among traffic (``road``): plan p was made at episode step ``steps[p]``, its stages among the
     vehicles of that step as the model sees them (coefficients ``w [6]``), 0 after a collision; each plan's
-    DP runs on the states its rows' continuations reach (``local``, :mod:`torchstack.drive.reach`: the same
-    values as on every state; their :class:`~torchstack.drive.reach.RowPlans` where the caller has them).
+    DP runs on the states its rows' continuations reach (``local``, :mod:`torchstack.learn.reach`: the same
+    values as on every state; their :class:`~torchstack.learn.reach.RowPlans` where the caller has them).
     ``sigma``: her engagement s_t as the model has it (SPEC 17; default the scenario's sigma); V^F_1 takes
     its stages 1..T-1 (a row answers stage 0)."""
     cfg = tables.config

@@ -49,7 +49,7 @@ class HighwayEpisode(Episode):
 
 @dataclass
 class HighwayOnlineEpisode(OnlineEpisode):
-    """An online drive in highway-env (:class:`~torchstack.drive.online_assistant.OnlineEpisode`: what each
+    """An online drive in highway-env (:class:`~torchstack.drive.online.assistant.OnlineEpisode`: what each
     step announced and learned), with each step's mismatch causes and the wall time of the drive."""
 
     mismatch: list = field(default_factory=list)
@@ -220,7 +220,7 @@ class HighwayAssistant:
     def drive_online(self, assistant, k: int, start: tuple, seed: int = 0, max_steps: int | None = None,
                      driver_action: str = "argmax", generator=None) -> HighwayOnlineEpisode:
         """Driver ``k`` (0-based) from ``start`` in highway-env with ``assistant`` (an
-        :class:`~torchstack.drive.online_assistant.OnlineAssistant` on :attr:`tables`, :meth:`online_model`)
+        :class:`~torchstack.drive.online.assistant.OnlineAssistant` on :attr:`tables`, :meth:`online_model`)
         learning from her answers at every step (SPEC 12): its turn at the abstract state, her answer on the
         abstraction, both actions in highway-env (:class:`HighwayWorld`), her row and the adaptation."""
         max_steps = max_steps or self.config.step_limit

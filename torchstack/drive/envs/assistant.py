@@ -3,8 +3,8 @@
 It announces its plan and plays argmax y^L_{0,x}; with the argmax driver its episodes equal
 :func:`torchstack.drive.planning.run_episode`'s step for step. Among traffic (SPEC 14) it plans again at
 every step, on the states reachable from where the car is, with the vehicles where they will be
-(:func:`torchstack.drive.traffic.traffic_plan`), and its episodes equal
-:func:`~torchstack.drive.traffic.run_traffic_episode`'s. One built from a checkpoint (its
+(:func:`torchstack.drive.planning.plans.traffic_plan`), and its episodes equal
+:func:`~torchstack.drive.planning.drives.run_traffic_episode`'s. One built from a checkpoint (its
 driver model, optionally adapted to one type): :func:`torchstack.assistants.load_assistant`.
 """
 from __future__ import annotations

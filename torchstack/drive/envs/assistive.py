@@ -1,9 +1,9 @@
 """The scenario as a gymnasium environment (SPEC.md section 13), and the Stackelberg assistant in it.
 
-``import torchstack.drive.env`` (or the old path ``torchstack.drive.env``) registers
+``import torchstack.drive.envs`` (or the old path ``torchstack.drive.envs``) registers
 ``torchstack/AssistiveDriving-v0``::
 
-    import gymnasium, torchstack.drive.env
+    import gymnasium, torchstack.drive.envs
     env = gymnasium.make("torchstack/AssistiveDriving-v0", config=None, driver_type=3, driver="sample",
                          render_mode="rgb_array")
 
@@ -35,8 +35,8 @@ table ``build_tables(config.scenario).driver_reward[k]``, whatever the config sa
 coefficients or a utility file), or a given table ``driver_utility`` (e.g. a structured model's
 g_w, ``FeatureModel.of(tables).utility(w)``).
 
-:class:`~torchstack.drive.assistant.StackelbergAssistant` is the planner of Alg. 4 as an agent of
-this env; :class:`~torchstack.drive.vector_env.AssistiveDrivingVectorEnv` steps a batch of envs (one
+:class:`~torchstack.drive.envs.assistant.StackelbergAssistant` is the planner of Alg. 4 as an agent of
+this env; :class:`~torchstack.drive.envs.vector.AssistiveDrivingVectorEnv` steps a batch of envs (one
 driver each) in numpy (``gymnasium.make_vec(..., vectorization_mode="vector_entry_point")``); the
 drawing is :mod:`torchstack.drive.render`'s. ``docs/environment.md`` has the details and measurements.
 """

@@ -1,7 +1,7 @@
 """The game in highway-env (SPEC 15, issue 27): a scenario as a highway-env road, and its abstraction.
 
 Optional: ``pip install -e .[highway]`` (highway-env, pygame-ce); the core package does not import
-this module. ``import torchstack.drive.highway`` registers ``torchstack/Highway-v0``::
+this module. ``import torchstack.drive.envs.highway`` registers ``torchstack/Highway-v0``::
 
     env = gymnasium.make("torchstack/Highway-v0", config=config, start=(0, 0, 0), render_mode="rgb_array")
     env.reset(seed=0)
@@ -20,7 +20,7 @@ combines them (dy and dv added; stop if either stops) into the ego's target lane
 index, which its controllers track (:class:`GridVehicle`: highway-env's ``ControlledVehicle`` with
 the speed time constant ``highway.tau_acc``). ``terminated`` when the ego crashes (highway-env's own
 collision check) or its abstract state is the goal; ``truncated`` at the step limit; the reward is 0
-(what a drive is worth is her utility on the abstraction, :mod:`torchstack.drive.highway_drive`).
+(what a drive is worth is her utility on the abstraction, :mod:`torchstack.worlds.highway`).
 
 The abstraction (:meth:`TorchstackHighwayEnv.abstract`): p = the cell of the ego's centre (clipped to
 the road), y = its nearest lane, v = the nearest speed index of its speed along the road; every other car a traffic entry

@@ -1,7 +1,7 @@
 """One driver's online assistant (SPEC 12): her rows, the parameters adapted on them, the plan.
 
-The shell around :mod:`torchstack.drive.online` (the adaptation) and
-:mod:`torchstack.drive.information` (what each step announces): it keeps her rows, the plans they
+The shell around :mod:`torchstack.learn.rows` (the adaptation) and
+:mod:`torchstack.drive.online.information` (what each step announces): it keeps her rows, the plans they
 were answered under, the adapted parameters and the plan across steps and drives;
 :func:`torchstack.checkpoint.save_profile` / :func:`~torchstack.checkpoint.load_profile` carry them
 between runs. ``online.guard``: where the adapted model's own plan no longer brings her to the goal
@@ -11,7 +11,7 @@ Among traffic (SPEC 14) a plan is made at every step with the vehicles where the
 model sees them with its own coefficients), each plan's step is kept beside it (her rows' DPs are
 against the plans they were answered under, among the vehicles of their steps), a move that meets
 a vehicle is unsafe to explore toward and ends the drive (``crashed``), and the guard asks of a
-plan that it meets no vehicle and gains ground within its horizon (:func:`~torchstack.drive.online.progresses`).
+plan that it meets no vehicle and gains ground within its horizon (:func:`~torchstack.drive.planning.plans.progresses`).
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """A person drives (SPEC 16): one drive, a step at a time, her answer given from outside.
 
-The assistant's side of each step is :class:`~torchstack.drive.online_assistant.OnlineAssistant`'s
+The assistant's side of each step is :class:`~torchstack.drive.online.assistant.OnlineAssistant`'s
 own (:meth:`~OnlineAssistant.turn`: the plan, the guard, the announcement and its action;
 :meth:`~OnlineAssistant.answered`: SPEC 2's step of both actions, then SPEC 12's adaptation on her
 rows), the same code as a simulated online drive. Her answer comes from a key, a key file or a
@@ -54,7 +54,7 @@ class PersonDrive:
         self.assistant, self.twin, self.generator = assistant, twin, generator
         self.world = world
         """Where the car drives: None for the game's grid, or a simulator that each step also goes through and
-        whose next state and crash stand (:class:`~torchstack.drive.highway_drive.HighwayWorld`, ``--sim highway``)."""
+        whose next state and crash stand (:class:`~torchstack.worlds.highway.HighwayWorld`, ``--sim highway``)."""
         self.max_steps = max_steps or step_limit(assistant.plan_cfg, tables.config)
         self.x = int(start)
         self.episode = OnlineEpisode([self.x], [], [], [], reached=(self.x == tables.goal_index))
@@ -145,7 +145,7 @@ def params_digest(kind: str, params) -> str:
 def twin_recording(assistant, twin: int, starts: list, drives: int, generator: torch.Generator,
                    max_steps: int | None = None, source: str | None = None, meta: str = ""):
     """A simulated person's recording (tests, experiments): the twin of type ``twin`` (0-based, argmax answers)
-    drives ``drives`` drives with ``assistant`` (an :class:`~torchstack.drive.online_assistant.OnlineAssistant`),
+    drives ``drives`` drives with ``assistant`` (an :class:`~torchstack.drive.online.assistant.OnlineAssistant`),
     each from a start drawn (``generator``) from the flat states ``starts``, every row recorded as drive.py does."""
     rec = Recording(assistant.tables)
     for _ in range(drives):

@@ -74,7 +74,7 @@ class Recording:
         return len(self.drives)
 
     def add(self, row, theta) -> None:
-        """One row (a :class:`~torchstack.drive.person.Row`) of the current drive (the last begun; its number
+        """One row (a :class:`~torchstack.drive.pilot.person.Row`) of the current drive (the last begun; its number
         here is the recording's own) and the parameters ``theta = (params, log_lam)`` after it."""
         index = self._plan_index(row.plan.detach().cpu(), row.plan_step)
         c = row.coefficients
@@ -182,13 +182,13 @@ class Recording:
         return Records(zero, r["drive"] - 1, zero, r["state"], r["leader"], r["action"], step=r["step"])
 
     def loss_rows(self, device=None) -> tuple:
-        """The rows as :func:`~torchstack.drive.online.online_loss` takes them (each against its plan)."""
+        """The rows as :func:`~torchstack.learn.rows.online_loss` takes them (each against its plan)."""
         mF = self.tables.next_state.shape[2]
         return drive_rows(self.records(device), self.policies.to(device), self.rows["plan"].to(device), mF,
                           self.plan_steps.to(device))
 
     def assistant_state(self, device=None) -> dict:
-        """What an :class:`~torchstack.drive.online_assistant.OnlineAssistant` goes on from: her rows, their
+        """What an :class:`~torchstack.drive.online.assistant.OnlineAssistant` goes on from: her rows, their
         plans, the number of drives and the parameters after the last row (empty before any drive)."""
         if not self.drives:
             return {}

@@ -62,7 +62,7 @@ class Frame:
 
 
 def frame_of(drive, meta=None, true=None, step_time=None) -> Frame:
-    """The frame of a :class:`~torchstack.drive.person.PersonDrive` now (its announcement planned if it
+    """The frame of a :class:`~torchstack.drive.pilot.person.PersonDrive` now (its announcement planned if it
     goes on); ``meta`` / ``true``: the meta model's and her twin's coefficients, for the table."""
     ep, tables = drive.episode, drive.assistant.tables
     turn = None if drive.over else drive.turn()

@@ -109,7 +109,7 @@ def guard_adaptation(tables: Tables, model, p_meta, p_adapted, policy_of, steps:
     path from a driver model's meta parameters to her adapted ones (:func:`path_point` at kappa = 0, 1/(points
     - 1), ..., 1; ``policy_of(params)``: the announced ``[T, S, mL]`` the planner makes with them), judged by
     the adapted model (its utility and its s_t) over every start state (``evaluate.py --starts all``'s,
-    :func:`~torchstack.drive.responses.start_states`); ``values``: what it expects of each."""
+    :func:`~torchstack.drive.envs.responses.start_states`); ``values``: what it expects of each."""
     kappas = [i / (points - 1) for i in range(points)]
     candidates = [path_point(p_meta, p_adapted, k) for k in kappas]
     starts = torch.tensor(start_states(tables), dtype=torch.long, device=tables.next_state.device)

@@ -203,7 +203,7 @@ def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSo
     predicted response y^F [T, S, mF])``; ``terminal``: its value beyond the horizon
     (:func:`~torchstack.drive.planning.planner_terminal`). Among traffic (``road``): the plan made at
     episode ``step``, the model seeing the vehicles with coefficients ``w [6]``; with ``at``, on X_set of that
-    state (:class:`~torchstack.drive.traffic.XSet`: the same where its rows and the drive look; keep, 0 elsewhere).
+    state (:class:`~torchstack.drive.planning.plans.XSet`: the same where its rows and the drive look; keep, 0 elsewhere).
     ``sigma``: what the model assumes of her decisions (its learned engagement s_t, SPEC 17; default the scenario's)."""
     cfg = tables.config
     VT = planner_terminal(tables, utility, terminal, terminal_stages)
