@@ -469,12 +469,12 @@ def test_a_scripted_drive_in_highway_env_records_where_highway_env_took_the_car(
     steps differed."""
     pytest.importorskip("torchstack.drive.envs.highway", reason="highway-env is an optional extra")
     from torchstack.checkpoint import load_recording
-    from torchstack.worlds.highway import HighwayAssistant
+    from torchstack.worlds.highway import HighwayWorld
     (tmp_path / "k.keys").write_text(KEYS)
     r = run("drive.py", "--ckpt", meta, "--sim", "highway", "--keys", tmp_path / "k.keys", "--record",
             tmp_path / "h.pt", "--headless")
     assert r.returncode == 0, r.stderr
-    tables = HighwayAssistant(Config()).tables
+    tables = HighwayWorld(Config()).tables
     rows = load_recording(str(tmp_path / "h.pt"), tables).rows
     n = len(rows["action"])
     assert rows["action"].tolist() == KEYED[:n] and n > 0

@@ -62,19 +62,21 @@ def test_the_combined_action_targets_the_lane_and_speed_of_spec_2(rule):
 def test_on_an_empty_road_every_types_drive_is_the_games_cell_for_cell():
     """No obstacles, no cars: the oracle's drive of each type from her start in highway-env visits the
     game's states (under the swept rule) step for step, with no mismatch; and seeding gives it twice."""
-    from torchstack.worlds.highway import HighwayAssistant
+    from torchstack.drive.planning import PlanAssistant, Plans, drive, planner_of
+    from torchstack.worlds.highway import HighwayWorld
     cfg = load_config(None, ["obstacles=[]", "positions=14", "goal=[13,0,0]"])
-    ha = HighwayAssistant(cfg)
+    ha = HighwayWorld(cfg)
     for k in range(5):
-        planner = ha.model_of("oracle", k, None, None)
+        planner = planner_of("oracle", ha.tables, k)
         g = planner.utility
-        start = PAPER_STARTS[k]
-        ep = ha.drive(planner, k, start, seed=k)
-        ref = run_episode(ha.tables, make_plan(ha.tables, g, k, terminal=cfg.plan.terminal_value), k,
-                          state_index(cfg.scenario, start), cfg.step_limit)
+        start = state_index(cfg.scenario, PAPER_STARTS[k])
+        assistant = PlanAssistant(Plans.of(planner, k, ha, cfg))
+        ep = drive(ha, assistant, k, start, seed=k, max_steps=cfg.step_limit)
+        ref = run_episode(ha.tables, make_plan(ha.tables, g, k, terminal=cfg.plan.terminal_value), k, start,
+                          cfg.step_limit)
         assert ep.states == ref.states and ep.driver_actions == ref.driver_actions, k
         assert ep.reached and not ep.crashed and not any(ep.mismatch)
-        again = ha.drive(planner, k, start, seed=k)
+        again = drive(ha, assistant, k, start, seed=k, max_steps=cfg.step_limit)
         assert again.states == ep.states and again.rewards == ep.rewards
 
 
@@ -82,24 +84,25 @@ def test_a_model_that_learns_her_engagement_plans_with_its_s_t_in_highway_env():
     """A residual model with learned engagement (SPEC 17) drives in highway-env (no cars, the swept rule's own
     road) as the game drives with the plan made under its s_t, step for step; that plan is not the one the
     scenario's sigma gives, so a planner that dropped s_t would drive otherwise or plan otherwise."""
+    from torchstack.drive.planning import PlanAssistant, Plans, drive, planner_of
     from torchstack.learn.engagement import Engaged
     from torchstack.learn.features import true_coefficients
     from torchstack.learn.models import driver_model
-    from torchstack.worlds.highway import HighwayAssistant
+    from torchstack.worlds.highway import HighwayWorld
     cfg = load_config(None, ["obstacles=[]", "positions=14", "goal=[13,0,0]", "train.engagement=learned"])
-    ha = HighwayAssistant(cfg)
-    model = ha.planning_model(driver_model("residual", ha.tables, cfg.train))
+    ha = HighwayWorld(cfg)
+    model = driver_model("residual", ha.tables, cfg.train)
     k = 2
     params = Engaged((true_coefficients(ha.tables)[k], torch.zeros_like(ha.tables.leader_reward)),
                      torch.tensor([0.4, -2.0, 1.0, -1.5, 0.2], dtype=torch.float64))
-    planner = ha.model_of("adapted", k, model, params)
+    planner = planner_of("adapted", ha.tables, k, model, params)
     assert planner.sigma == model.sigma(params) and all(0 < s < 1 for s in planner.sigma)
     plan = make_plan(ha.tables, planner.utility, k, terminal=cfg.plan.terminal_value, sigma=planner.sigma)
     plain = make_plan(ha.tables, planner.utility, k, terminal=cfg.plan.terminal_value)
     assert not torch.equal(plan.leader_policy, plain.leader_policy)
-    start = PAPER_STARTS[k]
-    ep = ha.drive(planner, k, start, seed=0)
-    ref = run_episode(ha.tables, plan, k, state_index(cfg.scenario, start), cfg.step_limit)
+    start = state_index(cfg.scenario, PAPER_STARTS[k])
+    ep = drive(ha, PlanAssistant(Plans.of(planner, k, ha, cfg)), k, start, seed=0, max_steps=cfg.step_limit)
+    ref = run_episode(ha.tables, plan, k, start, cfg.step_limit)
     assert ep.states == ref.states and ep.leader_actions == ref.leader_actions and not any(ep.mismatch)
 
 
@@ -112,17 +115,17 @@ def test_online_learning_in_highway_env_is_the_games_online_drive_where_the_abst
     from torchstack.drive.online.assistant import OnlineAssistant
     from torchstack.learn.features import true_coefficients
     from torchstack.learn.models import driver_model
-    from torchstack.worlds.highway import HighwayAssistant
+    from torchstack.worlds.highway import HighwayWorld
     cfg = load_config(None)
-    ha = HighwayAssistant(cfg)
-    model = ha.online_model(driver_model("residual", ha.tables))
+    ha = HighwayWorld(cfg)
+    model = driver_model("residual", ha.tables)
     meta = (true_coefficients(ha.tables)[0], torch.zeros_like(ha.tables.leader_reward))
     make_a = lambda: OnlineAssistant(ha.tables, model, meta, OnlineConfig(), AdaptConfig(), cfg.plan)  # noqa: E731
     a, b = make_a(), make_a()
     ga, gb = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
     k = 2
     for start in ((0, 1, 0), (2, 0, 1)):
-        ep = ha.drive_online(a, k, start, seed=0, generator=ga)
+        ep = a.drive(k, state_index(cfg.scenario, start), ga, world=ha)
         ref = b.drive(k, state_index(cfg.scenario, start), gb)
         assert ep.states == ref.states and ep.leader_actions == ref.leader_actions, start
         assert ep.driver_actions == ref.driver_actions and ep.coefficients == ref.coefficients
@@ -143,18 +146,18 @@ def test_online_learning_among_highway_envs_cars_is_the_games_online_drive_among
     from torchstack.game.layouts import ObservedRoad
     from torchstack.learn.features import true_coefficients
     from torchstack.learn.models import driver_model
-    from torchstack.worlds.highway import HighwayAssistant
+    from torchstack.worlds.highway import HighwayWorld
     cfg = load_config(None, ["traffic=[[5,1,1],[0,2,1],[8,0,0]]"])
-    ha = HighwayAssistant(cfg)
-    assert not ha.without_cars and isinstance(ha.online_road(), ObservedRoad)
+    ha = HighwayWorld(cfg)
+    assert not ha.static and isinstance(ha.road, ObservedRoad)
     grid = build_tables(highway_config(cfg).scenario)  # the same road under the same rule, its traffic in the game
     meta = (true_coefficients(ha.tables)[0], torch.zeros_like(ha.tables.leader_reward))
-    a = OnlineAssistant(ha.tables, ha.online_model(driver_model("residual", ha.tables)), meta, OnlineConfig(),
-                        AdaptConfig(), cfg.plan, road=ha.online_road())
+    a = OnlineAssistant(ha.tables, driver_model("residual", ha.tables), meta, OnlineConfig(), AdaptConfig(), cfg.plan,
+                        road=ha.road)
     b = OnlineAssistant(grid, driver_model("residual", grid), meta, OnlineConfig(), AdaptConfig(), cfg.plan)
     ga, gb = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
     for start in ((0, 1, 0), (2, 0, 1)):
-        ep = ha.drive_online(a, 2, start, seed=0, generator=ga)
+        ep = a.drive(2, state_index(cfg.scenario, start), ga, world=ha)
         ref = b.drive(2, state_index(cfg.scenario, start), gb)
         assert ep.states == ref.states and ep.leader_actions == ref.leader_actions, start
         assert ep.driver_actions == ref.driver_actions and ep.crashed == ref.crashed and not any(ep.mismatch)
@@ -163,7 +166,7 @@ def test_online_learning_among_highway_envs_cars_is_the_games_online_drive_among
         assert ep.states[-1] != ep.states[0]  # she moved among the cars
     assert len(a.rows) == len(b.rows) > 0 and a.road.observations >= len(a.rows)  # a plan per step, on its own cars
     k, first = 3, a.road.observations  # type 4 passes near the cars: her reward is her utility among those observed
-    ep = ha.drive_online(a, k, (0, 1, 0), seed=0, generator=ga)
+    ep = a.drive(k, state_index(cfg.scenario, (0, 1, 0)), ga, world=ha)
     q = float(ha.tables.terminal_reward[ha.tables.goal_index])
     hers = [float(a.road.her_utility(k, first + i)[0][x, u, v]) + q * (i == ep.steps - 1 and ep.reached)
             for i, (x, u, v) in enumerate(zip(ep.states, ep.leader_actions, ep.driver_actions))]
@@ -350,14 +353,17 @@ def test_a_rendered_drive_without_a_display_prints_nothing_on_stderr(capfd, monk
 
     import pygame
 
-    from torchstack.worlds.highway import HighwayAssistant
+    from torchstack.drive.planning import PlanAssistant, Plans, drive, planner_of
+    from torchstack.worlds.highway import HighwayWorld
     for name in ("DISPLAY", "WAYLAND_DISPLAY", "SDL_VIDEODRIVER", "XDG_RUNTIME_DIR"):
         monkeypatch.delenv(name, raising=False)
     pygame.display.quit()  # SDL's video starts afresh in this drive, as in a new process
-    ha = HighwayAssistant(load_config(None, ["obstacles=[]", "positions=6", "goal=[5,0,0]"]))
+    cfg = load_config(None, ["obstacles=[]", "positions=6", "goal=[5,0,0]"])
+    ha = HighwayWorld(cfg)
     capfd.readouterr()
     try:
-        ep = ha.drive(ha.model_of("oracle", 0, None, None), 0, (0, 0, 0), max_steps=2, render=True)
+        ep = drive(ha, PlanAssistant(Plans.of(planner_of("oracle", ha.tables, 0), 0, ha, cfg)), 0, 0, max_steps=2,
+                   frames=True)
         out, err = capfd.readouterr()
         assert err == "", err
     finally:

@@ -8,9 +8,10 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "torchstack"
-LAYERS = {"config": 0, "game": 1, "learn": 2, "drive": 3, "worlds": 4}
-"""The layers, bottom first; the shell (top-level modules and ``evaluation/``) is above them all."""
-SHELL = 5
+LAYERS = {"config": 0, "game": 1, "learn": 2, "drive": 3, "worlds": 3}
+"""The layers, bottom first (a drive takes place in a world: ``drive/`` and ``worlds/`` are one layer); the shell
+(top-level modules and ``evaluation/``) is above them all."""
+SHELL = 4
 
 
 def _layer(module: str) -> int:
@@ -48,7 +49,7 @@ def _modules():
 
 
 def test_imports_run_down_the_layers_only():
-    """game <- learn <- drive <- worlds <- shell, config below all: no module imports from a layer above its own."""
+    """game <- learn <- drive and worlds <- shell, config below all: no module imports from a layer above its own."""
     upward = []
     for path in _modules():
         here = _layer(_module_name(path))

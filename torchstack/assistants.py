@@ -24,7 +24,7 @@ def load_assistant(path: str, driver_type: int | None = None, adapt: bool = Fals
     ``seed`` (default: the scenario's). ``config``: the checkpoint's own if None (its ``solver``
     table gives the leader solver's settings unless ``options`` is passed). The result's
     ``config`` and ``tables`` are what to build the env with; ``cls``: the assistant's class.
-    Under ``adapt.plan_choice = "guarded"`` (issue 29, :mod:`torchstack.drive.planning.choice`) the adapted
+    Under ``adapt.plan_choice = "guarded"`` (adaptation that does not hurt, :mod:`torchstack.drive.planning.choice`) the adapted
     assistant plans with the model on the path from the meta to the adapted one whose plan the adapted
     model expects most of; the result's ``plan_kappa`` says how far along (1: the adapted model; None: no
     choice was made), its ``params`` are the adapted ones."""
@@ -46,14 +46,13 @@ def load_assistant(path: str, driver_type: int | None = None, adapt: bool = Fals
         rows = adaptation_rows(pool, config.adapt, gen)
         params = adapt_parameters(model, params, pool, config.adapt, gen, options)
     plan_params, kappa = params, ck.get("plan_kappa")
-    if adapt and config.adapt.plan_choice == "guarded" and not config.scenario.traffic:  # issue 29
+    if adapt and config.adapt.plan_choice == "guarded" and not config.scenario.traffic:  # one plan serves the drive
         from .drive.planning.choice import guarded_plan
         kappa, plan_params, _ = guarded_plan(tables, model, ck["params"], params, int(driver_type) - 1, config, options)
     kwargs.setdefault("options", options)
-    if config.scenario.traffic and model.kind != "tabular":  # it sees the vehicles with the coefficients it learned
+    if config.scenario.traffic:  # it sees the vehicles with the coefficients it learned (the tabular model: the leader's)
         kwargs.setdefault("coefficients", model.coefficients(params))
-    if model.kind != "tabular":  # a model that learns her engagement plans with its s_t (SPEC 17)
-        kwargs.setdefault("sigma", model.sigma(plan_params))
+    kwargs.setdefault("sigma", model.sigma(plan_params))  # a model that learns her engagement plans with its s_t
     utility = model.utility(plan_params)
     if not adapt and kappa is not None and kappa < 1:  # an adapted checkpoint whose guarded plan is another model's
         utility = ck["plan_utility"]

@@ -117,6 +117,13 @@ def parse_state(text: str, scenario) -> int:
     return s
 
 
+def in_range(*checks) -> None:
+    """``(option, value, ok)`` each: a value given (not None) that ``ok`` refuses is a UsageError in one line."""
+    for name, value, ok in checks:
+        if value is not None and not ok(value):
+            raise UsageError(f"{name} {value}: out of range")
+
+
 def parse_type(text: str, num_types: int) -> int:
     """A driver type as the user sees it (1..N) -> the 0-based index."""
     try:
@@ -128,10 +135,20 @@ def parse_type(text: str, num_types: int) -> int:
     return n - 1
 
 
-def require_highway() -> None:
-    """``--sim highway`` needs the optional extra: a one-line UsageError naming the install command if absent."""
+def add_world_arg(p: argparse.ArgumentParser, what: str) -> None:
+    """``--sim NAME``: the world (:mod:`torchstack.worlds`) where the drives run."""
+    from .worlds import WORLDS
+    names = ", ".join(f"{n} ({title})" for n, (_, title, _) in WORLDS.items())
+    p.add_argument("--sim", choices=tuple(WORLDS), default="grid",
+                   help=f"{what}: {names}; the assistant plans on the game's abstraction of each state there")
+
+
+def world_of(name: str, config, device="cpu"):
+    """The world ``name`` for ``config`` (:func:`torchstack.worlds.make_world`); a missing optional extra is a
+    one-line UsageError naming its install command."""
+    from .worlds import make_world
     try:
-        import torchstack.drive.envs.highway  # noqa: F401  (registers torchstack/Highway-v0)
+        return make_world(name, config, device)
     except ImportError as e:
         raise UsageError(str(e)) from None
 

@@ -144,3 +144,11 @@ def save_coefficient_figure(path, names, true, meta, adapted, title=None):
         fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0.06, 1, 1))
     _save(fig, path)
+
+
+def save_video(frames, path: str, fps: int = 2) -> None:
+    """The rgb frames of a drive as an mp4 (moviepy), written atomically."""
+    from moviepy import ImageSequenceClip
+    tmp = os.path.join(os.path.dirname(path), ".tmp-" + os.path.basename(path))
+    ImageSequenceClip(list(frames), fps=fps).write_videofile(tmp, logger=None)
+    os.replace(tmp, path)

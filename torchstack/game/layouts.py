@@ -97,6 +97,18 @@ class Road:
             self._hers[(k, step)] = self.utility(self.tables.driver_reward[k], driver_coefficients(self.tables, k), step)
         return self._hers[(k, step)]
 
+    def her_stage_utility(self, k: int, step: int) -> torch.Tensor:
+        """``[S, mL, mF]`` driver ``k``'s (0-based) utility of the move now, for a plan made at ``step`` (its stage 0:
+        her reward for the step)."""
+        g = self.her_utility(k, step)
+        return g[0] if isinstance(g, tuple) else g
+
+    @property
+    def steps_shared(self) -> bool:
+        """Whether a key's stage tables are the same in every drive (an episode step of the scenario's traffic), so
+        that one plan made at a key serves every drive; a simulator's observations are each its own."""
+        return True
+
     def leader_utility(self, step: int):
         """The data-collection leader's per-stage utilities (g^L among the vehicles) at ``step`` (kept: every
         meta iteration asks for them)."""
@@ -120,6 +132,10 @@ class ObservedRoad(Road):
     @property
     def has_traffic(self) -> bool:
         return True
+
+    @property
+    def steps_shared(self) -> bool:
+        return False
 
     @property
     def observations(self) -> int:

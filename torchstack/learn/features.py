@@ -35,7 +35,7 @@ from .data import Records
 from .engagement import LOGIT_BOUND, Engaged, answer_nll, planner_sigma
 from .meta import MetaStats, inner_step, maml_grads, per_leaf, successive_dp, tree_map, trust_region
 
-LOWER = torch.tensor([0.0, 0.0, 1e-3, 1e-3, 0.0, 0.0])
+LOWER = torch.tensor([0.0, 0.0, 1e-3, 1e-3, 0.0, 0.0], dtype=torch.float64)
 """The valid range of w = (c11, c12, c21, c22, c23, c4): every coefficient >= 0, and c21, c22 > 0
 (at c21 = 0 or c22 = 0 the obstacle term -c23 log d has no finite value next to an obstacle)."""
 

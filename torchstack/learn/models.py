@@ -16,7 +16,7 @@ import torch
 
 from ..config import MODELS, AdaptConfig, Config, TrainConfig
 from ..game.distributed import LOCAL
-from ..game.layouts import draws_on_roads, training_roads
+from ..game.layouts import draws_on_roads, leader_coefficients, training_roads
 from ..game.scenario import COEFFICIENTS, Tables, coefficient_jacobian, utility_from_coefficients
 from ..game.solver import LeaderSolverOptions
 from ..game.warm import COLD
@@ -101,6 +101,17 @@ class TabularModel(_StepSizes):
     def utility_at(self, params, states: torch.Tensor) -> torch.Tensor:
         """``[N, mL, mF]`` the utility's rows at ``states [N]`` (differentiable in ``params``)."""
         return params[states]
+
+    learns_coefficients = False
+    """Its parameters hold no cost coefficients (it learns the table whole)."""
+
+    def coefficients(self, params) -> torch.Tensor:
+        """``[6]``: the coefficients it sees vehicles with (SPEC 14), the leader's: it learns none of its own."""
+        return leader_coefficients(self.tables)
+
+    def on(self, tables: Tables) -> "TabularModel":
+        """The same model on other tables of the same size (a world's: the same parameters plan there)."""
+        return TabularModel(tables)
 
     def prior_part(self, params) -> torch.Tensor:
         """What online adaptation's prior holds near the meta parameters (SPEC 12): the table."""
@@ -206,9 +217,18 @@ class StructuredModel(_StepSizes):
         return features_adapt_iteration(self.features, self.tables, params, data, alpha, options, parallel,
                                         self.structure)
 
+    learns_coefficients = True
+    """Its parameters hold the cost coefficients w (reports show them beside hers)."""
+
     def coefficients(self, params) -> torch.Tensor:
         """w ``[6]``: the cost coefficients the model has learned."""
         return split(params)[0]
+
+    def on(self, tables: Tables):
+        """The same model on other tables (a world's: the same parameters plan there; its trees' roads stay here)."""
+        out = type(self)(tables)
+        out.structure, out.engaged, out.engagement_init = self.structure, self.engaged, self.engagement_init
+        return out
 
     def with_coefficients(self, params, w: torch.Tensor):
         """The parameters with w replaced (what the information criterion differentiates)."""

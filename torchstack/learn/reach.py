@@ -21,7 +21,7 @@ from typing import NamedTuple
 import torch
 
 from ..game.fse import driver_best_response
-from ..game.layouts import Road, leader_coefficients
+from ..game.layouts import Road
 from ..game.scenario import CostTerms, Tables
 from ..game.traffic import PositionGrid, StageTables, traffic_jacobian, traffic_utility
 
@@ -131,7 +131,7 @@ def among(road: Road | None) -> bool:
 def vehicle_coefficients(model, params, tables: Tables) -> torch.Tensor:
     """``[6]``: what a driver model sees the vehicles with: a structured model's own w (differentiable
     in ``params``), the leader's coefficients for the tabular model (which has none)."""
-    return model.coefficients(params) if model.kind != "tabular" else leader_coefficients(tables)
+    return model.coefficients(params)
 
 
 def vehicle_rows(road: Road, w: torch.Tensor, steps: torch.Tensor, states: torch.Tensor,
@@ -165,7 +165,7 @@ def vehicle_part(model, tables: Tables, params, road: Road | None, steps: torch.
     w = vehicle_coefficients(model, params, tables).detach()
     collide, cells = row_stages_of(road, steps, states)  # every row at once: stage 0 of its plan, at its state
     extra = vehicle_rows(road, w, steps, states, (collide, cells))
-    if model.kind == "tabular":
+    if not model.learns_coefficients:
         return extra, None
     jac = traffic_jacobian(road.terms.at(states), StageTables(0, collide[None], (), cells[None]), w, tables.config.gamma)
     return extra, jac

@@ -218,7 +218,7 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
     ``road``: the road her rows were driven on, among traffic."""
     anchor = tree_map(torch.Tensor.detach, theta_meta)
     theta = anchor if start is None else tree_map(torch.Tensor.detach, start)
-    if model.kind == "tabular":
+    if not model.learns_coefficients:
         loss = lambda th, *data: online_loss(model, tables, th, *data, anchor=anchor, prior=prior, road=road)  # noqa: E731
         for _ in range(steps):
             theta = tree_map(torch.Tensor.detach, inner_step(loss, theta, rows, (alpha, 0.0)))

@@ -29,7 +29,7 @@ from ...learn.data import Records
 from ...learn.meta import tree_map
 from ...learn.reach import vehicle_coefficients, vehicle_part, vehicle_rows
 from ...learn.rows import LOG_LAM_RANGE, adapt_online, drive_rows, fisher, online_loss, posterior_precision
-from ..planning.drives import Episode, pick
+from ..planning.drives import Episode, Turn, pick
 from ..planning.plans import continuation, plan_of, progresses, reaches, true_continuation
 from .information import candidates, choose, expected_value, information_gain, leader_play, safe, unsafe_outcomes
 
@@ -46,20 +46,6 @@ class OnlineEpisode(Episode):
     fallback: list = field(default_factory=list)
     coefficients: list = field(default_factory=list)
     lam_hat: list = field(default_factory=list)
-
-
-@dataclass
-class Turn:
-    """One step's announcement at ``x`` (episode ``step``): the announced ``u [mL]``, the assistant's action
-    ``a``, the index of the plan announced, whether it explored and whether it is the guard's meta plan."""
-
-    x: int
-    step: int
-    u: torch.Tensor
-    a: int
-    index: int
-    explored: bool
-    fallback: bool
 
 
 def empty_rows(tables: Tables) -> Records:
@@ -105,8 +91,7 @@ class OnlineAssistant:
         self.unsafe_table = unsafe_outcomes(tables)
         self._plan, self._planned, self._true, self._meta = None, None, None, {}
         self.plans_made = 0
-        structured = model.kind != "tabular"
-        if not structured and (online.explore == "info" or online.estimate_lam):
+        if not model.learns_coefficients and (online.explore == "info" or online.estimate_lam):
             what = "online.explore = 'info'" if online.explore == "info" else "online.estimate_lam"
             raise ConfigError(f"{what} needs a driver model with coefficients (train.model = features or residual); "
                               "for the tabular model use --set online.explore=none or epsilon")
@@ -121,7 +106,8 @@ class OnlineAssistant:
         return float(torch.exp(self.theta[1]))
 
     def coefficients(self):
-        return self.model.coefficients(self.params) if self.model.kind != "tabular" else None
+        """w now, None for a model that learns no coefficients (the tabular one)."""
+        return self.model.coefficients(self.params) if self.model.learns_coefficients else None
 
     def plan(self, step: int = 0, x: int | None = None):
         """``(policy [T, S, mL], V^F [T+1, S], her predicted y^F [T, S, mF])`` under the current
@@ -276,8 +262,10 @@ class OnlineAssistant:
             return reaches(self.tables, policy, response, x, steps_left)
         return progresses(self.road, step, policy, response, x, steps_left)
 
-    def turn(self, x: int, step: int, steps_left: int, generator: torch.Generator | None = None) -> Turn:
-        """What it announces and plays at ``x`` (episode ``step``, ``steps_left``): the plan or the guard's."""
+    def turn(self, world, x: int, steps_left: int, generator: torch.Generator | None = None) -> Turn:
+        """What it announces and plays at ``x`` in ``world`` (its key: the plan's step; ``steps_left``): the plan
+        or the guard's."""
+        step = world.key
         (policy, VF, response), index = self.plan(step, x), self._plan_index
         fallback = False
         if self.online.guard and not self._succeeds((policy, VF, response), x, step, steps_left):
@@ -288,13 +276,11 @@ class OnlineAssistant:
         u, explored = (policy[0, x], False) if fallback else self.announce(x, policy, cont, generator, step)
         return Turn(x, step, u, pick(u, self.plan_cfg.planner_action, generator), index, bool(explored), fallback)
 
-    def answered(self, ep: OnlineEpisode, turn: Turn, b: int, k: int, reward: torch.Tensor) -> int:
-        """Her answer ``b`` to ``turn``: f(x, a, b) added to ``ep`` (her reward from ``reward [S, mL, mF]``), then
-        adaptation on her rows (filed under type ``k``) where the planner assumes she decides. Returns x'."""
+    def answered(self, ep: OnlineEpisode, turn: Turn, b: int, k: int) -> None:
+        """Her answer ``b`` to ``turn`` (the step is in ``ep`` already): what the step announced and whether her
+        answer was unsafe, then adaptation on her rows (filed under type ``k``) where the planner assumes she
+        decides, and the parameters after it."""
         x, a, step = turn.x, turn.a, turn.step
-        hit = self.road is not None and bool(self.road.stages(step).collide[0, x, a, b])
-        x2 = ep.step(self.tables, reward, x, a, b)
-        ep.crashed = ep.crashed or hit
         ep.announced.append(turn.u.tolist())
         ep.explored.append(turn.explored)
         ep.unsafe.append(bool(self.unsafe_at(x, step)[a, b]))
@@ -304,13 +290,19 @@ class OnlineAssistant:
         c = self.coefficients()
         ep.coefficients.append(None if c is None else c.tolist())
         ep.lam_hat.append(self.lam_hat)
-        return x2
+
+    ends_at_crash = True
+    """Its drives end at a crash in every world (her rows stop there)."""
+
+    def finish_drive(self) -> None:
+        """A drive of hers ended: her next rows are of her next drive."""
+        self.drives += 1
 
     def her_utility(self, k: int, step: int) -> torch.Tensor:
         """Type ``k``'s own stage utility ``[S, mL, mF]`` at episode ``step`` (among traffic, its vehicles')."""
         return self.tables.driver_reward[k] if self.road is None else self.road.her_utility(k, step)[0]
 
-    def simulated_answer(self, k: int, turn: Turn, how: str, generator: torch.Generator | None = None) -> int:
+    def her_answer(self, turn: Turn, k: int, how: str, generator: torch.Generator | None = None) -> int:
         """Type ``k``'s answer to ``turn`` (``argmax`` or ``sample`` of her quantal response, with her own
         continuation against the announced plan); keep where her own sigma is 0 (SPEC 17)."""
         cfg, x = self.tables.config, turn.x
@@ -319,19 +311,16 @@ class OnlineAssistant:
         B = self.her_utility(k, turn.step)[x] + self.her_continuation(k, turn.index)[x]
         return pick(torch.softmax(cfg.lam * turn.u @ B, dim=-1), how, generator)
 
+    def world(self):
+        """The grid it learns on (its tables and its road) as a world to drive in."""
+        from ...worlds.grid import GridWorld
+        return GridWorld(None, tables=self.tables, road=self.road if self.road is not None else Road(self.tables))
+
     def drive(self, k: int, start: int, generator: torch.Generator | None = None, driver_action: str | None = None,
-              max_steps: int | None = None) -> OnlineEpisode:
-        """One drive of driver ``k`` (0-based) from flat state ``start``, learning at every step; among
-        traffic a move that meets a vehicle ends it (``crashed``)."""
-        tables = self.tables
-        how_b = driver_action or self.plan_cfg.driver_action
-        max_steps = max_steps or step_limit(self.plan_cfg, tables.config)
-        x = int(start)
-        ep = OnlineEpisode([x], [], [], [], reached=(x == tables.goal_index))
-        for step in range(max_steps):
-            if ep.reached or ep.crashed:
-                break
-            turn = self.turn(x, step, max_steps - ep.steps, generator)
-            x = self.answered(ep, turn, self.simulated_answer(k, turn, how_b, generator), k, self.her_utility(k, step))
-        self.drives += 1
-        return ep
+              max_steps: int | None = None, world=None, seed: int = 0) -> OnlineEpisode:
+        """One drive of driver ``k`` (0-based) from flat state ``start`` in ``world`` (default: the grid it learns
+        on, :meth:`world`; reset with ``seed``), learning at every step; a crash ends it."""
+        from ..planning.drives import drive
+        max_steps = max_steps or step_limit(self.plan_cfg, self.tables.config)
+        return drive(world or self.world(), self, k, start, seed, max_steps, driver_action or self.plan_cfg.driver_action,
+                     generator, episode=OnlineEpisode)

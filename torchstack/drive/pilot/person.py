@@ -1,9 +1,9 @@
 """A person drives (SPEC 16): one drive, a step at a time, her answer given from outside.
 
-The assistant's side of each step is :class:`~torchstack.drive.online.assistant.OnlineAssistant`'s
-own (:meth:`~OnlineAssistant.turn`: the plan, the guard, the announcement and its action;
-:meth:`~OnlineAssistant.answered`: SPEC 2's step of both actions, then SPEC 12's adaptation on her
-rows), the same code as a simulated online drive. Her answer comes from a key, a key file or a
+The drive is :class:`~torchstack.drive.planning.drives.Drive`'s loop, the same code as a simulated online
+drive: the assistant's side of each step is :class:`~torchstack.drive.online.assistant.OnlineAssistant`'s own
+(:meth:`~OnlineAssistant.turn`: the plan, the guard, the announcement and its action;
+:meth:`~OnlineAssistant.answered`: SPEC 12's adaptation on her rows), the world steps both actions (SPEC 2). Her answer comes from a key, a key file or a
 simulated twin (:meth:`PersonDrive.twin_answer`, for tests and demos). A person has no type: her rows
 are filed under type 0 and her reward is not known (0 per step, q at the goal) unless a ``twin`` type
 (0-based) stands for her in reports.
@@ -17,7 +17,8 @@ import torch
 
 from ...config import step_limit
 from ...learn.engagement import leaves_of
-from ..online.assistant import OnlineAssistant, OnlineEpisode, Turn
+from ..online.assistant import OnlineAssistant, OnlineEpisode
+from ..planning.drives import Drive
 from .recording import Recording
 
 
@@ -44,64 +45,30 @@ class Row:
     log_lam: float
 
 
-class PersonDrive:
-    """One drive of a person with ``assistant`` from flat state ``start``: call :meth:`turn` for what the
-    assistant announces, then :meth:`answer` with her action, until :attr:`over`; :meth:`finish` once."""
+class PersonDrive(Drive):
+    """One drive of a person with an online ``assistant`` from flat state ``start`` in ``world`` (default: the grid
+    it learns on; a simulator's world is reset with ``seed`` and its next state and crash stand): call
+    :meth:`turn` for what the assistant announces, then :meth:`answer` with her action, until :attr:`over`;
+    :meth:`finish` once (:class:`~torchstack.drive.planning.drives.Drive`)."""
 
     def __init__(self, assistant: OnlineAssistant, start: int, twin: int | None = None,
-                 generator: torch.Generator | None = None, max_steps: int | None = None, world=None):
-        tables = assistant.tables
-        self.assistant, self.twin, self.generator = assistant, twin, generator
-        self.world = world
-        """Where the car drives: None for the game's grid, or a simulator that each step also goes through and
-        whose next state and crash stand (:class:`~torchstack.worlds.highway.HighwayWorld`, ``--sim highway``)."""
-        self.max_steps = max_steps or step_limit(assistant.plan_cfg, tables.config)
-        self.x = int(start)
-        self.episode = OnlineEpisode([self.x], [], [], [], reached=(self.x == tables.goal_index))
+                 generator: torch.Generator | None = None, max_steps: int | None = None, world=None, seed: int = 0):
+        self.twin = twin
+        max_steps = max_steps or step_limit(assistant.plan_cfg, assistant.tables.config)
+        super().__init__(world if world is not None else assistant.world(), assistant, start, seed, max_steps,
+                         generator, her=twin, episode=OnlineEpisode)
         self.index = assistant.drives + 1
         """This drive's number among hers (1-based)."""
-        self.stopped = None
-        """Why the drive ended before the goal, a crash or the step limit (``"quit"``, ``"script"``), else None."""
         self.timed_out: list[bool] = []
         """Per step: she let the time run out (and played keep)."""
-        self._turn = None
-        self._unknown = torch.zeros_like(tables.driver_reward[0])
-        self._finished = False
 
     @property
     def step(self) -> int:
         return self.episode.steps
 
-    @property
-    def over(self) -> bool:
-        ep = self.episode
-        return ep.reached or ep.crashed or ep.steps >= self.max_steps or self.stopped is not None \
-            or (self.world is not None and self.world.done)
-
-    @property
-    def outcome(self) -> str:
-        """How the drive ended: ``goal``, ``crash``, ``limit``, ``quit``, ``script``; ``driving`` until then."""
-        ep = self.episode
-        if ep.reached:
-            return "goal"
-        if ep.crashed:
-            return "crash"
-        if self.stopped is not None:
-            return self.stopped
-        return "limit" if ep.steps >= self.max_steps else "driving"
-
-    def turn(self) -> Turn:
-        """The assistant's announcement at the current state (planned once per step)."""
-        if self._turn is None:
-            if self.over:
-                raise RuntimeError("the drive is over")
-            step = self.step if self.world is None else self.world.plan_step(self.step)  # among highway-env's cars: theirs
-            self._turn = self.assistant.turn(self.x, step, self.max_steps - self.step, self.generator)
-        return self._turn
-
     def twin_answer(self, how: str = "argmax") -> int:
         """The simulated twin's answer to the current announcement (``twin`` must be set)."""
-        return self.assistant.simulated_answer(self.twin, self.turn(), how, self.generator)
+        return self.assistant.her_answer(self.turn(), self.twin, how, self.generator)
 
     def answer(self, b: int, timed_out: bool = False) -> Row:
         """Her action ``b`` (0..5) to the current announcement: both actions step the car (SPEC 2), the
@@ -109,29 +76,12 @@ class PersonDrive:
         if not 0 <= int(b) < self.assistant.tables.next_state.shape[2]:
             raise ValueError(f"action {b} is not one of the driver's actions")
         turn, a = self.turn(), self.assistant
-        k = 0 if self.twin is None else self.twin
-        reward = self._unknown if self.twin is None else a.her_utility(self.twin, turn.step)
-        x2 = a.answered(self.episode, turn, int(b), k, reward)
-        if self.world is not None:  # what the simulator did stands (the game's prediction is its mismatch)
-            x2 = self.world.step(self.episode, turn.a, int(b), x2)
+        out = super().answer(int(b))
         c = self.episode.coefficients[-1]
-        row = Row(self.index, turn.step, turn.x, turn.u.detach().clone(), turn.a, int(b), a.policies[turn.index],
-                  int(a.plan_steps[turn.index]), turn.explored, turn.fallback, bool(timed_out), x2, c,
-                  float(a.theta[1]))
-        self.x, self._turn = x2, None
         self.timed_out.append(bool(timed_out))
-        return row
-
-    def stop(self, why: str = "quit") -> None:
-        """End the drive where it is (she quit, or the key file ran out)."""
-        self.stopped, self._turn = why, None
-
-    def finish(self) -> OnlineEpisode:
-        """Close the drive: the assistant counts it among hers (once)."""
-        if not self._finished:
-            self.assistant.drives += 1
-            self._finished = True
-        return self.episode
+        return Row(self.index, turn.step, turn.x, turn.u.detach().clone(), turn.a, int(b), a.policies[turn.index],
+                   int(a.plan_steps[turn.index]), turn.explored, turn.fallback, bool(timed_out), out.state, c,
+                   float(a.theta[1]))
 
 
 def params_digest(kind: str, params) -> str:

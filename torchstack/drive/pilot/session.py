@@ -29,7 +29,7 @@ def meta_digest(ck: dict) -> str:
 
 def coefficient_lines(model, params, params_meta, tables, twin: int | None = None) -> list[str]:
     """Her coefficients beside the meta model's (and, for a simulated twin, 0-based, her true ones)."""
-    if model.kind == "tabular":
+    if not model.learns_coefficients:
         return ["coefficients: the tabular model has none (its utility table is adapted whole)"]
     from ...learn.features import true_coefficients
     w, w_meta = model.coefficients(params).tolist(), model.coefficients(params_meta).tolist()
@@ -53,3 +53,86 @@ def engagement_line(model, params, params_meta, sigma=None) -> str | None:
     marks = [f"{int(b)}; " for b in sigma] if sigma is not None else [""] * len(s_hat)
     return head + ", ".join(f"t{t} {a:.2f} ({b}{m:.2f})" for t, (a, b, m)
                             in enumerate(zip(s_hat.tolist(), marks, s_meta.tolist())))
+
+
+def run_person_drive(drive, say, keys=None, window=None, step_time: float | None = None, record=None,
+                     source: str | None = None, meta: str = "", twin: int | None = None) -> int:
+    """A person's drive (a :class:`~torchstack.drive.pilot.person.PersonDrive`) a step at a time: the announcement,
+    her key (from ``window``, or the next of ``keys``, a key file's actions), the step, the adaptation, the next
+    frame; every row told to ``say`` and kept in ``record`` (``(recording, save)``: a
+    :class:`~torchstack.drive.pilot.recording.Recording` and the function that writes it, after every step).
+    Returns the exit status (130 after Ctrl-C, her rows kept)."""
+    import time
+
+    from ...game.scenario import action_name, state_of
+    from ...learn.features import true_coefficients
+    from .window import frame_of
+    a, sc = drive.assistant, drive.assistant.tables.config
+    rec, save = record if record is not None else (None, None)
+    meta_w = a.model.coefficients(a.theta_meta[0]).tolist() if a.model.learns_coefficients else None
+    true_w = None if twin is None or not sc.driver_types[twin].has_coefficients \
+        else true_coefficients(a.tables)[twin].tolist()
+    number = drive.index if rec is None else rec.begin(drive.x, source, meta, a.model.kind, twin, step_time)
+    drive.index = number
+    frame = lambda: frame_of(drive, meta_w, true_w, step_time)  # noqa: E731
+    say(f"drive {number} of this driver" + ("" if twin is None else f" (simulated twin: type {twin + 1})")
+        + f", {a.model.kind} model learning from her keys; start {list(state_of(sc, drive.x))}, goal {list(sc.goal)}")
+    say(f"{'step':>4}  {'state [p,y,v]':<14} {'assistant':<11} {'her action':<11} {'explored':<8} coefficients")
+    if window is not None:
+        window.show(frame())
+    code, latency, used = 0, [], 0
+    try:
+        while not drive.over:
+            turn = drive.turn()
+            if keys is not None:
+                if used == len(keys):
+                    drive.stop("script")
+                    break
+                if window is not None and not window.pause(step_time or 0.0):
+                    drive.stop("quit")
+                    break
+                kind, b = "key", keys[used]
+                used += 1
+            else:
+                kind, b = window.wait_key(step_time)
+                if kind == "quit":
+                    drive.stop("quit")
+                    break
+            t0 = time.perf_counter()
+            row = drive.answer(b, timed_out=kind == "timeout")
+            shown = frame()  # the next announcement is planned here
+            if window is not None:
+                window.show(shown)
+            latency.append(time.perf_counter() - t0)
+            c = row.coefficients
+            say(f"{row.step:>4}  {str(list(state_of(sc, row.state))):<14} {action_name(turn.a):<11} "
+                f"{action_name(b) + (' (time)' if kind == 'timeout' else ''):<11} "
+                f"{'yes' if row.explored else 'no':<8} " + ("-" if c is None else " ".join(f"{v:.2f}" for v in c)))
+            if rec is not None:
+                rec.add(row, a.theta)
+                save(rec)
+    except KeyboardInterrupt:
+        drive.stop("quit")
+        code = 130
+    ep = drive.finish()
+    if rec is not None:
+        rec.end(drive.outcome, a.theta)
+        save(rec)
+    say(f"{ep.steps:>4}  {str(list(state_of(sc, ep.states[-1]))):<14}")
+    if keys is not None and used < len(keys):
+        say(f"note: {len(keys) - used} of the {len(keys)} keys were not played (the drive ended first)")
+    say(f"reached goal: {'yes' if ep.reached else 'no'}; " + ("crashed; " if ep.crashed else "")
+        + f"steps: {ep.steps}; ended: {drive.outcome}"
+        + ("" if twin is None else f"; her twin's accumulated reward: {ep.total_reward:.3f}"))
+    for line in coefficient_lines(a.model, a.params, a.theta_meta[0], a.tables, twin):
+        say(line)
+    if latency:
+        ms = sorted(1000 * t for t in latency)
+        say(f"key to next frame: median {ms[len(ms) // 2]:.0f} ms, slowest {ms[-1]:.0f} ms over {len(ms)} steps")
+    if window is not None and code == 0:
+        window.show(frame())
+        if keys is None:
+            window.wait_key(None, any_key=True)
+        else:
+            window.pause(step_time or 0.0)
+    return code

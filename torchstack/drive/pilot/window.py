@@ -72,7 +72,7 @@ def frame_of(drive, meta=None, true=None, step_time=None) -> Frame:
                  None if turn is None else turn.u.tolist(), None if turn is None else turn.a,
                  bool(turn and turn.explored), bool(turn and turn.fallback), last, drive.outcome,
                  None if c is None else c.tolist(), meta, true, step_time,
-                 vehicles=None if drive.world is None else drive.world.traffic)
+                 vehicles=drive.world.vehicles())
 
 
 def frame_size(scenario: ScenarioConfig) -> tuple:

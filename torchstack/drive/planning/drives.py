@@ -1,8 +1,20 @@
-"""Drives (SPEC 8, paper Alg. 4): the receding-horizon loop of a planner's announcements and her answers.
+"""Drives (SPEC 8, paper Alg. 4): the receding-horizon loop of the assistant's announcements and her answers,
+in any world.
 
-:func:`run_episode` drives a plan on a still road; :func:`run_traffic_episode` among traffic, with a new
-plan at every step (a move that meets a vehicle ends the drive, ``crashed``). A run may force her action
-once at a given state or step (the paper's robustness cases, SPEC 8).
+One loop serves every drive: at each step the assistant takes its turn at the state the world is in (an
+announcement u and its own action a, planned on what the world's road shows now), she answers b (a simulated
+driver from what the turn predicts of her, a person's key, a key file), the world steps with both actions and
+says what happened (:class:`~torchstack.worlds.base.Outcome`), her reward is her stage utility there (plus q
+at the goal), and the assistant learns from her answer where it learns (SPEC 12). A drive ends at the goal, at
+a crash (where the world ends a drive there, :attr:`~torchstack.worlds.base.World.crash_ends`, or the assistant
+learns from her drive), where the world ends it, or at the step limit. :class:`Drive` is that loop a step at a time (a
+person's drive, SPEC 16); :func:`drive` runs it with a simulated driver.
+
+:class:`PlanAssistant` is a planner's fixed scheme as an assistant: it announces the plan its
+:class:`~torchstack.drive.planning.plans.Plans` make at each step (one plan on a still road, a new one among
+traffic). A run may force her action once at a given state or step (the paper's robustness cases, SPEC 8).
+:func:`run_episode` and :func:`run_traffic_episode` are the loop on the grid with one plan, or with a plan per
+step among traffic.
 """
 from __future__ import annotations
 
@@ -17,7 +29,7 @@ from .plans import Plan
 
 @dataclass
 class Episode:
-    """One drive: states x_0..x_n, both players' actions, the driver's accumulated reward."""
+    """One drive: states x_0..x_n, both players' actions, the driver's accumulated reward, how it ended."""
 
     states: list
     leader_actions: list
@@ -27,7 +39,17 @@ class Episode:
     forced_applied: bool = False
     notes: list = field(default_factory=list)
     crashed: bool = False
-    """The drive entered an obstacle cell (SPEC 2: a collision is absorbing)."""
+    """The drive crashed (an obstacle cell, SPEC 2; a vehicle, SPEC 14; a simulator's collision): it ended there."""
+    crash: tuple | None = None
+    """Where it crashed and into what, ``((p, y), what)`` (:class:`~torchstack.worlds.base.Outcome`)."""
+    mismatch: list = field(default_factory=list)
+    """Per step, where the world and the game's prediction differed (empty on the game's own grid)."""
+    refused: int = 0
+    """How many of its manoeuvres the world refused."""
+    seconds: float = 0.0
+    """Wall time of the drive in its world."""
+    frames: list = field(default_factory=list)
+    """The world's pictures, one per state, where asked for (videos)."""
 
     @property
     def steps(self) -> int:
@@ -37,20 +59,36 @@ class Episode:
     def total_reward(self) -> float:
         return float(sum(self.rewards))
 
-    def step(self, tables: Tables, driver_reward: torch.Tensor, x: int, a: int, b: int) -> int:
-        """Add the step (x, a, b) with her reward g^F(x, a, b) (plus q on reaching the goal) from
-        ``driver_reward [S, mL, mF]``; returns the next state f(x, a, b)."""
-        x2 = int(tables.next_state[x, a, b])
-        r = float(driver_reward[x, a, b])
-        if x2 == tables.goal_index:
-            r += float(tables.terminal_reward[x2])
-            self.reached = True
-        self.crashed = self.crashed or x2 in tables.crash_states
+    def add(self, a: int, b: int, outcome, reward: float) -> None:
+        """The step (a, b) and what the world made of it (an :class:`~torchstack.worlds.base.Outcome`); her
+        ``reward`` without q (added here on reaching the goal, ``q``: :attr:`goal_reward`)."""
         self.leader_actions.append(a)
         self.driver_actions.append(b)
-        self.rewards.append(r)
-        self.states.append(x2)
-        return x2
+        self.rewards.append(reward)
+        self.states.append(outcome.state)
+        self.reached = outcome.reached
+        self.crashed = self.crashed or outcome.crashed
+        self.crash = self.crash or outcome.crash
+        self.mismatch.append(list(outcome.mismatch))
+        self.refused += int(outcome.refused)
+
+
+@dataclass
+class Turn:
+    """One step's announcement at ``x`` (``step``: the key of the stage tables it was planned on): the announced
+    ``u [mL]``, the assistant's action ``a`` (None: the world drives the ego itself), the index of the plan
+    announced among an online assistant's, whether it explored, whether it is the guard's meta plan, and
+    ``response [mF]``: her answer to ``u`` as the plan predicts her true self (a simulated driver's; None where
+    the assistant computes it on demand)."""
+
+    x: int
+    step: int
+    u: torch.Tensor | None
+    a: int | None
+    index: int = 0
+    explored: bool = False
+    fallback: bool = False
+    response: torch.Tensor | None = None
 
 
 def pick(p: torch.Tensor, how: str, generator: torch.Generator | None) -> int:
@@ -60,28 +98,161 @@ def pick(p: torch.Tensor, how: str, generator: torch.Generator | None) -> int:
     return int(torch.multinomial(p, 1, generator=generator))
 
 
-def run_episode(tables: Tables, plan: Plan, true_type: int, start: int, max_steps: int = 15,
-                planner_action: str = "argmax", driver_action: str = "argmax",
-                generator: torch.Generator | None = None, force=None) -> Episode:
-    """Drive from flat state ``start`` until the goal or ``max_steps`` (Alg. 4).
+class PlanAssistant:
+    """A planner's scheme as an assistant: ``plans(key, x) -> Plan`` (a
+    :class:`~torchstack.drive.planning.plans.Plans`, or any function of the road's key and her state) made
+    with her answer, the first maximum of stage 0 played (``action="sample"``: a draw); it learns nothing."""
 
-    ``force``: a list of ``{"state": s, "action": b}`` or ``{"step": k, "action": b}``: the driver
-    plays b instead of her own choice, once each, the first time the drive is at state s (or at
-    step k). The driver's accumulated reward is the sum of g^F_theta(x_t, u^L_t, u^F_t), plus q
-    at the goal.
-    """
-    g_true = tables.driver_reward[true_type]
-    goal = tables.goal_index
-    x = int(start)
-    ep = Episode([x], [], [], [], reached=(x == goal))
-    pending = [dict(f) for f in (force or [])]
-    for step in range(max_steps):
+    ends_at_crash = False
+    """Its drives end at a crash where the world ends them there."""
+
+    def __init__(self, plans, action: str = "argmax"):
+        self.plans, self.action = plans, action
+
+    def turn(self, world, x: int, steps_left: int, generator: torch.Generator | None = None) -> Turn:
+        plan = self.plans(world.key, x)
+        u = plan.leader_policy[0, x]
+        return Turn(x, world.key, u, pick(u, self.action, generator), response=plan.driver_response[0, x])
+
+    def her_answer(self, turn: Turn, k: int, how: str, generator: torch.Generator | None = None) -> int:
+        """The simulated driver's answer (``how``: argmax or sample) to ``turn``: the plan predicted hers."""
+        return pick(turn.response, how, generator)
+
+    def answered(self, episode: Episode, turn: Turn, b: int, k: int) -> None:
+        """Nothing to learn: the scheme is fixed."""
+
+    def finish_drive(self) -> None:
+        """Nothing to count."""
+
+
+class Autopilot:
+    """The world's own driver of the ego (its :attr:`~torchstack.worlds.base.World.own_schemes`), no assistant."""
+
+    ends_at_crash = False
+
+    def turn(self, world, x: int, steps_left: int, generator=None) -> Turn:
+        return Turn(x, world.key, None, None)
+
+    def answered(self, episode, turn, b, k) -> None:
+        """Nothing to learn."""
+
+    def finish_drive(self) -> None:
+        """Nothing to count."""
+
+
+class Drive:
+    """One drive of ``assistant`` in ``world`` from flat state ``start`` (the world reset with ``seed``), a step
+    at a time: :meth:`turn` for what the assistant announces, then :meth:`answer` with her action, until
+    :attr:`over`; :meth:`finish` once. ``her``: the driver type (0-based) whose stage utility is her reward and
+    under which an online assistant files her rows (None: a person, reward 0 a step and q at the goal, rows under
+    type 0). ``force``: forced actions (:func:`forced`); ``frames``: keep the world's picture of every state;
+    ``episode``: the episode class (an online assistant's keeps more per step)."""
+
+    def __init__(self, world, assistant, start: int, seed: int = 0, max_steps: int = 15,
+                 generator: torch.Generator | None = None, her: int | None = None, force=None, frames: bool = False,
+                 episode=Episode):
+        self.world, self.assistant, self.generator, self.her = world, assistant, generator, her
+        self.max_steps = max_steps
+        autopilot = isinstance(assistant, Autopilot)
+        x = world.reset(int(start), seed, autopilot=autopilot, frames=frames, limit=max_steps)
+        self.episode = episode([x], [], [], [], reached=world.reached)
+        self.frames = frames
+        if frames:
+            self.episode.frames.append(world.frame())
+        self.pending = [dict(f) for f in (force or [])]
+        self.stopped: str | None = None
+        """Why the drive ended before the goal, a crash or the step limit (``"quit"``, ``"script"``), else None."""
+        self._turn: Turn | None = None
+        self._finished = False
+
+    @property
+    def x(self) -> int:
+        return self.world.x
+
+    @property
+    def steps(self) -> int:
+        return self.episode.steps
+
+    @property
+    def over(self) -> bool:
+        ep = self.episode
+        ends = self.assistant.ends_at_crash or self.world.crash_ends
+        return ep.reached or (ep.crashed and ends) or ep.steps >= self.max_steps or self.world.done \
+            or self.stopped is not None
+
+    @property
+    def outcome(self) -> str:
+        """How the drive ended: ``goal``, ``crash``, ``limit``, ``quit``, ``script``; ``driving`` until then."""
+        ep = self.episode
         if ep.reached:
-            break
-        a = pick(plan.leader_policy[0, x], planner_action, generator)
-        b = forced(pending, ep, x, step, pick(plan.driver_response[0, x], driver_action, generator))
-        x = ep.step(tables, g_true, x, a, b)
-    return unforced(pending, ep)
+            return "goal"
+        if ep.crashed:
+            return "crash"
+        if self.stopped is not None:
+            return self.stopped
+        return "limit" if ep.steps >= self.max_steps or self.world.done else "driving"
+
+    def turn(self) -> Turn:
+        """The assistant's announcement at the current state (planned once per step)."""
+        if self._turn is None:
+            if self.over:
+                raise RuntimeError("the drive is over")
+            self._turn = self.assistant.turn(self.world, self.x, self.max_steps - self.steps, self.generator)
+        return self._turn
+
+    def her_answer(self, how: str = "argmax") -> int:
+        """The simulated driver's (``her``) answer to the current announcement, then any forced action."""
+        turn = self.turn()
+        b = self.assistant.her_answer(turn, self.her, how, self.generator)
+        return forced(self.pending, self.episode, turn.x, self.steps, b)
+
+    def answer(self, b: int | None):
+        """Her action ``b`` (0..5; None under the world's own driver) to the current announcement: the world
+        steps with both actions (SPEC 2), her reward is her stage utility there, the assistant learns from her
+        answer where it learns; returns the step's :class:`~torchstack.worlds.base.Outcome`."""
+        turn, world = self.turn(), self.world
+        x, a = turn.x, turn.a
+        out = world.step(a, None if b is None else int(b))
+        if out.actions is not None:
+            a, b = out.actions
+        tables = world.tables
+        reward = 0.0
+        if self.her is not None:
+            g = world.road.her_stage_utility(self.her, turn.step)[x]
+            # a move of the world's own driver that no action pair stands for: her worst
+            reward = float(g.min() if "unmatched" in out.mismatch else g[a, b])
+        if out.reached:
+            reward += float(tables.terminal_reward[tables.goal_index])
+        self.episode.add(a, b, out, reward)
+        if self.frames:
+            self.episode.frames.append(world.frame())
+        self.assistant.answered(self.episode, turn, b, 0 if self.her is None else self.her)
+        self._turn = None
+        return out
+
+    def stop(self, why: str = "quit") -> None:
+        """End the drive where it is (she quit, or the key file ran out)."""
+        self.stopped, self._turn = why, None
+
+    def finish(self) -> Episode:
+        """Close the drive (once): the assistant counts it, the episode gets its notes and its wall time."""
+        if not self._finished:
+            self.assistant.finish_drive()
+            unforced(self.pending, self.episode)
+            self.episode.seconds = self.world.seconds
+            self._finished = True
+        return self.episode
+
+
+def drive(world, assistant, her: int, start: int, seed: int = 0, max_steps: int = 15, driver_action: str = "argmax",
+          generator: torch.Generator | None = None, force=None, frames: bool = False, episode=Episode) -> Episode:
+    """One drive of driver type ``her`` (0-based, her answers ``driver_action``: argmax or sample) with
+    ``assistant`` in ``world`` from flat ``start`` (Alg. 4; :class:`Drive`); under :class:`Autopilot` the world
+    drives itself."""
+    d = Drive(world, assistant, start, seed, max_steps, generator, her, force, frames, episode)
+    while not d.over:
+        d.answer(None if isinstance(assistant, Autopilot) else d.her_answer(driver_action))
+    return d.finish()
 
 
 def forced(pending: list, ep: Episode, x: int, step: int, b: int) -> int:
@@ -103,24 +274,27 @@ def unforced(pending: list, ep: Episode) -> Episode:
     return ep
 
 
+def run_episode(tables: Tables, plan: Plan, true_type: int, start: int, max_steps: int = 15,
+                planner_action: str = "argmax", driver_action: str = "argmax",
+                generator: torch.Generator | None = None, force=None) -> Episode:
+    """Drive ``plan`` on the still grid of ``tables`` from flat state ``start`` until the goal, a crash or
+    ``max_steps`` (Alg. 4). ``force``: a list of ``{"state": s, "action": b}`` or ``{"step": k, "action": b}``:
+    the driver plays b instead of her own choice, once each, the first time the drive is at state s (or at
+    step k). The driver's accumulated reward is the sum of g^F_theta(x_t, u^L_t, u^F_t), plus q at the goal."""
+    from ...worlds.grid import GridWorld
+    world = GridWorld(None, tables=tables, road=Road(tables))
+    return drive(world, PlanAssistant(lambda key, x: plan, planner_action), true_type, start, 0, max_steps,
+                 driver_action, generator, force)
+
+
 def run_traffic_episode(road: Road, planner, true_type: int, start: int, max_steps: int,
                         planner_action: str = "argmax", driver_action: str = "argmax",
                         generator: torch.Generator | None = None, force=None) -> Episode:
-    """Drive from flat state ``start`` among the traffic (Alg. 4 with a new plan every step):
-    ``planner(step, x) -> Plan`` (:func:`traffic_planner`); ends at the goal, at a collision with a vehicle (``crashed``) or after
-    ``max_steps``. Her reward at each step is her stage-0 utility among the vehicles (plus q at the goal).
-    ``force``: forced driver actions, as :func:`~torchstack.drive.planning.run_episode`'s."""
-    tables = road.tables
-    x = int(start)
-    ep = Episode([x], [], [], [], reached=(x == tables.goal_index))
-    pending = [dict(f) for f in (force or [])]
-    for step in range(max_steps):
-        if ep.reached or ep.crashed:
-            break
-        plan = planner(step, x)
-        a = pick(plan.leader_policy[0, x], planner_action, generator)
-        b = forced(pending, ep, x, step, pick(plan.driver_response[0, x], driver_action, generator))
-        hit = bool(road.stages(step).collide[0, x, a, b])
-        x = ep.step(tables, road.her_utility(true_type, step)[0], x, a, b)
-        ep.crashed = ep.crashed or hit
-    return unforced(pending, ep)
+    """Drive from flat state ``start`` among the traffic of ``road`` (Alg. 4 with a new plan every step):
+    ``planner(step, x) -> Plan`` (:func:`~torchstack.drive.planning.plans.traffic_planner`); ends at the goal, at
+    a collision (``crashed``) or after ``max_steps``. Her reward at each step is her stage-0 utility among the
+    vehicles (plus q at the goal). ``force``: forced driver actions, as :func:`run_episode`'s."""
+    from ...worlds.grid import GridWorld
+    world = GridWorld(None, tables=road.tables, road=road)
+    return drive(world, PlanAssistant(planner, planner_action), true_type, start, 0, max_steps, driver_action,
+                 generator, force)

@@ -26,6 +26,7 @@ asks for them. :func:`plan_of` is the FSE of an online assistant's model (with i
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -33,7 +34,7 @@ from ...config import KEEP
 from ...game.distributed import LOCAL
 from ...game.fse import driver_best_response, fse_dp
 from ...game.horizon import terminal_value
-from ...game.layouts import Road
+from ...game.layouts import Road, driver_coefficients, leader_coefficients
 from ...game.scenario import Tables
 from ...game.solver import LeaderSolverOptions
 from ...learn.reach import among
@@ -266,3 +267,69 @@ def true_continuation(tables: Tables, k: int, policy: torch.Tensor, road: Road |
     V, _ = driver_best_response(tables.next_state, g, tables.terminal_reward, policy,
                                 cfg.driver_sigma(k), cfg.lam, cfg.gamma, tables.arrival_goal, alive=alive)
     return continuation(tables, V[1], None if alive is None else alive[0])
+
+
+# --------------------------------------------------------------------------- a scheme's planner and its plans
+
+
+class Planner(NamedTuple):
+    """What a scheme plans with (:func:`planner_of`)."""
+
+    utility: torch.Tensor | None
+    """``[S, mL, mF]`` the planner's driver model on the world's tables (None: driver-only, keep everywhere)."""
+    w: torch.Tensor
+    """``[6]`` the coefficients it sees the vehicles with."""
+    sigma: tuple | None = None
+    """What it assumes of her decisions: a model's learned engagement s_t or her own sigma (SPEC 17); None: the
+    scenario's."""
+
+
+def planner_of(scheme: str, tables: Tables, k: int, model=None, params=None, utility: torch.Tensor | None = None
+               ) -> Planner:
+    """The :class:`Planner` of ``scheme`` for driver ``k`` (0-based) on ``tables``: ``oracle`` her own utility,
+    coefficients and sigma; ``driver-only`` none; ``identifiable`` the given ``utility`` with her coefficients;
+    any other the driver ``model`` (on these tables) at ``params``: its utility, the coefficients it sees the
+    vehicles with and its s_t (SPEC 17)."""
+    if scheme == "oracle":
+        return Planner(tables.driver_reward[k], driver_coefficients(tables, k), tables.config.driver_sigma(k))
+    if scheme == "driver-only":
+        return Planner(None, leader_coefficients(tables))
+    if scheme == "identifiable":
+        return Planner(utility, driver_coefficients(tables, k))
+    return Planner(model.utility(params).detach(), model.coefficients(params), model.sigma(params))
+
+
+class Plans:
+    """A :class:`Planner`'s plans for driver ``k`` (0-based, her answer computed with each) on ``road``, made as a
+    drive asks for them: ``plans(key, x)``. On a still road one plan serves every step of every drive (made
+    once, :func:`make_plan`); among traffic one per key (:func:`traffic_plan`): over every state and kept, where
+    the key's stage tables are the same in every drive (``road.steps_shared``: an evaluation from many starts
+    shares them), else (``local``, or a simulator's observations) on the states reachable from her state."""
+
+    def __init__(self, planner: Planner, k: int, road: Road, options: LeaderSolverOptions = LeaderSolverOptions(),
+                 parallel=LOCAL, terminal: str = "none", terminal_stages: int = 0, local: bool = False):
+        self.planner, self.k, self.road, self.options, self.parallel = planner, k, road, options, parallel
+        self.terminal, self.terminal_stages = terminal, terminal_stages
+        self.local = local or not road.steps_shared
+        self._made: dict = {}
+
+    @classmethod
+    def of(cls, planner: Planner, k: int, world, config, parallel=LOCAL, local: bool = False) -> "Plans":
+        """``planner``'s plans for driver ``k`` on ``world``'s road, under ``config``'s ``plan`` table (its value
+        beyond the horizon) and its ``solver`` table."""
+        pc = config.plan
+        return cls(planner, k, world.road, LeaderSolverOptions.from_config(config.solver), parallel, pc.terminal_value,
+                   pc.terminal_stages, local)
+
+    def __call__(self, key: int, x: int) -> Plan:
+        g, w, sigma = self.planner
+        args = (self.options, self.parallel, self.terminal, self.terminal_stages)
+        if not self.road.has_traffic:
+            if None not in self._made:
+                self._made[None] = make_plan(self.road.tables, g, self.k, *args, sigma=sigma)
+            return self._made[None]
+        if self.local:
+            return traffic_plan(self.road, g, w, self.k, key, *args, at=x, sigma=sigma)
+        if key not in self._made:
+            self._made[key] = traffic_plan(self.road, g, w, self.k, key, *args, sigma=sigma)
+        return self._made[key]
