@@ -63,12 +63,13 @@ def _objective(A, B, u, lam, z, y):
 
 
 @_jit()
-def _project(v, out, s):
+def _project(v, out, s, face):
     """Euclidean projection of ``v [n]`` onto the simplex into ``out``, coordinates <= _ZERO set to 0
-    (as :func:`torchstack.game.solver.project_simplex` then the refinement's clean-up)."""
+    (as :func:`torchstack.game.solver.project_simplex` then the refinement's clean-up); onto the face of
+    the coordinates where ``face`` is True (the others enter as -inf and leave 0, SPEC 19's shield)."""
     n = v.shape[0]
     for i in range(n):  # insertion sort, descending
-        x = v[i]
+        x = v[i] if face[i] else -np.inf
         j = i
         while j > 0 and s[j - 1] < x:
             s[j] = s[j - 1]
@@ -82,7 +83,7 @@ def _project(v, out, s):
         if s[j] > r and r > theta:
             theta = r
     for i in range(n):
-        x = v[i] - theta
+        x = v[i] - theta if face[i] else 0.0
         out[i] = x if x > _ZERO else 0.0
 
 
@@ -130,12 +131,12 @@ def _solve_linear(K, rhs, x):
 
 
 @_jit()
-def _try(A, B, v, lam, t, p, s, z, y, best, best_f):
+def _try(A, B, v, lam, t, p, s, z, y, best, best_f, face):
     """Project trial ``v`` onto the simplex (into ``p``); keep it in ``best`` if it beats ``best_f``.
     ``t`` holds the previous trial of this iteration (NaN before the first): a trial equal to it (about
     30 % of them: from a vertex or an edge, nearby steps project to the same point) has its value,
     already compared, and is not evaluated again."""
-    _project(v, p, s)
+    _project(v, p, s, face)
     same = True
     for i in range(v.shape[0]):
         if p[i] != t[i]:
@@ -151,8 +152,9 @@ def _try(A, B, v, lam, t, p, s, z, y, best, best_f):
 
 
 @_jit()
-def _refine_one(A, B, u, fu, lam, steps, fractions, shifts, factors, tol, iterations, work, H, K, mats):
-    """The monotone search of one candidate ``u [mL]`` (value ``fu``) in place; returns its value.
+def _refine_one(A, B, u, fu, face, lam, steps, fractions, shifts, factors, tol, iterations, work, H, K, mats):
+    """The monotone search of one candidate ``u [mL]`` (value ``fu``) on the face of ``face [mL]`` (bool) in place;
+    returns its value.
     ``work [18, max(mL, mF) + 1]``, ``H [mL, mL]``, ``K [mL + 1, mL + 1]`` and ``mats [5, m, m]``
     (m = max(mL, mF)) are scratch space."""
     mL, mF = A.shape
@@ -213,11 +215,11 @@ def _refine_one(A, B, u, fu, lam, steps, fractions, shifts, factors, tol, iterat
         for st in steps:  # projected gradient steps
             for a in range(mL):
                 v[a] = u[a] + grad[a] * st
-            best_f = _try(A, B, v, lam, t, p, s, z, y, best, best_f)
+            best_f = _try(A, B, v, lam, t, p, s, z, y, best, best_f, face)
         for fr in fractions:  # along the gradient within the face
             for a in range(mL):
                 v[a] = u[a] + gface[a] * (t_max * fr)
-            best_f = _try(A, B, v, lam, t, p, s, z, y, best, best_f)
+            best_f = _try(A, B, v, lam, t, p, s, z, y, best, best_f, face)
         hmax = 0.0  # mu = shift * max|H| on the face
         if shifts.shape[0]:
             for a in range(mL):
@@ -246,7 +248,7 @@ def _refine_one(A, B, u, fu, lam, steps, fractions, shifts, factors, tol, iterat
             for fa in factors:
                 for a in range(mL):
                     v[a] = u[a] + (d[a] / scale if ok else 0.0) * fa
-                best_f = _try(A, B, v, lam, t, p, s, z, y, best, best_f)
+                best_f = _try(A, B, v, lam, t, p, s, z, y, best, best_f, face)
         if best_f > fu + tol * max(abs(fu), 1.0):
             u[:] = best
             fu = best_f
@@ -256,7 +258,7 @@ def _refine_one(A, B, u, fu, lam, steps, fractions, shifts, factors, tol, iterat
 
 
 @_jit(parallel=True)
-def _refine_rows(A, B, U, F, lam, steps, fractions, shifts, factors, tol, iterations, chunks):
+def _refine_rows(A, B, U, F, OK, lam, steps, fractions, shifts, factors, tol, iterations, chunks):
     """:func:`_refine_one` for every row, in ``chunks`` contiguous blocks run in parallel (each with its
     own scratch space, allocated once: allocations inside the parallel loop serialize it)."""
     N, mL, mF = A.shape
@@ -267,18 +269,19 @@ def _refine_rows(A, B, U, F, lam, steps, fractions, shifts, factors, tol, iterat
         K = np.empty((mL + 1, mL + 1))
         mats = np.empty((5, max(mL, mF), max(mL, mF)))
         for i in range(c * size, min(N, (c + 1) * size)):
-            F[i] = _refine_one(A[i], B[i], U[i], F[i], lam, steps, fractions, shifts, factors, tol, iterations,
-                               work, H, K, mats)
+            F[i] = _refine_one(A[i], B[i], U[i], F[i], OK[i], lam, steps, fractions, shifts, factors, tol,
+                               iterations, work, H, K, mats)
 
 
 def refine_compiled(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: torch.Tensor, lam: float, options,
-                    groups: torch.Tensor | None = None):
+                    groups: torch.Tensor | None = None, allowed: torch.Tensor | None = None):
     """:func:`torchstack.game.solver.refine_candidates` by the compiled loop: ``A, B [N, mL, mF]``,
     starts ``u [N, mL]`` with values ``fu [N]``, ``groups [N]`` (optional) the rows of one instance
     -> the refined ``(u [N, mL], fu [N])`` (new tensors, in the inputs' dtype and device).
 
     As the tensor path, a row whose first step lands exactly where an earlier row of its group's
-    first step landed stops there and takes that row's result. Rows run on
+    first step landed stops there and takes that row's result. ``allowed [N, mL]`` bool (optional): each
+    row on the face of its allowed actions. Rows run on
     ``torch.get_num_threads()`` threads; each row's arithmetic is its own, so the result does not
     depend on how many."""
     if numba is None:
@@ -289,6 +292,7 @@ def refine_compiled(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: torch
 
     N = u.shape[0]
     A_, B_, U, F = host(A), host(B), host(u).copy(), host(fu).copy()
+    OK = np.ones(U.shape, dtype=np.bool_) if allowed is None else np.ascontiguousarray(allowed.cpu().numpy(), np.bool_)
     if N:
         consts = [np.asarray(c, dtype=np.float64) for c in
                   (options.steps, options.face_fractions, options.newton_shifts, options.newton_factors)]
@@ -297,7 +301,7 @@ def refine_compiled(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: torch
 
         def run(rows, iterations):
             a, b, uu, ff = A_[rows], B_[rows], U[rows], F[rows]
-            _refine_rows(a, b, uu, ff, float(lam), *consts, float(options.tolerance), iterations,
+            _refine_rows(a, b, uu, ff, OK[rows], float(lam), *consts, float(options.tolerance), iterations,
                          min(len(rows), 4 * threads))
             U[rows], F[rows] = uu, ff
 

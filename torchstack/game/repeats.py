@@ -18,16 +18,17 @@ def _drop_repeats(active: torch.Tensor, groups: torch.Tensor, u: torch.Tensor, a
     return active[~repeat]
 
 
-def _distinct_instances(A: torch.Tensor, B: torch.Tensor):
-    """``(first [d], inverse [n])`` where ``A, B [n, mL, mF]`` repeat instances (A and B both equal):
+def _distinct_instances(A: torch.Tensor, B: torch.Tensor, allowed: torch.Tensor | None = None):
+    """``(first [d], inverse [n])`` where ``A, B [n, mL, mF]`` repeat instances (A and B both equal, and
+    the faces ``allowed [n, mL]`` where given):
     the first row of each distinct instance, in row order, and which of them each row is;
     ``(None, None)`` where all rows are distinct. (In the planner's DP stages about 1 state in 11
     has the composites of another: the same road ahead and the same values.)"""
     n = A.shape[0]
     if n < 2:
         return None, None
-    _, inverse = torch.unique(torch.cat([A.detach().flatten(1), B.detach().flatten(1)], 1), dim=0,
-                              return_inverse=True)
+    parts = [A.detach().flatten(1), B.detach().flatten(1)] + ([] if allowed is None else [allowed.to(A.dtype)])
+    _, inverse = torch.unique(torch.cat(parts, 1), dim=0, return_inverse=True)
     d = int(inverse.max()) + 1
     if d == n:
         return None, None

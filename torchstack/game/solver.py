@@ -22,6 +22,7 @@ from .grid import (  # noqa: F401  (default_resolution: imported from here by ca
     default_resolution,
     grid_screen,
 )
+from .faces import face_rows, floor_off_face, floor_unused, nudge_on_face, on_face, project_simplex  # noqa: F401
 from .repeats import _distinct_instances, _drop_repeats
 from .stackelberg_lp import stackelberg_lp_optima
 
@@ -55,19 +56,6 @@ def leader_derivatives(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, lam: f
 
 
 # --------------------------------------------------------------------------- leader subproblem
-
-
-def project_simplex(v: torch.Tensor) -> torch.Tensor:
-    """Euclidean projection of ``v [..., n]`` onto the probability simplex.
-
-    With s = v sorted descending, theta = max over the j with s_j > (s_1 + ... + s_j - 1) / j of
-    that ratio; the projection is max(v - theta, 0).
-    """
-    n = v.shape[-1]
-    s, _ = torch.sort(v, dim=-1, descending=True)
-    ratio = (s.cumsum(-1) - 1.0) / torch.arange(1, n + 1, dtype=v.dtype, device=v.device)
-    ratio = torch.where(s > ratio, ratio, torch.full_like(ratio, -float("inf")))
-    return (v - ratio.amax(-1, keepdim=True)).clamp(min=0.0)
 
 
 @dataclass(frozen=True)
@@ -175,8 +163,10 @@ def _face_newton_directions(grad, hess, free, shifts):
     return (d / d.abs().amax(-1, keepdim=True).clamp(min=1.0)).transpose(1, 2)
 
 
-def _trial_points(A, B, u, lam, steps, fractions, shifts, factors):
-    """The refinement's trial points for candidates ``u [N, m]``: ``[N, m, E]`` on the simplex."""
+def _trial_points(A, B, u, lam, steps, fractions, shifts, factors, allowed=None):
+    """The refinement's trial points for candidates ``u [N, m]``: ``[N, m, E]`` on the simplex (on the face
+    of ``allowed [N, m]`` where given: the face and Newton steps move free coordinates only, the projection
+    the rest)."""
     _, grad, hess = leader_derivatives(A, B, u, lam)
     free = (u > _ZERO).to(u.dtype)
     g_face = (grad - (grad * free).sum(-1, keepdim=True) / free.sum(-1, keepdim=True)) * free
@@ -189,7 +179,8 @@ def _trial_points(A, B, u, lam, steps, fractions, shifts, factors):
     if shifts.numel():
         d = _face_newton_directions(grad, hess, free, shifts)  # [N, m, R]
         parts.append((ue.unsqueeze(-1) + d.unsqueeze(-1) * factors).flatten(2))
-    trial = project_simplex(torch.cat(parts, -1).transpose(1, 2)).transpose(1, 2)
+    trial = project_simplex(torch.cat(parts, -1).transpose(1, 2), None if allowed is None else allowed[:, None]
+                            ).transpose(1, 2)
     return torch.where(trial > _ZERO, trial, torch.zeros_like(trial))
 
 
@@ -200,7 +191,8 @@ def _objective_columns(A, B, u, lam):
 
 
 def refine_candidates(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: torch.Tensor, lam: float,
-                      options: LeaderSolverOptions = LeaderSolverOptions(), groups: torch.Tensor | None = None):
+                      options: LeaderSolverOptions = LeaderSolverOptions(), groups: torch.Tensor | None = None,
+                      allowed: torch.Tensor | None = None):
     """The refinement of :func:`solve_leader`: one candidate strategy per row.
 
     ``A, B [N, mL, mF]``, start points ``u [N, mL]`` on the simplex with their values ``fu [N]``.
@@ -210,11 +202,12 @@ def refine_candidates(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: tor
     reaches exactly the point of an earlier row of its group (about half of them do: neighbouring
     grid points step to the same vertex or face point) would repeat that row's steps, so it stops
     there and takes that row's result at the end (the same result, computed once).
+    ``allowed [N, mL]`` (optional): each row stays on the face of its allowed actions (``u`` starts there).
     Returns the refined ``(u [N, mL], fu [N])`` (new tensors).
     """
     if options.kernel == "numba":  # the same search, one compiled loop per row (Numba imported only here)
         from .refine_kernel import refine_compiled
-        return refine_compiled(A, B, u, fu, lam, options, groups)
+        return refine_compiled(A, B, u, fu, lam, options, groups, allowed)
     u, fu = u.clone(), fu.clone()
     N, mL = u.shape
     consts = [torch.tensor(c, dtype=A.dtype, device=A.device)
@@ -227,7 +220,7 @@ def refine_candidates(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: tor
         if groups is not None and it == 1:  # the first step sends neighbouring starts to the same point
             active = _drop_repeats(active, groups, u, alias)
         Aa, Ba = A[active], B[active]
-        cand = _trial_points(Aa, Ba, u[active], lam, *consts)  # [Na, mL, E]
+        cand = _trial_points(Aa, Ba, u[active], lam, *consts, None if allowed is None else allowed[active])
         best_f, best_e = _objective_columns(Aa, Ba, cand, lam).max(-1)
         fa = fu[active]
         better = best_f > fa + options.tolerance * fa.abs().clamp(min=1.0)
@@ -240,13 +233,16 @@ def refine_candidates(A: torch.Tensor, B: torch.Tensor, u: torch.Tensor, fu: tor
 
 
 def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
-                 options: LeaderSolverOptions = LeaderSolverOptions()):
+                 options: LeaderSolverOptions = LeaderSolverOptions(), allowed: torch.Tensor | None = None):
     """Solve max_{u in simplex} u^T A y(u), y(u) = softmax(lam B^T u), for a whole batch (eq. 8).
 
     Args:
         A: ``[..., mL, mF]`` the leader's composite utility.
         B: ``[..., mL, mF]`` the driver's composite utility.
         lam: bounded rationality lambda.
+        allowed: None, or ``[..., mL]`` bool (broadcast to the batch): solve on the face u_a = 0 for the
+            actions not allowed (SPEC 19's shield; :mod:`torchstack.game.faces`); the strategy is exactly 0
+            there. An instance with every action allowed gets the answer of ``allowed=None`` to the bit.
     Returns:
         ``(value [...], strategy [..., mL])``; every strategy lies on the simplex. Deterministic:
         the same inputs give the same strategy (ties go to the earliest of the best grid points,
@@ -254,7 +250,7 @@ def solve_leader(A: torch.Tensor, B: torch.Tensor, lam: float,
         Nothing is differentiated here: the solve runs in ``torch.inference_mode`` (no autograd
         bookkeeping on its small operations; the same arithmetic) and returns ordinary tensors.
     """
-    return _without_autograd(_solve, A, B, lam, options)
+    return _without_autograd(_solve, A, B, lam, options, allowed)
 
 
 def _without_autograd(solve, *args):
@@ -267,17 +263,19 @@ def _without_autograd(solve, *args):
     return tuple(x.clone() for x in out)
 
 
-def _solve(A: torch.Tensor, B: torch.Tensor, lam: float, options: LeaderSolverOptions):
+def _solve(A: torch.Tensor, B: torch.Tensor, lam: float, options: LeaderSolverOptions, allowed=None):
     A, B = torch.broadcast_tensors(A, B)
     mL = A.shape[-2]
     batch = A.shape[:-2]
     A2 = A.reshape(-1, *A.shape[-2:])
     B2 = B.reshape(-1, *B.shape[-2:])
-    first, inverse = _distinct_instances(A2, B2)
+    F2 = face_rows(allowed, batch, mL)  # None: no face (or every action allowed)
+    first, inverse = _distinct_instances(A2, B2, F2)
+    rows, solve = ((A2, B2), _solve_rows) if F2 is None else ((A2, B2, F2), _solve_face_rows)
     if first is None:
-        value, strategy = in_chunks(_solve_rows, (A2, B2), lam, options)
+        value, strategy = in_chunks(solve, rows, lam, options)
     else:  # equal instances are solved once: each row's arithmetic is its own
-        value, strategy = in_chunks(_solve_rows, (A2[first], B2[first]), lam, options)
+        value, strategy = in_chunks(solve, tuple(x[first] for x in rows), lam, options)
         value, strategy = value[inverse], strategy[inverse]
     return value.reshape(batch), strategy.reshape(*batch, mL)
 
@@ -299,28 +297,41 @@ def in_chunks(solve, rows: tuple, *args):
     return tuple(torch.cat(p) for p in zip(*parts))
 
 
-def _solve_rows(A2: torch.Tensor, B2: torch.Tensor, lam: float, options: LeaderSolverOptions):
-    """:func:`solve_leader` for ``A2, B2 [n, mL, mF]``: ``(value [n], strategy [n, mL])``."""
+def _solve_face_rows(A2, B2, F2, lam, options):
+    return _solve_rows(A2, B2, lam, options, F2)
+
+
+def _solve_rows(A2: torch.Tensor, B2: torch.Tensor, lam: float, options: LeaderSolverOptions, F2=None):
+    """:func:`solve_leader` for ``A2, B2 [n, mL, mF]`` (on the faces ``F2 [n, mL]`` bool where given,
+    :mod:`torchstack.game.faces`): ``(value [n], strategy [n, mL])``."""
     n, mL = A2.shape[:2]
     grid, f, r, low = grid_screen(A2, B2, lam, options)  # [C, mL], [n, C]
+    face = None if F2 is None else on_face(grid, F2)
+    if face is not None:  # the points off the face below every point on it
+        f = floor_off_face(f, face)
     idx, keep = _basin_candidates(f, _grid_neighbours(mL, r).to(A2.device), options.top_k, options.basins,
                                   options.pool)
+    if face is not None:
+        keep = keep & face.gather(1, idx)
     k = idx.shape[1]  # [n, k] candidates (deterministic order, see _basin_candidates); keep: which are used
     u_all = grid[idx]  # [n, k, mL]
     f_all = _objective_columns(A2, B2, u_all.transpose(1, 2), lam) if low else f.gather(1, idx)  # [n, k]
     if lam >= options.lp_from and options.lp_candidates > 0:  # the strong Stackelberg strategies, nudged inside
-        u_lp, v_lp, ok = stackelberg_lp_optima(A2, B2, options.lp_iterations)
+        u_lp, v_lp, ok = stackelberg_lp_optima(A2, B2, options.lp_iterations, F2)
         top = torch.topk(torch.where(ok, v_lp, torch.full_like(v_lp, -math.inf)), min(options.lp_candidates, v_lp.shape[1]),
                          dim=-1).indices.sort(-1).values  # the best programs, in driver-action order
-        u_lp = (1 - options.lp_nudge) * u_lp.gather(1, top.unsqueeze(-1).expand(-1, -1, mL)) + options.lp_nudge / mL
+        u_lp = nudge_on_face(u_lp.gather(1, top.unsqueeze(-1).expand(-1, -1, mL)), options.lp_nudge, F2)
         u_all = torch.cat([u_all, u_lp], 1)
         f_all = torch.cat([f_all, _objective_columns(A2, B2, u_lp.transpose(1, 2), lam)], 1)
         keep = torch.cat([keep, ok.gather(1, top)], 1)
         k = u_all.shape[1]
+    if face is not None:  # no answer from a slot off the face
+        f_all = floor_unused(f_all, keep)
     rows = keep.flatten().nonzero().squeeze(-1)
     inst = rows // k
     f_idx = f_all.flatten()
-    u_c, f_c = refine_candidates(A2[inst], B2[inst], u_all.flatten(0, 1)[rows], f_idx[rows], lam, options, groups=inst)
+    u_c, f_c = refine_candidates(A2[inst], B2[inst], u_all.flatten(0, 1)[rows], f_idx[rows], lam, options, groups=inst,
+                                 allowed=None if F2 is None else F2[inst])
     fu = f_idx.index_copy(0, rows, f_c).view(n, k)
     u = grid.new_zeros(n * k, mL).index_copy(0, rows, u_c).view(n, k, mL)
     k0 = min(options.top_k, k)

@@ -10,7 +10,7 @@ import math
 import torch
 
 
-def stackelberg_lp_optima(A: torch.Tensor, B: torch.Tensor, iterations: int = 20):
+def stackelberg_lp_optima(A: torch.Tensor, B: torch.Tensor, iterations: int = 20, allowed: torch.Tensor | None = None):
     """The strong Stackelberg strategies of the bimatrix game (A, B), batched: for each driver
     action j the linear program of Conitzer and Sandholm, max u^T A e_j over the simplex subject
     to j being a best response (u^T (B e_k - B e_j) <= 0 for every k).
@@ -20,7 +20,9 @@ def stackelberg_lp_optima(A: torch.Tensor, B: torch.Tensor, iterations: int = 20
     rows, an artificial variable for 1^T u = 1 (big M: u = 0, s = 0 is the first basis), Dantzig's
     entering rule and ``iterations`` pivots (20 reach the optimum on the 600 instances of the
     reference set at other lambdas; a program not finished gives a feasible vertex, a candidate
-    still). ``feasible`` is False where j is a best response nowhere (or not reached).
+    still). ``feasible`` is False where j is a best response nowhere (or not reached). ``allowed [n, m]``
+    bool (optional): the programs on the face u_a = 0 for the actions not allowed (SPEC 19's shield): their
+    columns never enter the basis.
     """
     n, m, k = A.shape
     N, R, C = n * k, k, m + k + 1  # programs; rows: k - 1 best-response rows, the sum row; columns: u, s, a, rhs
@@ -41,8 +43,13 @@ def stackelberg_lp_optima(A: torch.Tensor, B: torch.Tensor, iterations: int = 20
     z[:, m + k - 1] = 0.0
     basis = torch.arange(m, m + k, device=dev).repeat(N, 1)
     rows = torch.arange(N, device=dev)
+    blocked = None
+    if allowed is not None:  # a forbidden action's column stays out of the basis (u_a = 0)
+        blocked = torch.zeros(N, C - 1, dtype=torch.bool, device=dev)
+        blocked[:, :m] = ~allowed.to(torch.bool).repeat_interleave(k, 0)
     for _ in range(iterations):
-        e = z[:, :-1].argmin(-1)  # entering column: the most negative reduced cost
+        zc = z[:, :-1] if blocked is None else torch.where(blocked, torch.full_like(z[:, :-1], math.inf), z[:, :-1])
+        e = zc.argmin(-1)  # entering column: the most negative reduced cost
         col = T.gather(2, e.view(N, 1, 1).expand(N, R, 1)).squeeze(2)  # [N, R]
         pos = col > 1e-9
         ratio = torch.where(pos, T[:, :, -1] / col.clamp(min=1e-9), torch.full_like(col, math.inf))

@@ -17,13 +17,14 @@ from dataclasses import dataclass, field
 
 import torch
 
+from .faces import face_rows, floor_off_face, on_face
 from .grid import grid_screen
 from .solver import (LeaderSolverOptions, _objective_columns, _without_autograd, in_chunks, project_simplex,
                      refine_candidates, solve_leader)
 
 
 def solve_leader_warm(A: torch.Tensor, B: torch.Tensor, lam: float, warm: torch.Tensor,
-                      options: LeaderSolverOptions = LeaderSolverOptions()):
+                      options: LeaderSolverOptions = LeaderSolverOptions(), allowed: torch.Tensor | None = None):
     """max over the simplex of u^T A y(u) (eq. 8) from the previous answers ``warm [n, mL]``.
 
     ``A, B [n, mL, mF]``. Refines ``warm`` (projected onto the simplex) and each instance's best grid
@@ -32,21 +33,32 @@ def solve_leader_warm(A: torch.Tensor, B: torch.Tensor, lam: float, warm: torch.
     previous answer by more than 1e-12 (relative; below that they are one point, rounding apart): there, and
     at every instance from ``options.lp_from`` on (whose thin basins the grid does not see), the cold
     :func:`~torchstack.game.solver.solve_leader`. Returns ``(value [n], strategy [n, mL], cold [n] bool)``.
+    ``allowed [n, mL]`` bool (optional): on the face of the allowed actions (SPEC 19, as ``solve_leader``'s).
     """
-    return _without_autograd(in_chunks, _solve_warm, (A, B, warm), lam, options)  # chunks: small temporaries
+    F = face_rows(allowed, A.shape[:1], A.shape[1])
+    if F is None:
+        return _without_autograd(in_chunks, _solve_warm, (A, B, warm), lam, options)  # chunks: small temporaries
+    return _without_autograd(in_chunks, _solve_warm_face, (A, B, warm, F), lam, options)
 
 
-def _solve_warm(A, B, warm, lam, options):
+def _solve_warm_face(A, B, warm, F, lam, options):
+    return _solve_warm(A, B, warm, lam, options, F)
+
+
+def _solve_warm(A, B, warm, lam, options, F=None):
     n, mL = A.shape[:2]
     if lam >= options.lp_from or not n:
-        value, strategy = solve_leader(A, B, lam, options)
+        value, strategy = solve_leader(A, B, lam, options, F)
         return value, strategy, torch.ones(n, dtype=torch.bool, device=A.device)
     grid, f, _, _ = grid_screen(A, B, lam, options)
-    g_idx = f.argmax(-1)  # the first best grid point
-    starts = torch.cat([project_simplex(warm.to(A.dtype)), grid[g_idx]])  # [2n, mL]: previous answers, grid points
+    if F is not None:
+        f = floor_off_face(f, on_face(grid, F))
+    g_idx = f.argmax(-1)  # the first best grid point (on the face)
+    starts = torch.cat([project_simplex(warm.to(A.dtype), F), grid[g_idx]])  # [2n, mL]: previous answers, grid points
     AA, BB = A.repeat(2, 1, 1), B.repeat(2, 1, 1)
     f0 = _objective_columns(AA, BB, starts.unsqueeze(-1), lam).squeeze(-1)
-    u, fu = refine_candidates(AA, BB, starts, f0, lam, options, groups=torch.arange(n, device=A.device).repeat(2))
+    u, fu = refine_candidates(AA, BB, starts, f0, lam, options, groups=torch.arange(n, device=A.device).repeat(2),
+                              allowed=None if F is None else F.repeat(2, 1))
     u, fu = u.view(2, n, mL), fu.view(2, n)
     take = (fu[1] > fu[0] + options.basin_margin * fu[0].abs().clamp(min=1.0)).long()
     value = fu.gather(0, take[None])[0]
@@ -54,7 +66,7 @@ def _solve_warm(A, B, warm, lam, options):
     g_best = f0[n:]  # the best grid point's value, in the inputs' precision
     cold = fu[0] < g_best - 1e-12 * g_best.abs().clamp(min=1.0)
     if bool(cold.any()):
-        value[cold], strategy[cold] = solve_leader(A[cold], B[cold], lam, options)
+        value[cold], strategy[cold] = solve_leader(A[cold], B[cold], lam, options, None if F is None else F[cold])
     return value, strategy, cold
 
 
