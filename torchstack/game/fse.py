@@ -14,9 +14,15 @@ a leader mixed strategy ``u`` is ``[..., mL]``, a driver response ``y`` is ``[..
 A stage's ``sigma[t]`` is 1 (she decides), 0 (she plays keep) or, for a planner that learns her
 engagement (SPEC 17), a probability s_t in (0, 1) that she decides: her answer is then the mixture
 s_t softmax(lam B^T u) + (1 - s_t) e_keep (:func:`engaged_stage`). 0 and 1 take today's branches.
+
+SPEC 19 (docs/safety.md): ``allowed`` (``[S, mL]`` bool, or ``[T, S, mL]`` per stage) restricts the leader to
+the allowed actions at each state (the shield: :mod:`torchstack.game.safety`'s masks), inside the DP, so that
+values and plans agree; ``tremble`` eps > 0 is her trembling hand, her answer (1 - eps) (her answer) + eps / mF
+(:func:`trembling_stage`). None and 0.0 are today's DP, bit for bit.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -105,14 +111,15 @@ def engaged_leader_utility(A: torch.Tensor, s: float) -> torch.Tensor:
 
 
 def engaged_stage(A: torch.Tensor, B: torch.Tensor, s: float, lam: float,
-                  options: LeaderSolverOptions = LeaderSolverOptions(), warm: torch.Tensor | None = None):
+                  options: LeaderSolverOptions = LeaderSolverOptions(), warm: torch.Tensor | None = None,
+                  allowed: torch.Tensor | None = None):
     """One DP stage where she decides with probability ``s`` in (0, 1), else plays keep (SPEC 17).
 
-    The leader subproblem max_u u^T A (s y(u) + (1 - s) e_keep); her value
+    The leader subproblem max_u u^T A (s y(u) + (1 - s) e_keep) (on the face of ``allowed``); her value
     s (u^T B y + H(y)/lam) + (1 - s) u^T B e_keep; her answer s y(u) + (1 - s) e_keep. Shapes as
     :func:`follower_stage`'s.
     """
-    vl, u = _leader(engaged_leader_utility(A, s), B, lam, options, warm)
+    vl, u = _leader(engaged_leader_utility(A, s), B, lam, options, warm, allowed)
     y, vf = engaged_answer(B, u, lam, s)
     return vl, vf, u, y
 
@@ -125,15 +132,76 @@ def engaged_answer(B: torch.Tensor, u: torch.Tensor, lam: float, s: float):
     return y, s * driver_value(B, u, lam) + (1.0 - s) * torch.einsum("...a,...a->...", u, B[..., :, KEEP])
 
 
-def _leader(A, B, lam, options, warm):
-    """The leader subproblem's ``(value, strategy)``: cold, or from the previous answers ``warm [S, mL]``."""
+def trembling_leader_utility(A: torch.Tensor, s: float, eps: float) -> torch.Tensor:
+    """A'' = (1 - eps) A' + eps (A 1/mF) 1^T ``[..., mL, mF]``, A' the engagement mixture's
+    (:func:`engaged_leader_utility`; A itself at s = 1): the leader's utility against her trembling answer
+    (1 - eps) (s y(u) + (1 - s) e_keep) + eps 1/mF (SPEC 19), the same form, so the same solver serves it."""
+    inner = A if s == 1.0 else engaged_leader_utility(A, s)
+    return (1.0 - eps) * inner + eps * A.mean(-1, keepdim=True)
+
+
+def trembling_answer(B: torch.Tensor, u: torch.Tensor, lam: float, s: float, eps: float):
+    """Her trembling answer (1 - eps) m(u) + eps 1/mF ``[..., mF]`` to ``u [..., mL]``, m(u) her answer when she
+    decides with probability ``s`` (s y(u) + (1 - s) e_keep), and her value ``[...]``: (1 - eps) times her
+    value of m (:func:`engaged_answer`'s; u^T B e_keep at s = 0) + eps u^T B 1/mF, the utility of a uniform
+    answer (no entropy bonus: a slip is not a choice)."""
+    if s == 1.0:
+        y, v = quantal_response(B, u, lam), driver_value(B, u, lam)
+    elif s > 0.0:
+        y, v = engaged_answer(B, u, lam, s)
+    else:
+        y = torch.zeros(*u.shape[:-1], B.shape[-1], dtype=B.dtype, device=B.device)
+        y[..., KEEP] = 1.0
+        v = torch.einsum("...a,...a->...", u, B[..., :, KEEP])
+    uniform = torch.einsum("...a,...a->...", u, B.mean(-1))
+    return (1.0 - eps) * y + eps / B.shape[-1], (1.0 - eps) * v + eps * uniform
+
+
+def trembling_stage(A: torch.Tensor, B: torch.Tensor, s: float, eps: float, lam: float,
+                    options: LeaderSolverOptions = LeaderSolverOptions(), warm: torch.Tensor | None = None,
+                    allowed: torch.Tensor | None = None):
+    """One DP stage where her hand trembles (SPEC 19): she answers as at an engagement ``s`` (1: she decides,
+    0: keep) with probability 1 - ``eps`` and uniformly at random with ``eps``. The leader subproblem on
+    :func:`trembling_leader_utility` (s > 0), or at s = 0 the best allowed action against her answer
+    (1 - eps) e_keep + eps/mF (the subproblem is linear in u there); V^L the leader's expected composite
+    under her answer, V^F :func:`trembling_answer`'s. Shapes as :func:`follower_stage`'s."""
+    At = trembling_leader_utility(A, s, eps)
+    if s > 0.0:
+        vl, u = _leader(At, B, lam, options, warm, allowed)
+    else:
+        a_star = _best_allowed(At[..., :, KEEP], allowed)
+        vl = At[..., :, KEEP].gather(-1, a_star.unsqueeze(-1)).squeeze(-1)
+        u = torch.nn.functional.one_hot(a_star, A.shape[-2]).to(A.dtype)
+    y, vf = trembling_answer(B, u, lam, s, eps)
+    return vl, vf, u, y
+
+
+def tremble_of(tremble) -> float:
+    """The trembling hand's eps, checked: a probability in [0, 1)."""
+    eps = float(tremble)
+    if not 0.0 <= eps < 1.0:
+        raise ValueError(f"tremble: a probability in [0, 1), got {eps}")
+    return eps
+
+
+def _best_allowed(column: torch.Tensor, allowed) -> torch.Tensor:
+    """The first maximum of ``column [..., mL]`` over the allowed actions (all where ``allowed`` is None)."""
+    if allowed is None:
+        return column.argmax(-1)
+    return torch.where(allowed, column, torch.full_like(column, -math.inf)).argmax(-1)
+
+
+def _leader(A, B, lam, options, warm, allowed=None):
+    """The leader subproblem's ``(value, strategy)``: cold, or from the previous answers ``warm [S, mL]``;
+    on the face of ``allowed`` where given."""
     if warm is None:
-        return solve_leader(A, B, lam, options)
-    return solve_leader_warm(A, B, lam, warm, options)[:2]
+        return solve_leader(A, B, lam, options, allowed)
+    return solve_leader_warm(A, B, lam, warm, options, allowed)[:2]
 
 
 def follower_stage(A: torch.Tensor, B: torch.Tensor, decide, lam: float,
-                   options: LeaderSolverOptions = LeaderSolverOptions(), warm: torch.Tensor | None = None):
+                   options: LeaderSolverOptions = LeaderSolverOptions(), warm: torch.Tensor | None = None,
+                   allowed: torch.Tensor | None = None, tremble: float = 0.0):
     """One DP stage from composites ``A, B [..., S, mL, mF]``.
 
     Returns ``(V^L [..., S], V^F [..., S], y^L [..., S, mL], y^F [..., S, mF])``: the leader
@@ -141,17 +209,21 @@ def follower_stage(A: torch.Tensor, B: torch.Tensor, decide, lam: float,
     (eqs. 2-4); ``decide`` strictly between 0 and 1: the mixture of both (:func:`engaged_stage`).
     ``warm [S, mL]`` (``A, B [S, mL, mF]``): the previous DP's answers at this stage, from which the leader
     subproblem is solved (:func:`~torchstack.game.warm.solve_leader_warm`); None: cold.
+    ``allowed [..., S, mL]`` bool (broadcast): the shield (SPEC 19), the leader's strategy and keep-stage
+    argmax over the allowed actions only; ``tremble`` eps: her trembling hand (:func:`trembling_stage`).
     """
     mL, mF = A.shape[-2:]
-    s = engagement(decide)
+    s, eps = engagement(decide), tremble_of(tremble)
+    if eps > 0.0:
+        return trembling_stage(A, B, s, eps, lam, options, warm, allowed)
     if 0.0 < s < 1.0:
-        return engaged_stage(A, B, s, lam, options, warm)
+        return engaged_stage(A, B, s, lam, options, warm, allowed)
     if s == 1.0:
-        vl, u = _leader(A, B, lam, options, warm)
+        vl, u = _leader(A, B, lam, options, warm, allowed)
         y = quantal_response(B, u, lam)
         vf = driver_value(B, u, lam)
         return vl, vf, u, y
-    a_star = A[..., :, KEEP].argmax(-1)  # first maximum
+    a_star = _best_allowed(A[..., :, KEEP], allowed)  # first maximum
     vl = A[..., :, KEEP].gather(-1, a_star.unsqueeze(-1)).squeeze(-1)
     vf = B[..., :, KEEP].gather(-1, a_star.unsqueeze(-1)).squeeze(-1)
     u = torch.nn.functional.one_hot(a_star, mL).to(A.dtype)
@@ -162,14 +234,17 @@ def follower_stage(A: torch.Tensor, B: torch.Tensor, decide, lam: float,
 
 def sharded_stage(A: torch.Tensor, B: torch.Tensor, decide, lam: float,
                   options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, warm=COLD, t: int = 0,
-                  outputs: int = 4):
+                  outputs: int = 4, allowed: torch.Tensor | None = None, tremble: float = 0.0):
     """:func:`follower_stage` at the S states of ``A, B [S, mL, mF]``, in shards (``parallel``), the leader
     subproblems from ``warm``'s starts for stage ``t`` (:class:`~torchstack.game.warm.WarmStarts`), which keeps
     this stage's answers. Returns the first ``outputs`` of ``(V^L [S], V^F [S], y^L [S, mL], y^F [S, mF])``
-    (only those are gathered from the shards; y^L as well where ``warm`` keeps it)."""
+    (only those are gathered from the shards; y^L as well where ``warm`` keeps it). ``allowed [S, mL]``,
+    ``tremble``: :func:`follower_stage`'s."""
     u0, n = warm.starts(t, A.shape[0]), max(outputs, 2 if warm is COLD else 3)
     out = parallel.map(lambda lo, hi: follower_stage(A[lo:hi], B[lo:hi], decide, lam, options,
-                                                     None if u0 is None else u0[lo:hi])[:n], A.shape[0])
+                                                     None if u0 is None else u0[lo:hi],
+                                                     None if allowed is None else allowed[lo:hi], tremble)[:n],
+                       A.shape[0])
     if warm is not COLD:
         warm.keep(t, out[2])
     return out[:outputs]
@@ -187,7 +262,8 @@ def apply_arrival(V: torch.Tensor, goal: int | None, q: torch.Tensor) -> torch.T
 def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward: torch.Tensor,
            terminal_reward: torch.Tensor, sigma, lam: float, gamma: float,
            arrival_goal: int | None = None,
-           options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, alive=None) -> FSE:
+           options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, alive=None,
+           allowed: torch.Tensor | None = None, tremble: float = 0.0) -> FSE:
     """Feedback Stackelberg equilibrium by backward DP, batched over all states (SPEC 4).
 
     Args:
@@ -200,6 +276,9 @@ def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward:
         arrival_goal: flat goal index under ``arrival`` semantics (SPEC 4a); None for ``terminal``.
         parallel: where each stage's states are solved (``torchstack.game.distributed``); a batch of
             utilities (leading dimensions) is solved in this process.
+        allowed: None, or the shield's mask (SPEC 19) ``[S, mL]`` bool (every stage) or ``[T, S, mL]`` (per
+            stage; :meth:`torchstack.game.safety.KeepViable.plan`): the leader's strategy is 0 elsewhere.
+        tremble: eps, her trembling hand (SPEC 19, :func:`trembling_stage`); 0.0: today's DP.
     """
     T = len(sigma)
     batch = torch.broadcast_shapes(at_stage(leader_reward, 0).shape[:-3], at_stage(driver_reward, 0).shape[:-3])
@@ -211,10 +290,11 @@ def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward:
         A = composite(at_stage(leader_reward, t), VL[0], next_state, gamma, live)
         B = composite(at_stage(driver_reward, t), VF[0], next_state, gamma, live)
         A, B = torch.broadcast_tensors(A, B)
+        mask = None if allowed is None else (allowed[t] if allowed.dim() == 3 else allowed)
         if batch:
-            vl, vf, u, y = follower_stage(A, B, sigma[t], lam, options)
+            vl, vf, u, y = follower_stage(A, B, sigma[t], lam, options, allowed=mask, tremble=tremble)
         else:
-            vl, vf, u, y = sharded_stage(A, B, sigma[t], lam, options, parallel)
+            vl, vf, u, y = sharded_stage(A, B, sigma[t], lam, options, parallel, allowed=mask, tremble=tremble)
         VL.insert(0, apply_arrival(vl, arrival_goal, q))
         VF.insert(0, apply_arrival(vf, arrival_goal, q))
         UL.insert(0, u)
