@@ -52,9 +52,12 @@ def test_instances_with_every_action_allowed_are_solved_to_the_bit(kernel):
         v2, u2 = solve_leader(A, B, lam, opt, allowed=torch.ones(6, dtype=torch.bool))
         assert torch.equal(v2, v0) and torch.equal(u2, u0)
     A, B = torch.from_numpy(ref["A"][:2]).double().repeat(2, 1, 1), torch.from_numpy(ref["B"][:2]).double().repeat(2, 1, 1)
-    faces = torch.tensor([[True] * 6, [True] * 6, [False, True, True, False, True, True], [True] * 6])
+    _, alone = solve_leader(A[:1], B[:1], 10.0)
+    faces = torch.ones(4, 6, dtype=torch.bool)
+    faces[2] = alone[0] == 0  # instance 0 again, without the actions it plays
+    assert bool(faces[2].any())
     v, u = solve_leader(A, B, 10.0, allowed=faces)
-    assert float(u[2, 0]) == 0.0 and float(u[2, 3]) == 0.0 and torch.equal(u[1], u[3]) and torch.equal(u[0], solve_leader(A[:1], B[:1], 10.0)[1][0])
+    assert bool((u[2][~faces[2]] == 0).all()) and torch.equal(u[0], alone[0]) and torch.equal(u[1], u[3])
 
 
 @pytest.mark.parametrize("kernel", KERNELS)
