@@ -42,13 +42,15 @@ def parse_args(argv=None):
     p.add_argument("--online", action="store_true",
                    help="learn her from her own drives instead of decision trees (SPEC 12): adapt after every step "
                         "and choose each announcement by online.explore (default: the information criterion)")
-    p.add_argument("--drives", help="--online: drives in a row (default 1); without --online: FILE, her recorded drives "
+    p.add_argument("--drives",
+                   help="--online: drives in a row (default 1); without --online: FILE, her recorded drives "
                                     "(drive.py --record) to adapt to, alone (SPEC 16: no trees, no --type)")
     p.add_argument("--profile", help="--online: her driver profile; read if it exists, written (atomically) after "
                                      "every drive")
     p.add_argument("--logdir", help="--online: TensorBoard folder for the coefficients and the regret per drive")
     add_world_arg(p, "where she drives after adaptation (or, with --online, while it learns)")
-    p.add_argument("--video", metavar="DIR", help="in a simulator (--sim highway): save the drive as a video (mp4) in DIR")
+    p.add_argument("--video", metavar="DIR",
+                   help="in a simulator (--sim highway): save the drive as a video (mp4) in DIR")
     add_common_args(p, checkpoint_config=True)
     return p.parse_args(argv)
 
@@ -110,7 +112,8 @@ def drive(args, config, ck, world, k, start, seed, out, stem, device, parallel):
     from torchstack.training import load_or_generate_data
     say = print if parallel.is_writer else (lambda *a, **kw: None)
     sc = config.scenario
-    records, _, _ = load_or_generate_data(config, build_tables(sc), writable_dir(args.data_dir, "data folder"), parallel)
+    records, _, _ = load_or_generate_data(config, build_tables(sc), writable_dir(args.data_dir, "data folder"),
+                                          parallel)
     r = adapted_drive(ck, config, world, k, start, seed, records, parallel, device, os.path.abspath(args.ckpt),
                       frames=bool(args.video))
     adapted_path = os.path.join(out, f"{stem}.type{k + 1}.adapted.pt")

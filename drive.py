@@ -8,7 +8,8 @@ step the car (SPEC 2), the assistant adapts to her rows (SPEC 12) and plans agai
 file of actions (one a line, as in SPEC 1) through the same code, without a window where there is no
 display (or with ``--headless``). ``--record FILE`` keeps every row (docs/formats.md), continued by her
 next drive; ``adapt.py --drives FILE`` adapts a meta model to her from it. ``--sim highway``: the car drives
-in highway-env (among its cars too, without --record and --profile), which says where it went. docs/pilot.md: a pilot study.
+in highway-env (among its cars too, without --record and --profile), which says where it went.
+docs/pilot.md: a pilot study.
 """
 import importlib
 import os
@@ -39,7 +40,8 @@ def parse_args(argv=None):
     p.add_argument("--start", help="start state p,y,v (default: the --type's start, else type 1's)")
     p.add_argument("--record", metavar="FILE", help="record every row of her drives in FILE (atomically after every "
                                                     "step; an existing recording is continued, her next drive)")
-    p.add_argument("--profile", metavar="FILE", help="her driver profile (what was learned of her so far): read if it exists (her learning "
+    p.add_argument("--profile", metavar="FILE",
+                   help="her driver profile (what was learned of her so far): read if it exists (her learning "
                                                      "goes on from it), written after the drive")
     p.add_argument("--keys", metavar="FILE", help="play the actions of FILE (one a line: keep, accelerate, decelerate, "
                                                   "left, right, stop; # comments) instead of her keys")
@@ -49,8 +51,9 @@ def parse_args(argv=None):
     p.add_argument("--headless", action="store_true", help="with --keys: no window, even where there is a display")
     add_world_arg(p, "where the car drives (among a simulator's cars without --record and --profile)")
     p.add_argument("--seed", type=int, help="seed of the announcements' random parts (default: the scenario's)")
-    p.add_argument("--threads", type=int, default=1, help="torch's CPU threads (default 1: a step's tensors are small, "
-                                                          "and more threads wait on each other; benchmarks/drive_latency.py)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch's CPU threads (default 1: a step's tensors are small, and more threads wait on each "
+                        "other; benchmarks/drive_latency.py)")
     add_common_args(p, checkpoint_config=True)
     return p.parse_args(argv)
 
@@ -109,8 +112,9 @@ def main(argv=None):
     world = world_of(args.sim, config, device_of(args.device))  # where the car drives; the assistant plans on its game
     tables = world.tables
     if (args.record or args.profile) and not world.road.steps_shared:
-        raise UsageError(f"--record and --profile among {world_title(args.sim)}'s cars are not built: her rows' plans "
-                         "are made on each step's abstraction of the cars, which neither file keeps; drive without them")
+        raise UsageError(f"--record and --profile among {world_title(args.sim)}'s cars are not built: her rows' "
+                         "plans are made on each step's abstraction of the cars, which neither file keeps; drive "
+                         "without them")
     rec = open_recording(args.record, tables) if args.record else None
     state = {}
     if args.profile and os.path.exists(args.profile):
@@ -123,14 +127,16 @@ def main(argv=None):
         state = rec.assistant_state(tables.next_state.device)
     assistant = online_assistant(config, ck, tables, state, road=world.road)
     seed = sc.seed if args.seed is None else args.seed
-    drive = PersonDrive(assistant, start, twin, torch.Generator().manual_seed(seed), world=world, seed=seed)
+    picture = windowed and not world.exact  # a simulator's own picture of her car, below the grid
+    drive = PersonDrive(assistant, start, twin, torch.Generator().manual_seed(seed), world=world, seed=seed,
+                        frames=picture)
     if not world.exact:
         print(f"{world_title(args.sim)}: the car drives there from {list(state_of(sc, drive.x))}")
     window = None
     if windowed:
         from torchstack.drive.pilot.window import Window
         try:
-            window = Window(sc)
+            window = Window(sc, picture=picture)
         except Exception as e:  # pygame.error: SDL found no usable display
             raise UsageError(f"cannot open a window ({e}): play a key file without one: --keys FILE --headless") \
                 from None

@@ -28,7 +28,8 @@ def parse_args(argv=None):
     p = Parser(prog="evaluate.py", description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", required=True, help="meta checkpoint written by train.py")
     p.add_argument("--types", help="driver types, e.g. 3,5 (default: every type of the checkpoint's scenario)")
-    p.add_argument("--schemes", help=f"comma list of {', '.join(SCHEMES)}, or online (learning from her drives, SPEC 12; "
+    p.add_argument("--schemes",
+                   help=f"comma list of {', '.join(SCHEMES)}, or online (learning from her drives, SPEC 12; "
                                      "with --drives); with --sim highway also idm (highway-env's own IDM/MOBIL car, no "
                                      "assistant); default: every scheme the world drives")
     p.add_argument("--starts",

@@ -16,7 +16,7 @@ Each reference value is the best of two independent methods: the best of 150 ran
 SLSQP solves (the paper's method, given the exact gradient; ``tests/slsqp_reference.py``) and a heavy run of this
 package's solver (grid 1/13, its 32 best points and up to 64 other local maxima among its 512 best,
 300 iterations), which shares no start points with SLSQP. Written to
-``tests/data/leader_reference.npz``; ``tests/test_game.py`` checks the default solver against it.
+``tests/data/leader_reference.npz``; ``tests/game/test_game.py`` checks the default solver against it.
 
 ``--engagement`` (issue 29) writes ``tests/data/leader_reference_engagement.npz``: 400 instances of the
 mixture subproblem of SPEC 17, max_u u^T A (s y(u) + (1 - s) e_keep), 200 ``random`` and 200 ``paper DP``,

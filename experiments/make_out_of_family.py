@@ -28,7 +28,7 @@ means) by the centred g_w, over every non-obstacle state. For fixed (c21, c22), 
 the same utility as 1, likewise c22: ``torchstack.learn.features.effective_coefficients``) are searched
 on a grid and refined by a compass search from the best grid points. The objective is continuous
 in (c21, c22) (-log d -> 0 as d -> 1), so the refinement converges; in-family utilities are
-recovered to ~1e-9 (tests/test_out_of_family.py).
+recovered to ~1e-9 (tests/learn/test_out_of_family.py).
 """
 from __future__ import annotations
 

@@ -25,7 +25,7 @@ def reference():
 def paper_tables():
     """The paper's scenario with SPEC 3's costs as written (``crash_cost = "paper"``, as configs/paper.toml):
     the tables of ../shared/reference. The package's default differs only off the road and in a crash
-    (SPEC 14; tests/test_long_roads.py)."""
+    (SPEC 14; tests/game/test_long_roads.py)."""
     import torchstack
     return torchstack.build_tables(torchstack.ScenarioConfig(crash_cost="paper"))
 

@@ -105,7 +105,8 @@ def test_evaluate_writes_results(trained, tmp_path):
     assert (tmp_path / "results.md").is_file() and (tmp_path / "fig2b_type5_baselines.png").is_file()
     assert len(res["forced"]) == 2
     assert len(res["sweep"]) == 2 * 6  # types x schemes, one start each
-    assert set(res["plan_choice"]) == {"3", "5"}  # adapt.plan_choice = guarded: the best of 5 as the adapted model sees it
+    assert set(res["plan_choice"]) == {"3",
+                                       "5"}  # adapt.plan_choice = guarded: the best of 5 as the adapted model sees it
     for c in res["plan_choice"].values():
         v = c["expected"]
         assert len(v) == 5 and c["kappa"] == max(i for i in range(5) if v[i] >= max(v)) / 4

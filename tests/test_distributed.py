@@ -85,13 +85,15 @@ def test_adaptation_and_planning_under_torchrun_equal_one_process(tmp_path, scri
                                                                           script=script)
         assert one.returncode == 0 and two.returncode == 0, (one.stderr, two.stderr)
         a, b = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("one", "two"))
-        assert a["episodes"] == b["episodes"] and a["summary"] == b["summary"] and a["coefficients"] == b["coefficients"]
+        assert a["episodes"] == b["episodes"] and a["summary"] == b["summary"]
+        assert a["coefficients"] == b["coefficients"]
     else:
         args = ["--type", 3, "--ckpt", tmp_path / "m.pt", *data, "--iters", 2]
         one, two = run(script, *args, "--out", tmp_path / "one"), torchrun(*args, "--out", tmp_path / "two",
                                                                           script=script)
         assert one.returncode == 0 and two.returncode == 0, (one.stderr, two.stderr)
-        assert two.stdout.count("reached goal: ") == 1 and one.stdout.splitlines()[-4:-2] == two.stdout.splitlines()[-4:-2]
+        assert two.stdout.count("reached goal: ") == 1
+        assert one.stdout.splitlines()[-4:-2] == two.stdout.splitlines()[-4:-2]
         a, b = (torch.load(tmp_path / d / "m.type3.adapted.pt", weights_only=True) for d in ("one", "two"))
         assert torch.equal(a["coefficients"], b["coefficients"])
 

@@ -134,3 +134,22 @@ def test_the_envs_register_on_importing_their_package():
     env = gymnasium.make("torchstack/AssistiveDriving-v0", driver_type=1)
     obs, _ = env.reset(seed=0)
     assert env.observation_space.contains(obs)
+
+
+def test_no_branch_on_the_world_or_the_models_kind_outside_their_packages():
+    """Planning, online learning, the window, evaluation and the scripts ask a world what it offers (its
+    interface) and never which world it is; only learn/ knows which driver model it is."""
+    import re
+    root = PACKAGE.parent
+    world = re.compile(r"""sim\s*[!=]=\s*["']|\.name\s*[!=]=\s*["'](grid|highway)"""
+                       r"""|isinstance\([^)]*(GridWorld|HighwayWorld)""")
+    kind = re.compile(r"""kind\s*[!=]=\s*["'](tabular|features|residual)""")
+    found = []
+    for path in [*_modules(), *(root / s for s in ("train.py", "adapt.py", "evaluate.py", "drive.py"))]:
+        rel = path.relative_to(root).as_posix()
+        for i, line in enumerate(path.read_text().splitlines(), 1):
+            if world.search(line) and not rel.startswith("torchstack/worlds/"):
+                found.append(f"{rel}:{i}: {line.strip()}")
+            if kind.search(line) and not rel.startswith("torchstack/learn/"):
+                found.append(f"{rel}:{i}: {line.strip()}")
+    assert not found, "\n".join(found)

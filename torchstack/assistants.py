@@ -24,7 +24,8 @@ def load_assistant(path: str, driver_type: int | None = None, adapt: bool = Fals
     ``seed`` (default: the scenario's). ``config``: the checkpoint's own if None (its ``solver``
     table gives the leader solver's settings unless ``options`` is passed). The result's
     ``config`` and ``tables`` are what to build the env with; ``cls``: the assistant's class.
-    Under ``adapt.plan_choice = "guarded"`` (adaptation that does not hurt, :mod:`torchstack.drive.planning.choice`) the adapted
+    Under ``adapt.plan_choice = "guarded"`` (adaptation that does not hurt, :mod:`torchstack.drive.planning.choice`)
+    the adapted
     assistant plans with the model on the path from the meta to the adapted one whose plan the adapted
     model expects most of; the result's ``plan_kappa`` says how far along (1: the adapted model; None: no
     choice was made), its ``params`` are the adapted ones."""
@@ -50,7 +51,7 @@ def load_assistant(path: str, driver_type: int | None = None, adapt: bool = Fals
         from .drive.planning.choice import guarded_plan
         kappa, plan_params, _ = guarded_plan(tables, model, ck["params"], params, int(driver_type) - 1, config, options)
     kwargs.setdefault("options", options)
-    if config.scenario.traffic:  # it sees the vehicles with the coefficients it learned (the tabular model: the leader's)
+    if config.scenario.traffic:  # it sees the vehicles with the coefficients it learned
         kwargs.setdefault("coefficients", model.coefficients(params))
     kwargs.setdefault("sigma", model.sigma(plan_params))  # a model that learns her engagement plans with its s_t
     utility = model.utility(plan_params)

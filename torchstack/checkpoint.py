@@ -275,7 +275,8 @@ def load_profile(path: str, model, tables, driver_type: int | None = None) -> di
     params = params_of_leaves([p.to(dev) for p in d["params"]], engaged)
     rows = Records(**{k: v.to(dev) for k, v in d["rows"].items()})
     return {"rows": rows, "theta": (params, d["log_lam"].to(dev)), "drives": int(d["drives"]),
-            "driver_type": int(d["driver_type"]) - 1, "policies": d["policies"].to(dev), "row_plan": d["row_plan"].to(dev),
+            "driver_type": int(d["driver_type"]) - 1, "policies": d["policies"].to(dev),
+            "row_plan": d["row_plan"].to(dev),
             "plan_steps": d.get("plan_steps", torch.zeros(d["policies"].shape[0], dtype=torch.long)).to(dev)}
 
 

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .drive.render import draw_road, draw_vehicles  # noqa: E402
+from .drive.render import draw_crash, draw_road, draw_vehicles  # noqa: E402
 from .game.scenario import state_of  # noqa: E402
 
 
@@ -33,20 +33,23 @@ def draw_trajectory(ax, scenario, states, label=None, color="tab:blue", title=No
         ax.set_title(title, fontsize=10)
 
 
-def save_trajectory_figure(path, scenario, episodes, titles=None):
-    """One road panel per episode (states lists), stacked; saved as PNG."""
+def save_trajectory_figure(path, scenario, episodes, titles=None, crashes=None):
+    """One road panel per episode (states lists), stacked, each with where it crashed and into what (``crashes``:
+    an episode's ``crash`` per panel, None where it did not); saved as PNG."""
     n = len(episodes)
     fig, axes = plt.subplots(n, 1, figsize=(0.75 * scenario.positions + 1.5, 1.2 * scenario.lanes * n + 0.6),
                              squeeze=False)
     for i, states in enumerate(episodes):
         draw_trajectory(axes[i, 0], scenario, states, title=(titles or [None] * n)[i])
+        draw_crash(axes[i, 0], (crashes or [None] * n)[i])
     fig.tight_layout()
     _save(fig, path)
 
 
-def save_drive_strip(path, scenario, states, title=None, columns: int = 3):
+def save_drive_strip(path, scenario, states, title=None, columns: int = 3, crash=None):
     """A drive among traffic as a strip of frames (SPEC 14): one road panel per step, the vehicles where
-    they are at that step, the car (blue) and its trail; saved as PNG."""
+    they are at that step, the car (blue) and its trail, and in the last frame where it crashed and into what
+    (``crash``: the episode's); saved as PNG."""
     n = len(states)
     rows = (n + columns - 1) // columns
     w, h = 0.45 * scenario.positions + 1.0, 0.5 * scenario.lanes + 0.9
@@ -62,6 +65,8 @@ def save_drive_strip(path, scenario, states, title=None, columns: int = 3):
         p, y, v = pts[i]
         ax.add_patch(plt.Rectangle((p - 0.35, y - 0.22), 0.7, 0.44, color="tab:blue", zorder=6))
         ax.set_title(f"step {i}: [{p}, {y}, {v}]", fontsize=8)
+        if i == n - 1:
+            draw_crash(ax, crash)
         ax.set_xlabel("")
         ax.set_ylabel("")
         ax.tick_params(labelsize=6)

@@ -29,7 +29,8 @@ class RunOptions:
 
 def run_config(config_file: str | None = None, overrides=(), seed: int | None = None, iters: int | None = None,
                first_order: bool = False):
-    """The config of a fresh run: a file (JSON or TOML, or the defaults), ``KEY=VALUE`` overrides, the seed, a first-order
+    """The config of a fresh run: a file (JSON or TOML, or the defaults), ``KEY=VALUE`` overrides, the seed, a
+    first-order
     MAML, and the iteration count of the model it trains."""
     from .config import load_config
     overrides = list(overrides) + ([f"seed={seed}"] if seed is not None else []) + \

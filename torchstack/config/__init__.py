@@ -36,8 +36,10 @@ from .scenario import (
 )
 
 __all__ = [
-    "ACCEL", "ACTIONS", "DECEL", "KEEP", "LEFT", "RIGHT", "STOP", "CRASH_COSTS", "EXPLORATION", "GRID_PRECISIONS", "SOLVER_KERNELS", "MODELS", "TERMINAL_VALUES",
-    "SECTIONS", "AdaptConfig", "Config", "HighwayConfig", "LayoutsConfig", "ConfigError", "Costs", "DriverType", "OnlineConfig", "PlanConfig",
+    "ACCEL", "ACTIONS", "DECEL", "KEEP", "LEFT", "RIGHT", "STOP", "CRASH_COSTS", "EXPLORATION", "GRID_PRECISIONS",
+    "SOLVER_KERNELS", "MODELS", "TERMINAL_VALUES",
+    "SECTIONS", "AdaptConfig", "Config", "HighwayConfig", "LayoutsConfig", "ConfigError", "Costs", "DriverType",
+    "OnlineConfig", "PlanConfig",
     "ScenarioConfig", "SolverConfig", "TrainConfig", "config_from_dict", "config_from_json_dict", "load_config",
     "load_utility_file", "step_limit", "terminal_stages",
 ]

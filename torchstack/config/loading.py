@@ -39,7 +39,8 @@ class Config:
             part.validate()
         alpha = self.adapt.residual_alpha
         if finite(alpha) and alpha * self.train.residual_penalty >= 2:  # r <- (1 - alpha penalty) r - ...
-            raise ConfigError(f"adapt.residual_alpha {alpha:g} x train.residual_penalty {self.train.residual_penalty:g} "
+            raise ConfigError(f"adapt.residual_alpha {alpha:g} x train.residual_penalty "
+                              f"{self.train.residual_penalty:g} "
                               "must be below 2, or each step on r overshoots 0 by more than it started and diverges")
         if self.adapt.held_out_trees + self.adapt.trees > self.train.trees_per_type:
             raise ConfigError(f"adapt.held_out_trees: {self.adapt.held_out_trees} + adapt.trees "
@@ -98,7 +99,8 @@ def _tuplify(v):
 
 
 _FLOAT_FIELDS = {"terminal_reward", "lam", "gamma", "alpha", "beta", "init_noise", "c3", "c4", "features_alpha",
-                 "features_beta", "features_init", "trust_region", "residual_alpha", "residual_beta", "residual_penalty",
+                 "features_beta", "features_init", "trust_region", "residual_alpha", "residual_beta",
+                 "residual_penalty",
                  "tolerance", "lp_from"}
 
 
@@ -217,11 +219,13 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
                 if start is not None:
                     if not isinstance(start, (list, tuple)) or len(start) != 3 or \
                             any(isinstance(x, bool) or not isinstance(x, int) for x in start):
-                        raise ConfigError(f"driver_types[{i}].start: expected [p, y, v] (three integers), got {start!r}")
+                        raise ConfigError(f"driver_types[{i}].start: expected [p, y, v] (three integers), got "
+                                          f"{start!r}")
                     start = tuple(start)
                 sig = d.get("sigma")
                 if sig is not None:
-                    if not isinstance(sig, (list, tuple)) or any(isinstance(x, bool) or not isinstance(x, int) for x in sig):
+                    if not isinstance(sig, (list, tuple)) or \
+                            any(isinstance(x, bool) or not isinstance(x, int) for x in sig):
                         raise ConfigError(f"driver_types[{i}].sigma: expected a list of 0s and 1s, got {sig!r}")
                     sig = tuple(sig)
                 types.append(DriverType(name, **c, start=start, utility=utility, sigma=sig))

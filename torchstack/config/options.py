@@ -145,7 +145,8 @@ class AdaptConfig:
     """Which plan serves her after adaptation (adaptation that does not hurt,
     :mod:`torchstack.drive.planning.choice`): ``guarded`` (the default: among the plans of the models on the path
     from the meta parameters to the adapted ones, the one the adapted model expects most of in the drives
-    from every start; docs/results.md, "Adaptation that does not hurt") or ``adapted`` (Alg. 3 as in the paper: the adapted model's; ``configs/paper.toml``).
+    from every start; docs/results.md, "Adaptation that does not hurt") or ``adapted`` (Alg. 3 as in the paper: the
+    adapted model's; ``configs/paper.toml``).
     Among cars (scenario or IDM traffic) the adapted model plans; ``--sim highway`` without cars chooses on
     highway-env's planning tables."""
     plan_candidates: int = 5

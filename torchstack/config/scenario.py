@@ -84,7 +84,8 @@ def load_utility_file(path: str, shape: tuple):
     except Exception as e:  # truncated, corrupt, pickled objects
         first = (str(e).strip().splitlines() or [type(e).__name__])[0][:120]
         raise ConfigError(f"utility file {path!r} could not be read ({first})") from None
-    if not isinstance(table, torch.Tensor) or not (table.is_floating_point() or table.dtype in (torch.int32, torch.int64)):
+    if not isinstance(table, torch.Tensor) or not (table.is_floating_point() or table.dtype in (torch.int32,
+                                                                                                torch.int64)):
         raise ConfigError(f"utility file {path!r} holds no numeric table")
     if tuple(table.shape) != tuple(shape):
         raise ConfigError(f"utility file {path!r}: expected shape {list(shape)} [S, mL, mF], got {list(table.shape)}")
@@ -136,7 +137,8 @@ class ScenarioConfig:
     when it stands still) or ``swept`` (SPEC 15, the cells a car sweeps in highway-env, measured there:
     a lane change from p to p' meets the first obstacle, nearest first, in the target lane and the
     lanes it crosses at p <= q <= p', and in its own lane at p < q < p' (a vehicle there: up to p');
-    and the car changes at most one lane per cell it moves, none standing still). The default of ``--sim highway``'s planning tables."""
+    and the car changes at most one lane per cell it moves, none standing still). The default of ``--sim highway``'s
+    planning tables."""
     horizon: int = 5
     """Decision horizon T."""
     sigma: tuple = (1, 0, 0, 1, 0)

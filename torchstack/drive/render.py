@@ -44,6 +44,21 @@ def draw_vehicles(ax, scenario, step: int):
             ax.annotate(speed_label(v), (q, y), ha="center", va="center", color="white", fontsize=8, zorder=7)
 
 
+CRASH = "crash"
+"""The label of the crash marker on an axes (what a test, or a legend, finds it by)."""
+
+
+def draw_crash(ax, crash) -> None:
+    """Where a drive crashed and into what (``crash``: ``((p, y), what)``, an episode's): a red burst on the cell,
+    and the words."""
+    if crash is None:
+        return
+    (p, y), what = crash
+    ax.plot([p], [y], marker="X", ms=20, color="red", mec="black", mew=1.2, zorder=9, label=CRASH)
+    ax.annotate(f"crashed into {what}", (p, y), xytext=(0, 17), textcoords="offset points", ha="center",
+                va="bottom", fontsize=8, color="red", fontweight="bold", zorder=9)
+
+
 def render_text(scenario: ScenarioConfig, trail: list, step: int, last) -> str:
     """A text road: one line per lane (the top lane first), ``#`` obstacles, ``V`` the other vehicles
     where they are at ``step``, ``G`` the goal, ``*`` cells driven through, the car as its velocity

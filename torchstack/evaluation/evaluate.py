@@ -189,7 +189,6 @@ def evaluate(ck: dict, config: Config, world, spec: EvaluationSpec, records, par
     if spec.offsets is not None:
         f_model = driver_model("features", tables, spec.offsets["config"].train)
         offsets = (f_model, f_model.on(world.tables), params_to(spec.offsets["params"], device))
-    gen = torch.Generator().manual_seed(spec.seed)
     solver = LeaderSolverOptions.from_config(config.solver)
     pc = config.plan
     out = Evaluation({}, {}, {}, {}, [], [], [], [])
@@ -199,6 +198,7 @@ def evaluate(ck: dict, config: Config, world, spec: EvaluationSpec, records, par
                leave=False)
     p_adapted = None
     for k in spec.types:
+        gen = torch.Generator().manual_seed(spec.seed)  # her own draws: the same whichever types are evaluated beside
         mine = pool.of_type(k).to(device)
         learned, utility = {"meta": p_meta}, {}
         if {"adapted", "identifiable"} & set(spec.schemes) or k in spec.forced:
@@ -335,7 +335,8 @@ def _drives(config, world, here, p_meta, k, scheme, plans, starts, gen, solver, 
     out = []
     for d, start in enumerate(starts):
         if online is not None:
-            ep = drive(world, online, k, start, spec.seed + d, config.step_limit, spec.driver, gen, episode=OnlineEpisode)
+            ep = drive(world, online, k, start, spec.seed + d, config.step_limit, spec.driver, gen,
+                       episode=OnlineEpisode)
         else:
             assistant = Autopilot() if plans is None else PlanAssistant(plans, config.plan.planner_action)
             ep = drive(world, assistant, k, start, spec.seed + d, config.step_limit, spec.driver, gen)

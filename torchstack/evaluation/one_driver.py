@@ -99,7 +99,8 @@ def report_adapted(say, config, world, k: int, ck: dict, result: AdaptedDrive, d
             f"start: {' / '.join(f'{float(v):.3f}' for v in result.values)})")
     ep = result.episode
     trajectory(say, sc, ep, not world.exact)
-    say(f"reached goal: {'yes' if ep.reached else 'no'}; " + ("crashed; " if ep.crashed else "") + f"steps: {ep.steps}; "
+    say(f"reached goal: {'yes' if ep.reached else 'no'}; " + ("crashed; " if ep.crashed else "")
+        + f"steps: {ep.steps}; "
         f"driver's accumulated reward: {ep.total_reward:.3f}")
     if not model.learns_coefficients and not ep.reached:
         say("why: the tabular model's per-(x, a) offsets are invisible to the data and steer the planner "
@@ -108,7 +109,8 @@ def report_adapted(say, config, world, k: int, ck: dict, result: AdaptedDrive, d
 
 def trajectory(say, sc, ep, mismatch: bool) -> None:
     """The drive step by step: state, both actions, her reward (and the world's mismatch where it is not the game)."""
-    say(f"{'step':>4}  {'state [p,y,v]':<14} {'planner':<11} {'driver':<11} reward" + ("   mismatch" if mismatch else ""))
+    say(f"{'step':>4}  {'state [p,y,v]':<14} {'planner':<11} {'driver':<11} reward"
+        + ("   mismatch" if mismatch else ""))
     for i, s in enumerate(ep.states):
         if i < ep.steps:
             say(f"{i:>4}  {str(list(state_of(sc, s))):<14} {action_name(ep.leader_actions[i]):<11} "
@@ -166,8 +168,9 @@ def online_session(say, world, ck: dict, config, k: int, profile: str | None, so
     from ..cli import UsageError, writable_dir
     sc, o = config.scenario, config.online
     if profile and not world.road.steps_shared:
-        raise UsageError(f"--profile among {world_title(world.name)}'s cars is not built: her rows' plans are made on each step's "
-                         "abstraction of the cars, which a profile does not keep; drive without --profile")
+        raise UsageError(f"--profile among {world_title(world.name)}'s cars is not built: her rows' plans are made "
+                         "on each step's abstraction of the cars, which a profile does not keep; drive without "
+                         "--profile")
     prof = {}
     if profile and os.path.exists(profile):
         prof = load_profile(profile, driver_model(ck["model"], world.tables, config.train), world.tables, driver_type=k)
@@ -213,8 +216,9 @@ def online_drives(say, assistant: OnlineAssistant, config, world, k: int, start:
         say(f"reached goal: {'yes' if ep.reached else 'no'}; " + ("crashed; " if ep.crashed else "")
             + f"steps: {ep.steps}; explored steps: {sum(ep.explored)}; "
             f"driver's accumulated reward: {ep.total_reward:.3f} (oracle {ref.total_reward:.3f}, regret "
-            f"{regret:.3f})" + ("" if world.exact else f"; {world_title(world.name)}: {sum(bool(m) for m in ep.mismatch)} "
-                                f"of {ep.steps} steps differ from the game's prediction, {ep.seconds:.2f} s"))
+            f"{regret:.3f})" + ("" if world.exact else f"; {world_title(world.name)}: "
+                                f"{sum(bool(m) for m in ep.mismatch)} of {ep.steps} steps differ from the game's "
+                                f"prediction, {ep.seconds:.2f} s"))
         if writer is not None:
             writer.add_scalar("online/regret", regret, n)
             writer.add_scalar("online/explored_steps", sum(ep.explored), n)
@@ -286,9 +290,9 @@ def drive_figure(path: str, sc, k: int, start: int, result: AdaptedDrive) -> Non
                f"{'reached' if ep.reached else 'crashed before' if ep.crashed else 'did not reach'} the goal "
                f"in {ep.steps} steps")
     if sc.traffic:
-        save_drive_strip(path, sc, ep.states, caption)
+        save_drive_strip(path, sc, ep.states, caption, crash=ep.crash)
     else:
-        save_trajectory_figure(path, sc, [ep.states], [caption])
+        save_trajectory_figure(path, sc, [ep.states], [caption], [ep.crash])
 
 
 def online_figure(path: str, sc, k: int, episodes: list, first: int) -> None:
@@ -299,9 +303,10 @@ def online_figure(path: str, sc, k: int, episodes: list, first: int) -> None:
               f"{ep.steps} steps ({sum(ep.explored)} explored" + ("; crashed)" if ep.crashed else ")")
               for i, ep in enumerate(episodes)]
     if sc.traffic:
-        save_drive_strip(path, sc, episodes[-1].states, titles[-1])
+        save_drive_strip(path, sc, episodes[-1].states, titles[-1], crash=episodes[-1].crash)
     else:
-        save_trajectory_figure(path, sc, [e.states for e in episodes][-4:], titles[-4:])
+        save_trajectory_figure(path, sc, [e.states for e in episodes][-4:], titles[-4:],
+                               [e.crash for e in episodes][-4:])
 
 
 def adapt_to_recording(say, ck: dict, config, ckpt: str, drives: str, out: str, twin: int | None = None,

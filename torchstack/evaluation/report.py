@@ -20,8 +20,11 @@ def markdown(r: dict) -> str:
         lines.append(f"| {s['type']} | {s['scheme']} | {s['episodes']} | {s['reached']} | {s['crashed']} | "
                      f"{s['success_rate']:.2f} | {s['mean_steps']:.2f} | {s['mean_reward']:.3f} | {regret} |")
     if r.get("summary") and "mismatch_by_cause" in r["summary"][0]:
-        lines += ["", f"## The abstraction in {world_title(r['sim'])} (steps whose next state or crash the game did not predict)", "",
-                  "| type | scheme | steps | mismatched | by cause | mean seconds per drive |", "| --- | --- | --- | --- | --- | --- |"]
+        lines += ["",
+                  f"## The abstraction in {world_title(r['sim'])} (steps whose next state or crash the game did not "
+                  "predict)", "",
+                  "| type | scheme | steps | mismatched | by cause | mean seconds per drive |",
+                  "| --- | --- | --- | --- | --- | --- |"]
         for s in r["summary"]:
             causes = ", ".join(f"{c} {n}" for c, n in sorted(s["mismatch_by_cause"].items())) or "-"
             lines.append(f"| {s['type']} | {s['scheme']} | {s['steps_total']} | {s['mismatched_steps']} | {causes} | "
@@ -36,9 +39,10 @@ def markdown(r: dict) -> str:
             lines.append(f"| {t} | " + " | ".join(f"{a:.2f} / {m:.2f} / {v if isinstance(v, str) else f'{v:g}'}"
                                                   for a, m, v in zip(c["adapted"], c["meta"], tv)) + " |")
     if r.get("plan_choice"):
-        lines += ["", "## The plan that serves each driver as adapted (adapt.plan_choice = guarded: kappa of the way from "
-                  "the meta model to the adapted one; what the adapted model expects of each candidate's plan, mean over "
-                  "every start, from kappa = 0 to 1)", "", "| type | kappa | expected |", "| --- | --- | --- |"]
+        lines += ["",
+                  "## The plan that serves each driver as adapted (adapt.plan_choice = guarded: kappa of the way from "
+                  "the meta model to the adapted one; what the adapted model expects of each candidate's plan, mean "
+                  "over every start, from kappa = 0 to 1)", "", "| type | kappa | expected |", "| --- | --- | --- |"]
         for t, c in r["plan_choice"].items():
             lines.append(f"| {t} | {c['kappa']:g} | {' / '.join(f'{v:.3f}' for v in c['expected'])} |")
     if r.get("held_out_cross_entropy"):
@@ -61,12 +65,14 @@ def markdown(r: dict) -> str:
                          f"{e['forced_applied']} | {'; '.join(e['notes']) or '-'} |")
     if r["sweep"]:
         lines += ["", "## Robustness sweep (every single deviation of each baseline drive)", "",
-                  "| type | scheme | start | baseline reached / steps | deviations | recovered | fraction | mean delay |",
+                  "| type | scheme | start | baseline reached / steps | deviations | recovered | fraction | mean "
+                  "delay |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for w in r["sweep"]:
             frac = "-" if w["recovered_fraction"] is None else f"{w['recovered_fraction']:.2f}"
             delay = "-" if w["mean_delay"] is None else f"{w['mean_delay']:.2f}"
-            lines.append(f"| {w['type']} | {w['scheme']} | {w['start']} | {w['baseline_reached']} / {w['baseline_steps']} "
+            lines.append(f"| {w['type']} | {w['scheme']} | {w['start']} | {w['baseline_reached']} / "
+                         f"{w['baseline_steps']} "
                          f"| {w['deviations']} | {w['recovered']} | {frac} | {delay} |")
         lines.append("")
         lines.append("A deviation counts as recovered when the drive still reaches the goal; where the baseline "
@@ -82,7 +88,8 @@ def markdown(r: dict) -> str:
 def drives_markdown(episodes, drives):
     regret = by_scheme_and_drive(episodes, "regret")
     lines = ["", f"## {drives} drives in a row per type (regret against the oracle from the same start, mean over "
-             "types)", "", "| scheme | drive 1 | drive 5 | drive 10 | last drive | cumulative | success | explored steps "
+             "types)", "",
+             "| scheme | drive 1 | drive 5 | drive 10 | last drive | cumulative | success | explored steps "
              "| unsafe explored |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for scheme, per_type in regret.items():
         at = lambda d: sum(t[d - 1] for t in per_type if len(t) >= d) / len(per_type)  # noqa: E731
@@ -90,7 +97,8 @@ def drives_markdown(episodes, drives):
         cum = sum(sum(t) for t in per_type) / len(per_type)
         explored = sum(sum(e.get("explored", [])) for e in mine)
         unsafe = sum(e.get("unsafe_explored", 0) for e in mine)
-        lines.append(f"| {scheme} | {at(1):.3f} | {at(min(5, drives)):.3f} | {at(min(10, drives)):.3f} | {at(drives):.3f} "
+        lines.append(f"| {scheme} | {at(1):.3f} | {at(min(5, drives)):.3f} | {at(min(10, drives)):.3f} | "
+                     f"{at(drives):.3f} "
                      f"| {cum:.3f} | {sum(e['reached'] for e in mine) / len(mine):.2f} | "
                      f"{explored if scheme == 'online' else '-'} | {unsafe if scheme == 'online' else '-'} |")
     return lines
@@ -108,31 +116,36 @@ def drive_figures(out: str, episodes: list) -> None:
                            ylabel="coefficient error", title="online: |w - w_true| (effective) after each drive")
 
 
+def _outcome(e) -> str:
+    return "crashed" if e.crashed else "reached" if e.reached else "not reached"
+
+
 def figures(out: str, sc, eps: dict, types) -> None:
     """The paper's figures: Fig. 3 per type (the adapted drive above the oracle's), Fig. 2b, Figs. 4-5 (the
-    forced deviations); ``eps``: (0-based type, scheme) -> the drive from her own start."""
+    forced deviations), each drive with where it crashed and into what; ``eps``: (0-based type, scheme) -> the
+    drive from her own start."""
     from ..plots import save_drive_strip, save_reward_figure, save_trajectory_figure
+
+    def panels_figure(name, drives, titles):
+        save_trajectory_figure(os.path.join(out, name), sc, [e.states for e in drives], titles,
+                               [e.crash for e in drives])
     for k in types:  # paper Fig. 3, with the oracle (true utility) below the adapted drive for comparison
         panels = [(s, eps[(k, s)]) for s in ("adapted", "oracle") if (k, s) in eps]
         if panels and sc.traffic:  # the vehicles move: a strip of frames, one per step (SPEC 14)
             s, e = panels[0]
             save_drive_strip(os.path.join(out, f"drive_type{k + 1}_{s}.png"), sc, e.states,
-                             f"type {k + 1}, {s}: {'crashed' if e.crashed else 'reached' if e.reached else 'not reached'}"
-                             f", {e.steps} steps")
+                             f"type {k + 1}, {s}: {_outcome(e)}, {e.steps} steps", crash=e.crash)
         if panels:
-            save_trajectory_figure(os.path.join(out, f"fig3_type{k + 1}_adapted.png"), sc, [e.states for _, e in panels],
-                                   [f"type {k + 1}, {s}: {'reached' if e.reached else 'not reached'}, {e.steps} steps"
-                                    for s, e in panels])
+            panels_figure(f"fig3_type{k + 1}_adapted.png", [e for _, e in panels],
+                          [f"type {k + 1}, {s}: {_outcome(e)}, {e.steps} steps" for s, e in panels])
     base = [(s, eps[(4, s)]) for s in ("driver-only", "meta") if (4, s) in eps]
     if base:
-        save_trajectory_figure(os.path.join(out, "fig2b_type5_baselines.png"), sc, [e.states for _, e in base],
-                               [f"type 5, {s}: {'reached' if e.reached else 'not reached'}, {e.steps} steps"
-                                for s, e in base])
+        panels_figure("fig2b_type5_baselines.png", [e for _, e in base],
+                      [f"type 5, {s}: {_outcome(e)}, {e.steps} steps" for s, e in base])
     for k, name in ((2, "fig4b_type3_forced.png"), (4, "fig5b_type5_forced.png")):
         if (k, "forced") in eps:
             save_reward_figure(os.path.join(out, name), {"baseline": eps[(k, "forced-base")].rewards,
                                                          "forced deviations": eps[(k, "forced")].rewards},
                                title=f"type {k + 1}: driver's accumulated reward")
-            save_trajectory_figure(os.path.join(out, name.replace("b_", "a_")), sc,
-                                   [eps[(k, "forced-base")].states, eps[(k, "forced")].states],
-                                   [f"type {k + 1} baseline", f"type {k + 1} with forced deviations"])
+            panels_figure(name.replace("b_", "a_"), [eps[(k, "forced-base")], eps[(k, "forced")]],
+                          [f"type {k + 1} baseline", f"type {k + 1} with forced deviations"])

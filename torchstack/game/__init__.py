@@ -1,4 +1,5 @@
-"""The game itself: the scenario's tables, the feedback Stackelberg equilibrium DP, the leader subproblem's solver, and the DP's sharding over processes."""
+"""The game itself: the scenario's tables, the feedback Stackelberg equilibrium DP, the leader subproblem's solver,
+traffic, the keep-viable set and the shield, and the DP's sharding over processes."""
 # what the game offers: the FSE DP and the leader subproblem (the tables: torchstack.game.scenario)
 from .fse import (
     FSE,

@@ -12,7 +12,7 @@ import torch
 
 
 @lru_cache(maxsize=16)
-@torch.inference_mode(False)  # kept across calls: a normal tensor, whether the first call solved in inference mode or not
+@torch.inference_mode(False)  # kept across calls: a normal tensor, whether the first call solved in inference mode
 def _grid_points(m: int, resolution: int) -> torch.Tensor:
     """All points of the simplex in R^m with coordinates in {0, 1/r, ..., 1}: ``[C, m]`` float64."""
     pts = []

@@ -94,7 +94,8 @@ class Road:
     def her_utility(self, k: int, step: int):
         """Driver ``k``'s (0-based) own per-stage utilities for a plan made at ``step`` (kept)."""
         if (k, step) not in self._hers:
-            self._hers[(k, step)] = self.utility(self.tables.driver_reward[k], driver_coefficients(self.tables, k), step)
+            self._hers[(k, step)] = self.utility(self.tables.driver_reward[k], driver_coefficients(self.tables, k),
+                                                 step)
         return self._hers[(k, step)]
 
     def her_stage_utility(self, k: int, step: int) -> torch.Tensor:
@@ -113,7 +114,8 @@ class Road:
         """The data-collection leader's per-stage utilities (g^L among the vehicles) at ``step`` (kept: every
         meta iteration asks for them)."""
         if ("leader", step) not in self._hers:
-            self._hers[("leader", step)] = self.utility(self.tables.leader_reward, leader_coefficients(self.tables), step)
+            self._hers[("leader", step)] = self.utility(self.tables.leader_reward, leader_coefficients(self.tables),
+                                                        step)
         return self._hers[("leader", step)]
 
 

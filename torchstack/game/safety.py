@@ -132,7 +132,8 @@ class KeepViable:
     viable: torch.Tensor
     """``[K+1, S]`` bool: V_k."""
     keep_safe: torch.Tensor
-    """``[K+1, S, mL]`` bool: A_safe at step k, {a : (x, a, keep) from step k does not crash, f(x, a, keep) in V_{k+1}}."""
+    """``[K+1, S, mL]`` bool: A_safe at step k, {a : (x, a, keep) from step k does not crash, f(x, a, keep) in
+    V_{k+1}}."""
     allowed: torch.Tensor
     """``[K+1, S, mL]`` bool: the shield's mask at step k (A_safe, or the fallback where it is empty)."""
     crash: torch.Tensor

@@ -255,7 +255,8 @@ def cells_of(obstacles):
     """The (p, y) of each obstacle: the cells of a tuple, or of a tensor ``[..., M, 2]`` (one set per row;
     each coordinate then ``[..., 1, 1]``, broadcast over (a, b))."""
     if isinstance(obstacles, torch.Tensor):
-        return [(obstacles[..., m, 0, None, None], obstacles[..., m, 1, None, None]) for m in range(obstacles.shape[-2])]
+        return [(obstacles[..., m, 0, None, None], obstacles[..., m, 1, None,
+                                                             None]) for m in range(obstacles.shape[-2])]
     return obstacles
 
 
@@ -310,7 +311,8 @@ def obstacle_jacobian(terms: CostTerms, w: torch.Tensor, obstacles) -> tuple:
 
 def coefficient_jacobian(terms: CostTerms, w: torch.Tensor, obstacles) -> torch.Tensor:
     """d g_w / d w ``[..., S, mL, mF, 6]`` of :func:`utility_from_coefficients` at one ``w [6]``, in closed
-    form: -(|p' - p_goal|, |y' - y_goal|, ., ., ., turning) and :func:`obstacle_jacobian` (constant rows at an obstacle cell)."""
+    form: -(|p' - p_goal|, |y' - y_goal|, ., ., ., turning) and :func:`obstacle_jacobian` (constant rows at an obstacle
+    cell)."""
     zero = torch.zeros_like(terms.penalty)
     J = torch.stack([-terms.distance_p, -terms.distance_y, *obstacle_jacobian(terms, w, obstacles), -terms.turning], -1)
     here = torch.stack([zero - terms.here_p, zero - terms.here_y, zero, zero, zero, zero], -1)  # an obstacle cell's row

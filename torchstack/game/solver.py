@@ -318,7 +318,8 @@ def _solve_rows(A2: torch.Tensor, B2: torch.Tensor, lam: float, options: LeaderS
     f_all = objective_columns(A2, B2, u_all.transpose(1, 2), lam) if low else f.gather(1, idx)  # [n, k]
     if lam >= options.lp_from and options.lp_candidates > 0:  # the strong Stackelberg strategies, nudged inside
         u_lp, v_lp, ok = stackelberg_lp_optima(A2, B2, options.lp_iterations, F2)
-        top = torch.topk(torch.where(ok, v_lp, torch.full_like(v_lp, -math.inf)), min(options.lp_candidates, v_lp.shape[1]),
+        top = torch.topk(torch.where(ok, v_lp, torch.full_like(v_lp, -math.inf)), min(options.lp_candidates,
+                                                                                      v_lp.shape[1]),
                          dim=-1).indices.sort(-1).values  # the best programs, in driver-action order
         u_lp = nudge_on_face(u_lp.gather(1, top.unsqueeze(-1).expand(-1, -1, mL)), options.lp_nudge, F2)
         u_all = torch.cat([u_all, u_lp], 1)

@@ -193,7 +193,8 @@ def traffic_utility(terms: CostTerms, stages: StageTables, w: torch.Tensor, c3: 
     return _crash(terms, stages.collide, c11, c12, c3, gamma) - cost
 
 
-def traffic_jacobian(terms: CostTerms, stages: StageTables, w: torch.Tensor, gamma: float, tau: int = 0) -> torch.Tensor:
+def traffic_jacobian(terms: CostTerms, stages: StageTables, w: torch.Tensor, gamma: float,
+                     tau: int = 0) -> torch.Tensor:
     """d/dw ``[S, mL, mF, 6]`` of :func:`traffic_utility` at stage ``tau`` at one ``w [6]``, in closed form:
     the obstacle term's (:func:`~torchstack.game.scenario.obstacle_jacobian`) at the vehicles' next
     cells, and -gamma / (1 - gamma) (|p' - p_goal|, |y' - y_goal|) for c11, c12 where the move meets a

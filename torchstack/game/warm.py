@@ -108,7 +108,8 @@ class WarmStarts:
         self.dps += 1
 
     def state_dict(self) -> dict:
-        return {"every": self.every, "dps": self.dps, "strategies": {int(t): u.cpu() for t, u in self.strategies.items()}}
+        return {"every": self.every, "dps": self.dps, "strategies": {int(t): u.cpu() for t,
+                                                                     u in self.strategies.items()}}
 
     @classmethod
     def from_state(cls, state: dict | None, every: int, device=None) -> "WarmStarts":

@@ -40,7 +40,8 @@ class Records:
     """``[N]`` int64 the road the tree was drawn on (an index into the run's roads,
     :func:`torchstack.game.layouts.training_roads`; 0: the scenario's own). Zeros when not given."""
     step: torch.Tensor | None = None
-    """``[N]`` int64 the episode step the tree starts at (its stage t sees the vehicles of step + t). Zeros when not given."""
+    """``[N]`` int64 the episode step the tree starts at (its stage t sees the vehicles of step + t). Zeros when not
+    given."""
 
     def __post_init__(self):
         for name in ("layout", "step"):

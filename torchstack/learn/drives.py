@@ -129,7 +129,8 @@ def train_share(train_cfg) -> float:
 
 # On drive rows the residual model's steps on r are ``train.residual_alpha`` and ``residual_beta`` times
 # ``train.drives_residual_scale`` (default 0.1). A task's loss is the mean over its rows, and a person's few
-# rows (tens, against about 180 decisions in SPEC 6's ten training trees) sit at few states, so each entry of r takes a step about ten times as long as on
+# rows (tens, against about 180 decisions in SPEC 6's ten training trees) sit at few states, so each entry of r takes a
+# step about ten times as long as on
 # trees: at the trees' step sizes (10, 10) the meta-training from drives diverges (post-inner-step test loss
 # 12.5 -> 546 in 60 iterations, 10 simulated people), at a tenth of them it falls (0.67 -> 0.29; docs/results.md).
 

@@ -59,7 +59,8 @@ class FeatureModel:
     @staticmethod
     def of(tables: Tables) -> "FeatureModel":
         cfg = tables.config
-        return FeatureModel(cost_terms(cfg, tables.states.cpu()).to(tables.next_state.device), float(cfg.leader_costs.c3),
+        return FeatureModel(cost_terms(cfg, tables.states.cpu()).to(tables.next_state.device),
+                            float(cfg.leader_costs.c3),
                             tuple(map(tuple, cfg.obstacles)))
 
     def utility(self, w: torch.Tensor) -> torch.Tensor:
@@ -332,7 +333,8 @@ def features_adapt_iteration(model: FeatureModel, tables: Tables, w, data: Recor
     """One iteration of Alg. 3 for a structured model: the DP under ``w`` (w ``[6]`` or ``(w, r)``),
     then one projected gradient step (within the trust region) on the loss of ``data``, one
     driver's rows. Returns the new parameters."""
-    VF = stage_values(tables, structured_utility(model, w), options, parallel, sigma=planner_sigma(w, tables.config.sigma))
+    VF = stage_values(tables, structured_utility(model, w), options, parallel, sigma=planner_sigma(w,
+                                                                                                   tables.config.sigma))
     (terms, *rest), _, _ = rows_of(model, tables, [data], VF)
     one = (CostTerms(*(t[0] for t in terms)), *(t[0] for t in rest))  # the one task's rows
     p = tree_map(torch.Tensor.detach, w)

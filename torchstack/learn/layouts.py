@@ -88,7 +88,7 @@ def road_rows(roads: tuple, tasks: list[Records], VF: dict, gamma: float):
     picked = [rec.select(torch.isin(rec.t, torch.tensor(stages, device=rec.t.device))) for rec in tasks]
     groups = sorted({(int(a), int(b), int(c)) for r in picked for a, b, c in zip(r.layout, r.step, r.t)})
     hazard = {g: _hazards(roads[g[0]], g[1], g[2]) for g in groups}
-    M = max(len(r.tables.config.obstacles) + len(r.tables.config.traffic) for r in roads) or 1  # one size for every batch
+    M = max(len(r.tables.config.obstacles) + len(r.tables.config.traffic) for r in roads) or 1  # one size: every batch
     count = torch.tensor([len(r) for r in picked], device=dev)
     J, N = len(tasks), max(int(count.max()) if count.numel() else 0, 1)
     state = torch.zeros(J, N, dtype=torch.long, device=dev)

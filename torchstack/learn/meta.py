@@ -319,7 +319,8 @@ def predictive_loss(tables: Tables, g: torch.Tensor, data: Records,
         logp = torch.log_softmax(lam * torch.einsum("na,nab->nb", data.leader[keep], B[data.state[keep]]), -1)
         s = float(sigma[t])
         if s < 1.0:  # she decides with probability s, else plays keep
-            logp = torch.log(s * logp.exp() + (1.0 - s) * torch.nn.functional.one_hot(torch.tensor(KEEP), logp.shape[-1]))
+            logp = torch.log(s * logp.exp() + (1.0 - s) * torch.nn.functional.one_hot(torch.tensor(KEEP),
+                                                                                      logp.shape[-1]))
         acc[0] += float(-logp.gather(1, data.action[keep, None]).sum())
         acc[1] += int(keep.sum())
         return None

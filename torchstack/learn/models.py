@@ -277,7 +277,8 @@ class ResidualModel(StructuredModel):
     @classmethod
     def core_steps(cls, train: TrainConfig) -> tuple:
         """((alpha_w, alpha_r), (beta_w, beta_r), iterations)."""
-        pick = lambda k: tuple(getattr(train, n) for n in k) if isinstance(k, tuple) else getattr(train, k)  # noqa: E731
+        def pick(k):
+            return tuple(getattr(train, n) for n in k) if isinstance(k, tuple) else getattr(train, k)
         return tuple(pick(k) for k in cls.train_keys)
 
     @classmethod

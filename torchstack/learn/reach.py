@@ -101,7 +101,8 @@ def row_plans(tables: Tables, road: Road, plans: torch.Tensor, which: torch.Tens
     collide = on_local(st.collide[inv], loc.index, 2)  # [P, T, L, mL, mF]
     at = loc.index[:, None]
     return RowPlans(loc, StageTables(0, collide, (), st.cells[inv]), (~collide).transpose(0, 1),
-                    on_local(plans, loc.index, 2), road.terms.at(at), road.grid.at(at), st.collide[inv][which, 0, states])
+                    on_local(plans, loc.index, 2), road.terms.at(at), road.grid.at(at),
+                    st.collide[inv][which, 0, states])
 
 
 def local_continuations(tables: Tables, utility: torch.Tensor, w: torch.Tensor, lam, rp: RowPlans, which: torch.Tensor,
@@ -167,5 +168,6 @@ def vehicle_part(model, tables: Tables, params, road: Road | None, steps: torch.
     extra = vehicle_rows(road, w, steps, states, (collide, cells))
     if not model.learns_coefficients:
         return extra, None
-    jac = traffic_jacobian(road.terms.at(states), StageTables(0, collide[None], (), cells[None]), w, tables.config.gamma)
+    jac = traffic_jacobian(road.terms.at(states), StageTables(0, collide[None], (), cells[None]), w,
+                           tables.config.gamma)
     return extra, jac

@@ -101,7 +101,8 @@ def drive_rows(rows: Records, policies: torch.Tensor, row_plan: torch.Tensor, mF
 def online_loss(model, tables: Tables, theta, plans: torch.Tensor, steps: torch.Tensor, which: torch.Tensor,
                 leader: torch.Tensor, action: torch.Tensor, state: torch.Tensor, anchor=None, prior: float = 1.0,
                 road: Road | None = None) -> torch.Tensor:
-    """The negative log-posterior of her rows: -sum_n log y_n(b_n) + 1/(2 prior^2) ||v - v_meta||^2, with y_n = softmax(lam B_n^T u_n),
+    """The negative log-posterior of her rows: -sum_n log y_n(b_n) + 1/(2 prior^2) ||v - v_meta||^2, with y_n =
+    softmax(lam B_n^T u_n),
     B_n = g_hat(x_n) + gamma V^F_1(f(x_n, ., .)) (:func:`row_continuations`, a function of the model
     too; among traffic g_hat_n is the model's stage utility among the vehicles of its plan's step,
     :func:`vehicle_rows`), lam = exp(log_lam) and v = (the model's :meth:`prior_part`, log lam, and rho_0 where it
@@ -213,13 +214,15 @@ def adapt_online(model, tables: Tables, theta_meta, rows: tuple, steps: int, pri
     rho_0 where the model learns her engagement),
     v <- project(v - t P^-1 grad), P from :func:`posterior_precision`, each step within the model's
     trust region and t halved until the projected point lowers the loss (a clipped Newton step need
-    not), until a step is below ``tol`` (max norm); the residual model's r stays at the meta model's (a per-(x, a, b) table is not
+    not), until a step is below ``tol`` (max norm); the residual model's r stays at the meta model's (a per-(x, a, b)
+    table is not
     learned from a few drives). The tabular model: plain gradient steps of size ``alpha`` on its table.
     ``road``: the road her rows were driven on, among traffic."""
     anchor = tree_map(torch.Tensor.detach, theta_meta)
     theta = anchor if start is None else tree_map(torch.Tensor.detach, start)
     if not model.learns_coefficients:
-        loss = lambda th, *data: online_loss(model, tables, th, *data, anchor=anchor, prior=prior, road=road)  # noqa: E731
+        def loss(th, *data):
+            return online_loss(model, tables, th, *data, anchor=anchor, prior=prior, road=road)
         for _ in range(steps):
             theta = tree_map(torch.Tensor.detach, inner_step(loss, theta, rows, (alpha, 0.0)))
         return theta

@@ -32,7 +32,8 @@ class GridWorld(World):
 
     def vehicles(self) -> tuple:
         sc = self.tables.config
-        return tuple((p + self.step_index * v, y, v) for p, y, v in sc.traffic if p + self.step_index * v < sc.positions)
+        return tuple((p + self.step_index * v, y, v) for p, y,
+                     v in sc.traffic if p + self.step_index * v < sc.positions)
 
     def reset(self, start: int, seed: int = 0, autopilot: bool = False, frames: bool = False,
               limit: int | None = None) -> int:

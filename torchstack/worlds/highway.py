@@ -96,10 +96,7 @@ class HighwayWorld(World):
         x2 = state_index(sc, info["state"])
         mismatch = (() if actions[2] else ("unmatched",)) if self.autopilot else \
             mismatch_causes(sc, predicted, info["state"], predicted_crash, crashed)
-        crash = None
-        if crashed:
-            p, y, _ = info["state"]
-            crash = ((p, y), "an obstacle" if (p, y) in set(map(tuple, sc.obstacles)) else "a vehicle")
+        crash = info["crash"] if crashed else None
         self._reached = reached
         self._observe(info)
         return self._moved(Outcome(x2, predicted, reached, crashed, bool(terminated or truncated), mismatch=mismatch,

@@ -40,7 +40,8 @@ class StackelbergAssistant:
         self.road = Road(tables) if tables.config.traffic else None
         self.coefficients = leader_coefficients(tables) if coefficients is None else coefficients
         if self.road is None:
-            self._plan(make_plan(tables, utility, 0, options, sigma=sigma).leader_policy)  # only the announcement is used
+            self._plan(make_plan(tables, utility, 0, options,
+                                 sigma=sigma).leader_policy)  # only the announcement is used
 
     def _plan(self, leader_policy: torch.Tensor) -> None:
         self.leader_policy = leader_policy

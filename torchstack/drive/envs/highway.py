@@ -23,7 +23,8 @@ collision check) or its abstract state is the goal; ``truncated`` at the step li
 (what a drive is worth is her utility on the abstraction, :mod:`torchstack.worlds.highway`).
 
 The abstraction (:meth:`TorchstackHighwayEnv.abstract`): p = the cell of the ego's centre (clipped to
-the road), y = its nearest lane, v = the nearest speed index of its speed along the road; every other car a traffic entry
+the road), y = its nearest lane, v = the nearest speed index of its speed along the road; every other car a traffic
+entry
 [p, y, v] from its cell and current speed (SPEC 14). The assistant plans on it at every step.
 """
 from __future__ import annotations
@@ -251,10 +252,22 @@ class TorchstackHighwayEnv(AbstractEnv):
     def _is_truncated(self) -> bool:
         return self.time >= self.max_steps
 
+    def crash(self):
+        """Where the ego crashed and into what, ``((p, y), "an obstacle" | "a vehicle")`` (the cell of what it hit:
+        highway-env marks both parties of a collision crashed), None where it did not."""
+        ego = self.vehicle
+        if not ego.crashed:
+            return None
+        for other in (*self.road.objects, *self.road.vehicles):
+            if other is not ego and getattr(other, "crashed", False):
+                p, y, _ = self._cell(other)
+                return (p, y), "an obstacle" if isinstance(other, Obstacle) else "a vehicle"
+        return self._cell(ego)[:2], "the road's edge"
+
     def _info(self, obs, action=None) -> dict:
         state, traffic = self.abstract()
         return {"crashed": bool(self.vehicle.crashed), "reached": self.at_goal(), "state": state, "traffic": traffic,
-                "speed": float(self.vehicle.speed)}
+                "speed": float(self.vehicle.speed), "crash": self.crash()}
 
     def render(self):
         """highway-env's frame. Its first offscreen frame starts SDL's video; without a display SDL tries Wayland

@@ -15,7 +15,7 @@ scene of the game state x (her car at its cell, lane and speed on the scenario's
 (y', v') are SPEC 2's combined targets (:func:`~torchstack.drive.envs.highway.combined_targets`), a_c is
 IDM's comfortable acceleration (3 m/s^2). So at the leader's keep, among keep, left and right her best
 answer is MOBIL's own decision, and among keep, accelerate and decelerate the speed nearest IDM's
-(``tests/test_highway.py``). Her type is the model's parameters: :data:`HIGHWAY_DRIVERS`.
+(``tests/drive/test_highway.py``). Her type is the model's parameters: :data:`HIGHWAY_DRIVERS`.
 ``experiments/make_highway_drivers.py`` writes such drivers as utility tables (``configs/highway_drivers.toml``),
 so that every command takes them as drivers given by their own utility (SPEC 11).
 """
@@ -39,7 +39,8 @@ HIGHWAY_DRIVERS = {
     "defensive": (DefensiveVehicle, {}),
 }
 """Her model and its parameters by name: highway-env's IDM/MOBIL defaults (desired speed 10 m/s, the
-game's middle speed), faster and slower desired speeds, a lane-change threshold of 0.05 m/s^2 (she changes for almost any
+game's middle speed), faster and slower desired speeds, a lane-change threshold of 0.05 m/s^2 (she changes for almost
+any
 gain), and highway-env's aggressive and defensive presets (linear acceleration models with MOBIL)."""
 
 

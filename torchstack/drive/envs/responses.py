@@ -26,7 +26,8 @@ def as_config(config) -> Config:
     elif isinstance(config, (str, os.PathLike)):
         config = load_config(config)
     elif not isinstance(config, Config):
-        raise ValueError(f"config: expected a Config, a ScenarioConfig, a file path or None, got {type(config).__name__}")
+        raise ValueError(f"config: expected a Config, a ScenarioConfig, a file path or None, got "
+                         f"{type(config).__name__}")
     return config
 
 

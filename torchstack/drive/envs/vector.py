@@ -91,14 +91,17 @@ class AssistiveDrivingVectorEnv(VectorEnv):
             policy = keep_policy(self.tables)
         else:
             p = torch.as_tensor(leader_policy, dtype=torch.float64)
-            policy = torch.stack([check_policy(self.tables, pi) for pi in p]) if p.dim() == 4 else check_policy(self.tables, p)
+            policy = torch.stack([check_policy(self.tables,
+                                               pi) for pi in p]) if p.dim() == 4 else check_policy(self.tables, p)
             if p.dim() == 4 and p.shape[0] != self.num_envs:
                 raise ValueError(f"leader policy: expected {self.num_envs} policies, got {p.shape[0]}")
         if len(set(self._sigmas)) == 1:
             y = response_table(self.tables, self.driver_utility, policy, self.response, sigma=self._sigmas[0])
         else:  # drivers with their own decision indicators: each env's answers apart
-            y = torch.stack([response_table(self.tables, self.driver_utility[e], policy if policy.dim() == 3 else policy[e],
-                                            self.response, sigma=s) for e, s in enumerate(self._sigmas)])  # [E, S, mL, mF]
+            y = torch.stack([response_table(self.tables, self.driver_utility[e],
+                                            policy if policy.dim() == 3 else policy[e],
+                                            self.response, sigma=s) for e,
+                                            s in enumerate(self._sigmas)])  # [E, S, mL, mF]
         self.responses = y
         self._argmax = y.argmax(-1).numpy()
         self._cum = cumulative(y.numpy())

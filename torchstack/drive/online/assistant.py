@@ -227,7 +227,8 @@ class OnlineAssistant:
         draws = v + z @ L.T
         W = self.model.project(self.model.with_coefficients(params, draws[:, :6]))
         Bs = self.stage_utility_at(W, x, step) + cont[x]
-        lams = torch.exp(draws[:, 6].clamp(*LOG_LAM_RANGE)) if o.estimate_lam else torch.full((o.samples,), self.lam_hat)
+        lams = torch.exp(draws[:, 6].clamp(*LOG_LAM_RANGE)) if o.estimate_lam else torch.full((o.samples,),
+                                                                                              self.lam_hat)
         return Bs.detach(), lams
 
     def precision(self) -> torch.Tensor:
@@ -322,5 +323,6 @@ class OnlineAssistant:
         on, :meth:`world`; reset with ``seed``), learning at every step; a crash ends it."""
         from ..planning.drives import drive
         max_steps = max_steps or step_limit(self.plan_cfg, self.tables.config)
-        return drive(world or self.world(), self, k, start, seed, max_steps, driver_action or self.plan_cfg.driver_action,
+        return drive(world or self.world(), self, k, start, seed, max_steps,
+                     driver_action or self.plan_cfg.driver_action,
                      generator, episode=OnlineEpisode)

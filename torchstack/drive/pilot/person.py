@@ -3,7 +3,8 @@
 The drive is :class:`~torchstack.drive.planning.drives.Drive`'s loop, the same code as a simulated online
 drive: the assistant's side of each step is :class:`~torchstack.drive.online.assistant.OnlineAssistant`'s own
 (:meth:`~OnlineAssistant.turn`: the plan, the guard, the announcement and its action;
-:meth:`~OnlineAssistant.answered`: SPEC 12's adaptation on her rows), the world steps both actions (SPEC 2). Her answer comes from a key, a key file or a
+:meth:`~OnlineAssistant.answered`: SPEC 12's adaptation on her rows), the world steps both actions (SPEC 2). Her answer
+comes from a key, a key file or a
 simulated twin (:meth:`PersonDrive.twin_answer`, for tests and demos). A person has no type: her rows
 are filed under type 0 and her reward is not known (0 per step, q at the goal) unless a ``twin`` type
 (0-based) stands for her in reports.
@@ -49,14 +50,16 @@ class PersonDrive(Drive):
     """One drive of a person with an online ``assistant`` from flat state ``start`` in ``world`` (default: the grid
     it learns on; a simulator's world is reset with ``seed`` and its next state and crash stand): call
     :meth:`turn` for what the assistant announces, then :meth:`answer` with her action, until :attr:`over`;
-    :meth:`finish` once (:class:`~torchstack.drive.planning.drives.Drive`)."""
+    :meth:`finish` once (:class:`~torchstack.drive.planning.drives.Drive`); ``frames``: keep the world's pictures
+    (the window shows a simulator's beside the grid)."""
 
     def __init__(self, assistant: OnlineAssistant, start: int, twin: int | None = None,
-                 generator: torch.Generator | None = None, max_steps: int | None = None, world=None, seed: int = 0):
+                 generator: torch.Generator | None = None, max_steps: int | None = None, world=None, seed: int = 0,
+                 frames: bool = False):
         self.twin = twin
         max_steps = max_steps or step_limit(assistant.plan_cfg, assistant.tables.config)
         super().__init__(world if world is not None else assistant.world(), assistant, start, seed, max_steps,
-                         generator, her=twin, episode=OnlineEpisode)
+                         generator, her=twin, frames=frames, episode=OnlineEpisode)
         self.index = assistant.drives + 1
         """This drive's number among hers (1-based)."""
         self.timed_out: list[bool] = []

@@ -78,7 +78,8 @@ class Recording:
         here is the recording's own) and the parameters ``theta = (params, log_lam)`` after it."""
         index = self._plan_index(row.plan.detach().cpu(), row.plan_step)
         c = row.coefficients
-        new = {"drive": len(self.drives), "step": row.step, "state": row.state, "leader": row.announced.detach().cpu()[None],
+        new = {"drive": len(self.drives), "step": row.step, "state": row.state,
+               "leader": row.announced.detach().cpu()[None],
                "assistant": row.assistant, "action": row.action, "plan": index, "explored": row.explored,
                "fallback": row.fallback, "timed_out": row.timed_out, "next_state": row.next_state,
                "coefficients": [[math.nan] * 6 if c is None else list(c)], "log_lam": row.log_lam}

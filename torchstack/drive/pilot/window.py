@@ -59,6 +59,10 @@ class Frame:
     vehicles: tuple | None = None
     """The other cars ``((p, y, v), ...)`` where they are now, where a simulator says (None: the scenario's
     traffic at ``step``, SPEC 14)."""
+    crash: tuple | None = None
+    """Where the drive crashed and into what, ``((p, y), what)``; None where it did not."""
+    picture: object = None
+    """``[H, W, 3]`` uint8: the simulator's own picture of her car now (drawn below the road), or None."""
 
 
 def frame_of(drive, meta=None, true=None, step_time=None) -> Frame:
@@ -72,12 +76,18 @@ def frame_of(drive, meta=None, true=None, step_time=None) -> Frame:
                  None if turn is None else turn.u.tolist(), None if turn is None else turn.a,
                  bool(turn and turn.explored), bool(turn and turn.fallback), last, drive.outcome,
                  None if c is None else c.tolist(), meta, true, step_time,
-                 vehicles=drive.world.vehicles())
+                 vehicles=drive.world.vehicles(), crash=ep.crash, picture=ep.frames[-1] if ep.frames else None)
 
 
-def frame_size(scenario: ScenarioConfig) -> tuple:
+PICTURE_HEIGHT = 180
+"""The height of the simulator's picture below the road (where there is one)."""
+
+
+def frame_size(scenario: ScenarioConfig, picture: bool = False) -> tuple:
+    """The window's size for a road of ``scenario`` (with room for a simulator's picture below it)."""
     cell = _cell(scenario)
-    return max(scenario.positions * cell + 2 * 60, 960), 56 + scenario.lanes * cell + 34 + 310
+    return max(scenario.positions * cell + 2 * 60, 960), 56 + scenario.lanes * cell + 34 + 310 + \
+        (PICTURE_HEIGHT + 12 if picture else 0)
 
 
 def _cell(scenario: ScenarioConfig) -> int:
@@ -142,7 +152,26 @@ def draw(surface, frame: Frame) -> None:
         if 0 <= q < sc.positions:
             _car(pygame, surface, cell_rect(q, y), VEHICLE, v)
     _car(pygame, surface, cell_rect(here[0], here[1]), CAR, here[2], "you")
-    _panel(pygame, surface, frame, 24, y0 + sc.lanes * cell + 34)
+    if frame.crash is not None:  # where she crashed: a red cross over the cell
+        r = cell_rect(*frame.crash[0], 2)
+        for a, b in ((r.topleft, r.bottomright), (r.topright, r.bottomleft)):
+            pygame.draw.line(surface, BAD, a, b, max(3, cell // 8))
+    below = y0 + sc.lanes * cell + 34
+    if frame.picture is not None:  # the simulator's own picture of her car, below the grid
+        below = _picture(pygame, surface, frame.picture, below - 10, W) + 24
+    _panel(pygame, surface, frame, 24, below)
+
+
+def _picture(pygame, surface, picture, top: int, width: int) -> int:
+    """Blit the rgb ``picture`` scaled to fit ``PICTURE_HEIGHT`` and the width, centred; returns its bottom."""
+    import numpy as np
+    img = pygame.surfarray.make_surface(np.ascontiguousarray(np.asarray(picture, dtype=np.uint8).swapaxes(0, 1)))
+    w, h = img.get_size()
+    k = min((width - 48) / w, PICTURE_HEIGHT / h)
+    img = pygame.transform.smoothscale(img, (max(1, int(w * k)), max(1, int(h * k))))
+    rect = img.get_rect(midtop=(width // 2, top))
+    surface.blit(img, rect)
+    return rect.bottom
 
 
 def _car(pygame, surface, rect, color, v, label=""):
@@ -164,11 +193,15 @@ def _panel(pygame, surface, f: Frame, x, y):
               + ("   (a mix, to learn about you)" if f.explored else "")
               + ("   (the meta model's plan: the guard)" if f.fallback else ""), (x, y + 34))
         wait = "press a key" + (f" (after {f.step_time:g} s: keep)" if f.step_time else "")
-        _text(pygame, surface, f"Your move: {wait}. Your action and the assistant's add up: both move the car.", (x, y + 58))
+        _text(pygame, surface, f"Your move: {wait}. Your action and the assistant's add up: both move the car.",
+              (x, y + 58))
     else:
         good = f.outcome == "goal"
-        _text(pygame, surface, f"Drive {f.drive} {OUTCOMES.get(f.outcome, f.outcome)} after {f.step} steps",
-              (x, y), 26, GOOD if good else BAD, True)
+        how = OUTCOMES.get(f.outcome, f.outcome)
+        if f.crash is not None:
+            (cp, cy), what = f.crash
+            how = f"crashed into {what} at [{cp}, {cy}]"
+        _text(pygame, surface, f"Drive {f.drive} {how} after {f.step} steps", (x, y), 26, GOOD if good else BAD, True)
         _text(pygame, surface, "press a key or close the window", (x, y + 34))
     if f.last is not None:
         a, b, timed_out = f.last
@@ -200,7 +233,7 @@ def _panel(pygame, surface, f: Frame, x, y):
 def render(frame: Frame):
     """``frame`` on a new Surface, without a display (a screenshot: ``pygame.image.save``)."""
     pygame = require_pygame()
-    surface = pygame.Surface(frame_size(frame.scenario))
+    surface = pygame.Surface(frame_size(frame.scenario, frame.picture is not None))
     draw(surface, frame)
     return surface
 
@@ -208,10 +241,11 @@ def render(frame: Frame):
 class Window:
     """The display she drives in: :meth:`show` a frame, :meth:`wait_key` for her action."""
 
-    def __init__(self, scenario: ScenarioConfig, title: str = "torchstack: drive with the assistant"):
+    def __init__(self, scenario: ScenarioConfig, title: str = "torchstack: drive with the assistant",
+                 picture: bool = False):
         self.pygame = pygame = require_pygame()
         pygame.display.init()
-        self.screen = pygame.display.set_mode(frame_size(scenario))
+        self.screen = pygame.display.set_mode(frame_size(scenario, picture))
         pygame.display.set_caption(title)
 
     def show(self, frame: Frame) -> None:

@@ -130,4 +130,5 @@ def guarded_plan(tables: Tables, model, p_meta, p_adapted, k: int, config, optio
     policy_of = lambda p: make_plan(tables, model.utility(p), k, options, parallel=parallel or LOCAL,  # noqa: E731
                                     terminal=pc.terminal_value, terminal_stages=pc.terminal_stages,
                                     sigma=model.sigma(p)).leader_policy
-    return guard_adaptation(tables, model, p_meta, p_adapted, policy_of, config.step_limit, config.adapt.plan_candidates)
+    return guard_adaptation(tables, model, p_meta, p_adapted, policy_of, config.step_limit,
+                            config.adapt.plan_candidates)

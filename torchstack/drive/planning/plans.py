@@ -78,7 +78,8 @@ def make_plan(tables: Tables, model: torch.Tensor | None, true_type: int,
         VT = planner_terminal(tables, model, terminal, terminal_stages)
         policy = fse_dp(ns, model, model, VT, cfg.sigma if sigma is None else sigma, cfg.lam, cfg.gamma, arrival,
                         options, parallel).leader_policy
-    _, response = driver_best_response(ns, tables.driver_reward[true_type], q, policy, cfg.driver_sigma(true_type), cfg.lam,
+    _, response = driver_best_response(ns, tables.driver_reward[true_type], q, policy, cfg.driver_sigma(true_type),
+                                       cfg.lam,
                                        cfg.gamma, arrival)
     return Plan(policy, response)
 
@@ -204,7 +205,8 @@ def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSo
     predicted response y^F [T, S, mF])``; ``terminal``: its value beyond the horizon
     (:func:`~torchstack.drive.planning.planner_terminal`). Among traffic (``road``): the plan made at
     episode ``step``, the model seeing the vehicles with coefficients ``w [6]``; with ``at``, on X_set of that
-    state (:class:`~torchstack.drive.planning.plans.XSet`: the same where its rows and the drive look; keep, 0 elsewhere).
+    state (:class:`~torchstack.drive.planning.plans.XSet`: the same where its rows and the drive look; keep, 0
+    elsewhere).
     ``sigma``: what the model assumes of her decisions (its learned engagement s_t, SPEC 17; default the scenario's)."""
     cfg = tables.config
     VT = planner_terminal(tables, utility, terminal, terminal_stages)

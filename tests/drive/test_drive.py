@@ -16,10 +16,11 @@ from torchstack.game.scenario import build_tables, state_index
 from torchstack.learn.features import true_coefficients
 from torchstack.learn.models import model_of
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 KEYS = "# her drive\naccelerate\naccelerate\n\nleft   # around the obstacle\nkeep\n"
 KEYED = [ACTIONS.index(a) for a in ("accelerate", "accelerate", "left", "keep")]
-NO_PYGAME = "import runpy, sys; sys.modules['pygame'] = None; sys.argv = sys.argv[1:]; runpy.run_path(sys.argv[0], run_name='__main__')"
+NO_PYGAME = ("import runpy, sys; sys.modules['pygame'] = None; sys.argv = sys.argv[1:]; "
+             "runpy.run_path(sys.argv[0], run_name='__main__')")
 
 
 def run(script, *args, env=None, block_pygame=False):
@@ -104,9 +105,11 @@ def test_scripted_drive_records_the_rows_the_keys_dictate(first_drive, setting):
     _, tables, *_ = setting
     rec = load_recording(str(d / "her.drives.pt"), tables)
     rows = rec.rows
-    assert rows["action"].tolist() == KEYED and rows["drive"].tolist() == [1] * 4 and rows["step"].tolist() == [0, 1, 2, 3]
+    assert rows["action"].tolist() == KEYED and rows["drive"].tolist() == [1] * 4
+    assert rows["step"].tolist() == [0, 1, 2, 3]
     assert torch.equal(rows["next_state"], tables.next_state[rows["state"], rows["assistant"], rows["action"]])
-    assert rows["state"][0] == state_index(tables.config, (0, 0, 0)) and torch.equal(rows["state"][1:], rows["next_state"][:-1])
+    assert rows["state"][0] == state_index(tables.config, (0, 0, 0)) and torch.equal(rows["state"][1:],
+                                                                                     rows["next_state"][:-1])
     assert torch.equal(rows["assistant"], rows["leader"].argmax(1))  # the assistant plays its announcement's argmax
     assert not bool(rows["timed_out"].any()) and rows["coefficients"].shape == (4, 6)
     plain = ~rows["explored"]  # an announcement that does not explore is its plan's, at her state
@@ -121,7 +124,8 @@ def test_scripted_drive_records_the_rows_the_keys_dictate(first_drive, setting):
         assert cols[0] == str(i) and " ".join(cols[1:4]) == str(list(state_of(tables.config, x)))
         assert cols[4] == action_name(int(rows["assistant"][i])) and cols[5] == action_name(KEYED[i])
         assert [float(c) for c in cols[7:13]] == pytest.approx(rows["coefficients"][i].tolist(), abs=0.006)
-    assert "ended: script" in r.stdout and "recording: " in r.stdout and "coefficients (hers, adapted; meta)" in r.stdout
+    assert "ended: script" in r.stdout and "recording: " in r.stdout
+    assert "coefficients (hers, adapted; meta)" in r.stdout
 
 
 def test_a_second_drive_continues_the_recording(capsys, drive_main, first_drive, meta, tmp_path):
@@ -233,7 +237,8 @@ def test_bad_key_files_give_one_line(capsys, drive_main, meta, tmp_path, text, s
     keys = tmp_path / "bad.keys"
     if text is not None:
         keys.write_text(text)
-    code, _, err = _cli(capsys, drive_main, ["--ckpt", str(meta), "--keys", str(keys), "--record", str(tmp_path / "r.pt")])
+    code, _, err = _cli(capsys, drive_main, ["--ckpt", str(meta), "--keys", str(keys), "--record",
+                                             str(tmp_path / "r.pt")])
     assert code == 2 and err.count("\n") == 1 and err.startswith("drive.py: error: ") and says in err, err
     assert not (tmp_path / "r.pt").exists()
 
@@ -252,7 +257,8 @@ def _foreign(meta, tmp_path, first_drive, setting):
     save_atomic({**good, "rows": {**good["rows"], "action": good["rows"]["action"][:2]}}, broken)
     version = tmp_path / "v9.pt"
     save_atomic({**good, "format_version": 9}, version)
-    return [(junk, "truncated or corrupt"), (cut, "truncated or corrupt"), (Path(meta), "not a torchstack drive recording"),
+    return [(junk, "truncated or corrupt"), (cut, "truncated or corrupt"), (Path(meta),
+                                                                            "not a torchstack drive recording"),
             (other, "another scenario"), (broken, "is broken"), (version, "format version 9")]
 
 
@@ -344,6 +350,64 @@ def test_a_frame_renders_without_a_display(setting, tmp_path):
     def at(p, y, dx=0.5, dy=0.5):
         return tuple(surface.get_at((int(x0 + (p + dx) * cell), int(y0 + (sc.lanes - 1 - y + dy) * cell))))[:3]
     assert at(0, 1, 0.3, 0.2) == CAR and at(9, 0, 0.1, 0.1) == GOAL and at(3, 0) == OBSTACLE
+
+
+def test_a_crash_is_shown_where_she_crashed_and_into_what(setting, tmp_path):
+    """The window's end screen draws a red cross over the cell she crashed into and says into what (a defect: a crash
+    was never shown); a simulator's own picture of her car is drawn below the grid."""
+    pytest.importorskip("pygame")
+    import numpy as np
+
+    from torchstack.drive.pilot import window
+    from torchstack.drive.pilot.window import BAD, Frame, _cell, frame_size, render
+    config, *_ = setting
+    sc = config.scenario
+    shown = []
+    draw_text = window._text
+    window._text = lambda pygame, surface, text, *a, **k: shown.append(text) or draw_text(pygame, surface, text, *a,
+                                                                                          **k)
+    try:
+        trail = [state_index(sc, (0, 0, 1)), state_index(sc, (1, 0, 2)), state_index(sc, (3, 0, 0))]
+        frame = Frame(sc, 1, 2, 15, trail, outcome="crash", crash=((3, 0), "an obstacle"))
+        surface = render(frame)
+    finally:
+        window._text = draw_text
+    assert any("crashed into an obstacle at [3, 0]" in t for t in shown), shown
+    cell = _cell(sc)
+    x0, y0 = (surface.get_width() - sc.positions * cell) // 2, 56
+    centre = (int(x0 + 3.5 * cell), int(y0 + (sc.lanes - 1 + 0.5) * cell))
+    assert tuple(surface.get_at(centre))[:3] == BAD  # the cross's centre, over the obstacle's cell
+    picture = np.zeros((60, 300, 3), dtype=np.uint8)
+    picture[..., 1] = 200  # a green picture
+    big = render(Frame(sc, 1, 0, 15, [state_index(sc, (0, 1, 0))], [1, 0, 0, 0, 0, 0], 0, picture=picture))
+    assert big.get_size() == frame_size(sc, True) and big.get_height() > surface.get_height()
+    below = y0 + sc.lanes * cell + 34
+    greens = [tuple(big.get_at((big.get_width() // 2, y)))[:3] for y in range(below, below + 200)]
+    assert (0, 200, 0) in greens
+
+
+def test_the_figures_show_where_a_drive_crashed(tmp_path, monkeypatch):
+    """The trajectory figure and the drive strip mark the crash cell and say into what (a defect: they did not)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from torchstack import plots
+    from torchstack.config import ScenarioConfig
+    from torchstack.drive.render import CRASH, draw_crash
+    sc = ScenarioConfig()
+    fig, ax = plt.subplots()
+    draw_crash(ax, ((3, 0), "an obstacle"))
+    assert [line.get_label() for line in ax.get_lines()] == [CRASH]
+    assert [t.get_text() for t in ax.texts] == ["crashed into an obstacle"]
+    plt.close(fig)
+    drawn = []
+    monkeypatch.setattr(plots, "draw_crash", lambda ax, crash: drawn.append(crash))
+    states = [state_index(sc, (0, 0, 1)), state_index(sc, (1, 0, 2)), state_index(sc, (3, 0, 0))]
+    plots.save_trajectory_figure(str(tmp_path / "t.png"), sc, [states, states[:2]], ["a", "b"],
+                                 [((3, 0), "an obstacle"), None])
+    plots.save_drive_strip(str(tmp_path / "s.png"), sc, states, "c", crash=((3, 0), "a vehicle"))
+    assert drawn == [((3, 0), "an obstacle"), None, ((3, 0), "a vehicle")]
 
 
 def test_what_she_reads_cites_no_spec(setting, monkeypatch, capsys, first_drive):
@@ -454,7 +518,8 @@ def test_drive_py_among_highway_envs_cars_drives_and_refuses_to_record(meta, tmp
     the cars; --record there is refused in one line and writes nothing (a recording does not keep the cars)."""
     pytest.importorskip("torchstack.drive.envs.highway", reason="highway-env is an optional extra")
     (tmp_path / "k.keys").write_text(KEYS)
-    among = ("drive.py", "--ckpt", meta, "--sim", "highway", "--set", "highway.traffic=idm", "--keys", tmp_path / "k.keys",
+    among = ("drive.py", "--ckpt", meta, "--sim", "highway", "--set", "highway.traffic=idm", "--keys",
+             tmp_path / "k.keys",
              "--headless")
     r = run(*among, "--record", tmp_path / "cars.pt")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "among highway-env's cars" in r.stderr, r.stderr

@@ -16,7 +16,8 @@ TYPE = {"c1": [1.5, 0.1], "c2": [1.5, 2.5, 1.5]}
 def scenario_with(*sigmas):
     types = [{"name": f"t{i}", **TYPE, **({} if s is None else {"sigma": list(s)})} for i, s in enumerate(sigmas)]
     import json
-    return load_config(None, [f"driver_types={json.dumps(types)}", f"type_probs={json.dumps([1 / len(types)] * len(types))}"])
+    return load_config(None, [f"driver_types={json.dumps(types)}",
+                              f"type_probs={json.dumps([1 / len(types)] * len(types))}"])
 
 
 def test_her_sigma_is_validated_in_one_line_and_defaults_to_the_scenarios():

@@ -11,7 +11,8 @@ from torchstack.drive.planning.plans import make_plan
 from torchstack.drive.planning.starts import PAPER_STARTS
 from torchstack.game.scenario import all_states, build_tables, move, state_index, state_of
 
-hw = pytest.importorskip("torchstack.drive.envs.highway", reason="highway-env is an optional extra: pip install -e '.[highway]'")
+hw = pytest.importorskip("torchstack.drive.envs.highway",
+                         reason="highway-env is an optional extra: pip install -e '.[highway]'")
 gymnasium = pytest.importorskip("gymnasium")
 
 
@@ -170,7 +171,8 @@ def test_online_learning_among_highway_envs_cars_is_the_games_online_drive_among
     q = float(ha.tables.terminal_reward[ha.tables.goal_index])
     hers = [float(a.road.her_utility(k, first + i)[0][x, u, v]) + q * (i == ep.steps - 1 and ep.reached)
             for i, (x, u, v) in enumerate(zip(ep.states, ep.leader_actions, ep.driver_actions))]
-    static = [float(ha.tables.driver_reward[k][x, u, v]) for x, u, v in zip(ep.states, ep.leader_actions, ep.driver_actions)]
+    static = [float(ha.tables.driver_reward[k][x, u, v]) for x, u, v in zip(ep.states, ep.leader_actions,
+                                                                            ep.driver_actions)]
     assert ep.rewards == pytest.approx(hers) and sum(hers) < sum(static) - 0.1
 
 
@@ -236,8 +238,8 @@ def test_the_swept_rule_is_spec_15s_by_brute_force():
                     assert got == ((jump[0], y, 0) if jump else (p2, y, v2)), (p, y, v, a, b)
                     continue
                 lanes = range(min(y, y2), max(y, y2) + 1)
-                met = sorted((q, abs(l - y), l) for q in range(p, p2 + 1) for l in lanes if (q, l) in obstacles
-                             and (p < q < p2 if l == y else True))
+                met = sorted((q, abs(ln - y), ln) for q in range(p, p2 + 1) for ln in lanes if (q, ln) in obstacles
+                             and (p < q < p2 if ln == y else True))
                 want = (met[0][0], met[0][2], 0 if (met[0][0], met[0][2]) != (p2, y2) else v2) if met else (p2, y2, v2)
                 assert got == want, (p, y, v, a, b)
 
@@ -251,10 +253,12 @@ def test_evaluate_and_adapt_drive_in_highway_env(tmp_path):
 
     from test_cli import run  # noqa: E402  (tests/ is on sys.path)
     tiny = ["--set", "train.trees_per_type=30", "--set", "adapt.held_out_trees=5", "--data-dir", tmp_path / "data"]
-    r = run("train.py", "--iters", 2, "--ckpt", tmp_path / "m.pt", "--logdir", tmp_path / "runs", "--no-progress", *tiny)
+    r = run("train.py", "--iters", 2, "--ckpt", tmp_path / "m.pt", "--logdir", tmp_path / "runs", "--no-progress",
+            *tiny)
     assert r.returncode == 0, r.stderr
     r = run("evaluate.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--types", "1,3", "--schemes",
-            "adapted,oracle,driver-only,idm", "--no-figures", "--data-dir", tmp_path / "data", "--out", tmp_path / "res")
+            "adapted,oracle,driver-only,idm", "--no-figures", "--data-dir", tmp_path / "data", "--out",
+            tmp_path / "res")
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "res" / "results.json").read_text())
     assert res["sim"] == "highway" and len(res["episodes"]) == 8
@@ -267,7 +271,8 @@ def test_evaluate_and_adapt_drive_in_highway_env(tmp_path):
     assert all(e["reached"] and not e["crashed"] for e in oracle)  # the swept rule plans what highway-env allows
     assert all("mismatched_steps" in s for s in res["summary"]) and "highway-env" in r.stdout
     r = run("evaluate.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--types", 3, "--schemes", "oracle",
-            "--set", "highway.lane_change=paper", "--no-figures", "--data-dir", tmp_path / "data", "--out", tmp_path / "p")
+            "--set", "highway.lane_change=paper", "--no-figures", "--data-dir", tmp_path / "data", "--out",
+            tmp_path / "p")
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "p" / "results.json").read_text())["config"]["highway"]["lane_change"] == "paper"
     r = run("adapt.py", "--type", 3, "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--video", tmp_path / "vid",
@@ -278,7 +283,8 @@ def test_evaluate_and_adapt_drive_in_highway_env(tmp_path):
             "--drives", 2, "--no-figures", "--data-dir", tmp_path / "data", "--out", tmp_path / "on")
     assert r.returncode == 0, r.stderr
     on = json.loads((tmp_path / "on" / "results.json").read_text())["episodes"]
-    assert sorted((e["scheme"], e["drive"]) for e in on) == [(s, d) for s in ("meta", "online", "oracle") for d in (1, 2)]
+    assert sorted((e["scheme"], e["drive"]) for e in on) == [(s, d) for s in ("meta", "online", "oracle")
+                                                               for d in (1, 2)]
     assert all("regret" in e and len(e["mismatch"]) == e["steps"] for e in on)
     assert [e["observed_steps"] for e in on if e["scheme"] == "online"][-1] > 0  # she was learned from
     r = run("adapt.py", "--type", 2, "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--online", "--drives", 1,
@@ -320,7 +326,7 @@ def test_highway_env_drivers_choose_as_mobil_and_idm_do():
             checked += 1
         assert checked >= 20, kind
     import os
-    cfg_file = load_config(os.path.join(os.path.dirname(__file__), "..", "configs", "highway_drivers.toml"))
+    cfg_file = load_config(os.path.join(os.path.dirname(__file__), "..", "..", "configs", "highway_drivers.toml"))
     shipped = build_tables(cfg_file.scenario).driver_reward[0]
     assert torch.allclose(shipped, highway_utility(cfg_file, "idm"), atol=1e-12)
 

@@ -112,7 +112,8 @@ def _paper(*sets):
 
 def test_meta_training_with_warm_starts_resumes_bit_for_bit(tmp_path):
     """The tabular preset, six iterations with a cold DP every 4: the first iteration is the cold run's to
-    the bit; the others move (the tabular training amplifies rounding, SPEC 18); stopping after 3 and resuming from the checkpoint
+    the bit; the others move (the tabular training amplifies rounding, SPEC 18); stopping after 3 and resuming from the
+    checkpoint
     gives the straight run's utility to the bit (the warm starts are in the checkpoint)."""
     from torchstack.checkpoint import load_checkpoint
     from torchstack.game.scenario import build_tables

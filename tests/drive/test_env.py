@@ -100,7 +100,8 @@ def test_assistant_episodes_equal_run_episode_for_every_type(tables, goal_reward
     assistant_meta = StackelbergAssistant(t, meta)
     mixed_steps = 0
     for k in range(t.config.num_types):
-        for g_hat, assistant in ((meta, assistant_meta), (t.driver_reward[k], StackelbergAssistant(t, t.driver_reward[k]))):
+        for g_hat, assistant in ((meta, assistant_meta), (t.driver_reward[k], StackelbergAssistant(t,
+                                                                                                   t.driver_reward[k]))):
             plan = make_plan(t, g_hat, k)
             assert torch.equal(assistant.leader_policy, plan.leader_policy)
             env = AssistiveDrivingEnv(Config(scenario=t.config), driver_type=k + 1, driver="argmax", tables=t)
@@ -316,7 +317,7 @@ def test_any_scenario_from_a_config_file():
     from gymnasium.utils.env_checker import check_env
 
     from torchstack import load_config
-    path = str(Path(__file__).resolve().parents[1] / "configs" / "four_lanes.toml")
+    path = str(Path(__file__).resolve().parents[2] / "configs" / "four_lanes.toml")
     env = gymnasium.make(ENV_ID, config=path, driver_type=4, driver="sample", render_mode="ansi")
     sc = load_config(path).scenario
     assert env.observation_space == gymnasium.spaces.MultiDiscrete([sc.positions, sc.lanes, sc.velocities])

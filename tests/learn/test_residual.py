@@ -199,7 +199,8 @@ def test_bad_utility_files_are_refused_in_one_line(tmp_path):
     np.save(tmp_path / "ok.npy", np.zeros((90, 6, 6)))
     cases = {
         "missing.npy": r"^driver_types\[0\]\.utility file .*missing\.npy' does not exist$",
-        "small.npy": r"^driver_types\[0\]\.utility file .*: expected shape \[90, 6, 6\] \[S, mL, mF\], got \[10, 6, 6\]$",
+        "small.npy": r"^driver_types\[0\]\.utility file .*: expected shape \[90, 6, 6\] \[S, mL, mF\], "
+                     r"got \[10, 6, 6\]$",
         "nan.npy": r"^driver_types\[0\]\.utility file .* holds non-finite values$",
         "junk.pt": r"^driver_types\[0\]\.utility file .* could not be read",
     }
@@ -217,7 +218,8 @@ def test_adapt_on_a_utility_driver_says_she_has_no_true_coefficients(paper_table
     cfg.write_text('type_probs = [0.5, 0.5]\n[[driver_types]]\nname = "her"\nutility = "her.npy"\nstart = [0, 1, 0]\n'
                    '[[driver_types]]\nname = "type 1"\nc1 = [0.5, 0.01]\nc2 = [0.5, 1, 1.5]\n')
     tiny = ["--set", "train.trees_per_type=30", "--set", "adapt.held_out_trees=5", "--data-dir", tmp_path / "data"]
-    r = run("train.py", "--config", cfg, "--set", "train.model=residual", "--iters", 3, "--ckpt", tmp_path / "m.pt", "--logdir", tmp_path / "runs",
+    r = run("train.py", "--config", cfg, "--set", "train.model=residual", "--iters", 3, "--ckpt", tmp_path / "m.pt",
+            "--logdir", tmp_path / "runs",
             "--no-progress", *tiny)
     assert r.returncode == 0, r.stderr
     r = run("adapt.py", "--type", 1, "--ckpt", tmp_path / "m.pt", "--set", "adapt.iterations=2", "--data-dir",
@@ -269,7 +271,7 @@ def test_an_old_checkpoint_keeps_its_own_config(paper_tables, tmp_path):
     from pathlib import Path
 
     from torchstack.checkpoint import load_checkpoint, make_checkpoint, save_atomic
-    paper = load_config(Path(__file__).resolve().parents[1] / "configs" / "paper.toml")
+    paper = load_config(Path(__file__).resolve().parents[2] / "configs" / "paper.toml")
     ck = make_checkpoint("meta", paper, paper_tables.leader_reward, iteration=1)
     for k in ("model", "trust_region", "residual_alpha", "residual_beta", "residual_penalty"):
         del ck["config"]["train"][k]

@@ -104,7 +104,8 @@ def test_a_standing_vehicle_costs_what_an_obstacle_costs_where_no_one_collides()
     terms = cost_terms(base)
     w = coefficient_vector(base.driver_types[2].costs)
     st = stage_tables(sc, 0)
-    with_vehicle = utility_from_coefficients(terms, w, 10.0, base.obstacles) + traffic_utility(terms, st, w, 10.0, 0.7)[0]
+    with_vehicle = utility_from_coefficients(terms, w, 10.0, base.obstacles) + traffic_utility(terms, st, w, 10.0,
+                                                                                               0.7)[0]
     as_obstacle = utility_from_coefficients(terms, w, 10.0, base.obstacles + ((6, 1),))
     free = ~st.collide[0] & ~terms.at_obstacle
     assert torch.allclose(with_vehicle[free], as_obstacle[free], atol=1e-12, rtol=0)
@@ -216,7 +217,8 @@ def test_a_plan_on_the_reachable_states_is_the_plan_at_its_state():
         assert torch.allclose(part.leader_policy[0, x], full.leader_policy[0, x], atol=1e-9)
         assert torch.allclose(part.driver_response[0, x], full.driver_response[0, x], atol=1e-9)
     start = state_index(sc, (0, 0, 0))
-    everywhere = run_traffic_episode(road, traffic_planner(road, t.driver_reward[2], w, 2, terminal="team"), 2, start, 30)
+    everywhere = run_traffic_episode(road, traffic_planner(road, t.driver_reward[2], w, 2, terminal="team"), 2, start,
+                                     30)
     reach = run_traffic_episode(road, traffic_planner(road, t.driver_reward[2], w, 2, terminal="team", local=True), 2,
                                 start, 30)
     assert reach.states == everywhere.states and reach.reached and not reach.crashed

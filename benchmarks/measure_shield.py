@@ -2,7 +2,7 @@
 """The measurements of docs/safety.md: the keep-viable sets of the paper's road (both lane-change rules) and of
 configs/traffic.toml, what the unshielded plans announce there, and the shielded DP's cost.
 
-    OMP_NUM_THREADS=1 python tests/measure_shield.py [--repeats 9]
+    OMP_NUM_THREADS=1 python benchmarks/measure_shield.py [--repeats 9]
 
 Timings: CPU time of one process on one thread (``torch.set_num_threads(1)``), the shielded and the plain DP
 in turn (the order alternating between rounds), the minimum and the median over the rounds.

@@ -139,10 +139,12 @@ def test_rows_on_many_roads_are_the_tables_of_their_road_and_step(small):
         own = stage_values(road.tables, road.utility(road_utility(road, params, 10.0), w, step),
                            leader=road.leader_utility(step), alive=road.alive(step))
         assert all(torch.allclose(own[t], VF[(lay, step)][t], atol=1e-12) for t in own)
-    (terms, cont, leader, action, weight, state, hazards, collide, _), count = road_rows(roads, tasks, VF, config.scenario.gamma)
+    (terms, cont, leader, action, weight, state, hazards, collide, _), count = road_rows(roads, tasks, VF,
+                                                                                         config.scenario.gamma)
     from torchstack.game.scenario import utility_from_coefficients
     from torchstack.game.traffic import crash_utility
-    B = utility_from_coefficients(terms, w, 10.0, hazards) + crash_utility(terms, collide, w, 10.0, config.scenario.gamma) \
+    B = utility_from_coefficients(terms, w, 10.0, hazards) + crash_utility(terms, collide, w, 10.0,
+                                                                           config.scenario.gamma) \
         + cont + params[1][state]
     gamma = config.scenario.gamma
     for j, rec in enumerate(tasks):
@@ -160,7 +162,8 @@ def test_the_road_union_is_each_road_side_by_side():
     a, b = build_tables(), build_tables(dataclasses.replace(ScenarioConfig(), obstacles=((5, 2),)))
     u = road_union([a, b])
     S = a.num_states
-    assert torch.equal(u.next_state[S:] - S, b.next_state) and torch.equal(u.arrival_goal, torch.tensor([a.goal_index, S + b.goal_index]))
+    assert torch.equal(u.next_state[S:] - S, b.next_state)
+    assert torch.equal(u.arrival_goal, torch.tensor([a.goal_index, S + b.goal_index]))
     va, vb, vu = (stage_values(t, t.driver_reward[2]) for t in (a, b, u))
     assert all(torch.equal(vu[t][:S], va[t]) and torch.allclose(vu[t][S:], vb[t], atol=1e-12) for t in va)
 

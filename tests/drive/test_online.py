@@ -130,7 +130,8 @@ def test_lambda_hat_recovers_her_rationality(paper_tables, features):
     theta0 = (w, torch.tensor(math.log(3.0)))
     fitted = adapt_online(features, paper_tables, theta0, data, 30, prior=100.0, with_lam=True)
     grid = torch.linspace(math.log(5.0), math.log(20.0), 301)  # the likelihood's maximum in lambda at the fitted w
-    mle = float(grid[torch.stack([online_loss(features, paper_tables, (fitted[0], g), *data) for g in grid]).argmin()].exp())
+    mle = float(grid[torch.stack([online_loss(features, paper_tables, (fitted[0], g),
+                                              *data) for g in grid]).argmin()].exp())
     assert float(torch.exp(fitted[1])) == pytest.approx(mle, rel=0.01)
     assert float(torch.exp(fitted[1])) == pytest.approx(10.0, rel=0.15)
     assert float((fitted[0] - w).abs().max()) < 0.2
@@ -146,7 +147,8 @@ def test_online_loss_gradient_through_her_continuation(paper_tables):
     r = r - r.mean(-1, keepdim=True)
     data = synthetic_rows(paper_tables, model, (w, r), 10.0, 60, seed=4)
     anchor = ((w + 0.1, r), torch.tensor(math.log(10.0)))
-    f = lambda v: online_loss(model, paper_tables, ((v, r), torch.tensor(math.log(10.0))), *data, anchor=anchor)  # noqa: E731
+    def f(v):
+        return online_loss(model, paper_tables, ((v, r), torch.tensor(math.log(10.0))), *data, anchor=anchor)
     g = torch.func.grad(f)(w)
     for i in range(6):
         e = torch.zeros(6)
@@ -200,7 +202,8 @@ def test_tabular_model_refuses_the_information_criterion(paper_tables):
         OnlineAssistant(paper_tables, tab, paper_tables.leader_reward,
                         OnlineConfig(explore="none", estimate_lam=True), AdaptConfig())
     # epsilon-mixing and no exploration work for it
-    a = OnlineAssistant(paper_tables, tab, paper_tables.driver_reward[0], OnlineConfig(explore="epsilon"), AdaptConfig())
+    a = OnlineAssistant(paper_tables, tab, paper_tables.driver_reward[0], OnlineConfig(explore="epsilon"),
+                        AdaptConfig())
     ep = a.drive(0, state_index(paper_tables.config, (0, 0, 0)), torch.Generator().manual_seed(0), max_steps=2)
     assert ep.steps == 2 and len(a.rows) == 2
 
@@ -219,7 +222,8 @@ def test_adapt_and_evaluate_learn_online_with_the_tabular_model(capsys, tmp_path
     config = load_config(None, ["train.model=tabular"])
     tables = build_tables(config.scenario)
     ck = tmp_path / "tab.pt"
-    save_atomic(model_checkpoint("meta", config, model_of(config, tables), tables.driver_reward[0].clone(), iteration=0), ck)
+    save_atomic(model_checkpoint("meta", config, model_of(config, tables), tables.driver_reward[0].clone(),
+                                 iteration=0), ck)
     sets = ["--set", "online.explore=none"]
     code, out, err = _cli(capsys, _command("adapt"), ["--type", 2, "--ckpt", ck, "--online", "--drives", 1, "--out",
                                                       tmp_path / "a", "--logdir", tmp_path / "runs", *sets], "adapt.py")

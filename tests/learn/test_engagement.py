@@ -22,7 +22,7 @@ from torchstack.game.solver import leader_objective
 from torchstack.learn.engagement import Engaged, answer_nll
 
 LAM = 10.0
-REFERENCE = Path(__file__).resolve().parent / "data" / "leader_reference_engagement.npz"
+REFERENCE = Path(__file__).resolve().parents[1] / "data" / "leader_reference_engagement.npz"
 
 
 def _instances(n=40, seed=0):
@@ -136,7 +136,7 @@ def test_train_and_adapt_learn_her_engagement_and_the_adapted_checkpoint_keeps_i
     from test_cli import TINY, run
 
     from torchstack.checkpoint import CheckpointError, load_checkpoint, save_atomic
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     conf = ["--config", root / "configs" / "attention.toml", "--set", "train.engagement=learned"]
     r = run("train.py", "--iters", 4, "--ckpt", tmp_path / "meta.pt", "--logdir", tmp_path / "runs",
             "--data-dir", tmp_path / "data", "--no-progress", *conf, *TINY)
@@ -158,7 +158,7 @@ def test_train_and_adapt_learn_her_engagement_and_the_adapted_checkpoint_keeps_i
 
 
 def _attention(*extra):
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     return load_config(root / "configs" / "attention.toml",
                        ["train.engagement=learned", "train.trees_per_type=40", "adapt.held_out_trees=10",
                         "train.checkpoint_every=0", *extra])

@@ -34,7 +34,8 @@ def _residual(tables, k):
 
 def test_the_closed_loop_of_every_start_is_run_episode_from_each(tables):
     k, steps = 1, 15
-    noisy = tables.driver_reward[k] + torch.randn(tables.driver_reward[k].shape, generator=torch.Generator().manual_seed(3))
+    noisy = tables.driver_reward[k] + torch.randn(tables.driver_reward[k].shape,
+                                                  generator=torch.Generator().manual_seed(3))
     for model in (noisy, tables.driver_reward[k], None):  # a plan for another utility, the oracle's, driver-only
         plan = make_plan(tables, model, k)
         values, reached = closed_loop(tables, plan.leader_policy, plan.driver_response, tables.driver_reward[k], steps)
@@ -127,7 +128,8 @@ def test_an_adapted_checkpoint_whose_guarded_plan_is_another_models_plans_with_i
     same = tmp_path / "c.pt"
     save_atomic(model_checkpoint("adapted", config, model, mine, plan_kappa=1.0), str(same))
     assert torch.equal(load_assistant(str(same)).utility, model.utility(mine))
-    for n, bad in enumerate(({"plan_kappa": 0.0}, {**extra, "plan_kappa": 1.5}, {**extra, "plan_utility": torch.ones(3)})):
+    for n, bad in enumerate(({"plan_kappa": 0.0}, {**extra, "plan_kappa": 1.5}, {**extra,
+                                                                                 "plan_utility": torch.ones(3)})):
         p = tmp_path / f"b{n}.pt"
         save_atomic(model_checkpoint("adapted", config, model, mine, **bad), str(p))
         with pytest.raises(CheckpointError, match="damaged plan choice"):

@@ -28,7 +28,7 @@ def test_defaults_assist_and_the_paper_preset_is_the_papers_exact_setting():
     from pathlib import Path
     c = Config()
     assert c.scenario.goal_reward == "arrival" and c.train.model == "residual"
-    paper = load_config(Path(__file__).resolve().parents[1] / "configs" / "paper.toml")
+    paper = load_config(Path(__file__).resolve().parents[2] / "configs" / "paper.toml")
     assert paper.scenario.goal_reward == "terminal" and paper.train.model == "tabular"
     assert (paper.train.alpha, paper.train.beta, paper.train.iterations, paper.adapt.alpha) == (0.01, 0.04, 1500, 0.01)
     import dataclasses
@@ -133,7 +133,7 @@ def test_every_shipped_config_loads_and_builds_its_tables():
 
     from torchstack.config import load_config
     from torchstack.game.scenario import build_tables
-    paths = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "configs", "*.toml")))
+    paths = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "..", "configs", "*.toml")))
     assert len(paths) >= 8
     for path in paths:
         cfg = load_config(path)

@@ -73,7 +73,8 @@ def test_features_maml_gradient_equals_the_second_order_formula(paper_tables):
     for first_order in (False, True):
         grads, _ = maml_grads(loss, w.expand(2, -1), tr, te, alpha, first_order, project)
         for j in range(2):
-            rj = lambda rows: tuple(type(x)(*(t[j] for t in x)) if isinstance(x, tuple) else x[j] for x in rows)  # noqa: E731
+            def rj(rows):
+                return tuple(type(x)(*(t[j] for t in x)) if isinstance(x, tuple) else x[j] for x in rows)
             trj, tej = rj(tr), rj(te)
             g_tr = jacobian(lambda v: loss(v, *trj), w)
             w1 = w - alpha * g_tr
@@ -255,12 +256,15 @@ def test_replace_row_means_keeps_the_within_row_part():
 def test_evaluate_tabular_with_offsets_from_a_features_checkpoint(features_run, tmp_path):
     d, _ = features_run
     tiny = [*TINY[:-2], "--set", "train.model=tabular"]  # the same, tabular
-    r = run("train.py", "--iters", 2, "--ckpt", tmp_path / "t.pt", "--logdir", tmp_path / "runs", "--data-dir", d / "data",
+    r = run("train.py", "--iters", 2, "--ckpt", tmp_path / "t.pt", "--logdir", tmp_path / "runs", "--data-dir",
+            d / "data",
             "--no-progress", *tiny)
     assert r.returncode == 0, r.stderr
-    common = ["--data-dir", d / "data", "--types", "1", "--schemes", "adapted,meta,oracle", "--set", "adapt.iterations=1",
+    common = ["--data-dir", d / "data", "--types", "1", "--schemes", "adapted,meta,oracle", "--set",
+              "adapt.iterations=1",
               "--no-figures"]
-    r = run("adapt.py", "--type", 5, "--ckpt", tmp_path / "t.pt", "--data-dir", d / "data", "--out", tmp_path, "--iters", 1)
+    r = run("adapt.py", "--type", 5, "--ckpt", tmp_path / "t.pt", "--data-dir", d / "data", "--out", tmp_path,
+            "--iters", 1)
     assert r.returncode == 0, r.stderr
     if "reached goal: no" in r.stdout:  # the tabular model says why, in one line, and what to try
         assert "why: the tabular model's per-(x, a) offsets" in r.stdout and "python train.py" in r.stdout

@@ -103,7 +103,8 @@ class Brute:
         return out
 
     def fallback(self, k):
-        counts = torch.tensor([[sum(self.crash(x, a, b, k) for b in range(6)) for a in range(6)] for x in range(self.S)])
+        counts = torch.tensor([[sum(self.crash(x, a, b,
+                                               k) for b in range(6)) for a in range(6)] for x in range(self.S)])
         return counts == counts.min(-1, keepdim=True).values
 
 
@@ -139,7 +140,8 @@ def test_the_static_keep_viable_set_is_the_brute_force_one(rule, past_end):
     kv, [(V, safe)] = check(sc, [0], past_end)
     free = kv.free[0]
     assert torch.equal(V, free) and bool(safe[free, STOP].all())
-    into = torch.tensor([state_of(sc, int(n))[:2] in {(2, 1), (4, 0), (4, 2)} for n in build_tables(sc).next_state[:, :, KEEP].flatten()]).view(-1, 6)
+    into = torch.tensor([state_of(sc, int(n))[:2] in {(2, 1), (4, 0), (4, 2)}
+                         for n in build_tables(sc).next_state[:, :, KEEP].flatten()]).view(-1, 6)
     assert bool((into & free[:, None] & ~safe).any()) and not bool((into & safe).any())
     # the lane edge: right in lane 0 is never keep-safe while moving (standing, the swept rule changes no lane)
     lane0 = torch.tensor([state_of(sc, x)[1] == 0 and state_of(sc, x)[2] > 0 for x in range(kv.free.shape[1])])

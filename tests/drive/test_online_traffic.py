@@ -66,7 +66,8 @@ def test_the_vehicles_utility_on_the_position_grid_equals_it_on_every_move(road)
     assert grid.next_p.numel() < terms.next_p.numel() / 10  # a few hundred cells for 90 x 36 moves
     W = torch.rand(3, 6, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 0.9 + 0.2
     st = stack_stages([road.stages(k) for k in (0, 3, 8)])
-    assert torch.equal(traffic_utility(terms, st, W, 10.0, sc.gamma, grid), traffic_utility(terms, st, W, 10.0, sc.gamma))
+    assert torch.equal(traffic_utility(terms, st, W, 10.0, sc.gamma, grid), traffic_utility(terms, st, W, 10.0,
+                                                                                            sc.gamma))
     rows = torch.tensor([4, 40, 41, 77])[:, None, None]
     some = StageTables(0, st.collide[:, :, rows[:, 0, 0]], (), st.cells)
     on = lambda v, g: traffic_utility(terms.at(rows[:, 0, 0]), some, v, 10.0, sc.gamma, g)  # noqa: E731
@@ -138,8 +139,9 @@ def test_online_loss_among_traffic_has_the_gradient_of_finite_differences(road):
     rows = a.rows_now()
     assert len(torch.unique(rows[1])) > 1  # plans made at several steps
     anchor = ((w + 0.1, r), torch.tensor(math.log(10.0)))
-    f = lambda v: online_loss(model, road.tables, ((v, r), torch.tensor(math.log(10.0))), *rows, anchor=anchor,  # noqa: E731
-                              road=road)
+    def f(v):
+        return online_loss(model, road.tables, ((v, r), torch.tensor(math.log(10.0))), *rows, anchor=anchor,
+                           road=road)
     g = torch.func.grad(f)(w)
     for i in range(6):
         e = torch.zeros(6, dtype=torch.float64)
@@ -165,7 +167,8 @@ def test_fisher_among_traffic_is_the_expected_outer_product_of_the_score(road):
     F = fisher(model, theta, states, cont + extra, U, False, jac)
     for n in range(4):
         def logp(v):
-            B = model.utility_at(v, states[n:n + 1])[0] + vehicle_rows(road, v, steps[n:n + 1], states[n:n + 1])[0] + cont[n]
+            B = model.utility_at(v, states[n:n + 1])[0] + vehicle_rows(road, v, steps[n:n + 1],
+                                                                       states[n:n + 1])[0] + cont[n]
             return torch.log_softmax(7.0 * U[n] @ B, -1)
         S = torch.autograd.functional.jacobian(logp, w.clone())
         brute = torch.einsum("b,bp,bq->pq", logp(w).exp(), S, S)
@@ -189,7 +192,8 @@ def test_online_drive_among_traffic_without_learning_is_alg4s_drive_among_traffi
         ref = run_traffic_episode(road, planner, k, start, 20)
         ep = a.drive(k, start, max_steps=20)
         assert ep.states == ref.states and ep.driver_actions == ref.driver_actions, k
-        assert ep.rewards == pytest.approx(ref.rewards, abs=1e-9) and (ep.reached, ep.crashed) == (ref.reached, ref.crashed)
+        assert ep.rewards == pytest.approx(ref.rewards, abs=1e-9) and (ep.reached, ep.crashed) == (ref.reached,
+                                                                                                   ref.crashed)
         assert len(a.rows) == ref.steps and a.plan_steps.tolist() == list(range(ref.steps))
         crashed += ep.crashed
     save_profile(tmp_path / "her.pt", a, driver_type=4)

@@ -18,7 +18,7 @@ from torchstack.game.solver import LeaderSolverOptions, leader_objective, solve_
 from torchstack.game.stackelberg_lp import stackelberg_lp_optima
 from torchstack.game.warm import solve_leader_warm
 
-DATA = Path(__file__).resolve().parent / "data"
+DATA = Path(__file__).resolve().parents[1] / "data"
 KERNELS = ["torch"] + (["numba"] if __import__("importlib").util.find_spec("numba") else [])
 
 
@@ -51,7 +51,8 @@ def test_instances_with_every_action_allowed_are_solved_to_the_bit(kernel):
         assert bool((u1[~allowed] == 0).all()) and bool((v1 <= v0 + 1e-9).all())
         v2, u2 = solve_leader(A, B, lam, opt, allowed=torch.ones(6, dtype=torch.bool))
         assert torch.equal(v2, v0) and torch.equal(u2, u0)
-    A, B = torch.from_numpy(ref["A"][:2]).double().repeat(2, 1, 1), torch.from_numpy(ref["B"][:2]).double().repeat(2, 1, 1)
+    A = torch.from_numpy(ref["A"][:2]).double().repeat(2, 1, 1)
+    B = torch.from_numpy(ref["B"][:2]).double().repeat(2, 1, 1)
     _, alone = solve_leader(A[:1], B[:1], 10.0)
     faces = torch.ones(4, 6, dtype=torch.bool)
     faces[2] = alone[0] == 0  # instance 0 again, without the actions it plays
@@ -62,7 +63,7 @@ def test_instances_with_every_action_allowed_are_solved_to_the_bit(kernel):
 
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_faces_reach_150_start_slsqp_on_the_face_reference_set(kernel):
-    """(b, c) The 480 instances of tests/data/leader_reference_faces.npz (tests/make_face_reference.py: random
+    """(b, c) The 480 instances of tests/data/leader_reference_faces.npz (benchmarks/make_face_reference.py: random
     faces over random A, B at lam = 1, 10, 30; paper-DP composites with the real A_safe under both lane-change
     rules, and traffic-DP ones with the mask of their step): never short of 150-start SLSQP on the face by more
     than 1e-9 (SPEC 18), nor of the reference by 1e-4; exactly 0 on every forbidden action; the value is the

@@ -58,7 +58,8 @@ def test_drive_data_and_splits(people):
     assert len(data.rows) == sum(len(r) for r in recordings) and data.people == 3
     for j, rec in enumerate(recordings):
         idx = data.of_person(j)
-        assert torch.equal(data.rows.state[idx], rec.rows["state"]) and torch.equal(data.rows.action[idx], rec.rows["action"])
+        assert torch.equal(data.rows.state[idx], rec.rows["state"]) and torch.equal(data.rows.action[idx],
+                                                                                    rec.rows["action"])
         assert torch.equal(data.plans[data.which[idx]], rec.policies[rec.rows["plan"]])
     split = lambda s: split_rows(data, [0, 1, 2, 1], 2 / 3, torch.Generator().manual_seed(s))  # noqa: E731
     tr, te = split(0)
@@ -124,7 +125,8 @@ def test_maml_gradient_on_drive_rows_is_the_derivative_of_the_post_inner_step_te
 def test_meta_learning_from_drives_learns_her_engagement_at_stage_0_alone(people):
     """train.engagement = "learned" (SPEC 17) on drive rows: every row answers stage 0 of its plan, so 20 meta
     iterations move s_0 from its initial 0.5 and lower the drive test loss, while s_1..s_4 get no gradient and
-    stay at 0.5 bit for bit; the outer step in rho_0 is the central finite difference of the post-inner-step test loss (the rows' continuations held fixed)."""
+    stay at 0.5 bit for bit; the outer step in rho_0 is the central finite difference of the post-inner-step test loss
+    (the rows' continuations held fixed)."""
     from torchstack.learn.drives import drive_batch, drive_data, drives_meta_iteration, split_rows
     from torchstack.learn.engagement import Engaged
     p0, p, loss = _meta_trained(people, "residual", "train.engagement=learned")

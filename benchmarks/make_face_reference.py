@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The restricted-face reference set of SPEC 19's shield: leader subproblems on a face of the simplex.
 
-    OMP_NUM_THREADS=1 python tests/make_face_reference.py   # about 10 minutes on one core
+    OMP_NUM_THREADS=1 python benchmarks/make_face_reference.py   # about 10 minutes on one core
 
 Writes ``tests/data/leader_reference_faces.npz``: instances max_{u in F} u^T A y(u), F = {u in the simplex :
 u_a = 0 for a not allowed}, 6 x 6, in five families:

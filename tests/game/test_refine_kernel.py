@@ -18,7 +18,7 @@ from torchstack.game.solver import LeaderSolverOptions, leader_objective, refine
 
 pytest.importorskip("numba")
 
-DATA = Path(__file__).resolve().parent / "data"
+DATA = Path(__file__).resolve().parents[1] / "data"
 COMPILED = LeaderSolverOptions(kernel="numba")
 
 
@@ -58,7 +58,8 @@ def test_the_compiled_refinement_takes_the_same_first_step_when_the_players_have
     and the shift-0 Newton direction is rounding noise in both paths, which then differ: not compared.)"""
     mL, mF = shape
     g = torch.Generator().manual_seed(mL * 10 + mF)
-    A, B = 3 * torch.randn(60, mL, mF, generator=g, dtype=torch.float64), 3 * torch.randn(60, mL, mF, generator=g, dtype=torch.float64)
+    A, B = 3 * torch.randn(60, mL, mF, generator=g, dtype=torch.float64), 3 * torch.randn(60, mL, mF, generator=g,
+                                                                                          dtype=torch.float64)
     u = torch.distributions.Dirichlet(torch.ones(mL, dtype=torch.float64)).sample((60,))
     args = (A, B, u, leader_objective(A, B, u, 1.0), 1.0)
     u0, f0 = refine_candidates(*args, LeaderSolverOptions(iterations=1))
