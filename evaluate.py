@@ -21,7 +21,7 @@ from torchstack.cli import (
     parse_type,
     run_main,
 )
-from torchstack.drive.planning import SCHEMES
+from torchstack.drive.planning import DRIVERS, SCHEMES
 
 
 def parse_args(argv=None):
@@ -40,8 +40,14 @@ def parse_args(argv=None):
                    help="per type, one driver drives D times in a row, each drive from a start drawn (seeded) from "
                         "--starts, under every scheme (default 20 with --schemes online)")
     p.add_argument("--logdir", help="--drives: TensorBoard folder for the regret and coefficients per drive")
-    p.add_argument("--driver", choices=("argmax", "sample"), default="argmax", help="driver's action choice")
-    p.add_argument("--episodes", type=int, default=1, help="episodes per case with --driver sample (default 1)")
+    p.add_argument("--driver", choices=DRIVERS, default="argmax",
+                   help="how the simulated driver answers: her quantal response's first maximum (argmax) or a draw "
+                        "(sample); or a driver who does not do what the model predicts (SPEC 19): asleep (keep), "
+                        "random, "
+                        "noisy (her response at lam/10), late (to the previous announcement), worst (of her likely "
+                        "answers)")
+    p.add_argument("--episodes", type=int, default=1, help="episodes per case with a driver who draws (sample, random, "
+                                                           "noisy; default 1)")
     p.add_argument("--seed", type=int, help="seed of adaptation and sampling (default: the checkpoint's)")
     p.add_argument("--out", default="results", help="output folder (default results/)")
     p.add_argument("--sweep", action="store_true",

@@ -51,6 +51,8 @@ def load_assistant(path: str, driver_type: int | None = None, adapt: bool = Fals
         from .drive.planning.choice import guarded_plan
         kappa, plan_params, _ = guarded_plan(tables, model, ck["params"], params, int(driver_type) - 1, config, options)
     kwargs.setdefault("options", options)
+    kwargs.setdefault("shield", config.plan.shield == "keep")  # SPEC 19: on by default
+    kwargs.setdefault("tremble", config.plan.tremble)
     if config.scenario.traffic:  # it sees the vehicles with the coefficients it learned
         kwargs.setdefault("coefficients", model.coefficients(params))
     kwargs.setdefault("sigma", model.sigma(plan_params))  # a model that learns her engagement plans with its s_t

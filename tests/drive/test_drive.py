@@ -1,5 +1,6 @@
 """A person drives (SPEC 16, issue 28): drive.py with scripted keys, the recording of her rows, going on
 with it, adaptation from recorded drives, one-line errors for bad files, the window under Xvfb."""
+import dataclasses
 import hashlib
 import os
 import shutil
@@ -203,6 +204,9 @@ def test_adaptation_from_recorded_drives_of_a_twin_moves_w_toward_hers(capsys, a
     from torchstack.drive.planning.starts import start_of
     from torchstack.learn.features import effective_coefficients
     config, tables, model, params, _ = setting
+    # the drives recorded without SPEC 19's shield on her keep: the shield keeps some of the assistant's mixes from
+    # being announced (two near the road's edge here), and two drives then move c11 by 0.099 instead of 0.18
+    config = dataclasses.replace(config, plan=dataclasses.replace(config.plan, shield="none"))
     a, rec = online_assistant(config, {"model": model.kind, "params": params}, tables, model=model), Recording(tables)
     start = state_index(config.scenario, start_of(config.scenario, 2))
     for _ in range(2):

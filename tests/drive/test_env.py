@@ -122,7 +122,9 @@ def test_assistant_from_checkpoint_uses_the_models_utility(tables, tmp_path):
     save_atomic(model_checkpoint("meta", Config(), model, W_MODEL), path)
     assistant = load_assistant(path)
     assert torch.equal(assistant.utility, model.utility(W_MODEL))
-    assert torch.equal(assistant.leader_policy, make_plan(tables, model.utility(W_MODEL), 0).leader_policy)
+    from torchstack.game.layouts import Road
+    shielded = make_plan(tables, model.utility(W_MODEL), 0, allowed=Road(tables).shield(0))  # plan.shield: keep
+    assert torch.equal(assistant.leader_policy, shielded.leader_policy)
     with pytest.raises(ValueError, match="driver_type"):
         load_assistant(path, adapt=True)
 

@@ -9,6 +9,7 @@ from torchstack.config import ScenarioConfig, load_config
 from torchstack.drive.planning.drives import run_episode
 from torchstack.drive.planning.plans import make_plan
 from torchstack.drive.planning.starts import PAPER_STARTS
+from torchstack.game.layouts import Road
 from torchstack.game.scenario import all_states, build_tables, move, state_index, state_of
 
 hw = pytest.importorskip("torchstack.drive.envs.highway",
@@ -73,8 +74,9 @@ def test_on_an_empty_road_every_types_drive_is_the_games_cell_for_cell():
         start = state_index(cfg.scenario, PAPER_STARTS[k])
         assistant = PlanAssistant(Plans.of(planner, k, ha, cfg))
         ep = drive(ha, assistant, k, start, seed=k, max_steps=cfg.step_limit)
-        ref = run_episode(ha.tables, make_plan(ha.tables, g, k, terminal=cfg.plan.terminal_value), k, start,
-                          cfg.step_limit)
+        allowed = Road(ha.tables).shield(0)  # the default plan.shield: keep
+        ref = run_episode(ha.tables, make_plan(ha.tables, g, k, terminal=cfg.plan.terminal_value, allowed=allowed), k,
+                          start, cfg.step_limit)
         assert ep.states == ref.states and ep.driver_actions == ref.driver_actions, k
         assert ep.reached and not ep.crashed and not any(ep.mismatch)
         again = drive(ha, assistant, k, start, seed=k, max_steps=cfg.step_limit)

@@ -12,6 +12,7 @@ from torchstack.drive.online.information import candidates, choose, information_
 from torchstack.drive.planning.drives import run_episode
 from torchstack.drive.planning.plans import make_plan
 from torchstack.drive.planning.starts import start_of
+from torchstack.game.layouts import Road
 from torchstack.game.scenario import state_index
 from torchstack.learn.features import true_coefficients
 from torchstack.learn.models import driver_model
@@ -165,7 +166,8 @@ def test_online_drive_without_learning_is_alg4s_drive(paper_tables, features):
     for k in range(5):
         assistant = OnlineAssistant(paper_tables, features, w_meta, online, AdaptConfig())
         start = state_index(sc, start_of(sc, k))
-        ref = run_episode(paper_tables, make_plan(paper_tables, features.utility(w_meta), k), k, start)
+        shield = Road(paper_tables).shield(0)  # the default plan.shield: keep
+        ref = run_episode(paper_tables, make_plan(paper_tables, features.utility(w_meta), k, allowed=shield), k, start)
         ep = assistant.drive(k, start)
         assert ep.states == ref.states and ep.driver_actions == ref.driver_actions
         assert ep.rewards == pytest.approx(ref.rewards, abs=1e-9) and ep.reached == ref.reached

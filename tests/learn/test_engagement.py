@@ -302,7 +302,8 @@ def test_online_adaptation_learns_her_engagement_at_the_stage_her_rows_answer():
                 assert not inside or loss(v + e) >= here - 1e-9, (k, i, h)
         policy = a.plan(0)[0]
         want = plan_of(tables, model.utility(a.params).detach(), a.lam_hat, a.options, a.parallel,
-                       cfg.plan.terminal_value, cfg.plan.terminal_stages, sigma=model.sigma(a.params))[0]
+                       cfg.plan.terminal_value, cfg.plan.terminal_stages, sigma=model.sigma(a.params),
+                       allowed=a.allowed(0))[0]
         assert torch.equal(policy, want)
     assert s0[2] > float(s_meta[0]) + 0.05 and s0[5] < float(s_meta[0]) - 0.3, (s0, s_meta)
 

@@ -9,6 +9,7 @@ from .options import (
     EXPLORATION,
     GRID_PRECISIONS,
     MODELS,
+    SHIELDS,
     SOLVER_KERNELS,
     TERMINAL_VALUES,
     AdaptConfig,
@@ -37,7 +38,7 @@ from .scenario import (
 
 __all__ = [
     "ACCEL", "ACTIONS", "DECEL", "KEEP", "LEFT", "RIGHT", "STOP", "CRASH_COSTS", "EXPLORATION", "GRID_PRECISIONS",
-    "SOLVER_KERNELS", "MODELS", "TERMINAL_VALUES",
+    "SOLVER_KERNELS", "MODELS", "SHIELDS", "TERMINAL_VALUES",
     "SECTIONS", "AdaptConfig", "Config", "HighwayConfig", "LayoutsConfig", "ConfigError", "Costs", "DriverType",
     "OnlineConfig", "PlanConfig",
     "ScenarioConfig", "SolverConfig", "TrainConfig", "config_from_dict", "config_from_json_dict", "load_config",

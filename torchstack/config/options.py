@@ -186,11 +186,24 @@ class PlanConfig:
     ``configs/paper.toml``) or ``steps`` (gamma^n q, n the fewest steps to the goal)."""
     terminal_stages: int = 0
     """Stages of the ``team`` value; 0: twice the road's positions."""
+    shield: str = "keep"
+    """SPEC 19: ``keep`` (the default) restricts every plan, inside the DP, to the actions after which her keep
+    (the answer of a driver who does not decide) stays in the keep-viable set (where none does, to those after
+    which the fewest of her answers crash; :mod:`torchstack.game.safety`, docs/safety.md); ``none``: the plans of
+    SPEC 4 and 8 as they are (``configs/paper.toml``, the paper's parity)."""
+    tremble: float = 0.0
+    """SPEC 19's trembling hand, eps in [0, 1): the plans price that she answers uniformly at random with
+    probability eps (her answer (1 - eps) softmax + eps / mF in the DP, the leader's subproblem and V^F); 0: she
+    answers as modelled."""
 
     def validate(self) -> "PlanConfig":
         check_choice("plan.driver_action", self.driver_action, ("argmax", "sample"))
         check_choice("plan.planner_action", self.planner_action, ("argmax", "sample"))
         check_choice("plan.terminal_value", self.terminal_value, TERMINAL_VALUES)
+        check_choice("plan.shield", self.shield, SHIELDS)
+        if isinstance(self.tremble, bool) or not isinstance(self.tremble, (int, float)) or \
+                not 0 <= self.tremble < 1:
+            raise ConfigError(f"plan.tremble: expected a probability in [0, 1), got {self.tremble!r}")
         for k in ("max_steps", "terminal_stages"):
             v = getattr(self, k)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
@@ -207,6 +220,9 @@ def terminal_stages(plan: PlanConfig, scenario) -> int:
     """Stages of the ``team`` value beyond the horizon: ``plan.terminal_stages``, or 2 positions."""
     return plan.terminal_stages or 2 * scenario.positions
 
+
+SHIELDS = ("keep", "none")
+"""``plan.shield``: SPEC 19's shield on her keep, or none."""
 
 EXPLORATION = ("info", "none", "epsilon")
 """``online.explore``: the information criterion of SPEC 12, no exploration, or epsilon-mixing."""

@@ -23,6 +23,7 @@ from ..config import Config
 from ..drive.online import OnlineAssistant, OnlineEpisode
 from ..drive.planning import (
     SCHEMES,
+    STOCHASTIC,
     Autopilot,
     PlanAssistant,
     Plans,
@@ -192,7 +193,7 @@ def evaluate(ck: dict, config: Config, world, spec: EvaluationSpec, records, par
     solver = LeaderSolverOptions.from_config(config.solver)
     pc = config.plan
     out = Evaluation({}, {}, {}, {}, [], [], [], [])
-    eps = spec.episodes if spec.driver == "sample" else 1
+    eps = spec.episodes if spec.driver in STOCHASTIC else 1
     total = sum(len(spec.schemes) * (spec.drives or len(spec.starts[k]) * eps) for k in spec.types)
     bar = tqdm(total=total, desc=f"evaluating in {world.name}", disable=not (progress and parallel.is_writer),
                leave=False)
@@ -242,7 +243,7 @@ def evaluate(ck: dict, config: Config, world, spec: EvaluationSpec, records, par
             p = planner_of(s, world.tables, k, here, served.get(s), utility.get(s))
             if s in utility:  # the model's utility as planned with (with the offsets' row means, where given)
                 p = p._replace(utility=utility[s])
-            plans[s] = Plans(p, k, world.road, solver, parallel, pc.terminal_value, pc.terminal_stages)
+            plans[s] = Plans.of(p, k, world, config, parallel)
         if spec.drives:  # one driver, D drives in a row from seeded starts, the same under every scheme
             order = torch.randint(len(spec.starts[k]), (spec.drives,), generator=torch.Generator().manual_seed(
                 spec.seed + k))

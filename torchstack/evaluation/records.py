@@ -1,4 +1,6 @@
-"""What an evaluation records: one :class:`DriveRecord` a drive, and the summaries over them.
+"""What an evaluation records: one :class:`DriveRecord` a drive, and the summaries over them (with SPEC 19's: whether
+her start was keep-viable, and how many announcements counted on her answer: put mass on an action after which
+her keep crashes or leaves the keep-viable set).
 
 A record carries the drive itself (its start, states and both players' actions, her accumulated reward,
 whether it reached the goal or crashed, the forced actions and their notes) and what its world and its
@@ -46,6 +48,7 @@ class DriveRecord:
                   round(ep.total_reward, 6), [list(state_of(scenario, s)) for s in ep.states],
                   [action_name(a) for a in ep.leader_actions], [action_name(b) for b in ep.driver_actions],
                   ep.forced_applied, ep.notes)
+        rec.extra.update(viable=ep.viable, keep_unsafe=sum(ep.keep_unsafe))
         if not exact:
             rec.extra.update(mismatch=ep.mismatch, seconds=round(ep.seconds, 3))
         return rec
@@ -72,10 +75,14 @@ def summary(records: list) -> list:
     for e in rows:
         key = f"type {e['type']} / {e['scheme']}"
         s = out.setdefault(key, {"type": e["type"], "scheme": e["scheme"], "episodes": 0, "reached": 0,
-                                 "crashed": 0, "steps": 0.0, "reward": 0.0})
+                                 "crashed": 0, "steps": 0.0, "reward": 0.0, "viable": 0, "crashed_viable": 0,
+                                 "keep_unsafe": 0})
         s["episodes"] += 1
         s["reached"] += int(e["reached"])
         s["crashed"] += int(e.get("crashed", False))
+        s["viable"] += int(bool(e.get("viable")))
+        s["crashed_viable"] += int(bool(e.get("viable")) and e.get("crashed", False))
+        s["keep_unsafe"] += e.get("keep_unsafe", 0)
         s["steps"] += e["steps"]
         s["reward"] += e["reward"]
         ref = oracle.get((e["type"], tuple(e["start"]), e["episode"], e.get("drive")))

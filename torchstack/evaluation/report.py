@@ -29,6 +29,13 @@ def markdown(r: dict) -> str:
             causes = ", ".join(f"{c} {n}" for c, n in sorted(s["mismatch_by_cause"].items())) or "-"
             lines.append(f"| {s['type']} | {s['scheme']} | {s['steps_total']} | {s['mismatched_steps']} | {causes} | "
                          f"{s['mean_seconds']:.2f} |")
+    if r["summary"] and "keep_unsafe" in r["summary"][0]:
+        lines += ["", "## Her keep (SPEC 19: announcements that count on her answer; drives from keep-viable starts)",
+                  "", "| type | scheme | drives | from a keep-viable start | crashed from one | keep-unsafe "
+                  "announcements |", "| --- | --- | --- | --- | --- | --- |"]
+        for s in r["summary"]:
+            lines.append(f"| {s['type']} | {s['scheme']} | {s['episodes']} | {s['viable']} | {s['crashed_viable']} | "
+                         f"{s['keep_unsafe']} |")
     if r["coefficients"]:
         names = ("c11", "c12", "c21", "c22", "c23", "c4")
         lines += ["", "## Coefficients (adapted / meta / true)", "", "| type | " + " | ".join(names) + " |",

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..config import Config, ConfigError, LayoutsConfig, ScenarioConfig
+from .safety import KeepViable, keep_viable
 from .scenario import FAR, CostTerms, Tables, build_tables, coefficient_vector, cost_terms
 from .traffic import PositionGrid, StageTables, position_grid, stack_stages, stage_tables, traffic_utility
 
@@ -44,6 +45,36 @@ class Road:
         if self.terms is None:
             self.terms = cost_terms(self.tables.config, self.tables.states.cpu()).to(self.tables.next_state.device)
         self._grid = None
+        self._viable = {}
+
+    def keep_viable(self, step: int) -> KeepViable:
+        """The keep-viable sets of what a plan made at ``step`` sees (SPEC 19: its vehicles, from that step on; one
+        set on a still road), made once (:func:`~torchstack.game.safety.keep_viable`)."""
+        if None not in self._viable:
+            t = self.tables
+            self._viable[None] = keep_viable(t.config, t.next_state, arrival_goal=t.arrival_goal)
+        return self._viable[None]
+
+    def shield(self, step: int) -> torch.Tensor:
+        """``[T, S, mL]`` bool: the shield's mask of a plan made at ``step`` (SPEC 19), stage tau that of step
+        step + tau: the actions after which her keep stays keep-viable (where none does, those after which the
+        fewest of her answers crash); the ``allowed`` of :func:`~torchstack.game.fse.fse_dp`."""
+        return self.keep_viable(step).plan(self._first(step), self.tables.config.horizon)
+
+    def keep_safe(self, step: int) -> torch.Tensor:
+        """``[S, mL]`` bool: A_safe now, for a plan made at ``step``: the actions after which her keep does not crash
+        and stays keep-viable (SPEC 19; empty at a state outside the set)."""
+        kv = self.keep_viable(step)
+        return kv.keep_safe[kv.row(self._first(step))]
+
+    def viable(self, step: int) -> torch.Tensor:
+        """``[S]`` bool: the states from which the assistant alone, with her keep at every step, avoids every crash
+        (V of a plan made at ``step``, at that step)."""
+        return self.keep_viable(step).viable[self.keep_viable(step).row(self._first(step))]
+
+    def _first(self, step: int) -> int:
+        """The episode step of the keep-viable sets that ``step`` starts at."""
+        return step
 
     @property
     def grid(self) -> PositionGrid:
@@ -130,6 +161,7 @@ class ObservedRoad(Road):
     def __post_init__(self):
         super().__post_init__()
         self._observed: list = []
+        self._configs: list = []
 
     @property
     def has_traffic(self) -> bool:
@@ -155,10 +187,21 @@ class ObservedRoad(Road):
             st = StageTables(0, torch.zeros(sc.horizon, S, mL, mF, dtype=torch.bool), (),
                              torch.full((sc.horizon, 1, 2), FAR, dtype=torch.float64))
         self._observed.append(st.to(self.tables.next_state.device))
+        self._configs.append(sc)
         return len(self._observed) - 1
 
     def stages(self, step: int) -> StageTables:
         return self._observed[step]
+
+    def keep_viable(self, step: int) -> KeepViable:
+        """The keep-viable sets among the cars of observation ``step``, predicted from there (made once a key)."""
+        if step not in self._viable:
+            t = self.tables
+            self._viable[step] = keep_viable(self._configs[step], t.next_state, arrival_goal=t.arrival_goal)
+        return self._viable[step]
+
+    def _first(self, step: int) -> int:
+        return 0  # an observation's cars are where it saw them at step 0 of their prediction
 
 
 @dataclass(frozen=True)

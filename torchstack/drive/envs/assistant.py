@@ -27,21 +27,24 @@ class StackelbergAssistant:
     argmax y^L_{0,x} (``action="sample"``: a draw, from its own ``generator``). Among traffic it sees the
     vehicles with ``coefficients [6]`` (a structured model's w; default the leader's) and must announce
     before every step (:meth:`drive` does). ``sigma``: what it assumes of her decisions (a model's
-    learned engagement s_t, SPEC 17; default the scenario's sigma).
+    learned engagement s_t, SPEC 17; default the scenario's sigma). ``shield``: its plans keep to SPEC 19's
+    shield on her keep (an assistant from a checkpoint, :func:`torchstack.assistants.load_assistant`, takes
+    ``plan.shield`` of its config, on by default); ``tremble``: the trembling hand its plans price.
     """
 
     def __init__(self, tables: Tables, utility: torch.Tensor | None, action: str = "argmax",
                  options: LeaderSolverOptions = LeaderSolverOptions(), generator: torch.Generator | None = None,
-                 coefficients: torch.Tensor | None = None, sigma=None):
+                 coefficients: torch.Tensor | None = None, sigma=None, shield: bool = False, tremble: float = 0.0):
         if action not in DRIVERS:
             raise ValueError(f"action {action!r}: expected one of {', '.join(DRIVERS)}")
         self.tables, self.action, self.generator, self.options = tables, action, generator, options
-        self.utility, self.sigma = utility, sigma
+        self.utility, self.sigma, self.shield, self.tremble = utility, sigma, shield, tremble
         self.road = Road(tables) if tables.config.traffic else None
         self.coefficients = leader_coefficients(tables) if coefficients is None else coefficients
-        if self.road is None:
-            self._plan(make_plan(tables, utility, 0, options,
-                                 sigma=sigma).leader_policy)  # only the announcement is used
+        if self.road is None:  # only the announcement is used
+            allowed = Road(tables).shield(0) if shield and utility is not None else None
+            self._plan(make_plan(tables, utility, 0, options, sigma=sigma, allowed=allowed,
+                                 tremble=tremble).leader_policy)
 
     def _plan(self, leader_policy: torch.Tensor) -> None:
         self.leader_policy = leader_policy
@@ -54,7 +57,8 @@ class StackelbergAssistant:
         u = env.unwrapped
         if self.road is not None:
             self._plan(traffic_plan(self.road, self.utility, self.coefficients, None, u.episode_step, self.options,
-                                    at=u.state, sigma=self.sigma).leader_policy)
+                                    at=u.state, sigma=self.sigma, shield=self.shield,
+                                    tremble=self.tremble).leader_policy)
         u.announce(self.leader_policy)
 
     def act(self, observation) -> int:

@@ -69,6 +69,8 @@ class OnlineAssistant:
                  plan_steps: torch.Tensor | None = None, road: Road | None = None):
         self.tables, self.model, self.online, self.plan_cfg = tables, model, online, plan
         self.road = road if road is not None and road.has_traffic else Road(tables) if tables.config.traffic else None
+        self._safety = self.road if self.road is not None else road if road is not None else Road(tables)
+        """The road whose shield the plans keep to (the still road's, where there is no traffic)."""
         self.options, self.parallel = options, parallel
         self.engaged = getattr(model, "engaged", False)
         """Whether the model learns her engagement (SPEC 17): then s_0 is adapted with w, the plans take its s_t."""
@@ -129,8 +131,15 @@ class OnlineAssistant:
 
     def _plan_with(self, params, g: torch.Tensor, lam: float, step: int, x: int | None = None):
         w = vehicle_coefficients(self.model, params, self.tables).detach() if self.road is not None else None
-        return plan_of(self.tables, g, lam, self.options, self.parallel, self.plan_cfg.terminal_value,
-                       self.plan_cfg.terminal_stages, self.road, w, step, x, self.model.sigma(params))
+        pc = self.plan_cfg
+        return plan_of(self.tables, g, lam, self.options, self.parallel, pc.terminal_value, pc.terminal_stages,
+                       self.road, w, step, x, self.model.sigma(params), self.allowed(step), pc.tremble)
+
+    def allowed(self, step: int) -> torch.Tensor | None:
+        """``[T, S, mL]`` the shield's mask of a plan made at ``step`` (``plan.shield``, SPEC 19), or None."""
+        if self.plan_cfg.shield != "keep":
+            return None
+        return self._safety.shield(step)
 
     def _announced_index(self, policy: torch.Tensor, step: int = 0) -> int:
         """The index of ``policy [T, S, mL]`` (made at episode ``step``) among the plans announced so far,
@@ -187,15 +196,20 @@ class OnlineAssistant:
     def announce(self, x: int, policy: torch.Tensor, cont: torch.Tensor, generator: torch.Generator | None,
                  step: int = 0):
         """The announcement at ``x`` (``online.explore``) and whether it differs from the plan's (among
-        traffic: a plan made at episode ``step``, her utility among its vehicles)."""
+        traffic: a plan made at episode ``step``, her utility among its vehicles). A mix stays inside the shield
+        (``plan.shield``, SPEC 19): it puts no mass on an action the plan may not announce."""
         o, u_star = self.online, policy[0, x]
         if o.explore == "none":
             return u_star, False
+        mask = self.allowed(step)
+        inside = None if mask is None else mask[0, x]
         B = self.stage_utility_at(self.params, x, step).detach() + cont[x]
         unsafe, how = self.unsafe_at(x, step), self.plan_cfg.planner_action
         s0 = self.model.sigma(self.params)[0] if self.engaged else 1.0  # she decides at stage 0 (SPEC 17)
         if o.explore == "epsilon":
             d = -torch.log(torch.rand(u_star.shape[-1], generator=generator, dtype=u_star.dtype)).to(u_star.device)
+            if inside is not None:
+                d = torch.where(inside, d, torch.zeros_like(d))
             u = (1 - o.epsilon) * u_star + o.epsilon * d / d.sum()
             ok = bool(safe(B, u[None], leader_play(u[None], how), unsafe, o.margin, s0)[0])
             return (u, True) if ok else (u_star, False)
@@ -205,6 +219,8 @@ class OnlineAssistant:
         Bs, lams = self.posterior_rows(x, cont, precision, step)  # [M, mL, mF], [M]
         Q = expected_value(Bs, U, pi, lams, s0).mean(0)
         admissible = safe(B, U, pi, unsafe, o.margin, s0) & safe(Bs, U, pi, unsafe, o.margin, s0)
+        if inside is not None:
+            admissible = admissible & ~(U[:, ~inside] > 0).any(-1)
         states = torch.full((U.shape[0],), x, dtype=torch.long, device=U.device)
         extra, jac = vehicle_part(self.model, self.tables, self.params, self.road,
                                   torch.tensor([step], device=U.device), states[:1])
@@ -275,7 +291,8 @@ class OnlineAssistant:
                 (policy, VF, response), index, fallback = meta, meta_index, True
         cont = continuation(self.tables, VF[1], None if self.road is None else self.road.alive(step)[0])
         u, explored = (policy[0, x], False) if fallback else self.announce(x, policy, cont, generator, step)
-        return Turn(x, step, u, pick(u, self.plan_cfg.planner_action, generator), index, bool(explored), fallback)
+        return Turn(x, step, u, pick(u, self.plan_cfg.planner_action, generator), index, bool(explored), fallback,
+                    context=cont[x])
 
     def answered(self, ep: OnlineEpisode, turn: Turn, b: int, k: int) -> None:
         """Her answer ``b`` to ``turn`` (the step is in ``ep`` already): what the step announced and whether her
@@ -302,6 +319,19 @@ class OnlineAssistant:
     def her_utility(self, k: int, step: int) -> torch.Tensor:
         """Type ``k``'s own stage utility ``[S, mL, mF]`` at episode ``step`` (among traffic, its vehicles')."""
         return self.tables.driver_reward[k] if self.road is None else self.road.her_utility(k, step)[0]
+
+    def her_composite(self, turn: Turn, k: int) -> torch.Tensor:
+        """``[mL, mF]`` type ``k``'s own composite at the turn's state, her continuation against the announced plan."""
+        return self.her_utility(k, turn.step)[turn.x] + self.her_continuation(k, turn.index)[turn.x]
+
+    def predicted(self, turn: Turn) -> torch.Tensor:
+        """``[mF]`` her answer to the turn's announcement as the model predicts it (lambda-hat)."""
+        B = self.stage_utility_at(self.params, turn.x, turn.step).detach() + turn.context
+        return torch.softmax(self.lam_hat * turn.u @ B, dim=-1)
+
+    def lam_of(self, k: int) -> float:
+        """Her rationality (the scenario's lambda)."""
+        return self.tables.config.lam
 
     def her_answer(self, turn: Turn, k: int, how: str, generator: torch.Generator | None = None) -> int:
         """Type ``k``'s answer to ``turn`` (``argmax`` or ``sample`` of her quantal response, with her own

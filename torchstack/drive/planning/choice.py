@@ -122,13 +122,17 @@ def guard_adaptation(tables: Tables, model, p_meta, p_adapted, policy_of, steps:
 def guarded_plan(tables: Tables, model, p_meta, p_adapted, k: int, config, options, parallel=None) -> tuple:
     """:func:`guard_adaptation` for driver ``k`` (0-based) with the planner a command uses: Alg. 4's
     :func:`~torchstack.drive.planning.make_plan` under ``config``'s ``plan`` table (its value beyond the
-    horizon), the leader solver ``options``, each candidate with its own s_t; ``adapt.plan_candidates``
-    points and the step limit of ``config``. Returns ``(kappa, params, values)``."""
+    horizon, its shield and tremble, SPEC 19), the leader solver ``options``, each candidate with its own s_t;
+    ``adapt.plan_candidates`` points and the step limit of ``config``. Returns ``(kappa, params, values)``."""
     from ...game.distributed import LOCAL
+    from ...game.layouts import Road
     from .plans import make_plan
     pc = config.plan
-    policy_of = lambda p: make_plan(tables, model.utility(p), k, options, parallel=parallel or LOCAL,  # noqa: E731
-                                    terminal=pc.terminal_value, terminal_stages=pc.terminal_stages,
-                                    sigma=model.sigma(p)).leader_policy
+    allowed = Road(tables).shield(0) if pc.shield == "keep" else None  # the plans the drive would announce
+
+    def policy_of(p):
+        return make_plan(tables, model.utility(p), k, options, parallel=parallel or LOCAL, terminal=pc.terminal_value,
+                         terminal_stages=pc.terminal_stages, sigma=model.sigma(p), allowed=allowed,
+                         tremble=pc.tremble).leader_policy
     return guard_adaptation(tables, model, p_meta, p_adapted, policy_of, config.step_limit,
                             config.adapt.plan_candidates)

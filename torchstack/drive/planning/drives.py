@@ -22,9 +22,20 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ...config import KEEP
 from ...game.layouts import Road
 from ...game.scenario import Tables
 from .plans import Plan
+
+DRIVERS = ("argmax", "sample", "asleep", "random", "noisy", "late", "worst")
+"""How a simulated driver answers: her quantal response's first maximum (``argmax``) or a draw from it
+(``sample``), as modelled; and the drivers who do not do what the model predicts (SPEC 19): ``asleep`` (keep,
+always), ``random`` (uniform over her answers), ``noisy`` (a draw from her own quantal response at lambda / 10),
+``late`` (her answer, the first maximum, to the previous step's announcement), ``worst`` (of the answers her
+model gives at least 1 %, the one worst for her, by her own composite at the assistant's action)."""
+
+STOCHASTIC = ("sample", "random", "noisy")
+"""The drivers whose answers are draws (an evaluation drives each case ``--episodes`` times)."""
 
 
 @dataclass
@@ -50,6 +61,12 @@ class Episode:
     """Wall time of the drive in its world."""
     frames: list = field(default_factory=list)
     """The world's pictures, one per state, where asked for (videos)."""
+    viable: bool | None = None
+    """Her start was keep-viable (SPEC 19: the assistant alone, with her keep at every step, avoids every crash
+    from there)."""
+    keep_unsafe: list = field(default_factory=list)
+    """Per step: the announcement put mass on an action after which her keep crashes or leaves the keep-viable
+    set (SPEC 19)."""
 
     @property
     def steps(self) -> int:
@@ -77,9 +94,11 @@ class Episode:
 class Turn:
     """One step's announcement at ``x`` (``step``: the key of the stage tables it was planned on): the announced
     ``u [mL]``, the assistant's action ``a`` (None: the world drives the ego itself), the index of the plan
-    announced among an online assistant's, whether it explored, whether it is the guard's meta plan, and
+    announced among an online assistant's, whether it explored, whether it is the guard's meta plan,
     ``response [mF]``: her answer to ``u`` as the plan predicts her true self (a simulated driver's; None where
-    the assistant computes it on demand)."""
+    the assistant computes it on demand), and the assistant's own view of the step for the drivers who do not
+    do what the model predicts (``plan``: a fixed scheme's; ``context [mL, mF]``: an online assistant's
+    continuation at x)."""
 
     x: int
     step: int
@@ -89,6 +108,8 @@ class Turn:
     explored: bool = False
     fallback: bool = False
     response: torch.Tensor | None = None
+    plan: Plan | None = None
+    context: torch.Tensor | None = None
 
 
 def pick(p: torch.Tensor, how: str, generator: torch.Generator | None) -> int:
@@ -109,14 +130,36 @@ class PlanAssistant:
     def __init__(self, plans, action: str = "argmax"):
         self.plans, self.action = plans, action
 
+    def lam_of(self, k: int) -> float:
+        """Her rationality (the scenario's lambda: her answers are her quantal response at it)."""
+        return self.road.tables.config.lam
+
     def turn(self, world, x: int, steps_left: int, generator: torch.Generator | None = None) -> Turn:
+        self.road = world.road  # where her composite is (her_composite)
         plan = self.plans(world.key, x)
         u = plan.leader_policy[0, x]
-        return Turn(x, world.key, u, pick(u, self.action, generator), response=plan.driver_response[0, x])
+        return Turn(x, world.key, u, pick(u, self.action, generator), response=plan.driver_response[0, x], plan=plan)
 
     def her_answer(self, turn: Turn, k: int, how: str, generator: torch.Generator | None = None) -> int:
         """The simulated driver's answer (``how``: argmax or sample) to ``turn``: the plan predicted hers."""
         return pick(turn.response, how, generator)
+
+    def her_composite(self, turn: Turn, k: int) -> torch.Tensor:
+        """``[mL, mF]`` her own composite at the turn's state: her stage utility there plus gamma V^F_1 of the move,
+        her values against the announced plan (0 after a move that meets a vehicle)."""
+        road, x = self.road, turn.x
+        t = road.tables
+        V = t.config.gamma * turn.plan.her_value[1][t.next_state[x]]
+        alive = road.alive(turn.step)
+        if alive is not None:
+            V = torch.where(alive[0, x], V, torch.zeros_like(V))
+        return road.her_stage_utility(k, turn.step)[x] + V
+
+    def predicted(self, turn: Turn) -> torch.Tensor:
+        """``[mF]`` her answer at the turn's state as the planner's model predicts it (keep for driver-only)."""
+        if turn.plan.predicted is None:
+            return torch.nn.functional.one_hot(torch.tensor(KEEP), turn.u.shape[-1]).to(turn.u.dtype)
+        return turn.plan.predicted[0, turn.x]
 
     def answered(self, episode: Episode, turn: Turn, b: int, k: int) -> None:
         """Nothing to learn: the scheme is fixed."""
@@ -156,6 +199,8 @@ class Drive:
         autopilot = isinstance(assistant, Autopilot)
         x = world.reset(int(start), seed, autopilot=autopilot, frames=frames, limit=max_steps)
         self.episode = episode([x], [], [], [], reached=world.reached)
+        self.episode.viable = bool(world.road.viable(world.key)[x])
+        self._previous: Turn | None = None
         self.frames = frames
         if frames:
             self.episode.frames.append(world.frame())
@@ -201,9 +246,10 @@ class Drive:
         return self._turn
 
     def her_answer(self, how: str = "argmax") -> int:
-        """The simulated driver's (``her``) answer to the current announcement, then any forced action."""
+        """The simulated driver's (``her``) answer to the current announcement (``how``: one of :data:`DRIVERS`),
+        then any forced action."""
         turn = self.turn()
-        b = self.assistant.her_answer(turn, self.her, how, self.generator)
+        b = simulated_answer(self.assistant, turn, self.her, how, self.generator, self._previous)
         return forced(self.pending, self.episode, turn.x, self.steps, b)
 
     def answer(self, b: int | None):
@@ -224,10 +270,13 @@ class Drive:
         if out.reached:
             reward += float(tables.terminal_reward[tables.goal_index])
         self.episode.add(a, b, out, reward)
+        if turn.u is not None:  # did the announcement count on her answer? (an action whose keep is not safe)
+            safe = world.road.keep_safe(turn.step)[x]
+            self.episode.keep_unsafe.append(bool((turn.u[~safe] > 0).any()))
         if self.frames:
             self.episode.frames.append(world.frame())
         self.assistant.answered(self.episode, turn, b, 0 if self.her is None else self.her)
-        self._turn = None
+        self._turn, self._previous = None, turn
         return out
 
     def stop(self, why: str = "quit") -> None:
@@ -253,6 +302,33 @@ def drive(world, assistant, her: int, start: int, seed: int = 0, max_steps: int 
     while not d.over:
         d.answer(None if isinstance(assistant, Autopilot) else d.her_answer(driver_action))
     return d.finish()
+
+
+def simulated_answer(assistant, turn: Turn, k: int, how: str, generator: torch.Generator | None = None,
+                     previous: Turn | None = None) -> int:
+    """Driver ``k``'s (0-based) answer to ``turn`` as the simulated driver ``how`` (:data:`DRIVERS`) answers:
+    argmax and sample as the assistant's plan (or her continuation against it) has her; the others from her own
+    composite at the turn's state (:meth:`her_composite`), the model's prediction (:meth:`predicted`) and, for
+    ``late``, the ``previous`` turn's announcement (at the first step, the turn's own)."""
+    if how in ("argmax", "sample"):
+        return assistant.her_answer(turn, k, how, generator)
+    mF = turn.u.shape[-1]
+    if how == "asleep":
+        return KEEP
+    if how == "random":
+        return int(torch.randint(mF, (), generator=generator))
+    B = assistant.her_composite(turn, k)
+    lam = assistant.lam_of(k)
+    if how == "noisy":
+        return pick(torch.softmax(0.1 * lam * turn.u @ B, dim=-1), "sample", generator)
+    if how == "late":
+        u = (previous or turn).u
+        return pick(torch.softmax(lam * u @ B, dim=-1), "argmax", generator)
+    if how == "worst":
+        likely = assistant.predicted(turn) >= 0.01
+        value = torch.where(likely, B[turn.a], torch.full_like(B[turn.a], float("inf")))
+        return int(value.argmin())
+    raise ValueError(f"driver {how!r}: expected one of {', '.join(DRIVERS)}")
 
 
 def forced(pending: list, ep: Episode, x: int, step: int, b: int) -> int:

@@ -48,6 +48,10 @@ class Plan:
     """``[T, S, mL]`` the announced y^L."""
     driver_response: torch.Tensor
     """``[T, S, mF]`` the true driver's best response y^F to it."""
+    her_value: torch.Tensor | None = None
+    """``[T+1, S]`` her V^F against it, with her own utility (what her answers weigh the future with)."""
+    predicted: torch.Tensor | None = None
+    """``[T, S, mF]`` her answer as the planner's model predicts it (the FSE's y^F; None for driver-only)."""
 
 
 def planner_terminal(tables: Tables, model: torch.Tensor, terminal: str = "none", stages: int = 0) -> torch.Tensor:
@@ -61,27 +65,30 @@ def planner_terminal(tables: Tables, model: torch.Tensor, terminal: str = "none"
 
 def make_plan(tables: Tables, model: torch.Tensor | None, true_type: int,
               options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, terminal: str = "none",
-              terminal_stages: int = 0, sigma=None) -> Plan:
+              terminal_stages: int = 0, sigma=None, allowed: torch.Tensor | None = None, tremble: float = 0.0) -> Plan:
     """The planner's announcement with driver model ``model [S, mL, mF]`` (None: driver-only,
     the planner announces keep everywhere) and the answer of the driver of 0-based ``true_type``
     (with her own sigma, SPEC 17). ``terminal``: the planner's value beyond its horizon
     (:func:`planner_terminal`); she answers with the scenario's q (SPEC 8). ``sigma``: the decision
-    indicator the planner assumes (default the scenario's; the oracle that knows her: hers)."""
+    indicator the planner assumes (default the scenario's; the oracle that knows her: hers). ``allowed``
+    ``[T, S, mL]`` or ``[S, mL]``: the shield's mask (SPEC 19, :meth:`~torchstack.game.layouts.Road.shield`);
+    ``tremble``: the trembling hand the plan prices (SPEC 19)."""
     cfg = tables.config
     ns, q = tables.next_state, tables.terminal_reward
     S, mL, _ = ns.shape
     arrival = tables.arrival_goal
+    predicted = None
     if model is None:
         policy = torch.zeros(cfg.horizon, S, mL, dtype=q.dtype, device=q.device)
         policy[..., KEEP] = 1.0
     else:
         VT = planner_terminal(tables, model, terminal, terminal_stages)
-        policy = fse_dp(ns, model, model, VT, cfg.sigma if sigma is None else sigma, cfg.lam, cfg.gamma, arrival,
-                        options, parallel).leader_policy
-    _, response = driver_best_response(ns, tables.driver_reward[true_type], q, policy, cfg.driver_sigma(true_type),
-                                       cfg.lam,
-                                       cfg.gamma, arrival)
-    return Plan(policy, response)
+        fse = fse_dp(ns, model, model, VT, cfg.sigma if sigma is None else sigma, cfg.lam, cfg.gamma, arrival, options,
+                     parallel, allowed=allowed, tremble=tremble)
+        policy, predicted = fse.leader_policy, fse.driver_response
+    V, response = driver_best_response(ns, tables.driver_reward[true_type], q, policy, cfg.driver_sigma(true_type),
+                                       cfg.lam, cfg.gamma, arrival)
+    return Plan(policy, response, V, predicted)
 
 
 def reachable(next_state: torch.Tensor, x: int, steps: int) -> torch.Tensor:
@@ -123,6 +130,12 @@ class XSet:
         """``[S]`` -> ``[n + 1]``."""
         return torch.cat([v[self.X], torch.zeros_like(v[:1])])
 
+    def cut_mask(self, m: torch.Tensor | None) -> torch.Tensor | None:
+        """A shield's mask ``[T, S, mL]`` -> ``[T, n + 1, mL]`` (every action allowed at the absorbing state)."""
+        if m is None:
+            return None
+        return torch.cat([m[:, self.X], torch.ones_like(m[:, :1])], 1)
+
     def full(self, x: torch.Tensor) -> torch.Tensor:
         """On every state: ``[T, n + 1, m]`` (a policy or an answer: keep elsewhere) or ``[T, n + 1]`` (values: 0)."""
         out = torch.zeros(x.shape[0], self.S, *x.shape[2:], dtype=x.dtype, device=x.device)
@@ -134,7 +147,8 @@ class XSet:
 
 def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor | None, true_type: int | None, step: int,
                  options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, terminal: str = "none",
-                 terminal_stages: int = 0, at: int | None = None, sigma=None) -> Plan:
+                 terminal_stages: int = 0, at: int | None = None, sigma=None, shield: bool = False,
+                 tremble: float = 0.0) -> Plan:
     """:func:`~torchstack.drive.planning.make_plan` at episode ``step`` among traffic: the planner's model
     ``model [S, mL, mF]`` with coefficients ``w_model [6]`` for the vehicles (None: driver-only, keep
     everywhere), and the answer of driver ``true_type`` with her own utility among them.
@@ -143,8 +157,10 @@ def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor |
     ``at``: solve only on the states reachable from state ``at`` within the horizon (SPEC 8's X_set,
     :class:`XSet`; the plan and her answer at ``at`` are the same, and its cost no longer grows with the road);
     the plan's other states then announce keep. ``sigma``: the decision indicator the planner assumes
-    (default the scenario's); she answers with her own (SPEC 17)."""
+    (default the scenario's); she answers with her own (SPEC 17). ``shield``: within the road's shield of this
+    step (SPEC 19, :meth:`~torchstack.game.layouts.Road.shield`); ``tremble``: her trembling hand priced."""
     tables = road.tables
+    allowed = road.shield(step) if shield and model is not None else None
     cfg, ns, q = tables.config, tables.next_state, tables.terminal_reward
     alive = road.stages(step).alive
     mL, mF = ns.shape[1:]
@@ -158,22 +174,26 @@ def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor |
         q_s, VT = sub.cut_values(q), sub.cut_values(VT)
         her = None if her is None else tuple(sub.cut(h) for h in her)
         g = None if g is None else tuple(sub.cut(h) for h in g)
+        allowed = sub.cut_mask(allowed)
     n = ns.shape[0]
+    predicted, V = None, None
     if g is None:
         policy = torch.zeros(cfg.horizon, n, mL, dtype=q.dtype, device=q.device)
         policy[..., KEEP] = 1.0
     else:
-        policy = fse_dp(ns, g, g, VT, cfg.sigma if sigma is None else sigma, cfg.lam, cfg.gamma, goal, options,
-                        parallel, alive=alive).leader_policy
+        fse = fse_dp(ns, g, g, VT, cfg.sigma if sigma is None else sigma, cfg.lam, cfg.gamma, goal, options,
+                     parallel, alive=alive, allowed=allowed, tremble=tremble)
+        policy, predicted = fse.leader_policy, fse.driver_response
     if her is None:
         response = torch.zeros(cfg.horizon, n, mF, dtype=q.dtype, device=q.device)
         response[..., KEEP] = 1.0
     else:
-        _, response = driver_best_response(ns, her, q_s, policy, cfg.driver_sigma(true_type), cfg.lam, cfg.gamma, goal,
+        V, response = driver_best_response(ns, her, q_s, policy, cfg.driver_sigma(true_type), cfg.lam, cfg.gamma, goal,
                                            alive=alive)
     if sub is None:
-        return Plan(policy, response)
-    return Plan(sub.full(policy), sub.full(response))
+        return Plan(policy, response, V, predicted)
+    full = lambda t: None if t is None else sub.full(t)  # noqa: E731
+    return Plan(full(policy), full(response), full(V), full(predicted))
 
 
 def traffic_planner(road: Road, model: torch.Tensor | None, w_model: torch.Tensor | None, true_type: int,
@@ -184,22 +204,13 @@ def traffic_planner(road: Road, model: torch.Tensor | None, w_model: torch.Tenso
     drive, so every drive from every start shares it: what an evaluation over many starts wants);
     ``local``: a plan on the states reachable from x at every step (one drive: its cost does not grow
     with the road)."""
-    plans = {}
-
-    def plan(step: int, x: int) -> Plan:
-        if local:
-            return traffic_plan(road, model, w_model, true_type, step, options, parallel, terminal, terminal_stages, x,
-                                sigma)
-        if step not in plans:
-            plans[step] = traffic_plan(road, model, w_model, true_type, step, options, parallel, terminal,
-                                       terminal_stages, sigma=sigma)
-        return plans[step]
-    return plan
+    return Plans(Planner(model, w_model, sigma), true_type, road, options, parallel, terminal, terminal_stages, local)
 
 
 def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSolverOptions = LeaderSolverOptions(),
             parallel=LOCAL, terminal: str = "none", terminal_stages: int = 0, road: Road | None = None,
-            w: torch.Tensor | None = None, step: int = 0, at: int | None = None, sigma=None):
+            w: torch.Tensor | None = None, step: int = 0, at: int | None = None, sigma=None,
+            allowed: torch.Tensor | None = None, tremble: float = 0.0):
     """The planner's FSE with driver model ``utility [S, mL, mF]`` as both players' utility (Alg. 4)
     and rationality ``lam``: ``(announced y^L [T, S, mL], her V^F under the model [T+1, S], her
     predicted response y^F [T, S, mF])``; ``terminal``: its value beyond the horizon
@@ -207,7 +218,9 @@ def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSo
     episode ``step``, the model seeing the vehicles with coefficients ``w [6]``; with ``at``, on X_set of that
     state (:class:`~torchstack.drive.planning.plans.XSet`: the same where its rows and the drive look; keep, 0
     elsewhere).
-    ``sigma``: what the model assumes of her decisions (its learned engagement s_t, SPEC 17; default the scenario's)."""
+    ``sigma``: what the model assumes of her decisions (its learned engagement s_t, SPEC 17; default the scenario's).
+    ``allowed`` ``[T, S, mL]``: the shield's mask of this step (SPEC 19, :meth:`~torchstack.game.layouts.Road.shield`);
+    ``tremble``: her trembling hand priced."""
     cfg = tables.config
     VT = planner_terminal(tables, utility, terminal, terminal_stages)
     g, alive = (road.utility(utility, w, step), road.alive(step)) if among(road) else (utility, None)
@@ -215,8 +228,9 @@ def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSo
     if among(road) and at is not None:
         sub = XSet(tables, alive, at)
         ns, alive, goal, VT, g = sub.next_state, sub.alive, sub.goal, sub.cut_values(VT), tuple(sub.cut(h) for h in g)
+        allowed = sub.cut_mask(allowed)
     fse = fse_dp(ns, g, g, VT, cfg.sigma if sigma is None else sigma, lam, cfg.gamma, goal, options, parallel,
-                 alive=alive)
+                 alive=alive, allowed=allowed, tremble=tremble)
     if sub is None:
         return fse.leader_policy, fse.driver_value, fse.driver_response
     return sub.full(fse.leader_policy), sub.full(fse.driver_value), sub.full(fse.driver_response)
@@ -303,16 +317,19 @@ def planner_of(scheme: str, tables: Tables, k: int, model=None, params=None, uti
 
 class Plans:
     """A :class:`Planner`'s plans for driver ``k`` (0-based, her answer computed with each) on ``road``, made as a
-    drive asks for them: ``plans(key, x)``. On a still road one plan serves every step of every drive (made
+    drive asks for them: ``plans(key, x)``; with ``shield`` within the road's shield (SPEC 19), pricing her
+    ``tremble``. On a still road one plan serves every step of every drive (made
     once, :func:`make_plan`); among traffic one per key (:func:`traffic_plan`): over every state and kept, where
     the key's stage tables are the same in every drive (``road.steps_shared``: an evaluation from many starts
     shares them), else (``local``, or a simulator's observations) on the states reachable from her state."""
 
     def __init__(self, planner: Planner, k: int, road: Road, options: LeaderSolverOptions = LeaderSolverOptions(),
-                 parallel=LOCAL, terminal: str = "none", terminal_stages: int = 0, local: bool = False):
+                 parallel=LOCAL, terminal: str = "none", terminal_stages: int = 0, local: bool = False,
+                 shield: bool = False, tremble: float = 0.0):
         self.planner, self.k, self.road, self.options, self.parallel = planner, k, road, options, parallel
         self.terminal, self.terminal_stages = terminal, terminal_stages
         self.local = local or not road.steps_shared
+        self.shield, self.tremble = shield, tremble
         self._made: dict = {}
 
     @classmethod
@@ -321,17 +338,20 @@ class Plans:
         beyond the horizon) and its ``solver`` table."""
         pc = config.plan
         return cls(planner, k, world.road, LeaderSolverOptions.from_config(config.solver), parallel, pc.terminal_value,
-                   pc.terminal_stages, local)
+                   pc.terminal_stages, local, pc.shield == "keep", pc.tremble)
 
     def __call__(self, key: int, x: int) -> Plan:
         g, w, sigma = self.planner
         args = (self.options, self.parallel, self.terminal, self.terminal_stages)
+        safety = {"tremble": self.tremble}
         if not self.road.has_traffic:
             if None not in self._made:
-                self._made[None] = make_plan(self.road.tables, g, self.k, *args, sigma=sigma)
+                allowed = self.road.shield(0) if self.shield and g is not None else None
+                self._made[None] = make_plan(self.road.tables, g, self.k, *args, sigma=sigma, allowed=allowed, **safety)
             return self._made[None]
         if self.local:
-            return traffic_plan(self.road, g, w, self.k, key, *args, at=x, sigma=sigma)
+            return traffic_plan(self.road, g, w, self.k, key, *args, at=x, sigma=sigma, shield=self.shield, **safety)
         if key not in self._made:
-            self._made[key] = traffic_plan(self.road, g, w, self.k, key, *args, sigma=sigma)
+            self._made[key] = traffic_plan(self.road, g, w, self.k, key, *args, sigma=sigma, shield=self.shield,
+                                           **safety)
         return self._made[key]
