@@ -10,6 +10,7 @@ from torchstack.drive.planning.drives import run_episode
 from torchstack.drive.planning.plans import make_plan
 from torchstack.drive.planning.starts import PAPER_STARTS
 from torchstack.game.scenario import all_states, build_tables, move, state_index, state_of
+from torchstack.game.traffic import collisions
 
 hw = pytest.importorskip("torchstack.drive.envs.highway",
                          reason="highway-env is an optional extra: pip install -e '.[highway]'")
@@ -209,16 +210,48 @@ def test_the_papers_diagonal_pass_crashes_in_highway_env_and_the_swept_rule_says
     assert state_of(cfg.scenario, int(swept.next_state[x, 0, 4])) == (3, 0, 0)
 
 
+@pytest.mark.parametrize("what", ["obstacle", "parked car"])
+def test_a_lane_change_from_a_stop_before_an_obstacle_crashes_in_highway_env_and_the_swept_rule_says_so(what):
+    """SPEC 19's gap: from [7, 1, 2] stop (highway-env's car stops 1 m past its cell's centre), then right and
+    accelerate (either player doing either) next to an obstacle, or a parked car, at [8, 1]: highway-env crashes
+    in that step, and under lane_change = "swept" the game goes into [8, 1] (the old rule said [8, 0, 1])."""
+    cfg = load_config(None, [])  # the paper's road: obstacles [3, 0], [4, 1], [8, 1]
+    if what == "parked car":
+        cfg = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, obstacles=((3, 0), (4, 1)),
+                                                                    traffic=((8, 1, 0),)))
+    sc = dataclasses.replace(cfg.scenario, lane_change="swept")
+    tables = build_tables(dataclasses.replace(sc, traffic=()))
+    x = state_index(sc, (7, 1, 2))
+    stopped = int(tables.next_state[x, 5, 0])
+    assert state_of(sc, stopped) == (7, 1, 0)
+    for pair in ((4, 1), (1, 4)):
+        env = make(cfg, (7, 1, 2))
+        env.reset(seed=0)
+        _, _, _, _, info = env.step((5, 0))
+        assert not info["crashed"] and info["state"] == (7, 1, 0)
+        _, _, terminated, _, info = env.step(pair)
+        assert info["crashed"] and terminated, pair
+        if what == "obstacle":
+            assert state_of(sc, int(tables.next_state[stopped, pair[0], pair[1]])) == (8, 1, 0), pair
+        else:
+            assert bool(collisions(sc, 1)[stopped, pair[0], pair[1]]), pair
+    # the paper's rule (SPEC 2) is unchanged: it drives on to [8, 0, 1]
+    paper = build_tables(dataclasses.replace(sc, lane_change="paper", traffic=()))
+    assert state_of(sc, int(paper.next_state[stopped, 4, 1])) == (8, 0, 1)
+
+
 def test_the_swept_rule_is_spec_15s_by_brute_force():
     """Every (x, a, b) of a road with obstacles: under swept a lane change meets the nearest obstacle among
-    the target lane's and crossed lanes' cells p <= q <= p' and its own lane's p < q < p', and changes at
-    most one lane per cell it moves; without a lane change it is SPEC 2's move."""
+    the target lane's and crossed lanes' cells p <= q <= p' and its own lane's p < q < p' (from standstill,
+    v = 0, p < q <= p': SPEC 19's gap), and changes at most one lane per cell it moves; without a lane change
+    it is SPEC 2's move."""
     sc = dataclasses.replace(ScenarioConfig(), obstacles=((3, 0), (4, 1), (8, 1), (5, 2)), lane_change="swept")
     paper = build_tables(dataclasses.replace(sc, lane_change="paper"))
     swept = build_tables(sc)
     assert (paper.next_state != swept.next_state).any()
     obstacles = set(sc.obstacles)
     DV, DY = (0, 1, -1, 0, 0, 0), (0, 0, 0, 1, -1, 0)
+    from_standstill = 0  # lane changes from v = 0 that meet their own lane's p' (as [7, 1, 0] meets [8, 1])
     for s in range(sc.num_states):
         p, y, v = state_of(sc, s)
         if (p, y) in obstacles:
@@ -239,9 +272,11 @@ def test_the_swept_rule_is_spec_15s_by_brute_force():
                     continue
                 lanes = range(min(y, y2), max(y, y2) + 1)
                 met = sorted((q, abs(ln - y), ln) for q in range(p, p2 + 1) for ln in lanes if (q, ln) in obstacles
-                             and (p < q < p2 if ln == y else True))
+                             and ((p < q < p2 or (v == 0 and p < q == p2)) if ln == y else True))
                 want = (met[0][0], met[0][2], 0 if (met[0][0], met[0][2]) != (p2, y2) else v2) if met else (p2, y2, v2)
                 assert got == want, (p, y, v, a, b)
+                from_standstill += bool(met) and v == 0 and (met[0][0], met[0][2]) == (p2, y)
+    assert from_standstill > 0
 
 
 @pytest.mark.slow  # trains a small checkpoint, then drives in highway-env (about 60 s)

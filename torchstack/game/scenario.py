@@ -144,7 +144,7 @@ def move(config: ScenarioConfig, states: torch.Tensor, raw: bool, jumps: bool = 
         hp = torch.where(side, torch.full_like(hp, op), hp)
         hy = torch.where(side, torch.full_like(hy, oy), hy)
     if config.lane_change == "swept":  # SPEC 15: the cells a lane change sweeps (as measured in highway-env)
-        hp, hy, hit = swept_lane_change(config, p, y, p2, y2, hp, hy, hit)
+        hp, hy, hit = swept_lane_change(config, p, y, v, p2, y2, hp, hy, hit)
     v2 = torch.where(hit, torch.zeros_like(v2), v2)
     return hp, hy, v2
 

@@ -9,7 +9,10 @@ on tensors ``[S, mL, mF]`` of every (x, a, b):
   still: it cannot drive sideways; at 5 m/s it does not cross two lanes in a second);
 * :func:`swept_lane_change` -- a lane change from p to p' meets the first obstacle, nearest first (by
   position, then by lane from its own), among the target lane's and the crossed lanes' cells
-  p <= q <= p' and its own lane's p < q < p', and stops there at speed 0.
+  p <= q <= p' and its own lane's p < q < p' -- from standstill (v = 0) p < q <= p' -- and stops there at
+  speed 0. (From standstill: a car that has just stopped stands up to a metre past its cell's centre in
+  highway-env, and a lane change from there clips an obstacle in its own lane's next cell,
+  ``experiments/swept_standstill.py``; SPEC 19.)
 
 The vehicles' part (SPEC 14's collisions) is :func:`torchstack.game.traffic.collisions`'.
 """
@@ -25,15 +28,16 @@ def at_most_one_lane_per_cell(dy: torch.Tensor, v2: torch.Tensor) -> torch.Tenso
     return torch.minimum(torch.maximum(dy, -v2), v2)
 
 
-def swept_lane_change(config: ScenarioConfig, p, y, p2, y2, hp, hy, hit):
+def swept_lane_change(config: ScenarioConfig, p, y, v, p2, y2, hp, hy, hit):
     """``(hp, hy, hit)``: the cell each move ends in (``hp``, ``hy``: where SPEC 2's step 4 left it) and
     whether it was stopped short of (p', y'), with the first obstacle a lane change sweeps (module
-    docstring) for the moves that met none before. All ``[S, mL, mF]``."""
+    docstring) for the moves that met none before. All ``[S, mL, mF]`` (``v``: the speed before the move)."""
     lo, hi = torch.minimum(y, y2), torch.maximum(y, y2)
     best = torch.full_like(p2, config.positions * (config.lanes + 1))  # rank of the obstacle met: p first, then lane
+    own_end = torch.where(v == 0, p2 + 1, p2)  # its own lane up to p' (exclusive); from standstill p' too
     for op, oy in config.obstacles:
         rank = op * (config.lanes + 1) + (y - oy).abs()
-        ahead = torch.where(oy == y, (p < op) & (op < p2), (p <= op) & (op <= p2))  # its own lane: strictly between
+        ahead = torch.where(oy == y, (p < op) & (op < own_end), (p <= op) & (op <= p2))
         met = ~hit & (y2 != y) & ahead & (lo <= oy) & (oy <= hi) & (rank < best)
         best = torch.where(met, rank, best)
         hp = torch.where(met, torch.full_like(hp, op), hp)

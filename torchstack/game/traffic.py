@@ -9,8 +9,8 @@ to the game, for every (x, a, b) of one stage (``[S, mL, mF]``; the stage axis f
   lane and [min(p, p'), max(p, p')] meets [q, q + v] (she drives into it, it drives into her, or
   they pass through each other), or where she crosses its lane sideways within [q, q + v] (under
   ``lane_change = "swept"`` also where she leaves its lane and it is ahead of p up to p', SPEC 15: a car
-  4 m long in the cell ahead is clipped by a lane change from standstill in highway-env, an obstacle
-  2 m long is not). A
+  4 m long parked in the cell ahead is clipped in highway-env by a lane change at every speed, an
+  obstacle 2 m long only by one from standstill, :mod:`torchstack.game.swept`). A
   collision ends the episode (the DP's continuation there is 0: ``alive`` False).
 * :func:`traffic_utility` -- what the vehicles cost at a stage under coefficients w: the obstacle
   term f2 of SPEC 3 at each vehicle's next position q + v, and at a collision c3 plus the value of
