@@ -258,10 +258,13 @@ class TorchstackHighwayEnv(AbstractEnv):
         ego = self.vehicle
         if not ego.crashed:
             return None
-        for other in (*self.road.objects, *self.road.vehicles):
-            if other is not ego and getattr(other, "crashed", False):
-                p, y, _ = self._cell(other)
-                return (p, y), "an obstacle" if isinstance(other, Obstacle) else "a vehicle"
+        solid = [o for o in (*self.road.objects, *self.road.vehicles) if o is not ego and getattr(o, "solid", True)]
+        hit = [o for o in solid if getattr(o, "crashed", False)]
+        if not hit and solid:  # highway-env crashes a car on a predicted overlap too, marking only the car: the nearest
+            hit = [min(solid, key=lambda o: float(np.linalg.norm(o.position - ego.position)))]
+        if hit:
+            p, y, _ = self._cell(hit[0])
+            return (p, y), "an obstacle" if isinstance(hit[0], Obstacle) else "a vehicle"
         return self._cell(ego)[:2], "the road's edge"
 
     def _info(self, obs, action=None) -> dict:
