@@ -13,7 +13,6 @@ docs/pilot.md: a pilot study.
 """
 import importlib
 import os
-import sys
 
 import torch
 
@@ -58,17 +57,6 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def has_display() -> bool:
-    """Whether a window can be shown: an X or Wayland display on Linux and the BSDs (SDL's ``dummy`` driver
-    shows nothing), else the platform's own."""
-    driver = os.environ.get("SDL_VIDEODRIVER", "")
-    if driver == "dummy":
-        return False
-    if sys.platform.startswith(("linux", "freebsd", "openbsd", "netbsd")) and driver in ("", "x11", "wayland"):
-        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-    return True
-
-
 def main(argv=None):
     args = parse_args(argv)
     torch.set_default_dtype(torch.float64)
@@ -77,6 +65,7 @@ def main(argv=None):
     from torchstack.cli import read_keys
     from torchstack.drive.pilot import PersonDrive, meta_digest, online_assistant
     from torchstack.drive.pilot.session import run_person_drive
+    from torchstack.drive.pilot.window import has_display
     from torchstack.drive.planning import start_of
     from torchstack.game.scenario import state_of
     from torchstack.learn.models import driver_model

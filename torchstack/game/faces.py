@@ -12,7 +12,7 @@ whole simplex, and no candidate or trial point ever leaves F:
 2. **strong Stackelberg strategies** (from ``lp_from``): the linear programs on F (a forbidden action's
    column never enters the basis, :func:`~torchstack.game.stackelberg_lp.stackelberg_lp_optima`), nudged
    toward F's centre (:func:`nudge_on_face`);
-3. **refinement**: every trial point is projected onto F (:func:`~torchstack.game.solver.project_simplex`
+3. **refinement**: every trial point is projected onto F (:func:`~torchstack.game.faces.project_simplex`
    with ``allowed``: a forbidden coordinate enters the projection as -inf and leaves it exactly 0); the
    face steps and the Newton steps move only the free coordinates (u_a > 0) of a point of F, so they stay
    on F; the compiled refinement projects the same way (:mod:`torchstack.game.refine_kernel`).

@@ -65,7 +65,7 @@ def _objective(A, B, u, lam, z, y):
 @_jit()
 def _project(v, out, s, face):
     """Euclidean projection of ``v [n]`` onto the simplex into ``out``, coordinates <= FACE_ZERO set to 0
-    (as :func:`torchstack.game.solver.project_simplex` then the refinement's clean-up); onto the face of
+    (as :func:`torchstack.game.faces.project_simplex` then the refinement's clean-up); onto the face of
     the coordinates where ``face`` is True (the others enter as -inf and leave 0, SPEC 19's shield)."""
     n = v.shape[0]
     for i in range(n):  # insertion sort, descending

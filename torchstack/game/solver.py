@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import torch
 
 from ..config import SOLVER_KERNELS
-from .faces import face_rows, floor_off_face, floor_unused, nudge_on_face, on_face, project_simplex  # noqa: F401
-from .grid import (  # noqa: F401  (default_resolution: imported from here by callers)
+from .faces import face_rows, floor_off_face, floor_unused, nudge_on_face, on_face, project_simplex
+from .grid import (
     basin_candidates,
     default_resolution,
     grid_neighbours,

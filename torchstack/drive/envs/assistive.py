@@ -53,7 +53,7 @@ from ...game.layouts import Road, driver_coefficients, leader_coefficients
 from ...game.scenario import Tables, build_tables
 from ..planning.starts import (
     start_of,
-    start_states,  # noqa: F401  (the env's names since issue 13)
+    start_states,
 )
 from ..render import new_figure, render_frame, render_text
 from .responses import (

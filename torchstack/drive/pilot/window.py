@@ -8,6 +8,7 @@ is the display and her keys."""
 from __future__ import annotations
 
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -20,6 +21,17 @@ OBSTACLE, GOAL, CAR, VEHICLE, TRAIL = (60, 60, 66), (240, 196, 40), (38, 110, 22
 ACCENT, GOOD, BAD = (160, 70, 10), (20, 130, 60), (190, 30, 30)
 OUTCOMES = {"goal": "reached the goal", "crash": "crashed", "limit": "stopped at the step limit",
             "quit": "ended by her (Esc)", "script": "ended: the key file ran out"}
+
+
+def has_display() -> bool:
+    """Whether a window can be shown: an X or Wayland display on Linux and the BSDs (SDL's ``dummy`` driver
+    shows nothing), else the platform's own."""
+    driver = os.environ.get("SDL_VIDEODRIVER", "")
+    if driver == "dummy":
+        return False
+    if sys.platform.startswith(("linux", "freebsd", "openbsd", "netbsd")) and driver in ("", "x11", "wayland"):
+        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    return True
 
 
 def require_pygame():
