@@ -18,7 +18,6 @@ from ..config import SOLVER_KERNELS
 from .faces import face_rows, floor_off_face, floor_unused, nudge_on_face, on_face, project_simplex
 from .grid import (
     basin_candidates,
-    default_resolution,
     grid_neighbours,
     grid_screen,
     tie_key,
