@@ -441,16 +441,17 @@ def distributed_column(args):
 
 
 def env_throughput(steps: int = 200_000, figure: str | None = None) -> dict:
-    """Steps/s of the gymnasium environment (torchstack/drive/env.py) for random actions on one thread:
+    """Steps/s of the gymnasium environment (torchstack/drive/envs/) for random actions on one thread:
     the env itself, through ``gymnasium.make`` (with its checker wrappers), gymnasium's SyncVectorEnv
     of 16 envs, and the numpy vector form for batches of 16 and 256 drivers; and the time of one
     announcement (the driver's best-response DP). Optionally a bar chart of the steps/s."""
     import gymnasium
     import numpy as np
 
-    import torchstack.drive.envs.assistive as tenv
+    import torchstack.drive.envs as tenv
+    from torchstack.game.scenario import build_tables
     torch.set_num_threads(1)
-    tables = tenv.build_tables()
+    tables = build_tables()
 
     def single(env, n):
         env.reset(seed=0)
@@ -584,7 +585,7 @@ def main():
     p.add_argument("--dist-point", help=argparse.SUPPRESS)
     p.add_argument("--tmp", default="/tmp")
     p.add_argument("--traffic", action="store_true", help="the planning step among traffic as the road grows (SPEC 14)")
-    p.add_argument("--env", action="store_true", help="steps/s of the gymnasium environment (torchstack/drive/env.py)")
+    p.add_argument("--env", action="store_true", help="steps/s of the gymnasium environment (torchstack/drive/envs/)")
     p.add_argument("--env-steps", type=int, default=200_000, help="random steps timed per env variant (--env)")
     p.add_argument("--env-figure", help="with --env: save a bar chart of the steps/s to this PNG")
     args = p.parse_args()

@@ -24,12 +24,13 @@ import torch  # noqa: E402
 def warm_solve(A, B, lam, start, options, cold, check_resolution=4):
     """Refine ``start [n, mL]`` on the instances ``A, B [n, mL, mF]``; cold solve where a point
     of the coarse grid is better than the refined start. Returns (value [n], strategy [n, mL])."""
+    import torchstack.game.grid as grids
     import torchstack.game.solver as game
     mL = A.shape[1]
     fu = game.objective_columns(A, B, start.unsqueeze(-1), lam).squeeze(-1)
     u, fu = game.refine_candidates(A, B, start, fu, lam, options)
-    grid = game._grid_points(mL, check_resolution).to(A.dtype)
-    beaten = game._grid_values(A, B, grid, lam).amax(-1) > fu + options.tolerance * fu.abs().clamp(min=1.0)
+    grid = grids._grid_points(mL, check_resolution).to(A.dtype)
+    beaten = grids._grid_values(A, B, grid, lam).amax(-1) > fu + options.tolerance * fu.abs().clamp(min=1.0)
     if beaten.any():
         fu[beaten], u[beaten] = cold(A[beaten], B[beaten], lam, options)
     return fu, u, int(beaten.sum())
@@ -42,12 +43,12 @@ def main():
     torch.set_default_dtype(torch.float64)
     import torchstack.game.fse as game
     import torchstack.learn.meta as meta
-    from torchstack.config import Config
+    from torchstack.config import load_config
     from torchstack.game.scenario import build_tables
     from torchstack.learn.data import TreeIndex
     from torchstack.training import fresh_state, load_or_generate_data, sample_batch, training_pool
 
-    config = Config()
+    config = load_config(None, ["train.model=tabular"])  # Alg. 1 on the tabular utility (meta.meta_iteration)
     tables = build_tables(config.scenario)
     records, _, _ = load_or_generate_data(config, tables)
     state = fresh_state(config, tables)
@@ -78,7 +79,7 @@ def main():
             last[key] = u
         return v, u  # training itself follows the cold solver
 
-    meta.follower_stage.__globals__["solve_leader"] = both
+    game.follower_stage.__globals__["solve_leader"] = both  # the DP's stage solves (game.fse)
     try:
         g = state.params
         for it in range(args.iters):
@@ -92,7 +93,7 @@ def main():
                       f"ms per stage solve: cold {1000 * acc['cold_s'] / n:.1f}, warm {1000 * acc['warm_s'] / n:.1f}",
                       flush=True)
     finally:
-        meta.follower_stage.__globals__["solve_leader"] = cold
+        game.follower_stage.__globals__["solve_leader"] = cold
 
 
 if __name__ == "__main__":

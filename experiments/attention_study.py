@@ -6,11 +6,12 @@
     python experiments/attention_study.py --seeds 0,1,2,3,4 --sweep 3,10,30,100   # adapt.engagement_alpha
 
 For each seed s and each ``train.engagement`` (``fixed``: the planner assumes the scenario's sigma for
-everyone; ``learned``: it learns s_t, meta and adapted), ``train.py --config configs/attention.toml --seed s``
-and ``evaluate.py --starts all`` (adapted, meta, the oracle that knows her sigma, driver-only). The report
-prints, per type, success and regret (mean per drive against that oracle, +- s.e. over seeds), and the
+everyone; ``learned``: it learns s_t, meta and adapted), what ``train.py --config configs/attention.toml --seed s``
+and ``evaluate.py --starts all`` do (adapted, meta, the oracle that knows her sigma, driver-only), through the
+package's API (:func:`torchstack.runs.train_checkpoint`, :func:`torchstack.evaluation.evaluate_checkpoint`).
+The report prints, per type, success and regret (mean per drive against that oracle, +- s.e. over seeds), and the
 adapted s_t beside her sigma (mean over seeds, and the largest distance |s_t - sigma_t| of any seed).
-Each run is a pair of subprocesses; finished runs are skipped, so the study resumes.
+Each run trains and evaluates in this process; finished runs are skipped, so the study resumes.
 
 ``--online D``: for each seed's checkpoints, D online drives in a row per type (``evaluate.py --schemes
 online,meta --drives D``, SPEC 12: the assistant learns from her answers at every step; with the learned
@@ -25,20 +26,28 @@ import argparse
 import json
 import math
 import os
-import subprocess
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)  # this checkout's package, as the commands it ran before (PYTHONPATH=ROOT)
 MODES = ("fixed", "learned")
 SCHEMES = ("adapted", "meta", "oracle", "driver-only")
 NAMES = {1: "attentive (every stage)", 2: "the paper's sigma", 3: "distracted (once)"}
 
 
-def run(cmd):
-    env = dict(os.environ, PYTHONPATH=ROOT)
-    r = subprocess.run([sys.executable, *cmd], cwd=ROOT, env=env, capture_output=True, text=True)
-    if r.returncode:
-        raise SystemExit(f"{' '.join(cmd)} failed:\n{r.stderr[-2000:]}")
+def _train(ckpt: str, seed: int, mode: str, out: str) -> None:
+    """``train.py --config configs/attention.toml --set train.engagement=MODE --seed S`` into ``ckpt``."""
+    from torchstack.runs import run_config, train_checkpoint
+    config = run_config(os.path.join(ROOT, "configs", "attention.toml"), [f"train.engagement={mode}"], seed=seed)
+    status = train_checkpoint(config, ckpt, logdir=os.path.join(out, "runs"), data_dir=os.path.join(out, "data"))
+    if status:
+        raise SystemExit(f"attention_study: training {ckpt} failed (exit status {status})")
+
+
+def _evaluate(ckpt: str, out: str, folder: str, **options) -> None:
+    """``evaluate.py --ckpt CKPT --data-dir OUT/data --out FOLDER`` with ``options`` (its figures too)."""
+    from torchstack.evaluation import evaluate_checkpoint
+    evaluate_checkpoint(ckpt, data_dir=os.path.join(out, "data"), out=folder, figures=True, **options)
 
 
 def one(seed: int, mode: str, out: str, train_only: bool = False) -> None:
@@ -46,19 +55,19 @@ def one(seed: int, mode: str, out: str, train_only: bool = False) -> None:
     if os.path.isfile(os.path.join(folder, "results.json")):
         return
     ckpt = os.path.join(out, f"{mode}-s{seed}.pt")
-    conf = ["--config", os.path.join(ROOT, "configs", "attention.toml"), "--set", f"train.engagement={mode}"]
-    data = os.path.join(out, "data")
     if not os.path.isfile(ckpt):
-        run(["train.py", *conf, "--seed", str(seed), "--ckpt", ckpt, "--logdir", os.path.join(out, "runs"),
-             "--data-dir", data, "--no-progress"])
+        _train(ckpt, seed, mode, out)
     if train_only:
         return
+    from tqdm import tqdm
+
     from torchstack.config import (
         AdaptConfig,  # today's default step on s_t (a checkpoint keeps the one it was made with)
     )
-    run(["evaluate.py", "--ckpt", ckpt, "--data-dir", data, "--out", folder, "--starts", "all",
-         "--schemes", ",".join(SCHEMES), "--set", f"adapt.engagement_alpha={AdaptConfig().engagement_alpha:g}"])
-    print(f"{mode} seed {seed}: done", flush=True)
+    _evaluate(ckpt, out, folder, starts="all", schemes=list(SCHEMES),
+              overrides=[f"adapt.engagement_alpha={AdaptConfig().engagement_alpha:g}"])
+    tqdm.write(f"{mode} seed {seed}: done")
+    sys.stdout.flush()
 
 
 def online(seed: int, mode: str, out: str, drives: int) -> None:
@@ -67,9 +76,11 @@ def online(seed: int, mode: str, out: str, drives: int) -> None:
     if os.path.isfile(os.path.join(folder, "results.json")):
         return
     one(seed, mode, out, train_only=True)
-    run(["evaluate.py", "--ckpt", os.path.join(out, f"{mode}-s{seed}.pt"), "--data-dir", os.path.join(out, "data"),
-         "--out", folder, "--schemes", "online,meta", "--drives", str(drives), "--seed", str(seed)])
-    print(f"{mode} seed {seed}: {drives} online drives per type done", flush=True)
+    from tqdm import tqdm
+    _evaluate(os.path.join(out, f"{mode}-s{seed}.pt"), out, folder, schemes=["online", "meta"], drives=drives,
+              seed=seed)
+    tqdm.write(f"{mode} seed {seed}: {drives} online drives per type done")
+    sys.stdout.flush()
 
 
 def report_online(seeds, out, drives) -> str:
@@ -255,23 +266,25 @@ def main():
     p.add_argument("--figure", help="with --report: also draw the adapted s_t against sigma to this PNG")
     p.add_argument("--online", type=int, help="D online drives in a row per type from each checkpoint")
     args = p.parse_args()
+    import torch
+    from tqdm import tqdm
+    torch.set_default_dtype(torch.float64)  # as the package's commands compute (training, evaluation, the sweep)
     seeds = [int(s) for s in args.seeds.split(",")]
+    runs = [(s, mode) for s in seeds for mode in args.modes.split(",")]
     os.makedirs(args.out, exist_ok=True)
     if args.online:
-        for s in seeds if not args.report else ():
-            for mode in args.modes.split(","):
-                online(s, mode, args.out, args.online)
+        for s, mode in tqdm(runs if not args.report else [], desc="attention_study online", unit="run"):
+            online(s, mode, args.out, args.online)
         print(report_online(seeds, args.out, args.online))
         return
     if args.sweep:
-        for s in seeds:
+        for s in tqdm(seeds, desc="attention_study training", unit="run"):
             one(s, "learned", args.out, train_only=True)
         print(sweep(seeds, [float(a) for a in args.sweep.split(",")], args.out))
         return
     if not args.report:
-        for s in seeds:
-            for mode in args.modes.split(","):
-                one(s, mode, args.out, args.train_only)
+        for s, mode in tqdm(runs, desc="attention_study", unit="run"):
+            one(s, mode, args.out, args.train_only)
     print(report(seeds, args.out))
     if args.figure:
         figure(seeds, args.out, args.figure)

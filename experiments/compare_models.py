@@ -2,12 +2,13 @@
 """The driver models side by side, several seeds, both goal semantics, every start state.
 
 ``python experiments/compare_models.py --seeds 5`` runs, for each model (tabular, features,
-residual), goal semantics and seed (768432 + s), the package's own commands::
+residual), goal semantics and seed (768432 + s), what the package's own commands do, through its API
+(:func:`torchstack.runs.train_checkpoint`, :func:`torchstack.evaluation.evaluate_checkpoint`)::
 
     python train.py --set train.model=M --set goal_reward=G --seed S --ckpt OUT/M-G-sS/meta.pt
     python evaluate.py --ckpt OUT/M-G-sS/meta.pt --starts all --no-figures --out OUT/M-G-sS
 
-``--set KEY=VALUE`` (repeatable) is passed on to train.py (e.g. a residual penalty to compare);
+``--set KEY=VALUE`` (repeatable) is passed on to the training (e.g. a residual penalty to compare);
 
 (a run whose results.json exists is not repeated); the model ``tabular+offsets`` evaluates the
 tabular checkpoint with ``--offsets-from`` the features checkpoint of the same seed (both must have
@@ -17,10 +18,10 @@ accumulated reward and regret against the oracle, and how often adapted and orac
 reaching the goal. ``--config`` runs another scenario; ``--report-only`` only aggregates.
 """
 import argparse
+import contextlib
 import glob
 import json
 import os
-import subprocess
 import sys
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
@@ -34,39 +35,52 @@ def runs(args):
                 yield model, goal, s, os.path.join(args.out, f"{model}-{goal}-s{s}")
 
 
+def run(args):
+    """Train and evaluate every run whose results.json is missing (a progress bar over them)."""
+    import torch
+    from tqdm import tqdm
+    from tqdm.contrib import DummyTqdmFile
+
+    from torchstack.evaluation import evaluate_checkpoint
+    from torchstack.runs import run_config, train_checkpoint
+    torch.set_default_dtype(torch.float64)
+    todo = [r for r in runs(args) if not os.path.isfile(os.path.join(r[3], "results.json"))]
+    for model, goal, s, folder in tqdm(todo, desc="compare_models", unit="run"):
+        ck = os.path.join(folder, "meta.pt")
+        if model == "tabular+offsets":
+            pair = [os.path.join(args.out, f"{m}-{goal}-s{s}", "meta.pt") for m in ("tabular", "features")]
+            evaluate_checkpoint(pair[0], config_file=args.config, data_dir=args.data_dir, offsets_from=pair[1],
+                                starts="all", out=folder, progress=True)
+            tqdm.write(f"done: {folder}")
+            sys.stdout.flush()
+            continue
+        config = run_config(args.config, [*args.set, f"train.model={model}", f"goal_reward={goal}"],
+                            seed=args.base_seed + s)
+        with contextlib.redirect_stdout(DummyTqdmFile(sys.stdout)):  # the training's report, above the bar
+            status = train_checkpoint(config, ck, logdir=os.path.join(folder, "runs"), data_dir=args.data_dir,
+                                      quiet=False)
+        if status:
+            raise SystemExit(f"compare_models: training {ck} failed (exit status {status})")
+        evaluate_checkpoint(ck, config_file=args.config, data_dir=args.data_dir, starts="all", out=folder,
+                            progress=True)
+        tqdm.write(f"done: {folder}")
+        sys.stdout.flush()
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--models", default="tabular,features,residual")
     p.add_argument("--goals", default="arrival")
-    p.add_argument("--set", action="append", default=[], help="KEY=VALUE passed on to train.py")
+    p.add_argument("--set", action="append", default=[], help="KEY=VALUE passed on to the training (train.py's --set)")
     p.add_argument("--config", help="scenario file (default: the paper's scenario)")
     p.add_argument("--base-seed", type=int, default=768432)
     p.add_argument("--out", default="experiments/out/compare")
     p.add_argument("--data-dir", default="data")
     p.add_argument("--report-only", action="store_true")
     args = p.parse_args(argv)
-    cfg = ["--config", args.config] if args.config else []
     if not args.report_only:
-        for model, goal, s, folder in runs(args):
-            if os.path.isfile(os.path.join(folder, "results.json")):
-                continue
-            ck = os.path.join(folder, "meta.pt")
-            common = [*cfg, "--data-dir", args.data_dir]
-            if model == "tabular+offsets":
-                pair = [os.path.join(args.out, f"{m}-{goal}-s{s}", "meta.pt") for m in ("tabular", "features")]
-                subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--ckpt", pair[0], *common,
-                                "--offsets-from", pair[1], "--starts", "all", "--no-figures", "--out", folder],
-                               check=True, stdout=subprocess.DEVNULL)
-                print(f"done: {folder}", flush=True)
-                continue
-            extra = [x for kv in args.set for x in ("--set", kv)]
-            subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *common, *extra, "--set", f"train.model={model}",
-                            "--set", f"goal_reward={goal}", "--seed", str(args.base_seed + s), "--ckpt", ck,
-                            "--logdir", os.path.join(folder, "runs"), "--no-progress"], check=True)
-            subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--ckpt", ck, *common, "--starts", "all",
-                            "--no-figures", "--out", folder], check=True, stdout=subprocess.DEVNULL)
-            print(f"done: {folder}", flush=True)
+        run(args)
     print(report(args))
     return 0
 

@@ -12,13 +12,16 @@ person's drives are recorded through the recording code (one file per person). T
 * ``evaluate.py --starts all --schemes adapted`` adapts each meta model to each type on her trees (the same
   trees for both: the two checkpoints have the same config) and drives her from every start.
 
+(each as the command does it, in this process: :func:`torchstack.runs.run_drives`,
+:func:`torchstack.runs.train_checkpoint`, :func:`torchstack.evaluation.evaluate_checkpoint`)
+
 Prints per type the coefficient error ||w_eff - w_eff,true|| of the meta and adapted models and the adapted
 model's success rate, for both. ``python experiments/drives_vs_trees.py --out experiments/out/drives_vs_trees``
 """
 import argparse
+import contextlib
+import io
 import json
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -26,6 +29,7 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's package, as the commands it ran before (PYTHONPATH=ROOT)
 
 
 def record(out: Path, people: int, drives: int, max_steps: int | None, first: int, seed: int) -> dict:
@@ -70,11 +74,18 @@ def decisions_per_tree(seed: int) -> float:
     return float(decide.sum()) / (20 * config.scenario.num_types)
 
 
-def command(*args) -> None:
-    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
-    r = subprocess.run([sys.executable, *map(str, args)], cwd=ROOT, env=env, capture_output=True, text=True)
-    if r.returncode:
-        sys.exit(f"{' '.join(map(str, args))} failed:\n{r.stderr[-2000:]}")
+def train(config, ckpt: Path, out: Path, drives: Path | None = None) -> None:
+    """``train.py`` (with ``--drives DIR``: from the recordings in ``drives``) into ``ckpt``, its logs in OUT/runs and
+    its trees in OUT/data; what it prints is dropped."""
+    from torchstack.runs import RunOptions, run_drives, train_checkpoint
+    if drives is None:
+        status = train_checkpoint(config, str(ckpt), logdir=str(out / "runs"), data_dir=str(out / "data"))
+    else:
+        with contextlib.redirect_stdout(io.StringIO()):  # run_drives reports what it read and learned
+            status = run_drives(RunOptions(str(ckpt), str(out / "runs"), str(out / "data"), no_progress=True,
+                                           drives=str(drives)), config, "cpu")
+    if status:
+        sys.exit(f"drives_vs_trees: training {ckpt} failed (exit status {status})")
 
 
 def main():
@@ -103,16 +114,17 @@ def main():
     print(f"recorded {sum(rows.values())} rows in {t_rec:.0f} s; per type {dict((k + 1, n) for k, n in rows.items())}; "
           f"{per_tree:.1f} decisions per tree -> {pool} trees per type ({pool * per_tree:.0f} decisions), "
           f"train.trees_per_type = {trees}, train_trees {train_trees}, test_trees {test_trees}")
-    sets = ["--set", f"train.trees_per_type={trees}", "--set", f"train.train_trees={train_trees}",
-            "--set", f"train.test_trees={test_trees}", "--seed", args.seed, "--no-progress", "--logdir",
-            out / "runs", "--data-dir", out / "data"]
+    from torchstack.evaluation import evaluate_checkpoint
+    from torchstack.runs import run_config
+    config = run_config(None, [f"train.trees_per_type={trees}", f"train.train_trees={train_trees}",
+                               f"train.test_trees={test_trees}"], seed=args.seed)
     results = {}
-    for name, extra in (("drives", ["--drives", out / "drives"]), ("trees", [])):
+    for name, drives in (("drives", out / "drives"), ("trees", None)):
         t = time.time()
-        command("train.py", *extra, *sets, "--ckpt", out / f"{name}.pt")
+        train(config, out / f"{name}.pt", out, drives)
         t_train = time.time() - t
-        command("evaluate.py", "--ckpt", out / f"{name}.pt", "--schemes", "adapted", "--starts", "all",
-                "--no-figures", "--out", out / f"eval_{name}", "--data-dir", out / "data")
+        evaluate_checkpoint(str(out / f"{name}.pt"), schemes=["adapted"], starts="all", out=str(out / f"eval_{name}"),
+                            data_dir=str(out / "data"))
         results[name] = json.loads((out / f"eval_{name}" / "results.json").read_text())
         print(f"{name}: train {t_train:.0f} s, evaluate {time.time() - t - t_train:.0f} s")
     report(results)

@@ -2,8 +2,9 @@
 """The assistant in highway-env (SPEC 15, issue 27): success, crashes, time, her utility and the
 abstraction's mismatch, under the swept lane-change rule and under SPEC 2's.
 
-For each scenario and seed it trains the default model with the package's own command (or reuses a
-checkpoint), then drives every type from a sample of starts in highway-env::
+For each scenario and seed it trains the default model as the package's own command does (or reuses a
+checkpoint), then drives every type from a sample of starts in highway-env, through the package's API
+(:func:`torchstack.runs.train_checkpoint`, :func:`torchstack.evaluation.evaluate_checkpoint`)::
 
     python train.py [--config CONFIG] --seed S --ckpt OUT/NAME/sS.pt --no-progress
     python evaluate.py --ckpt OUT/NAME/sS.pt --sim highway --starts STARTS --schemes adapted,meta,oracle,driver-only \\
@@ -21,7 +22,6 @@ import argparse
 import json
 import os
 import random
-import subprocess
 import sys
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
@@ -53,27 +53,34 @@ def runs(args):
 
 
 def run(args):
-    for name, s, rule, out in runs(args):
-        if os.path.exists(os.path.join(out, "results.json")):
-            continue
+    """Train (where its checkpoint is missing) and evaluate every run whose results.json is missing (a progress
+    bar over them)."""
+    import torch
+    from tqdm import tqdm
+
+    from torchstack.evaluation import evaluate_checkpoint
+    from torchstack.runs import run_config, train_checkpoint
+    torch.set_default_dtype(torch.float64)
+    todo = [r for r in runs(args) if not os.path.exists(os.path.join(r[3], "results.json"))]
+    for name, s, rule, out in tqdm(todo, desc="highway_study", unit="run"):
         cfg = SCENARIOS[name]
-        config = ["--config", cfg] if cfg else []
-        data = ["--data-dir", os.path.join(args.out, name, "data")]
+        data = os.path.join(args.out, name, "data")
         ck = os.path.join(args.out, name, f"s{s}.pt")
         if not os.path.exists(ck):
             part = ck + ".partial"
-            subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *config, "--seed", str(s), "--ckpt", part,
-                            "--no-progress", "--logdir", os.path.join(args.out, name, "runs"), *data], check=True,
-                           stdout=subprocess.DEVNULL)
+            status = train_checkpoint(run_config(cfg, seed=s), part, logdir=os.path.join(args.out, name, "runs"),
+                                      data_dir=data)
+            if status:
+                raise SystemExit(f"highway_study: training {part} failed (exit status {status})")
             os.replace(part, ck)
         if rule == "online":  # D drives in a row per type from seeded starts, learning online (SPEC 12)
-            how = ["--schemes", "online,adapted,meta,oracle", "--drives", str(args.online), "--seed", str(1000 + s)]
+            how = {"schemes": ["online", "adapted", "meta", "oracle"], "drives": args.online, "seed": 1000 + s}
+            sets = []
         else:
-            how = ["--starts", starts(cfg, args.starts_per_type, 1000 + s), "--schemes", SCHEMES,
-                   "--set", f"highway.lane_change={rule}"]
-        sets = [x for kv in args.set for x in ("--set", kv)]
-        subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--ckpt", ck, *config, "--sim", "highway",
-                        *how, *sets, "--no-figures", "--out", out, *data], check=True, stdout=subprocess.DEVNULL)
+            how = {"starts": starts(cfg, args.starts_per_type, 1000 + s), "schemes": SCHEMES.split(",")}
+            sets = [f"highway.lane_change={rule}"]
+        evaluate_checkpoint(ck, sim="highway", config_file=cfg, overrides=[*sets, *args.set], data_dir=data, out=out,
+                            progress=True, **how)
 
 
 def report(args):

@@ -2,8 +2,9 @@
 """Adaptation that never hurts (issue 29, item 4): the meta model, the adapted model and choices between them,
 per driver, over driver sets and seeds, from every start state.
 
-For each driver set (a scenario file) and seed s it trains the default model with the package's own command
-(or reuses the checkpoint), ``python train.py [--config CONFIG] --seed 768432+s --ckpt OUT/SET/sS.pt``, then for
+For each driver set (a scenario file) and seed s it trains the default model as the package's own command does
+(:func:`torchstack.runs.train_checkpoint`; or reuses the checkpoint),
+``python train.py [--config CONFIG] --seed 768432+s --ckpt OUT/SET/sS.pt``, then for
 every driver type adapts the meta model to her trees (Alg. 3, the package's defaults, one generator seeded with
 the scenario's seed, types in turn as ``evaluate.py`` does), plans with the meta, the adapted and her true
 utility (the oracle), and drives every start state (``evaluate.py --starts all``'s: off the obstacles and the
@@ -30,7 +31,6 @@ import argparse
 import json
 import math
 import os
-import subprocess
 import sys
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
@@ -43,11 +43,16 @@ CHOICES = ("adapted", "meta", "guarded", "held-out")
 def train(args, name, s):
     ck = os.path.join(args.out, name, f"s{s}.pt")
     if not os.path.exists(ck):
-        cfg = ["--config", os.path.join(ROOT, SETS[name])] if SETS[name] else []
+        import torch
+
+        from torchstack.runs import run_config, train_checkpoint
+        torch.set_default_dtype(torch.float64)
+        cfg = os.path.join(ROOT, SETS[name]) if SETS[name] else None
         part = ck + ".partial.pt"
-        subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *cfg, "--seed", str(768432 + s), "--ckpt", part,
-                        "--no-progress", "--logdir", os.path.join(args.out, name, "runs"),
-                        "--data-dir", os.path.join(args.out, name, f"data{s}")], check=True, stdout=subprocess.DEVNULL)
+        status = train_checkpoint(run_config(cfg, seed=768432 + s), part, logdir=os.path.join(args.out, name, "runs"),
+                                  data_dir=os.path.join(args.out, name, f"data{s}"))
+        if status:
+            raise SystemExit(f"never_hurts_study: training {part} failed (exit status {status})")
         os.replace(part, ck)
     return ck
 
@@ -79,6 +84,7 @@ def study(args, name, s) -> dict:
     steps = config.step_limit
     plan = lambda g, k, sigma: make_plan(tables, g, k, solver, terminal=config.plan.terminal_value,  # noqa: E731
                                          terminal_stages=config.plan.terminal_stages, sigma=sigma)
+    from tqdm import tqdm
     out = {"set": name, "seed": s, "drivers": []}
     for k in range(sc.num_types):
         p_adapted = adapt_parameters(model, p_meta, pool.of_type(k), config.adapt, gen, solver)
@@ -106,9 +112,10 @@ def study(args, name, s) -> dict:
                                     "regret": float((truth["oracle"][0][starts] - v[starts]).mean()),
                                     "success": float(r[starts].double().mean())}
         out["drivers"].append(d)
-        print(f"{name} s{s} type {k + 1}: regret meta {d['meta']['regret']:.3f} adapted {d['adapted']['regret']:.3f}"
+        tqdm.write(f"{name} s{s} type {k + 1}: regret meta {d['meta']['regret']:.3f} adapted {d['adapted']['regret']:.3f}"
               f" | the adapted model expects {float(V[1, 1] - V[0, 1]):+.3f} of its plan against the meta plan, the meta"
-              f" model {float(V[1, 0] - V[0, 0]):+.3f}", flush=True)
+              f" model {float(V[1, 0] - V[0, 0]):+.3f}")
+        sys.stdout.flush()
     return out
 
 
@@ -196,14 +203,15 @@ def main(argv=None):
     args = p.parse_args(argv)
     args.kappas = [float(x) for x in args.kappas.split(",") if x.strip()]
     if not args.report_only:
-        for name in args.sets.split(","):
-            for s in range(args.seeds):
-                path = os.path.join(args.out, name, f"s{s}.json")
-                if not os.path.exists(path):
-                    res = study(args, name, s)
-                    with open(path + ".tmp", "w") as f:
-                        json.dump(res, f)
-                    os.replace(path + ".tmp", path)
+        from tqdm import tqdm
+        todo = [(name, s) for name in args.sets.split(",") for s in range(args.seeds)
+                if not os.path.exists(os.path.join(args.out, name, f"s{s}.json"))]
+        for name, s in tqdm(todo, desc="never_hurts_study", unit="run"):
+            path = os.path.join(args.out, name, f"s{s}.json")
+            res = study(args, name, s)
+            with open(path + ".tmp", "w") as f:
+                json.dump(res, f)
+            os.replace(path + ".tmp", path)
     report(args)
 
 

@@ -4,7 +4,8 @@
 The four-lane scenario (``configs/four_lanes.toml``) lengthened to P positions: the same lanes,
 types, horizon and decision indicator, its four obstacles repeated every 12 positions, the goal at
 the far end [P-1, 3, 0]. For each variant (a driver model and its options), road length and seed
-it runs the package's own commands::
+it does what the package's own commands do, through its API (:func:`torchstack.runs.train_checkpoint`,
+:func:`torchstack.evaluation.evaluate_checkpoint`)::
 
     python train.py --config OUT/four_lanes_P.toml --set train.model=M [--set ...] --seed S --ckpt ...
     python evaluate.py --ckpt ... --schemes adapted,oracle --starts paper --no-figures --out ...
@@ -21,17 +22,17 @@ import argparse
 import glob
 import json
 import os
-import subprocess
 import sys
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 
 VARIANTS = {
-    "residual": ["--set", "train.model=residual"],
-    "features": ["--set", "train.model=features"],
-    "features-no-trust-region": ["--set", "train.model=features", "--set", "train.trust_region=0"],
+    "residual": ["train.model=residual"],
+    "features": ["train.model=features"],
+    "features-no-trust-region": ["train.model=features", "train.trust_region=0"],
 }
+"""Each variant's config overrides (``KEY=VALUE``, train.py's ``--set``)."""
 
 
 def road_config(P: int) -> str:
@@ -74,20 +75,31 @@ def main(argv=None):
         with open(os.path.join(args.out, f"four_lanes_{P}.toml"), "w") as f:
             f.write(road_config(P))
     if not args.report_only:
-        for variant, P, s, folder in runs(args):
-            if os.path.isfile(os.path.join(folder, "results.json")):
-                continue
-            cfg = ["--config", os.path.join(args.out, f"four_lanes_{P}.toml"), "--data-dir", args.data_dir]
-            ck = os.path.join(folder, "meta.pt")
-            subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *cfg, *VARIANTS[variant], "--seed",
-                            str(args.base_seed + s), "--ckpt", ck, "--logdir", os.path.join(folder, "runs"),
-                            "--no-progress"], check=True, stdout=subprocess.DEVNULL)
-            subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--ckpt", ck, *cfg, "--schemes",
-                            "adapted,oracle", "--starts", "paper", "--no-figures", "--out", folder], check=True,
-                           stdout=subprocess.DEVNULL)
-            print(f"done: {folder}", flush=True)
+        run(args)
     print(report(args))
     return 0
+
+
+def run(args):
+    """Train and evaluate every run whose results.json is missing (a progress bar over them)."""
+    import torch
+    from tqdm import tqdm
+
+    from torchstack.evaluation import evaluate_checkpoint
+    from torchstack.runs import run_config, train_checkpoint
+    torch.set_default_dtype(torch.float64)
+    todo = [r for r in runs(args) if not os.path.isfile(os.path.join(r[3], "results.json"))]
+    for variant, P, s, folder in tqdm(todo, desc="road_length_study", unit="run"):
+        cfg = os.path.join(args.out, f"four_lanes_{P}.toml")
+        ck = os.path.join(folder, "meta.pt")
+        status = train_checkpoint(run_config(cfg, VARIANTS[variant], seed=args.base_seed + s), ck,
+                                  logdir=os.path.join(folder, "runs"), data_dir=args.data_dir)
+        if status:
+            raise SystemExit(f"road_length_study: training {ck} failed (exit status {status})")
+        evaluate_checkpoint(ck, config_file=cfg, data_dir=args.data_dir, schemes=["adapted", "oracle"],
+                            starts="paper", out=folder, progress=True)
+        tqdm.write(f"done: {folder}")
+        sys.stdout.flush()
 
 
 def _histories(args, variant, P):

@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """Driving among traffic and on layouts never seen (SPEC 14, issue 26): success, crashes, steps, regret.
 
-For each seed it runs the package's own commands on a scenario with traffic (default
-``configs/traffic.toml``)::
+For each seed it does what the package's own commands do, through its API
+(:func:`torchstack.runs.train_checkpoint`, :func:`torchstack.evaluation.evaluate_checkpoint`), on a scenario
+with traffic (default ``configs/traffic.toml``)::
 
     python train.py --config CONFIG --seed S [--set KEY=VALUE ...] --ckpt OUT/sS.pt --no-progress
     python evaluate.py --ckpt OUT/sS.pt --starts all --schemes adapted,meta,oracle,driver-only --no-figures --out OUT/sS
@@ -26,11 +27,11 @@ drives among the vehicles (SPEC 12); the report adds the mean regret over the se
     python experiments/traffic_study.py --seeds 5 --drives 10 --out experiments/out/traffic
 """
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
 import os
-import subprocess
 import sys
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
@@ -54,36 +55,46 @@ def schemes(args) -> str:
 
 
 def runs(args) -> list:
-    """``(checkpoint, output folder, evaluate's extra arguments)`` of every evaluation."""
+    """``(seed, checkpoint, output folder, evaluation's extra options)`` of every evaluation: the extra ``--set``
+    overrides (``KEY=VALUE``) and the drives in a row (or None)."""
     out = []
     here = [f"drives{args.drives}"] if args.drives else []
     layouts = unseen_layouts(args) if args.unseen else [None]
     for s in range(args.seeds):
         ck = os.path.join(args.out, f"s{s}.pt")
         for i, lay in enumerate(layouts):
-            extra = [] if lay is None else ["--set", f"obstacles={json.dumps([list(o) for o in lay.obstacles])}",
-                                            "--set", f"traffic={json.dumps([list(c) for c in lay.traffic])}"]
-            if args.drives:
-                extra = extra + ["--drives", str(args.drives)]
+            sets = [] if lay is None else [f"obstacles={json.dumps([list(o) for o in lay.obstacles])}",
+                                           f"traffic={json.dumps([list(c) for c in lay.traffic])}"]
+            extra = {"overrides": sets, "drives": args.drives or None}
             out.append((s, ck, os.path.join(args.out, f"s{s}", *([f"L{i}"] if lay is not None else []), *here), extra))
     return out
 
 
 def run(args):
-    common = ["--data-dir", os.path.join(args.out, "data")]
-    sets = [x for kv in args.set for x in ("--set", kv)]
-    for s, ck, out, extra in runs(args):
-        if os.path.exists(os.path.join(out, "results.json")) or (args.only and str(s) not in args.only.split(",")):
-            continue
+    """Train (where its checkpoint is missing) and evaluate every run whose results.json is missing (a progress
+    bar over them)."""
+    import torch
+    from tqdm import tqdm
+    from tqdm.contrib import DummyTqdmFile
+
+    from torchstack.evaluation import evaluate_checkpoint
+    from torchstack.runs import run_config, train_checkpoint
+    torch.set_default_dtype(torch.float64)
+    data = os.path.join(args.out, "data")
+    todo = [r for r in runs(args) if not os.path.exists(os.path.join(r[2], "results.json"))
+            and not (args.only and str(r[0]) not in args.only.split(","))]
+    for s, ck, out, extra in tqdm(todo, desc="traffic_study", unit="run"):
         if not os.path.exists(ck):  # trained under another name first: a killed run leaves no checkpoint here
             part = ck + ".partial"
-            subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--config", args.config, "--seed", str(s),
-                            *sets, "--ckpt", part, "--no-progress", "--logdir", os.path.join(args.out, "runs"),
-                            *common], check=True)
+            with contextlib.redirect_stdout(DummyTqdmFile(sys.stdout)):  # the training's report, above the bar
+                status = train_checkpoint(run_config(args.config, args.set, seed=s), part,
+                                          logdir=os.path.join(args.out, "runs"), data_dir=data, quiet=False)
+            if status:
+                raise SystemExit(f"traffic_study: training {part} failed (exit status {status})")
             os.replace(part, ck)
-        subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--ckpt", ck, "--config", args.config,
-                        *extra, "--starts", args.starts, "--schemes", schemes(args), "--no-figures", "--out", out, *common],
-                       check=True, stdout=subprocess.DEVNULL)
+        evaluate_checkpoint(ck, config_file=args.config, overrides=extra["overrides"], drives=extra["drives"],
+                            starts=args.starts, schemes=[x.strip() for x in schemes(args).split(",") if x.strip()], data_dir=data, out=out,
+                            progress=True)
 
 
 def mean_se(xs: list) -> tuple:

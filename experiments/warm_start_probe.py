@@ -30,6 +30,7 @@ def main(argv=None):
     from torchstack.config import AdaptConfig, OnlineConfig, PlanConfig
     from torchstack.drive.online.assistant import OnlineAssistant
     from torchstack.game import solver as S
+    from torchstack.game.grid import grid_screen
     from torchstack.game.scenario import build_tables, state_index
     from torchstack.learn.features import true_coefficients
     from torchstack.learn.models import driver_model
@@ -72,8 +73,8 @@ def main(argv=None):
             reached += int(ok.sum())
             short += (value - fw)[~ok].tolist()
             t0 = time.perf_counter()  # the guard: the grid screen; a row whose best grid point beats its warm answer
-            grid = S._grid_points(A2.shape[1], options.resolution or S.default_resolution(A2.shape[1])).to(A2)
-            flagged = S._grid_values(A2, B2, grid, lam).amax(-1) > fw + 1e-9 * fw.abs().clamp(min=1.0)
+            _, f_grid, _, _ = grid_screen(A2, B2, lam, options)  # the solver's step 1: every grid point's value
+            flagged = f_grid.amax(-1) > fw + 1e-9 * fw.abs().clamp(min=1.0)
             t_grid += time.perf_counter() - t0
             cold_rows += int(flagged.sum())
             guarded = torch.where(flagged, value, fw)  # flagged rows solved cold
