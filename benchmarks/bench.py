@@ -225,21 +225,26 @@ def paper(args, device):
         for name, v in side_by_side(fn, solvers if sequence else cold_solvers).items():
             out[key if name == "now" else f"{key}_{name}"] = v
 
-    record("meta_iteration_ms_second_order", lambda: meta_iteration_ms(config, tables, records, device, False, args.repeat),
+    record("meta_iteration_ms_second_order", lambda: meta_iteration_ms(config, tables, records, device, False,
+                                                                       args.repeat),
            True)
-    record("meta_iteration_ms_first_order", lambda: meta_iteration_ms(config, tables, records, device, True, args.repeat),
+    record("meta_iteration_ms_first_order", lambda: meta_iteration_ms(config, tables, records, device, True,
+                                                                      args.repeat),
            True)
     features = dataclasses.replace(config, train=dataclasses.replace(config.train, model="features"))
-    record("meta_iteration_ms_features", lambda: meta_iteration_ms(features, tables, records, device, False, args.repeat),
+    record("meta_iteration_ms_features", lambda: meta_iteration_ms(features, tables, records, device, False,
+                                                                   args.repeat),
            True)
     residual = dataclasses.replace(config, train=dataclasses.replace(config.train, model="residual"))
-    record("meta_iteration_ms_residual", lambda: meta_iteration_ms(residual, tables, records, device, False, args.repeat),
+    record("meta_iteration_ms_residual", lambda: meta_iteration_ms(residual, tables, records, device, False,
+                                                                   args.repeat),
            True)
     g = torch.Generator().manual_seed(0)
     for n in (90, 1000):
         A = 3 * torch.randn(n, 6, 6, generator=g).to(device)
         B = 3 * torch.randn(n, 6, 6, generator=g).to(device)
-        for name, v in side_by_side(lambda: timed(lambda: use_solver_fn()(A, B, 10.0), device, 3), cold_solvers).items():
+        for name, v in side_by_side(lambda: timed(lambda: use_solver_fn()(A, B, 10.0), device, 3),
+                                    cold_solvers).items():
             out[f"leader_subproblems_per_s_batch{n}" + ("" if name == "now" else f"_{name}")] = n / v
             if n == 1000:  # issue 30's name for the batch of 1,000
                 out["leader_solves_per_s" + ("" if name == "now" else f"_{name}")] = n / v
@@ -491,7 +496,8 @@ def env_throughput(steps: int = 200_000, figure: str | None = None) -> dict:
     t0 = time.perf_counter()
     for _ in range(20):
         env.announce(plan)
-    res = {"env_threads": torch.get_num_threads(), "env_steps_per_s": rows, "announce_ms": round((time.perf_counter() - t0) / 20 * 1e3, 3)}
+    res = {"env_threads": torch.get_num_threads(), "env_steps_per_s": rows,
+           "announce_ms": round((time.perf_counter() - t0) / 20 * 1e3, 3)}
     if figure:
         import matplotlib
         matplotlib.use("Agg")

@@ -48,7 +48,8 @@ def planning_outcome(tables, model, k, starts, max_steps):
     from torchstack.drive.planning.plans import make_plan
     plan = make_plan(tables, model, k)
     eps = [run_episode(tables, plan, k, s, max_steps) for s in starts]
-    return {"success_rate": float(np.mean([e.reached for e in eps])), "mean_steps": float(np.mean([e.steps for e in eps])),
+    return {"success_rate": float(np.mean([e.reached for e in eps])),
+            "mean_steps": float(np.mean([e.steps for e in eps])),
             "mean_reward": float(np.mean([e.total_reward for e in eps]))}
 
 
@@ -104,7 +105,8 @@ def main():
                                and r["K"] == K for r in rows):
                             continue
                         g, curve = adapt_curve(tables, g0, pk, hk, alpha, K, args.iters, cfg.scenario.seed + k, eval_at)
-                        row = {"ckpt": f, "seed": cfg.scenario.seed, "type": k + 1, "init": init, "alpha": alpha, "K": K,
+                        row = {"ckpt": f, "seed": cfg.scenario.seed, "type": k + 1, "init": init, "alpha": alpha,
+                               "K": K,
                                "cross_entropy": {str(i): v for i, v in curve.items()},
                                "distance": offset_free_distance(g, tables.driver_reward[k], visited),
                                "distance_before": offset_free_distance(g0, tables.driver_reward[k], visited)}
@@ -142,13 +144,17 @@ def main():
                       if tuple(state_of(cfg.scenario, s)[:2]) not in obst and s != tables.goal_index]
             for k in types:
                 base = {"ckpt": f, "seed": cfg.scenario.seed, "type": k + 1}
-                plans.append({**base, "scheme": "meta", **planning_outcome(tables, ck["utility"], k, starts, cfg.step_limit)})
-                plans.append({**base, "scheme": "oracle", **planning_outcome(tables, tables.driver_reward[k], k, starts, cfg.step_limit)})
-                plans.append({**base, "scheme": "driver-only", **planning_outcome(tables, None, k, starts, cfg.step_limit)})
+                plans.append({**base, "scheme": "meta", **planning_outcome(tables, ck["utility"], k, starts,
+                                                                           cfg.step_limit)})
+                plans.append({**base, "scheme": "oracle", **planning_outcome(tables, tables.driver_reward[k], k,
+                                                                             starts, cfg.step_limit)})
+                plans.append({**base, "scheme": "driver-only", **planning_outcome(tables, None, k, starts,
+                                                                                  cfg.step_limit)})
                 for r in rows:
                     if r["ckpt"] == f and r["type"] == k + 1 and (r["K"] == 10 or r["alpha"] in (0.01, best_alpha)):
                         name = f"{'adapted' if r['init'] == 'meta' else 'scratch'} alpha={r['alpha']} K={r['K']}"
-                        plans.append({**base, "scheme": name, **planning_outcome(tables, r["_g"], k, starts, cfg.step_limit)})
+                        plans.append({**base, "scheme": name, **planning_outcome(tables, r["_g"], k, starts,
+                                                                                 cfg.step_limit)})
             print(f"  planning {os.path.basename(f)} done ({time.time() - t_start:.0f} s)", flush=True)
     for r in rows:
         r.pop("_g", None)
@@ -180,7 +186,8 @@ def summarize(res, out, plt):
             its = sorted(int(k) for k in sel[0]["cross_entropy"])
             arr = np.array([[r["cross_entropy"][str(j)] for j in its] for r in sel])
             ax.plot(its, arr.mean(0), "k:", label="scratch alpha=0.01")
-        ax.axhline(np.mean([r["true_cross_entropy"] for r in refs if r["type"] == t]), color="k", ls="--", label="true utility")
+        ax.axhline(np.mean([r["true_cross_entropy"] for r in refs if r["type"] == t]), color="k", ls="--",
+                   label="true utility")
         ax.set_title(f"type {t}")
         ax.set_xlabel("adaptation iteration")
         if i == 0:

@@ -206,7 +206,8 @@ def report(seeds, out) -> str:
             cells = _cells(rows, mode, k, ("adapted", "meta", "driver-only"))
             lines.append(f"| {names.get(k, k)} | {mode} | " + " | ".join(cells) + " |")
     if engagement:
-        lines += ["", "Adapted s_t beside her sigma (mean over seeds; in brackets the largest |s_t - sigma_t| of any seed); "
+        lines += ["",
+                  "Adapted s_t beside her sigma (mean over seeds; in brackets the largest |s_t - sigma_t| of any seed); "
                   "the meta s_t:", "", "| driver | sigma | adapted s_t | meta s_t |", "| --- | --- | --- | --- |"]
         for k, runs in sorted(engagement.items()):
             T = len(runs[0]["sigma"])

@@ -12,7 +12,8 @@ the goal, crash (end in an obstacle cell) and stall (neither), and the mean step
 drives, per type (the worst type first) and over all types; for the paper's types and for the same
 types with a distance term that does not grow with the road (``--drivers scaled``, SPEC 14).
 
-    python experiments/long_road_study.py --lengths 10,20,40,60,100 --seeds 5 --starts 100 --out experiments/out/long_road
+    python experiments/long_road_study.py --lengths 10,20,40,60,100 --seeds 5 --starts 100 --out
+    experiments/out/long_road
     python experiments/long_road_study.py --report experiments/out/long_road     # the tables again
 """
 import argparse
@@ -42,7 +43,8 @@ def long_road(P: int, seed: int, drivers: str = "paper", base=None):
     if drivers == "scaled":
         f = 9 / (P - 1)
         base = dataclasses.replace(base, driver_types=tuple(
-            dataclasses.replace(d, name=d.name + " (c11 scaled)", c1=(d.c1[0] * f, d.c1[1])) for d in base.driver_types))
+            dataclasses.replace(d, name=d.name + " (c11 scaled)", c1=(d.c1[0] * f,
+                                                                      d.c1[1])) for d in base.driver_types))
     if seed is None:
         return dataclasses.replace(base, positions=P, goal=(P - 1, 0, 0))
     gen = torch.Generator().manual_seed(seed)

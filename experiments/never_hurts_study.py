@@ -105,7 +105,8 @@ def study(args, name, s) -> dict:
         for kappa in args.kappas:  # plans of the models between meta and adapted, v = v_meta + kappa (v_adapted - v_meta)
             p_k = path_point(p_meta, p_adapted, kappa)
             pk = plan(model.utility(p_k), k, model.sigma(p_k))
-            Vk, Rk = value_matrix(tables, [pk.leader_policy], [(g["meta"], sig["meta"]), (g["adapted"], sig["adapted"])],
+            Vk, Rk = value_matrix(tables, [pk.leader_policy], [(g["meta"], sig["meta"]), (g["adapted"],
+                                                                                          sig["adapted"])],
                                   starts, steps)
             v, r = closed_loop(tables, pk.leader_policy, pk.driver_response, tables.driver_reward[k], steps)
             d[f"kappa{kappa:g}"] = {"values": Vk[0].tolist(), "reached": Rk[0].tolist(),

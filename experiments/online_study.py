@@ -92,7 +92,8 @@ def run(args):
                         for d, s in enumerate(starts):
                             ep = run_episode(tables, plan, k, s, cfg.step_limit, cfg.plan.planner_action, mode, gen)
                             out.append(dict(drive=d + 1, start=s, reached=ep.reached, reward=ep.total_reward,
-                                            steps=ep.steps, explored=0, unsafe_explored=0, w=None if w is None else w.tolist(),
+                                            steps=ep.steps, explored=0, unsafe_explored=0,
+                                            w=None if w is None else w.tolist(),
                                             lam_hat=sc.lam, rows=0))
                     else:
                         assistant = OnlineAssistant(tables, model, ck["params"], replace(online, explore=scheme),
@@ -244,7 +245,8 @@ def figures(groups, folder):
                 for seed in sorted({r["seed"] for r in rows}):
                     series = [r[key] for r in sorted(rows, key=lambda r: r["drive"]) if r["seed"] == seed]
                     curves.setdefault(scheme, []).append(series)
-            if curves and (key != "lam_hat" or any(len({round(x, 6) for c in v for x in c}) > 1 for v in curves.values())):
+            if curves and (key != "lam_hat" or any(len({round(x,
+                                                              6) for c in v for x in c}) > 1 for v in curves.values())):
                 n = min(len(c) for v in curves.values() for c in v)
                 save_curves_figure(os.path.join(folder, f"{name}-{mode}-{fname}.png"),
                                    {k: [c[:n] for c in v] for k, v in curves.items()}, xlabel="drive", ylabel=label,

@@ -199,7 +199,8 @@ def matching_budget(result, type_, scheme="adapted"):
 
 def markdown(result):
     lines = [f"# RL baseline ({result['algo']}, announces {result.get('announce', 'none')}, driver {result['driver']}, "
-             f"{result['steps']:,} steps per agent, {result['seeds']} seeds per type, {result['goal_reward']} goal)", "",
+             f"{result['steps']:,} steps per agent, {result['seeds']} seeds per type, {result['goal_reward']} goal)",
+             "",
              "| type | scheme | interactions with her | success | her mean reward | mean regret |",
              "| --- | --- | --- | --- | --- | --- |"]
     for t, schemes in result["assistants"].items():
@@ -281,7 +282,8 @@ def main(argv=None):
     types = list(range(n_types)) if not args.types else [int(t) - 1 for t in args.types.split(",")]
     if any(not 0 <= k < n_types for k in types):
         raise SystemExit(f"rl_baseline.py: error: --types: expected types 1..{n_types}")
-    result = {"algo": args.algo, "announce": args.announce, "driver": args.driver, "steps": args.steps, "seeds": args.seeds,
+    result = {"algo": args.algo, "announce": args.announce, "driver": args.driver, "steps": args.steps,
+              "seeds": args.seeds,
               "checkpoint": os.path.abspath(args.ckpt), "goal_reward": config.scenario.goal_reward,
               "assistants": {}, "rl": []}
     for k in types:
@@ -302,7 +304,8 @@ def main(argv=None):
         best = best_unannounced(eval_env, starts)
         rows["best unannounced"] = {"success": sum(b[0] for b in best) / len(best),
                                     "reward": sum(b[1] for b in best) / len(best),
-                                    "regret": sum(o - b[1] for b, o in zip(best, oracle_rewards)) / len(best), "rows": 0}
+                                    "regret": sum(o - b[1] for b, o in zip(best, oracle_rewards)) / len(best),
+                                    "rows": 0}
         result["assistants"][str(k + 1)] = rows
         print(f"type {k + 1}: " + ", ".join(f"{n} success {r['success']:.2f} regret {r['regret']:.2f}"
                                            for n, r in rows.items()) + f" (adaptation: {rows['adapted']['rows']} rows)",

@@ -40,7 +40,8 @@ def road_config(P: int) -> str:
     import tomllib
     with open(os.path.join(ROOT, "configs", "four_lanes.toml"), "rb") as f:
         base = tomllib.load(f)
-    obstacles = sorted({(p + 12 * k, y) for k in range(P // 12 + 1) for p, y in base["obstacles"] if p + 12 * k < P - 1})
+    obstacles = sorted({(p + 12 * k, y) for k in range(P // 12 + 1) for p,
+                        y in base["obstacles"] if p + 12 * k < P - 1})
     lines = [f"positions = {P}", f"lanes = {base['lanes']}", f"velocities = {base['velocities']}",
              f"obstacles = {[list(o) for o in obstacles]}", f"goal = [{P - 1}, {base['goal'][1]}, 0]",
              f"goal_reward = \"{base['goal_reward']}\"", f"horizon = {base['horizon']}", f"sigma = {base['sigma']}",
@@ -54,7 +55,8 @@ def road_config(P: int) -> str:
 def runs(args):
     for variant in args.variants.split(","):
         for P in map(int, args.lengths.split(",")):
-            for s in range(args.seeds if variant != "features-no-trust-region" else min(args.seeds, args.baseline_seeds)):
+            for s in range(args.seeds if variant != "features-no-trust-region" else min(args.seeds,
+                                                                                        args.baseline_seeds)):
                 yield variant, P, s, os.path.join(args.out, f"{variant}-P{P}-s{s}")
 
 

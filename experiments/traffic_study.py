@@ -93,7 +93,8 @@ def run(args):
                 raise SystemExit(f"traffic_study: training {part} failed (exit status {status})")
             os.replace(part, ck)
         evaluate_checkpoint(ck, config_file=args.config, overrides=extra["overrides"], drives=extra["drives"],
-                            starts=args.starts, schemes=[x.strip() for x in schemes(args).split(",") if x.strip()], data_dir=data, out=out,
+                            starts=args.starts, schemes=[x.strip() for x in schemes(args).split(",") if x.strip()],
+                            data_dir=data, out=out,
                             progress=True)
 
 

@@ -26,7 +26,8 @@ def run_seed(s, args):
     from torchstack.config import load_config
     from torchstack.game.scenario import build_tables
     from torchstack.training import fresh_state, load_or_generate_data, train
-    over = [f"seed={768432 + s}", f"train.iterations={args.iters}"] + (["train.first_order=true"] if args.first_order else [])
+    over = [f"seed={768432 + s}",
+            f"train.iterations={args.iters}"] + (["train.first_order=true"] if args.first_order else [])
     paper = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "paper.toml")
     config = load_config(paper, over + list(args.set))  # Fig. 2a: the paper's setting (tabular, terminal)
     tables = build_tables(config.scenario)
