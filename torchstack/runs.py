@@ -51,12 +51,24 @@ def with_iterations(config, iters: int | None):
 
 
 def train_checkpoint(config, ckpt: str, logdir: str = "runs", data_dir: str = "data", device="cpu",
-                     progress: bool = False, quiet: bool = True) -> int:
-    """``python train.py`` as a function (one process): meta-trains ``config``'s driver model, writes ``ckpt`` and its
-    logs; ``quiet``: prints nothing. Returns the exit status (0; 130 after Ctrl-C, 1 after a non-finite loss)."""
+                     progress: bool = False, quiet: bool = True, say=None, drives: str | None = None) -> int:
+    """``python train.py`` as a function (one process): meta-trains ``config``'s driver model (on the recorded
+    drives of the people in the folder ``drives``, where given: ``train.py --drives``), writes ``ckpt`` and its
+    logs; ``quiet``: prints nothing, else through ``say`` (default print). Computes in float64, as the commands do.
+    Returns the exit status (0; 130 after Ctrl-C, 1 after a non-finite loss)."""
+    import torch
+
+    from .cli import writable_dir, writable_file
     from .game.distributed import LOCAL
-    opts = RunOptions(ckpt, logdir, data_dir, not progress)
-    return run(opts, config, None, device, LOCAL, (lambda *a, **k: None) if quiet else print)
+    torch.set_default_dtype(torch.float64)
+    writable_file(ckpt, "checkpoint")
+    writable_dir(logdir, "log folder")
+    writable_dir(data_dir, "data folder")
+    opts = RunOptions(ckpt, logdir, data_dir, not progress, drives=drives)
+    say = (lambda *a, **k: None) if quiet else (say or print)
+    if drives is not None:
+        return run_drives(opts, config, device, say)
+    return run(opts, config, None, device, LOCAL, say)
 
 
 def open_writer(logdir: str, config, tag: str = ""):
@@ -163,7 +175,7 @@ def report(say, args: RunOptions, config, tables, state, seconds: float, run_dir
         say(f"logs: {run_dir}  (tensorboard --logdir {args.logdir})")
 
 
-def run_drives(args: RunOptions, config, device):
+def run_drives(args: RunOptions, config, device, say=print):
     """--drives DIR: meta-training from the recorded drives of several people (SPEC 16), one task per
     person (``torchstack.learn.drives``), in the training loop of the trees."""
     import glob
@@ -196,9 +208,9 @@ def run_drives(args: RunOptions, config, device):
         recordings.append(rec)
     tables = tables.to(device)
     data = drive_data(recordings, device)
-    print(f"drives: {len(data.rows)} rows of {sum(len(r.drives) for r in recordings)} drives of {len(files)} people "
+    say(f"drives: {len(data.rows)} rows of {sum(len(r.drives) for r in recordings)} drives of {len(files)} people "
           f"in {args.drives} (one task per person, people in the order of their file names)")
     state = fresh_state(config, tables)
     state.params = params_to(state.params, device)
     iterate = drives_iterate(model_of(config, tables), tables, data, config.train)
-    return fit(args, config, tables, None, state, LOCAL, print, "-drives", iterate=iterate, task="person")
+    return fit(args, config, tables, None, state, LOCAL, say, "-drives", iterate=iterate, task="person")

@@ -146,9 +146,11 @@ class Evaluation:
 
     def to_dict(self) -> dict:
         h = self.header
+        by_type = lambda d: {str(k): v for k, v in d.items()}  # noqa: E731  (results.json's keys: "1".."N")
         return {"torchstack_version": h["torchstack_version"], "checkpoint": h["checkpoint"], "sim": h["sim"],
-                "model": h["model"], "coefficients": self.coefficients,
-                "held_out_cross_entropy": self.held_out_cross_entropy, "plan_choice": self.plan_choice,
+                "model": h["model"], "coefficients": by_type(self.coefficients),
+                "held_out_cross_entropy": by_type(self.held_out_cross_entropy),
+                "plan_choice": by_type(self.plan_choice),
                 "offsets_from": h["offsets_from"], "config": h["config"], "seed": h["seed"], "driver": h["driver"],
                 "starts": h["starts"], "drives": h["drives"], "summary": self.summary,
                 "episodes": [r.to_dict() for r in self.records], "forced": self.forced, "sweep": self.sweep}
@@ -297,8 +299,9 @@ def evaluate_checkpoint(ckpt: str, sim: str = "grid", config_file: str | None = 
     """``python evaluate.py`` as a function: the meta checkpoint ``ckpt`` evaluated in the world ``sim`` (the options
     as :func:`evaluation_spec`'s; ``config_file`` / ``overrides``: what the checkpoint's scenario must match and the
     run options, as the commands take them; ``types`` 0-based). With ``out``, results.json and results.md (and with
-    ``figures`` the figures) are written there, on the writing process."""
+    ``figures`` the figures) are written there, on the writing process. Computes in float64, as the commands do."""
     from ..cli import load_meta_checkpoint, world_of, writable_dir
+    torch.set_default_dtype(torch.float64)
     from ..training import load_or_generate_data
     ck, config = load_meta_checkpoint(ckpt, config_file, list(overrides))
     world = world_of(sim, config, device)
