@@ -21,6 +21,7 @@ from torchstack.cli import (
     parse_state,
     parse_type,
     run_main,
+    set_threads,
     world_of,
     writable_dir,
 )
@@ -58,6 +59,7 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     torch.set_default_dtype(torch.float64)
+    set_threads(args.threads)
     from torchstack.drive.planning import start_of
     from torchstack.evaluation.one_driver import with_adaptation
     from torchstack.game.distributed import from_environment, shutdown

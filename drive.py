@@ -26,6 +26,7 @@ from torchstack.cli import (
     parse_state,
     parse_type,
     run_main,
+    set_threads,
     world_of,
     writable_file,
 )
@@ -50,9 +51,6 @@ def parse_args(argv=None):
     p.add_argument("--headless", action="store_true", help="with --keys: no window, even where there is a display")
     add_world_arg(p, "where the car drives (among a simulator's cars without --record and --profile)")
     p.add_argument("--seed", type=int, help="seed of the announcements' random parts (default: the scenario's)")
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch's CPU threads (default 1: a step's tensors are small, and more threads wait on each "
-                        "other; benchmarks/drive_latency.py)")
     add_common_args(p, checkpoint_config=True)
     return p.parse_args(argv)
 
@@ -75,9 +73,7 @@ def main(argv=None):
         raise UsageError(f"--step-time {args.step_time}: expected a number of seconds > 0")
     if args.seed is not None and args.seed < 0:
         raise UsageError(f"--seed {args.seed}: out of range")
-    if args.threads < 1:
-        raise UsageError(f"--threads {args.threads}: expected 1 or more")
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     keys = read_keys(args.keys) if args.keys else None
     if args.headless and keys is None:
         raise UsageError("--headless needs --keys FILE: a person drives in a window")

@@ -20,6 +20,7 @@ from torchstack.cli import (
     load_meta_checkpoint,
     parse_type,
     run_main,
+    set_threads,
 )
 from torchstack.drive.planning import DRIVERS, SCHEMES
 
@@ -65,6 +66,7 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     torch.set_default_dtype(torch.float64)
+    set_threads(args.threads)
     from torchstack.evaluation import evaluate_checkpoint
     from torchstack.game.distributed import from_environment, shutdown
 

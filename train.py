@@ -8,7 +8,16 @@ utility for ``adapt.py`` and ``evaluate.py``.
 
 import torch
 
-from torchstack.cli import Parser, UsageError, add_common_args, device_of, run_main, writable_dir, writable_file
+from torchstack.cli import (
+    Parser,
+    UsageError,
+    add_common_args,
+    device_of,
+    run_main,
+    set_threads,
+    writable_dir,
+    writable_file,
+)
 
 
 def parse_args(argv=None):
@@ -32,6 +41,7 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     torch.set_default_dtype(torch.float64)
+    set_threads(args.threads)
     from torchstack.checkpoint import load_checkpoint
     from torchstack.runs import RunOptions, run, run_config, run_drives, with_iterations
 

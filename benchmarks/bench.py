@@ -7,6 +7,7 @@
     python benchmarks/bench.py --profile       # where the time of one meta iteration goes
     python benchmarks/bench.py --device cuda   # the same on a GPU
     python benchmarks/bench.py --env           # the gymnasium environment's steps/s (one thread)
+    python benchmarks/bench.py --contention    # train.py idle and beside a second copy of itself
 """
 import argparse
 import dataclasses
@@ -306,6 +307,42 @@ def train_py_s(solver_name: str, tmp: str, common: list) -> float:
     return time.perf_counter() - t0
 
 
+def contention(tmp: str, iters: int, threads: tuple) -> dict:
+    """``python train.py --iters iters`` alone and beside a second copy of itself started with it, for each
+    ``--threads`` choice in ``threads`` (``None``: the command's default, ``OMP_NUM_THREADS`` unset): wall seconds of
+    each and ``contention_ratio`` = idle seconds / seconds beside the copy (1: no slow-down; docs/performance.md,
+    "Threads")."""
+    common = train_py_args(tmp, "cpu")
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+
+    def command(n, copy):
+        ck = os.path.join(tmp, f"bench-contention-{copy}.pt")
+        if os.path.exists(ck):
+            os.remove(ck)
+        return [sys.executable, os.path.join(ROOT, "train.py"), *common, "--ckpt", ck, "--iters", str(iters),
+                "--logdir", os.path.join(tmp, f"bench-contention-runs-{copy}")] + (
+            [] if n is None else ["--threads", str(n)])
+
+    def wall(n, copies):
+        t0 = time.perf_counter()
+        procs = [subprocess.Popen(command(n, c), env=env, stdout=subprocess.DEVNULL) for c in range(copies)]
+        ends = []
+        for proc in procs:
+            if proc.wait() != 0:
+                raise SystemExit(f"train.py --threads {n} failed (exit {proc.returncode})")
+            ends.append(time.perf_counter() - t0)
+        return max(ends)
+
+    out = {"contention_iters": iters}
+    for n in threads:
+        name = "" if n is None else f"_threads{n}"
+        idle, beside = wall(n, 1), wall(n, 2)
+        out[f"contention_idle_s{name}"] = idle
+        out[f"contention_beside_s{name}"] = beside
+        out[f"contention_ratio{name}"] = idle / beside
+    return out
+
+
 def online_step_ms(device, drives: int = 3) -> dict:
     """One online step of SPEC 12 (the announcement by the information criterion, the adaptation on
     her rows so far, the next plan), averaged over the steps of ``drives`` drives of type 2 after
@@ -594,6 +631,11 @@ def main():
     p.add_argument("--env", action="store_true", help="steps/s of the gymnasium environment (torchstack/drive/envs/)")
     p.add_argument("--env-steps", type=int, default=200_000, help="random steps timed per env variant (--env)")
     p.add_argument("--env-figure", help="with --env: save a bar chart of the steps/s to this PNG")
+    p.add_argument("--contention", action="store_true",
+                   help="python train.py alone and beside a second copy of itself (contention_ratio: idle / beside)")
+    p.add_argument("--contention-iters", type=int, default=40, help="meta iterations of each timed train.py (40)")
+    p.add_argument("--contention-threads", default="default,2",
+                   help="--threads choices compared, 'default' for none given (default 'default,2')")
     args = p.parse_args()
     torch.set_default_dtype(torch.float64)
     device = torch.device(args.device)
@@ -616,6 +658,13 @@ def main():
         res = traffic_planning()
         for k, v in res.items():
             print(f"{k:>42}: {v:,.1f} ms")
+        print(json.dumps({**info, **res}))
+        return
+    if args.contention:
+        choices = tuple(None if c == "default" else int(c) for c in args.contention_threads.split(","))
+        res = contention(args.tmp, args.contention_iters, choices)
+        for k, v in res.items():
+            print(f"{k:>42}: {v:,.2f}")
         print(json.dumps({**info, **res}))
         return
     if args.env:

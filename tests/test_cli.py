@@ -48,6 +48,7 @@ def trained(tmp_path_factory):
 def test_train_writes_checkpoint_and_tensorboard_scalars(trained):
     d, r = trained
     assert "checkpoint: " in r.stdout and "logs: " in r.stdout
+    assert "threads: 1 of " in r.stdout and "(OMP_NUM_THREADS)" in r.stdout  # the suite's children run with it
     ck = torch.load(d / "meta.pt", weights_only=True)
     assert ck["iteration"] == 12 and ck["kind"] == "meta" and ck["config"]["train"]["features_iterations"] == 12
     assert ck["model"] == "residual" and ck["config"]["goal_reward"] == "arrival"  # the defaults of SPEC 11
@@ -65,6 +66,26 @@ def test_train_writes_checkpoint_and_tensorboard_scalars(trained):
     assert len(losses) == 12
     assert [round(h["loss"], 9) for h in ck["history"]] == [round(v, 9) for v in losses] or \
         all(abs(a["loss"] - b) < 1e-4 for a, b in zip(ck["history"], losses))
+
+
+def test_threads_default_to_one_and_are_told(monkeypatch):
+    """set_threads: --threads where given, else OMP_NUM_THREADS, else 1 (never two threads by default: they
+    collapse beside another CPU job, docs/performance.md); the choice is printed."""
+    from torchstack.cli import UsageError, set_threads
+    before = torch.get_num_threads()
+    said = []
+    try:
+        monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+        assert set_threads(None, said.append) == 1 and torch.get_num_threads() == 1
+        monkeypatch.setenv("OMP_NUM_THREADS", "3")
+        assert set_threads(None, said.append) == 3 and torch.get_num_threads() == 3
+        assert set_threads(2, said.append) == 2 and torch.get_num_threads() == 2
+        with pytest.raises(UsageError, match="--threads 0: expected 1 or more"):
+            set_threads(0, said.append)
+    finally:
+        torch.set_num_threads(before)
+    assert [s.split(" (")[0].split(" of ")[0] for s in said] == ["threads: 1", "threads: 3", "threads: 2"]
+    assert "(OMP_NUM_THREADS)" in said[1] and "(--threads)" in said[2]
 
 
 def test_data_is_reloaded_not_regenerated(trained, tmp_path):
@@ -217,6 +238,7 @@ def test_bad_inputs_get_one_line_and_exit_2(trained, tmp_path):
         ("train.py", ["--ckpt", blocker / "meta.pt", "--logdir", tmp_path / "r"], "cannot be created"),
         ("evaluate.py", ["--ckpt", ck, *data, "--out", blocker / "out"], "cannot be created"),
         ("train.py", ["--iters", "ten"], "invalid int value"),
+        ("train.py", ["--threads", 0, "--ckpt", tmp_path / "x.pt"], "--threads 0: expected 1 or more"),
     ]
     from concurrent.futures import ThreadPoolExecutor
     with ThreadPoolExecutor(2) as pool:  # two commands at a time (each mostly starts Python and torch)
@@ -311,14 +333,17 @@ def test_guard_keeps_the_last_good_checkpoint(tmp_path):
 
 @pytest.mark.slow  # end to end, among the slowest of the default suite (10 min on a fresh clone today; target 5)
 def test_same_seed_same_outputs_bit_for_bit(tmp_path):
+    """Twice with one seed, the second time with two torch threads (--threads 2): the same bits."""
     outs = []
     for i in range(2):
         d = tmp_path / f"r{i}"
+        threads = ["--threads", i + 1]
         r = run("train.py", "--iters", 4, "--ckpt", d / "meta.pt", "--logdir", d / "runs", "--data-dir", d / "data",
-                "--no-progress", "--seed", 11, *TINY)
+                "--no-progress", "--seed", 11, *threads, *TINY)
         assert r.returncode == 0, r.stderr
+        assert f"threads: {i + 1} of " in r.stdout and "(--threads)" in r.stdout
         r = run("evaluate.py", "--ckpt", d / "meta.pt", "--data-dir", d / "data", "--out", d / "res", "--types", "2",
-                "--schemes", "adapted,meta", "--set", "adapt.iterations=2", "--no-figures")
+                "--schemes", "adapted,meta", "--set", "adapt.iterations=2", "--no-figures", *threads)
         assert r.returncode == 0, r.stderr
         res = json.loads((d / "res" / "results.json").read_text())
         res.pop("checkpoint")

@@ -69,6 +69,34 @@ def add_common_args(p: argparse.ArgumentParser, checkpoint_config: bool) -> None
                        help="override a config value, e.g. --set lam=5 --set train.alpha=0.02 (repeatable)")
     p.add_argument("--data-dir", default="data", help="where the decision trees are cached (default data/)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    add_threads_arg(p)
+
+
+def add_threads_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--threads", type=int, help="torch's CPU threads (default 1, or OMP_NUM_THREADS where set: the "
+                                               "package's tensors are small, and two threads beside another CPU job "
+                                               "run many times slower than one; docs/performance.md)")
+
+
+def set_threads(requested: int | None, say=None) -> int:
+    """torch's intra-op CPU threads for a command: ``--threads`` where given, else ``OMP_NUM_THREADS`` where set,
+    else 1 (docs/performance.md, "Threads": one thread keeps its speed beside another CPU job, two collapse; the
+    choice never depends on the machine's load, so that a seed's results do not either); told to ``say``."""
+    if requested is not None and requested < 1:
+        raise UsageError(f"--threads {requested}: expected 1 or more")
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if requested is not None:
+        n, why = requested, "--threads"
+    elif os.environ.get("OMP_NUM_THREADS", "").isdigit() and int(os.environ["OMP_NUM_THREADS"]) >= 1:
+        n, why = int(os.environ["OMP_NUM_THREADS"]), "OMP_NUM_THREADS"
+    else:
+        n, why = 1, "the default: small tensors, and no collapse beside another CPU job"
+    torch.set_num_threads(n)
+    if say is None:
+        from .game.distributed import is_first_process
+        say = print if is_first_process() else (lambda *a, **k: None)
+    say(f"threads: {n} of {cores} cores ({why})")
+    return n
 
 
 def run_main(prog: str, main) -> None:

@@ -140,7 +140,7 @@ def test_a_second_drive_continues_the_recording(capsys, drive_main, first_drive,
     code, out, err = _cli(capsys, drive_main, ["--ckpt", meta, "--keys", tmp_path / "more.keys", "--record", path,
                                                "--headless"])
     assert code == 0, err
-    assert out.startswith("drive 2 of this driver")
+    assert out.startswith("threads: ") and out.splitlines()[1].startswith("drive 2 of this driver")
     now = torch.load(path, weights_only=True)
     assert [dr["drive"] for dr in now["drives"]] == [1, 2] and now["drives"][1]["steps"] == 2
     for k, v in first["rows"].items():
