@@ -391,8 +391,14 @@ def scale_point(states, types, iters, device):
     tables = tables.to(device)
     records = records.to(device)
     ms = meta_iteration_ms(config, tables, records, device, False, iters)
+    from torchstack.drive.planning.plans import make_plan
+    from torchstack.game.layouts import Road
+    allowed = Road(tables).shield(0)  # the default plan: shielded (plan.shield = "keep")
+    plan_ms = 1000 * timed(lambda: make_plan(tables, tables.driver_reward[0], 0, allowed=allowed), device, 2)
     return {"states": sc.num_states, "types": types, "data_s": data_s, "meta_iteration_ms": ms,
-            "iterations_timed": iters, "peak_memory_mb": peak_mb(device)}
+            "meta_iteration_us_per_state": 1000 * ms / sc.num_states, "plan_ms": plan_ms,
+            "plan_us_per_state": 1000 * plan_ms / sc.num_states, "iterations_timed": iters,
+            "peak_memory_mb": peak_mb(device)}
 
 
 DIST_POINTS = ((1200, 50), (10080, 20))
@@ -687,7 +693,9 @@ def main():
             row = json.loads(r.stdout.strip().splitlines()[-1])
             rows.append(row)
             print(f"S={row['states']:>5}  types={row['types']:>3}  data {row['data_s']:6.1f} s  "
-                  f"meta iteration {row['meta_iteration_ms']:8.1f} ms  peak {row['peak_memory_mb']:7.0f} MB  "
+                  f"meta iteration {row['meta_iteration_ms']:8.1f} ms ({row['meta_iteration_us_per_state']:6.1f} us "
+                  f"a state)  plan {row['plan_ms']:8.1f} ms ({row['plan_us_per_state']:6.1f} us a state)  "
+                  f"peak {row['peak_memory_mb']:7.0f} MB  "
                   f"({row['iterations_timed']} iterations)", flush=True)
         print(json.dumps({**info, "scale": rows}))
         return
