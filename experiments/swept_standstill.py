@@ -41,7 +41,7 @@ OWN, TARGET, CROSSED = range(1, 4), range(-1, 4), range(-1, 4)  # offsets from p
 
 def lane_changes(sc, y, v):
     """The pairs (a, b) (no stop) that change lane with v' >= 1 from lane y at speed v, with (y', v')."""
-    from torchstack.drive.envs.highway import combined_targets
+    from torchstack.game.swept import combined_targets
     out = []
     for a in range(5):
         for b in range(5):

@@ -11,6 +11,7 @@ from torchstack.drive.planning.plans import make_plan
 from torchstack.drive.planning.starts import PAPER_STARTS
 from torchstack.game.layouts import Road
 from torchstack.game.scenario import all_states, build_tables, move, state_index, state_of
+from torchstack.game.swept import combined_targets
 from torchstack.game.traffic import collisions
 
 hw = pytest.importorskip("torchstack.drive.envs.highway",
@@ -56,7 +57,7 @@ def test_the_combined_action_targets_the_lane_and_speed_of_spec_2(rule):
         _, y, v = states[s].tolist()
         for a in range(6):
             for b in range(6):
-                got = hw.combined_targets(sc, y, v, a, b)
+                got = combined_targets(sc, y, v, a, b)
                 want = (int(y2[s, a, b]), int(v2[s, a, b]))
                 if rule == "swept" or abs(want[0] - y) <= want[1]:
                     assert got == want, (states[s].tolist(), a, b)

@@ -92,7 +92,7 @@ def test_highway_env_says_where_it_took_the_car_and_what_the_game_predicted():
         out = world.step(None, None)
         a, b = out.actions
         y, v = state_of(sc, world.trail[0])[1:]
-        from torchstack.drive.envs.highway import combined_targets
+        from torchstack.game.swept import combined_targets
         assert out.mismatch or combined_targets(sc, y, v, a, b) == tuple(state_of(sc, out.state)[1:])
     finally:
         world.close()

@@ -7,6 +7,8 @@ on tensors ``[S, mL, mF]`` of every (x, a, b):
 
 * :func:`at_most_one_lane_per_cell` -- a car changes at most one lane per cell it moves (none standing
   still: it cannot drive sideways; at 5 m/s it does not cross two lanes in a second);
+* :func:`combined_targets` -- the lane and speed one (x, a, b) asks of a car in a simulator (the targets a
+  world's ego is commanded to: highway-env's, SUMO's), under the first rule;
 * :func:`swept_lane_change` -- a lane change from p to p' meets the first obstacle, nearest first (by
   position, then by lane from its own), among the target lane's and the crossed lanes' cells
   p <= q <= p' and its own lane's p < q < p' -- from standstill (v = 0) p < q <= p' -- and stops there at
@@ -20,7 +22,23 @@ from __future__ import annotations
 
 import torch
 
-from ..config import ScenarioConfig
+from ..config import STOP, ScenarioConfig
+
+_DV = (0, 1, -1, 0, 0, 0)
+_DY = (0, 0, 0, 1, -1, 0)
+
+
+def combined_targets(scenario: ScenarioConfig, y: int, v: int, a: int, b: int) -> tuple:
+    """``(y', v')``: the lane and speed index that SPEC 2 gives (x, a, b) before the car moves (steps 2-3):
+    dy and dv of both actions added, the lane clipped to the road and the speed to its levels; under a
+    stop (either player's) the same lane and speed 0. A car changes at most one lane per cell it moves
+    (standing still it cannot drive sideways, and at 5 m/s it does not cross two lanes in a second):
+    the rule of ``lane_change = "swept"``."""
+    if a == STOP or b == STOP:
+        return y, 0
+    v2 = min(max(v + _DV[a] + _DV[b], 0), scenario.velocities - 1)
+    dy = max(-v2, min(v2, _DY[a] + _DY[b]))
+    return min(max(y + dy, 0), scenario.lanes - 1), v2
 
 
 def at_most_one_lane_per_cell(dy: torch.Tensor, v2: torch.Tensor) -> torch.Tensor:

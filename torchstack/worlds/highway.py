@@ -22,10 +22,11 @@ import gymnasium
 
 from ..config import KEEP, Config
 from ..drive.envs import HIGHWAY_ID
-from ..drive.envs.highway import combined_targets, highway_config
+from ..drive.envs.highway import highway_config
 from ..drive.planning.starts import SCHEMES
 from ..game.layouts import ObservedRoad, Road
 from ..game.scenario import build_tables, state_index, state_of
+from ..game.swept import combined_targets
 from .base import Outcome, World, mismatch_causes
 
 

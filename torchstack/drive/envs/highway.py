@@ -50,28 +50,12 @@ except ImportError as e:  # the optional extra
     raise ImportError("the highway-env simulator is an optional extra: pip install -e '.[highway]' "
                       "(highway-env, pygame-ce)") from e
 
-from ...config import ACTIONS, STOP, Config, ScenarioConfig
+from ...config import ACTIONS, Config
 from ...game.scenario import state_index
+from ...game.swept import combined_targets
 from . import HIGHWAY_ID  # noqa: F401  (the id it is registered under, by the package)
 
 LANE_WIDTH = StraightLane.DEFAULT_WIDTH
-_DV = (0, 1, -1, 0, 0, 0)
-_DY = (0, 0, 0, 1, -1, 0)
-
-
-def combined_targets(scenario: ScenarioConfig, y: int, v: int, a: int, b: int) -> tuple:
-    """``(y', v')``: the lane and speed index that SPEC 2 gives (x, a, b) before the car moves (steps 2-3):
-    dy and dv of both actions added, the lane clipped to the road and the speed to its levels; under a
-    stop (either player's) the same lane and speed 0. A car changes at most one lane per cell it moves
-    (standing still it cannot drive sideways, and at 5 m/s it does not cross two lanes in a second):
-    the rule of ``lane_change = "swept"``."""
-    if a == STOP or b == STOP:
-        return y, 0
-    v2 = min(max(v + _DV[a] + _DV[b], 0), scenario.velocities - 1)
-    dy = max(-v2, min(v2, _DY[a] + _DY[b]))
-    return min(max(y + dy, 0), scenario.lanes - 1), v2
-
-
 class GridVehicle(ControlledVehicle):
     """The ego car: highway-env's ``ControlledVehicle`` (its lateral controller, its kinematics) whose speed
     controller tracks the game's cells: within a step the reference ``ref_x`` moves from the centre of its
@@ -115,7 +99,7 @@ def _resize(obj, length: float) -> None:
 
 class CombinedAction(ActionType):
     """Both players' actions ``(a, b)`` (``MultiDiscrete([6, 6])``), combined as SPEC 2 into the ego's
-    target lane and speed (:func:`combined_targets`), from its abstract lane and speed index."""
+    target lane and speed (:func:`~torchstack.game.swept.combined_targets`), from its abstract lane and speed index."""
 
     def space(self) -> spaces.Space:
         return spaces.MultiDiscrete([len(ACTIONS), len(ACTIONS)])

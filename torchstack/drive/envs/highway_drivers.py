@@ -12,7 +12,7 @@ scene of the game state x (her car at its cell, lane and speed on the scenario's
   and every change is safe for the others), bounded by ``ACC_MAX`` / a_c; keeping her lane is worth 0;
 * a move the game sends into an obstacle cell, and every step in one, costs ``crash`` (10, the scenario's c3).
 
-(y', v') are SPEC 2's combined targets (:func:`~torchstack.drive.envs.highway.combined_targets`), a_c is
+(y', v') are SPEC 2's combined targets (:func:`~torchstack.game.swept.combined_targets`), a_c is
 IDM's comfortable acceleration (3 m/s^2). So at the leader's keep, among keep, left and right her best
 answer is MOBIL's own decision, and among keep, accelerate and decelerate the speed nearest IDM's
 (``tests/drive/test_highway.py``). Her type is the model's parameters: :data:`HIGHWAY_DRIVERS`.
@@ -28,7 +28,8 @@ from highway_env.vehicle.behavior import AggressiveVehicle, DefensiveVehicle, ID
 
 from ...config import Config
 from ...game.scenario import all_states, build_tables
-from .highway import TorchstackHighwayEnv, combined_targets
+from ...game.swept import combined_targets
+from .highway import TorchstackHighwayEnv
 
 HIGHWAY_DRIVERS = {
     "idm": (IDMVehicle, {}),
