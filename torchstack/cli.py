@@ -179,8 +179,8 @@ def load_meta_checkpoint(path: str, config_file: str | None, overrides: list[str
     the command then drives on). Scenario overrides without a config file change the checkpoint's own.
 
     Returns ``(checkpoint, config)``: the checkpoint's config with the ``adapt.*`` / ``plan.*`` /
-    ``online.*`` / ``solver.*`` / ``highway.*`` overrides applied, the layout given, and ``layouts.count`` 0: her trees
-    are drawn on the road she drives.
+    ``online.*`` / ``solver.*`` / ``highway.*`` / ``sumo.*`` overrides applied, the layout given, and
+    ``layouts.count`` 0: her trees are drawn on the road she drives.
     """
     import dataclasses
 
@@ -191,7 +191,7 @@ def load_meta_checkpoint(path: str, config_file: str | None, overrides: list[str
     expect = None
     scenario_overrides = [o for o in overrides
                           if not o.split("=", 1)[0].startswith(("adapt.", "plan.", "online.", "solver.", "train.",
-                                                                "layouts.", "highway."))]
+                                                                "layouts.", "highway.", "sumo."))]
     ck = load_checkpoint(path, kind="meta")
     config = ck["config"]
     if config_file or scenario_overrides:
@@ -201,7 +201,7 @@ def load_meta_checkpoint(path: str, config_file: str | None, overrides: list[str
         config = dataclasses.replace(config, scenario=dataclasses.replace(
             config.scenario, **{k: getattr(expect.scenario, k) for k in LAYOUT_KEYS}).validate())
     config = dataclasses.replace(config, layouts=dataclasses.replace(config.layouts, count=0))
-    run = ("adapt", "plan", "online", "solver", "highway")  # the options a command may change on a checkpoint
+    run = ("adapt", "plan", "online", "solver", "highway", "sumo")  # the options a command may change on a checkpoint
     own = [o for o in overrides if o.split("=", 1)[0].startswith(tuple(name + "." for name in run))]
     if own:
         changed = load_config(None, own)

@@ -139,3 +139,18 @@ def test_every_shipped_config_loads_and_builds_its_tables():
         cfg = load_config(path)
         tables = build_tables(cfg.scenario)
         assert tables.driver_reward.shape[0] == cfg.scenario.num_types, path
+
+
+def test_the_sumo_table_is_read_checked_and_round_trips():
+    """``[sumo]`` (SPEC 21): its defaults, an override, its checks (a game step of whole SUMO steps, a lane change no
+    shorter than a step, cars no longer than a cell, a known lane-change rule), and the file layout keeps it."""
+    c = load_config(None, ["sumo.cell_m=6", "sumo.lane_change_duration=2"])
+    assert (c.sumo.cell_m, c.sumo.step_length, c.sumo.lane_change_duration, c.sumo.lane_change) == (6.0, 0.1, 2.0,
+                                                                                                    "swept")
+    assert c.sumo.steps_per_second == 10 and config_from_dict(json.loads(json.dumps(c.to_dict()))) == c
+    for bad, message in (("sumo.step_length=0.3", "whole number"), ("sumo.step_length=0", "expected a number > 0"),
+                         ("sumo.lane_change_duration=0.05", "shorter than a SUMO step"),
+                         ("sumo.vehicle_length=6", "longer than a cell"), ("sumo.lane_change=diagonal", "swept"),
+                         ("sumo.lanes=3", "unknown key 'lanes'")):
+        with pytest.raises(ConfigError, match=message):
+            load_config(None, [bad])

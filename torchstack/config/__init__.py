@@ -35,12 +35,13 @@ from .scenario import (
     ScenarioConfig,
     load_utility_file,
 )
+from .sumo import SumoConfig
 
 __all__ = [
     "ACCEL", "ACTIONS", "DECEL", "KEEP", "LEFT", "RIGHT", "STOP", "CRASH_COSTS", "EXPLORATION", "GRID_PRECISIONS",
     "SOLVER_KERNELS", "MODELS", "SHIELDS", "TERMINAL_VALUES",
     "SECTIONS", "AdaptConfig", "Config", "HighwayConfig", "LayoutsConfig", "ConfigError", "Costs", "DriverType",
-    "OnlineConfig", "PlanConfig",
-    "ScenarioConfig", "SolverConfig", "TrainConfig", "config_from_dict", "config_from_json_dict", "load_config",
+    "OnlineConfig", "PlanConfig", "ScenarioConfig", "SolverConfig", "SumoConfig", "TrainConfig", "config_from_dict",
+    "config_from_json_dict", "load_config",
     "load_utility_file", "step_limit", "terminal_stages",
 ]

@@ -1,7 +1,8 @@
 """A run's whole configuration (:class:`Config`), read from a file and ``--set`` overrides.
 
 A config file (JSON or TOML) holds the scenario keys at top level and the run options in the
-tables ``train``, ``adapt``, ``plan``, ``online``, ``solver``, ``layouts`` and ``highway``; unknown keys are refused.
+tables ``train``, ``adapt``, ``plan``, ``online``, ``solver``, ``layouts``, ``highway`` and ``sumo``; unknown keys are
+refused.
 Values are checked against their defaults' types here, and validated once (:meth:`Config.validate`).
 """
 from __future__ import annotations
@@ -16,6 +17,7 @@ from .highway import HighwayConfig
 from .layouts import LayoutsConfig
 from .options import AdaptConfig, OnlineConfig, PlanConfig, SolverConfig, TrainConfig, step_limit
 from .scenario import ConfigError, Costs, DriverType, ScenarioConfig, finite
+from .sumo import SumoConfig
 
 
 @dataclass(frozen=True)
@@ -30,12 +32,13 @@ class Config:
     solver: SolverConfig = field(default_factory=SolverConfig)
     layouts: LayoutsConfig = field(default_factory=LayoutsConfig)
     highway: HighwayConfig = field(default_factory=HighwayConfig)
+    sumo: SumoConfig = field(default_factory=SumoConfig)
 
     def validate(self) -> "Config":
         """Raise :class:`ConfigError` on the first invalid value (each table's own checks, then the
         checks that join two tables); return self."""
         for part in (self.scenario, self.train, self.adapt, self.plan, self.online, self.solver, self.layouts,
-                     self.highway):
+                     self.highway, self.sumo):
             part.validate()
         alpha = self.adapt.residual_alpha
         if finite(alpha) and alpha * self.train.residual_penalty >= 2:  # r <- (1 - alpha penalty) r - ...
@@ -79,7 +82,7 @@ class Config:
         return d
 
 
-SECTIONS = ("train", "adapt", "plan", "online", "solver", "layouts", "highway")
+SECTIONS = ("train", "adapt", "plan", "online", "solver", "layouts", "highway", "sumo")
 """The option tables of a config file, besides the scenario keys."""
 
 # --------------------------------------------------------------------------- loading
@@ -189,7 +192,8 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
     raw = dict(raw)
     sections = {}
     for name, cls in (("train", TrainConfig), ("adapt", AdaptConfig), ("plan", PlanConfig), ("online", OnlineConfig),
-                      ("solver", SolverConfig), ("layouts", LayoutsConfig), ("highway", HighwayConfig)):
+                      ("solver", SolverConfig), ("layouts", LayoutsConfig), ("highway", HighwayConfig),
+                      ("sumo", SumoConfig)):
         sections[name] = _section_from(name, cls, raw.pop(name), getattr(base, name)) if name in raw \
             else getattr(base, name)
     sc = base.scenario
@@ -292,5 +296,5 @@ def load_config(path: str | os.PathLike | None = None, overrides: list[str] | No
             raw[parts[0]][parts[1]] = value
         else:
             raise ConfigError(f"override {item!r}: KEY must be a scenario key or train.KEY / adapt.KEY / plan.KEY / "
-                              "online.KEY / solver.KEY / layouts.KEY")
+                              "online.KEY / solver.KEY / layouts.KEY / highway.KEY / sumo.KEY")
     return config_from_dict(raw, base, root=os.path.dirname(os.path.abspath(path)) if path is not None else None)
