@@ -146,7 +146,7 @@ def test_the_sumo_table_is_read_checked_and_round_trips():
     shorter than a step, cars no longer than a cell, a known lane-change rule), and the file layout keeps it."""
     c = load_config(None, ["sumo.cell_m=6", "sumo.lane_change_duration=2"])
     assert (c.sumo.cell_m, c.sumo.step_length, c.sumo.lane_change_duration, c.sumo.lane_change) == (6.0, 0.1, 2.0,
-                                                                                                    "swept")
+                                                                                                    "swept_own")
     assert c.sumo.steps_per_second == 10 and config_from_dict(json.loads(json.dumps(c.to_dict()))) == c
     for bad, message in (("sumo.step_length=0.3", "whole number"), ("sumo.step_length=0", "expected a number > 0"),
                          ("sumo.lane_change_duration=0.05", "shorter than a SUMO step"),

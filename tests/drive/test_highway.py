@@ -243,18 +243,19 @@ def test_a_lane_change_from_a_stop_before_an_obstacle_crashes_in_highway_env_and
     assert state_of(sc, int(paper.next_state[stopped, 4, 1])) == (8, 0, 1)
 
 
-def test_the_swept_rule_is_spec_15s_by_brute_force():
+@pytest.mark.parametrize("rule", ["swept", "swept_own"])
+def test_the_swept_rule_is_spec_15s_by_brute_force(rule):
     """Every (x, a, b) of a road with obstacles: under swept a lane change meets the nearest obstacle among
     the target lane's and crossed lanes' cells p <= q <= p' and its own lane's p < q < p' (from standstill,
     v = 0, p < q <= p': SPEC 19's gap), and changes at most one lane per cell it moves; without a lane change
-    it is SPEC 2's move."""
-    sc = dataclasses.replace(ScenarioConfig(), obstacles=((3, 0), (4, 1), (8, 1), (5, 2)), lane_change="swept")
+    it is SPEC 2's move. Under swept_own (SPEC 21, measured in SUMO) its own lane's p < q <= p' at every speed."""
+    sc = dataclasses.replace(ScenarioConfig(), obstacles=((3, 0), (4, 1), (8, 1), (5, 2)), lane_change=rule)
     paper = build_tables(dataclasses.replace(sc, lane_change="paper"))
     swept = build_tables(sc)
     assert (paper.next_state != swept.next_state).any()
     obstacles = set(sc.obstacles)
     DV, DY = (0, 1, -1, 0, 0, 0), (0, 0, 0, 1, -1, 0)
-    from_standstill = 0  # lane changes from v = 0 that meet their own lane's p' (as [7, 1, 0] meets [8, 1])
+    from_standstill = moving = 0  # lane changes from v = 0 (v > 0) that meet their own lane's p' ([7, 1, 0], [8, 1])
     for s in range(sc.num_states):
         p, y, v = state_of(sc, s)
         if (p, y) in obstacles:
@@ -275,11 +276,13 @@ def test_the_swept_rule_is_spec_15s_by_brute_force():
                     continue
                 lanes = range(min(y, y2), max(y, y2) + 1)
                 met = sorted((q, abs(ln - y), ln) for q in range(p, p2 + 1) for ln in lanes if (q, ln) in obstacles
-                             and ((p < q < p2 or (v == 0 and p < q == p2)) if ln == y else True))
+                             and ((p < q < p2 or ((v == 0 or rule == "swept_own") and p < q == p2)) if ln == y
+                                  else True))
                 want = (met[0][0], met[0][2], 0 if (met[0][0], met[0][2]) != (p2, y2) else v2) if met else (p2, y2, v2)
                 assert got == want, (p, y, v, a, b)
                 from_standstill += bool(met) and v == 0 and (met[0][0], met[0][2]) == (p2, y)
-    assert from_standstill > 0
+                moving += bool(met) and v > 0 and (met[0][0], met[0][2]) == (p2, y)
+    assert from_standstill > 0 and (moving > 0) == (rule == "swept_own")
 
 
 @pytest.mark.slow  # trains a small checkpoint, then drives in highway-env (about 60 s)

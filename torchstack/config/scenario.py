@@ -15,8 +15,8 @@ ACTIONS = ("keep", "accelerate", "decelerate", "left", "right", "stop")
 KEEP, ACCEL, DECEL, LEFT, RIGHT, STOP = range(6)
 CRASH_COSTS = ("distance", "paper")
 """``crash_cost``: what a state off the road or in a crash pays (SPEC 14, "Long roads")."""
-LANE_CHANGES = ("paper", "swept")
-"""``lane_change``: which cells a lane change must find free (SPEC 2, SPEC 15)."""
+LANE_CHANGES = ("paper", "swept", "swept_own")
+"""``lane_change``: which cells a lane change must find free (SPEC 2, SPEC 15, SPEC 21)."""
 
 
 class ConfigError(ValueError):
@@ -138,7 +138,9 @@ class ScenarioConfig:
     a lane change from p to p' meets the first obstacle, nearest first, in the target lane and the
     lanes it crosses at p <= q <= p', and in its own lane at p < q < p' (a vehicle there: up to p');
     and the car changes at most one lane per cell it moves, none standing still). The default of ``--sim highway``'s
-    planning tables."""
+    planning tables. ``swept_own`` (SPEC 21, measured in SUMO, whose car keeps to its own lane for the first half
+    of a lane change): ``swept`` with an obstacle in its own lane up to p' too, at every speed; the default of
+    ``--sim sumo``'s planning tables."""
     horizon: int = 5
     """Decision horizon T."""
     sigma: tuple = (1, 0, 0, 1, 0)

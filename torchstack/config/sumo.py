@@ -4,7 +4,8 @@ A cell is ``cell_m`` metres long (lanes are SUMO's 3.2 m); velocity index v is t
 for one game step of one second, which is ``1 / step_length`` SUMO steps. The ego changes lane in
 ``lane_change_duration`` seconds (SUMO's ``--lanechange.duration``: a continuous lane change, not a jump); every
 car is ``vehicle_length`` metres long. The assistant plans on the abstraction of each SUMO state with the game's
-dynamics under ``lane_change`` (``swept`` by default: a lane change in a simulator sweeps both lanes, SPEC 15).
+dynamics under ``lane_change`` (``swept_own`` by default: a lane change in SUMO sweeps both lanes, its own up to
+the next cell at every speed, SPEC 15 and 21).
 """
 from __future__ import annotations
 
@@ -28,8 +29,10 @@ class SumoConfig:
     side when the next step starts, and SUMO ignores a new change until the first is done (docs/sumo.md)."""
     vehicle_length: float = 4.0
     """Every car's length in metres (the ego, the obstacles, the traffic; SUMO's default is 5, a whole cell)."""
-    lane_change: str = "swept"
-    """The game's lane-change rule the assistant plans with in SUMO (``scenario.lane_change``'s values)."""
+    lane_change: str = "swept_own"
+    """The game's lane-change rule the assistant plans with in SUMO (``scenario.lane_change``'s values): by default
+    highway-env's swept rule with an obstacle in its own lane up to p' at every speed, as measured in SUMO
+    (``experiments/sumo_swept.py``)."""
 
     @property
     def steps_per_second(self) -> int:

@@ -117,7 +117,7 @@ def move(config: ScenarioConfig, states: torch.Tensor, raw: bool, jumps: bool = 
     dy = _DY.view(1, -1, 1) + _DY.view(1, 1, -1)
     dv = _DV.view(1, -1, 1) + _DV.view(1, 1, -1)
     v2 = (v + dv).clamp(0, config.velocities - 1)
-    if config.lane_change == "swept":
+    if config.lane_change != "paper":  # swept, swept_own
         dy = at_most_one_lane_per_cell(dy, v2)
     y2, p2 = y + dy, p + v2
     if not raw:
@@ -143,7 +143,7 @@ def move(config: ScenarioConfig, states: torch.Tensor, raw: bool, jumps: bool = 
         hit |= side
         hp = torch.where(side, torch.full_like(hp, op), hp)
         hy = torch.where(side, torch.full_like(hy, oy), hy)
-    if config.lane_change == "swept":  # SPEC 15: the cells a lane change sweeps (as measured in highway-env)
+    if config.lane_change != "paper":  # SPEC 15, 21: the cells a lane change sweeps (measured in highway-env, SUMO)
         hp, hy, hit = swept_lane_change(config, p, y, v, p2, y2, hp, hy, hit)
     v2 = torch.where(hit, torch.zeros_like(v2), v2)
     return hp, hy, v2

@@ -1,4 +1,5 @@
-"""SPEC 15's lane-change rule for the game (``lane_change = "swept"``): what a car in a simulator sweeps.
+"""SPEC 15's lane-change rules for the game (``lane_change = "swept"``, ``"swept_own"``): what a car in a simulator
+sweeps.
 
 SPEC 2 checks a lane change only at its next cell. A car in highway-env sweeps more (measured with one
 obstacle at each cell around a lane change, docs/highway.md): the rule here is the conservative union
@@ -14,7 +15,9 @@ on tensors ``[S, mL, mF]`` of every (x, a, b):
   p <= q <= p' and its own lane's p < q < p' -- from standstill (v = 0) p < q <= p' -- and stops there at
   speed 0. (From standstill: a car that has just stopped stands up to a metre past its cell's centre in
   highway-env, and a lane change from there clips an obstacle in its own lane's next cell,
-  ``experiments/swept_standstill.py``; SPEC 19.)
+  ``experiments/swept_standstill.py``; SPEC 19.) Under ``swept_own`` its own lane's p < q <= p' at every speed:
+  SUMO's car keeps to its own lane for the first half of a lane change, and at 5 m/s its front reaches an
+  obstacle in its own lane's next cell before that (``experiments/sumo_swept.py``, SPEC 21).
 
 The vehicles' part (SPEC 14's collisions) is :func:`torchstack.game.traffic.collisions`'.
 """
@@ -52,7 +55,8 @@ def swept_lane_change(config: ScenarioConfig, p, y, v, p2, y2, hp, hy, hit):
     docstring) for the moves that met none before. All ``[S, mL, mF]`` (``v``: the speed before the move)."""
     lo, hi = torch.minimum(y, y2), torch.maximum(y, y2)
     best = torch.full_like(p2, config.positions * (config.lanes + 1))  # rank of the obstacle met: p first, then lane
-    own_end = torch.where(v == 0, p2 + 1, p2)  # its own lane up to p' (exclusive); from standstill p' too
+    # its own lane up to p' (exclusive); from standstill p' too, and under swept_own at every speed
+    own_end = p2 + 1 if config.lane_change == "swept_own" else torch.where(v == 0, p2 + 1, p2)
     for op, oy in config.obstacles:
         rank = op * (config.lanes + 1) + (y - oy).abs()
         ahead = torch.where(oy == y, (p < op) & (op < own_end), (p <= op) & (op <= p2))

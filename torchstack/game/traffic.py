@@ -51,7 +51,7 @@ def collisions(config: ScenarioConfig, k: int, states: torch.Tensor | None = Non
     y = states[:, 1].view(-1, 1, 1).expand_as(y2)
     lo, hi = torch.minimum(p, p2), torch.maximum(p, p2)
     hit = torch.zeros_like(p2, dtype=torch.bool)
-    swept = config.lane_change == "swept"  # SPEC 15: a lane change sweeps its own lane too
+    swept = config.lane_change != "paper"  # SPEC 15: a lane change sweeps its own lane too (swept, swept_own)
     for q, yj, v in vehicles_at(config, k).tolist():
         meets = (lo <= q + v) & (hi >= q)
         across = ((y < yj) & (yj < y2)) | ((y > yj) & (yj > y2))
