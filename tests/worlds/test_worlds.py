@@ -51,26 +51,27 @@ def test_among_traffic_a_vehicle_ends_the_drive_and_plans_see_its_step():
 
 
 def test_the_registry_makes_worlds_by_name():
-    assert world_names() == tuple(WORLDS) and "grid" in WORLDS and "highway" in WORLDS
+    assert world_names() == tuple(WORLDS) and {"grid", "highway", "sumo"} <= set(WORLDS)
     assert isinstance(make_world("grid", load_config(None)), GridWorld)
     with pytest.raises(ValueError, match="unknown world 'sumo-x'"):
         world_class("sumo-x")
 
 
-def test_a_missing_optional_extra_is_one_line_with_its_install_command(monkeypatch):
+@pytest.mark.parametrize("name, module", [("highway", "highway_env"), ("sumo", "libsumo")])
+def test_a_missing_optional_extra_is_one_line_with_its_install_command(monkeypatch, name, module):
     """A world whose simulator is not installed says how to install it; the commands print it in one line."""
     import importlib
 
     from torchstack.cli import UsageError, world_of
     real = importlib.import_module
 
-    def fake(name, *a, **k):
-        if name == "torchstack.worlds.highway":
-            raise ImportError("No module named 'highway_env'")
-        return real(name, *a, **k)
+    def fake(path, *a, **k):
+        if path == f"torchstack.worlds.{name}":
+            raise ImportError(f"No module named {module!r}")
+        return real(path, *a, **k)
     monkeypatch.setattr(importlib, "import_module", fake)
-    with pytest.raises(UsageError, match=r"pip install -e '\.\[highway\]'"):
-        world_of("highway", load_config(None))
+    with pytest.raises(UsageError, match=rf"pip install -e '\.\[{name}\]'"):
+        world_of(name, load_config(None))
 
 
 def test_highway_env_says_where_it_took_the_car_and_what_the_game_predicted():

@@ -3,6 +3,8 @@
 * ``grid`` (:class:`GridWorld`): the game's own road, still or among the scenario's traffic (SPEC 2, 14).
 * ``highway`` (:class:`~torchstack.worlds.highway.HighwayWorld`): highway-env (SPEC 15; the optional extra
   ``.[highway]``, imported only when the world is made).
+* ``sumo`` (:class:`~torchstack.worlds.sumo.SumoWorld`): Eclipse SUMO through libsumo (SPEC 21; the optional extra
+  ``.[sumo]``, imported only when the world is made).
 
 :func:`make_world` makes one by its name (``--sim``); planning (:mod:`torchstack.drive.planning`), online
 learning, the window and evaluation take a world and never ask which one it is.
@@ -18,6 +20,7 @@ if TYPE_CHECKING:
 WORLDS = {
     "grid": ("torchstack.worlds.grid:GridWorld", "the grid", None),
     "highway": ("torchstack.worlds.highway:HighwayWorld", "highway-env", "highway"),
+    "sumo": ("torchstack.worlds.sumo:SumoWorld", "SUMO", "sumo"),
 }
 """name -> (``module:class``, what reports call it, the optional extra it needs or None)."""
 
@@ -47,7 +50,7 @@ def world_class(name: str):
 
 
 def make_world(name: str, config, device="cpu") -> World:
-    """The world ``name`` (``grid``, ``highway``) for a run's ``config`` (its tables on ``device``)."""
+    """The world ``name`` (``grid``, ``highway``, ``sumo``) for a run's ``config`` (its tables on ``device``)."""
     return world_class(name)(config, device)
 
 

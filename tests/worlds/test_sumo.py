@@ -1,0 +1,175 @@
+"""Eclipse SUMO as a world (SPEC 21, issue 44): the road a scenario makes there, the ego driven by both players'
+actions, SUMO's collisions where the game says, the lane changes the bridge refuses (standing still) and the ones
+SUMO refuses (no gap), and one simulation per process (libsumo)."""
+import dataclasses
+import gc
+import os
+import tempfile
+
+import pytest
+
+from torchstack.config import KEEP, LEFT, RIGHT, load_config
+from torchstack.drive.planning import PlanAssistant, Plans, drive, make_plan, planner_of, run_episode
+from torchstack.drive.planning.starts import PAPER_STARTS
+from torchstack.game.scenario import build_tables, state_index, state_of
+
+libsumo = pytest.importorskip("libsumo", reason="SUMO is an optional extra: pip install -e '.[sumo]'")
+sumo = pytest.importorskip("torchstack.worlds.sumo")
+
+
+@pytest.fixture
+def world():
+    """The SUMO world of a config (closed after the test)."""
+    made = []
+
+    def make(overrides):
+        made.append(sumo.SumoWorld(load_config(None, overrides)))
+        return made[-1]
+    yield make
+    for w in made:
+        w.close()
+
+
+def test_on_an_empty_road_every_types_drive_is_the_games_cell_for_cell(world):
+    """No obstacles, no cars: the oracle's drive of each type from her start in SUMO visits the game's states step
+    for step (the drive of the same plan, her own utility's under the default shield, on the game's grid), with no
+    mismatch and no refusal; and a seed gives the same drive twice."""
+    w = world(["obstacles=[]", "positions=14", "goal=[13,0,0]"])
+    cfg = w.config
+    assert w.static and not w.exact and w.crash_ends and w.tables.config.lane_change == "swept_own"
+    changes = 0
+    for k in range(5):
+        planner = planner_of("oracle", w.tables, k)
+        start = state_index(cfg.scenario, PAPER_STARTS[k])
+        assistant = PlanAssistant(Plans.of(planner, k, w, cfg))
+        ep = drive(w, assistant, k, start, seed=k, max_steps=cfg.step_limit)
+        ref = run_episode(w.tables, assistant.plans(0, start), k, start, cfg.step_limit)  # its plan on the grid
+        assert ep.states == ref.states and ep.driver_actions == ref.driver_actions, k
+        assert ep.reached and not ep.crashed and not any(ep.mismatch) and ep.refused == 0 and ep.seconds > 0
+        changes += w.asked
+        if k == 1:
+            again = drive(w, assistant, k, start, seed=k, max_steps=cfg.step_limit)
+            assert again.states == ep.states and again.rewards == ep.rewards
+    assert changes >= 3  # the drives change lanes in SUMO (types 2, 4, 5 start in lane 1, the goal is in lane 0)
+
+
+@pytest.mark.parametrize("what", ["an obstacle", "a vehicle"])
+def test_straight_into_an_obstacle_or_a_parked_car_crashes_where_the_game_says(world, what):
+    """At speed 2 from [0, 1, 2] into [6, 1] (an obstacle: a SUMO vehicle on a stop; a parked car: a traffic vehicle
+    at speed 0): cells 2 and 4 as the game says, then SUMO's collision in the step the game enters [6, 1], which ends
+    the drive; the crash names [6, 1] and what is there. SUMO sees the contact a car length short of the cell: the
+    ego's centre is still in cell 5 (the one mismatch, ``position``)."""
+    w = world(["positions=12", "goal=[11,0,0]",
+               *(["obstacles=[[6,1]]"] if what == "an obstacle" else ["obstacles=[]", "traffic=[[6,1,0]]"])])
+    sc = w.tables.config
+    assert w.static == (what == "an obstacle")
+    x = w.reset(state_index(sc, (0, 1, 2)))
+    if what == "a vehicle":
+        assert w.vehicles() == ((6, 1, 0),)
+    outs = [w.step(KEEP, KEEP) for _ in range(3)]
+    assert [state_of(sc, o.state) for o in outs[:2]] == [(2, 1, 2), (4, 1, 2)]
+    assert not any(o.crashed or o.mismatch or o.done for o in outs[:2])
+    out = outs[2]
+    assert out.crashed and out.done and out.crash == ((6, 1), what) and not out.reached
+    assert "crash" not in out.mismatch and out.mismatch == ("position",) and state_of(sc, out.state) == (5, 1, 2)
+    keep = PlanAssistant(lambda key, x: make_plan(w.tables, None, 0))  # driver-only: the assistant keeps, and she
+    ep = drive(w, keep, 0, x, max_steps=10, force=[{"step": k, "action": KEEP} for k in range(3)])
+    assert ep.crashed and ep.steps == 3 and ep.crash == ((6, 1), what)  # the drive ends at the crash
+
+
+def test_a_standing_lane_change_is_refused_by_the_bridge_and_never_asked_of_sumo(world):
+    """Standing still, left (by either player, or both) keeps her lane, as the game's rule says: the bridge does not
+    ask SUMO, which would drive the standing car sideways if asked (SPEC 21, measured)."""
+    w = world(["obstacles=[]", "positions=12", "goal=[11,0,0]"])
+    sc = w.tables.config
+    x = w.reset(state_index(sc, (3, 0, 0)))
+    for a, b in ((LEFT, KEEP), (KEEP, LEFT), (LEFT, LEFT)):
+        out = w.step(a, b)
+        assert out.state == out.predicted == x and not out.refused and not out.mismatch
+    assert w.asked == 0
+    libsumo.vehicle.changeLane(sumo.EGO, 1, 1.0)  # what SUMO does with a standing car asked to change lanes
+    for _ in range(w.config.sumo.steps_per_second):
+        libsumo.simulationStep()
+    assert libsumo.vehicle.getLaneIndex(sumo.EGO) == 1 and libsumo.vehicle.getSpeed(sumo.EGO) == 0
+
+
+def test_a_change_sumo_refuses_for_want_of_a_gap_is_refused_and_counted(world):
+    """A car alongside her in the lane she changes into (both at speed 1): SUMO refuses the change (no gap), she
+    drives on in her lane; the outcome is ``refused`` (the game predicted a crash: ``no crash``), and a drive
+    counts it. A gap of a metre behind her is a gap: SUMO changes lanes there (the game predicts a crash)."""
+    w = world(["obstacles=[]", "positions=12", "goal=[11,0,0]", "traffic=[[2,1,1]]"])
+    sc = w.tables.config
+    start = state_index(sc, (2, 0, 1))
+    w.reset(start)
+    out = w.step(LEFT, KEEP)
+    assert out.refused and not out.crashed and state_of(sc, out.state) == (3, 0, 1) and w.asked == 1
+    assert out.mismatch == ("lane", "no crash") and w.vehicles() == ((3, 1, 1),)
+    keep = PlanAssistant(lambda key, x: make_plan(w.tables, None, 0))  # driver-only: the assistant keeps
+    ep = drive(w, keep, 0, start, max_steps=2, force=[{"step": 0, "action": LEFT}, {"step": 1, "action": LEFT}])
+    assert ep.refused == 2 and not ep.crashed and [state_of(sc, s)[1] for s in ep.states] == [0, 0, 0]
+    behind = world(["obstacles=[]", "positions=12", "goal=[11,0,0]", "traffic=[[1,1,1]]"])
+    behind.reset(start)
+    out = behind.step(LEFT, KEEP)
+    assert not out.refused and not out.crashed and state_of(sc, out.state) == (3, 1, 1)
+
+
+def test_a_lane_change_sweeps_its_own_lanes_next_cell_in_sumo_and_swept_own_says_so(world):
+    """SUMO's car keeps to its own lane for the first half of a lane change: at speed 1, right from [4, 1, 1] with
+    an obstacle at [5, 1] ahead in her own lane crashes into it, which swept_own (the SUMO world's rule) predicts and
+    highway-env's swept rule does not; the paper's diagonal pass (from [2, 1, 2] right between [3, 0] and [4, 1])
+    crashes into [3, 0] as both swept rules say."""
+    w = world(["positions=12", "goal=[11,0,0]", "obstacles=[[5,1]]"])
+    sc = w.tables.config
+    x = w.reset(state_index(sc, (4, 1, 1)))
+    out = w.step(KEEP, RIGHT)
+    assert out.crashed and out.crash == ((5, 1), "an obstacle") and "crash" not in out.mismatch
+    swept = build_tables(dataclasses.replace(sc, lane_change="swept"))
+    assert state_of(sc, int(w.tables.next_state[x, KEEP, RIGHT])) == (5, 1, 0)
+    assert state_of(sc, int(swept.next_state[x, KEEP, RIGHT])) == (5, 0, 1)
+    paper = world([])
+    x = paper.reset(state_index(paper.tables.config, (2, 1, 2)))
+    out = paper.step(KEEP, RIGHT)
+    assert out.crashed and out.crash == ((3, 0), "an obstacle") and "crash" not in out.mismatch
+
+
+def test_libsumo_runs_one_simulation_per_process(world):
+    """A second world's reset closes the first one's simulation (libsumo would silently replace it): the first
+    world's next step says so; reset again, it drives."""
+    a = world(["obstacles=[]", "positions=12", "goal=[11,0,0]"])
+    b = world(["obstacles=[]", "positions=12", "goal=[11,0,0]"])
+    start = state_index(a.tables.config, (0, 0, 1))
+    a.reset(start)
+    a.step(KEEP, KEEP)
+    b.reset(start)
+    assert b.running and not a.running
+    with pytest.raises(RuntimeError, match="one simulation per process"):
+        a.step(KEEP, KEEP)
+    a.reset(start)
+    assert state_of(a.tables.config, a.step(KEEP, KEEP).state) == (1, 0, 1) and not b.running
+
+
+def test_its_files_are_in_a_temporary_folder_and_go_with_it(world, tmp_path, monkeypatch):
+    """The network (netconvert's), the drive's routes and the goal are written into a temporary folder, never the
+    working directory, and the folder goes when the world does; a frame is a picture of the road."""
+    monkeypatch.chdir(tmp_path)
+    w = sumo.SumoWorld(load_config(None, ["positions=12", "goal=[11,0,0]", "traffic=[[5,2,1]]"]))
+    w.reset(state_index(w.tables.config, (0, 0, 1)))
+    w.step(KEEP, KEEP)
+    folder = w.folder
+    assert os.path.commonpath([folder, tempfile.gettempdir()]) == tempfile.gettempdir()
+    assert {"road.net.xml", "drive.rou.xml", "goal.add.xml"} <= set(os.listdir(folder))
+    frame = w.frame()
+    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype.name == "uint8" and frame.std() > 0
+    assert not os.listdir(tmp_path)
+    w.close()
+    del w
+    gc.collect()
+    assert not os.path.exists(folder)
+
+
+def test_its_own_driver_is_not_built_yet(world):
+    w = world(["obstacles=[]", "positions=12", "goal=[11,0,0]"])
+    assert w.own_schemes == () and "identifiable" not in w.schemes
+    with pytest.raises(ValueError, match="not built yet"):
+        w.reset(0, autopilot=True)
+
