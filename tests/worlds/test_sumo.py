@@ -11,6 +11,7 @@ import pytest
 from torchstack.config import KEEP, LEFT, RIGHT, load_config
 from torchstack.drive.planning import PlanAssistant, Plans, drive, make_plan, planner_of, run_episode
 from torchstack.drive.planning.starts import PAPER_STARTS
+from torchstack.evaluation import DriveRecord, with_mismatch
 from torchstack.game.scenario import build_tables, state_index, state_of
 
 libsumo = pytest.importorskip("libsumo", reason="SUMO is an optional extra: pip install -e '.[sumo]'")
@@ -96,7 +97,8 @@ def test_a_standing_lane_change_is_refused_by_the_bridge_and_never_asked_of_sumo
 def test_a_change_sumo_refuses_for_want_of_a_gap_is_refused_and_counted(world):
     """A car alongside her in the lane she changes into (both at speed 1): SUMO refuses the change (no gap), she
     drives on in her lane; the outcome is ``refused`` (the game predicted a crash: ``no crash``), and a drive
-    counts it. A gap of a metre behind her is a gap: SUMO changes lanes there (the game predicts a crash)."""
+    counts it, as its record in results.json does. A gap of a metre behind her is a gap: SUMO changes lanes there
+    (the game predicts a crash)."""
     w = world(["obstacles=[]", "positions=12", "goal=[11,0,0]", "traffic=[[2,1,1]]"])
     sc = w.tables.config
     start = state_index(sc, (2, 0, 1))
@@ -107,6 +109,9 @@ def test_a_change_sumo_refuses_for_want_of_a_gap_is_refused_and_counted(world):
     keep = PlanAssistant(lambda key, x: make_plan(w.tables, None, 0))  # driver-only: the assistant keeps
     ep = drive(w, keep, 0, start, max_steps=2, force=[{"step": 0, "action": LEFT}, {"step": 1, "action": LEFT}])
     assert ep.refused == 2 and not ep.crashed and [state_of(sc, s)[1] for s in ep.states] == [0, 0, 0]
+    record = DriveRecord.of(sc, 0, "driver-only", start, ep, exact=w.exact)  # results.json's record, its summary
+    assert record.to_dict()["refused"] == 2
+    assert with_mismatch([{"type": 1, "scheme": "driver-only"}], [record])[0]["refused"] == 2
     behind = world(["obstacles=[]", "positions=12", "goal=[11,0,0]", "traffic=[[1,1,1]]"])
     behind.reset(start)
     out = behind.step(LEFT, KEEP)

@@ -43,14 +43,14 @@ class DriveRecord:
     @classmethod
     def of(cls, scenario, k: int, scheme: str, start: int, ep, episode: int = 0, exact: bool = True) -> "DriveRecord":
         """The record of episode ``ep`` of 0-based type ``k`` from flat ``start``; a world that is not the game
-        itself (``exact`` False) adds its mismatch per step and the drive's seconds."""
+        itself (``exact`` False) adds its mismatch per step, the manoeuvres it refused and the drive's seconds."""
         rec = cls(k + 1, list(state_of(scenario, start)), scheme, episode, ep.reached, ep.crashed, ep.steps,
                   round(ep.total_reward, 6), [list(state_of(scenario, s)) for s in ep.states],
                   [action_name(a) for a in ep.leader_actions], [action_name(b) for b in ep.driver_actions],
                   ep.forced_applied, ep.notes)
         rec.extra.update(viable=ep.viable, keep_unsafe=sum(ep.keep_unsafe))
         if not exact:
-            rec.extra.update(mismatch=ep.mismatch, seconds=round(ep.seconds, 3))
+            rec.extra.update(mismatch=ep.mismatch, refused=ep.refused, seconds=round(ep.seconds, 3))
         return rec
 
     def to_dict(self) -> dict:
@@ -99,7 +99,8 @@ def summary(records: list) -> list:
 
 def with_mismatch(rows: list, records: list) -> list:
     """The summary's ``rows`` with the abstraction's mismatch in a simulator (SPEC 15): the share of steps whose
-    next state or crash differs from the game's prediction, by cause, and the mean seconds of a drive."""
+    next state or crash differs from the game's prediction, by cause, the manoeuvres the world refused (SUMO: a lane
+    change without a gap) and the mean seconds of a drive."""
     for s in rows:
         eps = [e.to_dict() for e in records if e.type == s["type"] and e.scheme == s["scheme"]]
         steps = [m for e in eps for m in e["mismatch"]]
@@ -109,6 +110,7 @@ def with_mismatch(rows: list, records: list) -> list:
                 causes[c] = causes.get(c, 0) + 1
         s["steps_total"], s["mismatched_steps"] = len(steps), sum(bool(m) for m in steps)
         s["mismatch_by_cause"] = causes
+        s["refused"] = sum(e.get("refused", 0) for e in eps)
         s["mean_seconds"] = sum(e["seconds"] for e in eps) / max(len(eps), 1)
     return rows
 

@@ -23,12 +23,12 @@ def markdown(r: dict) -> str:
         lines += ["",
                   f"## The abstraction in {world_title(r['sim'])} (steps whose next state or crash the game did not "
                   "predict)", "",
-                  "| type | scheme | steps | mismatched | by cause | mean seconds per drive |",
-                  "| --- | --- | --- | --- | --- | --- |"]
+                  "| type | scheme | steps | mismatched | by cause | refused | mean seconds per drive |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
         for s in r["summary"]:
             causes = ", ".join(f"{c} {n}" for c, n in sorted(s["mismatch_by_cause"].items())) or "-"
             lines.append(f"| {s['type']} | {s['scheme']} | {s['steps_total']} | {s['mismatched_steps']} | {causes} | "
-                         f"{s['mean_seconds']:.2f} |")
+                         f"{s.get('refused', 0)} | {s['mean_seconds']:.2f} |")
     if r["summary"] and "keep_unsafe" in r["summary"][0]:
         lines += ["", "## Her keep (SPEC 19: announcements that count on her answer; drives from keep-viable starts)",
                   "", "| type | scheme | drives | from a keep-viable start | crashed from one | keep-unsafe "
