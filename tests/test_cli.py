@@ -352,3 +352,23 @@ def test_same_seed_same_outputs_bit_for_bit(tmp_path):
     assert torch.equal(a["utility"], b["utility"]) and a["seed"] == 11
     assert da == db
     assert ra == rb and ra["seed"] == 11
+
+
+@pytest.mark.slow  # the default suite is at its five minutes
+def test_evaluate_in_sumo_through_the_registry(trained, tmp_path):
+    """evaluate.py --sim sumo: every scheme's drive in SUMO, recorded with the world's columns (mismatch, refused)
+    and the same adapted coefficients as on the grid (the world changes where she drives, not what is learned)."""
+    pytest.importorskip("libsumo", reason="SUMO is an optional extra: pip install -e '.[sumo]'")
+    d, _ = trained
+    common = ["--ckpt", d / "meta.pt", "--data-dir", d / "data", "--types", "3", "--schemes", "adapted,oracle",
+              "--set", "adapt.iterations=2", "--no-figures", "--no-progress"]
+    r = run("evaluate.py", *common, "--sim", "sumo", "--out", tmp_path / "sumo")
+    assert r.returncode == 0, r.stderr
+    g = run("evaluate.py", *common, "--out", tmp_path / "grid")
+    assert g.returncode == 0, g.stderr
+    sumo, grid = (json.loads((tmp_path / f / "results.json").read_text()) for f in ("sumo", "grid"))
+    recs = [x for x in sumo["episodes"] if x["type"] == 3]
+    assert {x["scheme"] for x in recs} == {"adapted", "oracle"}
+    assert all("refused" in x and "mismatch" in x for x in recs)
+    assert sumo["coefficients"] == grid["coefficients"]
+    assert "The abstraction in SUMO" in (tmp_path / "sumo" / "results.md").read_text()
