@@ -1,4 +1,4 @@
-"""Eclipse SUMO as a world (SPEC 21, issue 44): the road a scenario makes there, the ego driven by both players'
+"""Eclipse SUMO as a world (SPEC 21): the road a scenario makes there, the ego driven by both players'
 actions, SUMO's collisions where the game says, the lane changes the bridge refuses (standing still) and the ones
 SUMO refuses (no gap), and one simulation per process (libsumo)."""
 import dataclasses

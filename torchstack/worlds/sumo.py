@@ -193,7 +193,7 @@ class SumoWorld(World):
     def reset(self, start: int, seed: int = 0, autopilot: bool = False, frames: bool = False,
               limit: int | None = None) -> int:
         if autopilot:
-            raise ValueError("SUMO's own driver of the ego is not built yet (issue 44): drive it with an assistant")
+            raise ValueError("SUMO's own driver of the ego is not built yet: drive it with an assistant")
         if _OWNER[0] is not None:  # libsumo runs one simulation per process: close whichever runs
             _OWNER[0].close()
         sc, sumo = self.tables.config, self.config.sumo
