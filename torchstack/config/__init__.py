@@ -2,6 +2,7 @@
 
 A leaf of the package: it imports nothing else of torchstack, and every layer reads it.
 """
+from .goal import GoalRanges, goal_plain, goal_text
 from .highway import HighwayConfig
 from .layouts import LayoutsConfig
 from .loading import SECTIONS, Config, config_from_dict, config_from_json_dict, load_config
@@ -40,8 +41,8 @@ from .sumo import SumoConfig
 __all__ = [
     "ACCEL", "ACTIONS", "DECEL", "KEEP", "LEFT", "RIGHT", "STOP", "CRASH_COSTS", "EXPLORATION", "GRID_PRECISIONS",
     "SOLVER_KERNELS", "MODELS", "SHIELDS", "TERMINAL_VALUES",
-    "SECTIONS", "AdaptConfig", "Config", "HighwayConfig", "LayoutsConfig", "ConfigError", "Costs", "DriverType",
-    "OnlineConfig", "PlanConfig", "ScenarioConfig", "SolverConfig", "SumoConfig", "TrainConfig", "config_from_dict",
-    "config_from_json_dict", "load_config",
-    "load_utility_file", "step_limit", "terminal_stages",
+    "SECTIONS", "AdaptConfig", "Config", "GoalRanges", "HighwayConfig", "LayoutsConfig", "ConfigError", "Costs",
+    "DriverType", "OnlineConfig", "PlanConfig", "ScenarioConfig", "SolverConfig", "SumoConfig", "TrainConfig",
+    "config_from_dict", "config_from_json_dict", "load_config",
+    "goal_plain", "goal_text", "load_utility_file", "step_limit", "terminal_stages",
 ]

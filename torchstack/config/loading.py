@@ -13,6 +13,7 @@ import os
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from .goal import goal_from_raw, goal_plain
 from .highway import HighwayConfig
 from .layouts import LayoutsConfig
 from .options import AdaptConfig, OnlineConfig, PlanConfig, SolverConfig, TrainConfig, step_limit
@@ -67,6 +68,9 @@ class Config:
     def to_dict(self) -> dict:
         """Plain nested dict in the file layout (scenario keys at top level)."""
         d = _plain(dataclasses.asdict(self.scenario))
+        d["goal"] = goal_plain(self.scenario.goal)
+        if not d["lane_extents"]:  # every lane over the whole road: written as before the key existed
+            del d["lane_extents"]
         for t in d["driver_types"]:  # a type without a start state is written as before starts existed
             if t["start"] is None:
                 del t["start"]
@@ -234,6 +238,8 @@ def config_from_dict(raw: dict, base: Config | None = None, root: str | None = N
                     sig = tuple(sig)
                 types.append(DriverType(name, **c, start=start, utility=utility, sigma=sig))
             vals[k] = tuple(types)
+        elif k == "goal":
+            vals[k] = goal_from_raw(v)
         else:
             vals[k] = _coerce("", k, v, getattr(sc, k))
     scenario = dataclasses.replace(sc, **vals)

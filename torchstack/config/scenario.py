@@ -10,6 +10,9 @@ import math
 import os
 from dataclasses import dataclass, field
 
+from .errors import ConfigError
+from .goal import GoalRanges, check_goal, goal_cells, goal_entries
+
 ACTIONS = ("keep", "accelerate", "decelerate", "left", "right", "stop")
 """Action names, in table order (SPEC 1). Both players share them."""
 KEEP, ACCEL, DECEL, LEFT, RIGHT, STOP = range(6)
@@ -17,10 +20,6 @@ CRASH_COSTS = ("distance", "paper")
 """``crash_cost``: what a state off the road or in a crash pays (SPEC 14, "Long roads")."""
 LANE_CHANGES = ("paper", "swept", "swept_own")
 """``lane_change``: which cells a lane change must find free (SPEC 2, SPEC 15, SPEC 21)."""
-
-
-class ConfigError(ValueError):
-    """A configuration value is invalid; the message names the field."""
 
 
 @dataclass(frozen=True)
@@ -117,11 +116,17 @@ class ScenarioConfig:
     """Number of velocity levels v."""
     obstacles: tuple = ((3, 0), (4, 1), (8, 1))
     """Obstacle cells as (p, y)."""
+    lane_extents: tuple = ()
+    """Where each lane exists (SPEC 20): one (first, last) position per lane, both ends included (an exit
+    lane, a merge lane that ends); a cell where its lane does not exist is not road (SPEC 2's off-road rule,
+    as past the road's edge). Empty (the default): every lane over the whole road."""
     traffic: tuple = ()
     """Other vehicles (SPEC 14) as (p, y, v): at cell [p, y] at episode step 0, driving v >= 0 cells a
     step in lane y (at step k at [p + k v, y]; past the last position it has left the road)."""
-    goal: tuple = (9, 0, 0)
-    """Goal state (p, y, v)."""
+    goal: tuple | GoalRanges = (9, 0, 0)
+    """The goal (SPEC 1, SPEC 20; :mod:`torchstack.config.goal`): a state (p, y, v), a cell (p, y) at any
+    speed, a tuple of cells and states, or :class:`~torchstack.config.goal.GoalRanges` (lanes and positions).
+    Reached when the car enters it; the road goes on beyond it."""
     terminal_reward: float = 5.0
     """q(x_goal) for both players; q = 0 elsewhere."""
     goal_reward: str = "arrival"
@@ -171,6 +176,25 @@ class ScenarioConfig:
     def num_types(self) -> int:
         return len(self.driver_types)
 
+    def lane_extent(self, y: int) -> tuple:
+        """``(first, last)``: the positions where lane ``y`` exists (``lane_extents``; the whole road by default)."""
+        return tuple(self.lane_extents[y]) if self.lane_extents else (0, self.positions - 1)
+
+    def on_road(self, p: int, y: int) -> bool:
+        """Whether cell [p, y] is road: inside the road's edges, where its lane exists (SPEC 2, SPEC 20)."""
+        if not (0 <= p < self.positions and 0 <= y < self.lanes):
+            return False
+        first, last = self.lane_extent(y)
+        return first <= p <= last
+
+    def goal_entries(self) -> tuple:
+        """Every (p, y, v) the goal names, v None for any speed (:func:`~torchstack.config.goal.goal_entries`)."""
+        return goal_entries(self.goal)
+
+    def goal_cells(self) -> tuple:
+        """The goal's distinct cells (p, y), sorted (:func:`~torchstack.config.goal.goal_cells`)."""
+        return goal_cells(self.goal)
+
     def validate(self) -> "ScenarioConfig":
         """Raise :class:`ConfigError` on the first invalid field; return self."""
         for name in ("positions", "lanes", "velocities", "horizon"):
@@ -196,11 +220,15 @@ class ScenarioConfig:
             raise ConfigError(f"crash_cost: expected {' or '.join(map(repr, CRASH_COSTS))}, got {self.crash_cost!r}")
         if self.lane_change not in LANE_CHANGES:
             raise ConfigError(f"lane_change: expected {' or '.join(map(repr, LANE_CHANGES))}, got {self.lane_change!r}")
+        self._check_lane_extents()
         for i, o in enumerate(self.obstacles):
             if len(o) != 2 or not (0 <= o[0] < self.positions and 0 <= o[1] < self.lanes):
                 raise ConfigError(
                     f"obstacles[{i}]: {list(o)} is off the road (p in 0..{self.positions - 1}, "
                     f"y in 0..{self.lanes - 1})")
+            if not self.on_road(*o):
+                raise ConfigError(f"obstacles[{i}]: {list(o)} is off the road (lane {o[1]} exists at positions "
+                                  f"{self._extent_text(o[1])})")
         if len(set(map(tuple, self.obstacles))) != len(self.obstacles):
             raise ConfigError("obstacles: the same cell is listed twice")
         blocked = set(map(tuple, self.obstacles))
@@ -215,17 +243,14 @@ class ScenarioConfig:
             if c[2] >= self.velocities:
                 raise ConfigError(f"traffic[{i}]: speed v = {c[2]} is faster than the scenario's speeds "
                                   f"(v in 0..{self.velocities - 1})")
+            if not self.on_road(*c[:2]):
+                raise ConfigError(f"traffic[{i}]: {list(c)} is off the road (lane {c[1]} exists at positions "
+                                  f"{self._extent_text(c[1])})")
             if tuple(c[:2]) in blocked:
                 raise ConfigError(f"traffic[{i}]: {list(c)} is on an obstacle cell")
-            if tuple(c[:2]) == tuple(self.goal[:2]):
+            if tuple(c[:2]) in set(self.goal_cells()):
                 raise ConfigError(f"traffic[{i}]: {list(c)} is on the goal cell")
-        g = self.goal
-        if len(g) != 3 or not (0 <= g[0] < self.positions and 0 <= g[1] < self.lanes
-                               and 0 <= g[2] < self.velocities):
-            raise ConfigError(f"goal: {list(g)} is off the road (p in 0..{self.positions - 1}, "
-                              f"y in 0..{self.lanes - 1}, v in 0..{self.velocities - 1})")
-        if tuple(g[:2]) in set(map(tuple, self.obstacles)):
-            raise ConfigError(f"goal: {list(g)} is an obstacle cell")
+        check_goal(self)
         _check_costs("leader_costs", self.leader_costs)
         if len(self.driver_types) < 1:
             raise ConfigError("driver_types: expected at least one driver type")
@@ -246,6 +271,9 @@ class ScenarioConfig:
                 if len(st) != 3 or not (0 <= st[0] < self.positions and 0 <= st[1] < self.lanes
                                         and 0 <= st[2] < self.velocities):
                     raise ConfigError(f"driver_types[{i}].start: {list(st)} is off the road")
+                if not self.on_road(*st[:2]):
+                    raise ConfigError(f"driver_types[{i}].start: {list(st)} is off the road (lane {st[1]} exists "
+                                      f"at positions {self._extent_text(st[1])})")
                 if tuple(st[:2]) in set(map(tuple, self.obstacles)):
                     raise ConfigError(f"driver_types[{i}].start: {list(st)} is an obstacle cell")
         if len(self.type_probs) != len(self.driver_types):
@@ -258,6 +286,25 @@ class ScenarioConfig:
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise ConfigError(f"seed: expected a non-negative integer, got {self.seed!r}")
         return self
+
+    def _extent_text(self, y: int) -> str:
+        first, last = self.lane_extent(y)
+        return f"{first}..{last}"
+
+    def _check_lane_extents(self) -> None:
+        ext = self.lane_extents
+        if not ext:
+            return
+        if not isinstance(ext, (list, tuple)) or len(ext) != self.lanes:
+            raise ConfigError(f"lane_extents: expected {self.lanes} values [first, last] (one per lane), got "
+                              f"{len(ext) if isinstance(ext, (list, tuple)) else ext!r}")
+        for y, e in enumerate(ext):
+            if not isinstance(e, (list, tuple)) or len(e) != 2 or any(isinstance(x, bool) or not isinstance(x, int)
+                                                                      for x in e):
+                raise ConfigError(f"lane_extents[{y}]: expected [first, last] (two integer positions), got {e!r}")
+            if not 0 <= e[0] <= e[1] < self.positions:
+                raise ConfigError(f"lane_extents[{y}]: {list(e)} is not a stretch of the road (0 <= first <= last <= "
+                                  f"{self.positions - 1})")
 
 
 def finite(x) -> bool:
