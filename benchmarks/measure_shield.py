@@ -34,7 +34,7 @@ def counts(cfg, t, kv, row=0):
     from torchstack.game.safety import crash_moves
     from torchstack.game.scenario import move, obstacle_cells
     free = kv.free[row].clone()
-    free[t.goal_index] = False
+    free &= ~t.goal_mask
     p2, y2, _ = move(cfg, t.states, raw=True)
     edge = ((y2 < 0) | (y2 >= cfg.lanes))[:, :, KEEP]
     end = (p2 >= cfg.positions)[:, :, KEEP]
@@ -77,7 +77,7 @@ def paper(rule, repeats):
     kv = keep_viable(cfg, t.next_state, arrival_goal=t.arrival_goal)
     mask = kv.at(0)
     free = kv.free[0].clone()
-    free[t.goal_index] = False
+    free &= ~t.goal_mask
     for k in range(t.driver_reward.shape[0]):  # the oracle plan of each type (her utility as the model)
         args = (t.next_state, t.driver_reward[k], t.driver_reward[k], t.terminal_reward, cfg.sigma, cfg.lam, cfg.gamma,
                 t.arrival_goal)
@@ -122,7 +122,7 @@ def traffic(repeats):
         args, kw, mask = plans[k]
         u = fse_dp(*args, **kw).leader_policy
         free = kv.free[kv.row(k)].clone()
-        free[t.goal_index] = False
+        free &= ~t.goal_mask
         mass.append(int((free & ((u[0] > 1e-9) & ~mask[0]).any(-1)).sum()))
     print("type 1 oracle plans, steps 0-15, free states at stage 0 with mass on a forbidden action:", mass)
 

@@ -141,7 +141,7 @@ def main():
         for f, ck, cfg, tables, pool, held in seeds_data:
             obst = set(map(tuple, cfg.scenario.obstacles))
             starts = [s for s in range(cfg.scenario.num_states)
-                      if tuple(state_of(cfg.scenario, s)[:2]) not in obst and s != tables.goal_index]
+                      if tuple(state_of(cfg.scenario, s)[:2]) not in obst and not tables.goal_mask[s]]
             for k in types:
                 base = {"ckpt": f, "seed": cfg.scenario.seed, "type": k + 1}
                 plans.append({**base, "scheme": "meta", **planning_outcome(tables, ck["utility"], k, starts,

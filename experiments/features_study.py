@@ -142,7 +142,7 @@ def main(argv=None):
         pooled = fit(model, config, index, fresh_state(config, tables), 0.0, best[1], iters)
         obstacles = set(map(tuple, config.scenario.obstacles))
         starts = [x for x in range(config.scenario.num_states)
-                  if tuple(state_of(config.scenario, x)[:2]) not in obstacles and x != tables.goal_index]
+                  if tuple(state_of(config.scenario, x)[:2]) not in obstacles and not tables.goal_mask[x]]
         truth = true_coefficients(tables)
         for init, w0 in (("meta", metas[best]), ("pooled", pooled)):
             for k in range(config.scenario.num_types):

@@ -39,7 +39,7 @@ def starts(config_path, n: int, seed: int) -> str:
     """``n`` free cells at speed 0 (off the obstacles, the cars and the goal), as evaluate.py's --starts list."""
     from torchstack.config import load_config
     sc = load_config(config_path).scenario
-    taken = {tuple(o) for o in sc.obstacles} | {tuple(c[:2]) for c in sc.traffic} | {tuple(sc.goal[:2])}
+    taken = {tuple(o) for o in sc.obstacles} | {tuple(c[:2]) for c in sc.traffic} | set(sc.goal_cells())
     free = [(p, y) for p in range(sc.positions) for y in range(sc.lanes) if (p, y) not in taken]
     pick = random.Random(seed).sample(free, min(n, len(free)))
     return ";".join(f"{p},{y},0" for p, y in sorted(pick))

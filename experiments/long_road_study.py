@@ -76,7 +76,7 @@ def drives(scenario, rule: str, terminal: str, starts: int, seed: int, max_steps
     sc = dataclasses.replace(scenario, crash_cost=rule)
     tables = build_tables(sc)
     free = (~tables.obstacle_mask()).nonzero().squeeze(-1)
-    free = free[free != tables.goal_index]
+    free = free[~tables.goal_mask[free]]
     gen = torch.Generator().manual_seed(10_000 + seed)
     chosen = free[torch.randperm(free.numel(), generator=gen)[:starts]].tolist()
     limit = max_steps or step_limit(PlanConfig(), sc)

@@ -69,7 +69,7 @@ def run(args):
         pool = training_pool(cfg, records)
         obstacles = set(map(tuple, sc.obstacles))
         every = [s for s in range(sc.num_states) if tuple(state_of(sc, s)[:2]) not in obstacles
-                 and s != tables.goal_index]
+                 and not tables.goal_mask[s]]
         true_w = true_coefficients(tables)
         types = range(sc.num_types) if args.types is None else [int(t) - 1 for t in args.types.split(",")]
         for k in types:

@@ -103,9 +103,9 @@ def best_unannounced(env, starts):
     t = env.tables
     y = env.responses if env.driver == "sample" else \
         torch.nn.functional.one_hot(env.responses.argmax(-1), env.responses.shape[-1]).to(env.responses.dtype)
-    ns, g, goal = t.next_state, env.driver_utility, t.goal_index
-    at_goal = ns == goal
-    q = float(t.terminal_reward[goal])
+    ns, g = t.next_state, env.driver_utility
+    at_goal = t.goal_mask[ns]
+    q = t.arrival_reward
     V = torch.zeros(t.num_states, dtype=g.dtype)
     P = torch.zeros(t.num_states, dtype=g.dtype)
     for _ in range(env.max_steps):

@@ -30,9 +30,9 @@ def main(argv=None):
     for rule in ("paper", "swept"):
         sc = dataclasses.replace(cfg.scenario, lane_change=rule, traffic=())
         t = build_tables(sc)
-        taken = {tuple(o) for o in sc.obstacles} | {tuple(sc.goal[:2])}
+        taken = {tuple(o) for o in sc.obstacles} | set(sc.goal_cells())
         starts = [state_index(sc, (q, y, 0)) for q in range(sc.positions) for y in range(sc.lanes) if (q, y) not in taken]
-        n = steps_to_goal(t.next_state, t.goal_index)
+        n = steps_to_goal(t.next_state, t.goal_mask)
         never = [list(state_of(sc, s)) for s in starts if n[s] < 0]
         for k in range(sc.num_types):
             plan = make_plan(t, t.driver_reward[k], k, terminal=cfg.plan.terminal_value,

@@ -63,7 +63,7 @@ def test_step_follows_the_tables(tables):
         x2 = int(tables.next_state[x, a, b])
         assert state_index(tables.config, obs) == x2
         assert info["driver_utility"] == float(g[x, a, b])
-        assert r == float(g[x, a, b]) + (5.0 if x2 == tables.goal_index else 0.0)
+        assert r == float(g[x, a, b]) + (5.0 if tables.goal_mask[x2] else 0.0)
         x = x2
         if term or trunc:
             break

@@ -172,7 +172,7 @@ def test_online_learning_among_highway_envs_cars_is_the_games_online_drive_among
     assert len(a.rows) == len(b.rows) > 0 and a.road.observations >= len(a.rows)  # a plan per step, on its own cars
     k, first = 3, a.road.observations  # type 4 passes near the cars: her reward is her utility among those observed
     ep = a.drive(k, state_index(cfg.scenario, (0, 1, 0)), ga, world=ha)
-    q = float(ha.tables.terminal_reward[ha.tables.goal_index])
+    q = ha.tables.arrival_reward
     hers = [float(a.road.her_utility(k, first + i)[0][x, u, v]) + q * (i == ep.steps - 1 and ep.reached)
             for i, (x, u, v) in enumerate(zip(ep.states, ep.leader_actions, ep.driver_actions))]
     static = [float(ha.tables.driver_reward[k][x, u, v]) for x, u, v in zip(ep.states, ep.leader_actions,

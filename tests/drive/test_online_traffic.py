@@ -225,7 +225,8 @@ def test_each_plans_states_are_those_within_the_horizon_of_its_rows_by_brute_for
     ns, T = tables.next_state, sc.horizon
     rows = torch.tensor([state_index(sc, x) for x in ((0, 1, 0), (3, 2, 2), (12, 0, 1), (20, 1, 2))])
     which = torch.tensor([0, 0, 1, 2])
-    loc = local_states(ns, tables.goal_index, rows, which, 3, T)
+    loc = local_states(ns, tables.goal_mask, rows, which, 3, T)
+    goal = state_index(sc, sc.goal)
     for p in range(3):
         layers, frontier = [], set()
         for x in rows[which == p].tolist():
@@ -235,8 +236,8 @@ def test_each_plans_states_are_those_within_the_horizon_of_its_rows_by_brute_for
             frontier = {int(y) for x in frontier for y in ns[x].flatten().tolist()}
         want = set().union(*layers)
         mine = loc.index[p].tolist()
-        assert mine[0] == tables.goal_index
-        assert want | {tables.goal_index} == {x for x in mine if loc.local_of[p, x] == mine.index(x)}
+        assert mine[0] == goal
+        assert want | {goal} == {x for x in mine if loc.local_of[p, x] == mine.index(x)}
         for x in set().union(*layers[:-1]):  # where her DP runs (stages 1..T-1): its moves stay in the set
             assert torch.equal(loc.index[p][loc.next_state[p, int(loc.local_of[p, x])]], ns[x])
     assert loc.index.shape[1] < tables.num_states / 2  # a fraction of the road

@@ -11,11 +11,11 @@ from torchstack.drive.planning.plans import make_plan
 
 def _min_steps(tables, start):
     """Breadth-first search over joint actions: fewest steps from ``start`` to the goal."""
-    goal = tables.goal_index
+    goal = tables.goal_mask
     seen, q = {start: 0}, collections.deque([start])
     while q:
         x = q.popleft()
-        if x == goal:
+        if goal[x]:
             return seen[x]
         for nxt in set(tables.next_state[x].flatten().tolist()):
             if nxt not in seen:
@@ -35,7 +35,7 @@ def test_oracle_on_an_empty_straight_road_takes_the_fewest_steps(goal_reward):
         s = torchstack.state_index(cfg, start)
         ep = run_episode(t, plan, 0, s)
         assert ep.reached and ep.steps == _min_steps(t, s), (start, ep.states)
-        assert len(ep.states) == ep.steps + 1 and ep.states[-1] == t.goal_index
+        assert len(ep.states) == ep.steps + 1 and bool(t.goal_mask[ep.states[-1]])
 
 
 def test_driver_only_announces_keep_and_the_reward_is_the_true_utility():

@@ -374,7 +374,7 @@ def test_batched_dp_equals_per_state_loop(which, second_scenario):
            "arrival": torchstack.ScenarioConfig(goal_reward="arrival")}[which]
     tables = torchstack.build_tables(cfg)
     k = 4  # type 5
-    arrival = tables.goal_index if cfg.goal_reward == "arrival" else None
+    arrival = tables.arrival_goal
     r = fse_dp(tables.next_state, tables.leader_reward, tables.driver_reward[k], tables.terminal_reward,
                cfg.sigma, cfg.lam, cfg.gamma, arrival)
     VL, VF = _loop_dp(tables, tables.driver_reward[k], arrival, r.leader_policy)

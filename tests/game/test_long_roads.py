@@ -27,7 +27,7 @@ def cheapest_future_violations(tables) -> int:
     is at least as good as the best one that drives on, under her own utility (a long team DP)."""
     unsafe = unsafe_outcomes(tables)
     free = ~tables.obstacle_mask()
-    free[tables.goal_index] = False
+    free &= ~tables.goal_mask
     bad = 0
     for g in tables.driver_reward:
         V = team_value(tables.next_state, g, tables.terminal_reward, tables.config.gamma, 200, tables.arrival_goal)
@@ -110,15 +110,15 @@ def test_team_value_is_the_best_joint_play_by_brute_force():
 
 def test_steps_to_goal_is_the_shortest_path():
     t = build_tables(road(20, "distance"))
-    n = steps_to_goal(t.next_state, t.goal_index)
-    assert int(n[t.goal_index]) == 0
+    n = steps_to_goal(t.next_state, t.goal_mask)
+    assert n[t.goal_mask].tolist() == [0]
     for x in range(t.num_states):  # one step less than the best successor, or unreachable
         succ = n[t.next_state[x].flatten()]
         succ = succ[succ >= 0]
-        if x != t.goal_index:
+        if not t.goal_mask[x]:
             assert int(n[x]) == (int(succ.min()) + 1 if succ.numel() else -1)
-    v = steps_value(t.next_state, t.terminal_reward, 0.7, t.goal_index)
-    assert float(v[t.goal_index]) == 5.0 and float(v.min()) >= 0
+    v = steps_value(t.next_state, t.terminal_reward, 0.7, t.goal_mask)
+    assert v[t.goal_mask].tolist() == [5.0] and float(v.min()) >= 0
 
 
 def test_a_weak_distance_term_needs_the_value_beyond_the_horizon():

@@ -111,7 +111,8 @@ class Brute:
 def check(sc, steps, past_end=True):
     """The package's sets at ``steps`` against the brute force; returns (the brute viable sets, the brute A_safe)."""
     brute = Brute(sc, past_end)
-    kv = keep_viable(sc, brute.tables.next_state, past_end=past_end, arrival_goal=brute.goal)
+    goal = None if brute.goal is None else brute.tables.goal_mask
+    kv = keep_viable(sc, brute.tables.next_state, past_end=past_end, arrival_goal=goal)
     assert kv.static_step == brute.K
     out = []
     for k in steps:
@@ -190,7 +191,7 @@ def test_the_arrival_goal_is_viable_and_allows_everything():
     every other step (at step 4 it is the car's cell), and the shield allows every action there."""
     sc = small(positions=6, lanes=2, velocities=3, obstacles=((5, 1),), goal=(5, 0, 0), traffic=((1, 0, 1),))
     goal = state_index(sc, sc.goal)
-    with_goal = keep_viable(sc, arrival_goal=goal)
+    with_goal = keep_viable(sc, arrival_goal=build_tables(sc).goal_mask)
     assert with_goal.viable[:, goal].tolist() == [True, True, True, True, False, True]
     assert torch.equal(with_goal.viable[:, goal], with_goal.free[:, goal]) and bool(with_goal.allowed[:, goal].all())
     plain = keep_viable(sc)

@@ -163,7 +163,7 @@ def test_her_answer_among_traffic_is_her_dp_with_per_stage_utilities():
         else:
             v = torch.einsum("sa,sa->s", policy[tau], B[:, :, 0])
         v = v.clone()
-        v[t.goal_index] = t.terminal_reward[t.goal_index]
+        v[t.goal_mask] = t.terminal_reward[t.goal_mask]
         assert torch.allclose(V[tau], v, atol=1e-9)
         Vn = v
     fse = fse_dp(t.next_state, her, her, t.terminal_reward, sc.sigma, sc.lam, sc.gamma, t.arrival_goal, alive=alive)

@@ -8,7 +8,7 @@ import torch
 from torchstack.config import Config, ConfigError, LayoutsConfig, ScenarioConfig, load_config
 from torchstack.game.fse import at_stage, composite, driver_best_response
 from torchstack.game.layouts import Road, draw_layouts, draws_on_roads, road_union, training_roads
-from torchstack.game.scenario import build_tables, coefficient_vector
+from torchstack.game.scenario import build_tables, coefficient_vector, state_index
 from torchstack.learn.data import TreeIndex, generate_dataset, generate_trees, random_leader_policies
 from torchstack.learn.features import stage_values
 from torchstack.learn.layouts import road_rows, road_utility, road_values, roads_predictive_loss
@@ -163,7 +163,8 @@ def test_the_road_union_is_each_road_side_by_side():
     u = road_union([a, b])
     S = a.num_states
     assert torch.equal(u.next_state[S:] - S, b.next_state)
-    assert torch.equal(u.arrival_goal, torch.tensor([a.goal_index, S + b.goal_index]))
+    assert torch.equal(u.arrival_goal.nonzero().flatten(), torch.tensor([state_index(a.config, a.config.goal),
+                                                                         S + state_index(b.config, b.config.goal)]))
     va, vb, vu = (stage_values(t, t.driver_reward[2]) for t in (a, b, u))
     assert all(torch.equal(vu[t][:S], va[t]) and torch.allclose(vu[t][S:], vb[t], atol=1e-12) for t in va)
 

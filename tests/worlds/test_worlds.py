@@ -26,7 +26,7 @@ def test_the_grid_steps_as_the_games_tables_say():
         out = world.step(a, b)
         x2 = int(t.next_state[x, a, b])
         assert (out.state, out.predicted, world.x, world.key) == (x2, x2, x2, 1)
-        assert out.crashed == (x2 in t.crash_states) and out.reached == (x2 == t.goal_index) and not out.mismatch
+        assert out.crashed == (x2 in t.crash_states) and out.reached == bool(t.goal_mask[x2]) and not out.mismatch
         if out.crashed:
             assert out.crash == (tuple(state_of(config.scenario, x2)[:2]), "an obstacle")
     x = state_index(config.scenario, (2, 0, 1))  # straight into the obstacle at [3, 0]
@@ -115,3 +115,4 @@ def test_one_drive_loop_for_every_world():
     highway.close()
     assert eps[0].states == eps[1].states and eps[0].rewards == pytest.approx(eps[1].rewards) and eps[1].reached
     assert not any(eps[1].mismatch) and eps[1].seconds > 0 and len(eps[1].mismatch) == eps[1].steps
+

@@ -7,17 +7,25 @@ import numpy as np
 from ..config import ACTIONS, ScenarioConfig
 from ..game.scenario import state_of
 
+OFF_ROAD = "off road"
+"""The label of the patches over the cells where a lane does not exist (``lane_extents``, SPEC 20)."""
+
 
 def draw_road(ax, scenario):
-    """The road of ``scenario`` on matplotlib axes: lanes, obstacles, the goal (a star)."""
+    """The road of ``scenario`` on matplotlib axes: lanes, the cells where a lane does not exist (hatched, off
+    the road), obstacles, the goal (a star on each of its cells)."""
     import matplotlib.pyplot as plt
     P, L = scenario.positions, scenario.lanes
     for y in range(L + 1):
         ax.axhline(y - 0.5, color="0.6", lw=1, ls="-" if y in (0, L) else "--")
+    for p, y in off_road_cells(scenario):
+        ax.add_patch(plt.Rectangle((p - 0.5, y - 0.5), 1.0, 1.0, facecolor="#cfe3c3", edgecolor="0.55", hatch="//",
+                                   lw=0, zorder=4, label=OFF_ROAD))
     for op, oy in scenario.obstacles:
         ax.add_patch(plt.Rectangle((op - 0.45, oy - 0.45), 0.9, 0.9, color="0.25"))
-    gp, gy, _ = scenario.goal
-    ax.plot([gp], [gy], marker="*", ms=18, color="gold", mec="k", zorder=5)
+    cells = scenario.goal_cells()
+    ax.plot([p for p, _ in cells], [y for _, y in cells], ls="", marker="*", ms=18 if len(cells) == 1 else 14,
+            color="gold", mec="k", zorder=5)
     ax.set_xlim(-0.6, P - 0.4)
     ax.set_ylim(-0.6, L - 0.4)
     ax.set_xticks(range(P))
@@ -25,6 +33,11 @@ def draw_road(ax, scenario):
     ax.set_xlabel("position p")
     ax.set_ylabel("lane y")
     ax.set_aspect("equal")
+
+
+def off_road_cells(scenario) -> list:
+    """The cells [p, y] inside the road's edges where lane y does not exist (``lane_extents``): not road."""
+    return [(p, y) for y in range(scenario.lanes) for p in range(scenario.positions) if not scenario.on_road(p, y)]
 
 
 def speed_label(v: int) -> str:
@@ -39,7 +52,7 @@ def draw_vehicles(ax, scenario, step: int):
     import matplotlib.pyplot as plt
     for p, y, v in scenario.traffic:
         q = p + step * v
-        if q < scenario.positions:
+        if q <= scenario.lane_extent(y)[1]:  # past its lane's end it has left the road
             ax.add_patch(plt.Rectangle((q - 0.35, y - 0.22), 0.7, 0.44, color="tab:red", zorder=6))
             ax.annotate(speed_label(v), (q, y), ha="center", va="center", color="white", fontsize=8, zorder=7)
 
@@ -61,11 +74,11 @@ def draw_crash(ax, crash) -> None:
 
 def render_text(scenario: ScenarioConfig, trail: list, step: int, last) -> str:
     """A text road: one line per lane (the top lane first), ``#`` obstacles, ``V`` the other vehicles
-    where they are at ``step``, ``G`` the goal, ``*`` cells driven through, the car as its velocity
-    ``0``/``1``/``2`` (``X`` in an obstacle or a vehicle)."""
+    where they are at ``step``, ``G`` the goal's cells, ``*`` cells driven through, ``~`` cells where the lane
+    does not exist (off the road), the car as its velocity ``0``/``1``/``2`` (``X`` in an obstacle or a vehicle)."""
     obstacles = set(map(tuple, scenario.obstacles))
     cars = {(q + step * w, lane) for q, lane, w in scenario.traffic}
-    gp, gy, _ = scenario.goal
+    goal, off = set(scenario.goal_cells()), set(off_road_cells(scenario))
     p, y, v = state_of(scenario, trail[-1]) if trail else (None, None, None)
     seen = {state_of(scenario, s)[:2] for s in trail[:-1]}
     lines = []
@@ -78,7 +91,9 @@ def render_text(scenario: ScenarioConfig, trail: list, step: int, last) -> str:
                 row.append("#")
             elif (pos, lane) in cars:
                 row.append("V")
-            elif (pos, lane) == (gp, gy):
+            elif (pos, lane) in off:
+                row.append("~")
+            elif (pos, lane) in goal:
                 row.append("G")
             else:
                 row.append("*" if (pos, lane) in seen else ".")

@@ -34,7 +34,9 @@ from ..drive.planning import (
     start_of,
 )
 from ..game.distributed import LOCAL
-from ..game.scenario import action_name, build_tables, state_index, state_of
+from ..game.goal import goal_mask
+from ..game.lanes import on_road
+from ..game.scenario import action_name, all_states, build_tables, state_index, state_of
 from ..game.solver import LeaderSolverOptions
 from ..game.traffic import collisions
 from ..learn.adaptation import adapt_parameters
@@ -115,9 +117,10 @@ def evaluation_spec(config: Config, world, types=None, schemes=None, starts=None
     elif starts == "all":
         cars = {tuple(c[:2]) for c in sc.traffic}  # no drive starts inside a vehicle, or where every move meets one
         doomed = set(collisions(sc, 0).flatten(1).all(1).nonzero().flatten().tolist()) if sc.traffic else set()
-        goal, obstacles = state_index(sc, sc.goal), set(map(tuple, sc.obstacles))
+        states, obstacles = all_states(sc), set(map(tuple, sc.obstacles))
+        away = (goal_mask(sc, states) | ~on_road(sc, states[:, 0], states[:, 1])).tolist()  # in the goal, off the road
         every = [s for s in range(sc.num_states) if tuple(state_of(sc, s)[:2]) not in obstacles | cars
-                 and s != goal and s not in doomed]
+                 and not away[s] and s not in doomed]
         starts_of = {k: every for k in types}
     else:
         listed = [parse_state(x, sc) for x in starts.split(";") if x.strip()]

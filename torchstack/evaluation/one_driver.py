@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 import torch
 
 from ..checkpoint import model_checkpoint
+from ..config import goal_text
 from ..drive.online import OnlineAssistant, OnlineEpisode
 from ..drive.pilot import coefficient_lines, engagement_line, meta_digest, online_assistant
 from ..drive.planning import PlanAssistant, Plans, drive, guarded_plan, planner_of
@@ -90,7 +91,7 @@ def report_adapted(say, config, world, k: int, ck: dict, result: AdaptedDrive, d
     tables = build_tables(sc).to(device)
     model = driver_model(ck["model"], tables, config.train)
     say(f"{sc.driver_types[k].name}, {model.kind} model adapted with C={ad.iterations}, K={ad.trees}, "
-        f"alpha={getattr(ad, model.adapt_key)}; goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
+        f"alpha={getattr(ad, model.adapt_key)}; goal {goal_text(sc.goal)} ({sc.goal_reward} goal reward)")
     if model.learns_coefficients:
         say(coefficient_report(tables, model, result.params, params_to(ck["params"], device), k))
     if result.kappa is not None:
@@ -182,7 +183,7 @@ def online_session(say, world, ck: dict, config, k: int, profile: str | None, so
         f"{o.explore}" + (f", weight {o.weight:g}" if o.explore == "info" else f", epsilon {o.epsilon:g}"
                           if o.explore == "epsilon" else "") + (", lambda estimated" if o.estimate_lam else "")
         + (f"; profile {profile}: {assistant.drives} earlier drives, {len(assistant.rows)} rows" if prof else "")
-        + f"); goal {list(sc.goal)} ({sc.goal_reward} goal reward)")
+        + f"); goal {goal_text(sc.goal)} ({sc.goal_reward} goal reward)")
     keep = (lambda: save_profile(profile, assistant, k, source=source)) if profile and parallel.is_writer else None
     return assistant, keep
 

@@ -250,18 +250,17 @@ def sharded_stage(A: torch.Tensor, B: torch.Tensor, decide, lam: float,
     return out[:outputs]
 
 
-def apply_arrival(V: torch.Tensor, goal: int | None, q: torch.Tensor) -> torch.Tensor:
-    """SPEC 4a ``arrival``: the goal ends the episode, V_t(x_goal) = q(x_goal)."""
+def apply_arrival(V: torch.Tensor, goal: torch.Tensor | None, q: torch.Tensor) -> torch.Tensor:
+    """SPEC 4a ``arrival``: the goal ends the episode, V_t(x) = q(x) at its states (``goal``: the goal mask
+    ``[..., S]`` bool, ``Tables.goal_mask``; None: ``terminal``, V unchanged)."""
     if goal is None:
         return V
-    V = V.clone()
-    V[..., goal] = q[..., goal]
-    return V
+    return torch.where(goal, q, V)
 
 
 def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward: torch.Tensor,
            terminal_reward: torch.Tensor, sigma, lam: float, gamma: float,
-           arrival_goal: int | None = None,
+           arrival_goal: torch.Tensor | None = None,
            options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, alive=None,
            allowed: torch.Tensor | None = None, tremble: float = 0.0) -> FSE:
     """Feedback Stackelberg equilibrium by backward DP, batched over all states (SPEC 4).
@@ -273,7 +272,7 @@ def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward:
         alive: None, or ``[T, S, mL, mF]`` bool: False where a move ends the episode (traffic).
         terminal_reward: ``[S]`` q, paid to both players at T.
         sigma: decision indicator, length T (or her engagement s_t per stage, SPEC 17).
-        arrival_goal: flat goal index under ``arrival`` semantics (SPEC 4a); None for ``terminal``.
+        arrival_goal: the goal mask ``[S]`` bool under ``arrival`` semantics (SPEC 4a); None for ``terminal``.
         parallel: where each stage's states are solved (``torchstack.game.distributed``); a batch of
             utilities (leading dimensions) is solved in this process.
         allowed: None, or the shield's mask (SPEC 19) ``[S, mL]`` bool (every stage) or ``[T, S, mL]`` (per
@@ -305,7 +304,7 @@ def fse_dp(next_state: torch.Tensor, leader_reward: torch.Tensor, driver_reward:
 
 def driver_best_response(next_state: torch.Tensor, driver_reward: torch.Tensor, terminal_reward: torch.Tensor,
                          leader_policy: torch.Tensor, sigma, lam: float, gamma: float,
-                         arrival_goal: int | None = None, alive=None):
+                         arrival_goal: torch.Tensor | None = None, alive=None):
     """The driver's DP against an announced leader policy u_{t,x} (SPEC 4, last paragraph).
 
     Args:

@@ -15,23 +15,24 @@ from __future__ import annotations
 import torch
 
 from ..config import TERMINAL_VALUES
+from .fse import apply_arrival
 
 
 def team_value(next_state: torch.Tensor, g: torch.Tensor, terminal_reward: torch.Tensor, gamma: float,
-               stages: int, arrival_goal: int | None = None) -> torch.Tensor:
+               stages: int, arrival_goal: torch.Tensor | None = None) -> torch.Tensor:
     """``[..., S]``: ``stages`` steps of V_{k+1}(x) = max_{a,b} g(x, a, b) + gamma V_k(f(x, a, b)) from
-    V_0 = q, for ``g [..., S, mL, mF]``; under ``arrival`` (``arrival_goal``, SPEC 4a) V_k(goal) = q."""
+    V_0 = q, for ``g [..., S, mL, mF]``; under ``arrival`` (``arrival_goal``: the goal mask ``[S]``, SPEC 4a)
+    V_k = q at the goal."""
     V = terminal_reward.expand(*g.shape[:-3], g.shape[-3])
     for _ in range(stages):
         V = (g + gamma * V[..., next_state]).flatten(-2).amax(-1)
-        if arrival_goal is not None:
-            V = V.clone()
-            V[..., arrival_goal] = terminal_reward[arrival_goal]
+        V = apply_arrival(V, arrival_goal, terminal_reward)
     return V
 
 
-def steps_to_goal(next_state: torch.Tensor, goal: int) -> torch.Tensor:
-    """``[S]`` int64: the fewest steps from each state to ``goal`` under any actions (-1: never)."""
+def steps_to_goal(next_state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """``[S]`` int64: the fewest steps from each state to the goal (``goal``: its mask ``[S]``) under any
+    actions (-1: never)."""
     S = next_state.shape[0]
     n = torch.full((S,), -1, dtype=torch.long, device=next_state.device)
     n[goal] = 0
@@ -46,17 +47,18 @@ def steps_to_goal(next_state: torch.Tensor, goal: int) -> torch.Tensor:
         reached = reached | step
 
 
-def steps_value(next_state: torch.Tensor, terminal_reward: torch.Tensor, gamma: float, goal: int) -> torch.Tensor:
+def steps_value(next_state: torch.Tensor, terminal_reward: torch.Tensor, gamma: float,
+                goal: torch.Tensor) -> torch.Tensor:
     """``[S]``: gamma^n(x) q(goal) (:func:`steps_to_goal`; 0 where the goal cannot be reached)."""
     n = steps_to_goal(next_state, goal)
-    q = terminal_reward[goal]
+    q = terminal_reward[goal].amax()  # the same at every goal state
     return torch.where(n >= 0, q * gamma ** n.clamp(min=0).to(terminal_reward.dtype), torch.zeros_like(terminal_reward))
 
 
 def terminal_value(kind: str, next_state: torch.Tensor, g: torch.Tensor, terminal_reward: torch.Tensor, gamma: float,
-                   goal: int, stages: int, arrival_goal: int | None = None) -> torch.Tensor:
-    """V_T ``[S]`` of ``kind`` (:data:`TERMINAL_VALUES`) for a planner whose model is ``g [S, mL, mF]``:
-    ``none`` is q itself."""
+                   goal: torch.Tensor, stages: int, arrival_goal: torch.Tensor | None = None) -> torch.Tensor:
+    """V_T ``[S]`` of ``kind`` (:data:`TERMINAL_VALUES`) for a planner whose model is ``g [S, mL, mF]``
+    (``goal``: the goal mask ``[S]``; ``arrival_goal``: it under ``arrival``, else None): ``none`` is q itself."""
     if kind == "none":
         return terminal_reward
     if kind == "team":

@@ -207,13 +207,13 @@ class ObservedRoad(Road):
 @dataclass(frozen=True)
 class RoadUnion(Tables):
     """Several roads' games as one game of K * S states (road k's state x is k * S + x): the DP of each
-    road, solved in one batch. ``goals [K]``: each road's goal (its ``arrival_goal``)."""
+    road, solved in one batch. ``goals [K * S]`` bool: each road's goal mask, side by side (the ``goal_mask``)."""
 
     goals: torch.Tensor = None
 
     @property
-    def arrival_goal(self):
-        return self.goals if self.config.goal_reward == "arrival" else None
+    def goal_mask(self) -> torch.Tensor:
+        return self.goals
 
 
 def road_union(tables: list) -> RoadUnion:
@@ -221,7 +221,7 @@ def road_union(tables: list) -> RoadUnion:
     S = tables[0].num_states
     cat = lambda f: torch.cat([getattr(t, f) for t in tables], -3)  # noqa: E731
     ns = torch.cat([t.next_state + k * S for k, t in enumerate(tables)])
-    goals = torch.tensor([t.goal_index + k * S for k, t in enumerate(tables)], device=ns.device)
+    goals = torch.cat([t.goal_mask for t in tables])
     return RoadUnion(tables[0].config, ns, cat("leader_reward"), cat("driver_reward"),
                      torch.cat([t.terminal_reward for t in tables]), torch.cat([t.states for t in tables]), goals)
 
@@ -233,8 +233,8 @@ def draw_layouts(scenario: ScenarioConfig, layouts: LayoutsConfig, tries: int = 
     ``layouts.seed``. A layout whose obstacles close every lane at one position is drawn again."""
     g = torch.Generator().manual_seed(layouts.seed)
     P, L = scenario.positions, scenario.lanes
-    forbidden = {tuple(scenario.goal[:2])} | {tuple(d.start[:2]) for d in scenario.driver_types if d.start}
-    cells = [(p, y) for p in range(P) for y in range(L) if (p, y) not in forbidden]
+    forbidden = set(scenario.goal_cells()) | {tuple(d.start[:2]) for d in scenario.driver_types if d.start}
+    cells = [(p, y) for p in range(P) for y in range(L) if (p, y) not in forbidden and scenario.on_road(p, y)]
 
     def count(lo_hi):
         lo, hi = lo_hi
@@ -249,7 +249,8 @@ def draw_layouts(scenario: ScenarioConfig, layouts: LayoutsConfig, tries: int = 
                                   f"{len(cells)} free cells")
             pick = [cells[j] for j in torch.randperm(len(cells), generator=g)[:n_o + n_v].tolist()]
             obstacles = tuple(sorted(pick[:n_o]))
-            closed = any(sum((p, y) in obstacles for y in range(L)) == L for p in range(P))
+            lanes_at = [[y for y in range(L) if scenario.on_road(p, y)] for p in range(P)]
+            closed = any(lanes and all((p, y) in obstacles for y in lanes) for p, lanes in enumerate(lanes_at))
             if not closed:
                 break
         else:

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import torch
 
 from ..config import KEEP, ScenarioConfig
+from .lanes import on_road
 from .scenario import all_states, move, next_state_table, obstacle_cells
 from .traffic import collisions, vehicles_at
 
@@ -36,9 +37,9 @@ def static_step(config: ScenarioConfig) -> int:
     """K: the first episode step at which every moving vehicle has left the road (SPEC 14: past the last
     position); from K on only the standing vehicles remain and the road is static. 0 without traffic."""
     K = 0
-    for p, _, v in config.traffic:
+    for p, y, v in config.traffic:
         if v > 0:
-            K = max(K, -(-(config.positions - p) // v))  # the first k with p + k v >= positions
+            K = max(K, -(-(config.lane_extent(y)[1] + 1 - p) // v))  # the first k with p + k v past its lane's end
     return K
 
 
@@ -65,9 +66,7 @@ def crash_moves(config: ScenarioConfig, next_state: torch.Tensor | None = None, 
     states = all_states(config) if states is None else states
     next_state = next_state_table(config, states) if next_state is None else next_state
     p2, y2, _ = move(config, states, raw=True)  # SPEC 3's raw next state (a jump or a sweep ends in a cell)
-    off = (y2 < 0) | (y2 >= config.lanes)
-    if past_end:
-        off = off | (p2 >= config.positions)
+    off = ~on_road(config, p2 if past_end else p2.clamp(max=config.positions - 1), y2)  # a missing lane's cells too
     at = obstacle_cells(config, states)
     crash = off | at[next_state]
     if step is not None and config.traffic:
@@ -76,15 +75,14 @@ def crash_moves(config: ScenarioConfig, next_state: torch.Tensor | None = None, 
 
 
 def _step_viable(next_keep, safe_keep, free, viable, goal):
-    """free & (some a: safe_keep and viable[next_keep]), and the goal where free (arrival: the drive ends)."""
+    """free & (some a: safe_keep and viable[next_keep]), and the goal (mask ``[S]``) where free (arrival: the
+    drive ends)."""
     step = free & (safe_keep & viable[next_keep]).any(-1)
-    if goal is not None:
-        step[goal] = free[goal]
-    return step
+    return step if goal is None else torch.where(goal, free, step)
 
 
 def viable_fixed_point(next_keep: torch.Tensor, safe_keep: torch.Tensor, free: torch.Tensor,
-                       goal: int | None = None) -> torch.Tensor:
+                       goal: torch.Tensor | None = None) -> torch.Tensor:
     """V ``[S]`` bool, the greatest fixed point of V = {x free : some a with ``safe_keep [S, mL]`` (the move
     (x, a, keep) does not crash) and ``next_keep [S, mL]`` = f(x, a, keep) in V} (SPEC 19), from V = ``free``
     (``[S]``: x not in C) down, at most S iterations. ``goal`` (arrival, SPEC 4a): the drive ends there, so
@@ -99,7 +97,7 @@ def viable_fixed_point(next_keep: torch.Tensor, safe_keep: torch.Tensor, free: t
 
 
 def viable_before(next_keep: torch.Tensor, safe_keep: torch.Tensor, free: torch.Tensor, viable_next: torch.Tensor,
-                  goal: int | None = None) -> torch.Tensor:
+                  goal: torch.Tensor | None = None) -> torch.Tensor:
     """V_k ``[S]`` from V_{k+1} = ``viable_next [S]``: the free states of step k (``free``) with some action
     whose keep move from step k (``safe_keep [S, mL]``, ``next_keep [S, mL]``) does not crash and ends in V_{k+1}."""
     return _step_viable(next_keep, safe_keep, free, viable_next, goal)
@@ -160,15 +158,15 @@ class KeepViable:
 
 
 def keep_viable(config: ScenarioConfig, next_state: torch.Tensor | None = None, past_end: bool = True,
-                arrival_goal: int | None = None) -> KeepViable:
+                arrival_goal: torch.Tensor | None = None) -> KeepViable:
     """The keep-viable sets V_k and the shield's masks of a scenario (SPEC 19), with its traffic (SPEC 14).
 
     From step K (:func:`static_step`: only standing vehicles left) the road is static: V_K is the greatest
     fixed point there; then backwards, V_k = {x not in C_k : some a, the move (x, a, keep) from step k
     does not crash (:func:`crash_moves`, with the vehicles of step k) and f(x, a, keep) is in V_{k+1}}.
     ``next_state [S, mL, mF]``: the scenario's (built if None); ``past_end``: :func:`crash_moves`';
-    ``arrival_goal``: the flat goal under ``arrival`` (``Tables.arrival_goal``): the drive ends there, so the
-    goal is viable wherever it is free, and the shield allows every action at it.
+    ``arrival_goal``: the goal mask ``[S]`` under ``arrival`` (``Tables.arrival_goal``): the drive ends there, so
+    the goal is viable wherever it is free, and the shield allows every action at it.
     """
     states = all_states(config)
     next_state = next_state_table(config, states) if next_state is None else next_state
@@ -188,7 +186,7 @@ def keep_viable(config: ScenarioConfig, next_state: torch.Tensor | None = None, 
             viable = viable_before(next_keep, safe_keep, free, viable_next, arrival_goal)
         safe = keep_safe_actions(next_keep, safe_keep, viable_next)
         if arrival_goal is not None:
-            safe[arrival_goal] = True
+            safe = safe | arrival_goal.unsqueeze(-1)
         rows[k] = (viable, safe, shield_mask(safe, crash), crash, free)
         viable_next = viable
     stack = [torch.stack([rows[k][i] for k in range(K + 1)]) for i in range(5)]

@@ -6,8 +6,11 @@
   (never a dense ``[S, S, mL, mF]`` transition tensor: expectations are gathers);
 * ``leader_reward`` ``[S, mL, mF]`` and ``driver_reward`` ``[N, S, mL, mF]`` (type 1 at index 0):
   the stage utilities g = -cost of the paper's Sec. 5;
-* ``terminal_reward`` ``[S]``: q(x);
+* ``terminal_reward`` ``[S]``: q(x), q at the goal's states (``Tables.goal_mask [S]``, :mod:`torchstack.game.goal`);
 * ``states`` ``[S, 3]``: the [p, y, v] of each flat index ``s = (p * lanes + y) * velocities + v``.
+
+A cell where its lane does not exist (``lane_extents``, SPEC 20) has its states too; it is not road, and
+no move from the road enters it (:mod:`torchstack.game.lanes`).
 
 Everything is vectorized over (s, a, b); memory is linear in S.
 """
@@ -20,6 +23,8 @@ from typing import NamedTuple
 import torch
 
 from ..config import ACCEL, ACTIONS, DECEL, LEFT, RIGHT, STOP, Costs, ScenarioConfig, load_utility_file
+from .goal import goal_mask, goal_offsets
+from .lanes import on_road, onto_lanes
 from .swept import at_most_one_lane_per_cell, swept_lane_change
 
 # Per-action contributions to velocity and lane (SPEC 2, step 3).
@@ -43,15 +48,26 @@ class Tables:
     def num_states(self) -> int:
         return self.next_state.shape[0]
 
-    @property
-    def goal_index(self) -> int:
-        return state_index(self.config, self.config.goal)
+    @cached_property
+    def goal_mask(self) -> torch.Tensor:
+        """``[S]`` bool: the goal's states (:func:`~torchstack.game.goal.goal_mask`); a drive has reached the goal
+        when it enters one."""
+        return goal_mask(self.config, self.states)
 
     @property
-    def arrival_goal(self) -> int | None:
-        """The flat goal index under ``arrival`` goal semantics (SPEC 4a), None under ``terminal``:
+    def arrival_goal(self) -> torch.Tensor | None:
+        """The goal mask ``[S]`` under ``arrival`` goal semantics (SPEC 4a), None under ``terminal``:
         the ``arrival_goal`` argument of the DP functions."""
-        return self.goal_index if self.config.goal_reward == "arrival" else None
+        return self.goal_mask if self.config.goal_reward == "arrival" else None
+
+    @property
+    def arrival_reward(self) -> float:
+        """q paid on reaching the goal (the same at each of its states)."""
+        return float(self.config.terminal_reward)
+
+    def road_mask(self) -> torch.Tensor:
+        """``[S]`` bool: True at states whose cell is road (False where its lane does not exist, SPEC 20)."""
+        return on_road(self.config, self.states[:, 0], self.states[:, 1])
 
     def obstacle_mask(self) -> torch.Tensor:
         """``[S]`` bool: True at states whose (p, y) is an obstacle cell."""
@@ -122,6 +138,7 @@ def move(config: ScenarioConfig, states: torch.Tensor, raw: bool, jumps: bool = 
     y2, p2 = y + dy, p + v2
     if not raw:
         y2, p2 = y2.clamp(0, config.lanes - 1), p2.clamp(max=config.positions - 1)
+        p2, y2 = onto_lanes(config, p, y, p2, y2)  # a lane over a stretch: its missing cells as the edges (SPEC 20)
     shape = stop.shape[1:]
     p2 = torch.where(stop, p.expand(-1, *shape), p2)
     y2 = torch.where(stop, y.expand(-1, *shape), y2)
@@ -180,7 +197,8 @@ class CostTerms(NamedTuple):
     """
 
     distance_p: torch.Tensor
-    """|p' - p_goal| on the road, else 0."""
+    """|p' - p_goal| on the road, else 0 ([p_goal, y_goal]: the goal's nearest cell,
+    :func:`~torchstack.game.goal.goal_offsets`)."""
     distance_y: torch.Tensor
     """|y' - y_goal| on the road, else 0."""
     next_p: torch.Tensor
@@ -215,19 +233,21 @@ def cost_terms(config: ScenarioConfig, states: torch.Tensor | None = None) -> Co
     states = all_states(config) if states is None else states
     p2, y2, _ = move(config, states, raw=True)
     p2, y2 = p2.double(), y2.double()
-    pg, yg, _ = config.goal
-    on_road = (y2 >= 0) & (y2 < config.lanes) & (p2 >= 0) & (p2 < config.positions)
+    road = on_road(config, p2, y2)
     zero = torch.zeros_like(p2)
     at_obstacle = obstacle_cells(config, states).view(-1, 1, 1).expand_as(p2)
     if config.crash_cost == "distance":  # SPEC 14: off the road at the clipped position; a crash at its cell
-        dist_p = (p2.clamp(0, config.positions - 1) - pg).abs()
-        dist_y = (y2.clamp(0, config.lanes - 1) - yg).abs()
+        here_p, here_y = (states[:, i].view(-1, 1, 1).double() for i in range(2))
+        clip_p, clip_y = onto_lanes(config, here_p, here_y, p2.clamp(0, config.positions - 1),
+                                    y2.clamp(0, config.lanes - 1))
+        dist_p, dist_y = goal_offsets(config, clip_p, clip_y)
         here = at_obstacle.double()
-        here_p = here * (states[:, 0].view(-1, 1, 1).double() - pg).abs()
-        here_y = here * (states[:, 1].view(-1, 1, 1).double() - yg).abs()
+        here_p, here_y = goal_offsets(config, here_p, here_y)
+        here_p, here_y = here * here_p, here * here_y
         free_stop = torch.zeros_like(at_obstacle)
     else:  # SPEC 3 as written
-        dist_p, dist_y = torch.where(on_road, (p2 - pg).abs(), zero), torch.where(on_road, (y2 - yg).abs(), zero)
+        dist_p, dist_y = goal_offsets(config, p2, y2)
+        dist_p, dist_y = torch.where(road, dist_p, zero), torch.where(road, dist_y, zero)
         here_p = here_y = torch.zeros(states.shape[0], 1, 1, dtype=p2.dtype)
         free_stop = None
     a = torch.arange(NUM_ACTIONS).view(1, -1, 1)
@@ -240,7 +260,7 @@ def cost_terms(config: ScenarioConfig, states: torch.Tensor | None = None) -> Co
     return CostTerms(
         distance_p=dist_p, distance_y=dist_y,
         next_p=p2, next_y=y2,
-        off_road=(~on_road).double(),
+        off_road=(~road).double(),
         turning=turning.contiguous(), penalty=penalty.contiguous(),
         at_obstacle=at_obstacle,
         both_stop=((a == STOP) & (b == STOP)).expand_as(p2) if free_stop is None else free_stop,
@@ -339,7 +359,7 @@ def build_tables(config: ScenarioConfig | None = None) -> Tables:
     config = (config or ScenarioConfig()).validate()
     states = all_states(config)
     q = torch.zeros(states.shape[0], dtype=torch.float64)
-    q[state_index(config, config.goal)] = config.terminal_reward
+    q[goal_mask(config, states)] = config.terminal_reward
     terms = cost_terms(config, states)
     return Tables(
         config=config,

@@ -32,13 +32,19 @@ from ..config import ScenarioConfig
 from .scenario import FAR, CostTerms, all_states, move, obstacle_cells, obstacle_jacobian, obstacle_term
 
 
+def lane_ends(config: ScenarioConfig, lanes: torch.Tensor) -> torch.Tensor:
+    """The last position of each lane of ``lanes`` (int64): a vehicle past it has left the road (the road's last
+    position, or where its lane ends, SPEC 20)."""
+    return torch.tensor([config.lane_extent(y)[1] for y in range(config.lanes)], dtype=torch.long)[lanes]
+
+
 def vehicles_at(config: ScenarioConfig, k: int) -> torch.Tensor:
     """``[n, 3]`` int64 (q, y, v) of the vehicles at episode step ``k`` that are still on the road."""
     if not config.traffic:
         return torch.zeros(0, 3, dtype=torch.long)
     c = torch.tensor(config.traffic, dtype=torch.long).view(-1, 3)
     q = c[:, 0] + k * c[:, 2]
-    on = q < config.positions
+    on = q <= lane_ends(config, c[:, 1])
     return torch.stack([q, c[:, 1], c[:, 2]], 1)[on]
 
 
@@ -114,7 +120,7 @@ def stage_tables(config: ScenarioConfig, step: int, states: torch.Tensor | None 
         now = vehicles_at(config, step + tau)
         vehicles.append(torch.stack([(now[:, 0] + now[:, 2]).double(), now[:, 1].double()], 1))
         q = c[:, 0] + (step + tau) * c[:, 2]
-        on = q < config.positions
+        on = q <= lane_ends(config, c[:, 1])
         cells[tau, on, 0] = (q + c[:, 2])[on].double()
         cells[tau, on, 1] = c[on, 1].double()
     return StageTables(step, collide, tuple(vehicles), cells)

@@ -4,7 +4,7 @@ Among traffic every row of hers was answered under its own plan (a plan per epis
 continuation gamma V^F_1(f(x_n, a, b)) needs her values at stage 1 only at the states one move from
 x_n, those at stage 2 only one move further, and so on to the horizon: on a road longer than the car
 goes in T steps, a fraction of the road. :func:`local_states` gives each plan its own state space, the
-goal first and then the states within ``T`` moves of its rows (padded to the largest set with states
+goal's states first and then the states within ``T`` moves of its rows (padded to the largest set with states
 whose values nothing needs), with the successor table in that space, so that
 :func:`~torchstack.game.fse.driver_best_response` runs on ``[P, L]`` instead of ``[P, S]`` states with
 the same arithmetic per state (``composite`` takes a per-plan successor table).
@@ -30,19 +30,19 @@ class LocalStates(NamedTuple):
     """Each plan's own state space."""
 
     index: torch.Tensor
-    """``[P, L]`` int64: the flat state of each local slot; slot 0 is the goal."""
+    """``[P, L]`` int64: the flat state of each local slot; the goal's states first (slot 0: its first)."""
     local_of: torch.Tensor
-    """``[P, S]`` int64: the local slot of each flat state (0, the goal's, where the state is not in the set:
+    """``[P, S]`` int64: the local slot of each flat state (0, a goal state's, where the state is not in the set:
     only states whose values nothing needs have successors there)."""
     next_state: torch.Tensor
     """``[P, L, mL, mF]`` int64: the successor table in local slots."""
 
 
-def local_states(next_state: torch.Tensor, goal: int, rows: torch.Tensor, which: torch.Tensor, plans: int,
+def local_states(next_state: torch.Tensor, goal: torch.Tensor, rows: torch.Tensor, which: torch.Tensor, plans: int,
                  stages: int) -> LocalStates:
-    """:class:`LocalStates` of ``plans`` plans: for plan p the goal and every state within ``stages`` moves of
-    the successors of its rows (``rows [N]`` with ``which [N] == p``), the states that her values at stages
-    1..``stages`` are needed at."""
+    """:class:`LocalStates` of ``plans`` plans: for plan p the goal's states (``goal``: its mask ``[S]``) and every
+    state within ``stages`` moves of the successors of its rows (``rows [N]`` with ``which [N] == p``), the
+    states that her values at stages 1..``stages`` are needed at."""
     S = next_state.shape[0]
     dev = next_state.device
     step = torch.zeros(S, S, dtype=torch.float64, device=dev)  # step[x, y] = 1: one move goes from x to y
@@ -56,7 +56,7 @@ def local_states(next_state: torch.Tensor, goal: int, rows: torch.Tensor, which:
         reached |= frontier
     reached[:, goal] = True
     L = int(reached.sum(1).max())
-    rank = torch.where(reached, 1, 2) - (torch.arange(S, device=dev) == goal).long()  # goal 0, reached 1, others 2
+    rank = torch.where(reached, 1, 2) - goal.long()  # the goal 0, reached 1, others 2
     index = torch.sort(rank, dim=1, stable=True).indices[:, :L]
     local_of = torch.zeros(plans, S, dtype=torch.long, device=dev)
     local_of.scatter_(1, index, torch.arange(L, device=dev).expand(plans, L))
@@ -96,7 +96,7 @@ def row_plans(tables: Tables, road: Road, plans: torch.Tensor, which: torch.Tens
               steps: torch.Tensor) -> RowPlans:
     """:class:`RowPlans` of her rows at ``states [N]``, answered under ``plans [P, T, S, mL]`` (``which [N]``)
     made at episode ``steps [P]`` on ``road``."""
-    loc = local_states(tables.next_state, tables.goal_index, states, which, plans.shape[0], plans.shape[1])
+    loc = local_states(tables.next_state, tables.goal_mask, states, which, plans.shape[0], plans.shape[1])
     st, inv = road.stacked_stages(steps)
     collide = on_local(st.collide[inv], loc.index, 2)  # [P, T, L, mL, mF]
     at = loc.index[:, None]
@@ -116,7 +116,8 @@ def local_continuations(tables: Tables, utility: torch.Tensor, w: torch.Tensor, 
     g = tuple(utility[loc.index] + extra[:, t] for t in range(extra.shape[1]))
     V, _ = driver_best_response(loc.next_state, g, tables.terminal_reward[loc.index], rp.policy,
                                 cfg.sigma if sigma is None else sigma, lam,
-                                cfg.gamma, None if tables.arrival_goal is None else 0, alive=rp.alive)  # [P, T+1, L]
+                                cfg.gamma, None if tables.arrival_goal is None else tables.goal_mask[loc.index],
+                                alive=rp.alive)  # [P, T+1, L]
     cont = cfg.gamma * V[:, 1][which[:, None, None], loc.local_of[which[:, None, None], tables.next_state[states]]]
     return torch.where(~rp.met, cont, torch.zeros_like(cont))
 

@@ -102,7 +102,7 @@ class World:
 
     @property
     def reached(self) -> bool:
-        return self.x == self.tables.goal_index
+        return bool(self.tables.goal_mask[self.x])
 
     @property
     def seconds(self) -> float:

@@ -33,7 +33,7 @@ class GridWorld(World):
     def vehicles(self) -> tuple:
         sc = self.tables.config
         return tuple((p + self.step_index * v, y, v) for p, y,
-                     v in sc.traffic if p + self.step_index * v < sc.positions)
+                     v in sc.traffic if p + self.step_index * v <= sc.lane_extent(y)[1])
 
     def reset(self, start: int, seed: int = 0, autopilot: bool = False, frames: bool = False,
               limit: int | None = None) -> int:
@@ -52,7 +52,7 @@ class GridWorld(World):
         if crashed:
             p, y, _ = state_of(t.config, x2)
             crash = ((p, y), "an obstacle" if x2 in t.crash_states else "a vehicle")
-        return self._moved(Outcome(x2, x2, x2 == t.goal_index, crashed, crash=crash))
+        return self._moved(Outcome(x2, x2, bool(t.goal_mask[x2]), crashed, crash=crash))
 
     def frame(self):
         from ..drive.render import new_figure, render_frame

@@ -129,8 +129,8 @@ class AssistiveDrivingEnv(gymnasium.Env):
         self._obs = self.tables.states.numpy().astype(np.int64)
         self._next = self.tables.next_state.tolist()
         self._reward = self.driver_utility.tolist()
-        self._goal = self.tables.goal_index
-        self._q = float(self.tables.terminal_reward[self._goal])
+        self._goal = self.tables.goal_mask.tolist()
+        self._q = self.tables.arrival_reward
         self.announce(None)
         self._x, self._t, self._done = None, 0, True
         self._trail, self._last = [], None
@@ -175,7 +175,8 @@ class AssistiveDrivingEnv(gymnasium.Env):
         if self.road is None:
             return self._obs[x].copy()
         sc = self.config.scenario
-        cars = [(min(p + self._t * v, sc.positions), y, v) for p, y, v in sc.traffic]
+        cars = [(q if q <= sc.lane_extent(y)[1] else sc.positions, y, v)  # past its lane's end: gone
+                for q, y, v in ((p + self._t * v, y, v) for p, y, v in sc.traffic)]
         return np.array([*self._obs[x], *(n for c in cars for n in c)], dtype=np.int64)
 
     # ---------------------------------------------------------------- gymnasium API
@@ -216,7 +217,7 @@ class AssistiveDrivingEnv(gymnasium.Env):
             g = float(self.her_utility(self._t)[0][x, a, b])
             crashed = bool(self.road.stages(self._t).collide[0, x, a, b])
         crashed = crashed or x2 in self.tables.crash_states
-        reached = x2 == self._goal
+        reached = self._goal[x2]
         self._x, self._t = x2, self._t + 1
         terminated = reached or (crashed and self.road is not None)  # a collision with a vehicle ends the drive
         truncated = not terminated and self._t >= self.max_steps

@@ -11,7 +11,7 @@ The road (``[highway]``, :class:`~torchstack.config.HighwayConfig`): ``lanes`` s
 highway-env's 4 m, ``positions`` cells of ``cell_m`` metres, the scenario's obstacles as highway-env
 ``Obstacle`` objects at their cell centres, its traffic as highway-env vehicles at their cells and
 speeds (v cells a step: v * cell_m m/s, constant; or, ``highway.traffic = "idm"``, highway-env's own
-IDM/MOBIL cars), the goal cell as a ``Landmark``. Game lane y is
+IDM/MOBIL cars), each goal cell as a ``Landmark``. Game lane y is
 highway-env's lane ``lanes - 1 - y`` (highway-env numbers its lanes from the left, SPEC 1 from the right).
 
 One env step is one policy step of one second, ``simulation_frequency`` simulation steps. Its action
@@ -50,8 +50,9 @@ except ImportError as e:  # the optional extra
     raise ImportError("the highway-env simulator is an optional extra: pip install -e '.[highway]' "
                       "(highway-env, pygame-ce)") from e
 
-from ...config import ACTIONS, Config
-from ...game.scenario import state_index
+from ...config import ACTIONS, Config, ConfigError
+from ...game.goal import goal_mask
+from ...game.scenario import all_states, state_index
 from ...game.swept import combined_targets
 from . import HIGHWAY_ID  # noqa: F401  (the id it is registered under, by the package)
 
@@ -133,6 +134,10 @@ class TorchstackHighwayEnv(AbstractEnv):
         (``step(None)``): the baseline a highway-env user would compare with."""
         self.ts_config: Config = as_config(config)
         self.scenario = self.ts_config.scenario
+        if self.scenario.lane_extents:
+            raise ConfigError("lane_extents: --sim highway builds every lane over the whole road (lanes over a stretch "
+                              "are the grid's for now)")
+        self._goal = goal_mask(self.scenario, all_states(self.scenario)).tolist()
         hw = self.ts_config.highway
         self.cell_m = float(hw.cell_m)
         self.start = tuple(int(v) for v in start)
@@ -173,10 +178,10 @@ class TorchstackHighwayEnv(AbstractEnv):
             block = Obstacle(self.road, self.cell_centre(p, y))
             block.color = (40, 40, 40)
             self.road.objects.append(block)
-        gp, gy, _ = sc.goal
-        goal = Landmark(self.road, self.cell_centre(gp, gy))
-        _resize(goal, self.cell_m)
-        self.road.objects.append(goal)
+        for gp, gy in sc.goal_cells():
+            goal = Landmark(self.road, self.cell_centre(gp, gy))
+            _resize(goal, self.cell_m)
+            self.road.objects.append(goal)
         p, y, v = self.start
         if self.idm_ego:
             ego = IDMVehicle(self.road, self.cell_centre(p, y), speed=v * self.cell_m,
@@ -191,7 +196,7 @@ class TorchstackHighwayEnv(AbstractEnv):
         self.controlled_vehicles = [ego]
         self.road.vehicles.append(ego)
         if hw.traffic == "idm":  # highway-env's own cars, placed as it places them
-            blocked = {tuple(o) for o in sc.obstacles} | {(gp, gy), (p, y)}
+            blocked = {tuple(o) for o in sc.obstacles} | set(sc.goal_cells()) | {(p, y)}
             for _ in range(hw.idm_count):
                 car = IDMVehicle.create_random(self.road, spacing=1 / hw.idm_density)
                 car.randomize_behavior()
@@ -222,10 +227,11 @@ class TorchstackHighwayEnv(AbstractEnv):
         return (min(max(p, 0), sc.positions - 1) if vehicle is self.vehicle else p), self.game_lane(lane), v
 
     def at_goal(self) -> bool:
-        """The abstract state is the goal state (the IDM ego, which never stops: its cell is the goal's)."""
+        """The abstract state is in the goal (the IDM ego, which never stops: its cell is a goal cell)."""
         state = self.abstract()[0]
-        goal = tuple(self.scenario.goal)
-        return state[:2] == goal[:2] if self.idm_ego else state == goal
+        if self.idm_ego:
+            return tuple(state[:2]) in set(self.scenario.goal_cells())
+        return self._goal[state_index(self.scenario, state)]
 
     def _reward(self, action) -> float:
         return 0.0

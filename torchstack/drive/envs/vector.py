@@ -77,8 +77,8 @@ class AssistiveDrivingVectorEnv(VectorEnv):
         self._obs = self.tables.states.numpy().astype(np.int64)
         self._next = self.tables.next_state.numpy()
         self._reward = self.driver_utility.numpy()
-        self._goal = self.tables.goal_index
-        self._q = float(self.tables.terminal_reward[self._goal])
+        self._goal = self.tables.goal_mask.numpy()
+        self._q = self.tables.arrival_reward
         self._env = np.arange(E)
         self.announce(None)
         self._x = np.zeros(E, dtype=np.int64)
@@ -132,7 +132,7 @@ class AssistiveDrivingVectorEnv(VectorEnv):
             b = (self._cum[e, x, a] <= u[:, None]).sum(-1)  # the first action whose cumulative mass exceeds u
         x2 = self._next[x, a, b]
         g = self._reward[e, x, a, b]
-        reached = x2 == self._goal
+        reached = self._goal[x2]
         t = self._t + 1
         terminated = reached
         truncated = ~reached & (t >= self.max_steps)

@@ -13,7 +13,7 @@ import math
 
 import torch
 
-from ...config import SECTIONS, Config
+from ...config import SECTIONS, Config, goal_plain
 from ...game.scenario import Tables, state_of
 from ...learn.data import Records
 from ...learn.engagement import Engaged, leaves_of, params_of_leaves
@@ -67,7 +67,7 @@ class Recording:
         cfg = self.tables.config
         self.drives.append({"drive": len(self.drives) + 1, "start": list(state_of(cfg, start)),
                             "obstacles": [list(o) for o in cfg.obstacles], "traffic": [list(v) for v in cfg.traffic],
-                            "goal": list(cfg.goal), "source": source, "meta": meta, "model": model,
+                            "goal": goal_plain(cfg.goal), "source": source, "meta": meta, "model": model,
                             "twin": None if twin is None else twin + 1, "step_time": step_time,
                             "steps": 0, "outcome": "driving"})
         self.model = model

@@ -4,6 +4,7 @@ the report of her coefficients (``drive.py``, ``adapt.py --drives``). The record
 writing the files is the shell's (:mod:`torchstack.checkpoint`)."""
 from __future__ import annotations
 
+from ...config import goal_text
 from ...game.distributed import LOCAL
 from ...game.scenario import COEFFICIENTS
 from ...game.solver import LeaderSolverOptions
@@ -76,7 +77,8 @@ def run_person_drive(drive, say, keys=None, window=None, step_time: float | None
     drive.index = number
     frame = lambda: frame_of(drive, meta_w, true_w, step_time)  # noqa: E731
     say(f"drive {number} of this driver" + ("" if twin is None else f" (simulated twin: type {twin + 1})")
-        + f", {a.model.kind} model learning from her keys; start {list(state_of(sc, drive.x))}, goal {list(sc.goal)}")
+        + f", {a.model.kind} model learning from her keys; start {list(state_of(sc, drive.x))}, "
+        f"goal {goal_text(sc.goal)}")
     say(f"{'step':>4}  {'state [p,y,v]':<14} {'assistant':<11} {'her action':<11} {'explored':<8} coefficients")
     if window is not None:
         window.show(frame())

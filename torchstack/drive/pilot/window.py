@@ -14,10 +14,13 @@ from dataclasses import dataclass, field
 
 from ...config import ACTIONS, KEEP, ScenarioConfig
 from ...game.scenario import COEFFICIENTS, state_of
+from ..render import off_road_cells
 from .keys import QUIT_KEYS, action_of_key, legend
 
 INK, PAPER, ROAD, LINE = (30, 30, 36), (246, 246, 242), (214, 216, 220), (150, 150, 156)
 OBSTACLE, GOAL, CAR, VEHICLE, TRAIL = (60, 60, 66), (240, 196, 40), (38, 110, 220), (210, 50, 50), (150, 185, 235)
+OFF_ROAD = PAPER
+"""Where a lane does not exist: painted as beside the road."""
 ACCENT, GOOD, BAD = (160, 70, 10), (20, 130, 60), (190, 30, 30)
 OUTCOMES = {"goal": "reached the goal", "crash": "crashed", "limit": "stopped at the step limit",
             "quit": "ended by her (Esc)", "script": "ended: the key file ran out"}
@@ -151,9 +154,11 @@ def draw(surface, frame: Frame) -> None:
         _text(pygame, surface, str(p), (x0 + p * cell + cell // 2, y0 + sc.lanes * cell + 4), 13, LINE, anchor="midtop")
     for y in range(sc.lanes):
         _text(pygame, surface, f"lane {y}", (x0 - 6, cell_rect(0, y).centery), 13, LINE, anchor="midright")
-    gp, gy, _ = sc.goal
-    pygame.draw.rect(surface, GOAL, cell_rect(gp, gy, 2))
-    _text(pygame, surface, "goal", cell_rect(gp, gy).center, max(10, min(15, cell // 4)), INK, True, "center")
+    for p, y in off_road_cells(sc):  # where a lane does not exist (SPEC 20): not road
+        pygame.draw.rect(surface, OFF_ROAD, cell_rect(p, y))
+    for gp, gy in sc.goal_cells():
+        pygame.draw.rect(surface, GOAL, cell_rect(gp, gy, 2))
+        _text(pygame, surface, "goal", cell_rect(gp, gy).center, max(10, min(15, cell // 4)), INK, True, "center")
     for op, oy in sc.obstacles:
         pygame.draw.rect(surface, OBSTACLE, cell_rect(op, oy, 3))
     for s in frame.trail[:-1]:
@@ -161,7 +166,7 @@ def draw(surface, frame: Frame) -> None:
         pygame.draw.circle(surface, TRAIL, cell_rect(p, y).center, max(3, cell // 9))
     cars = [(p + frame.step * v, y, v) for p, y, v in sc.traffic] if frame.vehicles is None else frame.vehicles
     for q, y, v in cars:  # the other vehicles where they are at this step (SPEC 14; a simulator's, SPEC 15)
-        if 0 <= q < sc.positions:
+        if sc.on_road(q, y):
             _car(pygame, surface, cell_rect(q, y), VEHICLE, v)
     _car(pygame, surface, cell_rect(here[0], here[1]), CAR, here[2], "you")
     if frame.crash is not None:  # where she crashed: a red cross over the cell
@@ -236,10 +241,15 @@ def _panel(pygame, surface, f: Frame, x, y):
     lx = x + 640
     _text(pygame, surface, "on the road", (lx, top), 16, bold=True)
     for i, (color, what) in enumerate(((CAR, "her car (> per speed)"), (VEHICLE, "another vehicle"),
-                                       (OBSTACLE, "obstacle"), (GOAL, "the goal (stop there)"),
+                                       (OBSTACLE, "obstacle"), (GOAL, _goal_legend(f.scenario)),
                                        (TRAIL, "where she drove"))):
         pygame.draw.rect(surface, color, (lx, top + 25 + 19 * i, 14, 12))
         _text(pygame, surface, what, (lx + 22, top + 22 + 19 * i), 15)
+
+
+def _goal_legend(scenario) -> str:
+    entries = scenario.goal_entries()
+    return "the goal (stop there)" if len(entries) == 1 and entries[0][2] == 0 else "the goal"
 
 
 def render(frame: Frame):

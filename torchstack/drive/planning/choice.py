@@ -38,17 +38,17 @@ def closed_loop(tables: Tables, policy: torch.Tensor, response: torch.Tensor, ut
     without traffic serves every step, SPEC 8), for at most ``steps`` steps or until the goal; a drive's
     value is the sum of ``utility`` over its steps plus q on reaching the goal (what
     :func:`~torchstack.drive.planning.run_episode` accumulates, for every start)."""
-    ns, goal = tables.next_state, tables.goal_index
+    ns, goal = tables.next_state, tables.goal_mask
     lead, her = policy[0].argmax(-1), response[0].argmax(-1)
     S = ns.shape[0]
     x = torch.arange(S, device=ns.device)
-    done = x == goal
+    done = goal.clone()
     value = torch.zeros(S, dtype=utility.dtype, device=utility.device)
-    q = tables.terminal_reward[goal]
     for _ in range(steps):
         a, b = lead[x], her[x]
         x2 = ns[x, a, b]
-        arrive = x2 == goal
+        arrive = goal[x2]
+        q = tables.terminal_reward[x2]  # q where x2 is in the goal
         r = utility[x, a, b] + torch.where(arrive, q, torch.zeros_like(q))
         value = value + torch.where(done, torch.zeros_like(r), r)
         x = torch.where(done, x, x2)

@@ -268,7 +268,7 @@ class Drive:
             # a move of the world's own driver that no action pair stands for: her worst
             reward = float(g.min() if "unmatched" in out.mismatch else g[a, b])
         if out.reached:
-            reward += float(tables.terminal_reward[tables.goal_index])
+            reward += tables.arrival_reward
         self.episode.add(a, b, out, reward)
         if turn.u is not None:  # did the announcement count on her answer? (an action whose keep is not safe)
             safe = world.road.keep_safe(turn.step)[x]

@@ -33,6 +33,7 @@ import torch
 from ...config import KEEP
 from ...game.distributed import LOCAL
 from ...game.fse import driver_best_response, fse_dp
+from ...game.goal import goal_offsets
 from ...game.horizon import terminal_value
 from ...game.layouts import Road, driver_coefficients, leader_coefficients
 from ...game.scenario import Tables
@@ -59,7 +60,7 @@ def planner_terminal(tables: Tables, model: torch.Tensor, terminal: str = "none"
     q (``none``) or an estimate of the value beyond the horizon (``plan.terminal_value``, SPEC 14;
     ``stages`` 0: twice the road's positions)."""
     cfg = tables.config
-    return terminal_value(terminal, tables.next_state, model, tables.terminal_reward, cfg.gamma, tables.goal_index,
+    return terminal_value(terminal, tables.next_state, model, tables.terminal_reward, cfg.gamma, tables.goal_mask,
                           stages or 2 * cfg.positions, tables.arrival_goal)
 
 
@@ -119,8 +120,8 @@ class XSet:
         local[self.X] = torch.arange(n, device=ns.device)
         self.next_state = torch.cat([local[ns[self.X]], torch.full((1, mL, mF), n, device=ns.device)])
         self.alive = torch.cat([alive[:, self.X], torch.ones_like(alive[:, :1])], 1)
-        goal = tables.arrival_goal
-        self.goal = int(local[goal]) if goal is not None and int(local[goal]) < n else None
+        goal = tables.arrival_goal  # the goal mask on X_set (the absorbing state is not in it)
+        self.goal = None if goal is None else torch.cat([goal[self.X], goal.new_zeros(1)])
 
     def cut(self, t: torch.Tensor) -> torch.Tensor:
         """``[..., S, mL, mF]`` -> ``[..., n + 1, mL, mF]`` (the absorbing state's row 0)."""
@@ -239,13 +240,13 @@ def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSo
 def reaches(tables: Tables, policy: torch.Tensor, response: torch.Tensor, x: int, steps: int) -> bool:
     """Whether the drive from ``x`` that a plan predicts (both players' first maxima at stage 0 of
     ``policy [T, S, mL]`` and ``response [T, S, mF]``) reaches the goal within ``steps`` steps."""
-    goal = tables.goal_index
+    goal = tables.goal_mask
     lead, her = policy[0].argmax(-1), response[0].argmax(-1)
     for _ in range(steps):
-        if x == goal:
+        if goal[x]:
             return True
         x = int(tables.next_state[x, lead[x], her[x]])
-    return x == goal
+    return bool(goal[x])
 
 
 def progresses(road: Road, step: int, policy: torch.Tensor, response: torch.Tensor, x: int, steps: int) -> bool:
@@ -253,17 +254,20 @@ def progresses(road: Road, step: int, policy: torch.Tensor, response: torch.Tens
     both players' first maxima, at most ``steps`` steps): the drive meets no vehicle, and it reaches
     the goal or ends nearer to it than ``x`` (a plan is remade at every step, so that is all it says)."""
     tables = road.tables
-    goal, collide = tables.goal_index, road.stages(step).collide
-    p_goal = int(tables.states[goal, 0])
+    goal, collide = tables.goal_mask, road.stages(step).collide
     x0 = x
     for tau in range(min(steps, policy.shape[0])):
-        if x == goal:
+        if goal[x]:
             return True
         a, b = int(policy[tau, x].argmax()), int(response[tau, x].argmax())
         if bool(collide[tau, x, a, b]):
             return False
         x = int(tables.next_state[x, a, b])
-    return x == goal or abs(int(tables.states[x, 0]) - p_goal) < abs(int(tables.states[x0, 0]) - p_goal)
+    if goal[x]:
+        return True
+    ends = tables.states[[x, x0]]  # nearer: fewer positions from the goal's nearest cell
+    far, far0 = goal_offsets(tables.config, ends[:, 0], ends[:, 1])[0].tolist()
+    return far < far0
 
 
 def continuation(tables: Tables, VF1: torch.Tensor, alive: torch.Tensor | None = None) -> torch.Tensor:

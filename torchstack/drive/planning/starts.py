@@ -23,7 +23,8 @@ def is_paper_layout(scenario: ScenarioConfig) -> bool:
     """True where the road, obstacles, goal and the number of types are the paper's, so that its
     start states and forced deviations (:data:`PAPER_STARTS`, :data:`PAPER_FORCED`) mean something."""
     paper = ScenarioConfig()
-    return all(getattr(scenario, k) == getattr(paper, k) for k in ("positions", "lanes", "velocities", "goal")) \
+    return all(getattr(scenario, k) == getattr(paper, k)
+               for k in ("positions", "lanes", "velocities", "goal", "lane_extents")) \
         and set(map(tuple, scenario.obstacles)) == set(map(tuple, paper.obstacles)) \
         and scenario.num_types == paper.num_types
 
@@ -43,7 +44,7 @@ def forced_deviations(scenario: ScenarioConfig) -> dict:
 
 
 def start_states(tables: Tables) -> list[int]:
-    """Every flat state a drive may start from: off the obstacles and not the goal (``evaluate.py
-    --starts all``)."""
-    obstacles = tables.obstacle_mask()
-    return [s for s in range(tables.num_states) if not bool(obstacles[s]) and s != tables.goal_index]
+    """Every flat state a drive may start from: on the road, off the obstacles and not in the goal
+    (``evaluate.py --starts all``)."""
+    free = tables.road_mask() & ~tables.obstacle_mask() & ~tables.goal_mask
+    return free.nonzero().flatten().tolist()
