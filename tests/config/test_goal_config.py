@@ -89,3 +89,13 @@ def test_bad_goals_and_lanes_are_refused_in_one_line(overrides, message):
         load_config(None, overrides)
     assert "\n" not in str(e.value)
 
+
+def test_the_shipped_exit_lane_config():
+    """``configs/exit_lane.toml``: one lane exists over a stretch only, and the goal region is on it."""
+    sc = load_config("configs/exit_lane.toml").scenario
+    assert isinstance(sc.goal, GoalRanges)
+    exits = [y for y in range(sc.lanes) if sc.lane_extent(y) != (0, sc.positions - 1)]
+    assert len(exits) == 1
+    first, last = sc.lane_extent(exits[0])
+    assert 0 < first and last < sc.positions - 1
+    assert all(y == exits[0] and first <= p <= last for p, y in sc.goal_cells())

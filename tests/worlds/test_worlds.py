@@ -116,3 +116,28 @@ def test_one_drive_loop_for_every_world():
     assert eps[0].states == eps[1].states and eps[0].rewards == pytest.approx(eps[1].rewards) and eps[1].reached
     assert not any(eps[1].mismatch) and eps[1].seconds > 0 and len(eps[1].mismatch) == eps[1].steps
 
+
+def test_a_goal_region_is_reached_on_entering_it_at_any_speed():
+    """SPEC 20: on the shipped exit-lane road the goal is the exit's last stretch at any speed: the grid says
+    ``reached`` on the first step into it, whatever the speed, the drive ends there with q paid once, and the
+    road goes on beyond it (a step past the region is no goal)."""
+    from torchstack.drive.planning import make_plan, run_episode
+    config = load_config("configs/exit_lane.toml")
+    sc, world = config.scenario, GridWorld(config)
+    t = world.tables
+    for pyv, a, reached in (((7, 0, 2), KEEP, True), ((8, 0, 1), KEEP, True), ((9, 1, 1), 4, True),
+                            ((11, 0, 0), KEEP, True), ((8, 1, 2), KEEP, False), ((6, 1, 2), 4, False)):
+        world.reset(state_index(sc, pyv))
+        assert world.step(a, KEEP).reached == reached, pyv
+    world.reset(state_index(sc, (11, 1, 2)))
+    out = world.step(KEEP, KEEP)
+    assert not out.reached and state_of(sc, out.state)[0] == 13  # past the exit the road goes on
+    k = 1  # the racer, with her own utility as the plan's model: she takes the exit
+    plan = make_plan(t, t.driver_reward[k], k)
+    ep = run_episode(t, plan, k, state_index(sc, sc.driver_types[k].start), max_steps=config.step_limit)
+    p, y, v = state_of(sc, ep.states[-1])
+    assert ep.reached and (p, y) in set(sc.goal_cells()) and v > 0
+    assert not any(bool(t.goal_mask[s]) for s in ep.states[:-1])
+    g = t.driver_reward[k]
+    stages = sum(float(g[x, a, b]) for x, a, b in zip(ep.states, ep.leader_actions, ep.driver_actions))
+    assert abs(ep.total_reward - (stages + sc.terminal_reward)) < 1e-9
