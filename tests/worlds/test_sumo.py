@@ -178,3 +178,20 @@ def test_its_own_driver_is_not_built_yet(world):
     with pytest.raises(ValueError, match="not built yet"):
         w.reset(0, autopilot=True)
 
+
+
+def test_a_goal_cell_at_any_speed_is_reached_on_entering_it_and_lanes_over_a_stretch_are_refused(world):
+    """SPEC 20 in SUMO: with ``goal = [4, 0]`` (any speed) a car at speed 2 reaches it when SUMO puts it in [4, 0],
+    moving, and the drive ends there; the goal state [4, 0, 0] of the same road is not reached by the same moves.
+    ``lane_extents`` is refused in one line (SUMO's road has every lane over its whole length)."""
+    w = world(["obstacles=[]", "positions=10", "goal=[4,0]"])
+    sc = w.tables.config
+    w.reset(state_index(sc, (0, 0, 2)))
+    first, second = w.step(KEEP, KEEP), w.step(KEEP, KEEP)
+    assert state_of(sc, first.state) == (2, 0, 2) and not first.reached and not first.done
+    assert state_of(sc, second.state) == (4, 0, 2) and second.reached and second.done and not second.crashed
+    w2 = world(["obstacles=[]", "positions=10", "goal=[4,0,0]"])
+    w2.reset(state_index(w2.tables.config, (0, 0, 2)))
+    assert not any(w2.step(KEEP, KEEP).reached for _ in range(2))
+    with pytest.raises(sumo.ConfigError, match="lane_extents"):
+        sumo.SumoWorld(load_config(None, ["lane_extents=[[0,5],[0,9],[0,9]]", "goal=[5,0,0]"]))

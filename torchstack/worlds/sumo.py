@@ -10,7 +10,7 @@ and beyond the last cell as much road as the drive can cover, so that the ego ne
 vehicles (:func:`write_routes`, at every reset): the scenario's obstacles as vehicles standing at their cells'
 centres on a ``<stop parking="false">`` (a stop, not setSpeed(0), so that SUMO's traffic sees a standing car:
 SUMO issue 13086); its traffic as vehicles at their cells and speeds, each driving at its constant speed in its lane
-(speedMode 0 and setSpeed; laneChangeMode 0: no lane change); the ego at her start; the goal cell as a point of
+(speedMode 0 and setSpeed; laneChangeMode 0: no lane change); the ego at her start; each goal cell as a point of
 interest. Every car is ``sumo.vehicle_length`` long with no minimum gap: SUMO's collisions (``collision.action``
 warn, ``collision.mingap-factor`` 0) are physical contact only.
 
@@ -60,7 +60,7 @@ except ImportError as e:  # the optional extra
     raise ImportError("the SUMO simulator is an optional extra: pip install -e '.[sumo]' "
                       "(eclipse-sumo, libsumo, traci, sumolib)") from e
 
-from ..config import Config
+from ..config import Config, ConfigError
 from ..drive.planning.starts import SCHEMES
 from ..game.layouts import ObservedRoad, Road
 from ..game.scenario import build_tables, state_index, state_of
@@ -138,10 +138,10 @@ def write_routes(path: str, config: Config, start: tuple) -> None:
               f'departPos="{front(p):.2f}" departSpeed="{v * c:.2f}" insertionChecks="none"/>', '</routes>', '']
     with open(path, "w") as f:
         f.write("\n".join(lines))
-    gp, gy, _ = sc.goal
+    pois = [f'    <poi id="goal{i}" lane="{EDGE}_{gy}" pos="{(gp + 0.5) * c:.2f}" color="255,200,0"/>'
+            for i, (gp, gy) in enumerate(sc.goal_cells())]
     with open(os.path.join(os.path.dirname(path), "goal.add.xml"), "w") as f:
-        f.write(f'<additional>\n    <poi id="goal" lane="{EDGE}_{gy}" pos="{(gp + 0.5) * c:.2f}" color="255,200,0"/>\n'
-                '</additional>\n')
+        f.write("\n".join(["<additional>", *pois, "</additional>", ""]))
 
 
 class SumoWorld(World):
@@ -156,6 +156,9 @@ class SumoWorld(World):
     def __init__(self, config: Config, device="cpu"):
         super().__init__()
         self.config = sumo_config(config)
+        if self.config.scenario.lane_extents:
+            raise ConfigError("lane_extents: --sim sumo builds every lane over the whole road (lanes over a stretch "
+                              "are the grid's for now)")
         self.tables = build_tables(dataclasses.replace(self.config.scenario, traffic=())).to(device)
         static = Road(self.tables)
         self.road = ObservedRoad(self.tables, terms=static.terms) if self.config.scenario.traffic else static
@@ -230,7 +233,7 @@ class SumoWorld(World):
         self.x = state_index(sc, seen)
         self.trail = [self.x]
         self._trail = [self.places[EGO]]
-        self._reached = self.x == self.tables.goal_index
+        self._reached = bool(self.tables.goal_mask[self.x])
         return self.x
 
     def _obstacle_ids(self) -> list:
@@ -304,7 +307,7 @@ class SumoWorld(World):
         crashed = crash is not None
         seen = self._read()  # at a crash: where the ego touched what it hit, at the speed it hit it
         x2 = state_index(sc, seen)
-        self._reached = x2 == tables.goal_index and not crashed
+        self._reached = bool(tables.goal_mask[x2]) and not crashed
         self._trail.append(self.places[EGO])
         self._crash = crash
         done = crashed or self._reached or self.step_index + 1 >= self._limit
