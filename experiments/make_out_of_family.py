@@ -47,6 +47,7 @@ sys.path.insert(0, ROOT)
 
 from torchstack.config import DECEL, KEEP, STOP, ScenarioConfig, load_config  # noqa: E402
 from torchstack.game.fse import driver_best_response  # noqa: E402
+from torchstack.game.goal import goal_mask  # noqa: E402
 from torchstack.game.scenario import (  # noqa: E402
     all_states,
     cost_terms,
@@ -424,7 +425,7 @@ def best_response(config: ScenarioConfig, g: torch.Tensor) -> torch.Tensor:
     """``[S]`` her argmax action of the stage-0 quantal response to the keep-everywhere leader."""
     ns = next_state_table(config)
     q = torch.zeros(config.num_states, dtype=torch.float64)
-    goal = state_index(config, config.goal)
+    goal = goal_mask(config, all_states(config))
     q[goal] = config.terminal_reward
     arrival = goal if config.goal_reward == "arrival" else None
     _, Y = driver_best_response(ns, g, q, keep_policy(config), config.sigma, config.lam, config.gamma, arrival)
@@ -434,7 +435,7 @@ def best_response(config: ScenarioConfig, g: torch.Tensor) -> torch.Tensor:
 def driving_states(config: ScenarioConfig) -> torch.Tensor:
     """``[S]`` bool: the states where she drives (neither an obstacle cell nor the goal)."""
     live = Road.of(config).live[:, 0, 0].clone()
-    live[state_index(config, config.goal)] = False
+    live[goal_mask(config, all_states(config))] = False
     return live
 
 
@@ -446,7 +447,7 @@ def own_control_reach(config: ScenarioConfig, g: torch.Tensor, steps: int = STEP
     excluded because a crash cell with (stop, stop) costs 0 for ever, which an unbounded horizon
     would prefer to any drive with positive costs.)"""
     ns = next_state_table(config)
-    goal = state_index(config, config.goal)
+    goal = goal_mask(config, all_states(config))
     crash = ~Road.of(config).live[:, 0, 0]
     allowed = ~crash[ns]  # [S, mL, mF]
     V = torch.zeros(config.num_states, dtype=torch.float64)
@@ -462,10 +463,10 @@ def own_control_reach(config: ScenarioConfig, g: torch.Tensor, steps: int = STEP
     best = Q.flatten(1).argmax(-1)
     nxt = ns.flatten(1).gather(1, best[:, None]).squeeze(1)
     x = torch.arange(config.num_states)
-    reached = x == goal
+    reached = goal[x]
     for _ in range(steps):
         x = nxt[x]
-        reached |= x == goal
+        reached |= goal[x]
     return reached
 
 
