@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from commands import _cli, _command  # tests/ is on sys.path (tests/conftest.py)
 
 from torchstack.config import ACTIONS, Config
 from torchstack.game.scenario import build_tables, state_index
@@ -33,28 +34,6 @@ def run(script, *args, env=None, block_pygame=False):
 
 def sha(path):
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def _cli(capsys, main, argv, prog="drive.py"):
-    """A command run in this process as run_main runs it (no interpreter to start): (exit status, stdout, stderr)."""
-    from torchstack.cli import run_main
-    capsys.readouterr()
-    threads = torch.get_num_threads()
-    try:
-        with pytest.raises(SystemExit) as e:
-            run_main(prog, lambda: main(list(map(str, argv))))
-    finally:
-        torch.set_num_threads(threads)  # drive.py's --threads: not for the rest of the suite
-    out, err = capsys.readouterr()
-    return e.value.code, out, err
-
-
-def _command(name):
-    import importlib.util
-    spec = importlib.util.spec_from_file_location(f"{name}_command", ROOT / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.main
 
 
 @pytest.fixture(scope="module")

@@ -215,7 +215,7 @@ def test_adapt_and_evaluate_learn_online_with_the_tabular_model(capsys, tmp_path
     engagement) with online.explore = none: one drive each, printed and recorded without an engagement."""
     import json
 
-    from test_drive import _cli, _command
+    from commands import _cli, _command
 
     from torchstack.checkpoint import model_checkpoint, save_atomic
     from torchstack.config import load_config

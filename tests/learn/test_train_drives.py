@@ -3,7 +3,7 @@ the MAML step on drive rows (torchstack.learn.drives), its gradient, its one-lin
 
 import pytest
 import torch
-from test_drive import _cli, _command  # the commands run in this process, as run_main runs them
+from commands import _cli, _command  # the commands run in this process, as run_main runs them
 
 from torchstack.config import Config, load_config
 from torchstack.game.scenario import build_tables
