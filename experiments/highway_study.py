@@ -17,6 +17,8 @@ state or crash differs from the game's prediction and the mean seconds per drive
 
     python experiments/highway_study.py --seeds 3 --out experiments/out/highway
     python experiments/highway_study.py --seeds 3 --online 10 --scenarios paper,drivers   # learning online there
+    python experiments/highway_study.py --seeds 3 --scenarios paper --rules swept --train-set 'goal=[9,0]' \
+        --tag region                                   # the paper's road with its goal cell at any speed (SPEC 20)
 """
 import argparse
 import json
@@ -65,10 +67,10 @@ def run(args):
     for name, s, rule, out in tqdm(todo, desc="highway_study", unit="run"):
         cfg = SCENARIOS[name]
         data = os.path.join(args.out, name, "data")
-        ck = os.path.join(args.out, name, f"s{s}.pt")
+        ck = os.path.join(args.out, name, f"s{s}" + (f"-{args.tag}" if args.train_set else "") + ".pt")
         if not os.path.exists(ck):
             part = ck + ".partial"
-            status = train_checkpoint(run_config(cfg, seed=s), part, logdir=os.path.join(args.out, name, "runs"),
+            status = train_checkpoint(run_config(cfg, args.train_set, seed=s), part, logdir=os.path.join(args.out, name, "runs"),
                                       data_dir=data)
             if status:
                 raise SystemExit(f"highway_study: training {part} failed (exit status {status})")
@@ -79,8 +81,8 @@ def run(args):
         else:
             how = {"starts": starts(cfg, args.starts_per_type, 1000 + s), "schemes": SCHEMES.split(",")}
             sets = [f"highway.lane_change={rule}"]
-        evaluate_checkpoint(ck, sim="highway", config_file=cfg, overrides=[*sets, *args.set], data_dir=data, out=out,
-                            progress=True, **how)
+        evaluate_checkpoint(ck, sim="highway", config_file=cfg, overrides=[*sets, *args.train_set, *args.set],
+                            data_dir=data, out=out, progress=True, **how)
 
 
 def report(args):
@@ -116,6 +118,9 @@ def main(argv=None):
     p.add_argument("--report", action="store_true", help="print the table of the finished runs and stop")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="passed on to evaluate.py (e.g. adapt.plan_choice=guarded for checkpoints made before it)")
+    p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a config override of the training too (e.g. goal=[9,0]: the scenario its checkpoint plays; "
+                        "with --tag, whose name its checkpoint takes)")
     p.add_argument("--tag", default="", help="a suffix of the runs' folders (OUT/NAME/sS/RULE-TAG), for a variant")
     p.add_argument("--online", type=int, metavar="D", help="instead: D drives in a row per type from seeded starts "
                    "with the online scheme beside adapted, meta and the oracle")
