@@ -22,33 +22,12 @@ import sys
 from collections import defaultdict
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from swept_standstill import cells, lane_changes  # noqa: E402  (the same lane changes and cells as in highway-env)
 
 NAMES = ("keep", "acc", "dec", "left", "right", "stop")
 STARTS = {"standing (v = 0)": (0, ()), "stopped from v = 2": (2, ((5, 0),)), "moving at v = 1": (1, ()),
           "moving at v = 2": (2, ())}
-OWN, TARGET, CROSSED = range(1, 4), range(-1, 4), range(-1, 4)  # offsets from p
-
-
-def lane_changes(sc, y, v):
-    from torchstack.game.swept import combined_targets
-    out = []
-    for a in range(5):
-        for b in range(5):
-            y2, v2 = combined_targets(sc, y, v, a, b)
-            if y2 != y and v2 >= 1:
-                out.append((a, b, y2, v2))
-    return out
-
-
-def cells(sc, p, y, y2):
-    s = 1 if y2 > y else -1
-    out = [(f"own p+{d}", (p + d, y)) for d in OWN]
-    out += [(f"target p{d:+d}" if d else "target p", (p + d, y2)) for d in TARGET]
-    if abs(y2 - y) == 2:
-        out += [(f"crossed p{d:+d}" if d else "crossed p", (p + d, y + s)) for d in CROSSED]
-    return [(label, c) for label, c in out if 0 <= c[0] < sc.positions]
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--positions", type=int, nargs="+", default=[4, 5, 6])
