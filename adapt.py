@@ -51,7 +51,7 @@ def parse_args(argv=None):
     p.add_argument("--logdir", help="--online: TensorBoard folder for the coefficients and the regret per drive")
     add_world_arg(p, "where she drives after adaptation (or, with --online, while it learns)")
     p.add_argument("--video", metavar="DIR",
-                   help="in a simulator (--sim highway): save the drive as a video (mp4) in DIR")
+                   help="in a simulator (--sim highway or sumo): save the drive as a video (mp4) in DIR")
     add_common_args(p, checkpoint_config=True)
     return p.parse_args(argv)
 
@@ -82,7 +82,7 @@ def main(argv=None):
     start = parse_state(args.start or ",".join(map(str, start_of(sc, k))), sc)
     world = world_of(args.sim, config, device)
     if args.video and world.exact:
-        raise UsageError("--video records a drive in a simulator: add --sim highway")
+        raise UsageError("--video records a drive in a simulator: add --sim highway or --sim sumo")
     if args.video:
         writable_dir(args.video, "video folder")
     for name in () if args.online else ("drives", "profile", "logdir"):

@@ -357,7 +357,8 @@ def test_same_seed_same_outputs_bit_for_bit(tmp_path):
 @pytest.mark.slow  # the default suite is at its five minutes
 def test_evaluate_in_sumo_through_the_registry(trained, tmp_path):
     """evaluate.py --sim sumo: every scheme's drive in SUMO, recorded with the world's columns (mismatch, refused)
-    and the same adapted coefficients as on the grid (the world changes where she drives, not what is learned)."""
+    and the same adapted coefficients as on the grid (the world changes where she drives, not what is learned);
+    adapt.py --sim sumo --video saves her drive there as a video."""
     pytest.importorskip("libsumo", reason="SUMO is an optional extra: pip install -e '.[sumo]'")
     d, _ = trained
     common = ["--ckpt", d / "meta.pt", "--data-dir", d / "data", "--types", "3", "--schemes", "adapted,oracle",
@@ -372,3 +373,8 @@ def test_evaluate_in_sumo_through_the_registry(trained, tmp_path):
     assert all("refused" in x and "mismatch" in x for x in recs)
     assert sumo["coefficients"] == grid["coefficients"]
     assert "The abstraction in SUMO" in (tmp_path / "sumo" / "results.md").read_text()
+    # adapt.py --sim sumo --video: her drive in SUMO as an mp4, a frame per step drawn from SUMO's vehicle positions
+    r = run("adapt.py", "--type", 3, "--ckpt", d / "meta.pt", "--data-dir", d / "data", "--set", "adapt.iterations=2",
+            "--sim", "sumo", "--video", tmp_path / "vid", "--out", tmp_path / "ad")
+    assert r.returncode == 0, r.stderr
+    assert "SUMO: " in r.stdout and (tmp_path / "vid" / "meta.type3.sumo.mp4").stat().st_size > 1000
