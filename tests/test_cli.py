@@ -358,7 +358,7 @@ def test_same_seed_same_outputs_bit_for_bit(tmp_path):
 def test_evaluate_in_sumo_through_the_registry(trained, tmp_path):
     """evaluate.py --sim sumo: every scheme's drive in SUMO, recorded with the world's columns (mismatch, refused)
     and the same adapted coefficients as on the grid (the world changes where she drives, not what is learned);
-    adapt.py --sim sumo --video saves her drive there as a video."""
+    adapt.py --sim sumo --video saves her drive there as a video, and --online learns from her drive there."""
     pytest.importorskip("libsumo", reason="SUMO is an optional extra: pip install -e '.[sumo]'")
     d, _ = trained
     common = ["--ckpt", d / "meta.pt", "--data-dir", d / "data", "--types", "3", "--schemes", "adapted,oracle",
@@ -378,3 +378,8 @@ def test_evaluate_in_sumo_through_the_registry(trained, tmp_path):
             "--sim", "sumo", "--video", tmp_path / "vid", "--out", tmp_path / "ad")
     assert r.returncode == 0, r.stderr
     assert "SUMO: " in r.stdout and (tmp_path / "vid" / "meta.type3.sumo.mp4").stat().st_size > 1000
+    # adapt.py --sim sumo --online: she is learned from her drive in SUMO as on the grid
+    r = run("adapt.py", "--type", 2, "--ckpt", d / "meta.pt", "--data-dir", d / "data", "--sim", "sumo", "--online",
+            "--drives", 1, "--out", tmp_path / "on")
+    assert r.returncode == 0, r.stderr
+    assert "SUMO: " in r.stdout and "coefficients after the drives" in r.stdout
