@@ -153,3 +153,23 @@ def test_no_branch_on_the_world_or_the_models_kind_outside_their_packages():
             if kind.search(line) and not rel.startswith("torchstack/learn/"):
                 found.append(f"{rel}:{i}: {line.strip()}")
     assert not found, "\n".join(found)
+
+
+def test_every_file_the_docs_name_exists():
+    """Each path of the package, its tests, experiments or benchmarks that README.md or docs/ names is a file (or a
+    folder) of this checkout: the docs follow a module that moves. (Python's cache folders aside, and a path under a
+    heading that says it is not built yet.)"""
+    import re
+    root = PACKAGE.parent
+    missing = []
+    for doc in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
+        heading = ""
+        for n, line in enumerate(doc.read_text().splitlines(), 1):
+            heading = line if line.startswith("#") else heading
+            for path in re.findall(r"\b(?:torchstack|tests|experiments|benchmarks)/[A-Za-z0-9_/]*[A-Za-z0-9_]\.py\b|"
+                                   r"\btorchstack/[A-Za-z0-9_/]+/", line):
+                if "__pycache__" in path or "not built" in heading.lower():
+                    continue
+                if not (root / path).exists():
+                    missing.append(f"{doc.relative_to(root)}:{n}: {path}")
+    assert not missing, "\n".join(missing)
