@@ -8,6 +8,8 @@
     python benchmarks/bench.py --device cuda   # the same on a GPU
     python benchmarks/bench.py --env           # the gymnasium environment's steps/s (one thread)
     python benchmarks/bench.py --contention    # train.py idle and beside a second copy of itself
+    python benchmarks/bench.py --scale-configs paper,configs/traffic.toml,configs/highway_speed.toml
+                                               # the default path (residual model, shielded plan) on real roads
 """
 import argparse
 import dataclasses
@@ -401,6 +403,33 @@ def scale_point(states, types, iters, device):
             "peak_memory_mb": peak_mb(device)}
 
 
+def config_point(path: str, device, repeat: int = 2) -> dict:
+    """The default path on a scenario file (``paper``: the defaults): one meta iteration of its own model (60 trees
+    a type) and one plan of the default planner (the shield on her keep, the value beyond the horizon over
+    ``terminal_stages``), each over every state; run in its own process so that its peak memory is its own."""
+    from torchstack.config import load_config, terminal_stages
+    from torchstack.drive.planning.plans import make_plan
+    from torchstack.game.layouts import Road
+    from torchstack.game.scenario import build_tables
+    from torchstack.learn.data import generate_dataset
+    config = load_config(None if path == "paper" else path)
+    config = dataclasses.replace(config, train=dataclasses.replace(config.train, trees_per_type=60)).validate()
+    tables = build_tables(config.scenario)
+    t0 = time.perf_counter()
+    records = generate_dataset(tables, config.train.trees_per_type, config.scenario.seed)
+    data_s = time.perf_counter() - t0
+    tables, records = tables.to(device), records.to(device)
+    ms = 1000 * timed(meta_stepper(config, tables, records, device), device, repeat)
+    allowed = Road(tables).shield(0) if config.plan.shield == "keep" else None
+    stages = terminal_stages(config.plan, config.scenario)
+    plan_ms = 1000 * timed(lambda: make_plan(tables, tables.driver_reward[0], 0, allowed=allowed,
+                                             terminal=config.plan.terminal_value, terminal_stages=stages), device, 1)
+    S = tables.num_states
+    return {"config": path, "states": S, "model": config.train.model, "data_s": data_s, "meta_iteration_ms": ms,
+            "meta_iteration_us_per_state": 1000 * ms / S, "plan_ms": plan_ms, "plan_us_per_state": 1000 * plan_ms / S,
+            "terminal_stages": stages, "iterations_timed": repeat, "peak_memory_mb": peak_mb(device)}
+
+
 DIST_POINTS = ((1200, 50), (10080, 20))
 
 
@@ -626,6 +655,9 @@ def main():
     p.add_argument("--scale-points", default=";".join(f"{s},{t}" for s, t in SCALE_POINTS),
                    help="states,types pairs, e.g. '90,5;1200,50'")
     p.add_argument("--scale-iters", type=int, default=100, help="meta iterations per scaling point (default 100)")
+    p.add_argument("--scale-configs", metavar="FILE,...",
+                   help="scaling on scenario files (paper: the defaults): the default path's meta iteration and plan")
+    p.add_argument("--config-point", help=argparse.SUPPRESS)
     p.add_argument("--point", help=argparse.SUPPRESS)
     p.add_argument("--distributed", action="store_true",
                    help="with --scale: the distributed column (1 and 2 torchrun processes, 1 thread each)")
@@ -647,6 +679,9 @@ def main():
     device = torch.device(args.device)
     global CLOCK
     CLOCK = time.process_time if args.clock == "cpu" else time.perf_counter
+    if args.config_point:
+        print(json.dumps(config_point(args.config_point, device)))
+        return
     if args.point:
         s, t = map(int, args.point.split(","))
         print(json.dumps(scale_point(s, t, args.scale_iters, device)))
@@ -679,6 +714,21 @@ def main():
             print(f"{k:>42}: {v:,} steps/s")
         print(f"{'announce (her best-response DP)':>42}: {res['announce_ms']:.2f} ms")
         print(json.dumps({**info, **res}))
+        return
+    if args.scale_configs:
+        rows = []
+        for path in args.scale_configs.split(","):
+            r = subprocess.run([sys.executable, __file__, "--config-point", path, "--device", args.device],
+                               capture_output=True, text=True)
+            if r.returncode != 0:
+                raise SystemExit(f"scale config {path} failed: {r.stderr.strip().splitlines()[-1]}")
+            row = json.loads(r.stdout.strip().splitlines()[-1])
+            rows.append(row)
+            print(f"{path}: S={row['states']:>5} ({row['model']})  meta iteration {row['meta_iteration_ms']:8.1f} ms "
+                  f"({row['meta_iteration_us_per_state']:6.1f} us a state)  plan {row['plan_ms']:8.1f} ms "
+                  f"({row['plan_us_per_state']:6.1f} us a state, {row['terminal_stages']} stages beyond the "
+                  f"horizon)  peak {row['peak_memory_mb']:7.0f} MB", flush=True)
+        print(json.dumps({**info, "scale_configs": rows}))
         return
     if args.scale and args.distributed:
         print(json.dumps({**info, "distributed": distributed_column(args)}))
