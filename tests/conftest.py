@@ -1,3 +1,4 @@
+import os
 import sys
 from pathlib import Path
 
@@ -9,6 +10,10 @@ sys.path.insert(0, str(ROOT))
 REFERENCE = ROOT.parent / "shared" / "reference" / "paper_scenario.npz"
 
 torch.set_default_dtype(torch.float64)
+# the suite computes in this process as the commands do (torchstack.cli.set_threads): OMP_NUM_THREADS where set,
+# else one thread (two threads beside another CPU job run 5-25x slower: docs/performance.md, "Threads")
+_threads = os.environ.get("OMP_NUM_THREADS", "")
+torch.set_num_threads(int(_threads) if _threads.isdigit() and int(_threads) >= 1 else 1)
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
