@@ -144,7 +144,9 @@ def test_online_learning_among_highway_envs_cars_is_the_games_online_drive_among
     """Among cars at constant speed (where the abstraction holds), two online drives in highway-env, each step
     planned and learned on that step's abstraction of the cars (an ObservedRoad), are the game's online drives
     among the scenario's traffic step for step: the same states and actions, no mismatch, and the coefficients
-    within the adaptation's stopping tolerance (the cars' order differs, so sums differ in the last bits)."""
+    within the adaptation's stopping tolerance (the cars' order differs, so sums differ in the last bits). No car
+    meets an obstacle: highway-env's cars brake behind one, which the game's constant speed does not predict, and
+    the shield (the default) looks ahead to the road's end, so it would see the difference that a plan does not."""
     from torchstack.config import AdaptConfig, OnlineConfig
     from torchstack.drive.envs.highway import highway_config
     from torchstack.drive.online.assistant import OnlineAssistant
@@ -152,9 +154,9 @@ def test_online_learning_among_highway_envs_cars_is_the_games_online_drive_among
     from torchstack.learn.features import true_coefficients
     from torchstack.learn.models import driver_model
     from torchstack.worlds.highway import HighwayWorld
-    cfg = load_config(None, ["traffic=[[5,1,1],[0,2,1],[8,0,0]]"])
+    cfg = load_config(None, ["traffic=[[4,0,1],[0,2,1],[9,1,0]]"])
     ha = HighwayWorld(cfg)
-    assert not ha.static and isinstance(ha.road, ObservedRoad)
+    assert not ha.static and isinstance(ha.road, ObservedRoad) and cfg.plan.shield == "keep"
     grid = build_tables(highway_config(cfg).scenario)  # the same road under the same rule, its traffic in the game
     meta = (true_coefficients(ha.tables)[0], torch.zeros_like(ha.tables.leader_reward))
     a = OnlineAssistant(ha.tables, driver_model("residual", ha.tables), meta, OnlineConfig(), AdaptConfig(), cfg.plan,

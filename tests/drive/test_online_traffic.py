@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from torchstack.checkpoint import load_profile, save_profile
-from torchstack.config import AdaptConfig, OnlineConfig, ScenarioConfig, TrainConfig
+from torchstack.config import AdaptConfig, OnlineConfig, PlanConfig, ScenarioConfig, TrainConfig, terminal_stages
 from torchstack.drive.online.assistant import OnlineAssistant
 from torchstack.drive.planning.drives import run_traffic_episode
 from torchstack.drive.planning.plans import traffic_planner
@@ -178,17 +178,20 @@ def test_fisher_among_traffic_is_the_expected_outer_product_of_the_score(road):
 @pytest.mark.slow  # among the slowest of the default suite (kept under 5 min on 2 cores); CI runs the slow suite too
 def test_online_drive_among_traffic_without_learning_is_alg4s_drive_among_traffic(road, tmp_path):
     """With no exploration and a prior that holds w, each online drive equals run_traffic_episode of the
-    meta model's planner (a new plan every step), step for step, for every type from her start; a
+    meta model's planner (a new plan every step, both with the plan table's defaults: the team value beyond
+    the horizon, the shield), step for step, for every type from her start; a
     profile keeps the step each plan was made at."""
     sc = road.tables.config
     model = driver_model("features", road.tables)
     w_meta = true_coefficients(road.tables)[0]
     online = OnlineConfig(explore="none", steps=1, prior=1e-9)
+    pc = PlanConfig()  # the online assistant's plans: the value beyond the horizon and the shield of the defaults
     crashed = 0
     for k in range(5):
         a = OnlineAssistant(road.tables, model, w_meta, online, AdaptConfig(), road=road)
         start = state_index(sc, start_of(sc, k))
-        planner = traffic_planner(road, model.utility(w_meta), w_meta, k)
+        planner = traffic_planner(road, model.utility(w_meta), w_meta, k, terminal=pc.terminal_value,
+                                  terminal_stages=terminal_stages(pc, sc), shield=pc.shield == "keep")
         ref = run_traffic_episode(road, planner, k, start, 20)
         ep = a.drive(k, start, max_steps=20)
         assert ep.states == ref.states and ep.driver_actions == ref.driver_actions, k

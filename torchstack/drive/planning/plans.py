@@ -199,13 +199,15 @@ def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor |
 
 def traffic_planner(road: Road, model: torch.Tensor | None, w_model: torch.Tensor | None, true_type: int,
                     options: LeaderSolverOptions = LeaderSolverOptions(), parallel=LOCAL, terminal: str = "none",
-                    terminal_stages: int = 0, local: bool = False, sigma=None):
+                    terminal_stages: int = 0, local: bool = False, sigma=None, shield: bool = False,
+                    tremble: float = 0.0):
     """``(step, x) -> Plan``: :func:`traffic_plan` of one planner model and one driver. By default each
     step's plan is made once, over every state (the vehicles of step k are where they are in every
     drive, so every drive from every start shares it: what an evaluation over many starts wants);
     ``local``: a plan on the states reachable from x at every step (one drive: its cost does not grow
-    with the road)."""
-    return Plans(Planner(model, w_model, sigma), true_type, road, options, parallel, terminal, terminal_stages, local)
+    with the road). ``shield``, ``tremble``: :class:`Plans`' (``plan.shield = "keep"``, ``plan.tremble``)."""
+    return Plans(Planner(model, w_model, sigma), true_type, road, options, parallel, terminal, terminal_stages, local,
+                 shield, tremble)
 
 
 def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSolverOptions = LeaderSolverOptions(),
