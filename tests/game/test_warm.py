@@ -48,8 +48,8 @@ def test_warm_answers_along_meta_training_are_the_cold_solves(monkeypatch, tmp_p
     from torchstack.learn.data import generate_dataset
     from torchstack.training import fresh_state, train
     seen, solve = [], fse.solve_leader
-    monkeypatch.setattr(fse, "solve_leader", lambda A, B, lam, o=LeaderSolverOptions(): seen.append((A, B)) or
-                        solve(A, B, lam, o))
+    monkeypatch.setattr(fse, "solve_leader", lambda A, B, lam, o=LeaderSolverOptions(), allowed=None:
+                        seen.append((A, B)) or solve(A, B, lam, o, allowed))
     cfg = _paper("train.iterations=40")
     tables = build_tables(cfg.scenario)
     train(cfg, tables, generate_dataset(tables, cfg.train.trees_per_type, cfg.scenario.seed),
