@@ -2,10 +2,12 @@
 """Safety (SPEC 19, issue 42 items 5 and 7): the shield on her keep, the trembling hand, and drivers who do not do
 what the model predicts.
 
-For each world and training seed s it trains the default model (``run_config(CONFIG, seed=768432 + s)``,
-:func:`torchstack.runs.train_checkpoint`; highway-env reuses the paper's checkpoints), then evaluates it from every
-free start (:func:`torchstack.evaluation.evaluate_checkpoint`, ``starts="all"``, ``seed=768432 + s``, one episode per
-start for the drivers whose answers are draws) under
+For each world (:data:`WORLDS`: the paper's types, configs/traffic.toml, highway-env's drivers
+(configs/highway_drivers.toml), the four-lane road, the two out-of-family sets, and the simulators highway-env and
+SUMO) and training seed s it trains the default model on the world's scenario (``run_config(CONFIG, seed=768432 +
+s)``, :func:`torchstack.runs.train_checkpoint`; the simulators reuse the grid's checkpoints of the same scenario), then
+evaluates it from every free start (:func:`torchstack.evaluation.evaluate_checkpoint`, ``starts="all"``,
+``seed=768432 + s``, one episode per start for the drivers whose answers are draws) under
 
 * ``plan.shield=keep`` (the default) and ``plan.shield=none``, for each driver of ``--drivers`` (the modelled
   ``argmax`` and ``sample``, and SPEC 19's ``asleep``, ``random``, ``noisy``, ``late``, ``worst``), schemes adapted,
@@ -14,18 +16,21 @@ start for the drivers whose answers are draws) under
   the worlds of ``--eps-worlds``.
 
 Each run writes ``OUT/WORLD/sS/CONDITION/DRIVER/results.json`` (and ``time.json``: its CPU and wall seconds); a run
-whose results.json exists is not run again, so the study resumes. Then it prints, per world: crashes overall and
-from keep-viable starts and the announcements that counted on her answer (keep-unsafe), per driver, shield and
-scheme; the modelled drivers' success and regret with and without the shield against SPEC 19's targets; the eps
-table; and the checks that would show a bug (a crash of the asleep driver from a keep-viable start under the
-shield; a keep-unsafe announcement under the shield at a keep-viable state).
+whose results.json exists is not run again, so the study resumes. Then it prints, per world: the crash rates with
+the shield and without and their ratio, crashes from keep-viable starts, and the keep-unsafe announcements at
+keep-viable states (announcements that put mass on an action after which her keep crashes or leaves the set,
+re-derived on the world's road), per driver and scheme; the modelled drivers' success and regret with and without
+the shield; the eps table; the checks that would show a bug (a crash of the asleep driver from a keep-viable start
+under the shield; a keep-unsafe announcement under the shield at a keep-viable state); and SPEC 19's targets, met
+or missed.
 
 Regret: the summary's (against the oracle of the same run: same shield, tremble and driver) and ``regret*``,
 against one reference, the unshielded untrembled oracle's drive from the same start with the same driver (so that
 differences between conditions are differences of her reward).
 
-    python experiments/safety_study.py --worlds paper:5,traffic:2,highway:1 --out experiments/out/safety
-    python experiments/safety_study.py --worlds paper:5 --report          # the tables of what has run
+    OMP_NUM_THREADS=1 python experiments/safety_study.py --worlds paper:5,traffic:3 --eps "" --out experiments/out/safety
+    OMP_NUM_THREADS=1 python experiments/safety_study.py --worlds paper:5 --eps 0.02,0.05,0.1 --eps-worlds paper
+    python experiments/safety_study.py --worlds paper:5,traffic:3 --eps "" --report    # the tables of what has run
 """
 import argparse
 import json
@@ -38,13 +43,22 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 
 BASE_SEED = 768432
+CONFIGS = os.path.join(ROOT, "configs")
 WORLDS = {  # name -> (scenario file, sim, the checkpoint it evaluates)
     "paper": (None, "grid", "paper"),
-    "traffic": (os.path.join(ROOT, "configs", "traffic.toml"), "grid", "traffic"),
-    "four_lanes": (os.path.join(ROOT, "configs", "four_lanes.toml"), "grid", "four_lanes"),
-    "out_of_family": (os.path.join(ROOT, "configs", "out_of_family.toml"), "grid", "out_of_family"),
+    "traffic": (os.path.join(CONFIGS, "traffic.toml"), "grid", "traffic"),
+    "highway_drivers": (os.path.join(CONFIGS, "highway_drivers.toml"), "grid", "highway_drivers"),
+    "four_lanes": (os.path.join(CONFIGS, "four_lanes.toml"), "grid", "four_lanes"),
+    "out_of_family": (os.path.join(CONFIGS, "out_of_family.toml"), "grid", "out_of_family"),
+    "four_lanes_out_of_family": (os.path.join(CONFIGS, "four_lanes_out_of_family.toml"), "grid",
+                                 "four_lanes_out_of_family"),
     "highway": (None, "highway", "paper"),
+    "highway_drivers_env": (os.path.join(CONFIGS, "highway_drivers.toml"), "highway", "highway_drivers"),
+    "sumo": (None, "sumo", "paper"),
 }
+"""The game's own grid for the paper's types, configs/traffic.toml, highway-env's drivers (configs/
+highway_drivers.toml), the four-lane road and the two out-of-family sets, each with its own checkpoint; and the
+simulators: highway-env with the paper's checkpoint and with highway-env's drivers' own, SUMO with the paper's."""
 DRIVERS = "argmax,sample,asleep,random,noisy,late,worst"
 EPS_DRIVERS = "argmax,sample,random,noisy,late"
 SCHEMES = ("adapted", "meta", "oracle", "driver-only")
@@ -105,9 +119,11 @@ def checkpoint(args, name: str, s: int) -> str:
 
 
 def run(args) -> None:
+    import torch
     from tqdm import tqdm
 
     from torchstack.evaluation import evaluate_checkpoint
+    torch.set_num_threads(args.threads)
     todo = [r for r in runs(args) if not os.path.exists(os.path.join(r[-1], "results.json"))]
     bar = tqdm(todo, desc="safety study", unit="run")
     for name, s, shield, eps, driver, folder in bar:
@@ -128,25 +144,20 @@ def run(args) -> None:
 
 class Viability:
     """Whether a recorded state was keep-viable at its episode step, in the game a world's plans are made on (the
-    scenario's grid; in highway-env the scenario under ``highway.lane_change``)."""
+    world's own road: the scenario's grid; in highway-env and SUMO the scenario under their lane-change rule)."""
 
     def __init__(self, name: str):
-        import dataclasses
-
+        from torchstack.cli import world_of
         from torchstack.config import load_config
-        from torchstack.drive.envs.highway import highway_config
-        from torchstack.game.layouts import Road
-        from torchstack.game.scenario import build_tables
+        from torchstack.game.layouts import ObservedRoad
         config_file, sim, _ = WORLDS[name]
-        config = load_config(config_file)
-        if sim == "highway":
-            config = highway_config(config)
-            if config.scenario.traffic or config.highway.traffic == "idm":
-                self.road = None  # an observed road: its sets follow the simulator's cars (not re-derived here)
-                return
-            config = dataclasses.replace(config, scenario=dataclasses.replace(config.scenario, traffic=()))
-        self.sc = config.scenario
-        self.road = Road(build_tables(self.sc))
+        world = world_of(sim, load_config(config_file))
+        try:
+            self.sc = world.tables.config
+            self.road = None if isinstance(world.road, ObservedRoad) else world.road
+            # an observed road: its sets follow the simulator's cars (not re-derived here)
+        finally:
+            world.close()
         self._at = {}
 
     def steps_outside(self, rec: dict) -> int | None:
@@ -182,11 +193,25 @@ def mean_se(xs: list) -> tuple:
     return m, se
 
 
+ROADS = {}
+"""world -> its :class:`Viability` (made once)."""
+
+
+def outside(name: str, rec: dict) -> int | None:
+    """The steps of a drive at a state outside the keep-viable set (None where not re-derived)."""
+    if name not in ROADS:
+        ROADS[name] = Viability(name)
+    return ROADS[name].steps_outside(rec)
+
+
 def pooled(done: dict, name: str, cond: str, driver: str, scheme: str, types=None) -> dict | None:
     """A world's drives of one condition, driver and scheme pooled over seeds (and types): counts, and the regret
-    (own oracle; ``*``: the unshielded untrembled oracle from the same start) per drive with its s.e. over seeds."""
+    (own oracle; ``*``: the unshielded untrembled oracle from the same start) per drive with its s.e. over seeds.
+    ``keep_unsafe_in_v``: the announcements at keep-viable states that put mass on an action after which her keep
+    crashes or leaves the set (at a state outside it every announcement does, so it is the drive's keep-unsafe
+    count less its steps outside the set); None where the set is not re-derived."""
     acc = {"seeds": 0, "drives": 0, "reached": 0, "crashed": 0, "viable": 0, "crashed_viable": 0, "keep_unsafe": 0,
-           "keep_unsafe_viable": 0, "reg": [], "reg_star": []}
+           "keep_unsafe_viable": 0, "keep_unsafe_in_v": 0, "steps_outside": 0, "reg": [], "reg_star": []}
     for (w, s, c, d), res in sorted(done.items()):
         if (w, c, d) != (name, cond, driver):
             continue
@@ -207,6 +232,12 @@ def pooled(done: dict, name: str, cond: str, driver: str, scheme: str, types=Non
             acc["crashed_viable"] += int(bool(e.get("viable")) and e["crashed"])
             acc["keep_unsafe"] += e.get("keep_unsafe", 0)
             acc["keep_unsafe_viable"] += e.get("keep_unsafe", 0) if e.get("viable") else 0
+            out = outside(name, e) if e.get("keep_unsafe", 0) and acc["keep_unsafe_in_v"] is not None else 0
+            if out is None:
+                acc["keep_unsafe_in_v"] = None
+            elif acc["keep_unsafe_in_v"] is not None:
+                acc["keep_unsafe_in_v"] += e["keep_unsafe"] - out if e.get("keep_unsafe", 0) else 0
+                acc["steps_outside"] += out
         key = lambda e: (e["type"], tuple(e["start"]), e["episode"])  # noqa: E731
         if own:
             acc["reg"].append(sum(own[key(e)] - e["reward"] for e in recs) / len(recs))
@@ -219,29 +250,68 @@ def pct(n: int, d: int) -> str:
     return f"{n}/{d} ({100 * n / d:.1f} %)" if d else "–"
 
 
-def crash_table(done: dict, name: str, drivers: list) -> list:
-    lines = [f"#### {name}: crashes and keep-unsafe announcements, with the shield (keep) and without (none)", "",
-             "Pooled over seeds and types. *viable*: drives from a keep-viable start; *crashed (viable)*: crashes "
-             "overall (from those starts); *keep-unsafe*: announcements that put mass on an action after which her "
-             "keep crashes or leaves the keep-viable set (summed over the drives' steps). driver-only announces keep "
-             "and plays keep under both settings: its drives are the same (run once, with the shield).", "",
-             "| driver | scheme | seeds | drives | viable | crashed (viable): keep | crashed (viable): none | "
-             "keep-unsafe: keep | keep-unsafe: none | reached: keep | reached: none |",
+def rate(n: int, d: int) -> str:
+    return f"{100 * n / d:.1f} %" if d else "–"
+
+
+def crash_table(done: dict, name: str, drivers: list) -> tuple:
+    """Per driver and scheme: crashes with the shield and without (rates, their ratio), from keep-viable starts,
+    the keep-unsafe announcements at keep-viable states, success; and SPEC 19's crash targets."""
+    lines = [f"#### {name}: crashes with the shield (keep) and without (none)", "",
+             "Pooled over seeds and types. *crashed*: drives that crash, of all (in parentheses: of those from a "
+             "keep-viable start); *ratio*: the shield's crash rate over the unshielded one; *keep-unsafe in V*: "
+             "announcements at a keep-viable state that put mass on an action after which her keep crashes or "
+             "leaves the set (summed over the drives' steps). driver-only announces keep and plays keep under both "
+             "settings: its drives are the same (run once, with the shield).", "",
+             "| driver | scheme | seeds | drives | keep-viable starts | crashed: keep | crashed: none | ratio | "
+             "crashed from keep-viable: keep / none | keep-unsafe in V: keep / none | reached: keep / none |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    verdicts = []
     for d in drivers:
         for scheme in SCHEMES:
             k = pooled(done, name, "keep", d, scheme)
             n = pooled(done, name, "none", d, scheme) if scheme != "driver-only" else k
-            if k is None and n is None:
+            if k is None or n is None:
                 continue
-            a = k or n
-            cell = lambda r: "–" if r is None else f"{r['crashed']} ({r['crashed_viable']})"  # noqa: E731
-            ku = lambda r: "–" if r is None else str(r["keep_unsafe"])  # noqa: E731
-            rc = lambda r: "–" if r is None else str(r["reached"])  # noqa: E731
-            same = " (same)" if scheme == "driver-only" else ""
-            lines.append(f"| {d} | {scheme} | {a['seeds']} | {a['drives']} | {a['viable']} | {cell(k)} | "
-                         f"{cell(n)}{same} | {ku(k)} | {ku(n)}{same} | {rc(k)} | {rc(n)}{same} |")
-    return lines
+            ratio = (k["crashed"] / k["drives"]) / (n["crashed"] / n["drives"]) if n["crashed"] else None
+            ku = lambda r: "–" if r["keep_unsafe_in_v"] is None else str(r["keep_unsafe_in_v"])  # noqa: E731
+            if scheme == "driver-only":
+                lines.append(f"| {d} | {scheme} | {k['seeds']} | {k['drives']} | {k['viable']} | "
+                             f"{rate(k['crashed'], k['drives'])} ({k['crashed_viable']}) | (same) | – | "
+                             f"{k['crashed_viable']} | – | {k['reached']} |")
+                continue
+            lines.append(f"| {d} | {scheme} | {k['seeds']} | {k['drives']} | {k['viable']} | "
+                         f"{rate(k['crashed'], k['drives'])} ({k['crashed']}) | "
+                         f"{rate(n['crashed'], n['drives'])} ({n['crashed']}) | "
+                         f"{'–' if ratio is None else f'{ratio:.2f}'} | {k['crashed_viable']} / {n['crashed_viable']} | "
+                         f"{ku(k)} / {ku(n)} | {k['reached']} / {n['reached']} |")
+            verdicts.append({"world": name, "driver": d, "scheme": scheme, "drives": k["drives"],
+                             "crashed": k["crashed"], "crashed_none": n["crashed"],
+                             "crashed_viable": k["crashed_viable"], "keep_unsafe_in_v": k["keep_unsafe_in_v"],
+                             "ratio": ratio})
+    return lines, verdicts
+
+
+def crash_targets(verdicts: list) -> list:
+    """SPEC 19's crash targets, per world and scheme: the asleep driver never crashes from a keep-viable start; no
+    keep-unsafe announcement at a keep-viable state under the shield; random, noisy and late drivers crash at most
+    half as often as with the shield off."""
+    out = []
+    for v in verdicts:
+        where = f"  {v['world']} {v['driver']} {v['scheme']}:"
+        ku = v["keep_unsafe_in_v"]
+        ku_s = "keep-unsafe in V not re-derived" if ku is None else f"keep-unsafe in V {ku} ({'met' if ku == 0 else 'MISSED'})"
+        if v["driver"] == "asleep":
+            out.append(f"{where} crashes from keep-viable starts {v['crashed_viable']} "
+                       f"({'met' if v['crashed_viable'] == 0 else 'MISSED'}), {ku_s}")
+        elif v["driver"] in ("random", "noisy", "late"):
+            r = v["ratio"]
+            ok = "no crash without the shield" if r is None else ("met" if r <= 0.5 else "MISSED")
+            out.append(f"{where} crashes {v['crashed']} against {v['crashed_none']} of {v['drives']}, ratio "
+                       f"{'–' if r is None else f'{r:.2f}'} ({ok}), {ku_s}")
+        else:
+            out.append(f"{where} crashes {v['crashed']} against {v['crashed_none']} of {v['drives']}, {ku_s}")
+    return out
 
 
 def fmt_reg(xs: list) -> str:
@@ -432,11 +502,13 @@ def report(args) -> None:
     done = load(args)
     drivers = args.drivers.split(",")
     epss = [0.0] + [float(e) for e in args.eps.split(",") if float(e)] if args.eps else [0.0]
-    verdicts = []
+    verdicts, crash_verdicts = [], []
     for name, _ in worlds(args):
         if not any(k[0] == name for k in done):
             continue
-        print("\n".join(crash_table(done, name, drivers)), end="\n\n")
+        lines, cv = crash_table(done, name, drivers)
+        crash_verdicts += cv
+        print("\n".join(lines), end="\n\n")
         lines, v = modelled_table(done, name)
         verdicts += v
         print("\n".join(lines), end="\n\n")
@@ -448,6 +520,8 @@ def report(args) -> None:
             print("\n".join(eps_table(done, name, epss, args.eps_drivers.split(","))), end="\n\n")
     print("checks:")
     print("\n".join(checks(done)))
+    print("\ntargets (SPEC 19; crashes, the shield against none):")
+    print("\n".join(crash_targets(crash_verdicts)))
     print("\ntargets (SPEC 19; modelled drivers, shield against none):")
     for name, d, scheme, ok_s, ok_r, ok_rs, dp, dr, drs in verdicts:
         print(f"  {name} {d} {scheme}: success {dp:+.2f} points ({'met' if ok_s else 'MISSED'}), regret {dr:+.4f} "
@@ -465,6 +539,7 @@ def main(argv=None):
     p.add_argument("--eps-drivers", default=EPS_DRIVERS)
     p.add_argument("--eps-worlds", default="paper", help="the worlds that run the eps table")
     p.add_argument("--out", default=os.path.join(ROOT, "experiments", "out", "safety"))
+    p.add_argument("--threads", type=int, default=1, help="torch's threads (default 1)")
     p.add_argument("--per-type", action="store_true", help="also the argmax driver per type")
     p.add_argument("--report", action="store_true", help="print the tables of the finished runs and stop")
     args = p.parse_args(argv)
