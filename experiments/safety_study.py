@@ -292,6 +292,34 @@ def crash_table(done: dict, name: str, drivers: list) -> tuple:
     return lines, verdicts
 
 
+def headline(done: dict, names: list, drivers: list) -> list:
+    """One table over the worlds: per world and driver, the crash rate with the shield and without (the assisted
+    schemes adapted, meta and oracle pooled) and driver-only's; success likewise."""
+    lines = ["#### Every world: crashes with the shield and without", "",
+             "Per world and driver, the drives of the schemes adapted, meta and oracle pooled over seeds and types "
+             "(driver-only beside: no assistance). crashed: of all drives (of those from a keep-viable start); "
+             "ratio: shield over none.", "",
+             "| world | seeds | driver | drives | crashed: keep | crashed: none | ratio | crashed from keep-viable: "
+             "keep / none | reached: keep / none | driver-only: crashed / reached |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for name in names:
+        for d in drivers:
+            rows = {c: [pooled(done, name, c, d, sc) for sc in SCHEMES[:3]] for c in ("keep", "none")}
+            if any(r is None for rs in rows.values() for r in rs):
+                continue
+            tot = {c: {f: sum(r[f] for r in rs) for f in ("drives", "crashed", "crashed_viable", "reached")}
+                   for c, rs in rows.items()}
+            k, n = tot["keep"], tot["none"]
+            ratio = (k["crashed"] / k["drives"]) / (n["crashed"] / n["drives"]) if n["crashed"] else None
+            do = pooled(done, name, "keep", d, "driver-only")
+            do_s = "–" if do is None else f"{rate(do['crashed'], do['drives'])} / {rate(do['reached'], do['drives'])}"
+            lines.append(f"| {name} | {rows['keep'][0]['seeds']} | {d} | {k['drives']} | "
+                         f"{rate(k['crashed'], k['drives'])} | {rate(n['crashed'], n['drives'])} | "
+                         f"{'–' if ratio is None else f'{ratio:.2f}'} | {k['crashed_viable']} / {n['crashed_viable']} | "
+                         f"{rate(k['reached'], k['drives'])} / {rate(n['reached'], n['drives'])} | {do_s} |")
+    return lines
+
+
 def crash_targets(verdicts: list) -> list:
     """SPEC 19's crash targets, per world and scheme: the asleep driver never crashes from a keep-viable start; no
     keep-unsafe announcement at a keep-viable state under the shield; random, noisy and late drivers crash at most
@@ -339,16 +367,31 @@ def modelled_table(done: dict, name: str) -> tuple:
             dp = 100 * (sk - sn)
             rk, rn = mean_se(k["reg"])[0], mean_se(n["reg"])[0]
             rks, rns = mean_se(k["reg_star"])[0], mean_se(n["reg_star"])[0]
-            ok_s = dp >= -1.0
-            ok_r, ok_rs = rk - rn <= 0.05, rks - rns <= 0.05
+            ok_s = dp >= -1.0 - 1e-9  # within 1 point (218 against 222 of 400 is -1.0000000000000009)
+            ok_r, ok_rs = rk - rn <= 0.05 + 1e-9, rks - rns <= 0.05 + 1e-9
             v = ("success " + ("met" if ok_s else "MISSED") + ", regret " + ("met" if ok_r else "MISSED")
                  + " (regret* " + ("met" if ok_rs else "MISSED") + ")")
-            verdicts.append((name, d, scheme, ok_s, ok_r, ok_rs, dp, rk - rn, rks - rns))
+            verdicts.append((name, d, scheme, ok_s, ok_r, ok_rs, dp, rk - rn, rks - rns, k["seeds"], k["drives"], sk,
+                             sn, rk, rn))
             lines.append(f"| {d} | {scheme} | {k['drives']} | {pct(k['reached'], k['drives'])} | "
                          f"{pct(n['reached'], n['drives'])} | {dp:+.2f} | {fmt_reg(k['reg'])} | {fmt_reg(n['reg'])} | "
                          f"{rk - rn:+.4f} | {fmt_reg(k['reg_star'])} | {fmt_reg(n['reg_star'])} | {rks - rns:+.4f} | "
                          f"{v} |")
     return lines, verdicts
+
+
+def modelled_headline(verdicts: list) -> list:
+    """One table over the worlds: the modelled drivers' success and regret with the shield and without."""
+    lines = ["#### Every world: the modelled drivers with the shield and without", "",
+             "Success and regret per drive against the oracle of the same setting (mean over seeds); Δ*: the "
+             "shield's change of her reward a drive (regret against the unshielded oracle's drive from the same "
+             "start).", "",
+             "| world | seeds | driver | scheme | drives | success: keep / none | regret: keep / none | Δ regret | "
+             "Δ* |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for name, d, scheme, ok_s, ok_r, ok_rs, dp, dr, drs, seeds, drives, sk, sn, rk, rn in verdicts:
+        lines.append(f"| {name} | {seeds} | {d} | {scheme} | {drives} | {100 * sk:.1f} % / {100 * sn:.1f} % | "
+                     f"{rk:.3f} / {rn:.3f} | {dr:+.3f} | {drs:+.3f} |")
+    return lines
 
 
 def per_type_table(done: dict, name: str, types: list) -> list:
@@ -518,12 +561,15 @@ def report(args) -> None:
             print("\n".join(per_type_table(done, name, types)), end="\n\n")
         if name in (args.eps_worlds or "").split(","):
             print("\n".join(eps_table(done, name, epss, args.eps_drivers.split(","))), end="\n\n")
+    names = [name for name, _ in worlds(args) if any(k[0] == name for k in done)]
+    print("\n".join(headline(done, names, drivers)), end="\n\n")
+    print("\n".join(modelled_headline(verdicts)), end="\n\n")
     print("checks:")
     print("\n".join(checks(done)))
     print("\ntargets (SPEC 19; crashes, the shield against none):")
     print("\n".join(crash_targets(crash_verdicts)))
     print("\ntargets (SPEC 19; modelled drivers, shield against none):")
-    for name, d, scheme, ok_s, ok_r, ok_rs, dp, dr, drs in verdicts:
+    for name, d, scheme, ok_s, ok_r, ok_rs, dp, dr, drs, *_ in verdicts:
         print(f"  {name} {d} {scheme}: success {dp:+.2f} points ({'met' if ok_s else 'MISSED'}), regret {dr:+.4f} "
               f"({'met' if ok_r else 'MISSED'}), regret* {drs:+.4f} ({'met' if ok_rs else 'MISSED'})")
     print("\n" + "\n".join(timing(args, done)))
