@@ -214,6 +214,8 @@ def test_bad_inputs_get_one_line_and_exit_2(trained, tmp_path):
     trunc.write_bytes(ck.read_bytes()[:500])
     junk = tmp_path / "junk.pt"
     junk.write_bytes(os.urandom(2000))
+    pickled = tmp_path / "pickled.pt"  # junk that opens as a pickle of protocol 214: torch warns, she must not see it
+    pickled.write_bytes(b"\x80\xd6" + bytes(range(256)) * 4)
     payload = torch.load(ck, weights_only=True)
     torch.save(dict(payload, format_version=99), tmp_path / "v99.pt")
     negative, colour = tmp_path / "negative.json", tmp_path / "colour.json"
@@ -228,6 +230,7 @@ def test_bad_inputs_get_one_line_and_exit_2(trained, tmp_path):
         ("adapt.py", ["--type", 3, "--ckpt", d / "missing.pt", *data], "does not exist"),
         ("adapt.py", ["--type", 3, "--ckpt", trunc, *data], "truncated or corrupt"),
         ("evaluate.py", ["--ckpt", junk, *data, "--out", tmp_path / "o"], "not a torchstack checkpoint"),
+        ("adapt.py", ["--type", 3, "--ckpt", pickled, *data], "not a torchstack checkpoint"),
         ("adapt.py", ["--type", 3, "--ckpt", tmp_path / "v99.pt", *data], "format version 99"),
         ("adapt.py", ["--type", 3, "--ckpt", ck, "--set", "lam=5", *data], "made for another scenario"),
         ("adapt.py", ["--type", 3, "--ckpt", ck, "--start", "12,0,0", *data], "off the road"),

@@ -11,6 +11,7 @@ import hashlib
 import json
 import os
 import tempfile
+import warnings
 from typing import TYPE_CHECKING
 
 import torch
@@ -63,7 +64,9 @@ def _load(path: str, what: str) -> dict:
     if not os.path.isfile(path):
         raise CheckpointError(f"{what} {path!r} is not a file")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns of an odd pickle protocol in a file that is none of ours
+            warnings.simplefilter("ignore")
+            obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception:  # truncated, corrupt, or not a torch file at all
         with open(path, "rb") as f:
             head = f.read(len(TORCH_ZIP))

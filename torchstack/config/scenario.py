@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from dataclasses import dataclass, field
 
 from .errors import ConfigError
@@ -75,7 +76,9 @@ def load_utility_file(path: str, shape: tuple):
         if path.endswith(".npy"):
             table = torch.from_numpy(np.load(path, allow_pickle=False))
         elif path.endswith(".pt"):
-            table = torch.load(path, map_location="cpu", weights_only=True)
+            with warnings.catch_warnings():  # torch warns of an odd pickle protocol in a file it did not write
+                warnings.simplefilter("ignore")
+                table = torch.load(path, map_location="cpu", weights_only=True)
         else:
             raise ConfigError(f"utility file {path!r}: expected a .pt or .npy file")
     except ConfigError:
