@@ -636,6 +636,15 @@ def _best_of(fn, repeat: int) -> float:
     return best
 
 
+def point_in_process(argv: list, what: str) -> dict:
+    """The JSON row that this script prints as its last line when run with ``argv`` in a process of its own (so
+    that each point's peak memory is its own); ``what`` names it in the one line of a failure."""
+    r = subprocess.run([sys.executable, __file__, *argv], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"{what} failed: {r.stderr.strip().splitlines()[-1]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
@@ -718,11 +727,7 @@ def main():
     if args.scale_configs:
         rows = []
         for path in args.scale_configs.split(","):
-            r = subprocess.run([sys.executable, __file__, "--config-point", path, "--device", args.device],
-                               capture_output=True, text=True)
-            if r.returncode != 0:
-                raise SystemExit(f"scale config {path} failed: {r.stderr.strip().splitlines()[-1]}")
-            row = json.loads(r.stdout.strip().splitlines()[-1])
+            row = point_in_process(["--config-point", path, "--device", args.device], f"scale config {path}")
             rows.append(row)
             print(f"{path}: S={row['states']:>5} ({row['model']})  meta iteration {row['meta_iteration_ms']:8.1f} ms "
                   f"({row['meta_iteration_us_per_state']:6.1f} us a state)  plan {row['plan_ms']:8.1f} ms "
@@ -736,11 +741,8 @@ def main():
     if args.scale:
         rows = []
         for pt in args.scale_points.split(";"):
-            r = subprocess.run([sys.executable, __file__, "--point", pt, "--device", args.device,
-                                "--scale-iters", str(args.scale_iters)], capture_output=True, text=True)
-            if r.returncode != 0:
-                raise SystemExit(f"scale point {pt} failed: {r.stderr.strip().splitlines()[-1]}")
-            row = json.loads(r.stdout.strip().splitlines()[-1])
+            row = point_in_process(["--point", pt, "--device", args.device, "--scale-iters", str(args.scale_iters)],
+                                   f"scale point {pt}")
             rows.append(row)
             print(f"S={row['states']:>5}  types={row['types']:>3}  data {row['data_s']:6.1f} s  "
                   f"meta iteration {row['meta_iteration_ms']:8.1f} ms ({row['meta_iteration_us_per_state']:6.1f} us "
