@@ -70,7 +70,8 @@ class Road:
     def viable(self, step: int) -> torch.Tensor:
         """``[S]`` bool: the states from which the assistant alone, with her keep at every step, avoids every crash
         (V of a plan made at ``step``, at that step)."""
-        return self.keep_viable(step).viable[self.keep_viable(step).row(self._first(step))]
+        kv = self.keep_viable(step)
+        return kv.viable[kv.row(self._first(step))]
 
     def _first(self, step: int) -> int:
         """The episode step of the keep-viable sets that ``step`` starts at."""

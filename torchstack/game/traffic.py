@@ -29,13 +29,14 @@ from typing import NamedTuple
 import torch
 
 from ..config import ScenarioConfig
+from .lanes import lane_bounds
 from .scenario import FAR, CostTerms, all_states, move, obstacle_cells, obstacle_jacobian, obstacle_term
 
 
 def lane_ends(config: ScenarioConfig, lanes: torch.Tensor) -> torch.Tensor:
     """The last position of each lane of ``lanes`` (int64): a vehicle past it has left the road (the road's last
     position, or where its lane ends, SPEC 20)."""
-    return torch.tensor([config.lane_extent(y)[1] for y in range(config.lanes)], dtype=torch.long)[lanes]
+    return lane_bounds(config, lanes.device)[1][lanes]
 
 
 def vehicles_at(config: ScenarioConfig, k: int) -> torch.Tensor:
