@@ -375,32 +375,37 @@ def online_step_ms(device, drives: int = 3) -> dict:
             "online_rows": len(assistant.rows)}
 
 
-def scale_point(states, types, iters, device):
-    """One scaling point (run in its own process so that its peak memory is its own)."""
-    import dataclasses
-
-    from torchstack.config import Config
+def timed_point(config, device, iters: int, plan_repeat: int, shield: bool = True, **plan_options) -> dict:
+    """The figures of one scaling point for ``config``: its trees' generation, ``iters`` meta iterations of its
+    model and ``plan_repeat`` plans (shielded where ``shield``, as ``plan.shield = "keep"``; ``make_plan``'s
+    ``plan_options``) over every state, each also per state, and the peak memory."""
+    from torchstack.drive.planning.plans import make_plan
+    from torchstack.game.layouts import Road
     from torchstack.game.scenario import build_tables
     from torchstack.learn.data import generate_dataset
+    tables = build_tables(config.scenario)
+    t0 = time.perf_counter()
+    records = generate_dataset(tables, config.train.trees_per_type, config.scenario.seed)
+    data_s = time.perf_counter() - t0
+    tables, records = tables.to(device), records.to(device)
+    ms = meta_iteration_ms(config, tables, records, device, False, iters)
+    allowed = Road(tables).shield(0) if shield else None  # the default plan: shielded (plan.shield = "keep")
+    plan_ms = 1000 * timed(lambda: make_plan(tables, tables.driver_reward[0], 0, allowed=allowed, **plan_options),
+                           device, plan_repeat)
+    S = tables.num_states
+    return {"states": S, "data_s": data_s, "meta_iteration_ms": ms, "meta_iteration_us_per_state": 1000 * ms / S,
+            "plan_ms": plan_ms, "plan_us_per_state": 1000 * plan_ms / S, "iterations_timed": iters,
+            "peak_memory_mb": peak_mb(device)}
+
+
+def scale_point(states, types, iters, device):
+    """One scaling point (run in its own process so that its peak memory is its own)."""
+    from torchstack.config import Config
     sc = generated_scenario(states, types)
     config = dataclasses.replace(Config(scenario=sc), train=dataclasses.replace(Config().train, trees_per_type=60,
                                                                                 model="tabular"),
                                  adapt=dataclasses.replace(Config().adapt, held_out_trees=10)).validate()
-    tables = build_tables(sc)
-    t0 = time.perf_counter()
-    records = generate_dataset(tables, config.train.trees_per_type, sc.seed)
-    data_s = time.perf_counter() - t0
-    tables = tables.to(device)
-    records = records.to(device)
-    ms = meta_iteration_ms(config, tables, records, device, False, iters)
-    from torchstack.drive.planning.plans import make_plan
-    from torchstack.game.layouts import Road
-    allowed = Road(tables).shield(0)  # the default plan: shielded (plan.shield = "keep")
-    plan_ms = 1000 * timed(lambda: make_plan(tables, tables.driver_reward[0], 0, allowed=allowed), device, 2)
-    return {"states": sc.num_states, "types": types, "data_s": data_s, "meta_iteration_ms": ms,
-            "meta_iteration_us_per_state": 1000 * ms / sc.num_states, "plan_ms": plan_ms,
-            "plan_us_per_state": 1000 * plan_ms / sc.num_states, "iterations_timed": iters,
-            "peak_memory_mb": peak_mb(device)}
+    return {"types": types, **timed_point(config, device, iters, 2)}
 
 
 def config_point(path: str, device, repeat: int = 2) -> dict:
@@ -408,26 +413,12 @@ def config_point(path: str, device, repeat: int = 2) -> dict:
     a type) and one plan of the default planner (the shield on her keep, the value beyond the horizon over
     ``terminal_stages``), each over every state; run in its own process so that its peak memory is its own."""
     from torchstack.config import load_config, terminal_stages
-    from torchstack.drive.planning.plans import make_plan
-    from torchstack.game.layouts import Road
-    from torchstack.game.scenario import build_tables
-    from torchstack.learn.data import generate_dataset
     config = load_config(None if path == "paper" else path)
     config = dataclasses.replace(config, train=dataclasses.replace(config.train, trees_per_type=60)).validate()
-    tables = build_tables(config.scenario)
-    t0 = time.perf_counter()
-    records = generate_dataset(tables, config.train.trees_per_type, config.scenario.seed)
-    data_s = time.perf_counter() - t0
-    tables, records = tables.to(device), records.to(device)
-    ms = 1000 * timed(meta_stepper(config, tables, records, device), device, repeat)
-    allowed = Road(tables).shield(0) if config.plan.shield == "keep" else None
     stages = terminal_stages(config.plan, config.scenario)
-    plan_ms = 1000 * timed(lambda: make_plan(tables, tables.driver_reward[0], 0, allowed=allowed,
-                                             terminal=config.plan.terminal_value, terminal_stages=stages), device, 1)
-    S = tables.num_states
-    return {"config": path, "states": S, "model": config.train.model, "data_s": data_s, "meta_iteration_ms": ms,
-            "meta_iteration_us_per_state": 1000 * ms / S, "plan_ms": plan_ms, "plan_us_per_state": 1000 * plan_ms / S,
-            "terminal_stages": stages, "iterations_timed": repeat, "peak_memory_mb": peak_mb(device)}
+    row = timed_point(config, device, repeat, 1, config.plan.shield == "keep", terminal=config.plan.terminal_value,
+                      terminal_stages=stages)
+    return {"config": path, "model": config.train.model, "terminal_stages": stages, **row}
 
 
 DIST_POINTS = ((1200, 50), (10080, 20))
