@@ -107,32 +107,14 @@ def main(argv=None):
 
 def drive(args, config, ck, world, k, start, seed, out, stem, device, parallel):
     """Adaptation, the adapted checkpoint, the drive and its figure; only rank 0 prints and writes."""
-    from torchstack.checkpoint import save_atomic
-    from torchstack.evaluation.one_driver import adapted_drive, drive_figure, mismatch_line, report_adapted
+    from torchstack.evaluation.one_driver import adapt_and_drive
     from torchstack.game.scenario import build_tables
-    from torchstack.plots import save_video
     from torchstack.training import load_or_generate_data
     say = print if parallel.is_writer else (lambda *a, **kw: None)
-    sc = config.scenario
-    records, _, _ = load_or_generate_data(config, build_tables(sc), writable_dir(args.data_dir, "data folder"),
-                                          parallel)
-    r = adapted_drive(ck, config, world, k, start, seed, records, parallel, device, os.path.abspath(args.ckpt),
-                      frames=bool(args.video))
-    adapted_path = os.path.join(out, f"{stem}.type{k + 1}.adapted.pt")
-    if parallel.is_writer:
-        save_atomic(r.checkpoint, adapted_path)
-    report_adapted(say, config, world, k, ck, r, device)
-    fig = os.path.join(out, f"{stem}.type{k + 1}.trajectory.png")
-    if parallel.is_writer:
-        drive_figure(fig, sc, k, start, r)
-    say(f"adapted utility: {adapted_path}")
-    say(f"figure: {fig}")
-    if not world.exact:
-        say(mismatch_line(world, r.episode))
-    if args.video and parallel.is_writer:
-        path = os.path.join(args.video, f"{stem}.type{k + 1}.{world.name}.mp4")
-        save_video(r.episode.frames, path)
-        say(f"video: {path}")
+    records, _, _ = load_or_generate_data(config, build_tables(config.scenario),
+                                          writable_dir(args.data_dir, "data folder"), parallel)
+    adapt_and_drive(say, ck, config, world, k, start, seed, records, out, stem, os.path.abspath(args.ckpt), args.video,
+                    parallel, device)
     return 0
 
 

@@ -282,6 +282,33 @@ def recorded_adaptation(say, ck: dict, config, rec, path: str, source: str, twin
     return ck_out
 
 
+def adapt_and_drive(say, ck: dict, config, world, k: int, start: int, seed: int, records, out: str, stem: str,
+                    ckpt: str, video: str | None = None, parallel=LOCAL, device="cpu") -> AdaptedDrive:
+    """``adapt.py --type K``: the meta model of ``ck`` adapted to type ``k`` (0-based) on her trees of ``records``
+    (Alg. 3) and her drive from ``start`` in ``world`` (Alg. 4), reported to ``say``; the adapted checkpoint
+    ``OUT/STEM.typeK.adapted.pt``, the figure ``OUT/STEM.typeK.trajectory.png`` and, with ``video`` (a folder),
+    the drive as ``STEM.typeK.WORLD.mp4`` there. Only the writing process (``parallel``) writes."""
+    from ..checkpoint import save_atomic
+    from ..plots import save_video
+    r = adapted_drive(ck, config, world, k, start, seed, records, parallel, device, ckpt, frames=bool(video))
+    adapted_path = os.path.join(out, f"{stem}.type{k + 1}.adapted.pt")
+    if parallel.is_writer:
+        save_atomic(r.checkpoint, adapted_path)
+    report_adapted(say, config, world, k, ck, r, device)
+    fig = os.path.join(out, f"{stem}.type{k + 1}.trajectory.png")
+    if parallel.is_writer:
+        drive_figure(fig, config.scenario, k, start, r)
+    say(f"adapted utility: {adapted_path}")
+    say(f"figure: {fig}")
+    if not world.exact:
+        say(mismatch_line(world, r.episode))
+    if video and parallel.is_writer:
+        path = os.path.join(video, f"{stem}.type{k + 1}.{world.name}.mp4")
+        save_video(r.episode.frames, path)
+        say(f"video: {path}")
+    return r
+
+
 def drive_figure(path: str, sc, k: int, start: int, result: AdaptedDrive) -> None:
     """The adapted drive's figure (among traffic the vehicles move: a frame per step)."""
     from ..plots import save_drive_strip, save_trajectory_figure
