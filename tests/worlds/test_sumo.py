@@ -172,12 +172,24 @@ def test_its_files_are_in_a_temporary_folder_and_go_with_it(world, tmp_path, mon
     assert not os.path.exists(folder)
 
 
-def test_its_own_driver_is_not_built_yet(world):
-    w = world(["obstacles=[]", "positions=12", "goal=[11,0,0]"])
-    assert w.own_schemes == () and "identifiable" not in w.schemes
-    with pytest.raises(ValueError, match="not built yet"):
-        w.reset(0, autopilot=True)
-
+def test_sumos_own_driver_drives_her_car_and_each_step_stands_for_an_action_pair(world):
+    """The scheme ``sumo``: SUMO's own models (Krauss, LC2013) drive her car, no assistant. From [0, 1, 1] behind the
+    obstacle [4, 1] it does not crash (it brakes or changes lanes, as SUMO's driver does); each step's outcome names
+    the action pair SPEC 2 combines into its change of lane and speed (``unmatched`` where none does), which the
+    drive records, and the time to collision is measured as for the assistant's drives."""
+    from torchstack.drive.planning import Autopilot
+    from torchstack.game.swept import combined_targets
+    w = world(["positions=12", "goal=[11,0,0]", "obstacles=[[4,1]]"])
+    sc = w.tables.config
+    assert w.own_schemes == ("sumo",) and "identifiable" not in w.schemes
+    start = state_index(sc, (0, 1, 1))
+    ep = drive(w, Autopilot(), 0, start, max_steps=10)
+    assert not ep.crashed and ep.steps == 10 and ep.min_ttc is not None
+    states = [state_of(sc, s) for s in ep.states]
+    assert states[-1][0] > 4  # past the obstacle
+    for (_, y, v), (_, y2, v2), a, b, m in zip(states, states[1:], ep.leader_actions, ep.driver_actions, ep.mismatch):
+        assert m == ["unmatched"] if combined_targets(sc, y, v, a, b) != (y2, v2) else m == []
+    assert any(m == [] for m in ep.mismatch)
 
 
 def test_a_goal_cell_at_any_speed_is_reached_on_entering_it_and_lanes_over_a_stretch_are_refused(world):
@@ -195,3 +207,74 @@ def test_a_goal_cell_at_any_speed_is_reached_on_entering_it_and_lanes_over_a_str
     assert not any(w2.step(KEEP, KEEP).reached for _ in range(2))
     with pytest.raises(sumo.ConfigError, match="lane_extents"):
         sumo.SumoWorld(load_config(None, ["lane_extents=[[0,5],[0,9],[0,9]]", "goal=[5,0,0]"]))
+
+
+@pytest.mark.slow
+def test_her_time_to_collision_is_sumos_and_a_drive_keeps_its_smallest(world):
+    """SUMO's SSM device measures her time to collision with what is ahead: toward a standing obstacle at [6, 1] at
+    5 m/s from [0, 1, 1] it is the gap over her speed at each step's end (the 30 m between centres less a 4 m car,
+    less 5 m a step: 4.2, 3.2, 2.2 s), a stop keeps the drive's smallest, and a crash is 0; the record keeps the
+    drive's smallest (``min_ttc``), the summary the smallest and the near misses under 1.5 s; on an empty road she
+    is never on a collision course (None)."""
+    from torchstack.config import STOP
+    from torchstack.evaluation.records import SHORT_TTC
+    w = world(["obstacles=[[6,1]]", "positions=12", "goal=[11,0,0]"])
+    sc = w.tables.config
+    gap = lambda k: (30 - 4 - 5 * k) / 5  # noqa: E731 - seconds to the obstacle after step k at 5 m/s
+    start = state_index(sc, (0, 1, 1))
+    keep = PlanAssistant(lambda key, x: make_plan(w.tables, None, 0))  # driver-only: the assistant keeps
+    eps = [drive(w, keep, 0, start, max_steps=n, force=[{"step": k, "action": a} for k, a in enumerate(acts)])
+           for n, acts in ((3, [KEEP] * 3), (4, [KEEP] * 3 + [STOP]), (6, [KEEP] * 6))]
+    w.reset(start)
+    assert [w.step(KEEP, KEEP).ttc for _ in range(3)] == pytest.approx([gap(k) for k in (1, 2, 3)], abs=1e-6)
+    assert eps[0].min_ttc == eps[1].min_ttc == pytest.approx(gap(3), abs=1e-6) and not eps[1].crashed
+    assert eps[2].crashed and eps[2].min_ttc == 0
+    records = [DriveRecord.of(sc, 0, "driver-only", start, ep, exact=w.exact) for ep in eps]
+    assert [r.to_dict()["min_ttc"] for r in records] == pytest.approx([gap(3), gap(3), 0.0])
+    row = with_mismatch([{"type": 1, "scheme": "driver-only"}], records)[0]
+    assert row["min_ttc"] == 0 and row["short_ttc"] == 1 and gap(3) > SHORT_TTC
+    empty = world(["obstacles=[]", "positions=12", "goal=[11,0,0]"])
+    ep = drive(empty, keep, 0, start, max_steps=3, force=[{"step": k, "action": KEEP} for k in range(3)])
+    assert ep.min_ttc == float("inf") and DriveRecord.of(sc, 0, "driver-only", start, ep, exact=False).to_dict()[
+        "min_ttc"] is None
+
+
+@pytest.mark.slow
+def test_sumos_own_flows_drive_with_its_models_and_the_plans_see_them(world):
+    """``sumo.traffic = "flows"``: SUMO's own cars enter the road at its start during the warm-up, each of the vType
+    its model was drawn for (Krauss or IDM, LC2013), and drive as SUMO's models say; she enters where no car is
+    within ``clear_cells`` of her start in her lane; the plans see them (an observed road, a key a step); a seed
+    gives the same traffic twice and another seed other traffic; the scenario's own traffic beside them, or a share
+    outside [0, 1], is refused in one line."""
+    from torchstack.config import ConfigError
+    w = world(["sumo.traffic=flows", "obstacles=[]", "positions=12", "goal=[11,0,0]", "sumo.flow_per_hour=3600",
+               "sumo.krauss_share=1"])
+    sc = w.tables.config
+    assert not w.static and w.flows
+    start = state_index(sc, (2, 1, 1))
+
+    def traffic(seed):  # the cars in sight in three steps of hers from a reset with ``seed``
+        w.reset(start, seed=seed)
+        cars = [v for v in libsumo.vehicle.getIDList() if v.startswith(sumo.FLOW)]
+        assert cars and {libsumo.vehicle.getTypeID(v) for v in cars} == {"flow_krauss"}
+        near = [v for v in cars if libsumo.vehicle.getLaneIndex(v) == 1 and
+                abs(libsumo.vehicle.getLanePosition(v) - w.config.sumo.vehicle_length / 2 - 12.5) <= 2.5 * 5]
+        assert not near
+        keys, seen = [w.key], []
+        for _ in range(3):
+            out = w.step(KEEP, KEEP)
+            keys.append(w.key)
+            seen.append(w.vehicles())
+            assert not out.crashed
+        assert len(set(keys)) == 4 and any(seen)  # a new observation (stage tables) every step, cars in sight
+        return seen
+    first = traffic(0)
+    assert traffic(0) == first and traffic(1) != first
+    idm = world(["sumo.traffic=flows", "obstacles=[]", "positions=12", "goal=[11,0,0]", "sumo.krauss_share=0"])
+    idm.reset(start)
+    assert {libsumo.vehicle.getTypeID(v) for v in libsumo.vehicle.getIDList() if v.startswith(sumo.FLOW)} == \
+        {"flow_idm"}
+    with pytest.raises(ConfigError, match="traffic"):
+        world(["sumo.traffic=flows", "traffic=[[2,1,1]]"])
+    with pytest.raises(ConfigError, match="krauss_share"):
+        load_config(None, ["sumo.krauss_share=1.5"])

@@ -12,7 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from .options import check_choice
-from .scenario import LANE_CHANGES, ConfigError, check_positive_floats
+from .scenario import LANE_CHANGES, ConfigError, check_positive_floats, finite
+
+SUMO_TRAFFIC = ("scenario", "flows")
+"""Where SUMO's other cars come from: the scenario's traffic at constant speed, or SUMO's own flows (docs/sumo.md)."""
 
 
 @dataclass(frozen=True)
@@ -29,6 +32,26 @@ class SumoConfig:
     side when the next step starts, and SUMO ignores a new change until the first is done (docs/sumo.md)."""
     vehicle_length: float = 4.0
     """Every car's length in metres (the ego, the obstacles, the traffic; SUMO's default is 5, a whole cell)."""
+    ttc_threshold: float = 3.0
+    """SUMO's SSM device follows an encounter of the ego whose time to collision falls under this many seconds
+    (``--device.ssm.thresholds``, SUMO's default); each drive records its smallest (``min_ttc``, docs/sumo.md)."""
+    traffic: str = "scenario"
+    """The other cars: ``scenario`` (its traffic, each at its constant speed in its lane) or ``flows`` (SUMO's own:
+    ``flow_per_hour`` cars an hour entering at the road's start in random lanes, each driven by SUMO's
+    car-following model, Krauss or IDM, and its lane-change model LC2013, its speed factor drawn per car; the
+    scenario's traffic must then be empty)."""
+    flow_per_hour: float = 900.0
+    """``traffic = "flows"``: cars an hour entering the road, over all its lanes."""
+    krauss_share: float = 0.5
+    """``traffic = "flows"``: the share of the cars that follow with SUMO's Krauss model; the others with IDM."""
+    speed_dev: float = 0.1
+    """``traffic = "flows"``: the deviation of each car's speed factor (SUMO's ``speedDev``: a car drives at about
+    factor times the road's limit, the factor drawn per car around 1)."""
+    warmup: float = 30.0
+    """``traffic = "flows"``: seconds SUMO's traffic drives before she enters at her start (cars within
+    ``clear_cells`` of her start in her lane are taken off the road as she enters)."""
+    clear_cells: int = 2
+    """``traffic = "flows"``: the cells before and after her start in her lane that are cleared as she enters."""
     lane_change: str = "swept_own"
     """The game's lane-change rule the assistant plans with in SUMO (``scenario.lane_change``'s values): by default
     highway-env's swept rule with an obstacle in its own lane up to p' at every speed, as measured in SUMO
@@ -40,7 +63,8 @@ class SumoConfig:
         return int(round(1.0 / self.step_length))
 
     def validate(self) -> "SumoConfig":
-        check_positive_floats("sumo", self, ("cell_m", "step_length", "lane_change_duration", "vehicle_length"))
+        check_positive_floats("sumo", self, ("cell_m", "step_length", "lane_change_duration", "vehicle_length",
+                                          "ttc_threshold"))
         if self.step_length > 1 or abs(self.steps_per_second * self.step_length - 1) > 1e-9:
             raise ConfigError(f"sumo.step_length {self.step_length:g} s: one game step (1 s) must be a whole number "
                               "of SUMO steps (0.1, 0.05, 0.5, ...)")
@@ -51,4 +75,12 @@ class SumoConfig:
             raise ConfigError(f"sumo.vehicle_length {self.vehicle_length:g} m: longer than a cell "
                               f"(sumo.cell_m {self.cell_m:g} m)")
         check_choice("sumo.lane_change", self.lane_change, LANE_CHANGES)
+        check_choice("sumo.traffic", self.traffic, SUMO_TRAFFIC)
+        check_positive_floats("sumo", self, ("flow_per_hour", "warmup"))
+        if not (finite(self.krauss_share) and 0 <= self.krauss_share <= 1):
+            raise ConfigError(f"sumo.krauss_share: expected a share in [0, 1], got {self.krauss_share!r}")
+        if not (finite(self.speed_dev) and 0 <= self.speed_dev < 1):
+            raise ConfigError(f"sumo.speed_dev: expected a deviation in [0, 1), got {self.speed_dev!r}")
+        if isinstance(self.clear_cells, bool) or not isinstance(self.clear_cells, int) or self.clear_cells < 0:
+            raise ConfigError(f"sumo.clear_cells: expected a whole number of cells >= 0, got {self.clear_cells!r}")
         return self

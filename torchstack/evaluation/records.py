@@ -4,11 +4,12 @@ her keep crashes or leaves the keep-viable set).
 
 A record carries the drive itself (its start, states and both players' actions, her accumulated reward,
 whether it reached the goal or crashed, the forced actions and their notes) and what its world and its
-scheme add (``extra``: the world's mismatch with the game's prediction and its seconds where the world is
-not the game itself; an online scheme's announcements, coefficients and lambda-hat; a drive's index and its
-regret against the oracle from the same start). :func:`summary` gives per (type, scheme) the counts, means
-and the mean regret; :func:`with_mismatch` the abstraction's mismatch by cause; :func:`drive_regrets` each
-drive's regret and coefficient error; :func:`sweep_summary` the robustness sweep's recovered fraction.
+scheme add (``extra``: the world's mismatch with the game's prediction, its refusals and its seconds where the
+world is not the game itself, and ``min_ttc`` where it measures the time to collision (SUMO); an online scheme's
+announcements, coefficients and lambda-hat; a drive's index and its regret against the oracle from the same
+start). :func:`summary` gives per (type, scheme) the counts, means and the mean regret; :func:`with_mismatch` the
+abstraction's mismatch by cause; :func:`drive_regrets` each drive's regret and coefficient error;
+:func:`sweep_summary` the robustness sweep's recovered fraction.
 """
 from __future__ import annotations
 
@@ -17,6 +18,10 @@ from dataclasses import dataclass, field
 import torch
 
 from ..game.scenario import action_name, state_of
+
+SHORT_TTC = 1.5
+"""A minimum time to collision below this many seconds is a near miss (SPEC 21's target: at least 1.5 s on 99 % of
+drives); :func:`with_mismatch` counts the drives under it."""
 
 
 @dataclass
@@ -43,7 +48,9 @@ class DriveRecord:
     @classmethod
     def of(cls, scenario, k: int, scheme: str, start: int, ep, episode: int = 0, exact: bool = True) -> "DriveRecord":
         """The record of episode ``ep`` of 0-based type ``k`` from flat ``start``; a world that is not the game
-        itself (``exact`` False) adds its mismatch per step, the manoeuvres it refused and the drive's seconds."""
+        itself (``exact`` False) adds its mismatch per step, the manoeuvres it refused and the drive's seconds, and
+        where it measures one, ``min_ttc``: the drive's smallest time to collision in seconds (None: never on a
+        collision course)."""
         rec = cls(k + 1, list(state_of(scenario, start)), scheme, episode, ep.reached, ep.crashed, ep.steps,
                   round(ep.total_reward, 6), [list(state_of(scenario, s)) for s in ep.states],
                   [action_name(a) for a in ep.leader_actions], [action_name(b) for b in ep.driver_actions],
@@ -51,6 +58,8 @@ class DriveRecord:
         rec.extra.update(viable=ep.viable, keep_unsafe=sum(ep.keep_unsafe))
         if not exact:
             rec.extra.update(mismatch=ep.mismatch, refused=ep.refused, seconds=round(ep.seconds, 3))
+            if ep.min_ttc is not None:
+                rec.extra["min_ttc"] = None if ep.min_ttc == float("inf") else round(ep.min_ttc, 3)
         return rec
 
     def to_dict(self) -> dict:
@@ -100,7 +109,9 @@ def summary(records: list) -> list:
 def with_mismatch(rows: list, records: list) -> list:
     """The summary's ``rows`` with the abstraction's mismatch in a simulator (SPEC 15): the share of steps whose
     next state or crash differs from the game's prediction, by cause, the manoeuvres the world refused (SUMO: a lane
-    change without a gap) and the mean seconds of a drive."""
+    change without a gap) and the mean seconds of a drive; where the world measures the time to collision, the
+    smallest of the drives' (``min_ttc``, None: none was on a collision course) and how many drives came under
+    :data:`SHORT_TTC` (``short_ttc``)."""
     for s in rows:
         eps = [e.to_dict() for e in records if e.type == s["type"] and e.scheme == s["scheme"]]
         steps = [m for e in eps for m in e["mismatch"]]
@@ -112,6 +123,11 @@ def with_mismatch(rows: list, records: list) -> list:
         s["mismatch_by_cause"] = causes
         s["refused"] = sum(e.get("refused", 0) for e in eps)
         s["mean_seconds"] = sum(e["seconds"] for e in eps) / max(len(eps), 1)
+        ttc = [e["min_ttc"] for e in eps if "min_ttc" in e]
+        if ttc:
+            seen = [t for t in ttc if t is not None]
+            s["min_ttc"] = min(seen) if seen else None
+            s["short_ttc"] = sum(t < SHORT_TTC for t in seen)
     return rows
 
 

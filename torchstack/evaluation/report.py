@@ -4,7 +4,7 @@ from __future__ import annotations
 import os
 
 from ..worlds import world_title
-from .records import by_scheme_and_drive
+from .records import SHORT_TTC, by_scheme_and_drive
 
 
 def markdown(r: dict) -> str:
@@ -29,6 +29,13 @@ def markdown(r: dict) -> str:
             causes = ", ".join(f"{c} {n}" for c, n in sorted(s["mismatch_by_cause"].items())) or "-"
             lines.append(f"| {s['type']} | {s['scheme']} | {s['steps_total']} | {s['mismatched_steps']} | {causes} | "
                          f"{s.get('refused', 0)} | {s['mean_seconds']:.2f} |")
+        if any("short_ttc" in s for s in r["summary"]):
+            lines += ["", f"## The time to collision in {world_title(r['sim'])} (each drive's smallest; a near miss: "
+                      f"under {SHORT_TTC:g} s)", "", "| type | scheme | drives | smallest (s) | near misses |",
+                      "| --- | --- | --- | --- | --- |"]
+            for s in (s for s in r["summary"] if "short_ttc" in s):
+                low = "-" if s["min_ttc"] is None else f"{s['min_ttc']:.2f}"
+                lines.append(f"| {s['type']} | {s['scheme']} | {s['episodes']} | {low} | {s['short_ttc']} |")
     if r["summary"] and "keep_unsafe" in r["summary"][0]:
         lines += ["", "## Her keep (SPEC 19: announcements that count on her answer; drives from keep-viable starts)",
                   "", "| type | scheme | drives | from a keep-viable start | crashed from one | keep-unsafe "

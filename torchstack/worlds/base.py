@@ -16,10 +16,11 @@ import time
 from dataclasses import dataclass
 from typing import ClassVar
 
-from ..config import Config
+from ..config import KEEP, Config
 from ..drive.planning.starts import SCHEMES
 from ..game.layouts import Road
 from ..game.scenario import Tables, state_of
+from ..game.swept import combined_targets
 
 
 @dataclass(frozen=True)
@@ -44,9 +45,22 @@ class Outcome:
     crash: tuple | None = None
     """Where the car crashed and into what, ``((p, y), what)`` with ``what`` one of ``an obstacle``,
     ``a vehicle``, ``the road's edge``; None without a crash."""
+    ttc: float | None = None
+    """The smallest time to collision the world measured during the step, in seconds (SUMO's SSM device: the ego
+    against the vehicle ahead on its path; 0 at a crash, ``inf`` where nothing was on a collision course); None where
+    the world measures none."""
     actions: tuple | None = None
     """The (leader, driver) actions the step stands for where the world drove the ego itself (its own
     driver, :meth:`World.reset` with ``autopilot``); None otherwise."""
+
+
+def pair_of(scenario, y: int, v: int, y2: int, v2: int) -> tuple:
+    """``(a, b, matched)``: the action pair that stands for a step of the world's own driver from lane ``y`` and speed
+    ``v`` to ``y2``, ``v2`` (SPEC 2's combination, :func:`~torchstack.game.swept.combined_targets`; of several, the
+    first, so the leader's keep where one does), and whether any does (else keep, keep)."""
+    pairs = [(i, j) for i in range(6) for j in range(6) if combined_targets(scenario, y, v, i, j) == (y2, v2)]
+    a, b = min(pairs) if pairs else (KEEP, KEEP)
+    return a, b, bool(pairs)
 
 
 def mismatch_causes(scenario, predicted: int, seen: tuple, predicted_crash: bool, crashed: bool) -> tuple:

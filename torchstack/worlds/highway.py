@@ -20,14 +20,13 @@ import dataclasses
 
 import gymnasium
 
-from ..config import KEEP, Config
+from ..config import Config
 from ..drive.envs import HIGHWAY_ID
 from ..drive.envs.highway import highway_config
 from ..drive.planning.starts import SCHEMES
 from ..game.layouts import ObservedRoad, Road
 from ..game.scenario import build_tables, state_index, state_of
-from ..game.swept import combined_targets
-from .base import Outcome, World, mismatch_causes
+from .base import Outcome, World, mismatch_causes, pair_of
 
 
 class HighwayWorld(World):
@@ -84,9 +83,7 @@ class HighwayWorld(World):
         if self.autopilot:  # its own car moves; the pair that stands for its change of lane and speed
             _, _, terminated, truncated, info = self.env.step(None)
             (_, y, v), (_, y2, v2) = state_of(sc, x), info["state"]
-            pairs = [(i, j) for i in range(6) for j in range(6) if combined_targets(sc, y, v, i, j) == (y2, v2)]
-            a, b = min(pairs) if pairs else (KEEP, KEEP)
-            actions = (a, b, bool(pairs))
+            a, b, _ = actions = pair_of(sc, y, v, y2, v2)
         predicted = int(tables.next_state[x, a, b])
         st = self.road.stages(self.key)
         predicted_crash = predicted in tables.crash_states or (st is not None and bool(st.collide[0, x, a, b]))

@@ -29,6 +29,23 @@ would let a standing car drive sideways) is never asked of SUMO. A collision of 
 touched what it hit, at the speed it hit it (its centre a car length short of an obstacle ahead: one cell short of
 the game's crash cell, a ``position`` mismatch), and the outcome's ``crash`` names the obstacle's cell or the car's.
 
+**SUMO's own traffic** (``sumo.traffic = "flows"``): instead of the scenario's cars, a flow of ``sumo.flow_per_hour``
+cars an hour entering at the road's start in random lanes, each of a vType drawn per car (Krauss or IDM
+car-following, ``sumo.krauss_share`` of them Krauss, LC2013 lane changing, a speed factor of deviation
+``sumo.speed_dev``), driving for ``sumo.warmup`` seconds before her car enters (the cars within ``sumo.clear_cells``
+of her start in her lane are taken off the road then). They brake for her, follow and change lanes as SUMO's models
+say; the assistant sees them as it sees any car (below).
+
+**SUMO's own driver of her car** (``reset(autopilot=True)``, the scheme ``sumo``): her car is a SUMO vehicle with
+Krauss and LC2013 at SUMO's default parameters, driven by SUMO alone; each step's outcome names the action pair that
+SPEC 2 combines into its change of lane and speed (:func:`~torchstack.worlds.base.pair_of`; ``unmatched`` where none
+does). It does not know the goal, as highway-env's IDM car does not.
+
+**The time to collision**: SUMO's SSM device on her car (``--device.ssm``, TTC, followed below
+``sumo.ttc_threshold`` s, its file in the world's folder) is read at every SUMO step; an outcome's ``ttc`` is the
+step's smallest (0 at a crash, ``inf`` where she was on no collision course), a drive's ``min_ttc`` the smallest of
+its steps.
+
 **The abstraction** of a SUMO state (as highway-env's, SPEC 15): p = the cell of the ego's centre (clipped to the
 road), y = its lane (SUMO's lane index: the lane its centre is in), v = the nearest speed index; every other car
 on the road (the obstacles are the game's own) a traffic entry [p, y, v] from its cell and current speed, which
@@ -65,7 +82,7 @@ from ..drive.planning.starts import SCHEMES
 from ..game.layouts import ObservedRoad, Road
 from ..game.scenario import build_tables, state_index, state_of
 from ..game.swept import combined_targets
-from .base import Outcome, World, mismatch_causes
+from .base import Outcome, World, mismatch_causes, pair_of
 
 LANE_WIDTH = 3.2
 """SUMO's default lane width in metres."""
@@ -73,6 +90,7 @@ EDGE = "road"
 EGO = "ego"
 OBSTACLE = "obstacle"
 CAR = "car"
+FLOW = "flow"
 EGO_LANE_CHANGE_MODE = 256
 """laneChangeMode of the ego: none of SUMO's own changes (strategic, cooperative, speed gain, keeping right: 0); a
 TraCI request avoids immediate collisions (bits 8-9 = 01), so SUMO refuses a change into a car."""
@@ -108,8 +126,14 @@ def write_network(folder: str, config: Config, cells: int) -> str:
     return net
 
 
-def write_routes(path: str, config: Config, start: tuple) -> None:
-    """This drive's vehicles (module docstring): the obstacles, the traffic, the ego at ``start`` [p, y, v], and the
+def ego_depart(config: Config) -> float:
+    """When her car enters SUMO: at once, or after ``sumo.warmup`` seconds of SUMO's own traffic."""
+    return config.sumo.warmup if config.sumo.traffic == "flows" else 0.0
+
+
+def write_routes(path: str, config: Config, start: tuple, autopilot: bool = False) -> None:
+    """This drive's vehicles (module docstring): the obstacles, the traffic, the ego at ``start`` [p, y, v] (driven by
+    the bridge, or with ``autopilot`` by SUMO's own models: Krauss and LC2013 with SUMO's default parameters), and the
     goal's point of interest, into the route file ``path``."""
     sc, sumo = config.scenario, config.sumo
     c, length = sumo.cell_m, sumo.vehicle_length
@@ -120,8 +144,9 @@ def write_routes(path: str, config: Config, start: tuple) -> None:
 
     car = (f'length="{length:.2f}" minGap="0" maxSpeed="{2 * top:.2f}" accel="100" decel="100" '
            'emergencyDecel="100" sigma="0" speedFactor="1" speedDev="0"')
+    own = f'length="{length:.2f}" carFollowModel="Krauss" laneChangeModel="LC2013"'  # SUMO's own driver
     lines = ['<routes>',
-             f'    <vType id="{EGO}" {car} color="0,120,255"/>',
+             f'    <vType id="{EGO}" {own if autopilot else car} color="0,120,255"/>',
              f'    <vType id="{CAR}" {car} color="220,40,40"/>',
              f'    <vType id="{OBSTACLE}" {car} color="60,60,60"/>',
              f'    <route id="{EDGE}" edges="{EDGE}"/>']
@@ -133,8 +158,17 @@ def write_routes(path: str, config: Config, start: tuple) -> None:
     for i, (p, y, v) in enumerate(sc.traffic):
         lines.append(f'    <vehicle id="{CAR}{i}" type="{CAR}" route="{EDGE}" depart="0" departLane="{y}" '
                      f'departPos="{front(p):.2f}" departSpeed="{v * c:.2f}" insertionChecks="none"/>')
+    if sumo.traffic == "flows":  # SUMO's own cars: Krauss or IDM drawn per car, LC2013, a speed factor each
+        shares = (("krauss", "Krauss", sumo.krauss_share), ("idm", "IDM", 1 - sumo.krauss_share))
+        lines += ['    <vTypeDistribution id="flow">']
+        lines += [f'        <vType id="flow_{name}" carFollowModel="{model}" laneChangeModel="LC2013" '
+                  f'length="{length:.2f}" speedDev="{sumo.speed_dev:g}" probability="{share:g}" color="220,40,40"/>'
+                  for name, model, share in shares if share > 0]
+        lines += ['    </vTypeDistribution>',
+                  f'    <flow id="{FLOW}" type="flow" route="{EDGE}" begin="0" end="1000000" '
+                  f'vehsPerHour="{sumo.flow_per_hour:g}" departLane="random" departSpeed="desired" departPos="base"/>']
     p, y, v = start
-    lines += [f'    <vehicle id="{EGO}" type="{EGO}" route="{EDGE}" depart="0" departLane="{y}" '
+    lines += [f'    <vehicle id="{EGO}" type="{EGO}" route="{EDGE}" depart="{ego_depart(config):g}" departLane="{y}" '
               f'departPos="{front(p):.2f}" departSpeed="{v * c:.2f}" insertionChecks="none"/>', '</routes>', '']
     with open(path, "w") as f:
         f.write("\n".join(lines))
@@ -152,6 +186,7 @@ class SumoWorld(World):
 
     name = "sumo"
     schemes = tuple(s for s in SCHEMES if s != "identifiable")
+    own_schemes = ("sumo",)
 
     def __init__(self, config: Config, device="cpu"):
         super().__init__()
@@ -159,9 +194,15 @@ class SumoWorld(World):
         if self.config.scenario.lane_extents:
             raise ConfigError("lane_extents: --sim sumo builds every lane over the whole road (lanes over a stretch "
                               "are the grid's for now)")
+        self.flows = self.config.sumo.traffic == "flows"
+        """SUMO's own traffic drives here (``sumo.traffic = "flows"``)."""
+        if self.flows and self.config.scenario.traffic:
+            raise ConfigError("sumo.traffic = \"flows\": SUMO's own cars replace the scenario's traffic, which must be "
+                              "empty (traffic = [])")
         self.tables = build_tables(dataclasses.replace(self.config.scenario, traffic=())).to(device)
         static = Road(self.tables)
-        self.road = ObservedRoad(self.tables, terms=static.terms) if self.config.scenario.traffic else static
+        cars = bool(self.config.scenario.traffic) or self.flows
+        self.road = ObservedRoad(self.tables, terms=static.terms) if cars else static
         self.observed: tuple = ()
         self.places: dict = {}
         """Where each vehicle is now, in cells: id -> (x, y, v) with x the centre's position along the road in cells
@@ -169,6 +210,8 @@ class SumoWorld(World):
         self.asked = 0
         """How many lane changes the last drive asked of SUMO."""
         self._key, self._reached, self._limit, self._cells = 0, False, 0, 0
+        self.autopilot = False
+        """SUMO's own models drive her car this drive (the scheme ``sumo``), no assistant."""
         self.folder = tempfile.mkdtemp(prefix="torchstack-sumo-")
         """Where its network and route files are (a temporary folder, removed with the world)."""
         self._cleanup = weakref.finalize(self, shutil.rmtree, self.folder, True)
@@ -195,8 +238,6 @@ class SumoWorld(World):
 
     def reset(self, start: int, seed: int = 0, autopilot: bool = False, frames: bool = False,
               limit: int | None = None) -> int:
-        if autopilot:
-            raise ValueError("SUMO's own driver of the ego is not built yet: drive it with an assistant")
         if _OWNER[0] is not None:  # libsumo runs one simulation per process: close whichever runs
             _OWNER[0].close()
         sc, sumo = self.tables.config, self.config.sumo
@@ -207,14 +248,24 @@ class SumoWorld(World):
             self._cells = cells
         self._begin(start)
         routes = os.path.join(self.folder, "drive.rou.xml")
-        write_routes(routes, self.config, state_of(sc, start))
+        self.autopilot = autopilot
+        write_routes(routes, self.config, state_of(sc, start), autopilot)
         libsumo.start(["sumo", "--net-file", self._network, "--route-files", routes, "--additional-files",
                        os.path.join(self.folder, "goal.add.xml"), "--step-length", f"{sumo.step_length:g}",
                        "--lanechange.duration", f"{sumo.lane_change_duration:g}", "--collision.action", "warn",
                        "--collision.mingap-factor", "0", "--time-to-teleport", "-1", "--seed", str(int(seed)),
-                       "--no-step-log", "true", "--no-warnings", "true"])
+                       "--no-step-log", "true", "--no-warnings", "true",
+                       "--device.ssm.explicit", EGO, "--device.ssm.measures", "TTC",  # her time to collision
+                       "--device.ssm.thresholds", f"{sumo.ttc_threshold:g}",
+                       "--device.ssm.file", os.path.join(self.folder, "ssm.xml")])
         _OWNER[0] = self
-        libsumo.simulationStep()  # every vehicle departs at time 0, where its route file puts it
+        if self.flows:  # SUMO's own traffic drives for the warm-up; she enters where no car is
+            for _ in range(int(round(ego_depart(self.config) / sumo.step_length))):
+                libsumo.simulationStep()
+            self._clear(state_of(sc, start))
+        libsumo.simulationStep()  # her car (and at time 0 every vehicle) departs where the route file puts it
+        if self.flows:
+            self._clear(state_of(sc, start))
         there = set(libsumo.vehicle.getIDList())
         missing = [v for v in (EGO, *self._obstacle_ids(), *self._car_ids()) if v not in there]
         if missing:
@@ -225,9 +276,10 @@ class SumoWorld(World):
             libsumo.vehicle.setSpeedMode(vid, 0)
             libsumo.vehicle.setLaneChangeMode(vid, 0)
             libsumo.vehicle.setSpeed(vid, v * sumo.cell_m)
-        libsumo.vehicle.setSpeedMode(EGO, 0)
-        libsumo.vehicle.setLaneChangeMode(EGO, EGO_LANE_CHANGE_MODE)
-        libsumo.vehicle.setSpeed(EGO, state_of(sc, start)[2] * sumo.cell_m)
+        if not autopilot:  # the bridge drives her car; under autopilot SUMO's own models do
+            libsumo.vehicle.setSpeedMode(EGO, 0)
+            libsumo.vehicle.setLaneChangeMode(EGO, EGO_LANE_CHANGE_MODE)
+            libsumo.vehicle.setSpeed(EGO, state_of(sc, start)[2] * sumo.cell_m)
         self.asked, self._crash = 0, None
         seen = self._read()
         self.x = state_index(sc, seen)
@@ -235,6 +287,15 @@ class SumoWorld(World):
         self._trail = [self.places[EGO]]
         self._reached = bool(self.tables.goal_mask[self.x])
         return self.x
+
+    def _clear(self, start: tuple) -> None:
+        """Take SUMO's own cars within ``sumo.clear_cells`` of her start ``[p, y, v]`` in her lane off the road."""
+        p, y, _ = start
+        c, half, near = self.config.sumo.cell_m, self.config.sumo.vehicle_length / 2, self.config.sumo.clear_cells
+        for vid in libsumo.vehicle.getIDList():
+            if vid.startswith(FLOW) and libsumo.vehicle.getLaneIndex(vid) == y and \
+                    abs((libsumo.vehicle.getLanePosition(vid) - half) / c - 0.5 - p) <= near + 0.5:
+                libsumo.vehicle.remove(vid)
 
     def _obstacle_ids(self) -> list:
         return [f"{OBSTACLE}{i}" for i in range(len(self.tables.config.obstacles))]
@@ -254,7 +315,8 @@ class SumoWorld(World):
             speed = libsumo.vehicle.getSpeed(vid)
             self.places[vid] = (x, lane + libsumo.vehicle.getLateralLanePosition(vid) / LANE_WIDTH, speed / c)
             cells[vid] = (int(math.floor(x + 0.5)), lane, min(max(int(round(speed / c)), 0), sc.velocities - 1))
-        self.observed = tuple(cells[v] for v in self._car_ids() if v in cells and 0 <= cells[v][0] < sc.positions)
+        self.observed = tuple(cells[v] for v in (*self._car_ids(), *sorted(v for v in cells if v.startswith(FLOW)))
+                              if v in cells and 0 <= cells[v][0] < sc.positions)
         if isinstance(self.road, ObservedRoad):
             self._key = self.road.observe(self.observed)
         if EGO not in cells:
@@ -275,44 +337,79 @@ class SumoWorld(World):
                     "a vehicle"
         return None
 
-    def step(self, a: int, b: int) -> Outcome:
+    def _second(self, before=None, after=None) -> tuple:
+        """One game step of SUMO steps (``before`` / ``after`` each: what the bridge asks of SUMO and reads back);
+        stops at the ego's collision, which stops the car where it happened. Returns ``(crash, ttc)``: the
+        collision (:meth:`_collision`) or None, and the smallest time to collision in the step (0 at a crash)."""
+        ttc = math.inf
+        for _ in range(self.config.sumo.steps_per_second):
+            if before is not None:
+                before()
+            libsumo.simulationStep()
+            if after is not None:
+                after()
+            crash = self._collision()
+            if crash is not None:
+                libsumo.vehicle.setSpeed(EGO, 0.0)
+                return crash, 0.0
+            ttc = min(ttc, self._ttc())
+        return None, ttc
+
+    def step(self, a: int | None, b: int | None) -> Outcome:
         if not self.running:
             raise RuntimeError("this SUMO world's simulation is not running: reset it (libsumo runs one simulation "
                                "per process, and another world's reset replaced or closed this one's)")
         sc, tables, x, sumo = self.tables.config, self.tables, self.x, self.config.sumo
-        predicted = int(tables.next_state[x, a, b])
-        st = self.road.stages(self.key)
-        predicted_crash = predicted in tables.crash_states or (st is not None and bool(st.collide[0, x, a, b]))
         _, y, v = state_of(sc, x)
-        y2, v2 = combined_targets(sc, y, v, a, b)  # a lane change standing still is the game's refusal: not asked
-        libsumo.vehicle.setSpeed(EGO, v2 * sumo.cell_m)
-        asked, refused, crash, trying = y2 != y, False, None, False
-        if asked:  # the whole change (one lane, or two at speed 2) in lane_change_duration
-            libsumo.vehicle.setMaxSpeedLat(EGO, abs(y2 - y) * LANE_WIDTH / sumo.lane_change_duration)
-            self.asked += 1
-        for _ in range(sumo.steps_per_second):
-            if asked and not refused and not trying and libsumo.vehicle.getLaneIndex(EGO) != y2 and \
-                    abs(libsumo.vehicle.getLateralLanePosition(EGO)) < 1e-6:  # on a lane: the next lane now, or refused
-                libsumo.vehicle.changeLane(EGO, y2, sumo.step_length)  # SUMO changes one lane at a time toward y2
-                trying = True
-            libsumo.simulationStep()
-            if trying:
-                refused = bool(libsumo.vehicle.getLaneChangeState(EGO, 1 if y2 > y else -1)[1]
-                               & libsumo.constants.LCA_BLOCKED)
-                trying = False
-            crash = self._collision()
-            if crash is not None:
-                libsumo.vehicle.setSpeed(EGO, 0.0)  # a crash stops the car where it happened
-                break
+        st = self.road.stages(self.key)  # what a plan made at x saw (before this step's observation)
+        refused, pair, matched = False, None, True
+        if self.autopilot:  # SUMO drives her car; the pair that stands for its change of lane and speed
+            crash, ttc = self._second()
+        else:
+            y2, v2 = combined_targets(sc, y, v, a, b)  # a lane change standing still is the game's refusal: not asked
+            libsumo.vehicle.setSpeed(EGO, v2 * sumo.cell_m)
+            asked, trying = y2 != y, False
+            if asked:  # the whole change (one lane, or two at speed 2) in lane_change_duration
+                libsumo.vehicle.setMaxSpeedLat(EGO, abs(y2 - y) * LANE_WIDTH / sumo.lane_change_duration)
+                self.asked += 1
+
+            def ask():  # on a lane: toward the next lane now (SUMO changes one lane at a time toward y2)
+                nonlocal trying
+                if asked and not refused and libsumo.vehicle.getLaneIndex(EGO) != y2 and \
+                        abs(libsumo.vehicle.getLateralLanePosition(EGO)) < 1e-6:
+                    libsumo.vehicle.changeLane(EGO, y2, sumo.step_length)
+                    trying = True
+
+            def answer():  # what SUMO made of the request: blocked (no gap) is a refusal
+                nonlocal trying, refused
+                if trying:
+                    refused = bool(libsumo.vehicle.getLaneChangeState(EGO, 1 if y2 > y else -1)[1]
+                                   & libsumo.constants.LCA_BLOCKED)
+                    trying = False
+            crash, ttc = self._second(ask, answer)
         crashed = crash is not None
         seen = self._read()  # at a crash: where the ego touched what it hit, at the speed it hit it
+        if self.autopilot:
+            a, b, matched = pair_of(sc, y, v, seen[1], seen[2])
+            pair = (a, b)
+        predicted = int(tables.next_state[x, a, b])
+        predicted_crash = predicted in tables.crash_states or (st is not None and bool(st.collide[0, x, a, b]))
         x2 = state_index(sc, seen)
         self._reached = bool(tables.goal_mask[x2]) and not crashed
         self._trail.append(self.places[EGO])
         self._crash = crash
         done = crashed or self._reached or self.step_index + 1 >= self._limit
-        return self._moved(Outcome(x2, predicted, self._reached, crashed, done, refused,
-                                   mismatch_causes(sc, predicted, seen, predicted_crash, crashed), crash))
+        mismatch = (() if matched else ("unmatched",)) if self.autopilot else \
+            mismatch_causes(sc, predicted, seen, predicted_crash, crashed)
+        return self._moved(Outcome(x2, predicted, self._reached, crashed, done, refused, mismatch, crash, ttc=ttc,
+                                   actions=pair))
+
+    @staticmethod
+    def _ttc() -> float:
+        """The ego's time to collision now (SUMO's SSM device: with the vehicle ahead on its path; ``inf`` where
+        none is on a collision course)."""
+        value = libsumo.vehicle.getParameter(EGO, "device.ssm.minTTC")
+        return float(value) if value else math.inf
 
     def close(self) -> None:
         if self.running:

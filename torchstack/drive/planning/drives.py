@@ -59,6 +59,9 @@ class Episode:
     """How many of its manoeuvres the world refused."""
     seconds: float = 0.0
     """Wall time of the drive in its world."""
+    min_ttc: float | None = None
+    """The smallest time to collision of the drive in seconds, where its world measures one (``Outcome.ttc``;
+    ``inf``: never on a collision course); None where it measures none."""
     frames: list = field(default_factory=list)
     """The world's pictures, one per state, where asked for (videos)."""
     viable: bool | None = None
@@ -88,6 +91,8 @@ class Episode:
         self.crash = self.crash or outcome.crash
         self.mismatch.append(list(outcome.mismatch))
         self.refused += int(outcome.refused)
+        if outcome.ttc is not None:
+            self.min_ttc = outcome.ttc if self.min_ttc is None else min(self.min_ttc, outcome.ttc)
 
 
 @dataclass
