@@ -108,51 +108,6 @@ def test_team_value_is_the_best_joint_play_by_brute_force():
             assert float(V[x]) == pytest.approx(best, abs=1e-9)
 
 
-@pytest.mark.slow
-def test_within_a_shield_the_values_beyond_the_horizon_are_the_brute_force_ones():
-    """SPEC 19 beyond the horizon: with ``allowed [S, mL]`` (the leader's actions a shield leaves; here a random mask
-    with at least one action a state) the team value is the best joint play whose leader actions are allowed at every
-    state visited (brute force over the k-step sequences, k = 1, 2), never above the unrestricted one; the fewest
-    steps to the goal are the shortest path over allowed moves (a breadth-first search), and with every action
-    allowed both are today's to the bit."""
-    t = build_tables(dataclasses.replace(road(6, "distance"), goal_reward="terminal"))
-    g, ns, q, gamma = t.driver_reward[2], t.next_state, t.terminal_reward, 0.7
-    gen = torch.Generator().manual_seed(5)
-    allowed = torch.rand(t.num_states, 6, generator=gen) < 0.4
-    allowed[torch.arange(t.num_states), torch.randint(0, 6, (t.num_states,), generator=gen)] = True
-    pairs = list(itertools.product(range(6), range(6)))
-    for k in (1, 2):
-        V, free = team_value(ns, g, q, gamma, k, allowed=allowed), team_value(ns, g, q, gamma, k)
-        assert bool((V <= free + 1e-12).all()) and bool((V < free - 1e-9).any())
-        assert torch.equal(team_value(ns, g, q, gamma, k, allowed=torch.ones_like(allowed)), free)
-        for x in range(0, t.num_states, 5):
-            best = -float("inf")
-            for seq in itertools.product(pairs, repeat=k):
-                s, total = x, 0.0
-                for i, (a, b) in enumerate(seq):
-                    if not allowed[s, a]:
-                        break
-                    total += gamma ** i * float(g[s, a, b])
-                    s = int(ns[s, a, b])
-                else:
-                    best = max(best, total + gamma ** k * float(q[s]))
-            assert float(V[x]) == pytest.approx(best, abs=1e-9)
-    n = steps_to_goal(ns, t.goal_mask, allowed)
-    dist = {int(x): 0 for x in t.goal_mask.nonzero().flatten()}
-    frontier = list(dist)
-    while frontier:  # backwards: x reaches a state at distance d by an allowed move
-        d = dist[frontier[0]]
-        nxt = []
-        for x in range(t.num_states):
-            if x not in dist and any(allowed[x, a] and int(ns[x, a, b]) in frontier for a in range(6) for b in range(6)):
-                dist[x] = d + 1
-                nxt.append(x)
-        frontier = nxt
-    assert n.tolist() == [dist.get(x, -1) for x in range(t.num_states)]
-    assert torch.equal(steps_to_goal(ns, t.goal_mask, torch.ones_like(allowed)), steps_to_goal(ns, t.goal_mask))
-    assert bool((n != steps_to_goal(ns, t.goal_mask)).any())
-
-
 def test_steps_to_goal_is_the_shortest_path():
     t = build_tables(road(20, "distance"))
     n = steps_to_goal(t.next_state, t.goal_mask)

@@ -19,25 +19,20 @@ from .fse import apply_arrival
 
 
 def team_value(next_state: torch.Tensor, g: torch.Tensor, terminal_reward: torch.Tensor, gamma: float,
-               stages: int, arrival_goal: torch.Tensor | None = None, allowed: torch.Tensor | None = None
-               ) -> torch.Tensor:
+               stages: int, arrival_goal: torch.Tensor | None = None) -> torch.Tensor:
     """``[..., S]``: ``stages`` steps of V_{k+1}(x) = max_{a,b} g(x, a, b) + gamma V_k(f(x, a, b)) from
     V_0 = q, for ``g [..., S, mL, mF]``; under ``arrival`` (``arrival_goal``: the goal mask ``[S]``, SPEC 4a)
-    V_k = q at the goal. ``allowed [S, mL]``: the leader's actions a shield leaves him (SPEC 19), the max over
-    those only (never empty)."""
+    V_k = q at the goal."""
     V = terminal_reward.expand(*g.shape[:-3], g.shape[-3])
     for _ in range(stages):
-        Q = g + gamma * V[..., next_state]
-        if allowed is not None:
-            Q = Q.masked_fill(~allowed.unsqueeze(-1), float("-inf"))
-        V = Q.flatten(-2).amax(-1)
+        V = (g + gamma * V[..., next_state]).flatten(-2).amax(-1)
         V = apply_arrival(V, arrival_goal, terminal_reward)
     return V
 
 
-def steps_to_goal(next_state: torch.Tensor, goal: torch.Tensor, allowed: torch.Tensor | None = None) -> torch.Tensor:
+def steps_to_goal(next_state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     """``[S]`` int64: the fewest steps from each state to the goal (``goal``: its mask ``[S]``) under any
-    actions (``allowed [S, mL]``: the leader's within a shield's) (-1: never)."""
+    actions (-1: never)."""
     S = next_state.shape[0]
     n = torch.full((S,), -1, dtype=torch.long, device=next_state.device)
     n[goal] = 0
@@ -45,8 +40,7 @@ def steps_to_goal(next_state: torch.Tensor, goal: torch.Tensor, allowed: torch.T
     k = 0
     while True:
         k += 1
-        lead = reached[next_state] if allowed is None else reached[next_state] & allowed.unsqueeze(-1)
-        step = ~reached & lead.flatten(1).any(-1)  # one action pair leads to a reached state
+        step = ~reached & reached[next_state].flatten(1).any(-1)  # one action pair leads to a reached state
         if not step.any():
             return n
         n[step] = k
@@ -54,24 +48,21 @@ def steps_to_goal(next_state: torch.Tensor, goal: torch.Tensor, allowed: torch.T
 
 
 def steps_value(next_state: torch.Tensor, terminal_reward: torch.Tensor, gamma: float,
-                goal: torch.Tensor, allowed: torch.Tensor | None = None) -> torch.Tensor:
-    """``[S]``: gamma^n(x) q(goal) (:func:`steps_to_goal`, within ``allowed``; 0 where the goal cannot be
-    reached)."""
-    n = steps_to_goal(next_state, goal, allowed)
+                goal: torch.Tensor) -> torch.Tensor:
+    """``[S]``: gamma^n(x) q(goal) (:func:`steps_to_goal`; 0 where the goal cannot be reached)."""
+    n = steps_to_goal(next_state, goal)
     q = terminal_reward[goal].amax()  # the same at every goal state
     return torch.where(n >= 0, q * gamma ** n.clamp(min=0).to(terminal_reward.dtype), torch.zeros_like(terminal_reward))
 
 
 def terminal_value(kind: str, next_state: torch.Tensor, g: torch.Tensor, terminal_reward: torch.Tensor, gamma: float,
-                   goal: torch.Tensor, stages: int, arrival_goal: torch.Tensor | None = None,
-                   allowed: torch.Tensor | None = None) -> torch.Tensor:
+                   goal: torch.Tensor, stages: int, arrival_goal: torch.Tensor | None = None) -> torch.Tensor:
     """V_T ``[S]`` of ``kind`` (:data:`TERMINAL_VALUES`) for a planner whose model is ``g [S, mL, mF]``
-    (``goal``: the goal mask ``[S]``; ``arrival_goal``: it under ``arrival``, else None; ``allowed [S, mL]``: a
-    shield's leader actions beyond the horizon, SPEC 19): ``none`` is q itself."""
+    (``goal``: the goal mask ``[S]``; ``arrival_goal``: it under ``arrival``, else None): ``none`` is q itself."""
     if kind == "none":
         return terminal_reward
     if kind == "team":
-        return team_value(next_state, g, terminal_reward, gamma, stages, arrival_goal, allowed)
+        return team_value(next_state, g, terminal_reward, gamma, stages, arrival_goal)
     if kind == "steps":
-        return steps_value(next_state, terminal_reward, gamma, goal, allowed)
+        return steps_value(next_state, terminal_reward, gamma, goal)
     raise ValueError(f"terminal value {kind!r}: expected one of {', '.join(TERMINAL_VALUES)}")

@@ -55,16 +55,13 @@ class Plan:
     """``[T, S, mF]`` her answer as the planner's model predicts it (the FSE's y^F; None for driver-only)."""
 
 
-def planner_terminal(tables: Tables, model: torch.Tensor, terminal: str = "none", stages: int = 0,
-                     allowed: torch.Tensor | None = None) -> torch.Tensor:
+def planner_terminal(tables: Tables, model: torch.Tensor, terminal: str = "none", stages: int = 0) -> torch.Tensor:
     """V_T ``[S]`` of the planner whose driver model (and own utility, Alg. 4) is ``model [S, mL, mF]``:
     q (``none``) or an estimate of the value beyond the horizon (``plan.terminal_value``, SPEC 14;
-    ``stages`` 0: twice the road's positions). ``allowed``: the plan's shield ``[T, S, mL]`` (SPEC 19); its last
-    stage's mask holds beyond the horizon too, so that the estimate sees the shield's dead ends."""
+    ``stages`` 0: twice the road's positions)."""
     cfg = tables.config
-    beyond = None if allowed is None else allowed[-1] if allowed.dim() == 3 else allowed
     return terminal_value(terminal, tables.next_state, model, tables.terminal_reward, cfg.gamma, tables.goal_mask,
-                          stages or 2 * cfg.positions, tables.arrival_goal, beyond)
+                          stages or 2 * cfg.positions, tables.arrival_goal)
 
 
 def make_plan(tables: Tables, model: torch.Tensor | None, true_type: int,
@@ -86,7 +83,7 @@ def make_plan(tables: Tables, model: torch.Tensor | None, true_type: int,
         policy = torch.zeros(cfg.horizon, S, mL, dtype=q.dtype, device=q.device)
         policy[..., KEEP] = 1.0
     else:
-        VT = planner_terminal(tables, model, terminal, terminal_stages, allowed)
+        VT = planner_terminal(tables, model, terminal, terminal_stages)
         fse = fse_dp(ns, model, model, VT, cfg.sigma if sigma is None else sigma, cfg.lam, cfg.gamma, arrival, options,
                      parallel, allowed=allowed, tremble=tremble)
         policy, predicted = fse.leader_policy, fse.driver_response
@@ -169,7 +166,7 @@ def traffic_plan(road: Road, model: torch.Tensor | None, w_model: torch.Tensor |
     alive = road.stages(step).alive
     mL, mF = ns.shape[1:]
     her = None if true_type is None else road.her_utility(true_type, step)
-    VT = q if model is None else planner_terminal(tables, model, terminal, terminal_stages, allowed)
+    VT = q if model is None else planner_terminal(tables, model, terminal, terminal_stages)
     g = None if model is None else road.utility(model, w_model, step)
     goal, q_s, sub = tables.arrival_goal, q, None
     if at is not None:  # the sub-game on X_set
@@ -228,7 +225,7 @@ def plan_of(tables: Tables, utility: torch.Tensor, lam: float, options: LeaderSo
     ``allowed`` ``[T, S, mL]``: the shield's mask of this step (SPEC 19, :meth:`~torchstack.game.layouts.Road.shield`);
     ``tremble``: her trembling hand priced."""
     cfg = tables.config
-    VT = planner_terminal(tables, utility, terminal, terminal_stages, allowed)
+    VT = planner_terminal(tables, utility, terminal, terminal_stages)
     g, alive = (road.utility(utility, w, step), road.alive(step)) if among(road) else (utility, None)
     ns, goal, sub = tables.next_state, tables.arrival_goal, None
     if among(road) and at is not None:
