@@ -278,3 +278,39 @@ def test_sumos_own_flows_drive_with_its_models_and_the_plans_see_them(world):
         world(["sumo.traffic=flows", "traffic=[[2,1,1]]"])
     with pytest.raises(ConfigError, match="krauss_share"):
         load_config(None, ["sumo.krauss_share=1.5"])
+
+
+@pytest.mark.slow
+def test_sumos_drivers_answer_as_sumos_own_models_decide():
+    """``torchstack.worlds.sumo_drivers``: at every free state of the paper's road (``swept_own``) where one answer
+    of hers, the assistant keeping, gives the lane and speed that SUMO's own driver of her car (Krauss, LC2013)
+    reaches in one game step, her best answer under the SUMO driver's utility is that answer (her quantal
+    response's maximum); that is most states, and where her answer leads into an obstacle the utility is the
+    crash's. An IDM driver with a low speed factor wants other answers somewhere."""
+    from torchstack.game.swept import combined_targets
+    drivers = pytest.importorskip("torchstack.worlds.sumo_drivers")
+    cfg = load_config(None, ["lane_change=swept_own"])
+    g = drivers.sumo_utility(cfg)
+    sc, t = cfg.scenario, build_tables(cfg.scenario)
+    w = sumo.SumoWorld(dataclasses.replace(cfg, sumo=dataclasses.replace(cfg.sumo, own_sigma=0.0)))
+    matched = 0
+    try:
+        for s in range(t.num_states):
+            p, y, v = state_of(sc, s)
+            if (p, y) in {tuple(o) for o in sc.obstacles}:
+                continue
+            lane, speed = drivers.sumo_wish(w, s)
+            want = (lane, min(max(int(round(speed / cfg.sumo.cell_m)), 0), sc.velocities - 1))
+            answers = [b for b in range(6) if combined_targets(sc, y, v, KEEP, b) == want
+                       and int(t.next_state[s, KEEP, b]) not in t.crash_states]
+            if answers:
+                matched += 1
+                assert int(g[s, KEEP].argmax()) in answers, (state_of(sc, s), want)
+            crash = [b for b in range(6) if int(t.next_state[s, KEEP, b]) in t.crash_states]
+            assert all(float(g[s, KEEP, b]) == -10.0 for b in crash)
+    finally:
+        w.close()
+    assert matched >= 40
+    slow = drivers.sumo_utility(dataclasses.replace(cfg, sumo=dataclasses.replace(cfg.sumo, own_model="IDM",
+                                                                                   own_speed_factor=0.5)))
+    assert bool((slow.argmax(-1) != g.argmax(-1)).any())

@@ -15,6 +15,8 @@ from .options import check_choice
 from .scenario import LANE_CHANGES, ConfigError, check_positive_floats, finite
 
 SUMO_TRAFFIC = ("scenario", "flows")
+CAR_FOLLOWING = ("Krauss", "IDM")
+"""SUMO's car-following models a driver of hers can have."""
 """Where SUMO's other cars come from: the scenario's traffic at constant speed, or SUMO's own flows (docs/sumo.md)."""
 
 
@@ -52,6 +54,14 @@ class SumoConfig:
     ``clear_cells`` of her start in her lane are taken off the road as she enters)."""
     clear_cells: int = 2
     """``traffic = "flows"``: the cells before and after her start in her lane that are cleared as she enters."""
+    own_model: str = "Krauss"
+    """SUMO's own driver of her car (the scheme ``sumo``; her wish in :mod:`torchstack.worlds.sumo_drivers`): its
+    car-following model, ``Krauss`` or ``IDM`` (lane changes: LC2013), at SUMO's default parameters."""
+    own_speed_factor: float = 1.0
+    """SUMO's own driver of her car: its speed factor (it drives at about this times the road's limit)."""
+    own_sigma: float = 0.5
+    """SUMO's own driver of her car: its imperfection (Krauss's ``sigma``, SUMO's default 0.5; drawn from the drive's
+    seed); 0: it drives as its model says, exactly."""
     lane_change: str = "swept_own"
     """The game's lane-change rule the assistant plans with in SUMO (``scenario.lane_change``'s values): by default
     highway-env's swept rule with an obstacle in its own lane up to p' at every speed, as measured in SUMO
@@ -76,9 +86,12 @@ class SumoConfig:
                               f"(sumo.cell_m {self.cell_m:g} m)")
         check_choice("sumo.lane_change", self.lane_change, LANE_CHANGES)
         check_choice("sumo.traffic", self.traffic, SUMO_TRAFFIC)
-        check_positive_floats("sumo", self, ("flow_per_hour", "warmup"))
+        check_choice("sumo.own_model", self.own_model, CAR_FOLLOWING)
+        check_positive_floats("sumo", self, ("flow_per_hour", "warmup", "own_speed_factor"))
         if not (finite(self.krauss_share) and 0 <= self.krauss_share <= 1):
             raise ConfigError(f"sumo.krauss_share: expected a share in [0, 1], got {self.krauss_share!r}")
+        if not (finite(self.own_sigma) and 0 <= self.own_sigma <= 1):
+            raise ConfigError(f"sumo.own_sigma: expected an imperfection in [0, 1], got {self.own_sigma!r}")
         if not (finite(self.speed_dev) and 0 <= self.speed_dev < 1):
             raise ConfigError(f"sumo.speed_dev: expected a deviation in [0, 1), got {self.speed_dev!r}")
         if isinstance(self.clear_cells, bool) or not isinstance(self.clear_cells, int) or self.clear_cells < 0:

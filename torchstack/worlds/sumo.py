@@ -133,7 +133,8 @@ def ego_depart(config: Config) -> float:
 
 def write_routes(path: str, config: Config, start: tuple, autopilot: bool = False) -> None:
     """This drive's vehicles (module docstring): the obstacles, the traffic, the ego at ``start`` [p, y, v] (driven by
-    the bridge, or with ``autopilot`` by SUMO's own models: Krauss and LC2013 with SUMO's default parameters), and the
+    the bridge, or with ``autopilot`` by SUMO's own models: ``sumo.own_model`` and LC2013 with SUMO's default
+    parameters but its imperfection ``sumo.own_sigma`` and speed factor ``sumo.own_speed_factor``), and the
     goal's point of interest, into the route file ``path``."""
     sc, sumo = config.scenario, config.sumo
     c, length = sumo.cell_m, sumo.vehicle_length
@@ -144,7 +145,8 @@ def write_routes(path: str, config: Config, start: tuple, autopilot: bool = Fals
 
     car = (f'length="{length:.2f}" minGap="0" maxSpeed="{2 * top:.2f}" accel="100" decel="100" '
            'emergencyDecel="100" sigma="0" speedFactor="1" speedDev="0"')
-    own = f'length="{length:.2f}" carFollowModel="Krauss" laneChangeModel="LC2013"'  # SUMO's own driver
+    own = (f'length="{length:.2f}" carFollowModel="{sumo.own_model}" laneChangeModel="LC2013" '
+           f'sigma="{sumo.own_sigma:g}" speedFactor="{sumo.own_speed_factor:g}" speedDev="0"')  # SUMO's own driver
     lines = ['<routes>',
              f'    <vType id="{EGO}" {own if autopilot else car} color="0,120,255"/>',
              f'    <vType id="{CAR}" {car} color="220,40,40"/>',
@@ -168,8 +170,9 @@ def write_routes(path: str, config: Config, start: tuple, autopilot: bool = Fals
                   f'    <flow id="{FLOW}" type="flow" route="{EDGE}" begin="0" end="1000000" '
                   f'vehsPerHour="{sumo.flow_per_hour:g}" departLane="random" departSpeed="desired" departPos="base"/>']
     p, y, v = start
+    depart = min(v * c, sumo.own_speed_factor * top) if autopilot else v * c  # SUMO's driver: no faster than it may
     lines += [f'    <vehicle id="{EGO}" type="{EGO}" route="{EDGE}" depart="{ego_depart(config):g}" departLane="{y}" '
-              f'departPos="{front(p):.2f}" departSpeed="{v * c:.2f}" insertionChecks="none"/>', '</routes>', '']
+              f'departPos="{front(p):.2f}" departSpeed="{depart:.2f}" insertionChecks="none"/>', '</routes>', '']
     with open(path, "w") as f:
         f.write("\n".join(lines))
     pois = [f'    <poi id="goal{i}" lane="{EDGE}_{gy}" pos="{(gp + 0.5) * c:.2f}" color="255,200,0"/>'
@@ -280,6 +283,8 @@ class SumoWorld(World):
             libsumo.vehicle.setSpeedMode(EGO, 0)
             libsumo.vehicle.setLaneChangeMode(EGO, EGO_LANE_CHANGE_MODE)
             libsumo.vehicle.setSpeed(EGO, state_of(sc, start)[2] * sumo.cell_m)
+        else:  # her start's speed, which SUMO does not let a slow driver depart at
+            libsumo.vehicle.setPreviousSpeed(EGO, state_of(sc, start)[2] * sumo.cell_m)
         self.asked, self._crash = 0, None
         seen = self._read()
         self.x = state_index(sc, seen)
