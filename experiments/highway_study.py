@@ -29,6 +29,7 @@ import sys
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from studies import run_then_report  # noqa: E402  (the studies' last step)
 from traffic_study import mean_se  # noqa: E402  (the same statistics)
 
 SCHEMES = "adapted,meta,oracle,driver-only"
@@ -127,10 +128,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.online:
         args.rules = "online"
-    os.makedirs(args.out, exist_ok=True)
-    if not args.report:
-        run(args)
-    report(args)
+    run_then_report(args, run, report)
 
 
 if __name__ == "__main__":

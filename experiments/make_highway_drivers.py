@@ -15,10 +15,10 @@ adaptation, and ``evaluate.py --sim highway``. Needs the optional extra ``pip in
 import os
 import sys
 
-import numpy as np
-
 ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from driver_types import write_driver_types  # noqa: E402  (the .npy files and the config)
 
 from torchstack.config import load_config  # noqa: E402
 from torchstack.drive.envs.highway_drivers import highway_utility  # noqa: E402
@@ -42,19 +42,7 @@ type_probs = [0.2, 0.2, 0.2, 0.2, 0.2]
 
 def main():
     config = load_config(None, ["lane_change=swept"])
-    folder = os.path.join(ROOT, "configs", "highway_drivers")
-    os.makedirs(folder, exist_ok=True)
-    lines = [HEADER]
-    for kind, name, start in DRIVERS:
-        table = highway_utility(config, kind).numpy()
-        path = os.path.join(folder, f"{kind}.npy")
-        np.save(path, table)
-        lines.append(f'\n[[driver_types]]\nname = "{name}"\nutility = "highway_drivers/{kind}.npy"\n'
-                     f"start = {list(start)}\n")
-        print(f"{kind}: {path} (utility in [{table.min():.2f}, {table.max():.2f}])")
-    with open(os.path.join(ROOT, "configs", "highway_drivers.toml"), "w") as f:
-        f.write("".join(lines))
-    print(os.path.join(ROOT, "configs", "highway_drivers.toml"))
+    write_driver_types(ROOT, "highway_drivers", HEADER, DRIVERS, lambda kind: highway_utility(config, kind))
 
 
 if __name__ == "__main__":

@@ -15,10 +15,10 @@ Every command then takes them as drivers given by their own utility (SPEC 11): t
 import os
 import sys
 
-import numpy as np
-
 ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from driver_types import write_driver_types  # noqa: E402  (the .npy files and the config)
 
 from torchstack.config import load_config  # noqa: E402
 from torchstack.worlds.sumo_drivers import sumo_utility  # noqa: E402
@@ -41,21 +41,11 @@ type_probs = [0.2, 0.2, 0.2, 0.2, 0.2]
 
 
 def main():
-    folder = os.path.join(ROOT, "configs", "sumo_drivers")
-    os.makedirs(folder, exist_ok=True)
-    lines = [HEADER]
-    for kind, name, model, factor, start in DRIVERS:
-        config = load_config(None, ["lane_change=swept_own", f"sumo.own_model={model}",
-                                    f"sumo.own_speed_factor={factor}"])
-        table = sumo_utility(config).numpy()
-        path = os.path.join(folder, f"{kind}.npy")
-        np.save(path, table)
-        lines.append(f'\n[[driver_types]]\nname = "{name}"\nutility = "sumo_drivers/{kind}.npy"\n'
-                     f"start = {list(start)}\n")
-        print(f"{kind}: {path} (utility in [{table.min():.2f}, {table.max():.2f}])")
-    with open(os.path.join(ROOT, "configs", "sumo_drivers.toml"), "w") as f:
-        f.write("".join(lines))
-    print(os.path.join(ROOT, "configs", "sumo_drivers.toml"))
+    def utility(kind):
+        _, model, factor, _ = next(d[1:] for d in DRIVERS if d[0] == kind)
+        return sumo_utility(load_config(None, ["lane_change=swept_own", f"sumo.own_model={model}",
+                                               f"sumo.own_speed_factor={factor}"]))
+    write_driver_types(ROOT, "sumo_drivers", HEADER, [(k, n, start) for k, n, _, _, start in DRIVERS], utility)
 
 
 if __name__ == "__main__":

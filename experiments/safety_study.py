@@ -41,6 +41,8 @@ import time
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from studies import run_then_report  # noqa: E402  (the studies' last step)
 
 BASE_SEED = 768432
 CONFIGS = os.path.join(ROOT, "configs")
@@ -589,10 +591,7 @@ def main(argv=None):
     p.add_argument("--per-type", action="store_true", help="also the argmax driver per type")
     p.add_argument("--report", action="store_true", help="print the tables of the finished runs and stop")
     args = p.parse_args(argv)
-    os.makedirs(args.out, exist_ok=True)
-    if not args.report:
-        run(args)
-    report(args)
+    run_then_report(args, run, report)
 
 
 if __name__ == "__main__":

@@ -36,6 +36,9 @@ import sys
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from studies import run_then_report  # noqa: E402  (the studies' last step)
+
 SCHEMES = "adapted,meta,oracle,driver-only"
 
 
@@ -161,10 +164,7 @@ def main(argv=None):
     p.add_argument("--only", default=None, help="run only these seeds (a comma list; two such runs share the machine)")
     p.add_argument("--report", action="store_true", help="print the tables of the finished runs and stop")
     args = p.parse_args(argv)
-    os.makedirs(args.out, exist_ok=True)
-    if not args.report:
-        run(args)
-    report(args)
+    run_then_report(args, run, report)
 
 
 if __name__ == "__main__":
