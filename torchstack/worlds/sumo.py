@@ -37,7 +37,7 @@ of her start in her lane are taken off the road then). They brake for her, follo
 say; the assistant sees them as it sees any car (below).
 
 **SUMO's own driver of her car** (``reset(autopilot=True)``, the scheme ``sumo``): her car is a SUMO vehicle with
-Krauss and LC2013 at SUMO's default parameters, driven by SUMO alone; each step's outcome names the action pair that
+``sumo.own_model`` (Krauss by default) and LC2013 at SUMO's default parameters, driven by SUMO alone; each step's outcome names the action pair that
 SPEC 2 combines into its change of lane and speed (:func:`~torchstack.worlds.base.pair_of`; ``unmatched`` where none
 does). It does not know the goal, as highway-env's IDM car does not.
 
