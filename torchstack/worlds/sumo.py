@@ -37,9 +37,10 @@ of her start in her lane are taken off the road then). They brake for her, follo
 say; the assistant sees them as it sees any car (below).
 
 **SUMO's own driver of her car** (``reset(autopilot=True)``, the scheme ``sumo``): her car is a SUMO vehicle with
-``sumo.own_model`` (Krauss by default) and LC2013 at SUMO's default parameters, driven by SUMO alone; each step's outcome names the action pair that
-SPEC 2 combines into its change of lane and speed (:func:`~torchstack.worlds.base.pair_of`; ``unmatched`` where none
-does). It does not know the goal, as highway-env's IDM car does not.
+``sumo.own_model`` (Krauss by default) and LC2013 at SUMO's default parameters, driven by SUMO alone; each step's
+outcome names the action pair that SPEC 2 combines into its change of lane and speed
+(:func:`~torchstack.worlds.base.pair_of`; ``unmatched`` where none does). It does not know the goal, as
+highway-env's IDM car does not.
 
 **The time to collision**: SUMO's SSM device on her car (``--device.ssm``, TTC, followed below
 ``sumo.ttc_threshold`` s, its file in the world's folder) is read at every SUMO step; an outcome's ``ttc`` is the
