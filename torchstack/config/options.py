@@ -9,7 +9,7 @@ import importlib.util
 import math
 from dataclasses import dataclass
 
-from .scenario import ConfigError, check_positive_floats, check_positive_ints, finite
+from .scenario import ConfigError, check_fraction, check_positive_floats, check_positive_ints, finite
 
 MODELS = ("residual", "features", "tabular")
 ENGAGEMENTS = ("fixed", "learned")
@@ -201,9 +201,7 @@ class PlanConfig:
         check_choice("plan.planner_action", self.planner_action, ("argmax", "sample"))
         check_choice("plan.terminal_value", self.terminal_value, TERMINAL_VALUES)
         check_choice("plan.shield", self.shield, SHIELDS)
-        if isinstance(self.tremble, bool) or not isinstance(self.tremble, (int, float)) or \
-                not 0 <= self.tremble < 1:
-            raise ConfigError(f"plan.tremble: expected a probability in [0, 1), got {self.tremble!r}")
+        check_fraction("plan.tremble", self.tremble, "a probability", below_one=True)
         for k in ("max_steps", "terminal_stages"):
             v = getattr(self, k)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:

@@ -331,6 +331,12 @@ def check_positive_ints(section, cfg, names):
             raise ConfigError(f"{section}.{n}: expected a positive integer, got {v!r}")
 
 
+def check_fraction(where: str, value, what: str, below_one: bool = False) -> None:
+    """``value`` is a number in [0, 1] (``below_one``: [0, 1)), or :class:`ConfigError` naming ``what`` it is."""
+    if not (finite(value) and 0 <= value and (value < 1 if below_one else value <= 1)):
+        raise ConfigError(f"{where}: expected {what} in [0, {'1)' if below_one else '1]'}, got {value!r}")
+
+
 def check_positive_floats(section, cfg, names):
     for n in names:
         v = getattr(cfg, n)

@@ -12,12 +12,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from .options import check_choice
-from .scenario import LANE_CHANGES, ConfigError, check_positive_floats, finite
+from .scenario import LANE_CHANGES, ConfigError, check_fraction, check_positive_floats
 
 SUMO_TRAFFIC = ("scenario", "flows")
+"""Where SUMO's other cars come from: the scenario's traffic at constant speed, or SUMO's own flows (docs/sumo.md)."""
 CAR_FOLLOWING = ("Krauss", "IDM")
 """SUMO's car-following models a driver of hers can have."""
-"""Where SUMO's other cars come from: the scenario's traffic at constant speed, or SUMO's own flows (docs/sumo.md)."""
 
 
 @dataclass(frozen=True)
@@ -88,12 +88,9 @@ class SumoConfig:
         check_choice("sumo.traffic", self.traffic, SUMO_TRAFFIC)
         check_choice("sumo.own_model", self.own_model, CAR_FOLLOWING)
         check_positive_floats("sumo", self, ("flow_per_hour", "warmup", "own_speed_factor"))
-        if not (finite(self.krauss_share) and 0 <= self.krauss_share <= 1):
-            raise ConfigError(f"sumo.krauss_share: expected a share in [0, 1], got {self.krauss_share!r}")
-        if not (finite(self.own_sigma) and 0 <= self.own_sigma <= 1):
-            raise ConfigError(f"sumo.own_sigma: expected an imperfection in [0, 1], got {self.own_sigma!r}")
-        if not (finite(self.speed_dev) and 0 <= self.speed_dev < 1):
-            raise ConfigError(f"sumo.speed_dev: expected a deviation in [0, 1), got {self.speed_dev!r}")
+        check_fraction("sumo.krauss_share", self.krauss_share, "a share")
+        check_fraction("sumo.own_sigma", self.own_sigma, "an imperfection")
+        check_fraction("sumo.speed_dev", self.speed_dev, "a deviation", below_one=True)
         if isinstance(self.clear_cells, bool) or not isinstance(self.clear_cells, int) or self.clear_cells < 0:
             raise ConfigError(f"sumo.clear_cells: expected a whole number of cells >= 0, got {self.clear_cells!r}")
         return self
