@@ -11,13 +11,12 @@ import hashlib
 import json
 import os
 import tempfile
-import warnings
 from typing import TYPE_CHECKING
 
 import torch
 
 from . import __version__
-from .config import SECTIONS, Config, ConfigError, config_from_json_dict
+from .config import SECTIONS, Config, ConfigError, config_from_json_dict, torch_load_quietly
 from .learn.data import Records
 from .learn.engagement import Engaged, leaves_of, params_of_leaves
 
@@ -64,9 +63,7 @@ def _load(path: str, what: str) -> dict:
     if not os.path.isfile(path):
         raise CheckpointError(f"{what} {path!r} is not a file")
     try:
-        with warnings.catch_warnings():  # torch warns of an odd pickle protocol in a file that is none of ours
-            warnings.simplefilter("ignore")
-            obj = torch.load(path, map_location="cpu", weights_only=True)
+        obj = torch_load_quietly(path)
     except Exception:  # truncated, corrupt, or not a torch file at all
         with open(path, "rb") as f:
             head = f.read(len(TORCH_ZIP))

@@ -35,6 +35,7 @@ from .scenario import (
     DriverType,
     ScenarioConfig,
     load_utility_file,
+    torch_load_quietly,
 )
 from .sumo import SumoConfig
 
@@ -44,5 +45,5 @@ __all__ = [
     "SECTIONS", "AdaptConfig", "Config", "GoalRanges", "HighwayConfig", "LayoutsConfig", "ConfigError", "Costs",
     "DriverType", "OnlineConfig", "PlanConfig", "ScenarioConfig", "SolverConfig", "SumoConfig", "TrainConfig",
     "config_from_dict", "config_from_json_dict", "load_config",
-    "goal_plain", "goal_text", "load_utility_file", "step_limit", "terminal_stages",
+    "goal_plain", "goal_text", "load_utility_file", "torch_load_quietly", "step_limit", "terminal_stages",
 ]

@@ -64,6 +64,16 @@ class DriverType:
         return Costs(self.c1, self.c2, self.c3, self.c4)
 
 
+def torch_load_quietly(path: str):
+    """``torch.load`` of ``path`` onto the CPU, tensors and plain containers only (``weights_only``), without the
+    warning torch gives of an odd pickle protocol in a file it did not write (the callers say what is wrong in one
+    line of their own)."""
+    import torch
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return torch.load(path, map_location="cpu", weights_only=True)
+
+
 def load_utility_file(path: str, shape: tuple):
     """A driver's utility table from ``path`` (``.pt``: a tensor; ``.npy``: an array) as a float64
     tensor of ``shape`` ``[S, mL, mF]``; :class:`ConfigError` in one line if it is missing, of
@@ -76,9 +86,7 @@ def load_utility_file(path: str, shape: tuple):
         if path.endswith(".npy"):
             table = torch.from_numpy(np.load(path, allow_pickle=False))
         elif path.endswith(".pt"):
-            with warnings.catch_warnings():  # torch warns of an odd pickle protocol in a file it did not write
-                warnings.simplefilter("ignore")
-                table = torch.load(path, map_location="cpu", weights_only=True)
+            table = torch_load_quietly(path)
         else:
             raise ConfigError(f"utility file {path!r}: expected a .pt or .npy file")
     except ConfigError:
