@@ -10,6 +10,8 @@ on tensors ``[S, mL, mF]`` of every (x, a, b):
   still: it cannot drive sideways; at 5 m/s it does not cross two lanes in a second);
 * :func:`combined_targets` -- the lane and speed one (x, a, b) asks of a car in a simulator (the targets a
   world's ego is commanded to: highway-env's, SUMO's), under the first rule;
+* :func:`wish_utility` -- a simulator's driver as a stage utility: what she wants of the lane and speed at each
+  state, scored at the combined targets of every (a, b) (highway-env's and SUMO's drivers as driver types);
 * :func:`swept_lane_change` -- a lane change from p to p' meets the first obstacle, nearest first (by
   position, then by lane from its own), among the target lane's and the crossed lanes' cells
   p <= q <= p' and its own lane's p < q < p' -- from standstill (v = 0) p < q <= p' -- and stops there at
@@ -42,6 +44,27 @@ def combined_targets(scenario: ScenarioConfig, y: int, v: int, a: int, b: int) -
     v2 = min(max(v + _DV[a] + _DV[b], 0), scenario.velocities - 1)
     dy = max(-v2, min(v2, _DY[a] + _DY[b]))
     return min(max(y + dy, 0), scenario.lanes - 1), v2
+
+
+def wish_utility(tables, wish, crash: float) -> torch.Tensor:
+    """``[S, mL, mF]`` float64: her stage utility from what she wants at each state. ``wish(s, p, y, v)`` is called
+    at every state off the obstacles and gives the function ``u(y', v')`` of the combined targets
+    (:func:`combined_targets`) that scores each pair (a, b) there; a move the game sends into an obstacle cell, and
+    every step in one, costs ``crash``. ``tables``: the game's (:class:`~torchstack.game.scenario.Tables`)."""
+    from .scenario import all_states
+    sc = tables.config
+    S, mL, mF = tables.next_state.shape
+    g = torch.full((S, mL, mF), -crash, dtype=torch.float64)
+    obstacles = {tuple(o) for o in sc.obstacles}
+    for s, (p, y, v) in enumerate(all_states(sc).tolist()):
+        if (p, y) in obstacles:
+            continue
+        u = wish(s, p, y, v)
+        for a in range(mL):
+            for b in range(mF):
+                if int(tables.next_state[s, a, b]) not in tables.crash_states:
+                    g[s, a, b] = u(*combined_targets(sc, y, v, a, b))
+    return g
 
 
 def at_most_one_lane_per_cell(dy: torch.Tensor, v2: torch.Tensor) -> torch.Tensor:

@@ -21,8 +21,8 @@ import dataclasses
 import torch
 
 from ..config import Config
-from ..game.scenario import all_states, build_tables, state_of
-from ..game.swept import combined_targets
+from ..game.scenario import build_tables, state_of
+from ..game.swept import wish_utility
 from .sumo import EGO, SumoWorld
 
 WISH_ACCEL = 2.6
@@ -44,22 +44,13 @@ def sumo_utility(config: Config, crash: float = 10.0) -> torch.Tensor:
     sc = dataclasses.replace(config.scenario, traffic=())
     run = dataclasses.replace(config, scenario=sc, sumo=dataclasses.replace(config.sumo, own_sigma=0.0,
                                                                             lane_change=sc.lane_change))
-    tables = build_tables(sc)
-    S, mL, mF = tables.next_state.shape
-    g = torch.full((S, mL, mF), -crash, dtype=torch.float64)
-    obstacles = {tuple(o) for o in sc.obstacles}
     world = SumoWorld(run)
+
+    def wish(s, p, y, v):  # the lane and speed SUMO's own driver takes in one step from x
+        lane, speed = sumo_wish(world, s)
+        return lambda y2, v2: -((v2 * config.sumo.cell_m - speed) / WISH_ACCEL) ** 2 - float(y2 != lane)
     try:
-        for s, (p, y, v) in enumerate(all_states(sc).tolist()):
-            if (p, y) in obstacles:
-                continue
-            lane, speed = sumo_wish(world, s)
-            for a in range(mL):
-                for b in range(mF):
-                    if int(tables.next_state[s, a, b]) in tables.crash_states:
-                        continue
-                    y2, v2 = combined_targets(sc, y, v, a, b)
-                    g[s, a, b] = -((v2 * config.sumo.cell_m - speed) / WISH_ACCEL) ** 2 - float(y2 != lane)
+        g = wish_utility(build_tables(sc), wish, crash)
     finally:
         world.close()
     return g

@@ -27,8 +27,8 @@ import torch
 from highway_env.vehicle.behavior import AggressiveVehicle, DefensiveVehicle, IDMVehicle
 
 from ...config import Config
-from ...game.scenario import all_states, build_tables
-from ...game.swept import combined_targets
+from ...game.scenario import build_tables
+from ...game.swept import wish_utility
 from .highway import TorchstackHighwayEnv
 
 HIGHWAY_DRIVERS = {
@@ -74,26 +74,20 @@ def highway_utility(config: Config, kind: str, crash: float = 10.0) -> torch.Ten
     env.reset(seed=0)
     env.road.vehicles = []  # her car alone, with the obstacles
     a_c = IDMVehicle.COMFORT_ACC_MAX
-    S, mL, mF = tables.next_state.shape
-    g = torch.zeros(S, mL, mF, dtype=torch.float64)
-    obstacles = {tuple(o) for o in sc.obstacles}
-    for s, (p, y, v) in enumerate(all_states(sc).tolist()):
-        if (p, y) in obstacles:
-            g[s] = -crash
-            continue
+
+    def wish(s, p, y, v):  # IDM's acceleration in each lane of her car at x, MOBIL's incentive for a change
         car = _her_car(env, kind, p, y, v)
         acc = lane_accelerations(env, car)
         gain, a_max = float(car.LANE_CHANGE_MIN_ACC_GAIN), float(car.ACC_MAX)
         want = min(max(acc[y], -a_max), a_max)  # what her car would do (highway-env clips IDM's command)
-        for a in range(mL):
-            for b in range(mF):
-                y2, v2 = combined_targets(sc, y, v, a, b)
-                u = -(((v2 - v) * env.cell_m - want) / a_c) ** 2
-                if y2 != y:  # MOBIL's incentive (its sign is MOBIL's decision; bounded like the command)
-                    u += min(max(acc[y2] - acc[y] - gain, -a_max), a_max) / a_c
-                if int(tables.next_state[s, a, b]) in tables.crash_states:
-                    u = -crash
-                g[s, a, b] = u
+
+        def u(y2, v2):
+            speed = -(((v2 - v) * env.cell_m - want) / a_c) ** 2
+            if y2 == y:
+                return speed
+            return speed + min(max(acc[y2] - acc[y] - gain, -a_max), a_max) / a_c  # MOBIL's incentive, bounded
+        return u
+    g = wish_utility(tables, wish, crash)
     env.close()
     return g
 
