@@ -110,35 +110,24 @@ def drive(args, config, ck, world, k, start, seed, out, stem, device, parallel):
     from torchstack.evaluation.one_driver import adapt_and_drive
     from torchstack.game.scenario import build_tables
     from torchstack.training import load_or_generate_data
-    say = print if parallel.is_writer else (lambda *a, **kw: None)
     records, _, _ = load_or_generate_data(config, build_tables(config.scenario),
                                           writable_dir(args.data_dir, "data folder"), parallel)
-    adapt_and_drive(say, ck, config, world, k, start, seed, records, out, stem, os.path.abspath(args.ckpt), args.video,
-                    parallel, device)
+    adapt_and_drive(say_of(parallel), ck, config, world, k, start, seed, records, out, stem,
+                    os.path.abspath(args.ckpt), args.video, parallel, device)
     return 0
 
 
 def drive_online(args, config, ck, world, k, start, seed, out, stem, device, parallel):
     """--online: drive her ``--drives`` times from ``start`` in the world, learning from her rows as it goes."""
-    from torchstack.evaluation.one_driver import online_drives, online_figure, online_session
-    say = print if parallel.is_writer else (lambda *a, **kw: None)
-    assistant, keep = online_session(say, world, ck, config, k, args.profile, os.path.abspath(args.ckpt), parallel)
-    writer = None
-    if args.logdir and parallel.is_writer:
-        from torch.utils.tensorboard import SummaryWriter
-        writer = SummaryWriter(args.logdir)
-    try:
-        eps = online_drives(say, assistant, config, world, k, start, seed, args.drives or 1, parallel, writer, keep)
-    finally:
-        if writer is not None:
-            writer.close()
-    fig = os.path.join(out, f"{stem}.type{k + 1}.online.png")
-    if parallel.is_writer:
-        online_figure(fig, config.scenario, k, eps, assistant.drives - len(eps) + 1)
-    if args.profile:
-        say(f"profile: {args.profile}")
-    say(f"figure: {fig}")
+    from torchstack.evaluation.one_driver import learn_online_and_drive
+    learn_online_and_drive(say_of(parallel), world, ck, config, k, start, seed, args.drives or 1, out, stem,
+                           os.path.abspath(args.ckpt), args.profile, args.logdir, parallel)
     return 0
+
+
+def say_of(parallel):
+    """print on the writing process (rank 0 under torchrun), nothing on the others."""
+    return print if parallel.is_writer else (lambda *a, **kw: None)
 
 
 def adapt_to_drives(args, ck, config, device):

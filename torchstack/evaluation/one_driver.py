@@ -309,6 +309,32 @@ def adapt_and_drive(say, ck: dict, config, world, k: int, start: int, seed: int,
     return r
 
 
+def learn_online_and_drive(say, world, ck: dict, config, k: int, start: int, seed: int, drives: int, out: str,
+                           stem: str, ckpt: str, profile: str | None = None, logdir: str | None = None,
+                           parallel=LOCAL) -> list:
+    """``adapt.py --type K --online``: type ``k`` (0-based) drives ``drives`` times from ``start`` in ``world``, the
+    assistant learning from her rows as it goes (:func:`online_session`, :func:`online_drives`; her ``profile`` read
+    and written, the coefficients and regret logged to TensorBoard under ``logdir``), reported to ``say``; the figure
+    ``OUT/STEM.typeK.online.png``. Only the writing process (``parallel``) writes. Returns her episodes."""
+    assistant, keep = online_session(say, world, ck, config, k, profile, ckpt, parallel)
+    writer = None
+    if logdir and parallel.is_writer:
+        from torch.utils.tensorboard import SummaryWriter
+        writer = SummaryWriter(logdir)
+    try:
+        eps = online_drives(say, assistant, config, world, k, start, seed, drives, parallel, writer, keep)
+    finally:
+        if writer is not None:
+            writer.close()
+    fig = os.path.join(out, f"{stem}.type{k + 1}.online.png")
+    if parallel.is_writer:
+        online_figure(fig, config.scenario, k, eps, assistant.drives - len(eps) + 1)
+    if profile:
+        say(f"profile: {profile}")
+    say(f"figure: {fig}")
+    return eps
+
+
 def drive_figure(path: str, sc, k: int, start: int, result: AdaptedDrive) -> None:
     """The adapted drive's figure (among traffic the vehicles move: a frame per step)."""
     from ..plots import save_drive_strip, save_trajectory_figure
