@@ -363,3 +363,20 @@ def test_the_fastest_vehicles_speed_label_fits_its_box(velocities, monkeypatch):
     monkeypatch.setattr(plots, "_save", check)
     plots.save_drive_strip("strip.png", sc, [fast])
     assert seen == ["strip.png"]
+
+
+@pytest.mark.parametrize("rule", ["paper", "swept"])
+def test_collisions_on_a_long_road_check_each_vehicle_near_it_only_and_miss_none(rule):
+    """Each vehicle is checked on the states whose moves can span its cells only: on a 40-position road with
+    vehicles spread along it (most states far from each), still SPEC 14's rule move by move."""
+    traffic = ((2, 0, 1), (9, 1, 0), (14, 2, 3), (20, 0, 2), (27, 1, 1), (31, 2, 0), (38, 0, 0), (33, 1, 3))
+    sc = dataclasses.replace(ScenarioConfig(), positions=40, velocities=4, obstacles=((5, 2), (24, 1)),
+                             goal=(39, 0, 0), traffic=traffic, lane_change=rule)
+    for k in (0, 2):
+        hit = collisions(sc, k)
+        for s in range(sc.num_states):
+            x = state_of(sc, s)
+            for a in range(6):
+                for b in range(6):
+                    assert bool(hit[s, a, b]) == brute_collision(sc, x, a, b, k), (x, a, b, k)
+        assert hit.any()

@@ -30,7 +30,7 @@ import torch
 from ..config import KEEP, ScenarioConfig
 from .lanes import on_road
 from .scenario import all_states, move, next_state_table, obstacle_cells
-from .traffic import collisions, vehicles_at
+from .traffic import collisions, ego_moves, vehicles_at
 
 
 def static_step(config: ScenarioConfig) -> int:
@@ -175,8 +175,10 @@ def keep_viable(config: ScenarioConfig, next_state: torch.Tensor | None = None, 
     traffic = bool(config.traffic)
     rows = {}
     viable_next = None
+    still = crash_moves(config, next_state, None, past_end, states)  # the road's own crashes, the same every step
+    moves = ego_moves(config, states) if traffic else None
     for k in range(K, -1, -1):
-        crash = crash_moves(config, next_state, k if traffic else None, past_end, states)
+        crash = still | collisions(config, k, moves=moves) if traffic else still  # as crash_moves at step k
         free = ~crash_cells(config, k if traffic else None, states)
         safe_keep = ~crash[:, :, KEEP]
         if viable_next is None:  # step K: the static road

@@ -49,22 +49,42 @@ def vehicles_at(config: ScenarioConfig, k: int) -> torch.Tensor:
     return torch.stack([q, c[:, 1], c[:, 2]], 1)[on]
 
 
-def collisions(config: ScenarioConfig, k: int, states: torch.Tensor | None = None) -> torch.Tensor:
-    """``[S, mL, mF]`` bool: the move of (x, a, b) from episode step ``k`` to k + 1 meets a vehicle
-    (module docstring); False from an obstacle cell (the car does not move there)."""
+def ego_moves(config: ScenarioConfig, states: torch.Tensor | None = None) -> tuple:
+    """``(states [N, 3], p' [N, mL, mF], y' [N, mL, mF], first [N], last [N])``: where the ego's move of each
+    (x, a, b) ends (SPEC 2, steps 2-3) and the span [min(p, p'), max(p, p')] of each state's moves, what
+    :func:`collisions` checks against the vehicles of any step (computed once for many steps)."""
     states = all_states(config) if states is None else states
     p2, y2, _ = move(config, states, raw=False, jumps=False)
-    p = states[:, 0].view(-1, 1, 1).expand_as(p2)
-    y = states[:, 1].view(-1, 1, 1).expand_as(y2)
-    lo, hi = torch.minimum(p, p2), torch.maximum(p, p2)
+    first = torch.minimum(p2.amin((1, 2)), states[:, 0])
+    last = torch.maximum(p2.amax((1, 2)), states[:, 0])
+    return states, p2, y2, first, last
+
+
+def collisions(config: ScenarioConfig, k: int, states: torch.Tensor | None = None, moves: tuple | None = None
+               ) -> torch.Tensor:
+    """``[S, mL, mF]`` bool: the move of (x, a, b) from episode step ``k`` to k + 1 meets a vehicle
+    (module docstring); False from an obstacle cell (the car does not move there). ``moves``: :func:`ego_moves` of
+    ``states``, where the caller has it. Each vehicle is checked only on the states some move of which spans a cell
+    of [q, q + v] (on a long road most states' moves cannot meet it)."""
+    states, p2, y2, first, last = ego_moves(config, states) if moves is None else moves
     hit = torch.zeros_like(p2, dtype=torch.bool)
+    vehicles = vehicles_at(config, k)
+    if not len(vehicles):
+        return hit
+    p_all, y_all = states[:, 0], states[:, 1]
     swept = config.lane_change != "paper"  # SPEC 15: a lane change sweeps its own lane too (swept, swept_own)
-    for q, yj, v in vehicles_at(config, k).tolist():
+    for q, yj, v in vehicles.tolist():
+        rows = ((first <= q + v) & (last >= q)).nonzero().squeeze(1)  # no move of the others meets [q, q + v]
+        if not len(rows):
+            continue
+        q2, z2 = p2[rows], y2[rows]
+        p, y = p_all[rows].view(-1, 1, 1), y_all[rows].view(-1, 1, 1)
+        lo, hi = torch.minimum(p, q2), torch.maximum(p, q2)
         meets = (lo <= q + v) & (hi >= q)
-        across = ((y < yj) & (yj < y2)) | ((y > yj) & (yj > y2))
+        across = ((y < yj) & (yj < z2)) | ((y > yj) & (yj > z2))
         if swept:  # it leaves its own lane over the cells ahead of p up to p' (a car is longer than an obstacle)
-            across = across | ((y == yj) & (y2 != y) & (lo + 1 <= q + v) & (hi >= q) & (hi > lo))
-        hit |= meets & ((y2 == yj) | across)
+            across = across | ((y == yj) & (z2 != y) & (lo + 1 <= q + v) & (hi >= q) & (hi > lo))
+        hit[rows] |= meets & ((z2 == yj) | across)
     return hit & ~obstacle_cells(config, states).view(-1, 1, 1)
 
 
@@ -113,7 +133,8 @@ def stage_tables(config: ScenarioConfig, step: int, states: torch.Tensor | None 
         return None
     states = all_states(config) if states is None else states
     T = config.horizon
-    collide = torch.stack([collisions(config, step + tau, states) for tau in range(T)])
+    moves = ego_moves(config, states)
+    collide = torch.stack([collisions(config, step + tau, moves=moves) for tau in range(T)])
     vehicles = []
     c = torch.tensor(config.traffic, dtype=torch.long).view(-1, 3)
     cells = torch.full((T, c.shape[0], 2), FAR, dtype=torch.float64)
