@@ -26,6 +26,15 @@ class Parser(argparse.ArgumentParser):
             end_worker(EXIT_USAGE, quiet=True)
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
+    def parse_args(self, args=None, namespace=None):
+        """The arguments; ``--task NAME`` (:func:`add_world_arg`) becomes the override ``highway.task=NAME``."""
+        ns = super().parse_args(args, namespace)
+        if getattr(ns, "task", None) is not None:
+            if ns.sim != "highway":
+                self.error(f"--task {ns.task}: highway-env's own tasks run with --sim highway")
+            ns.set = [*ns.set, f"highway.task={ns.task}"]
+        return ns
+
 
 USAGE_GRACE_S = 60
 """How long a process of a launch other than rank 0 waits before it leaves on a user mistake:
@@ -169,6 +178,10 @@ def add_world_arg(p: argparse.ArgumentParser, what: str) -> None:
     names = ", ".join(f"{n} ({title})" for n, (_, title, _) in WORLDS.items())
     p.add_argument("--sim", choices=tuple(WORLDS), default="grid",
                    help=f"{what}: {names}; the assistant plans on the game's abstraction of each state there")
+    p.add_argument("--task", choices=("exit", "merge"),
+                   help="with --sim highway: highway-env's own exit-v0 or merge-v0, its road, cars and resets (the "
+                        "same as --set highway.task=NAME; with --config configs/NAME.toml, its road)")
+
 
 
 def world_of(name: str, config, device="cpu"):

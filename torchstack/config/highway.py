@@ -18,6 +18,10 @@ HIGHWAY_TRAFFIC = ("scenario", "idm")
 """Where highway-env's other cars come from: the scenario's traffic at constant speed, or highway-env's own
 IDM/MOBIL cars (``idm_count`` of them, placed by highway-env at ``idm_density``)."""
 
+HIGHWAY_TASKS = ("scenario", "exit", "merge")
+"""The road highway-env drives: the one the scenario makes, or highway-env's own ``exit-v0`` or ``merge-v0`` with its
+cars and resets (its road read into the game's, which the config must be: ``configs/exit.toml``, ``merge.toml``)."""
+
 
 @dataclass(frozen=True)
 class HighwayConfig:
@@ -41,6 +45,10 @@ class HighwayConfig:
     ``create_random`` does; a car placed on an obstacle, the goal or beyond the road is left out)."""
     idm_density: float = 1.0
     """``traffic = "idm"``: highway-env's vehicles density (the spacing between them is divided by it)."""
+    task: str = "scenario"
+    """The road and cars (``--task``): ``scenario`` (the road the scenario makes, its traffic as ``traffic`` says) or
+    highway-env's own task ``exit`` (exit-v0) or ``merge`` (merge-v0): its road, its cars, its resets (each seed its
+    own start and traffic), the game's road read from its lane graph (:mod:`torchstack.drive.envs.highway_tasks`)."""
 
     def validate(self) -> "HighwayConfig":
         check_positive_floats("highway", self, ("cell_m", "tau_acc", "vehicle_length"))
@@ -51,4 +59,5 @@ class HighwayConfig:
                               f"(highway.cell_m {self.cell_m:g} m)")
         check_choice("highway.lane_change", self.lane_change, LANE_CHANGES)
         check_choice("highway.traffic", self.traffic, HIGHWAY_TRAFFIC)
+        check_choice("highway.task", self.task, HIGHWAY_TASKS)
         return self

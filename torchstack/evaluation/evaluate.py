@@ -105,6 +105,12 @@ def evaluation_spec(config: Config, world, types=None, schemes=None, starts=None
         raise UsageError("--logdir needs --drives (or --schemes online)")
     if episodes < 1:
         raise UsageError(f"--episodes {episodes}: expected a positive number")
+    if world.own_starts:  # the world places her car at each reset: one start, --episodes seeds of it
+        if starts is not None:
+            raise UsageError(f"--starts: {world.name}'s task places her car itself (drive --episodes N seeds of it)")
+        starts_of = {k: [state_index(sc, start_of(sc, k) or state_of(sc, 0))] for k in types}
+        return EvaluationSpec(types, tuple(schemes), starts_of, "task", sc.seed if seed is None else seed, driver,
+                              episodes, drives, sweep, {}, {}, offsets, logdir)
     starts = starts or ("all" if drives else "paper")
     missing = [k + 1 for k in types if start_of(sc, k) is None]
     if starts == "paper" and missing:
@@ -198,7 +204,7 @@ def evaluate(ck: dict, config: Config, world, spec: EvaluationSpec, records, par
     solver = LeaderSolverOptions.from_config(config.solver)
     pc = config.plan
     out = Evaluation({}, {}, {}, {}, [], [], [], [])
-    eps = spec.episodes if spec.driver in STOCHASTIC else 1
+    eps = spec.episodes if spec.driver in STOCHASTIC or world.own_starts else 1
     total = sum(len(spec.schemes) * (spec.drives or len(spec.starts[k]) * eps) for k in spec.types)
     bar = tqdm(total=total, desc=f"evaluating in {world.name}", disable=not (progress and parallel.is_writer),
                leave=False)
@@ -261,7 +267,7 @@ def evaluate(ck: dict, config: Config, world, spec: EvaluationSpec, records, par
                 for e in range(eps):
                     ep = drive(world, _assistant(scheme, plans, pc), k, start, spec.seed + e, config.step_limit,
                                spec.driver, gen)
-                    out.records.append(DriveRecord.of(sc, k, scheme, start, ep, e, world.exact))
+                    out.records.append(DriveRecord.of(sc, k, scheme, ep.states[0], ep, e, world.exact))
                     bar.update()
                     if start == spec.own_start.get(k) and e == 0:
                         out.paper_episodes[(k, scheme)] = ep

@@ -105,6 +105,12 @@ class World:
         return True
 
     @property
+    def own_starts(self) -> bool:
+        """The world places her car itself at every reset (a simulator's own task: each seed its start and its
+        cars); the start :meth:`reset` is given is not used, and evaluation drives ``--episodes`` seeds instead."""
+        return False
+
+    @property
     def static(self) -> bool:
         """No other car ever drives here: one plan serves every step of every drive (Alg. 4 on a still road)."""
         return not self.road.has_traffic

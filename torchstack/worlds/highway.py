@@ -21,7 +21,7 @@ import dataclasses
 import gymnasium
 
 from ..config import Config
-from ..drive.envs import HIGHWAY_ID
+from ..drive.envs import HIGHWAY_ID, TASK_IDS
 from ..drive.envs.highway import highway_config
 from ..drive.planning.starts import SCHEMES
 from ..game.layouts import ObservedRoad, Road
@@ -39,9 +39,14 @@ class HighwayWorld(World):
     def __init__(self, config: Config, device="cpu"):
         super().__init__()
         self.config = highway_config(config)
+        hw = self.config.highway
+        self.task = None if hw.task == "scenario" else hw.task
+        if self.task is not None:  # highway-env's own road, cars and resets: the config must be that road
+            from ..drive.envs.highway_tasks import check_task_road
+            check_task_road(self.task, self.config.scenario, hw.cell_m)
         self.tables = build_tables(dataclasses.replace(self.config.scenario, traffic=())).to(device)
         static = Road(self.tables)
-        cars = bool(self.config.scenario.traffic) or self.config.highway.traffic == "idm"
+        cars = bool(self.config.scenario.traffic) or hw.traffic == "idm" or self.task is not None
         self.road = ObservedRoad(self.tables, terms=static.terms) if cars else static
         self.env, self.observed, self.autopilot = None, (), False
         self._key = 0
@@ -50,6 +55,10 @@ class HighwayWorld(World):
     def key(self) -> int:
         return self._key if isinstance(self.road, ObservedRoad) else self.step_index
 
+    @property
+    def own_starts(self) -> bool:
+        return self.task is not None
+
     def vehicles(self) -> tuple:
         return self.observed
 
@@ -57,13 +66,11 @@ class HighwayWorld(World):
               limit: int | None = None) -> int:
         self.close()
         self.autopilot = autopilot
-        self._begin(start)
-        self.env = gymnasium.make(HIGHWAY_ID, config=self.config, start=state_of(self.tables.config, start),
-                                  max_steps=limit or self.config.step_limit, idm_ego=autopilot,
-                                  render_mode="rgb_array" if frames else None)
+        self.env = gymnasium.make(TASK_IDS.get(self.task, HIGHWAY_ID), config=self.config,
+                                  start=state_of(self.tables.config, start), max_steps=limit or self.config.step_limit,
+                                  idm_ego=autopilot, render_mode="rgb_array" if frames else None)
         _, info = self.env.reset(seed=seed)
-        self.x = state_index(self.tables.config, info["state"])
-        self.trail = [self.x]
+        self._begin(state_index(self.tables.config, info["state"]))  # a task's start is highway-env's
         self._reached = bool(info["reached"])
         self._observe(info)
         return self.x

@@ -14,6 +14,8 @@ from .responses import DRIVERS, RESPONSES, as_config, check_policy, keep_policy,
 from .vector import AssistiveDrivingVectorEnv
 
 HIGHWAY_ID = "torchstack/Highway-v0"
+TASK_IDS = {"exit": "torchstack/HighwayExit-v0", "merge": "torchstack/HighwayMerge-v0"}
+"""highway-env's own tasks with her car and both players' actions (:mod:`torchstack.drive.envs.highway_tasks`)."""
 
 if ENV_ID not in gymnasium.registry:
     gymnasium.register(id=ENV_ID, entry_point="torchstack.drive.envs.assistive:AssistiveDrivingEnv",
@@ -21,6 +23,10 @@ if ENV_ID not in gymnasium.registry:
                        disable_env_checker=False)
 if HIGHWAY_ID not in gymnasium.registry:
     gymnasium.register(id=HIGHWAY_ID, entry_point="torchstack.drive.envs.highway:TorchstackHighwayEnv")
+for _task, _id in TASK_IDS.items():
+    if _id not in gymnasium.registry:
+        gymnasium.register(id=_id, entry_point=f"torchstack.drive.envs.highway_tasks:{_task.capitalize()}TaskEnv")
 
-__all__ = ["ENV_ID", "HIGHWAY_ID", "AssistiveDrivingEnv", "AssistiveDrivingVectorEnv", "StackelbergAssistant",
-           "adaptation_rows", "DRIVERS", "RESPONSES", "as_config", "check_policy", "keep_policy", "response_table"]
+__all__ = ["ENV_ID", "HIGHWAY_ID", "TASK_IDS", "AssistiveDrivingEnv", "AssistiveDrivingVectorEnv",
+           "StackelbergAssistant", "adaptation_rows", "DRIVERS", "RESPONSES", "as_config", "check_policy",
+           "keep_policy", "response_table"]

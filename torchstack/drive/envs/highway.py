@@ -93,6 +93,16 @@ class GridVehicle(ControlledVehicle):
         self.ref_x += self.ref_speed * dt
 
 
+def on_lanes(scenario, p: int, p2: int, y: int, y2: int) -> int:
+    """The target lane of a move from [p, y] to [p2, y2] on the lanes that exist (the game's rule,
+    :func:`~torchstack.game.lanes.onto_lanes`): a change into a lane that has not begun by p2, or has ended
+    before p, falls back one lane at a time toward y."""
+    extents = scenario.lane_extents
+    while extents and y2 != y and (p2 < extents[y2][0] or extents[y2][1] < p):
+        y2 -= 1 if y2 > y else -1
+    return y2
+
+
 def _resize(obj, length: float) -> None:
     obj.LENGTH = length
     obj.diagonal = float(np.sqrt(length ** 2 + obj.WIDTH ** 2))
@@ -115,7 +125,9 @@ class CombinedAction(ActionType):
         sc = env.scenario
         y = env.game_lane(ego.target_lane_index[2])
         y2, v2 = combined_targets(sc, y, ego.speed_index, a, b)
-        ego.target_lane_index = (ego.target_lane_index[0], ego.target_lane_index[1], env.highway_lane(y2))
+        p = env.abstract()[0][0]
+        y2 = on_lanes(sc, p, p + v2, y, y2)
+        ego.target_lane_index = env.lane_of(ego, y2)
         ego.speed_index = v2
         ego.target_speed = ego.ref_speed = v2 * env.cell_m
         ego.ref_x = (env.abstract()[0][0] + 0.5) * env.cell_m  # from the centre of the cell it is in
@@ -126,6 +138,10 @@ class TorchstackHighwayEnv(AbstractEnv):
     :class:`~torchstack.config.Config` (or a ScenarioConfig, a config file path, None); ``start``: the
     ego's [p, y, v]; ``max_steps``: default the config's step limit."""
 
+    task: str | None = None
+    """The highway-env task whose road and cars this env drives (:mod:`~torchstack.drive.envs.highway_tasks`);
+    None: the road the scenario makes."""
+
     def __init__(self, config=None, start=(0, 0, 0), max_steps: int | None = None, render_mode: str | None = None,
                  idm_ego: bool = False):
         from .responses import as_config
@@ -134,7 +150,7 @@ class TorchstackHighwayEnv(AbstractEnv):
         (``step(None)``): the baseline a highway-env user would compare with."""
         self.ts_config: Config = as_config(config)
         self.scenario = self.ts_config.scenario
-        if self.scenario.lane_extents:
+        if self.scenario.lane_extents and self.task is None:
             raise ConfigError("lane_extents: --sim highway builds every lane over the whole road (lanes over a stretch "
                               "are the grid's for now)")
         self._goal = goal_mask(self.scenario, all_states(self.scenario)).tolist()
@@ -160,6 +176,20 @@ class TorchstackHighwayEnv(AbstractEnv):
     def game_lane(self, lane: int) -> int:
         return self.scenario.lanes - 1 - int(lane)
 
+    def lane_of(self, vehicle, y: int) -> tuple:
+        """highway-env's index of game lane ``y`` for ``vehicle``: on the road it drives on where that road has the
+        lane, else on the next straight road that has it (a lane that begins ahead: an exit lane); on the
+        scenario's road, one road with every lane."""
+        lane = self.highway_lane(y)
+        net = self.road.network
+        _from, _to, _ = vehicle.lane_index
+        roads = [(_from, _to)] + [(_to, nxt) for nxt in net.graph.get(_to, {})
+                                  if isinstance(net.graph[_to][nxt][0], StraightLane)]
+        for a, b in roads:
+            if lane < len(net.graph[a][b]):
+                return a, b, lane
+        return vehicle.target_lane_index
+
     def cell_centre(self, p: int, y: int) -> np.ndarray:
         return np.array([(p + 0.5) * self.cell_m, self.highway_lane(y) * LANE_WIDTH], dtype=np.float64)
 
@@ -182,19 +212,8 @@ class TorchstackHighwayEnv(AbstractEnv):
             goal = Landmark(self.road, self.cell_centre(gp, gy))
             _resize(goal, self.cell_m)
             self.road.objects.append(goal)
-        p, y, v = self.start
-        if self.idm_ego:
-            ego = IDMVehicle(self.road, self.cell_centre(p, y), speed=v * self.cell_m,
-                             target_lane_index=("0", "1", self.highway_lane(y)),
-                             target_speed=(sc.velocities - 1) * self.cell_m)
-            _resize(ego, hw.vehicle_length)
-        else:
-            ego = GridVehicle(self.road, self.cell_centre(p, y), speed=v * self.cell_m,
-                              target_lane_index=("0", "1", self.highway_lane(y)), target_speed=v * self.cell_m,
-                              tau_acc=hw.tau_acc, length=hw.vehicle_length)
-            ego.speed_index = v
-        self.controlled_vehicles = [ego]
-        self.road.vehicles.append(ego)
+        self.place_ego(self.start, ("0", "1", self.highway_lane(self.start[1])))
+        p, y = self.start[:2]
         if hw.traffic == "idm":  # highway-env's own cars, placed as it places them
             blocked = {tuple(o) for o in sc.obstacles} | set(sc.goal_cells()) | {(p, y)}
             for _ in range(hw.idm_count):
@@ -209,6 +228,25 @@ class TorchstackHighwayEnv(AbstractEnv):
             car = Vehicle(self.road, self.cell_centre(q, yj), speed=vj * self.cell_m)
             _resize(car, hw.vehicle_length)
             self.road.vehicles.append(car)
+
+    def place_ego(self, state: tuple, lane_index: tuple) -> None:
+        """Her car at the centre of cell [p, y] of ``state`` [p, y, v] on highway-env's lane ``lane_index``, at
+        speed v: the game's :class:`GridVehicle`, or highway-env's IDM car (``idm_ego``, its desired speed the
+        top one); the controlled vehicle."""
+        hw, sc = self.ts_config.highway, self.scenario
+        p, y, v = state
+        lane = self.road.network.get_lane(lane_index)
+        position = lane.position(lane.local_coordinates(np.array([(p + 0.5) * self.cell_m, 0.0]))[0], 0.0)
+        if self.idm_ego:
+            ego = IDMVehicle(self.road, position, speed=v * self.cell_m, target_lane_index=lane_index,
+                             target_speed=(sc.velocities - 1) * self.cell_m)
+            _resize(ego, hw.vehicle_length)
+        else:
+            ego = GridVehicle(self.road, position, speed=v * self.cell_m, target_lane_index=lane_index,
+                              target_speed=v * self.cell_m, tau_acc=hw.tau_acc, length=hw.vehicle_length)
+            ego.speed_index = v
+        self.controlled_vehicles = [ego]
+        self.road.vehicles.append(ego)
 
     def abstract(self) -> tuple:
         """``(state [p, y, v], traffic ((p, y, v), ...))``: the game state of the ego and every other car
