@@ -85,10 +85,13 @@ def test_vehicles_drive_at_their_speed_and_leave_the_road():
 
 @pytest.mark.parametrize("k,rule", [(0, "paper"), (2, "paper"), (4, "paper"), (0, "swept"), (3, "swept")])
 def test_collisions_are_spec_14s_rule_by_brute_force(k, rule):
-    sc = scenario(traffic=TRAFFIC + ((3, 1, 0),), lane_change=rule)
-    t = build_tables(dataclasses.replace(sc, traffic=()))
+    assert_brute_force(scenario(traffic=TRAFFIC + ((3, 1, 0),), lane_change=rule), k)
+
+
+def assert_brute_force(sc, k):
+    """:func:`collisions` at step ``k`` is :func:`brute_collision` at every (x, a, b), and some move collides."""
     hit = collisions(sc, k)
-    for s in range(t.num_states):
+    for s in range(sc.num_states):
         x = state_of(sc, s)
         for a in range(6):
             for b in range(6):
@@ -373,10 +376,4 @@ def test_collisions_on_a_long_road_check_each_vehicle_near_it_only_and_miss_none
     sc = dataclasses.replace(ScenarioConfig(), positions=40, velocities=4, obstacles=((5, 2), (24, 1)),
                              goal=(39, 0, 0), traffic=traffic, lane_change=rule)
     for k in (0, 2):
-        hit = collisions(sc, k)
-        for s in range(sc.num_states):
-            x = state_of(sc, s)
-            for a in range(6):
-                for b in range(6):
-                    assert bool(hit[s, a, b]) == brute_collision(sc, x, a, b, k), (x, a, b, k)
-        assert hit.any()
+        assert_brute_force(sc, k)
