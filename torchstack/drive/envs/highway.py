@@ -159,12 +159,15 @@ class TorchstackHighwayEnv(AbstractEnv):
         self.start = tuple(int(v) for v in start)
         state_index(self.scenario, self.start)  # on the road, or a one-line error
         self.max_steps = self.ts_config.step_limit if max_steps is None else int(max_steps)
+        # the view follows the ego: twice the road's length and width, so that all of it is in view; on a task's long
+        # road the 300 m around her car (4 pixels a metre), a third of them behind her
         length = self.scenario.positions * self.cell_m
+        scaling = 4.0 if self.task is not None else 1200 / (2 * length + 20)
         super().__init__(config={
             "simulation_frequency": hw.simulation_frequency, "policy_frequency": 1,
-            # the view follows the ego: twice the road's length and width, so that all of it is in view
-            "screen_width": 1200, "screen_height": int(2 * 4.0 * self.scenario.lanes * 1200 / (2 * length + 20)) + 40,
-            "scaling": 1200 / (2 * length + 20), "centering_position": [0.5, 0.5],
+            "screen_width": 1200,
+            "screen_height": int(2 * 4.0 * (self.scenario.lanes + (self.task is not None)) * scaling) + 40,
+            "scaling": scaling, "centering_position": [0.33 if self.task is not None else 0.5, 0.5],
             "observation": {"type": "Kinematics", "vehicles_count": 1 + max(len(self.scenario.traffic), hw.idm_count),
                             "absolute": True, "normalize": False},
         }, render_mode=render_mode)
