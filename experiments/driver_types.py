@@ -6,14 +6,15 @@ import os
 import numpy as np
 
 
-def write_driver_types(root: str, name: str, header: str, drivers, utility) -> None:
+def write_driver_types(root: str, name: str, header: str, drivers, utility, dtype: str = "float64") -> None:
     """``drivers``: ``(kind, type name, start)`` each; ``utility(kind)``: its stage utility (a tensor). Writes
-    ``root/configs/name/KIND.npy`` for each and ``root/configs/name.toml`` (``header``, then the driver types)."""
+    ``root/configs/name/KIND.npy`` for each (as ``dtype``) and ``root/configs/name.toml`` (``header``, then the driver
+    types)."""
     folder = os.path.join(root, "configs", name)
     os.makedirs(folder, exist_ok=True)
     lines = [header]
     for kind, type_name, start in drivers:
-        table = utility(kind).numpy()
+        table = utility(kind).numpy().astype(dtype)
         path = os.path.join(folder, f"{kind}.npy")
         np.save(path, table)
         lines.append(f'\n[[driver_types]]\nname = "{type_name}"\nutility = "{name}/{kind}.npy"\n'

@@ -11,8 +11,15 @@
 
 Every command then takes them as drivers given by their own utility (SPEC 11): trees, meta-learning,
 adaptation, and ``evaluate.py --sim highway``. Needs the optional extra ``pip install -e '.[highway]'``.
+
+``--task merge`` writes the same five drivers on merge-v0's road instead (``configs/merge.toml``'s road, cars and
+resets, issue 43 item 5): ``configs/merge_drivers/*.npy`` (float32) and ``configs/merge_drivers.toml``. Their desired
+speeds scale with the road's top speed (30 m/s there: three times the paper road's), and none of them knows the
+ramp ends: IDM brakes for its obstacle as for a car ahead, MOBIL changes lanes where it gains.
 """
+import argparse
 import os
+import re
 import sys
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
@@ -40,9 +47,35 @@ type_probs = [0.2, 0.2, 0.2, 0.2, 0.2]
 """
 
 
-def main():
-    config = load_config(None, ["lane_change=swept"])
-    write_driver_types(ROOT, "highway_drivers", HEADER, DRIVERS, lambda kind: highway_utility(config, kind))
+TASK_HEADER = """# highway-env's drivers on merge-v0's road (issue 43 item 5; docs/highway.md), written by
+#   python experiments/make_highway_drivers.py --task merge
+# configs/merge.toml's road, cars and resets (highway.task = "merge"); each driver's stage utility g^F(x, a, b)
+# [S, 6, 6] (the file named by `utility`, float32) comes from highway-env's own behaviour models, their desired
+# speeds three times the paper road's (the top speed is 30 m/s): IDM's acceleration in her lane (its obstacle at the
+# ramp's end is a car ahead to brake for) and MOBIL's lane-change incentive. None of them knows the ramp ends.
+type_probs = [0.2, 0.2, 0.2, 0.2, 0.2]
+"""
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", choices=("merge",), help="the drivers on this highway-env task's road instead")
+    args = p.parse_args(argv)
+    if args.task is None:
+        config = load_config(None, ["lane_change=swept"])
+        write_driver_types(ROOT, "highway_drivers", HEADER, DRIVERS, lambda kind: highway_utility(config, kind))
+        return
+    path = os.path.join(ROOT, "configs", f"{args.task}.toml")
+    config = load_config(path)
+    with open(path) as f:  # the task's road keys and tables, without its comment and its driver types
+        road = f.read().split("[[driver_types]]")[0]
+    road = "\n".join(line for line in road.splitlines() if not line.startswith("#")).strip() + "\n"
+    start = list(config.scenario.driver_types[0].start)
+    scale = (config.scenario.velocities - 1) * config.highway.cell_m / 10.0  # the desired speeds (highway_drivers)
+    drivers = [(kind, re.sub(r"(\d+) m/s(?!\^)", lambda m: f"{int(m.group(1)) * scale:g} m/s", name), start)
+               for kind, name, _ in DRIVERS]
+    write_driver_types(ROOT, f"{args.task}_drivers", TASK_HEADER + road, drivers,
+                       lambda kind: highway_utility(config, kind), dtype="float32")
 
 
 if __name__ == "__main__":

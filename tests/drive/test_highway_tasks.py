@@ -161,3 +161,40 @@ def test_evaluate_and_adapt_drive_highway_envs_own_task(tmp_path):
                 ["evaluate.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--task", "exit"]):
         r = run(*cmd, "--data-dir", tmp_path / "data", "--out", tmp_path / "bad")
         assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+
+
+def test_highway_envs_drivers_on_the_merge_road_choose_as_mobil_and_idm_do():
+    """configs/merge_drivers.toml: highway-env's IDM/MOBIL driver on merge-v0's road. At the leader's keep, among keep,
+    left and right her best answer is MOBIL's own decision (on the ramp: merge; its lanes where they exist), among
+    keep, accelerate and decelerate the speed nearest IDM's (its obstacle at the ramp's end braked for as a car
+    ahead), at states where none of those moves crashes; a change toward the ramp's lane where it does not exist
+    scores as keeping her lane; the shipped table is the one the script makes."""
+    import numpy as np
+    import torch
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    from torchstack.drive.envs.highway_drivers import highway_utility, mobil_decision
+    cfg = load_config("configs/merge_drivers.toml")
+    sc = cfg.scenario
+    t = build_tables(sc)
+    g = highway_utility(cfg, "idm")
+    assert torch.allclose(t.driver_reward[0], g, atol=1e-5)  # the shipped float32 table
+    top, checked, merges = sc.velocities - 1, 0, 0
+    for p, y, v in [(p, 0, v) for p in range(38, 50, 2) for v in (1, 3, 5)] + [(p, y, v) for p in (20, 45, 60)
+                                                                            for y in (1, 2) for v in (2, 4)]:
+        s = state_index(sc, (p, y, v))
+        if any(int(t.next_state[s, 0, b]) in t.crash_states for b in range(5)):
+            continue
+        lanes, acc = mobil_decision(cfg, "idm", (p, y, v))
+        row = g[s, 0]
+        lane_b = max((0, 3, 4), key=lambda b: float(row[b]))
+        assert ({0: y, 3: y + 1, 4: y - 1}[lane_b] in lanes) if lanes else lane_b == 0, (p, y, v, lanes)
+        merges += y == 0 and lane_b == 3
+        speed_b = max((0, 1, 2), key=lambda b: float(row[b]))
+        want = float(np.clip(acc, -IDMVehicle.ACC_MAX, IDMVehicle.ACC_MAX)) / cfg.highway.cell_m
+        levels = {0: v, 1: min(v + 1, top), 2: max(v - 1, 0)}
+        assert abs(levels[speed_b] - v - want) <= min(abs(levels[b] - v - want) for b in (0, 1, 2)) + 1e-9
+        checked += 1
+    assert checked >= 15 and merges > 0
+    s = state_index(sc, (20, 1, 3))  # no ramp lane at 20: right keeps her lane, so it scores as keep
+    assert float(g[s, 0, RIGHT]) == pytest.approx(float(g[s, 0, KEEP]))

@@ -193,6 +193,18 @@ class TorchstackHighwayEnv(AbstractEnv):
                 return a, b, lane
         return vehicle.target_lane_index
 
+    def lane_at(self, p: int, y: int) -> tuple | None:
+        """highway-env's index of the straight lane that is game lane ``y`` at cell ``p``'s centre, None where there is
+        none (a lane over a stretch, outside it)."""
+        lane, x = self.highway_lane(y), (p + 0.5) * self.cell_m
+        for a, tos in self.road.network.graph.items():
+            for b, lanes in tos.items():
+                if lane < len(lanes) and isinstance(lanes[lane], StraightLane) \
+                        and lanes[lane].start[0] <= x < lanes[lane].end[0] \
+                        and abs(lanes[lane].start[1] - lane * LANE_WIDTH) < 1e-6:
+                    return a, b, lane
+        return None
+
     def cell_centre(self, p: int, y: int) -> np.ndarray:
         return np.array([(p + 0.5) * self.cell_m, self.highway_lane(y) * LANE_WIDTH], dtype=np.float64)
 

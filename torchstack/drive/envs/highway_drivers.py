@@ -46,21 +46,30 @@ gain), and highway-env's aggressive and defensive presets (linear acceleration m
 
 
 def _her_car(env, kind: str, p: int, y: int, v: int):
+    """Her car of model ``kind`` at cell [p, y] at speed v; its desired speed scaled by the road's top speed over
+    the paper road's 10 m/s (so on the paper's road as :data:`HIGHWAY_DRIVERS` says; on a task's road at 0-30 m/s
+    three times it)."""
     cls, params = HIGHWAY_DRIVERS[kind]
     params = dict(params)
-    desired = params.pop("desired_speed", 10.0)
-    car = cls(env.road, env.cell_centre(p, y), speed=v * env.cell_m,
-              target_lane_index=("0", "1", env.highway_lane(y)), target_speed=desired)
+    top = (env.scenario.velocities - 1) * env.cell_m
+    desired = params.pop("desired_speed", 10.0) * top / 10.0
+    car = cls(env.road, env.cell_centre(p, y), speed=v * env.cell_m, target_lane_index=env.lane_at(p, y),
+              target_speed=desired)
     for name, value in params.items():
         setattr(car, name, value)
     return car
 
 
 def lane_accelerations(env, car) -> dict:
-    """``{y': a}``: her model's acceleration (m/s^2) with her in lane y' at her position, for every lane."""
+    """``{y': a}``: her model's acceleration (m/s^2) with her in lane y' at her position, for every lane there at
+    her cell (a lane over a stretch outside it has none)."""
     out = {}
+    p = int(car.position[0] // env.cell_m)
     for y2 in range(env.scenario.lanes):
-        front, rear = env.road.neighbour_vehicles(car, ("0", "1", env.highway_lane(y2)))
+        lane = env.lane_at(p, y2)
+        if lane is None:
+            continue
+        front, rear = env.road.neighbour_vehicles(car, lane)
         out[y2] = float(car.acceleration(ego_vehicle=car, front_vehicle=front, rear_vehicle=rear))
     return out
 
@@ -70,20 +79,20 @@ def highway_utility(config: Config, kind: str, crash: float = 10.0) -> torch.Ten
     on ``config``'s road (module docstring), under the game's dynamics of ``config.scenario``."""
     sc = dataclasses.replace(config.scenario, traffic=())
     tables = build_tables(sc)
-    env = TorchstackHighwayEnv(dataclasses.replace(config, scenario=sc))
-    env.reset(seed=0)
-    env.road.vehicles = []  # her car alone, with the obstacles
+    env = _scene(dataclasses.replace(config, scenario=sc))  # her car alone, with the obstacles
     a_c = IDMVehicle.COMFORT_ACC_MAX
 
     def wish(s, p, y, v):  # IDM's acceleration in each lane of her car at x, MOBIL's incentive for a change
         car = _her_car(env, kind, p, y, v)
         acc = lane_accelerations(env, car)
         gain, a_max = float(car.LANE_CHANGE_MIN_ACC_GAIN), float(car.ACC_MAX)
+        if y not in acc:  # her cell is off the road (a lane over a stretch, outside it): no state she reaches
+            acc = {y: 0.0}
         want = min(max(acc[y], -a_max), a_max)  # what her car would do (highway-env clips IDM's command)
 
         def u(y2, v2):
             speed = -(((v2 - v) * env.cell_m - want) / a_c) ** 2
-            if y2 == y:
+            if y2 == y or y2 not in acc:  # no lane there: the game's move keeps hers (on_lanes)
                 return speed
             return speed + min(max(acc[y2] - acc[y] - gain, -a_max), a_max) / a_c  # MOBIL's incentive, bounded
         return u
@@ -92,17 +101,28 @@ def highway_utility(config: Config, kind: str, crash: float = 10.0) -> torch.Ten
     return g
 
 
+def _scene(config: Config, start=(0, 0, 0)):
+    """The road of ``config`` in highway-env (a task's road where ``highway.task`` names one), reset, with no car."""
+    if config.highway.task == "scenario":
+        env = TorchstackHighwayEnv(config, start=start)
+    else:
+        from .highway_tasks import TASK_ENVS
+        env = TASK_ENVS[config.highway.task](config)
+    env.reset(seed=0)
+    env.road.vehicles = []
+    return env
+
+
 def mobil_decision(config: Config, kind: str, state: tuple):
     """highway-env's own decision for her at ``state`` [p, y, v] on the road alone: ``(lanes MOBIL would
     change to, her IDM acceleration in her lane)`` (``IDMVehicle.mobil``, ``acceleration``)."""
     sc = dataclasses.replace(config.scenario, traffic=())
-    env = TorchstackHighwayEnv(dataclasses.replace(config, scenario=sc), start=state)
-    env.reset(seed=0)
-    env.road.vehicles = []
+    env = _scene(dataclasses.replace(config, scenario=sc), start=state)
     p, y, v = state
     car = _her_car(env, kind, p, y, v)
     env.road.vehicles.append(car)
-    lanes = [y2 for y2 in (y - 1, y + 1) if 0 <= y2 < sc.lanes and car.mobil(("0", "1", env.highway_lane(y2)))]
+    lanes = [y2 for y2 in (y - 1, y + 1) if 0 <= y2 < sc.lanes and env.lane_at(p, y2) is not None
+             and car.mobil(env.lane_at(p, y2))]
     acc = float(car.acceleration(ego_vehicle=car, front_vehicle=env.road.neighbour_vehicles(car)[0]))
     env.close()
     return lanes, acc
