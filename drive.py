@@ -32,6 +32,10 @@ from torchstack.cli import (
 )
 
 
+REALTIME_PERIOD_S = 1.0
+"""A game step is one second (highway-env's policy period, SPEC 15; SUMO's game step): --realtime's period."""
+
+
 def parse_args(argv=None):
     p = Parser(prog="drive.py", description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", required=True, help="meta checkpoint written by train.py")
@@ -48,6 +52,10 @@ def parse_args(argv=None):
     p.add_argument("--step-time", type=float, metavar="S", help="a step waits S seconds for her key, then she plays "
                                                                 "keep (default: it waits); with --keys in a window, "
                                                                 "each scripted key is played after S seconds")
+    p.add_argument("--realtime", action="store_true",
+                   help="a step every game step's second (highway-env's policy period) with her last key in it, keep "
+                        "if none, whether she pressed or not; the next plan is made within the period (the steps "
+                        "whose plan took longer are counted)")
     p.add_argument("--headless", action="store_true", help="with --keys: no window, even where there is a display")
     add_world_arg(p, "where the car drives (among a simulator's cars without --record and --profile)")
     p.add_argument("--seed", type=int, help="seed of the announcements' random parts (default: the scenario's)")
@@ -71,6 +79,8 @@ def main(argv=None):
 
     if args.step_time is not None and not args.step_time > 0:
         raise UsageError(f"--step-time {args.step_time}: expected a number of seconds > 0")
+    if args.realtime and args.step_time is not None:
+        raise UsageError("--realtime steps every second: it does not go with --step-time")
     if args.seed is not None and args.seed < 0:
         raise UsageError(f"--seed {args.seed}: out of range")
     set_threads(args.threads)
@@ -129,7 +139,7 @@ def main(argv=None):
     record = None if rec is None else (rec, lambda r: save_recording(args.record, r))
     try:
         code = run_person_drive(drive, print, keys, window, args.step_time, record, os.path.abspath(args.ckpt),
-                                meta_digest(ck), twin)
+                                meta_digest(ck), twin, realtime=REALTIME_PERIOD_S if args.realtime else None)
         if rec is not None:
             print(f"recording: {args.record} ({len(rec.drives)} drives, {len(rec)} rows)")
     finally:

@@ -491,6 +491,13 @@ def test_her_keys_in_the_window_under_xvfb(xvfb, setting, monkeypatch):
         press(pygame.K_ESCAPE)
         assert window.wait_key(2) == ("quit", None)
         assert window.screen.get_size() == (960, 56 + 3 * 64 + 34 + 310)
+        # a real-time step (drive.py --realtime): her last key before the period ends, keep if none
+        t0 = time.monotonic()
+        press(pygame.K_UP, pygame.K_a, pygame.K_LEFT)
+        assert window.latest_key(t0 + 0.3) == ("key", LEFT) and time.monotonic() >= t0 + 0.3
+        assert window.latest_key(time.monotonic() + 0.05) == ("timeout", KEEP)
+        press(pygame.K_UP, pygame.K_ESCAPE)
+        assert window.latest_key(time.monotonic() + 5) == ("quit", None)
     finally:
         window.close()
 

@@ -1,6 +1,7 @@
 """highway-env's own tasks (SPEC 20, issue 43): exit-v0 and merge-v0 read into the game's road, their resets with her
 car, lanes over a stretch as the game has them, highway-env's own success test and crashes against the game's."""
 import dataclasses
+import time
 
 import pytest
 
@@ -156,11 +157,23 @@ def test_evaluate_and_adapt_drive_highway_envs_own_task(tmp_path):
             tmp_path / "vid", "--set", "adapt.iterations=2", "--data-dir", tmp_path / "data", "--out", tmp_path)
     assert r.returncode == 0, r.stderr
     assert "reached goal:" in r.stdout and any(p.stat().st_size > 1000 for p in (tmp_path / "vid").iterdir())
+    (tmp_path / "k.keys").write_text("left\nkeep\nkeep\n")  # drive.py --realtime: a step a second, her keys
+    t0 = time.monotonic()
+    r = run("drive.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--task", "merge", "--realtime", "--keys",
+            tmp_path / "k.keys", "--headless")
+    assert r.returncode == 0, r.stderr
+    line = [x for x in r.stdout.splitlines() if x.startswith("real time: ")]
+    steps = int(line[0].split(" of ")[1].split()[0])
+    assert steps >= 1 and time.monotonic() - t0 >= steps * 1.0 and "a step every 1 s" in line[0]
     for cmd in (["evaluate.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--task", "merge", "--starts", "all"],
                 ["evaluate.py", "--ckpt", tmp_path / "m.pt", "--task", "merge"],
-                ["evaluate.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--task", "exit"]):
-        r = run(*cmd, "--data-dir", tmp_path / "data", "--out", tmp_path / "bad")
+                ["evaluate.py", "--ckpt", tmp_path / "m.pt", "--sim", "highway", "--task", "exit"],
+                ["drive.py", "--ckpt", tmp_path / "m.pt", "--realtime", "--step-time", 1, "--keys", tmp_path / "k.keys",
+                 "--headless"]):
+        out = ["--out", tmp_path / "bad"] if cmd[0] == "evaluate.py" else []
+        r = run(*cmd, "--data-dir", tmp_path / "data", *out)
         assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+        assert ("--starts" in r.stderr or "--task" in r.stderr or "--realtime" in r.stderr), r.stderr
 
 
 def test_highway_envs_drivers_on_the_merge_road_choose_as_mobil_and_idm_do():

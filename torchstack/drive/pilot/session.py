@@ -57,12 +57,15 @@ def engagement_line(model, params, params_meta, sigma=None) -> str | None:
 
 
 def run_person_drive(drive, say, keys=None, window=None, step_time: float | None = None, record=None,
-                     source: str | None = None, meta: str = "", twin: int | None = None) -> int:
+                     source: str | None = None, meta: str = "", twin: int | None = None,
+                     realtime: float | None = None) -> int:
     """A person's drive (a :class:`~torchstack.drive.pilot.person.PersonDrive`) a step at a time: the announcement,
     her key (from ``window``, or the next of ``keys``, a key file's actions), the step, the adaptation, the next
     frame; every row told to ``say`` and kept in ``record`` (``(recording, save)``: a
     :class:`~torchstack.drive.pilot.recording.Recording` and the function that writes it, after every step).
-    Returns the exit status (130 after Ctrl-C, her rows kept)."""
+    ``realtime``: a step every so many seconds from the last, with her last key in it (keep if none), the next
+    plan made within the period (where it takes longer, the step follows at once: counted). Returns the exit
+    status (130 after Ctrl-C, her rows kept)."""
     import time
 
     from ...game.scenario import action_name, state_of
@@ -82,25 +85,38 @@ def run_person_drive(drive, say, keys=None, window=None, step_time: float | None
     say(f"{'step':>4}  {'state [p,y,v]':<14} {'assistant':<11} {'her action':<11} {'explored':<8} coefficients")
     if window is not None:
         window.show(frame())
-    code, latency, used = 0, [], 0
+    code, latency, used, late = 0, [], 0, 0
+    period_end = None if realtime is None else time.monotonic() + realtime
     try:
         while not drive.over:
             turn = drive.turn()
+            if period_end is not None:
+                late += time.monotonic() > period_end  # the plan took longer than the period
             if keys is not None:
                 if used == len(keys):
                     drive.stop("script")
                     break
-                if window is not None and not window.pause(step_time or 0.0):
+                wait = (step_time or 0.0) if period_end is None else max(0.0, period_end - time.monotonic())
+                if window is None and period_end is not None:
+                    time.sleep(wait)  # a real-time step without a window: the period still runs
+                elif window is not None and not window.pause(wait):
                     drive.stop("quit")
                     break
                 kind, b = "key", keys[used]
                 used += 1
+            elif period_end is not None:
+                kind, b = window.latest_key(period_end)
+                if kind == "quit":
+                    drive.stop("quit")
+                    break
             else:
                 kind, b = window.wait_key(step_time)
                 if kind == "quit":
                     drive.stop("quit")
                     break
             t0 = time.perf_counter()
+            if period_end is not None:
+                period_end = max(period_end, time.monotonic()) + realtime  # the next step's period starts now
             row = drive.answer(b, timed_out=kind == "timeout")
             shown = frame()  # the next announcement is planned here
             if window is not None:
@@ -131,6 +147,8 @@ def run_person_drive(drive, say, keys=None, window=None, step_time: float | None
     if latency:
         ms = sorted(1000 * t for t in latency)
         say(f"key to next frame: median {ms[len(ms) // 2]:.0f} ms, slowest {ms[-1]:.0f} ms over {len(ms)} steps")
+    if realtime is not None:
+        say(f"real time: a step every {realtime:g} s; {late} of {ep.steps} steps' plans took longer than the period")
     if window is not None and code == 0:
         window.show(frame())
         if keys is None:

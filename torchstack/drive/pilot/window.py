@@ -295,6 +295,23 @@ class Window:
                 if a is not None or any_key:
                     return "key", a
 
+    def latest_key(self, until: float):
+        """Her last key before the monotonic time ``until`` (a real-time step: the period runs out whatever she
+        does): ``("key", action)``, ``("timeout", keep)`` where she pressed none, or ``("quit", None)`` at once."""
+        pygame, got = self.pygame, None
+        while True:
+            left = until - time.monotonic()
+            if left <= 0:
+                return ("key", got) if got is not None else ("timeout", KEEP)
+            ev = pygame.event.wait(max(1, min(100, int(left * 1000))))
+            if ev.type == pygame.QUIT:
+                return "quit", None
+            if ev.type == pygame.KEYDOWN:
+                name = pygame.key.name(ev.key)
+                if name in QUIT_KEYS:
+                    return "quit", None
+                got = action_of_key(name) if action_of_key(name) is not None else got
+
     def pause(self, seconds: float) -> bool:
         """Keep the window alive for ``seconds`` (a scripted step); False if she closed it."""
         end = time.monotonic() + seconds
