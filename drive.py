@@ -31,7 +31,6 @@ from torchstack.cli import (
     writable_file,
 )
 
-
 REALTIME_PERIOD_S = 1.0
 """A game step is one second (highway-env's policy period, SPEC 15; SUMO's game step): --realtime's period."""
 
