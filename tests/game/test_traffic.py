@@ -377,3 +377,26 @@ def test_collisions_on_a_long_road_check_each_vehicle_near_it_only_and_miss_none
                              goal=(39, 0, 0), traffic=traffic, lane_change=rule)
     for k in (0, 2):
         assert_brute_force(sc, k)
+
+
+def test_a_simulators_road_keeps_the_latest_observations_tables_only_and_makes_them_again_alike():
+    """An ObservedRoad (a simulator's cars, each observation its own key) keeps her per-stage utilities and the
+    keep-viable sets of its latest observations only (a study of thousands of drives kept every one), and one asked
+    for again is made again equal; its stage tables are all kept; a still road's keys are never let go."""
+    from torchstack.game.layouts import KEPT_OBSERVATIONS, ObservedRoad, Road
+    tables = build_tables(ScenarioConfig())
+    road = ObservedRoad(tables)
+    keys = [road.observe([(q % 8, q % 3, 1)]) for q in range(KEPT_OBSERVATIONS + 4)]
+    first = [t.clone() for t in road.her_utility(2, keys[0])]
+    viable = road.viable(keys[0]).clone()
+    for k in keys:
+        road.her_utility(2, k)
+        road.viable(k)
+    assert len(road._hers) == KEPT_OBSERVATIONS and len(road._viable) == KEPT_OBSERVATIONS
+    assert (2, keys[0]) not in road._hers and road.observations == len(keys)
+    assert all(torch.equal(a, b) for a, b in zip(first, road.her_utility(2, keys[0])))
+    assert torch.equal(viable, road.viable(keys[0]))
+    grid = Road(build_tables(scenario()))
+    for k in range(KEPT_OBSERVATIONS + 4):
+        grid.her_utility(0, k)
+    assert len(grid._hers) == KEPT_OBSERVATIONS + 4

@@ -30,6 +30,11 @@ def driver_coefficients(tables: Tables, k: int) -> torch.Tensor:
         else leader_coefficients(tables)
 
 
+KEPT_OBSERVATIONS = 16
+"""How many of a simulator's observations' per-key tables (her per-stage utilities, the keep-viable sets) a road
+keeps made (:meth:`Road._kept`); each observation's stage tables are kept (her rows are answered under them)."""
+
+
 @dataclass
 class Road:
     """One layout's tables, with its traffic's stage tables cached per episode step (the layout of step
@@ -125,10 +130,8 @@ class Road:
 
     def her_utility(self, k: int, step: int):
         """Driver ``k``'s (0-based) own per-stage utilities for a plan made at ``step`` (kept)."""
-        if (k, step) not in self._hers:
-            self._hers[(k, step)] = self.utility(self.tables.driver_reward[k], driver_coefficients(self.tables, k),
-                                                 step)
-        return self._hers[(k, step)]
+        return self._kept(self._hers, (k, step), lambda: self.utility(self.tables.driver_reward[k],
+                                                                       driver_coefficients(self.tables, k), step))
 
     def her_stage_utility(self, k: int, step: int) -> torch.Tensor:
         """``[S, mL, mF]`` driver ``k``'s (0-based) utility of the move now, for a plan made at ``step`` (its stage 0:
@@ -145,10 +148,19 @@ class Road:
     def leader_utility(self, step: int):
         """The data-collection leader's per-stage utilities (g^L among the vehicles) at ``step`` (kept: every
         meta iteration asks for them)."""
-        if ("leader", step) not in self._hers:
-            self._hers[("leader", step)] = self.utility(self.tables.leader_reward, leader_coefficients(self.tables),
-                                                        step)
-        return self._hers[("leader", step)]
+        return self._kept(self._hers, ("leader", step), lambda: self.utility(self.tables.leader_reward,
+                                                                              leader_coefficients(self.tables), step))
+
+    def _kept(self, cache: dict, key, make):
+        """``cache[key]``, made by ``make()`` the first time. Where each key is one observation's
+        (:attr:`steps_shared` False: a simulator's cars), only the :data:`KEPT_OBSERVATIONS` latest are kept (made
+        again if asked for later): a study of thousands of drives kept every one, 16 GB on merge-v0's road."""
+        if key in cache:
+            return cache[key]
+        cache[key] = value = make()
+        while not self.steps_shared and len(cache) > KEPT_OBSERVATIONS:
+            cache.pop(next(iter(cache)))
+        return value
 
 
 @dataclass
@@ -196,10 +208,9 @@ class ObservedRoad(Road):
 
     def keep_viable(self, step: int) -> KeepViable:
         """The keep-viable sets among the cars of observation ``step``, predicted from there (made once a key)."""
-        if step not in self._viable:
-            t = self.tables
-            self._viable[step] = keep_viable(self._configs[step], t.next_state, arrival_goal=t.arrival_goal)
-        return self._viable[step]
+        t = self.tables
+        return self._kept(self._viable, step,
+                          lambda: keep_viable(self._configs[step], t.next_state, arrival_goal=t.arrival_goal))
 
     def _first(self, step: int) -> int:
         return 0  # an observation's cars are where it saw them at step 0 of their prediction
