@@ -30,9 +30,11 @@ class Parser(argparse.ArgumentParser):
         """The arguments; ``--task NAME`` (:func:`add_world_arg`) becomes the override ``highway.task=NAME``."""
         ns = super().parse_args(args, namespace)
         if getattr(ns, "task", None) is not None:
-            if ns.sim != "highway":
-                self.error(f"--task {ns.task}: highway-env's own tasks run with --sim highway")
-            ns.set = [*ns.set, f"highway.task={ns.task}"]
+            from .worlds import TASKS, world_tasks
+            if ns.task not in world_tasks(ns.sim):
+                where = ", ".join(f"--sim {w}" for w, tasks in TASKS.items() if ns.task in tasks)
+                self.error(f"--task {ns.task}: --sim {ns.sim} has no such task of its own (it runs with {where})")
+            ns.set = [*ns.set, f"{ns.sim}.task={ns.task}"]
         return ns
 
 
@@ -178,9 +180,10 @@ def add_world_arg(p: argparse.ArgumentParser, what: str) -> None:
     names = ", ".join(f"{n} ({title})" for n, (_, title, _) in WORLDS.items())
     p.add_argument("--sim", choices=tuple(WORLDS), default="grid",
                    help=f"{what}: {names}; the assistant plans on the game's abstraction of each state there")
-    p.add_argument("--task", choices=("exit", "merge"),
-                   help="with --sim highway: highway-env's own exit-v0 or merge-v0, its road, cars and resets (the "
-                        "same as --set highway.task=NAME; with --config configs/NAME.toml, its road)")
+    from .worlds import TASKS
+    p.add_argument("--task", choices=sorted({t for tasks in TASKS.values() for t in tasks}),
+                   help="a simulator's own task: with --sim highway, highway-env's exit-v0 or merge-v0, its road, cars "
+                        "and resets (the same as --set highway.task=NAME; with --config configs/NAME.toml, its road)")
 
 
 

@@ -24,6 +24,15 @@ WORLDS = {
 }
 """name -> (``module:class``, what reports call it, the optional extra it needs or None)."""
 
+TASKS = {"highway": ("exit", "merge")}
+"""name -> the simulator's own tasks it drives (``--task``, its config table's ``task`` key: highway-env's exit-v0
+and merge-v0, :mod:`torchstack.drive.envs.highway_tasks`)."""
+
+
+def world_tasks(name: str) -> tuple:
+    """The tasks of the world ``name``'s own (``--task``); none for most."""
+    return TASKS.get(name, ())
+
 
 def world_names() -> tuple:
     return tuple(WORLDS)
@@ -64,5 +73,5 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["Outcome", "World", "mismatch_causes", "GridWorld", "WORLDS", "world_names", "world_title", "world_class",
-           "make_world"]
+__all__ = ["Outcome", "World", "mismatch_causes", "GridWorld", "WORLDS", "TASKS", "world_tasks", "world_names",
+           "world_title", "world_class", "make_world"]

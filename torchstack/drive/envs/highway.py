@@ -74,7 +74,7 @@ class GridVehicle(ControlledVehicle):
                  tau_acc: float = 0.1, length: float = Vehicle.LENGTH):
         super().__init__(road, position, heading, speed, target_lane_index, target_speed, route)
         self.tau_acc = tau_acc
-        _resize(self, length)
+        resize_car(self, length)
         self.speed_index = 0
         self.ref_x = float(self.position[0])
         self.ref_speed = float(self.speed)
@@ -103,7 +103,8 @@ def on_lanes(scenario, p: int, p2: int, y: int, y2: int) -> int:
     return y2
 
 
-def _resize(obj, length: float) -> None:
+def resize_car(obj, length: float) -> None:
+    """A highway-env car or object ``length`` metres long (its collision box follows)."""
     obj.LENGTH = length
     obj.diagonal = float(np.sqrt(length ** 2 + obj.WIDTH ** 2))
 
@@ -225,7 +226,7 @@ class TorchstackHighwayEnv(AbstractEnv):
             self.road.objects.append(block)
         for gp, gy in sc.goal_cells():
             goal = Landmark(self.road, self.cell_centre(gp, gy))
-            _resize(goal, self.cell_m)
+            resize_car(goal, self.cell_m)
             self.road.objects.append(goal)
         self.place_ego(self.start, ("0", "1", self.highway_lane(self.start[1])))
         p, y = self.start[:2]
@@ -234,14 +235,14 @@ class TorchstackHighwayEnv(AbstractEnv):
             for _ in range(hw.idm_count):
                 car = IDMVehicle.create_random(self.road, spacing=1 / hw.idm_density)
                 car.randomize_behavior()
-                _resize(car, hw.vehicle_length)
+                resize_car(car, hw.vehicle_length)
                 q, yj, _ = self._cell(car)
                 if 0 <= q < sc.positions and (q, yj) not in blocked:
                     self.road.vehicles.append(car)
             return
         for q, yj, vj in sc.traffic:
             car = Vehicle(self.road, self.cell_centre(q, yj), speed=vj * self.cell_m)
-            _resize(car, hw.vehicle_length)
+            resize_car(car, hw.vehicle_length)
             self.road.vehicles.append(car)
 
     def place_ego(self, state: tuple, lane_index: tuple) -> None:
@@ -255,7 +256,7 @@ class TorchstackHighwayEnv(AbstractEnv):
         if self.idm_ego:
             ego = IDMVehicle(self.road, position, speed=v * self.cell_m, target_lane_index=lane_index,
                              target_speed=(sc.velocities - 1) * self.cell_m)
-            _resize(ego, hw.vehicle_length)
+            resize_car(ego, hw.vehicle_length)
         else:
             ego = GridVehicle(self.road, position, speed=v * self.cell_m, target_lane_index=lane_index,
                               target_speed=v * self.cell_m, tau_acc=hw.tau_acc, length=hw.vehicle_length)

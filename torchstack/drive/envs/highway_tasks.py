@@ -43,7 +43,7 @@ except ImportError as e:  # the optional extra
 
 from ...config import ConfigError
 from ...config.goal import GoalRanges
-from .highway import LANE_WIDTH, TorchstackHighwayEnv, _resize
+from .highway import LANE_WIDTH, TorchstackHighwayEnv, resize_car
 
 SOURCES = {"exit": "exit-v0", "merge": "merge-v0"}
 """Each task's highway-env environment."""
@@ -125,7 +125,7 @@ class _TaskEnv(TorchstackHighwayEnv):
         v = int(np.clip(np.rint(car.speed / self.cell_m), 0, sc.velocities - 1))
         self.road.vehicles.remove(car)
         for other in self.road.vehicles:
-            _resize(other, length)
+            resize_car(other, length)
         self.place_ego((p, y, v), car.lane_index)
 
     def _reset(self) -> None:
