@@ -278,39 +278,35 @@ class Window:
     def wait_key(self, timeout: float | None = None, any_key: bool = False):
         """Her next key: ``("key", action)``, ``("timeout", keep)`` after ``timeout`` seconds, or ``("quit", None)``
         (Esc, q or the window closed). Keys without an action are ignored (``any_key``: ``("key", None)``)."""
-        pygame = self.pygame
-        end = None if timeout is None else time.monotonic() + timeout
-        while True:
-            left = None if end is None else end - time.monotonic()
-            if left is not None and left <= 0:
-                return "timeout", KEEP
-            ev = pygame.event.wait(100 if left is None else max(1, min(100, int(left * 1000))))
-            if ev.type == pygame.QUIT:
-                return "quit", None
-            if ev.type == pygame.KEYDOWN:
-                name = pygame.key.name(ev.key)
-                if name in QUIT_KEYS:
-                    return "quit", None
-                a = action_of_key(name)
-                if a is not None or any_key:
-                    return "key", a
+        for kind, a in self._keys(None if timeout is None else time.monotonic() + timeout):
+            if kind == "quit" or a is not None or any_key:
+                return kind, a
+        return "timeout", KEEP
 
     def latest_key(self, until: float):
         """Her last key before the monotonic time ``until`` (a real-time step: the period runs out whatever she
         does): ``("key", action)``, ``("timeout", keep)`` where she pressed none, or ``("quit", None)`` at once."""
-        pygame, got = self.pygame, None
+        got = None
+        for kind, a in self._keys(until):
+            if kind == "quit":
+                return kind, a
+            got = a if a is not None else got
+        return ("key", got) if got is not None else ("timeout", KEEP)
+
+    def _keys(self, end: float | None):
+        """Her keys until the monotonic time ``end`` (None: for ever): ``("key", action or None)`` each, and
+        ``("quit", None)`` for Esc, q or the window closed."""
+        pygame = self.pygame
         while True:
-            left = until - time.monotonic()
-            if left <= 0:
-                return ("key", got) if got is not None else ("timeout", KEEP)
-            ev = pygame.event.wait(max(1, min(100, int(left * 1000))))
+            left = None if end is None else end - time.monotonic()
+            if left is not None and left <= 0:
+                return
+            ev = pygame.event.wait(100 if left is None else max(1, min(100, int(left * 1000))))
             if ev.type == pygame.QUIT:
-                return "quit", None
-            if ev.type == pygame.KEYDOWN:
+                yield "quit", None
+            elif ev.type == pygame.KEYDOWN:
                 name = pygame.key.name(ev.key)
-                if name in QUIT_KEYS:
-                    return "quit", None
-                got = action_of_key(name) if action_of_key(name) is not None else got
+                yield ("quit", None) if name in QUIT_KEYS else ("key", action_of_key(name))
 
     def pause(self, seconds: float) -> bool:
         """Keep the window alive for ``seconds`` (a scripted step); False if she closed it."""
