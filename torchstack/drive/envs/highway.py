@@ -34,6 +34,7 @@ import dataclasses
 import os
 
 import numpy as np
+import torch
 from gymnasium import spaces
 
 try:
@@ -52,6 +53,7 @@ except ImportError as e:  # the optional extra
 
 from ...config import ACTIONS, Config, ConfigError
 from ...game.goal import goal_mask
+from ...game.lanes import onto_lanes
 from ...game.scenario import all_states, state_index
 from ...game.swept import combined_targets
 from . import HIGHWAY_ID  # noqa: F401  (the id it is registered under, by the package)
@@ -93,14 +95,13 @@ class GridVehicle(ControlledVehicle):
         self.ref_x += self.ref_speed * dt
 
 
-def on_lanes(scenario, p: int, p2: int, y: int, y2: int) -> int:
-    """The target lane of a move from [p, y] to [p2, y2] on the lanes that exist (the game's rule,
-    :func:`~torchstack.game.lanes.onto_lanes`): a change into a lane that has not begun by p2, or has ended
-    before p, falls back one lane at a time toward y."""
-    extents = scenario.lane_extents
-    while extents and y2 != y and (p2 < extents[y2][0] or extents[y2][1] < p):
-        y2 -= 1 if y2 > y else -1
-    return y2
+def grid_lane(lane) -> int | None:
+    """highway-env's lane number n of ``lane`` where it is a game lane: a straight lane along the road at y = 4 n
+    (highway-env's lane spacing); None for any other (a curved ramp, a ramp off the lane spacing)."""
+    if not isinstance(lane, StraightLane) or abs(lane.start[1] - lane.end[1]) > 1e-6 or lane.end[0] <= lane.start[0]:
+        return None
+    n = lane.start[1] / LANE_WIDTH
+    return int(round(n)) if abs(n - round(n)) < 1e-6 else None
 
 
 def resize_car(obj, length: float) -> None:
@@ -127,11 +128,11 @@ class CombinedAction(ActionType):
         y = env.game_lane(ego.target_lane_index[2])
         y2, v2 = combined_targets(sc, y, ego.speed_index, a, b)
         p = env.abstract()[0][0]
-        y2 = on_lanes(sc, p, p + v2, y, y2)
-        ego.target_lane_index = env.lane_of(ego, y2)
+        _, y2 = onto_lanes(sc, *(torch.tensor(c) for c in (p, y, p + v2, y2)))  # a lane not there: toward hers
+        ego.target_lane_index = env.lane_of(ego, int(y2))
         ego.speed_index = v2
         ego.target_speed = ego.ref_speed = v2 * env.cell_m
-        ego.ref_x = (env.abstract()[0][0] + 0.5) * env.cell_m  # from the centre of the cell it is in
+        ego.ref_x = (p + 0.5) * env.cell_m  # from the centre of the cell it is in
 
 
 class TorchstackHighwayEnv(AbstractEnv):
@@ -200,9 +201,8 @@ class TorchstackHighwayEnv(AbstractEnv):
         lane, x = self.highway_lane(y), (p + 0.5) * self.cell_m
         for a, tos in self.road.network.graph.items():
             for b, lanes in tos.items():
-                if lane < len(lanes) and isinstance(lanes[lane], StraightLane) \
-                        and lanes[lane].start[0] <= x < lanes[lane].end[0] \
-                        and abs(lanes[lane].start[1] - lane * LANE_WIDTH) < 1e-6:
+                if lane < len(lanes) and grid_lane(lanes[lane]) == lane \
+                        and lanes[lane].start[0] <= x < lanes[lane].end[0]:
                     return a, b, lane
         return None
 

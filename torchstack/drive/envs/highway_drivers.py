@@ -92,7 +92,7 @@ def highway_utility(config: Config, kind: str, crash: float = 10.0) -> torch.Ten
 
         def u(y2, v2):
             speed = -(((v2 - v) * env.cell_m - want) / a_c) ** 2
-            if y2 == y or y2 not in acc:  # no lane there: the game's move keeps hers (on_lanes)
+            if y2 == y or y2 not in acc:  # no lane there: the game's move keeps hers (onto_lanes)
                 return speed
             return speed + min(max(acc[y2] - acc[y] - gain, -a_max), a_max) / a_c  # MOBIL's incentive, bounded
         return u

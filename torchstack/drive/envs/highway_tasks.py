@@ -34,7 +34,6 @@ import numpy as np
 try:
     from highway_env.envs.exit_env import ExitEnv
     from highway_env.envs.merge_env import MergeEnv
-    from highway_env.road.lane import StraightLane
     from highway_env.vehicle.behavior import IDMVehicle
     from highway_env.vehicle.objects import Obstacle
 except ImportError as e:  # the optional extra
@@ -43,7 +42,7 @@ except ImportError as e:  # the optional extra
 
 from ...config import ConfigError
 from ...config.goal import GoalRanges
-from .highway import LANE_WIDTH, TorchstackHighwayEnv, resize_car
+from .highway import LANE_WIDTH, TorchstackHighwayEnv, grid_lane, resize_car
 
 SOURCES = {"exit": "exit-v0", "merge": "merge-v0"}
 """Each task's highway-env environment."""
@@ -60,12 +59,9 @@ def read_road(road, cell_m: float) -> dict:
     for _from, tos in road.network.graph.items():
         for _to, lanes in tos.items():
             for lane in lanes:
-                if not isinstance(lane, StraightLane) or abs(lane.start[1] - lane.end[1]) > 1e-6 \
-                        or lane.end[0] <= lane.start[0]:
-                    continue
-                n = lane.start[1] / LANE_WIDTH
-                if abs(n - round(n)) < 1e-6:  # at the road's lane spacing (merge-v0's ramp is not)
-                    pieces.setdefault(int(round(n)), []).append((float(lane.start[0]), float(lane.end[0])))
+                n = grid_lane(lane)  # merge-v0's ramp is off the lane spacing, exit-v0's curved
+                if n is not None:
+                    pieces.setdefault(n, []).append((float(lane.start[0]), float(lane.end[0])))
     lanes = max(pieces) + 1
     positions = int(math.floor(max(x1 for p in pieces.values() for _, x1 in p) / cell_m - 0.5)) + 1
 
