@@ -21,8 +21,10 @@ from torchstack.cli import (
     UsageError,
     add_common_args,
     add_world_arg,
+    check_window,
     device_of,
     load_meta_checkpoint,
+    open_window,
     parse_state,
     parse_type,
     run_main,
@@ -30,9 +32,6 @@ from torchstack.cli import (
     world_of,
     writable_file,
 )
-
-REALTIME_PERIOD_S = 1.0
-"""A game step is one second (highway-env's policy period, SPEC 15; SUMO's game step): --realtime's period."""
 
 
 def parse_args(argv=None):
@@ -69,7 +68,7 @@ def main(argv=None):
     from torchstack.checkpoint import check_continues, load_profile, open_recording, save_profile, save_recording
     from torchstack.cli import read_keys
     from torchstack.drive.pilot import PersonDrive, meta_digest, online_assistant
-    from torchstack.drive.pilot.session import run_person_drive
+    from torchstack.drive.pilot.session import REALTIME_PERIOD_S, run_person_drive
     from torchstack.drive.pilot.window import has_display
     from torchstack.drive.planning import start_of
     from torchstack.game.scenario import state_of
@@ -88,14 +87,7 @@ def main(argv=None):
         raise UsageError("--headless needs --keys FILE: a person drives in a window")
     windowed = not args.headless and (keys is None or has_display())
     if windowed:
-        from torchstack.drive.pilot.window import require_pygame
-        try:
-            require_pygame()
-        except ImportError as e:
-            raise UsageError(str(e)) from None
-        if not has_display():
-            raise UsageError("no display to open a window on: drive on a desktop (DISPLAY set), under xvfb-run, or "
-                             "play a key file without a window: --keys FILE")
+        check_window()
     ck, config = load_meta_checkpoint(args.ckpt, args.config, args.set)
     sc = config.scenario
     twin = parse_type(args.type, sc.num_types) if args.type is not None else None
@@ -128,12 +120,7 @@ def main(argv=None):
         print(f"{world_title(args.sim)}: the car drives there from {list(state_of(sc, drive.x))}")
     window = None
     if windowed:
-        from torchstack.drive.pilot.window import Window
-        try:
-            window = Window(sc, picture=picture)
-        except Exception as e:  # pygame.error: SDL found no usable display
-            raise UsageError(f"cannot open a window ({e}): play a key file without one: --keys FILE --headless") \
-                from None
+        window = open_window(sc, picture=picture)
         print(f"window: {'x'.join(map(str, window.screen.get_size()))} (pygame-ce {window.pygame.version.ver})")
     record = None if rec is None else (rec, lambda r: save_recording(args.record, r))
     try:

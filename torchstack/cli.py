@@ -197,6 +197,28 @@ def world_of(name: str, config, device="cpu"):
         raise UsageError(str(e)) from None
 
 
+def check_window() -> None:
+    """UsageError in one line where ``drive.py`` cannot open a window: pygame-ce missing, or no display."""
+    from .drive.pilot.window import has_display, require_pygame
+    try:
+        require_pygame()
+    except ImportError as e:
+        raise UsageError(str(e)) from None
+    if not has_display():
+        raise UsageError("no display to open a window on: drive on a desktop (DISPLAY set), under xvfb-run, or "
+                         "play a key file without a window: --keys FILE")
+
+
+def open_window(scenario, picture: bool = False):
+    """The pilot's :class:`~torchstack.drive.pilot.window.Window` for ``scenario``; UsageError in one line where SDL
+    finds no usable display."""
+    from .drive.pilot.window import Window
+    try:
+        return Window(scenario, picture=picture)
+    except Exception as e:  # pygame.error: SDL found no usable display
+        raise UsageError(f"cannot open a window ({e}): play a key file without one: --keys FILE --headless") from None
+
+
 def writable_dir(path: str, what: str) -> str:
     """Create ``path`` if needed and check that it can be written; UsageError otherwise."""
     try:

@@ -12,6 +12,10 @@ from ...learn.models import driver_model, params_to
 from ..online.assistant import OnlineAssistant
 from .person import params_digest
 
+REALTIME_PERIOD_S = 1.0
+"""A game step is one second (highway-env's policy period, SPEC 15; SUMO's game step): ``drive.py --realtime``'s
+period."""
+
 
 def online_assistant(config, ck: dict, tables, state: dict | None = None, parallel=None, model=None,
                      road=None) -> OnlineAssistant:
